@@ -1,0 +1,178 @@
+"""Bus adapter of the reference controller: the HRG_CONTROLLER node.
+
+For each new HRG_PICKOFF counter it runs one control cycle (:func:`.loops.step`) and answers with
+HRG_FORCER echoing the counter.  A repeated counter is the emulator re-sending after a lost frame: it is
+answered with the cached command, without stepping, which keeps lock-step runs deterministic.  A counter
+jump (real-time frame loss) is counted as missing cycles and the new sample is processed.
+HRG_CTRL_TELEMETRY goes out at its DBC cycle time.  HRG_STATUS Mode DONE ends the run, Mode SAFE ends it
+with an error; frames that do not decode and unknown ids are counted, logged and ignored; an emulator
+silent for ``run.silence_timeout_s`` ends the run with an error.
+
+This module reads only the DBC contract (``hrg_wire``); it imports nothing of the emulator.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+
+from hrg_wire.contract import MODE_DONE, MODE_SAFE, Contract, FrameError
+
+from .loops import ControllerParams, ControllerState, Output, Readout, step
+
+# Time the emulator process gets to start and send its first pickoff frame.
+STARTUP_TIMEOUT_S = 30.0
+
+
+@dataclass
+class FrameCounts:
+    sent: int = 0
+    received: int = 0
+    resent: int = 0
+    bad: int = 0
+    unknown_id: int = 0
+    missing: int = 0
+    status: int = 0
+    echo: int = 0
+
+
+@dataclass
+class Trace:
+    every: int
+    rows: list = field(default_factory=list)
+
+    def record(self, t: float, r: Readout, out: Output) -> None:
+        self.rows.append((t, r.E, r.Q, r.Li, r.theta, r.dphi, r.angle, *out))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        names = ("t", "E", "Q", "Li", "theta", "dphi", "angle", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz")
+        data = np.array(self.rows, float).reshape(-1, len(names))
+        return {n: data[:, i] for i, n in enumerate(names)}
+
+
+class ControllerNode:
+    def __init__(self, bus: can.BusABC, contract: Contract, params: ControllerParams, cfg: dict[str, Any],
+                 logger: can.Listener | None = None):
+        self.bus = bus
+        self.contract = contract
+        self.params = params
+        self.state = ControllerState()
+        self.silence_timeout = cfg["run.silence_timeout_s"]
+        self.counts = FrameCounts()
+        self.trace = Trace(max(1, int(round(cfg["run.cycle_hz"] / cfg["run.trace_hz"]))))
+        tele_us = contract.telemetry.cycle_us
+        self.telemetry_every = max(1, int(round(tele_us * 1e-6 / params.dt))) if tele_us else 0
+        self.counter_mod = contract.pickoff.modulo("Counter")
+        self.echo_mod = contract.forcer.modulo("CounterEcho")
+        self.tele_mod = contract.telemetry.modulo("Counter")
+        self.logger = logger
+        self.last_counter: int | None = None
+        self.cached: can.Message | None = None
+        self.readout: Readout | None = None
+        self.electronics_status: dict[str, float] = {}
+        self.error: str | None = None
+        self.wall_s = 0.0
+
+    def _send(self, msg: can.Message) -> None:
+        msg.timestamp = time.time()
+        self.bus.send(msg)
+        self.counts.sent += 1
+        if self.logger is not None:
+            self.logger.on_message_received(msg)
+
+    def run(self) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        limit = STARTUP_TIMEOUT_S
+        heard = time.monotonic()
+        try:
+            while True:
+                msg = self.bus.recv(timeout=max(0.0, limit - (time.monotonic() - heard)))
+                if msg is None:
+                    self.error = f"electronics silent for {time.monotonic() - heard:.1f} s"
+                    break
+                codec = self.contract.codecs.get(msg.arbitration_id)
+                if codec is self.contract.forcer or codec is self.contract.telemetry:
+                    self.counts.echo += 1  # our own frame (udp_multicast loops frames back to the sender)
+                    continue
+                self.counts.received += 1
+                if self.logger is not None:
+                    self.logger.on_message_received(msg)
+                if codec is self.contract.pickoff:
+                    heard, limit = time.monotonic(), self.silence_timeout
+                    self._on_pickoff(msg)
+                elif codec is self.contract.status:
+                    heard = time.monotonic()
+                    if self._on_status(msg):
+                        break
+                else:
+                    self.counts.unknown_id += 1
+        finally:
+            self.wall_s = time.perf_counter() - t0
+        return self.results()
+
+    def _on_status(self, msg: can.Message) -> bool:
+        """True when the run is over."""
+        try:
+            v = self.contract.status.decode(msg)
+        except FrameError:
+            self.counts.bad += 1
+            return False
+        self.counts.status += 1
+        self.electronics_status = v
+        if v["Mode"] == MODE_SAFE:
+            self.error = "electronics entered the safe state"
+            return True
+        return v["Mode"] == MODE_DONE
+
+    def _on_pickoff(self, msg: can.Message) -> None:
+        try:
+            v = self.contract.pickoff.decode(msg)
+        except FrameError:
+            self.counts.bad += 1
+            return
+        counter = int(v["Counter"])
+        if counter == self.last_counter and self.cached is not None:
+            self.counts.resent += 1
+            self._send(self.cached)
+            return
+        if self.last_counter is not None:
+            self.counts.missing += (counter - self.last_counter - 1) % self.counter_mod
+        self.last_counter = counter
+        self.state, out, readout = step(self.params, self.state, v["Cx"], v["Sx"], v["Cy"], v["Sy"])
+        self.readout = readout
+        self.cached = self.contract.forcer.encode({
+            "CounterEcho": counter % self.echo_mod, "Fxc": out.fxc, "Fxs": out.fxs, "Fyc": out.fyc,
+            "Fys": out.fys, "NcoFreqOffset": out.nco_hz})
+        self._send(self.cached)
+        n = self.state.cycles - 1
+        if n % self.trace.every == 0:
+            self.trace.record(n * self.params.dt, readout, out)
+        if self.telemetry_every and n % self.telemetry_every == 0:
+            self._send(self._telemetry(counter, readout))
+
+    def _telemetry(self, counter: int, r: Readout) -> can.Message:
+        # The observer (paper eq. 6-14) is not part of this controller yet: its estimates are sent as 0.
+        return self.contract.telemetry.encode({
+            "Counter": counter % self.tele_mod, "E": r.E, "Q": r.Q, "Theta": r.theta, "DeltaPhi": r.dphi,
+            "OmegaCHat": 0.0, "OmegaSHat": 0.0, "TauCHat": 0.0, "TauSHat": 0.0,
+            "AngleReadout": math.degrees(r.angle)})
+
+    def results(self) -> dict[str, Any]:
+        r = self.readout
+        return {
+            "node": "controller",
+            "cycles": self.state.cycles,
+            "sim_s": self.state.cycles * self.params.dt,
+            "wall_s": self.wall_s,
+            "frames": vars(self.counts).copy(),
+            "codec_clamps": self.contract.total_saturated(),
+            "final": None if r is None else {"E": r.E, "Q": r.Q, "Li": r.Li, "theta_deg": math.degrees(r.theta),
+                                             "dphi_deg": math.degrees(r.dphi)},
+            "electronics_status": self.electronics_status,
+            "error": self.error,
+        }

@@ -1,0 +1,61 @@
+"""Command-line plumbing both nodes share: scenario, DBC, bus and log options; one-line errors.
+
+Exit codes: 0 success, 2 bad input (scenario, DBC, bus options, log path), 3 fault at run time (a silent
+peer, the safe state).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+import can
+
+from .bus import BusError, add_bus_arguments
+from .contract import ContractError
+from .scenario import ScenarioError
+
+EXIT_OK, EXIT_USAGE, EXIT_FAULT = 0, 2, 3
+INPUT_ERRORS = (ScenarioError, ContractError, BusError)
+
+
+def add_node_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", metavar="TOML", help="scenario file (default: Table-1 defaults)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a scenario key, e.g. --set plant.split_hz=0.5 (repeatable)")
+    parser.add_argument("--dbc", metavar="PATH", help="DBC contract (default: the bundled hrg.dbc)")
+    parser.add_argument("--results", metavar="JSON", help="write this node's results here")
+    parser.add_argument("--trace", metavar="NPZ", help="write this node's decimated traces here")
+    parser.add_argument("--log", metavar="FILE", help="log every frame sent and received; format by "
+                        "extension as python-can's can.Logger (.asc, .blf, .csv, .log, .mf4, .trc, ...)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    add_bus_arguments(parser)
+
+
+def open_logger(path: str | None) -> can.Listener | None:
+    if not path:
+        return None
+    try:
+        return can.Logger(path)
+    except Exception as exc:  # unknown suffix (ValueError), bad directory (OSError), missing extra
+        raise BusError(f"--log {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def guarded(prog: str, body: Callable[[], int]) -> int:
+    """Run ``body``; input errors become one ``prog: error: ...`` line and exit code 2."""
+    try:
+        return body()
+    except INPUT_ERRORS as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,166 @@
+"""The DBC wire contract, bound by message and signal name.
+
+Both nodes find their frames by *name* (``HRG_PICKOFF``, signal ``Cx``...) in whatever DBC they are given,
+so a different frame layout (ids, signal order, bit widths, scaling) is a DBC edit, not a code change.
+Frame ids, lengths, CAN FD flags, scaling and cycle times all come from the DBC.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import cantools
+
+DEFAULT_DBC = Path(__file__).with_name("hrg.dbc")
+
+PICKOFF = "HRG_PICKOFF"
+FORCER = "HRG_FORCER"
+STATUS = "HRG_STATUS"
+TELEMETRY = "HRG_CTRL_TELEMETRY"
+
+# The signals each message must carry: the contract's vocabulary.
+REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
+    PICKOFF: ("Counter", "Cx", "Sx", "Cy", "Sy"),
+    FORCER: ("CounterEcho", "Fxc", "Fxs", "Fyc", "Fys", "NcoFreqOffset"),
+    STATUS: ("Mode", "FaultFlags", "BadFrames", "LateFrames", "MissingFrames", "ResentFrames", "Cycle"),
+    TELEMETRY: ("Counter", "E", "Q", "Theta", "DeltaPhi", "OmegaCHat", "OmegaSHat", "TauCHat", "TauSHat",
+                "AngleReadout"),
+}
+
+# HRG_STATUS Mode values (VAL_ table of the DBC) and FaultFlags bits.
+MODE_STARTUP, MODE_RUN, MODE_SAFE, MODE_DONE = 0, 1, 2, 3
+FAULT_PEER_SILENT, FAULT_SATURATED, FAULT_BAD_FRAME, FAULT_LATE = 1, 2, 4, 8
+
+COUNTER_MODULO = 1 << 16  # the cycle counters' width in hrg.dbc; a DBC may choose another (see Codec)
+
+
+class ContractError(Exception):
+    """The DBC cannot serve as the contract (missing file, message, signal), or a value cannot be sent."""
+
+
+class FrameError(Exception):
+    """A received frame does not decode under the contract."""
+
+
+@dataclass
+class Codec:
+    """Encoder/decoder of one message: clamps values to the signals' ranges and counts the clamps."""
+
+    message: cantools.database.Message
+    saturated: int = 0
+    _ranges: dict[str, tuple[float, float]] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        for sig in self.message.signals:
+            lo, hi = _signal_range(sig)
+            self._ranges[sig.name] = (lo, hi)
+
+    @property
+    def frame_id(self) -> int:
+        return self.message.frame_id
+
+    @property
+    def name(self) -> str:
+        return self.message.name
+
+    @property
+    def cycle_us(self) -> int | None:
+        """Cycle time [us]: GenMsgCycleTimeUs if the DBC has it, else GenMsgCycleTime [ms] * 1000."""
+        attrs = self.message.dbc.attributes if self.message.dbc else {}
+        if "GenMsgCycleTimeUs" in attrs and attrs["GenMsgCycleTimeUs"].value:
+            return int(attrs["GenMsgCycleTimeUs"].value)
+        return int(self.message.cycle_time) * 1000 if self.message.cycle_time else None
+
+    def modulo(self, signal: str) -> int:
+        """Wrap-around of an unsigned integer counter signal (2**length)."""
+        return 1 << self.message.get_signal_by_name(signal).length
+
+    def encode(self, values: dict[str, float], timestamp: float = 0.0) -> can.Message:
+        """A can.Message carrying ``values`` (physical units of the DBC), each clamped to its range.
+
+        Non-finite values are refused: nothing undefined goes on the bus.
+        """
+        clamped = {}
+        for name, value in values.items():
+            if not math.isfinite(value):
+                raise ContractError(f"{self.name}.{name}: refusing to send non-finite value {value!r}")
+            lo, hi = self._ranges[name]
+            if value < lo:
+                value, self.saturated = lo, self.saturated + 1
+            elif value > hi:
+                value, self.saturated = hi, self.saturated + 1
+            clamped[name] = value
+        data = self.message.encode(clamped, scaling=True, strict=False)
+        return can.Message(arbitration_id=self.message.frame_id, data=data,
+                           is_extended_id=self.message.is_extended_frame, is_fd=self.message.is_fd,
+                           bitrate_switch=self.message.is_fd, timestamp=timestamp)
+
+    def decode(self, msg: can.Message) -> dict[str, float]:
+        """Physical values of a received frame; :class:`FrameError` if its length or payload is wrong."""
+        if len(msg.data) != self.message.length:
+            raise FrameError(f"{self.name}: {len(msg.data)} bytes, expected {self.message.length}")
+        try:
+            return self.message.decode(msg.data, decode_choices=False, scaling=True)
+        except Exception as exc:  # cantools raises several types for bad payloads
+            raise FrameError(f"{self.name}: {exc}") from None
+
+
+def _signal_range(sig) -> tuple[float, float]:
+    """Physical range of a signal: its declared [min|max], narrowed to what its raw bits can carry."""
+    if sig.is_float:
+        raw_lo, raw_hi = -math.inf, math.inf
+    elif sig.is_signed:
+        raw_lo, raw_hi = -(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1
+    else:
+        raw_lo, raw_hi = 0, (1 << sig.length) - 1
+    a, b = sorted((raw_lo * sig.scale + sig.offset, raw_hi * sig.scale + sig.offset))
+    if sig.minimum is not None:
+        a = max(a, sig.minimum)
+    if sig.maximum is not None:
+        b = min(b, sig.maximum)
+    return a, b
+
+
+class Contract:
+    """The four messages of the contract, looked up by name in a DBC file."""
+
+    def __init__(self, db: cantools.database.Database, source: str = "<dbc>"):
+        self.db = db
+        self.source = source
+        missing = []
+        for msg_name, signals in REQUIRED_SIGNALS.items():
+            try:
+                msg = db.get_message_by_name(msg_name)
+            except KeyError:
+                missing.append(msg_name)
+                continue
+            names = {s.name for s in msg.signals}
+            missing += [f"{msg_name}.{s}" for s in signals if s not in names]
+        if missing:
+            raise ContractError(f"{source}: DBC lacks {', '.join(missing)}")
+        self.pickoff = Codec(db.get_message_by_name(PICKOFF))
+        self.forcer = Codec(db.get_message_by_name(FORCER))
+        self.status = Codec(db.get_message_by_name(STATUS))
+        self.telemetry = Codec(db.get_message_by_name(TELEMETRY))
+        self.codecs = {c.frame_id: c for c in (self.pickoff, self.forcer, self.status, self.telemetry)}
+        if len(self.codecs) != 4:
+            raise ContractError(f"{source}: the contract's messages need distinct frame ids")
+
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> "Contract":
+        """Load and check a DBC; every failure is one :class:`ContractError` line."""
+        path = Path(path) if path else DEFAULT_DBC
+        try:
+            db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+        except FileNotFoundError:
+            raise ContractError(f"{path}: no such DBC file") from None
+        except Exception as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ContractError(f"{path}: not a valid DBC: {first}") from None
+        return cls(db, str(path))
+
+    def total_saturated(self) -> int:
+        return sum(c.saturated for c in self.codecs.values())

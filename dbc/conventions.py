@@ -1,0 +1,75 @@
+"""Meaning of the demodulated signals on the wire: the slow variables of Lynch (1995).
+
+Both sides of the bus read the pickoff signals the same way, so the conventions live here, beside the
+DBC binding.  With phi the NCO phase, x = Cx cos(phi) + Sx sin(phi), y = Cy cos(phi) + Sy sin(phi)
+(shared/docs/equations.md):
+
+    E  = Cx^2 + Sx^2 + Cy^2 + Sy^2                 (energy, = a^2 + q^2)
+    Q  = 2 (Cx Sy - Cy Sx)                          (quadrature, = 2 a q)
+    R  = Cx^2 + Sx^2 - Cy^2 - Sy^2 = sqrt(E^2-Q^2) cos(2 theta)
+    S  = 2 (Cx Cy + Sx Sy)         = sqrt(E^2-Q^2) sin(2 theta)
+    Lr = Cx^2 + Cy^2 - Sx^2 - Sy^2 = sqrt(E^2-Q^2) cos(2 dphi)
+    Li = 2 (Cx Sx + Cy Sy)         = sqrt(E^2-Q^2) sin(2 dphi)      ("Im(L)" of eq. 15)
+
+theta is the antinode (pattern) angle from the x axis, counter-clockwise towards y; dphi is the phase
+of the reference ahead of the resonator (the resonator moves as cos(phi - dphi) along the antinode), so a
+positive NCO frequency offset makes dphi grow.  The pattern-frame forces (f_as on the antinode, in
+phase with sin(phi); f_qc and f_qs on the node, with cos(phi) and sin(phi)) map to the forcer
+amplitudes by the rotation through theta (:func:`forces_xy`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+
+class SlowVariables(NamedTuple):
+    E: float
+    Q: float
+    R: float
+    S: float
+    Lr: float
+    Li: float
+
+
+def slow_variables(cx: float, sx: float, cy: float, sy: float) -> SlowVariables:
+    """E, Q, R, S, Lr, Li of the demodulated signals."""
+    return SlowVariables(
+        E=cx * cx + sx * sx + cy * cy + sy * sy,
+        Q=2.0 * (cx * sy - cy * sx),
+        R=cx * cx + sx * sx - cy * cy - sy * sy,
+        S=2.0 * (cx * cy + sx * sy),
+        Lr=cx * cx + cy * cy - sx * sx - sy * sy,
+        Li=2.0 * (cx * sx + cy * sy),
+    )
+
+
+def pattern_angle(v: SlowVariables) -> float:
+    """theta = atan2(S, R) / 2 in (-pi/2, pi/2] [rad]; defined only mod pi, see :func:`track_angle`."""
+    return 0.5 * math.atan2(v.S, v.R)
+
+
+def phase_error(v: SlowVariables) -> float:
+    """dphi = atan2(Li, Lr) / 2 [rad]."""
+    return 0.5 * math.atan2(v.Li, v.Lr)
+
+
+def track_angle(raw: float, previous: float) -> float:
+    """Continuous angle from a readout defined mod pi: the branch of ``raw`` nearest to ``previous``.
+
+    Rotating the pattern-frame forces with the raw readout would flip their sign at each pass through
+    +-90 degrees (shared/docs/equations.md, note 8); every angle that rotates forces or is reported is
+    tracked with this.
+    """
+    return previous + (raw - previous + 0.5 * math.pi) % math.pi - 0.5 * math.pi
+
+
+def forces_xy(theta: float, f_as: float, f_qc: float, f_qs: float) -> tuple[float, float, float, float]:
+    """(Fxc, Fxs, Fyc, Fys) from the pattern-frame forces rotated by the pattern angle theta [rad].
+
+    Antinode axis (cos th, sin th) carries f_as sin(phi); node axis (-sin th, cos th) carries
+    f_qc cos(phi) + f_qs sin(phi).
+    """
+    c, s = math.cos(theta), math.sin(theta)
+    return (-s * f_qc, c * f_as - s * f_qs, c * f_qc, s * f_as + c * f_qs)

@@ -1,0 +1,205 @@
+"""Scenario files: TOML with ``--set key=value`` overrides, checked against each side's schema.
+
+A scenario is one TOML file with sections ``plant``, ``electronics``, ``faults`` and ``run`` (read by the
+emulator) and ``controller`` (read by the controller).  Each process checks the sections it owns and
+skips the ones it knows belong to the other side; unknown keys, unknown sections and bad values are one
+:class:`ScenarioError` line.  ``run.*`` is the schedule both sides share (cycle rate, duration, mode), so
+its schema lives here.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+EMULATOR_SECTIONS = ("plant", "electronics", "faults", "run")
+CONTROLLER_SECTIONS = ("controller",)
+SHARED_SECTIONS = ("run",)
+ALL_SECTIONS = tuple(dict.fromkeys(EMULATOR_SECTIONS + CONTROLLER_SECTIONS))
+
+
+class ScenarioError(Exception):
+    """A scenario file or override that cannot be used; the message is one line."""
+
+
+@dataclass(frozen=True)
+class Key:
+    """One scenario key: its type, default, unit and check.
+
+    kind: "float", "int", "bool", "str" or "int_list"; lo/hi: inclusive bounds (numbers); choices: allowed
+    strings; positive: > 0 strictly.
+    """
+
+    kind: str
+    default: Any
+    unit: str = ""
+    doc: str = ""
+    lo: float | None = None
+    hi: float | None = None
+    positive: bool = False
+    choices: tuple[str, ...] = ()
+
+    def check(self, name: str, value: Any) -> Any:
+        if self.kind == "float":
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ScenarioError(f"{name}: expected a number [{self.unit}], got {value!r}")
+            value = float(value)
+            if not math.isfinite(value):
+                raise ScenarioError(f"{name}: must be finite, got {value!r}")
+        elif self.kind == "int":
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ScenarioError(f"{name}: expected an integer, got {value!r}")
+        elif self.kind == "bool":
+            if not isinstance(value, bool):
+                raise ScenarioError(f"{name}: expected true or false, got {value!r}")
+        elif self.kind == "str":
+            if not isinstance(value, str):
+                raise ScenarioError(f"{name}: expected a string, got {value!r}")
+            if self.choices and value not in self.choices:
+                raise ScenarioError(f"{name}: {value!r} is not one of {', '.join(self.choices)}")
+        elif self.kind == "int_list":
+            if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool)
+                                                      for v in value):
+                raise ScenarioError(f"{name}: expected a list of integers, got {value!r}")
+            if any(v < 0 for v in value):
+                raise ScenarioError(f"{name}: cycle numbers must be >= 0, got {value!r}")
+            return list(value)
+        if self.kind in ("float", "int"):
+            unit = f" {self.unit}" if self.unit else ""
+            if self.positive and not value > 0:
+                raise ScenarioError(f"{name}: must be > 0{unit}, got {value!r}")
+            if self.lo is not None and value < self.lo:
+                raise ScenarioError(f"{name}: must be >= {self.lo:g}{unit}, got {value!r}")
+            if self.hi is not None and value > self.hi:
+                raise ScenarioError(f"{name}: must be <= {self.hi:g}{unit}, got {value!r}")
+        return value
+
+
+Schema = dict  # dotted key -> Key
+
+RUN_SCHEMA: Schema = {
+    "run.duration_s": Key("float", 120.0, "s", "simulated duration", positive=True),
+    "run.cycle_hz": Key("float", 2000.0, "Hz", "control cycle rate (pickoff and forcer frames)",
+                        lo=10.0, hi=100_000.0),
+    "run.mode": Key("str", "lockstep", "", "lockstep: simulated time, deterministic; realtime: wall clock",
+                    choices=("lockstep", "realtime")),
+    "run.trace_hz": Key("float", 200.0, "Hz", "sample rate of the recorded traces", positive=True),
+    "run.resend_timeout_ms": Key("float", 20.0, "ms", "lock-step: re-send a pickoff frame after this silence",
+                                 positive=True),
+    "run.silence_timeout_s": Key("float", 5.0, "s", "a peer silent this long is gone: safe state, exit",
+                                 positive=True),
+}
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``key=value`` with a TOML value (``1e5``, ``true``, ``[1, 2]``, ``"x"``); bare words are strings."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ScenarioError(f"--set {text!r}: expected key=value")
+    raw = raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def _flatten(table: dict, prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for k, v in table.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            flat.update(_flatten(v, name + "."))
+        else:
+            flat[name] = v
+    return flat
+
+
+def load(path: str | Path | None, overrides: Iterable[str] = ()) -> dict[str, Any]:
+    """The raw scenario as a flat ``{dotted.key: value}`` dict (file, then overrides), unchecked."""
+    flat: dict[str, Any] = {}
+    if path is not None:
+        try:
+            with open(path, "rb") as f:
+                flat = _flatten(tomllib.load(f))
+        except FileNotFoundError:
+            raise ScenarioError(f"{path}: no such scenario file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+        except OSError as exc:
+            raise ScenarioError(f"{path}: {exc.strerror}") from None
+    for text in overrides:
+        key, value = parse_override(text)
+        flat[key] = value
+    return flat
+
+
+def resolve(flat: dict[str, Any], schema: Schema, foreign: Iterable[str]) -> dict[str, Any]:
+    """Checked values with defaults for every key of ``schema``.
+
+    Keys in a ``foreign`` section (owned by the other side) are skipped; any other key must be in the
+    schema.
+    """
+    foreign = tuple(foreign)
+    out = {name: key.default for name, key in schema.items()}
+    for name, value in flat.items():
+        section = name.split(".", 1)[0]
+        if name in schema:
+            out[name] = schema[name].check(name, value)
+        elif section in foreign:
+            continue
+        elif section not in ALL_SECTIONS:
+            raise ScenarioError(f"unknown section {section!r} in key {name!r} "
+                                f"(sections: {', '.join(ALL_SECTIONS)})")
+        else:
+            raise ScenarioError(f"unknown key {name!r} (known in {section}: "
+                                f"{', '.join(k for k in schema if k.startswith(section + '.'))})")
+    return out
+
+
+def to_toml(flat: dict[str, Any]) -> str:
+    """A resolved flat scenario as TOML (sections as tables), e.g. to keep beside a run's results."""
+    tables: dict[str, dict[str, Any]] = {}
+    for name, value in flat.items():
+        table, _, key = name.rpartition(".")
+        tables.setdefault(table, {})[key] = value
+    lines = []
+    for table in sorted(tables):
+        lines.append(f"[{table}]")
+        for key, value in tables[table].items():
+            lines.append(f"{key} = {_toml_value(value)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else ("nan" if math.isnan(value) else
+                                                          ("inf" if value > 0 else "-inf"))
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return str(value)
+
+
+def describe(schema: Schema) -> str:
+    """Human-readable list of keys, defaults and units (for ``--help-keys``)."""
+    rows = []
+    for name, key in schema.items():
+        unit = f" [{key.unit}]" if key.unit else ""
+        choices = f" ({'|'.join(key.choices)})" if key.choices else ""
+        rows.append(f"  {name} = {_toml_value(key.default)}{unit}{choices}  {key.doc}")
+    return "\n".join(rows)
+

@@ -1,0 +1,73 @@
+"""The emulator's scenario keys (sections plant, electronics, faults) and the objects built from them.
+
+Units are stated per key; Table-1 values of Pi & Bang (2013) are the defaults.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from hrg_wire.scenario import CONTROLLER_SECTIONS, RUN_SCHEMA, Key, ScenarioError, Schema, resolve
+
+from .electronics import ElectronicsParams
+from .plant import PlantParams
+
+PLANT_SCHEMA: Schema = {
+    "plant.omega_hz": Key("float", 7412.0, "Hz", "mean resonance frequency (Table 1)", positive=True),
+    "plant.split_hz": Key("float", 1.0, "Hz", "frequency split Delta omega / 2pi (Table 1)", lo=0.0),
+    "plant.q_factor": Key("float", 1e5, "", "quality factor, 1/tau = omega / (2 Q) (Table 1)", positive=True),
+    "plant.damping_split_per_s": Key("float", -0.02334, "1/s", "damping split Delta(1/tau) (Table 1)"),
+    "plant.theta_omega_deg": Key("float", -5.0, "deg", "frequency axis theta_omega (Table 1)"),
+    "plant.theta_tau_deg": Key("float", 5.0, "deg", "damping axis theta_tau (Table 1)"),
+    "plant.angular_gain": Key("float", 0.3, "", "angular gain k (Bryan factor) (Table 1)"),
+    "plant.rate_deg_s": Key("float", 0.0, "deg/s", "input rate Omega"),
+    "plant.initial.E": Key("float", 0.1, "", "initial energy", lo=0.0),
+    "plant.initial.Q": Key("float", 0.0, "", "initial quadrature, |Q| <= E"),
+    "plant.initial.theta_deg": Key("float", 0.0, "deg", "initial pattern angle"),
+    "plant.initial.dphi_deg": Key("float", 0.0, "deg", "initial phase of the NCO ahead of the resonator"),
+}
+
+ELECTRONICS_SCHEMA: Schema = {
+    "electronics.nco_offset_hz": Key("float", 0.0, "Hz",
+                                     "nominal NCO frequency minus the true mean resonance frequency"),
+    "electronics.pickoff_gain": Key("float", 1.0, "", "pickoff demodulator gain", positive=True),
+    "electronics.pickoff_noise_rms": Key("float", 0.0, "", "white noise on each demodulated signal", lo=0.0),
+    "electronics.pickoff_lsb": Key("float", 0.0, "", "demodulator quantisation step (0: wire only)", lo=0.0),
+    "electronics.force_limit": Key("float", 2.0e5, "1/s^2", "forcer saturation per amplitude", positive=True),
+    "electronics.seed": Key("int", 0, "", "noise generator seed", lo=0),
+}
+
+FAULTS_SCHEMA: Schema = {
+    "faults.drop_pickoff_cycles": Key("int_list", [], "", "cycles whose first pickoff frame is not sent"),
+    "faults.drop_forcer_cycles": Key("int_list", [], "", "cycles whose first forcer frame received is dropped"),
+}
+
+SCHEMA: Schema = {**PLANT_SCHEMA, **ELECTRONICS_SCHEMA, **FAULTS_SCHEMA, **RUN_SCHEMA}
+
+
+def resolve_emulator(flat: dict[str, Any]) -> dict[str, Any]:
+    """Checked emulator and run keys of a raw scenario (the controller section is left to the controller)."""
+    cfg = resolve(flat, SCHEMA, foreign=CONTROLLER_SECTIONS)
+    if abs(cfg["plant.initial.Q"]) > cfg["plant.initial.E"]:
+        raise ScenarioError(f"plant.initial.Q: |Q| must not exceed plant.initial.E = {cfg['plant.initial.E']:g}, "
+                            f"got {cfg['plant.initial.Q']!r}")
+    return cfg
+
+
+def plant_params(cfg: dict[str, Any]) -> PlantParams:
+    return PlantParams.from_table(
+        omega_hz=cfg["plant.omega_hz"], split_hz=cfg["plant.split_hz"], q_factor=cfg["plant.q_factor"],
+        damping_split_per_s=cfg["plant.damping_split_per_s"], theta_omega_deg=cfg["plant.theta_omega_deg"],
+        theta_tau_deg=cfg["plant.theta_tau_deg"], angular_gain=cfg["plant.angular_gain"])
+
+
+def electronics_params(cfg: dict[str, Any]) -> ElectronicsParams:
+    return ElectronicsParams(
+        nco_nominal_hz=cfg["plant.omega_hz"] + cfg["electronics.nco_offset_hz"],
+        pickoff_gain=cfg["electronics.pickoff_gain"], pickoff_noise_rms=cfg["electronics.pickoff_noise_rms"],
+        pickoff_lsb=cfg["electronics.pickoff_lsb"], force_limit=cfg["electronics.force_limit"])
+
+
+def rate_rad_s(cfg: dict[str, Any]) -> float:
+    return math.radians(cfg["plant.rate_deg_s"])

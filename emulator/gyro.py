@@ -1,0 +1,66 @@
+"""The emulated gyro: resonator (:mod:`.plant`) behind its electronics (:mod:`.electronics`).
+
+A pure core: :meth:`GyroEmulator.sense` maps a state to the pickoff signals and :meth:`GyroEmulator.advance`
+maps (state, forcer command) to the next state, one control cycle later.  No I/O, no clock: the bus
+adapter (:mod:`.node`) decides when to call them, in lock-step or real time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from . import electronics
+from .electronics import ElectronicsParams
+from .plant import PlantParams, Propagator, state_from_slow
+
+
+class Command(NamedTuple):
+    """One forcer frame's content: forcer amplitudes [1/s^2 units] and NCO offset [Hz]."""
+
+    fxc: float = 0.0
+    fxs: float = 0.0
+    fyc: float = 0.0
+    fys: float = 0.0
+    nco_hz: float = 0.0
+
+
+SAFE_COMMAND = Command()  # forcers off, NCO at nominal
+
+
+@dataclass(frozen=True)
+class GyroState:
+    z: np.ndarray   # plant state (A1), complex (2,)
+    cycle: int      # control cycles done
+
+
+class GyroEmulator:
+    def __init__(self, plant: PlantParams, elec: ElectronicsParams, cycle_s: float, rate: float = 0.0,
+                 seed: int = 0):
+        self.plant = plant
+        self.elec = elec
+        self.cycle_s = cycle_s
+        self.rate = rate  # input rate Omega [rad/s]
+        self.propagator = Propagator(plant, cycle_s)
+        self.rng = np.random.default_rng(seed) if elec.pickoff_noise_rms > 0 else None
+
+    def initial_state(self, E: float, Q: float, theta: float, dphi: float) -> GyroState:
+        return GyroState(state_from_slow(E, Q, theta, dphi), 0)
+
+    def sense(self, s: GyroState) -> tuple[float, float, float, float]:
+        """Pickoff (Cx, Sx, Cy, Sy) at the start of cycle ``s.cycle``."""
+        return electronics.pickoff(self.elec, s.z, self.rng)
+
+    def advance(self, s: GyroState, cmd: Command) -> tuple[GyroState, bool]:
+        """State one cycle later with ``cmd`` held over the cycle; and whether the forcers saturated."""
+        w, saturated = electronics.forcer(self.elec, cmd.fxc, cmd.fxs, cmd.fyc, cmd.fys)
+        nu = electronics.detuning(self.elec, self.plant.omega, cmd.nco_hz)
+        return GyroState(self.propagator.step(s.z, w, nu, self.rate), s.cycle + 1), saturated
+
+    def time(self, s: GyroState) -> float:
+        return s.cycle * self.cycle_s
+
+

@@ -1,0 +1,273 @@
+"""``hrg-run``: the test harness.  Starts the emulator and the controller as separate OS processes on
+one bus, waits for them, and collects their results into ``OUT/summary.json`` and ``OUT/loops.png``.
+
+Subcommands
+  loop        closed loop, emulator + controller, on the chosen bus (default: embedded udp_multicast,
+              hop_limit=0, on a port of its own)
+  dbc-report  worst-case bus load of a DBC at its declared cycle times
+
+The harness reads the controller's results only as files; it imports nothing of ``hrg_controller``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hrg_wire import busload, scenario
+from hrg_wire.bus import EMBEDDED_INTERFACE, BusError, add_bus_arguments, bus_config, free_udp_port
+from hrg_wire.cli import EXIT_FAULT, EXIT_OK, EXIT_USAGE, guarded, write_json
+from hrg_wire.contract import Contract
+
+from .config import resolve_emulator
+
+PROG = "hrg-run"
+
+# Convergence criteria of the closed loop (issue "Closed loop over CAN"): E within 0.5 % of E_cmd,
+# Q within 5e-4 of Q_cmd, |Li| below 1e-4, theta held within 0.1 deg of its command.
+E_REL_TOL = 5e-3
+Q_ABS_TOL = 5e-4
+LI_ABS_TOL = 1e-4
+THETA_TOL_DEG = 0.1
+
+CHILD_GRACE_S = 5.0  # a node that outlives its peer's failure by this long is terminated
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description="hrg-hil harness: emulator and controller as two "
+                                "processes on one CAN bus.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    loop = sub.add_parser("loop", help="run the closed loop (emulator + controller processes)",
+                          description="Run the closed loop: hrg-emulator and hrg-controller as separate "
+                          "processes on one bus.")
+    loop.add_argument("--scenario", metavar="TOML", help="scenario file (default: Table-1 defaults)")
+    loop.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                      help="override a scenario key (repeatable), e.g. --set run.duration_s=20")
+    loop.add_argument("--dbc", metavar="PATH", help="DBC contract for both nodes (default: bundled hrg.dbc)")
+    loop.add_argument("--out", default="out", metavar="DIR", help="output folder (default: out)")
+    loop.add_argument("--log", metavar="FILE", help="bus log written by the emulator node (all frames it "
+                      "sends and receives), format by extension (.asc, .blf, .csv, .log, ...); a bare file "
+                      "name goes into --out")
+    add_bus_arguments(loop)
+
+    rep = sub.add_parser("dbc-report", help="worst-case bus load of a DBC",
+                         description="Bits per frame with worst-case stuffing and the bus load at the DBC's "
+                         "cycle times (GenMsgCycleTimeUs, else GenMsgCycleTime).")
+    rep.add_argument("dbc", nargs="?", metavar="DBC", help="DBC file (default: the bundled hrg.dbc)")
+    rep.add_argument("--cycle-hz", type=float, metavar="HZ",
+                     help="control rate to assume for the pickoff and forcer frames instead of the DBC's")
+    rep.add_argument("--nominal-bitrate", type=int, metavar="BIT/S", help="default: the DBC's Baudrate")
+    rep.add_argument("--data-bitrate", type=int, metavar="BIT/S", help="default: the DBC's BaudrateCANFD")
+    rep.add_argument("--json", action="store_true", help="print the report as JSON")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "dbc-report":
+        return guarded(PROG, lambda: dbc_report(args))
+    return guarded(PROG, lambda: run_loop(args))
+
+
+# -- dbc-report -----------------------------------------------------------------------------------------
+def dbc_report(args: argparse.Namespace) -> int:
+    contract = Contract.load(args.dbc)
+    override = None
+    if args.cycle_hz is not None:
+        if not args.cycle_hz > 0:
+            print(f"{PROG}: error: --cycle-hz must be > 0, got {args.cycle_hz:g}", file=sys.stderr)
+            return EXIT_USAGE
+        us = 1e6 / args.cycle_hz
+        override = {contract.pickoff.name: us, contract.forcer.name: us}
+    try:
+        report = busload.bus_load_report(contract.db, args.nominal_bitrate, args.data_bitrate, override)
+    except ValueError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print(json.dumps(report, indent=2) if args.json else busload.format_report(report))
+    return EXIT_OK
+
+
+# -- loop ----------------------------------------------------------------------------------------------
+def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
+    """Command-line bus options for the two nodes, and the configuration they resolve to.
+
+    With the embedded default (or any udp_multicast without a port) the run gets a free port of its own,
+    so parallel runs never hear each other.
+    """
+    cfg = bus_config(ns)
+    if cfg.get("interface") == "virtual":
+        raise BusError("the virtual interface only connects buses inside one process; for two processes "
+                       "use udp_multicast (the default) or socketcan")
+    kwargs = dict(getattr(ns, "bus_kwargs", {}) or {})
+    if cfg.get("interface") == EMBEDDED_INTERFACE and "port" not in cfg:
+        kwargs["port"] = cfg["port"] = free_udp_port()
+    if "hop_limit" in cfg:
+        kwargs["hop_limit"] = cfg["hop_limit"]
+    out: list[str] = []
+    if cfg.get("interface"):
+        out += ["--interface", str(cfg["interface"])]
+    if cfg.get("channel") is not None:
+        out += ["--channel", str(cfg["channel"])]
+    for key, flag in (("bitrate", "--bitrate"), ("data_bitrate", "--data-bitrate")):
+        if key in ns:
+            out += [flag, str(getattr(ns, key))]
+    if cfg.get("fd"):
+        out.append("--fd")
+    if kwargs:
+        out += ["--bus-kwargs", *(f"{k}={v}" for k, v in kwargs.items())]
+    return out, cfg
+
+
+def run_loop(args: argparse.Namespace) -> int:
+    flat = scenario.load(args.scenario, args.overrides)
+    emu_cfg = resolve_emulator(flat)  # fail fast on the emulator's keys; the controller checks its own
+    Contract.load(args.dbc)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scen_path = out / "scenario.toml"
+    scen_path.write_text(scenario.to_toml(flat))
+    bus_args, bus_cfg = child_bus_args(args)
+
+    common = ["--scenario", str(scen_path), *bus_args]
+    if args.dbc:
+        common += ["--dbc", args.dbc]
+    emu_cmd = [sys.executable, "-m", "hrg_emulator.cli", *common, "--results", str(out / "emulator.json"),
+               "--trace", str(out / "emulator_trace.npz")]
+    if args.log:
+        log = Path(args.log) if os.sep in args.log else out / args.log
+        emu_cmd += ["--log", str(log)]
+    ctl_cmd = [sys.executable, "-m", "hrg_controller.cli", *common, "--quiet",
+               "--results", str(out / "controller.json"), "--trace", str(out / "controller_trace.npz")]
+    for stale in ("emulator.json", "controller.json"):
+        (out / stale).unlink(missing_ok=True)
+
+    dur = emu_cfg["run.duration_s"]
+    print(f"{PROG}: {dur:g} s at {emu_cfg['run.cycle_hz']:g} Hz, {emu_cfg['run.mode']}, bus "
+          f"{bus_cfg.get('interface')} {bus_cfg.get('channel', '')}"
+          f"{' port ' + str(bus_cfg['port']) if 'port' in bus_cfg else ''} -> {out}/", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    codes = supervise({"controller": ctl_cmd, "emulator": emu_cmd})
+    wall = time.perf_counter() - t0
+
+    for name, code in codes.items():
+        if code == EXIT_USAGE:
+            return EXIT_USAGE  # the node printed its one-line error
+    results = {name: _read_json(out / f"{name}.json") for name in ("emulator", "controller")}
+    summary = summarise(emu_cfg, results, bus_cfg, wall, out)
+    write_json(out / "summary.json", summary)
+    if summary.get("trace_available"):
+        from .plots import plot_loops
+        plot_loops(out / "emulator_trace.npz", summary, out / "loops.png")
+    _print_summary(summary, out)
+    failed = {n: c for n, c in codes.items() if c != EXIT_OK}
+    if failed:
+        print(f"{PROG}: error: " + ", ".join(f"{n} exited with {c}" for n, c in failed.items()), file=sys.stderr)
+        return EXIT_FAULT
+    return EXIT_OK
+
+
+def supervise(commands: dict[str, list[str]]) -> dict[str, int]:
+    """Start the processes, wait for all; when one fails, the others get CHILD_GRACE_S, then SIGTERM."""
+    procs = {name: subprocess.Popen(cmd) for name, cmd in commands.items()}
+    failed_at: float | None = None
+    try:
+        while any(p.poll() is None for p in procs.values()):
+            if failed_at is None and any(p.returncode not in (None, 0) for p in procs.values()):
+                failed_at = time.monotonic()
+            if failed_at is not None and time.monotonic() - failed_at > CHILD_GRACE_S:
+                for p in procs.values():
+                    if p.poll() is None:
+                        p.send_signal(signal.SIGTERM)
+                failed_at = math.inf
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs.values():
+            p.wait()
+        raise
+    return {name: p.returncode for name, p in procs.items()}
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def settling(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float) -> float | None:
+    """First time after which E, Q, Li and theta all stay within the convergence tolerances to the end
+    of the trace; None if they are not all within them at the end."""
+    ok = ((np.abs(trace["E"] - E_cmd) <= E_REL_TOL * E_cmd) & (np.abs(trace["Q"] - Q_cmd) <= Q_ABS_TOL)
+          & (np.abs(trace["Li"]) <= LI_ABS_TOL)
+          & (np.abs(np.degrees(trace["theta"]) - theta_cmd_deg) <= THETA_TOL_DEG))
+    if not len(ok) or not ok[-1]:
+        return None
+    bad = np.flatnonzero(~ok)
+    return float(trace["t"][bad[-1] + 1]) if len(bad) else float(trace["t"][0])
+
+
+def summarise(emu_cfg: dict[str, Any], results: dict[str, Any], bus_cfg: dict[str, Any], wall: float,
+              out: Path) -> dict[str, Any]:
+    emu, ctl = results["emulator"] or {}, results["controller"] or {}
+    ctl_cfg = ctl.get("config", {})
+    summary: dict[str, Any] = {
+        "config": {"scenario": {**emu_cfg, **ctl_cfg}, "bus": {k: v for k, v in bus_cfg.items()
+                                                              if k != "can_filters"}},
+        "cycles": emu.get("cycles"),
+        "sim_s": emu.get("sim_s"),
+        "wall_s": wall,
+        "realtime_factor": (emu["sim_s"] / emu["wall_s"]) if emu.get("wall_s") else None,
+        "frames": {"emulator": emu.get("frames"), "controller": ctl.get("frames")},
+        "final": emu.get("final"),
+        "controller_final": ctl.get("final"),
+        "errors": {n: r.get("error") for n, r in (("emulator", emu), ("controller", ctl)) if r.get("error")},
+        "trace_available": (out / "emulator_trace.npz").exists(),
+    }
+    if summary["trace_available"] and "controller.E_cmd" in ctl_cfg:
+        tr = dict(np.load(out / "emulator_trace.npz"))
+        cmd = {"E_cmd": ctl_cfg["controller.E_cmd"], "Q_cmd": ctl_cfg["controller.Q_cmd"],
+               "theta_cmd_deg": ctl_cfg["controller.theta_cmd_deg"] if ctl_cfg.get("controller.theta_hold")
+               else None}
+        summary["commands"] = cmd
+        if cmd["theta_cmd_deg"] is not None:
+            settle = settling(tr, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"])
+            summary["settled_s"] = settle
+            summary["converged"] = settle is not None
+        summary["tolerances"] = {"E_rel": E_REL_TOL, "Q_abs": Q_ABS_TOL, "Li_abs": LI_ABS_TOL,
+                                 "theta_deg": THETA_TOL_DEG}
+    return summary
+
+
+def _print_summary(s: dict[str, Any], out: Path) -> None:
+    f = s.get("final") or {}
+    lines = [f"{PROG}: {s.get('cycles')} cycles, {s.get('sim_s') or 0:.1f} s simulated in {s['wall_s']:.1f} s "
+             f"({(s.get('realtime_factor') or 0):.2f}x real time)"]
+    if f:
+        lines.append(f"  final E={f['E']:.6f} Q={f['Q']:.6f} Li={f['Li']:.2e} theta={f['theta_deg']:.4f} deg "
+                     f"dphi={f['dphi_deg']:.4f} deg")
+    if "converged" in s:
+        lines.append(f"  converged: {s['converged']}" + (f", settled after {s['settled_s']:.1f} s"
+                                                         if s["converged"] else ""))
+    for n, e in s["errors"].items():
+        lines.append(f"  {n}: {e}")
+    lines.append(f"  {out / 'summary.json'}" + (f", {out / 'loops.png'}" if s.get("trace_available") else ""))
+    print("\n".join(lines), file=sys.stderr)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

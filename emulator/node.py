@@ -1,0 +1,338 @@
+"""Bus adapter of the emulator: the HRG_ELECTRONICS node.
+
+Each control cycle k it sends HRG_PICKOFF (Counter = k mod 2^16) with the demodulated signals and takes
+the HRG_FORCER frame that echoes k.  The two schedules differ only in the clock:
+
+- **lockstep** (simulated time): send pickoff k, wait for forcer k, then step the plant over the cycle with
+  that command.  A lost frame either way shows as silence: after ``run.resend_timeout_ms`` pickoff k is
+  sent again (the controller answers a repeated counter with its cached command, without stepping), so a
+  run is deterministic and survives frame loss.
+- **realtime** (wall clock): pickoff k goes out at t0 + k h; the command applied over cycle k is the answer
+  to pickoff k-1 that arrived before tick k (one cycle of transport delay, as on real hardware).  Answers
+  after their deadline are counted late, cycles without one missing (the previous command is held).
+
+Frames that do not decode, unknown ids and stale counters are counted, logged and ignored.  A controller
+silent for ``run.silence_timeout_s`` puts the electronics in the safe state (forcers off, HRG_STATUS
+Mode SAFE) and ends the run with an error.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import can
+import numpy as np
+
+from hrg_wire import conventions
+from hrg_wire.contract import (FAULT_BAD_FRAME, FAULT_LATE, FAULT_PEER_SILENT, FAULT_SATURATED, MODE_DONE,
+                               MODE_RUN, MODE_SAFE, Contract, ContractError, FrameError)
+
+from .gyro import SAFE_COMMAND, Command, GyroEmulator, GyroState
+
+# Time a controller process gets to start and answer the first pickoff frame (interpreter start-up and
+# imports take ~1 s on the 2-core reference machine; this leaves a wide margin for a loaded CI host).
+STARTUP_TIMEOUT_S = 30.0
+DONE_REPEATS = 3  # HRG_STATUS Mode DONE is sent this many times at the end, to survive a lost frame
+
+
+class PeerSilent(Exception):
+    """The controller stopped answering."""
+
+
+@dataclass
+class FrameCounts:
+    sent: int = 0
+    received: int = 0
+    resent: int = 0
+    resent_startup: int = 0
+    bad: int = 0
+    unknown_id: int = 0
+    stale: int = 0
+    late: int = 0
+    missing: int = 0
+    dropped_by_fault: int = 0
+    telemetry: int = 0
+    echo: int = 0
+
+
+@dataclass
+class Trace:
+    """Plant truth and commands, decimated to ``every`` cycles."""
+
+    every: int
+    rows: list = field(default_factory=list)
+
+    def record(self, t: float, s: GyroState, cmd: Command) -> None:
+        z = s.z
+        self.rows.append((t, z[0].real, z[0].imag, z[1].real, z[1].imag, *cmd))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        names = ("t", "Cx", "Sx", "Cy", "Sy", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz")
+        data = np.array(self.rows, float).reshape(-1, len(names))
+        out = {n: data[:, i] for i, n in enumerate(names)}
+        out.update(slow_traces(out["Cx"], out["Sx"], out["Cy"], out["Sy"]))
+        return out
+
+
+def slow_traces(cx, sx, cy, sy) -> dict[str, np.ndarray]:
+    """E, Q, Li, theta (tracked, rad), dphi (rad) along a trace of demodulated signals."""
+    n = len(cx)
+    E, Q, Li, th, dp = (np.zeros(n) for _ in range(5))
+    prev = 0.0
+    for i in range(n):
+        v = conventions.slow_variables(cx[i], sx[i], cy[i], sy[i])
+        prev = conventions.track_angle(conventions.pattern_angle(v), prev)
+        E[i], Q[i], Li[i], th[i], dp[i] = v.E, v.Q, v.Li, prev, conventions.phase_error(v)
+    return {"E": E, "Q": Q, "Li": Li, "theta": th, "dphi": dp}
+
+
+class EmulatorNode:
+    def __init__(self, bus: can.BusABC, contract: Contract, gyro: GyroEmulator, state: GyroState,
+                 cfg: dict[str, Any], logger: can.Listener | None = None,
+                 progress: Callable[[str], None] | None = None):
+        self.bus = bus
+        self.contract = contract
+        self.gyro = gyro
+        self.state = state
+        self.cycles = int(round(cfg["run.duration_s"] * cfg["run.cycle_hz"]))
+        self.mode = cfg["run.mode"]
+        self.resend_timeout = cfg["run.resend_timeout_ms"] * 1e-3
+        self.silence_timeout = cfg["run.silence_timeout_s"]
+        self.drop_pickoff = set(cfg["faults.drop_pickoff_cycles"])
+        self.drop_forcer = set(cfg["faults.drop_forcer_cycles"])
+        self.counts = FrameCounts()
+        self.trace = Trace(max(1, int(round(cfg["run.cycle_hz"] / cfg["run.trace_hz"]))))
+        status_us = contract.status.cycle_us or 100_000
+        self.status_every = max(1, int(round(status_us * 1e-6 * cfg["run.cycle_hz"])))
+        self.counter_mod = contract.pickoff.modulo("Counter")
+        self.echo_mod = contract.forcer.modulo("CounterEcho")
+        self.logger = logger
+        self.progress = progress
+        self.saturated_cycles = 0
+        self.faults = 0
+        self.error: str | None = None
+        self.wall_s = 0.0
+
+    # -- frames ---------------------------------------------------------------------------------------
+    def _send(self, msg: can.Message) -> None:
+        msg.timestamp = time.time()
+        self.bus.send(msg)
+        self.counts.sent += 1
+        if self.logger is not None:
+            self.logger.on_message_received(msg)
+
+    def _pickoff_frame(self, k: int) -> can.Message:
+        cx, sx, cy, sy = self.gyro.sense(self.state)
+        return self.contract.pickoff.encode(
+            {"Counter": k % self.counter_mod, "Cx": cx, "Sx": sx, "Cy": cy, "Sy": sy})
+
+    def _status_frame(self, mode: int) -> can.Message:
+        c = self.counts
+        sat = 65535
+        return self.contract.status.encode({
+            "Mode": mode, "FaultFlags": self.faults, "BadFrames": min(c.bad + c.unknown_id, sat),
+            "LateFrames": min(c.late, sat), "MissingFrames": min(c.missing, sat),
+            "ResentFrames": min(c.resent, sat), "Cycle": self.state.cycle})
+
+    def _receive(self, timeout: float) -> tuple[int, Command] | None | bool:
+        """One frame: (echoed counter, command) for a forcer frame, True for any other frame heard,
+        None on timeout."""
+        msg = self.bus.recv(timeout=max(timeout, 0.0))
+        if msg is None:
+            return None
+        codec = self.contract.codecs.get(msg.arbitration_id)
+        if codec is self.contract.pickoff or codec is self.contract.status:
+            self.counts.echo += 1  # our own frame (udp_multicast loops every frame back to its sender)
+            return True
+        self.counts.received += 1
+        if self.logger is not None:
+            self.logger.on_message_received(msg)
+        if codec is None or msg.is_error_frame or msg.is_remote_frame:
+            self.counts.unknown_id += 1
+            self.faults |= FAULT_BAD_FRAME
+            return True
+        if codec is self.contract.telemetry:
+            self.counts.telemetry += 1
+            return True
+        try:
+            v = codec.decode(msg)
+        except FrameError:
+            self.counts.bad += 1
+            self.faults |= FAULT_BAD_FRAME
+            return True
+        return int(v["CounterEcho"]), Command(v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"], v["NcoFreqOffset"])
+
+    # -- schedules ------------------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        try:
+            if self.mode == "lockstep":
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+            self._send_status(MODE_DONE, DONE_REPEATS)
+        except PeerSilent as exc:
+            self.error = str(exc)
+            self.faults |= FAULT_PEER_SILENT
+            self._send_status(MODE_SAFE, DONE_REPEATS)
+        finally:
+            self.wall_s = time.perf_counter() - t0
+        return self.results()
+
+    def _send_status(self, mode: int, repeats: int = 1) -> None:
+        for _ in range(repeats):
+            try:
+                self._send(self._status_frame(mode))
+            except can.CanError:
+                pass
+
+    def _periodic(self, k: int, cmd: Command, t_wall0: float) -> None:
+        if k % self.trace.every == 0:
+            self.trace.record(self.gyro.time(self.state), self.state, cmd)
+        if k % self.status_every == 0:
+            self._send_status(MODE_RUN)
+        if self.progress is not None and k % 20000 == 0 and k:
+            sim = self.gyro.time(self.state)
+            wall = time.perf_counter() - t_wall0
+            self.progress(f"emulator: {sim:7.1f} / {self.cycles * self.gyro.cycle_s:.1f} s simulated, "
+                          f"{sim / wall:5.2f}x real time")
+
+    def _advance(self, cmd: Command) -> None:
+        self.state, saturated = self.gyro.advance(self.state, cmd)
+        if saturated:
+            self.saturated_cycles += 1
+            self.faults |= FAULT_SATURATED
+
+    def _run_lockstep(self) -> None:
+        t_wall0 = time.perf_counter()
+        cmd = SAFE_COMMAND
+        for k in range(self.cycles):
+            self._periodic(k, cmd, t_wall0)
+            cmd = self._exchange(k)
+            self._advance(cmd)
+        self.trace.record(self.gyro.time(self.state), self.state, cmd)
+
+    def _exchange(self, k: int) -> Command:
+        """Send pickoff k and return the forcer command that echoes it, re-sending on silence."""
+        frame = self._pickoff_frame(k)
+        if k in self.drop_pickoff:
+            self.counts.dropped_by_fault += 1
+        else:
+            self._send(frame)
+        want = k % self.echo_mod
+        drop = k in self.drop_forcer
+        limit = STARTUP_TIMEOUT_S if k == 0 else self.silence_timeout
+        waiting_since = time.monotonic()
+        next_resend = waiting_since + self.resend_timeout
+        while True:
+            got = self._receive(next_resend - time.monotonic())
+            if isinstance(got, tuple):
+                counter, cmd = got
+                if counter != want:
+                    self.counts.stale += 1
+                elif drop:
+                    drop = False
+                    self.counts.dropped_by_fault += 1
+                else:
+                    return cmd
+            now = time.monotonic()
+            if now < next_resend:
+                continue
+            if now - waiting_since > limit:
+                raise PeerSilent(f"controller silent for {now - waiting_since:.1f} s at cycle {k}")
+            self._send(frame)
+            if k == 0:
+                self.counts.resent_startup += 1
+            else:
+                self.counts.resent += 1
+            next_resend = now + self.resend_timeout
+
+    def _run_realtime(self) -> None:
+        h = self.gyro.cycle_s
+        applied = SAFE_COMMAND
+        answer: Command | None = None
+        t_start = time.perf_counter() + 0.05
+        answered_at = time.monotonic()
+        limit = STARTUP_TIMEOUT_S
+        for k in range(self.cycles):
+            tick = t_start + k * h
+            _sleep_until(tick)
+            if k > 0:
+                if answer is not None:
+                    applied = answer
+                else:
+                    self.counts.missing += 1
+                    self.faults |= FAULT_LATE
+            answer = None
+            self._periodic(k, applied, t_start)
+            frame = self._pickoff_frame(k)
+            if k in self.drop_pickoff:
+                self.counts.dropped_by_fault += 1
+            else:
+                self._send(frame)
+            want = k % self.echo_mod
+            deadline = tick + h
+            while True:
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    break
+                got = self._receive(remaining)
+                if isinstance(got, tuple):
+                    counter, cmd = got
+                    if counter == want and answer is None:
+                        if k in self.drop_forcer:
+                            self.drop_forcer.discard(k)
+                            self.counts.dropped_by_fault += 1
+                            continue
+                        answer = cmd
+                        answered_at = time.monotonic()
+                        limit = self.silence_timeout
+                    else:
+                        self.counts.late += 1
+                        self.faults |= FAULT_LATE
+            if time.monotonic() - answered_at > limit:
+                raise PeerSilent(f"controller silent for {time.monotonic() - answered_at:.1f} s at cycle {k}")
+            self._advance(applied)
+        self.trace.record(self.gyro.time(self.state), self.state, applied)
+
+    # -- results --------------------------------------------------------------------------------------
+    def results(self) -> dict[str, Any]:
+        cx, sx, cy, sy = (float(x) for x in (self.state.z[0].real, self.state.z[0].imag,
+                                              self.state.z[1].real, self.state.z[1].imag))
+        v = conventions.slow_variables(cx, sx, cy, sy)
+        tr = self.trace.arrays()
+        theta = float(tr["theta"][-1]) if len(tr["theta"]) else conventions.pattern_angle(v)
+        return {
+            "node": "emulator",
+            "mode": self.mode,
+            "cycles": self.state.cycle,
+            "sim_s": self.gyro.time(self.state),
+            "wall_s": self.wall_s,
+            "frames": vars(self.counts).copy(),
+            "saturated_cycles": self.saturated_cycles,
+            "codec_clamps": self.contract.total_saturated(),
+            "final": {"E": v.E, "Q": v.Q, "Li": v.Li, "theta_deg": math.degrees(theta),
+                      "dphi_deg": math.degrees(conventions.phase_error(v))},
+            "error": self.error,
+        }
+
+
+def _sleep_until(t: float) -> None:
+    """Sleep to wall time t (perf_counter), the last 1 ms spinning for accuracy."""
+    while True:
+        left = t - time.perf_counter()
+        if left <= 0:
+            return
+        if left > 1e-3:
+            time.sleep(left - 1e-3)
+
+
+def stderr_progress(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+__all__ = ["EmulatorNode", "PeerSilent", "slow_traces", "ContractError"]

@@ -1,0 +1,192 @@
+"""Averaged (slow-varying) HRG resonator in demodulated coordinates, stepped exactly.
+
+Derivation, from eq. 3 of Pi & Bang (2013) by the method of averaging (Lynch 1995)
+-------------------------------------------------------------------------------
+The emulator's reference oscillator (NCO) has phase phi with rate omega_ref = omega + nu, nu the
+detuning [rad/s].  Write the two modal coordinates of eq. 3 in osculating form
+
+    x  = Cx cos(phi) + Sx sin(phi),     x' = omega_ref (-Cx sin(phi) + Sx cos(phi))
+    y  = Cy cos(phi) + Sy sin(phi),     y' = omega_ref (-Cy sin(phi) + Sy cos(phi))
+
+and the forcer inputs as fx = Fxc cos(phi) + Fxs sin(phi), fy = Fyc cos(phi) + Fys sin(phi).  Substituting
+into eq. 3 and averaging over one carrier period gives a linear system in (Cx, Sx, Cy, Sy) whose 2x2
+blocks all have the form alpha*I + beta*J (J the quarter-turn), i.e. complex numbers.  With
+z = [Cx + i Sx, Cy + i Sy] and w = [Fxc + i Fxs, Fyc + i Fys]:
+
+    z' = (i nu I + M0) z + (i / (2 omega)) w                                              (A1)
+
+    M0 = [[-1/tau - tau_c/2 + i omega_c/2,    k Omega - tau_s/2 + i omega_s/2],
+          [-k Omega - tau_s/2 + i omega_s/2,  -1/tau + tau_c/2 - i omega_c/2]]
+
+with omega_c, omega_s, tau_c, tau_s of eq. 4 and first-order averaging (terms of relative size nu/omega
+and Delta omega/omega dropped).  In the slow variables E, Q, theta, delta-phi (conventions of
+``hrg_controller.readout``) (A1) gives eq. 5 with the corrections listed in shared/docs/equations.md:
+
+    E'  = -2E/tau - (tau_c cos2th + tau_s sin2th) sqrt(E^2-Q^2) - (a/omega) f_as cos dphi
+          + (q/omega)(f_qc cos dphi + f_qs sin dphi)
+    Q'  = -2Q/tau + (-omega_c sin2th + omega_s cos2th) sqrt(E^2-Q^2)
+          + (a/omega)(f_qc cos dphi + f_qs sin dphi) - (q/omega) f_as cos dphi
+    th' = -k Omega + (tau_c sin2th - tau_s cos2th) E / (2 sqrt) + (omega_c cos2th + omega_s sin2th) Q / (2 sqrt)
+          + q f_as sin dphi / (2 omega sqrt) - a (f_qs cos dphi - f_qc sin dphi) / (2 omega sqrt)
+    dphi' = nu + (omega_c cos2th + omega_s sin2th) E / (2 sqrt) + (tau_c sin2th - tau_s cos2th) Q / (2 sqrt)
+          + a f_as sin dphi / (2 omega sqrt) - q (f_qs cos dphi - f_qc sin dphi) / (2 omega sqrt)
+
+Exact step
+----------
+For inputs (w, nu) held over a cycle of length h, (A1) is linear with constant coefficients, so one cycle
+is  z(h) = exp(M h) z(0) + (integral_0^h exp(M s) ds) g,  M = i nu I + M0,  g = i w / (2 omega).
+i nu I commutes with M0, so with the eigendecomposition M0 = V diag(lam) V^-1 (computed once per input
+rate Omega) both terms are V diag(.) V^-1 with exp((lam + i nu) h) and h phi1((lam + i nu) h),
+phi1(x) = expm1(x)/x.  Where M0 is (nearly) defective -- V ill-conditioned, e.g. at a lock-in rate --
+the step falls back to scipy.linalg.expm of the augmented matrix [[M, g], [0, 0]] h.
+
+Everything is SI: rad/s, 1/s, s.  The state is passed in and returned (no hidden state), so a chunked
+run equals a whole one.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+# Above this condition number of the eigenvector matrix the modal step loses more than ~1e-10 relative
+# accuracy (double precision eps 2.2e-16 times cond), and the expm fallback is used instead.
+MAX_EIGENVECTOR_COND = 1e6
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Resonator parameters in SI units (eq. 1-4).
+
+    omega: mean resonance frequency [rad/s]; inv_tau: mean damping 1/tau [1/s];
+    split: frequency split Delta omega [rad/s]; theta_omega: frequency axis [rad];
+    damping_split: Delta(1/tau) [1/s]; theta_tau: damping axis [rad]; k: angular gain (Bryan factor).
+    """
+
+    omega: float
+    inv_tau: float
+    split: float
+    theta_omega: float
+    damping_split: float
+    theta_tau: float
+    k: float
+
+    @classmethod
+    def from_table(cls, omega_hz: float, split_hz: float, q_factor: float, damping_split_per_s: float,
+                   theta_omega_deg: float, theta_tau_deg: float, angular_gain: float) -> "PlantParams":
+        """Table-1 units: Hz, Hz, quality factor, 1/s, degrees (see shared/docs/equations.md)."""
+        omega = 2.0 * math.pi * omega_hz
+        return cls(omega=omega, inv_tau=omega / (2.0 * q_factor), split=2.0 * math.pi * split_hz,
+                   theta_omega=math.radians(theta_omega_deg), damping_split=damping_split_per_s,
+                   theta_tau=math.radians(theta_tau_deg), k=angular_gain)
+
+    # Imperfection parameters of eq. 4 (with 2 theta, as the simulations of section 5 use).
+    @property
+    def omega_c(self) -> float:
+        return self.split * math.cos(2.0 * self.theta_omega)
+
+    @property
+    def omega_s(self) -> float:
+        return self.split * math.sin(2.0 * self.theta_omega)
+
+    @property
+    def tau_c(self) -> float:
+        return self.damping_split * math.cos(2.0 * self.theta_tau)
+
+    @property
+    def tau_s(self) -> float:
+        return self.damping_split * math.sin(2.0 * self.theta_tau)
+
+
+def generator(p: PlantParams, rate: float) -> np.ndarray:
+    """M0 of (A1) for input rate Omega = ``rate`` [rad/s]: the averaged eq. 3 without the NCO detuning."""
+    kw = p.k * rate
+    return np.array([
+        [-p.inv_tau - p.tau_c / 2 + 0.5j * p.omega_c, kw - p.tau_s / 2 + 0.5j * p.omega_s],
+        [-kw - p.tau_s / 2 + 0.5j * p.omega_s, -p.inv_tau + p.tau_c / 2 - 0.5j * p.omega_c],
+    ], dtype=complex)
+
+
+def derivative(p: PlantParams, z: np.ndarray, w: np.ndarray, nu: float, rate: float) -> np.ndarray:
+    """Right-hand side of (A1): dz/dt for state z, forcer amplitudes w, detuning nu [rad/s], rate [rad/s]."""
+    return (generator(p, rate) + 1j * nu * np.eye(2)) @ z + (0.5j / p.omega) * w
+
+
+def _phi1(x: np.ndarray) -> np.ndarray:
+    """expm1(x)/x, continuous at 0."""
+    out = np.ones_like(x)
+    nz = np.abs(x) > 1e-300
+    out[nz] = np.expm1(x[nz]) / x[nz]
+    return out
+
+
+class Propagator:
+    """Exact one-cycle propagator of (A1) for a cycle of ``h`` seconds.
+
+    Holds only caches (eigendecompositions per input rate); the state goes in and out of :meth:`step`.
+    """
+
+    def __init__(self, params: PlantParams, h: float):
+        if not h > 0:
+            raise ValueError(f"cycle length must be positive, got {h!r} s")
+        self.params = params
+        self.h = float(h)
+        self._rate: float | None = None
+        self._modal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._m0 = np.zeros((2, 2), complex)
+
+    def _prepare(self, rate: float) -> None:
+        if rate == self._rate:
+            return
+        self._rate = rate
+        self._m0 = generator(self.params, rate)
+        lam, vec = np.linalg.eig(self._m0)
+        if np.linalg.cond(vec) > MAX_EIGENVECTOR_COND:
+            self._modal = None
+        else:
+            self._modal = (lam, vec, np.linalg.inv(vec))
+
+    def step(self, z: np.ndarray, w: np.ndarray, nu: float, rate: float = 0.0) -> np.ndarray:
+        """State after one cycle with forcer amplitudes ``w`` and detuning ``nu`` [rad/s] held.
+
+        z, w: complex arrays of shape (2,) as in (A1).  Returns a new array.
+        """
+        self._prepare(rate)
+        g = (0.5j / self.params.omega) * np.asarray(w, complex)
+        h = self.h
+        if self._modal is not None:
+            lam, vec, inv = self._modal
+            x = (lam + 1j * nu) * h
+            return vec @ (np.exp(x) * (inv @ z) + h * _phi1(x) * (inv @ g))
+        aug = np.zeros((3, 3), complex)
+        aug[:2, :2] = self._m0 + 1j * nu * np.eye(2)
+        aug[:2, 2] = g
+        ex = scipy.linalg.expm(aug * h)
+        return ex[:2, :2] @ z + ex[:2, 2]
+
+
+def state_from_slow(E: float, Q: float, theta: float, dphi: float) -> np.ndarray:
+    """z for given energy E, quadrature Q (|Q| < E), pattern angle theta [rad] and phase delta-phi [rad].
+
+    Inverse of the readout conventions: a^2 + q^2 = E, 2 a q = Q, and
+    Cx = a cos(th) cos(dp) + q sin(th) sin(dp),  Sx = a cos(th) sin(dp) - q sin(th) cos(dp),
+    Cy = a sin(th) cos(dp) - q cos(th) sin(dp),  Sy = a sin(th) sin(dp) + q cos(th) cos(dp).
+    """
+    if not (E >= 0 and abs(Q) <= E):
+        raise ValueError(f"need E >= |Q| >= 0, got E={E!r}, Q={Q!r}")
+    a = 0.5 * (math.sqrt(E + Q) + math.sqrt(E - Q))
+    q = 0.5 * (math.sqrt(E + Q) - math.sqrt(E - Q))
+    ct, st, cd, sd = math.cos(theta), math.sin(theta), math.cos(dphi), math.sin(dphi)
+    cx = a * ct * cd + q * st * sd
+    sx = a * ct * sd - q * st * cd
+    cy = a * st * cd - q * ct * sd
+    sy = a * st * sd + q * ct * cd
+    return np.array([cx + 1j * sx, cy + 1j * sy])
+
+
+def demodulated(z: np.ndarray) -> tuple[float, float, float, float]:
+    """(Cx, Sx, Cy, Sy) of state z."""
+    return float(z[0].real), float(z[0].imag), float(z[1].real), float(z[1].imag)
