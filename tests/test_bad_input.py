@@ -1,0 +1,268 @@
+"""Bad input through the real console entry points: one clear line on stderr, exit code 2, no traceback.
+
+Every case runs the program in a subprocess (``python -m hrg_emulator.cli`` = ``hrg-emulator``,
+``python -m hrg_controller.cli`` = ``hrg-controller``, ``python -m hrg_emulator.harness`` = ``hrg-run``).
+All of these errors are meant to be caught before any bus opens; to be safe anyway, every command that
+could open a udp_multicast bus gets ``--bus-kwargs port=<random> hop_limit=0`` (nothing leaves the host)
+and a 60 s timeout.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BUNDLED_DBC = REPO / "dbc" / "hrg.dbc"
+TIMEOUT_S = 60
+
+EMULATOR = ("hrg_emulator.cli", "hrg-emulator")
+CONTROLLER = ("hrg_controller.cli", "hrg-controller")
+HARNESS = ("hrg_emulator.harness", "hrg-run")
+
+EXIT_USAGE = 2
+
+
+@pytest.fixture
+def bus_kwargs() -> list[str]:
+    """A private udp_multicast port that never leaves the host, in case anything does open a bus."""
+    port = random.SystemRandom().randint(20000, 60000)
+    return ["--bus-kwargs", f"port={port}", "hop_limit=0"]
+
+
+def _env() -> dict[str, str]:
+    # python-can reads CAN_* variables; keep the caller's environment from choosing a bus for us.
+    return {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
+
+
+def run(module: str, args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=cwd, env=_env(), capture_output=True,
+                          text=True, timeout=TIMEOUT_S)
+
+
+def nonempty_lines(text: str) -> list[str]:
+    return [line for line in text.splitlines() if line.strip()]
+
+
+def assert_input_error(proc: subprocess.CompletedProcess, prog: str, *names: str,
+                       one_line: bool = True) -> str:
+    """Exit 2, no traceback, last stderr line ``prog: error: ...`` naming every one of ``names``.
+
+    one_line: the whole of stderr is that one line (our own errors); False for argparse errors, which
+    print a usage block before their ``prog: error:`` line.
+    """
+    detail = f"\nexit code: {proc.returncode}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
+    assert "Traceback" not in proc.stderr, "traceback on stderr" + detail
+    assert "Traceback" not in proc.stdout, "traceback on stdout" + detail
+    assert proc.returncode == EXIT_USAGE, f"expected exit code {EXIT_USAGE}" + detail
+    lines = nonempty_lines(proc.stderr)
+    assert lines, "nothing on stderr" + detail
+    last = lines[-1]
+    assert last.startswith(f"{prog}: error:"), f"last stderr line does not start with '{prog}: error:'" + detail
+    if one_line:
+        assert len(lines) == 1, "expected exactly one line on stderr" + detail
+    for name in names:
+        assert name in last, f"error line does not name {name!r}" + detail
+    return last
+
+
+# -- scenario keys and files ---------------------------------------------------------------------------
+NODE_SCENARIO_CASES = [
+    # (program, --set overrides, strings the error line must contain)
+    pytest.param(EMULATOR, ["plant.bogus=1"], ["plant.bogus", "unknown key"], id="emu-unknown-key"),
+    pytest.param(EMULATOR, ["nosuch.x=1"], ["nosuch", "unknown section"], id="emu-unknown-section"),
+    pytest.param(EMULATOR, ['plant.q_factor="abc"'], ["plant.q_factor", "abc"], id="emu-wrong-type-string"),
+    pytest.param(EMULATOR, ["plant.q_factor=abc"], ["plant.q_factor", "abc"], id="emu-wrong-type-bare-word"),
+    pytest.param(EMULATOR, ["run.cycle_hz=0"], ["run.cycle_hz", "0"], id="emu-cycle-hz-zero"),
+    pytest.param(EMULATOR, ["plant.q_factor=-5"], ["plant.q_factor", "-5"], id="emu-q-factor-negative"),
+    pytest.param(EMULATOR, ["run.mode=fast"], ["run.mode", "fast", "lockstep", "realtime"], id="emu-bad-choice"),
+    pytest.param(EMULATOR, ["novalue"], ["novalue", "key=value"], id="emu-malformed-override"),
+    pytest.param(EMULATOR, ["plant.initial.Q=0.5"], ["plant.initial.Q", "plant.initial.E", "0.5"],
+                 id="emu-initial-Q-exceeds-E"),
+    pytest.param(CONTROLLER, ["controller.Q_cmd=0.2"], ["controller.Q_cmd", "E_cmd", "0.2"],
+                 id="ctl-Q-cmd-not-below-E-cmd"),
+    pytest.param(CONTROLLER, ["controller.E_cmd=-1"], ["controller.E_cmd", "-1"], id="ctl-E-cmd-negative"),
+    pytest.param(CONTROLLER, ["controller.nope=1"], ["controller.nope", "unknown key"], id="ctl-unknown-key"),
+    pytest.param(CONTROLLER, ["nosuch.x=1"], ["nosuch", "unknown section"], id="ctl-unknown-section"),
+    pytest.param(CONTROLLER, ["run.cycle_hz=0"], ["run.cycle_hz"], id="ctl-cycle-hz-zero"),
+    pytest.param(CONTROLLER, ["run.mode=fast"], ["run.mode", "fast"], id="ctl-bad-choice"),
+    pytest.param(CONTROLLER, ["novalue"], ["novalue", "key=value"], id="ctl-malformed-override"),
+]
+
+
+@pytest.mark.parametrize("program, overrides, names", NODE_SCENARIO_CASES)
+def test_node_bad_override(program, overrides, names, tmp_path, bus_kwargs):
+    module, prog = program
+    args = [a for o in overrides for a in ("--set", o)] + bus_kwargs
+    assert_input_error(run(module, args, tmp_path), prog, *names)
+
+
+@pytest.mark.parametrize("program", [EMULATOR, CONTROLLER], ids=["emulator", "controller"])
+def test_missing_scenario_file(program, tmp_path, bus_kwargs):
+    module, prog = program
+    missing = tmp_path / "no_such_scenario.toml"
+    proc = run(module, ["--scenario", str(missing), *bus_kwargs], tmp_path)
+    assert_input_error(proc, prog, str(missing))
+
+
+@pytest.mark.parametrize("program", [EMULATOR, CONTROLLER], ids=["emulator", "controller"])
+def test_scenario_file_invalid_toml(program, tmp_path, bus_kwargs):
+    module, prog = program
+    bad = tmp_path / "broken.toml"
+    bad.write_text("[plant\nsplit_hz = 1.0\n")
+    proc = run(module, ["--scenario", str(bad), *bus_kwargs], tmp_path)
+    assert_input_error(proc, prog, str(bad), "TOML")
+
+
+def test_scenario_file_bad_value_emulator(tmp_path, bus_kwargs):
+    scen = tmp_path / "scen.toml"
+    scen.write_text("[run]\nmode = \"fast\"\n")
+    proc = run(EMULATOR[0], ["--scenario", str(scen), *bus_kwargs], tmp_path)
+    assert_input_error(proc, EMULATOR[1], "run.mode", "fast")
+
+
+@pytest.mark.xfail(strict=True, reason="message for a number-typed key without a unit shows empty brackets: "
+                   "\"plant.q_factor: expected a number [], got 'abc'\" (Key.check formats [{self.unit}] "
+                   "even when unit is empty)")
+def test_type_error_message_has_no_empty_unit(tmp_path, bus_kwargs):
+    proc = run(EMULATOR[0], ["--set", "plant.q_factor=abc", *bus_kwargs], tmp_path)
+    last = assert_input_error(proc, EMULATOR[1], "plant.q_factor", "abc")
+    assert "[]" not in last, last
+
+
+# -- DBC -----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("program", [EMULATOR, CONTROLLER], ids=["emulator", "controller"])
+def test_missing_dbc(program, tmp_path, bus_kwargs):
+    module, prog = program
+    missing = tmp_path / "no_such.dbc"
+    proc = run(module, ["--dbc", str(missing), *bus_kwargs], tmp_path)
+    assert_input_error(proc, prog, str(missing), "DBC")
+
+
+@pytest.mark.parametrize("program", [EMULATOR, CONTROLLER], ids=["emulator", "controller"])
+def test_not_a_dbc(program, tmp_path, bus_kwargs):
+    module, prog = program
+    junk = tmp_path / "junk.dbc"
+    junk.write_text("this is not a DBC file\njust some random text 12345 !@#\n")
+    proc = run(module, ["--dbc", str(junk), *bus_kwargs], tmp_path)
+    assert_input_error(proc, prog, str(junk), "DBC")
+
+
+@pytest.mark.parametrize("program", [EMULATOR, CONTROLLER], ids=["emulator", "controller"])
+def test_dbc_lacking_forcer(program, tmp_path, bus_kwargs):
+    module, prog = program
+    text = BUNDLED_DBC.read_text()
+    assert "HRG_FORCER" in text
+    dbc = tmp_path / "no_forcer.dbc"
+    dbc.write_text(text.replace("HRG_FORCER", "HRG_FORCEX"))
+    proc = run(module, ["--dbc", str(dbc), *bus_kwargs], tmp_path)
+    assert_input_error(proc, prog, str(dbc), "HRG_FORCER")
+
+
+def test_dbc_report_missing_dbc(tmp_path):
+    missing = tmp_path / "no_such.dbc"
+    proc = run(HARNESS[0], ["dbc-report", str(missing)], tmp_path)
+    assert_input_error(proc, HARNESS[1], str(missing))
+
+
+def test_dbc_report_dbc_lacking_forcer(tmp_path):
+    dbc = tmp_path / "no_forcer.dbc"
+    dbc.write_text(BUNDLED_DBC.read_text().replace("HRG_FORCER", "HRG_FORCEX"))
+    proc = run(HARNESS[0], ["dbc-report", str(dbc)], tmp_path)
+    assert_input_error(proc, HARNESS[1], str(dbc), "HRG_FORCER")
+
+
+# -- command line --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("program", [EMULATOR, CONTROLLER], ids=["emulator", "controller"])
+def test_unknown_interface(program, tmp_path, bus_kwargs):
+    module, prog = program
+    proc = run(module, ["--interface", "nosuch", *bus_kwargs], tmp_path)
+    assert_input_error(proc, prog, "--interface", "nosuch", one_line=False)
+
+
+def test_harness_unknown_interface(tmp_path, bus_kwargs):
+    proc = run(HARNESS[0], ["loop", "--interface", "nosuch", "--out", str(tmp_path / "out"), *bus_kwargs],
+               tmp_path)
+    assert_input_error(proc, HARNESS[1], "--interface", "nosuch", one_line=False)
+
+
+def test_harness_loop_virtual_is_in_process_only(tmp_path):
+    proc = run(HARNESS[0], ["loop", "--interface", "virtual", "--out", str(tmp_path / "out")], tmp_path)
+    last = assert_input_error(proc, HARNESS[1], "virtual")
+    assert "process" in last, last
+
+
+def test_harness_dbc_report_negative_cycle_hz(tmp_path):
+    proc = run(HARNESS[0], ["dbc-report", "--cycle-hz", "-1"], tmp_path)
+    assert_input_error(proc, HARNESS[1], "--cycle-hz", "-1")
+
+
+def test_harness_unknown_command(tmp_path):
+    proc = run(HARNESS[0], ["nosuchcommand"], tmp_path)
+    assert_input_error(proc, HARNESS[1], "nosuchcommand", one_line=False)
+
+
+def test_harness_bad_emulator_key_fails_fast(tmp_path, bus_kwargs):
+    out = tmp_path / "out"
+    proc = run(HARNESS[0], ["loop", "--set", "plant.bogus=1", "--out", str(out), *bus_kwargs], tmp_path)
+    assert_input_error(proc, HARNESS[1], "plant.bogus")
+    assert not out.exists(), "output folder created for a run that never started"
+
+
+@pytest.mark.xfail(strict=True, reason="hrg-run loop does not check controller.* keys itself: it starts both "
+                   "nodes, the emulator opens the bus, the controller exits 2, the emulator is SIGTERMed after "
+                   "the 5 s grace; the last stderr line is 'hrg-controller: error: ...', not 'hrg-run: error:'")
+def test_harness_bad_controller_key_fails_before_starting_nodes(tmp_path, bus_kwargs):
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    proc = run(HARNESS[0], ["loop", "--set", "controller.nope=1", "--set", "run.duration_s=1",
+                            "--out", str(out), *bus_kwargs], tmp_path)
+    elapsed = time.monotonic() - t0
+    assert_input_error(proc, HARNESS[1], "controller.nope")
+    assert elapsed < 4.0, f"took {elapsed:.1f} s: the nodes were started before the key was checked"
+
+
+# -- bus log -------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("program", [EMULATOR, CONTROLLER], ids=["emulator", "controller"])
+def test_log_unknown_extension(program, tmp_path, bus_kwargs):
+    module, prog = program
+    proc = run(module, ["--log", "out.unknownext", *bus_kwargs], tmp_path)
+    assert_input_error(proc, prog, "--log", "out.unknownext")
+    assert not (tmp_path / "out.unknownext").exists()
+
+
+@pytest.mark.xfail(strict=True, reason="hrg-run loop does not check --log before starting the nodes: the "
+                   "emulator exits 2 on the log path, but supervise() never notices (any() short-circuits on "
+                   "the still-running controller, so the emulator is never poll()ed), the controller opens "
+                   "the bus and waits its 30 s startup timeout; the last stderr line is 'hrg-controller: "
+                   "error: electronics silent for 30.0 s'")
+def test_harness_log_unknown_extension(tmp_path, bus_kwargs):
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    proc = run(HARNESS[0], ["loop", "--log", "out.unknownext", "--set", "run.duration_s=1", "--out", str(out),
+                            *bus_kwargs], tmp_path)
+    elapsed = time.monotonic() - t0
+    assert_input_error(proc, HARNESS[1], "--log", "out.unknownext")
+    assert elapsed < 4.0, f"took {elapsed:.1f} s: the nodes were started before --log was checked"
+
+
+# -- positive control ----------------------------------------------------------------------------------
+def test_help_keys_lists_scenario_keys(tmp_path):
+    proc = run(EMULATOR[0], ["--help-keys"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert "plant.split_hz" in proc.stdout
+    assert "run.cycle_hz" in proc.stdout
+
+
+def test_controller_help_keys_lists_controller_keys(tmp_path):
+    proc = run(CONTROLLER[0], ["--help-keys"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "controller.Q_cmd" in proc.stdout
+    assert "plant.split_hz" not in proc.stdout

@@ -1,0 +1,115 @@
+"""The DBC contract: loads in cantools, declares what the design needs, and round-trips every signal."""
+
+import math
+import struct
+
+import cantools
+import numpy as np
+import pytest
+
+from hrg_wire.contract import DEFAULT_DBC, REQUIRED_SIGNALS, Contract, ContractError, FrameError
+
+from conftest import RESHUFFLED_DBC
+
+
+@pytest.fixture(scope="module")
+def contract():
+    return Contract.load(DEFAULT_DBC)
+
+
+def test_dbc_declares_fd_nodes_cycle_times_and_units(contract):
+    db = contract.db
+    assert {n.name for n in db.nodes} == {"HRG_ELECTRONICS", "HRG_CONTROLLER"}
+    assert db.dbc.attributes["Baudrate"].value == 1_000_000
+    assert db.dbc.attributes["BaudrateCANFD"].value == 5_000_000
+    for name in REQUIRED_SIGNALS:
+        msg = db.get_message_by_name(name)
+        assert msg.is_fd
+        us = msg.dbc.attributes["GenMsgCycleTimeUs"].value
+        assert us > 0 and msg.cycle_time == max(1, round(us / 1000))  # whole ms, as the convention wants
+        for sig in msg.signals:
+            assert sig.comment, f"{name}.{sig.name} has no comment"
+    assert contract.pickoff.cycle_us == 500 and contract.forcer.cycle_us == 500
+    assert db.get_message_by_name("HRG_PICKOFF").senders == ["HRG_ELECTRONICS"]
+    assert db.get_message_by_name("HRG_FORCER").senders == ["HRG_CONTROLLER"]
+    assert "Hz" in db.get_message_by_name("HRG_FORCER").get_signal_by_name("NcoFreqOffset").comment
+
+
+@pytest.mark.parametrize("dbc", [DEFAULT_DBC, RESHUFFLED_DBC], ids=["hrg", "reshuffled"])
+def test_every_signal_round_trips_at_its_resolution(dbc):
+    c = Contract.load(dbc)
+    rng = np.random.default_rng(1)
+    for codec in c.codecs.values():
+        for trial in range(200):
+            values = {}
+            for sig in codec.message.signals:
+                lo, hi = codec._ranges[sig.name]
+                if trial == 0:
+                    v = lo
+                elif trial == 1:
+                    v = hi
+                else:
+                    v = rng.uniform(lo, hi)
+                values[sig.name] = int(round(v)) if sig.scale == 1 and not sig.is_float else v
+            decoded = codec.decode(codec.encode(values))
+            for sig in codec.message.signals:
+                assert abs(decoded[sig.name] - values[sig.name]) <= sig.scale / 2 * (1 + 1e-9) + 1e-15, sig.name
+    assert c.total_saturated() == 0
+
+
+def test_pickoff_frame_byte_for_byte(contract):
+    msg = contract.pickoff.encode({"Counter": 0x1234, "Cx": 0.316227766, "Sx": -1e-9, "Cy": 0.0,
+                                   "Sy": -2.0})
+    raw = (316227766, -1, 0, -2_000_000_000)
+    assert bytes(msg.data) == struct.pack("<H4i", 0x1234, *raw) + b"\x00\x00"
+    assert msg.arbitration_id == 0x100 and msg.is_fd and msg.bitrate_switch and not msg.is_extended_id
+    assert len(msg.data) == 20
+
+
+def test_forcer_frame_byte_for_byte(contract):
+    msg = contract.forcer.encode({"CounterEcho": 7, "Fxc": 1.0, "Fxs": -6860.1234, "Fyc": 0.00005,
+                                  "Fys": 214748.3647, "NcoFreqOffset": -0.4923})
+    assert bytes(msg.data) == struct.pack("<H5i", 7, 10000, -68601234, 0, 2147483647, -492300) + b"\x00\x00"
+
+
+def test_out_of_range_values_are_clamped_and_counted(contract):
+    codec = contract.forcer
+    before = codec.saturated
+    v = codec.decode(codec.encode({"CounterEcho": 1, "Fxc": 1e9, "Fxs": -1e9, "Fyc": 0.0, "Fys": 0.0,
+                                   "NcoFreqOffset": 0.0}))
+    assert v["Fxc"] == pytest.approx(214748.3647) and v["Fxs"] == pytest.approx(-214748.3648)
+    assert codec.saturated == before + 2
+
+
+def test_non_finite_values_never_reach_the_bus(contract):
+    with pytest.raises(ContractError, match="non-finite"):
+        contract.forcer.encode({"CounterEcho": 1, "Fxc": math.nan, "Fxs": 0.0, "Fyc": 0.0, "Fys": 0.0,
+                                "NcoFreqOffset": 0.0})
+
+
+def test_wrong_length_frame_is_a_frame_error(contract):
+    import can
+    with pytest.raises(FrameError, match="expected 20"):
+        contract.pickoff.decode(can.Message(arbitration_id=0x100, data=bytes(8), is_fd=True))
+
+
+def test_reshuffled_dbc_really_differs():
+    a, b = Contract.load(DEFAULT_DBC), Contract.load(RESHUFFLED_DBC)
+    for ca, cb in ((a.pickoff, b.pickoff), (a.forcer, b.forcer), (a.telemetry, b.telemetry)):
+        assert ca.frame_id != cb.frame_id
+        assert [s.name for s in ca.message.signals] != [s.name for s in cb.message.signals]
+    assert b.pickoff.message.get_signal_by_name("Cx").scale != a.pickoff.message.get_signal_by_name("Cx").scale
+
+
+def test_dbc_loads_in_cantools_cli():
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "cantools", "dump", str(DEFAULT_DBC)], capture_output=True,
+                         text=True, check=True).stdout
+    assert "HRG_PICKOFF" in out and "HRG_FORCER" in out
+
+
+def test_cycle_report_is_under_half_load():
+    from hrg_wire.busload import bus_load_report
+    rep = bus_load_report(cantools.database.load_file(str(DEFAULT_DBC)))
+    assert 0.30 < rep["total_load"] <= 0.50

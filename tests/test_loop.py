@@ -1,0 +1,87 @@
+"""Closed loop: converges in one process over ``virtual`` and in two processes over ``udp_multicast``;
+lock-step survives lost frames and stays deterministic."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import RESHUFFLED_DBC, run_inprocess, tail_within_tolerance
+
+# Convergence tolerances of the issue "Closed loop over CAN", and how long the Table-1 loops take to
+# settle into them from the cold start (measured ~72 s): the last 20 s of a 100 s run must hold them.
+E_REL, Q_ABS, LI_ABS, THETA_DEG = 5e-3, 5e-4, 1e-4, 0.1
+SETTLED_BY_S = 80.0
+RUN_S = 100.0
+
+
+def assert_converged(trace):
+    e, q, li, th = tail_within_tolerance(trace, SETTLED_BY_S)
+    assert e < E_REL and q < Q_ABS and li < LI_ABS and th < THETA_DEG, (e, q, li, th)
+
+
+def test_cold_start_is_not_converged_early():
+    """The tolerances are tight enough to fail: 10 s into the cold start the loop is still far off."""
+    _, _, tr = run_inprocess({"run.duration_s": 10.0})
+    e, q, li, th = tail_within_tolerance(tr, 9.0)
+    assert e > E_REL or q > Q_ABS or th > THETA_DEG
+
+
+def test_closed_loop_converges_inprocess_on_a_reshuffled_dbc():
+    emu, ctl, tr = run_inprocess({"run.duration_s": RUN_S}, dbc=RESHUFFLED_DBC)
+    assert_converged(tr)
+    assert emu["cycles"] == ctl["cycles"] == int(RUN_S * 2000)
+    assert emu["frames"]["bad"] == emu["frames"]["unknown_id"] == 0
+    assert ctl["frames"]["missing"] == 0 and ctl["error"] is None
+
+
+def test_lost_frames_are_recovered_and_the_run_is_unchanged():
+    base = {"run.duration_s": 1.0, "run.resend_timeout_ms": 5.0}
+    ref, _, ref_tr = run_inprocess(base)
+    lossy, ctl, tr = run_inprocess({**base, "faults.drop_pickoff_cycles": [0, 10, 999, 1500],
+                                    "faults.drop_forcer_cycles": [11, 700, 1999]})
+    assert lossy["frames"]["dropped_by_fault"] == 7
+    assert lossy["frames"]["resent"] + lossy["frames"]["resent_startup"] >= 7
+    assert ctl["frames"]["resent"] == 3  # forcer losses: the controller answered a repeated counter
+    assert lossy["final"] == ref["final"]  # bit-for-bit: lock-step is deterministic
+    for key in ("E", "Q", "theta", "dphi"):
+        assert np.array_equal(tr[key], ref_tr[key])
+
+
+def test_closed_loop_converges_two_processes_over_udp_multicast(tmp_path):
+    """The README's main job: hrg-run starts emulator and controller as separate processes."""
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(out),
+                           "--set", f"run.duration_s={RUN_S}", "--log", "bus.blf"],
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["converged"] and s["settled_s"] < SETTLED_BY_S, s.get("settled_s")
+    assert s["config"]["bus"]["interface"] == "udp_multicast" and s["config"]["bus"]["hop_limit"] == 0
+    assert s["cycles"] == int(RUN_S * 2000)
+    f = s["final"]
+    assert abs(f["E"] - 0.1) < E_REL * 0.1 and abs(f["Q"] - 0.01) < Q_ABS and abs(f["Li"]) < LI_ABS
+    emu, ctl = s["frames"]["emulator"], s["frames"]["controller"]
+    assert emu["bad"] == emu["unknown_id"] == ctl["bad"] == ctl["unknown_id"] == 0
+    assert (out / "loops.png").stat().st_size > 10_000
+    # the bus log has every frame the emulator sent and received
+    import can
+    n = sum(1 for _ in can.LogReader(str(out / "bus.blf")))
+    assert n == emu["sent"] + emu["received"]
+
+
+def test_realtime_mode_keeps_the_loop(tmp_path):
+    """Real time over udp_multicast: wall clock equals simulated time, loop stays locked."""
+    out = tmp_path / "rt"
+    proc = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(out),
+                           "--set", "run.duration_s=4", "--set", "run.mode=realtime"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["cycles"] == 8000
+    assert s["realtime_factor"] == pytest.approx(1.0, abs=0.05)
+    emu = s["frames"]["emulator"]
+    assert emu["missing"] + emu["late"] < 0.05 * 8000, emu  # a loaded CI host may miss a few deadlines
+    assert abs(s["final"]["Li"]) < 1e-3 and 0.07 < s["final"]["E"] < 0.13

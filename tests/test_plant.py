@@ -1,0 +1,126 @@
+"""The averaged plant (A1): exact step against a direct numerical integration of the same ODE."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from hrg_emulator import plant
+from hrg_emulator.plant import PlantParams, Propagator
+
+TABLE1 = PlantParams.from_table(omega_hz=7412, split_hz=1.0, q_factor=1e5, damping_split_per_s=-0.02334,
+                                theta_omega_deg=-5, theta_tau_deg=5, angular_gain=0.3)
+
+
+def test_table1_imperfection_parameters():
+    # shared/docs/equations.md: omega_c = 2 pi cos(-10 deg) etc.
+    assert TABLE1.omega_c == pytest.approx(6.18773, rel=1e-5)
+    assert TABLE1.omega_s == pytest.approx(-1.09106, rel=1e-5)
+    assert TABLE1.tau_c == pytest.approx(-0.0229854, rel=1e-5)
+    assert TABLE1.tau_s == pytest.approx(-0.0040529, rel=1e-4)
+    assert TABLE1.inv_tau == pytest.approx(0.232856, rel=1e-5)
+
+
+def _rhs_real(p, w, nu, rate):
+    """(A1) written out in real coordinates (Cx, Sx, Cy, Sy), independently of plant.generator."""
+    wxc, wxs, wyc, wys = w[0].real, w[0].imag, w[1].real, w[1].imag
+    kO = p.k * rate
+
+    def f(t, s):
+        cx, sx, cy, sy = s
+        a1, a2 = nu + p.omega_c / 2, nu - p.omega_c / 2
+        b = p.omega_s / 2
+        return [
+            -(p.inv_tau + p.tau_c / 2) * cx - a1 * sx + (kO - p.tau_s / 2) * cy - b * sy - wxs / (2 * p.omega),
+            a1 * cx - (p.inv_tau + p.tau_c / 2) * sx + b * cy + (kO - p.tau_s / 2) * sy + wxc / (2 * p.omega),
+            (-kO - p.tau_s / 2) * cx - b * sx - (p.inv_tau - p.tau_c / 2) * cy - a2 * sy - wys / (2 * p.omega),
+            b * cx + (-kO - p.tau_s / 2) * sx + a2 * cy - (p.inv_tau - p.tau_c / 2) * sy + wyc / (2 * p.omega),
+        ]
+    return f
+
+
+@pytest.mark.parametrize("rate_deg_s", [0.0, 45.0])
+def test_exact_step_matches_numerical_integration(rate_deg_s):
+    rate = math.radians(rate_deg_s)
+    h = 0.5e-3
+    prop = Propagator(TABLE1, h)
+    z0 = plant.state_from_slow(0.1, 0.01, 0.4, 0.05)
+    w = np.array([1500.0 - 800j, -300 + 6000j])
+    nu = 2 * math.pi * 0.37
+    n = 2000  # 1 s: the state changes by O(1) relative through damping, split and forcing
+    z = z0
+    for _ in range(n):
+        z = prop.step(z, w, nu, rate)
+    sol = solve_ivp(_rhs_real(TABLE1, w, nu, rate), (0, n * h), [z0[0].real, z0[0].imag, z0[1].real, z0[1].imag],
+                    method="DOP853", rtol=1e-12, atol=1e-15)
+    ref = sol.y[:, -1]
+    got = np.array([z[0].real, z[0].imag, z[1].real, z[1].imag])
+    change = np.linalg.norm(ref - np.array([z0[0].real, z0[0].imag, z0[1].real, z0[1].imag]))
+    assert change > 0.05  # the comparison is not trivial
+    assert np.linalg.norm(got - ref) < 1e-9 * np.linalg.norm(ref)
+
+
+def test_derivative_is_the_generator():
+    z = plant.state_from_slow(0.1, 0.02, -0.3, 0.2)
+    w = np.array([10.0 + 20j, -5 + 1j])
+    f = _rhs_real(TABLE1, w, 1.3, 0.2)
+    d = plant.derivative(TABLE1, z, w, 1.3, 0.2)
+    assert np.allclose([d[0].real, d[0].imag, d[1].real, d[1].imag],
+                       f(0, [z[0].real, z[0].imag, z[1].real, z[1].imag]), rtol=1e-13, atol=1e-15)
+
+
+def test_defective_generator_falls_back_to_expm():
+    # M0 is defective (double eigenvalue, one eigenvector) where u^2 + v^2 = (k Omega)^2 with
+    # u = (-tau_c + i omega_c)/2, v = (-tau_s + i omega_s)/2: here no split and a damping split balanced by
+    # the rate, k Omega = tau_c / 2.  The modal step is ill-conditioned there; the expm fallback must be used.
+    p = PlantParams(omega=1000.0, inv_tau=0.2, split=0.0, theta_omega=0.0, damping_split=0.4, theta_tau=0.0, k=1.0)
+    lock_in = p.tau_c / 2
+    prop = Propagator(p, 1e-3)
+    z0 = np.array([0.3 + 0.1j, -0.2 + 0.05j])
+    w = np.array([3.0 + 1j, 0.5 - 2j])
+    got = prop.step(z0, w, 0.7, lock_in)
+    assert prop._modal is None
+    import scipy.linalg
+    aug = np.zeros((3, 3), complex)
+    aug[:2, :2] = plant.generator(p, lock_in) + 0.7j * np.eye(2)
+    aug[:2, 2] = 0.5j / p.omega * w
+    ex = scipy.linalg.expm(aug * 1e-3)
+    assert np.allclose(got, ex[:2, :2] @ z0 + ex[:2, 2], rtol=1e-13, atol=1e-16)
+
+
+def test_chunked_run_equals_whole_run():
+    prop_a, prop_b = Propagator(TABLE1, 1e-3), Propagator(TABLE1, 1e-3)
+    z = za = plant.state_from_slow(0.1, 0.0, 0.0, 0.0)
+    w = np.array([100.0 + 5000j, 20j])
+    for _ in range(500):
+        z = prop_a.step(z, w, 0.1)
+    for _ in range(250):
+        za = prop_b.step(za, w, 0.1)
+    zb = za.copy()  # state handed over explicitly to a fresh propagator
+    prop_c = Propagator(TABLE1, 1e-3)
+    for _ in range(250):
+        zb = prop_c.step(zb, w, 0.1)
+    assert np.array_equal(z, zb)
+
+
+@pytest.mark.parametrize("E,Q,theta,dphi", [(0.1, 0.0, 0.0, 0.0), (0.1, 0.01, 0.3, -0.2), (2.0, -1.5, -1.2, 1.0)])
+def test_slow_variables_round_trip(E, Q, theta, dphi):
+    from hrg_wire import conventions
+    v = conventions.slow_variables(*plant.demodulated(plant.state_from_slow(E, Q, theta, dphi)))
+    assert v.E == pytest.approx(E, rel=1e-12)
+    assert v.Q == pytest.approx(Q, abs=1e-12)
+    assert conventions.pattern_angle(v) == pytest.approx(theta, abs=1e-9)
+    assert conventions.phase_error(v) == pytest.approx(dphi, abs=1e-9)
+    root = math.sqrt(E * E - Q * Q)
+    assert v.Li == pytest.approx(root * math.sin(2 * dphi), abs=1e-12)
+    assert v.R == pytest.approx(root * math.cos(2 * theta), abs=1e-12)
+
+
+def test_angle_tracking_is_continuous_through_90_degrees():
+    from hrg_wire import conventions
+    prev = 0.0
+    for deg in np.arange(0.0, 400.0, 7.0):
+        raw = 0.5 * math.atan2(math.sin(2 * math.radians(deg)), math.cos(2 * math.radians(deg)))
+        prev = conventions.track_angle(raw, prev)
+        assert prev == pytest.approx(math.radians(deg), abs=1e-12)
