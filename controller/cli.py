@@ -9,7 +9,7 @@ import numpy as np
 
 from hrg_wire import scenario
 from hrg_wire.bus import open_bus
-from hrg_wire.cli import EXIT_FAULT, EXIT_OK, add_node_arguments, guarded, open_logger, write_json
+from hrg_wire.cli import EXIT_FAULT, EXIT_OK, add_node_arguments, check_logger, guarded, open_logger, write_json
 from hrg_wire.contract import Contract
 
 from .config import SCHEMA, controller_params, resolve_controller
@@ -37,6 +37,9 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args: argparse.Namespace) -> int:
     cfg = resolve_controller(scenario.load(args.scenario, args.overrides))
     contract = Contract.load(args.dbc)
+    if args.check:
+        check_logger(args.log)
+        return EXIT_OK
     logger = open_logger(args.log)
     bus = open_bus(args)
     try:

@@ -32,6 +32,8 @@ def add_node_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log", metavar="FILE", help="log every frame sent and received; format by "
                         "extension as python-can's can.Logger (.asc, .blf, .csv, .log, .mf4, .trc, ...)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--check", action="store_true", help="check the scenario, DBC and log options, "
+                        "then exit (0 if usable) without opening the bus")
     add_bus_arguments(parser)
 
 
@@ -42,6 +44,15 @@ def open_logger(path: str | None) -> can.Listener | None:
         return can.Logger(path)
     except Exception as exc:  # unknown suffix (ValueError), bad directory (OSError), missing extra
         raise BusError(f"--log {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+
+
+def check_logger(path: str | None) -> None:
+    """Raise :class:`BusError` unless python-can can write a log of this name (no file is left behind)."""
+    if path and not Path(path).exists():
+        logger = open_logger(path)
+        if logger is not None:
+            logger.stop()
+            Path(path).unlink(missing_ok=True)
 
 
 def write_json(path: str | Path, obj: Any) -> None:

@@ -50,7 +50,8 @@ class Key:
     def check(self, name: str, value: Any) -> Any:
         if self.kind == "float":
             if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ScenarioError(f"{name}: expected a number [{self.unit}], got {value!r}")
+                unit = f" [{self.unit}]" if self.unit else ""
+                raise ScenarioError(f"{name}: expected a number{unit}, got {value!r}")
             value = float(value)
             if not math.isfinite(value):
                 raise ScenarioError(f"{name}: must be finite, got {value!r}")

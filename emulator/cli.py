@@ -10,7 +10,7 @@ import numpy as np
 
 from hrg_wire import scenario
 from hrg_wire.bus import open_bus
-from hrg_wire.cli import EXIT_FAULT, EXIT_OK, add_node_arguments, guarded, open_logger, write_json
+from hrg_wire.cli import EXIT_FAULT, EXIT_OK, add_node_arguments, check_logger, guarded, open_logger, write_json
 from hrg_wire.contract import Contract
 
 from .config import SCHEMA, electronics_params, plant_params, rate_rad_s, resolve_emulator
@@ -48,6 +48,9 @@ def build_gyro(cfg: dict) -> tuple[GyroEmulator, object]:
 def _run(args: argparse.Namespace) -> int:
     cfg = resolve_emulator(scenario.load(args.scenario, args.overrides))
     contract = Contract.load(args.dbc)
+    if args.check:
+        check_logger(args.log)
+        return EXIT_OK
     gyro, state = build_gyro(cfg)
     logger = open_logger(args.log)
     bus = open_bus(args)

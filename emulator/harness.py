@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from hrg_wire import busload, scenario
+from hrg_wire import busload, quantisation, scenario
 from hrg_wire.bus import EMBEDDED_INTERFACE, BusError, add_bus_arguments, bus_config, free_udp_port
 from hrg_wire.cli import EXIT_FAULT, EXIT_OK, EXIT_USAGE, guarded, write_json
 from hrg_wire.contract import Contract
@@ -95,7 +95,14 @@ def dbc_report(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    print(json.dumps(report, indent=2) if args.json else busload.format_report(report))
+    report["quantisation_drift_deg_h"] = drift = quantisation.drift_bound_deg_h(contract)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(busload.format_report(report))
+        print(f"wire quantisation, worst-case pattern-angle drift at Table 1 (E=0.1): pickoff LSB "
+              f"{drift['pickoff_lsb']:g} -> {drift['pickoff_deg_h']:.4f} deg/h, forcer LSB {drift['forcer_lsb']:g} -> "
+              f"{drift['forcer_deg_h']:.4f} deg/h, total {drift['total_deg_h']:.4f} deg/h")
     return EXIT_OK
 
 
@@ -132,13 +139,13 @@ def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
 
 def run_loop(args: argparse.Namespace) -> int:
     flat = scenario.load(args.scenario, args.overrides)
-    emu_cfg = resolve_emulator(flat)  # fail fast on the emulator's keys; the controller checks its own
+    emu_cfg = resolve_emulator(flat)
     Contract.load(args.dbc)
+    bus_args, bus_cfg = child_bus_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     scen_path = out / "scenario.toml"
     scen_path.write_text(scenario.to_toml(flat))
-    bus_args, bus_cfg = child_bus_args(args)
 
     common = ["--scenario", str(scen_path), *bus_args]
     if args.dbc:
@@ -150,6 +157,11 @@ def run_loop(args: argparse.Namespace) -> int:
         emu_cmd += ["--log", str(log)]
     ctl_cmd = [sys.executable, "-m", "hrg_controller.cli", *common, "--quiet",
                "--results", str(out / "controller.json"), "--trace", str(out / "controller_trace.npz")]
+    # Each node checks its own scenario keys, DBC and log options before any bus is opened.
+    problem = check_nodes({"controller": ctl_cmd, "emulator": emu_cmd})
+    if problem:
+        print(f"{PROG}: error: {problem}", file=sys.stderr)
+        return EXIT_USAGE
     for stale in ("emulator.json", "controller.json"):
         (out / stale).unlink(missing_ok=True)
 
@@ -178,13 +190,30 @@ def run_loop(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def check_nodes(commands: dict[str, list[str]]) -> str | None:
+    """Run each node with ``--check`` (in parallel); the first node's error line, or None if all pass."""
+    procs = {name: subprocess.Popen([*cmd, "--check"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                    text=True) for name, cmd in commands.items()}
+    problems = []
+    for name, p in procs.items():
+        _, err = p.communicate()
+        if p.returncode != EXIT_OK:
+            lines = [ln for ln in err.splitlines() if ln.strip()]
+            last = lines[-1] if lines else f"exit code {p.returncode}"
+            problems.append(f"{name}: {last.split(': error: ', 1)[-1]}")
+    return "; ".join(problems) or None
+
+
 def supervise(commands: dict[str, list[str]]) -> dict[str, int]:
     """Start the processes, wait for all; when one fails, the others get CHILD_GRACE_S, then SIGTERM."""
     procs = {name: subprocess.Popen(cmd) for name, cmd in commands.items()}
     failed_at: float | None = None
     try:
-        while any(p.poll() is None for p in procs.values()):
-            if failed_at is None and any(p.returncode not in (None, 0) for p in procs.values()):
+        while True:
+            codes = [p.poll() for p in procs.values()]  # poll every process, every time
+            if all(c is not None for c in codes):
+                break
+            if failed_at is None and any(c not in (None, 0) for c in codes):
                 failed_at = time.monotonic()
             if failed_at is not None and time.monotonic() - failed_at > CHILD_GRACE_S:
                 for p in procs.values():

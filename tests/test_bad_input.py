@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import subprocess
 import sys
 import time
@@ -64,7 +65,9 @@ def assert_input_error(proc: subprocess.CompletedProcess, prog: str, *names: str
     lines = nonempty_lines(proc.stderr)
     assert lines, "nothing on stderr" + detail
     last = lines[-1]
-    assert last.startswith(f"{prog}: error:"), f"last stderr line does not start with '{prog}: error:'" + detail
+    # argparse names a subcommand's parser "hrg-run loop", so its error line is "hrg-run loop: error: ..."
+    pattern = rf"{re.escape(prog)}: error: " if one_line else rf"{re.escape(prog)}( [\w-]+)?: error: "
+    assert re.match(pattern, last), f"last stderr line does not start with '{prog}: error:'" + detail
     if one_line:
         assert len(lines) == 1, "expected exactly one line on stderr" + detail
     for name in names:
@@ -127,9 +130,6 @@ def test_scenario_file_bad_value_emulator(tmp_path, bus_kwargs):
     assert_input_error(proc, EMULATOR[1], "run.mode", "fast")
 
 
-@pytest.mark.xfail(strict=True, reason="message for a number-typed key without a unit shows empty brackets: "
-                   "\"plant.q_factor: expected a number [], got 'abc'\" (Key.check formats [{self.unit}] "
-                   "even when unit is empty)")
 def test_type_error_message_has_no_empty_unit(tmp_path, bus_kwargs):
     proc = run(EMULATOR[0], ["--set", "plant.q_factor=abc", *bus_kwargs], tmp_path)
     last = assert_input_error(proc, EMULATOR[1], "plant.q_factor", "abc")
@@ -215,9 +215,6 @@ def test_harness_bad_emulator_key_fails_fast(tmp_path, bus_kwargs):
     assert not out.exists(), "output folder created for a run that never started"
 
 
-@pytest.mark.xfail(strict=True, reason="hrg-run loop does not check controller.* keys itself: it starts both "
-                   "nodes, the emulator opens the bus, the controller exits 2, the emulator is SIGTERMed after "
-                   "the 5 s grace; the last stderr line is 'hrg-controller: error: ...', not 'hrg-run: error:'")
 def test_harness_bad_controller_key_fails_before_starting_nodes(tmp_path, bus_kwargs):
     out = tmp_path / "out"
     t0 = time.monotonic()
@@ -237,11 +234,6 @@ def test_log_unknown_extension(program, tmp_path, bus_kwargs):
     assert not (tmp_path / "out.unknownext").exists()
 
 
-@pytest.mark.xfail(strict=True, reason="hrg-run loop does not check --log before starting the nodes: the "
-                   "emulator exits 2 on the log path, but supervise() never notices (any() short-circuits on "
-                   "the still-running controller, so the emulator is never poll()ed), the controller opens "
-                   "the bus and waits its 30 s startup timeout; the last stderr line is 'hrg-controller: "
-                   "error: electronics silent for 30.0 s'")
 def test_harness_log_unknown_extension(tmp_path, bus_kwargs):
     out = tmp_path / "out"
     t0 = time.monotonic()
@@ -266,3 +258,18 @@ def test_controller_help_keys_lists_controller_keys(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "controller.Q_cmd" in proc.stdout
     assert "plant.split_hz" not in proc.stdout
+
+
+def test_shipped_scenarios_are_valid():
+    """Every file in scenarios/ passes both nodes' checks."""
+    from pathlib import Path
+
+    from hrg_controller.config import resolve_controller
+    from hrg_emulator.config import resolve_emulator
+    from hrg_wire import scenario as scen
+    files = sorted((Path(__file__).resolve().parents[1] / "scenarios").glob("*.toml"))
+    assert files
+    for f in files:
+        flat = scen.load(f)
+        resolve_emulator(flat)
+        resolve_controller(flat)

@@ -113,3 +113,25 @@ def test_cycle_report_is_under_half_load():
     from hrg_wire.busload import bus_load_report
     rep = bus_load_report(cantools.database.load_file(str(DEFAULT_DBC)))
     assert 0.30 < rep["total_load"] <= 0.50
+
+
+def test_wire_quantisation_drift_is_below_budget():
+    """Issue requirement: wire quantisation adds < 0.01 deg/h of pattern-angle drift at Table 1."""
+    from hrg_wire.quantisation import drift_bound_deg_h
+    d = drift_bound_deg_h(Contract.load(DEFAULT_DBC))
+    assert d["total_deg_h"] < 0.01
+    # the bound is not vacuous: 10x coarser pickoff signals would break the budget
+    assert d["pickoff_deg_h"] * 10 > 0.01
+
+
+def test_dbc_report_cli():
+    import subprocess
+    import sys
+    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "dbc-report", "--json"], capture_output=True,
+                       text=True, check=True)
+    import json
+    rep = json.loads(p.stdout)
+    assert rep["total_load"] <= 0.5 and rep["quantisation_drift_deg_h"]["total_deg_h"] < 0.01
+    p4 = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "dbc-report", "--cycle-hz", "4000", "--json"],
+                        capture_output=True, text=True, check=True)
+    assert json.loads(p4.stdout)["total_load"] > 0.5
