@@ -15,15 +15,17 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import can
 import numpy as np
 
 from hrg_wire.contract import MODE_DONE, MODE_SAFE, Contract, FrameError
+from hrg_wire.port import Port
+from hrg_wire.trace import Trace
 
-from .loops import ControllerParams, ControllerState, Output, Readout, step
+from .loops import ControllerParams, ControllerState, Readout, step
 
 # Time the emulator process gets to start and send its first pickoff frame.
 STARTUP_TIMEOUT_S = 30.0
@@ -31,46 +33,31 @@ STARTUP_TIMEOUT_S = 30.0
 
 @dataclass
 class FrameCounts:
-    sent: int = 0
-    received: int = 0
     resent: int = 0
     bad: int = 0
     unknown_id: int = 0
     missing: int = 0
     status: int = 0
-    echo: int = 0
 
 
-@dataclass
-class Trace:
-    every: int
-    rows: list = field(default_factory=list)
-
-    def record(self, t: float, r: Readout, out: Output) -> None:
-        self.rows.append((t, r.E, r.Q, r.Li, r.theta, r.dphi, r.angle, *out))
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        names = ("t", "E", "Q", "Li", "theta", "dphi", "angle", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz")
-        data = np.array(self.rows, float).reshape(-1, len(names))
-        return {n: data[:, i] for i, n in enumerate(names)}
+TRACE_NAMES = ("t", "E", "Q", "Li", "theta", "dphi", "angle", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz")
 
 
 class ControllerNode:
     def __init__(self, bus: can.BusABC, contract: Contract, params: ControllerParams, cfg: dict[str, Any],
                  logger: can.Listener | None = None):
-        self.bus = bus
         self.contract = contract
         self.params = params
         self.state = ControllerState()
         self.silence_timeout = cfg["run.silence_timeout_s"]
         self.counts = FrameCounts()
-        self.trace = Trace(max(1, int(round(cfg["run.cycle_hz"] / cfg["run.trace_hz"]))))
+        self.trace = Trace(TRACE_NAMES, cfg["run.cycle_hz"], cfg["run.trace_hz"])
         tele_us = contract.telemetry.cycle_us
         self.telemetry_every = max(1, int(round(tele_us * 1e-6 / params.dt))) if tele_us else 0
         self.counter_mod = contract.pickoff.modulo("Counter")
         self.echo_mod = contract.forcer.modulo("CounterEcho")
         self.tele_mod = contract.telemetry.modulo("Counter")
-        self.logger = logger
+        self.port = Port(bus, contract, (contract.forcer, contract.telemetry), logger)
         self.last_counter: int | None = None
         self.cached: can.Message | None = None
         self.readout: Readout | None = None
@@ -78,30 +65,17 @@ class ControllerNode:
         self.error: str | None = None
         self.wall_s = 0.0
 
-    def _send(self, msg: can.Message) -> None:
-        msg.timestamp = time.time()
-        self.bus.send(msg)
-        self.counts.sent += 1
-        if self.logger is not None:
-            self.logger.on_message_received(msg)
-
     def run(self) -> dict[str, Any]:
         t0 = time.perf_counter()
         limit = STARTUP_TIMEOUT_S
         heard = time.monotonic()
         try:
             while True:
-                msg = self.bus.recv(timeout=max(0.0, limit - (time.monotonic() - heard)))
-                if msg is None:
+                got = self.port.recv(limit - (time.monotonic() - heard))
+                if got is None:
                     self.error = f"electronics silent for {time.monotonic() - heard:.1f} s"
                     break
-                codec = self.contract.codecs.get(msg.arbitration_id)
-                if codec is self.contract.forcer or codec is self.contract.telemetry:
-                    self.counts.echo += 1  # our own frame (udp_multicast loops frames back to the sender)
-                    continue
-                self.counts.received += 1
-                if self.logger is not None:
-                    self.logger.on_message_received(msg)
+                codec, msg = got
                 if codec is self.contract.pickoff:
                     heard, limit = time.monotonic(), self.silence_timeout
                     self._on_pickoff(msg)
@@ -138,7 +112,7 @@ class ControllerNode:
         counter = int(v["Counter"])
         if counter == self.last_counter and self.cached is not None:
             self.counts.resent += 1
-            self._send(self.cached)
+            self.port.send(self.cached)
             return
         if self.last_counter is not None:
             self.counts.missing += (counter - self.last_counter - 1) % self.counter_mod
@@ -148,12 +122,13 @@ class ControllerNode:
         self.cached = self.contract.forcer.encode({
             "CounterEcho": counter % self.echo_mod, "Fxc": out.fxc, "Fxs": out.fxs, "Fyc": out.fyc,
             "Fys": out.fys, "NcoFreqOffset": out.nco_hz})
-        self._send(self.cached)
+        self.port.send(self.cached)
         n = self.state.cycles - 1
         if n % self.trace.every == 0:
-            self.trace.record(n * self.params.dt, readout, out)
+            self.trace.record(n * self.params.dt, readout.E, readout.Q, readout.Li, readout.theta, readout.dphi,
+                              readout.angle, *out)
         if self.telemetry_every and n % self.telemetry_every == 0:
-            self._send(self._telemetry(counter, readout))
+            self.port.send(self._telemetry(counter, readout))
 
     def _telemetry(self, counter: int, r: Readout) -> can.Message:
         # The observer (paper eq. 6-14) is not part of this controller yet: its estimates are sent as 0.
@@ -162,6 +137,9 @@ class ControllerNode:
             "OmegaCHat": 0.0, "OmegaSHat": 0.0, "TauCHat": 0.0, "TauSHat": 0.0,
             "AngleReadout": math.degrees(r.angle)})
 
+    def traces(self) -> dict[str, np.ndarray]:
+        return self.trace.arrays()
+
     def results(self) -> dict[str, Any]:
         r = self.readout
         return {
@@ -169,7 +147,7 @@ class ControllerNode:
             "cycles": self.state.cycles,
             "sim_s": self.state.cycles * self.params.dt,
             "wall_s": self.wall_s,
-            "frames": vars(self.counts).copy(),
+            "frames": {**self.port.counts(), **vars(self.counts)},
             "codec_clamps": self.contract.total_saturated(),
             "final": None if r is None else {"E": r.E, "Q": r.Q, "Li": r.Li, "theta_deg": math.degrees(r.theta),
                                              "dphi_deg": math.degrees(r.dphi)},

@@ -10,12 +10,14 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 import can
+import numpy as np
 
-from .bus import BusError, add_bus_arguments
-from .contract import ContractError
+from . import scenario
+from .bus import BusError, add_bus_arguments, open_bus
+from .contract import Contract, ContractError
 from .scenario import ScenarioError
 
 EXIT_OK, EXIT_USAGE, EXIT_FAULT = 0, 2, 3
@@ -70,3 +72,53 @@ def guarded(prog: str, body: Callable[[], int]) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+
+
+class Node(Protocol):
+    def run(self) -> dict[str, Any]: ...
+    def traces(self) -> dict[str, np.ndarray]: ...
+
+
+NodeFactory = Callable[[can.BusABC, Contract, dict, "can.Listener | None", bool], Node]
+
+
+def node_main(prog: str, description: str, schema: scenario.Schema,
+              resolve_cfg: Callable[[dict[str, Any]], dict[str, Any]], make_node: NodeFactory,
+              argv: list[str] | None = None) -> int:
+    """The command line of a bus node: parse, check the scenario and DBC, open bus and log, run the node,
+    write its results (with the configuration used) and traces."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    add_node_arguments(parser)
+    parser.add_argument("--help-keys", action="store_true", help="list the scenario keys this node reads")
+    args = parser.parse_args(argv)
+    if args.help_keys:
+        print(scenario.describe(schema))
+        return EXIT_OK
+    return guarded(prog, lambda: _run_node(prog, args, resolve_cfg, make_node))
+
+
+def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeFactory) -> int:
+    cfg = resolve_cfg(scenario.load(args.scenario, args.overrides))
+    contract = Contract.load(args.dbc)
+    if args.check:
+        check_logger(args.log)
+        return EXIT_OK
+    logger = open_logger(args.log)
+    bus = open_bus(args)
+    try:
+        node = make_node(bus, contract, cfg, logger, args.quiet)
+        results = node.run()
+    finally:
+        bus.shutdown()
+        if logger is not None:
+            logger.stop()
+    results["config"] = cfg
+    if args.results:
+        write_json(args.results, results)
+    if args.trace:
+        Path(args.trace).parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(args.trace, **node.traces())
+    if results["error"]:
+        print(f"{prog}: error: {results['error']}", file=sys.stderr)
+        return EXIT_FAULT
+    return EXIT_OK

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import can
@@ -30,6 +30,8 @@ import numpy as np
 from hrg_wire import conventions
 from hrg_wire.contract import (FAULT_BAD_FRAME, FAULT_LATE, FAULT_PEER_SILENT, FAULT_SATURATED, MODE_DONE,
                                MODE_RUN, MODE_SAFE, Contract, ContractError, FrameError)
+from hrg_wire.port import Port
+from hrg_wire.trace import Trace
 
 from .gyro import SAFE_COMMAND, Command, GyroEmulator, GyroState
 
@@ -45,8 +47,6 @@ class PeerSilent(Exception):
 
 @dataclass
 class FrameCounts:
-    sent: int = 0
-    received: int = 0
     resent: int = 0
     resent_startup: int = 0
     bad: int = 0
@@ -56,26 +56,9 @@ class FrameCounts:
     missing: int = 0
     dropped_by_fault: int = 0
     telemetry: int = 0
-    echo: int = 0
 
 
-@dataclass
-class Trace:
-    """Plant truth and commands, decimated to ``every`` cycles."""
-
-    every: int
-    rows: list = field(default_factory=list)
-
-    def record(self, t: float, s: GyroState, cmd: Command) -> None:
-        z = s.z
-        self.rows.append((t, z[0].real, z[0].imag, z[1].real, z[1].imag, *cmd))
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        names = ("t", "Cx", "Sx", "Cy", "Sy", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz")
-        data = np.array(self.rows, float).reshape(-1, len(names))
-        out = {n: data[:, i] for i, n in enumerate(names)}
-        out.update(slow_traces(out["Cx"], out["Sx"], out["Cy"], out["Sy"]))
-        return out
+TRACE_NAMES = ("t", "Cx", "Sx", "Cy", "Sy", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz")
 
 
 def slow_traces(cx, sx, cy, sy) -> dict[str, np.ndarray]:
@@ -94,7 +77,6 @@ class EmulatorNode:
     def __init__(self, bus: can.BusABC, contract: Contract, gyro: GyroEmulator, state: GyroState,
                  cfg: dict[str, Any], logger: can.Listener | None = None,
                  progress: Callable[[str], None] | None = None):
-        self.bus = bus
         self.contract = contract
         self.gyro = gyro
         self.state = state
@@ -105,12 +87,12 @@ class EmulatorNode:
         self.drop_pickoff = set(cfg["faults.drop_pickoff_cycles"])
         self.drop_forcer = set(cfg["faults.drop_forcer_cycles"])
         self.counts = FrameCounts()
-        self.trace = Trace(max(1, int(round(cfg["run.cycle_hz"] / cfg["run.trace_hz"]))))
+        self.trace = Trace(TRACE_NAMES, cfg["run.cycle_hz"], cfg["run.trace_hz"])
         status_us = contract.status.cycle_us or 100_000
         self.status_every = max(1, int(round(status_us * 1e-6 * cfg["run.cycle_hz"])))
         self.counter_mod = contract.pickoff.modulo("Counter")
         self.echo_mod = contract.forcer.modulo("CounterEcho")
-        self.logger = logger
+        self.port = Port(bus, contract, (contract.pickoff, contract.status), logger)
         self.progress = progress
         self.saturated_cycles = 0
         self.faults = 0
@@ -118,17 +100,19 @@ class EmulatorNode:
         self.wall_s = 0.0
 
     # -- frames ---------------------------------------------------------------------------------------
-    def _send(self, msg: can.Message) -> None:
-        msg.timestamp = time.time()
-        self.bus.send(msg)
-        self.counts.sent += 1
-        if self.logger is not None:
-            self.logger.on_message_received(msg)
-
     def _pickoff_frame(self, k: int) -> can.Message:
         cx, sx, cy, sy = self.gyro.sense(self.state)
         return self.contract.pickoff.encode(
             {"Counter": k % self.counter_mod, "Cx": cx, "Sx": sx, "Cy": cy, "Sy": sy})
+
+    def _send_pickoff(self, k: int) -> can.Message:
+        """Send pickoff k (unless a fault drops it) and return the frame, for re-sending."""
+        frame = self._pickoff_frame(k)
+        if k in self.drop_pickoff:
+            self.counts.dropped_by_fault += 1
+        else:
+            self.port.send(frame)
+        return frame
 
     def _status_frame(self, mode: int) -> can.Message:
         c = self.counts
@@ -141,17 +125,11 @@ class EmulatorNode:
     def _receive(self, timeout: float) -> tuple[int, Command] | None | bool:
         """One frame: (echoed counter, command) for a forcer frame, True for any other frame heard,
         None on timeout."""
-        msg = self.bus.recv(timeout=max(timeout, 0.0))
-        if msg is None:
+        got = self.port.recv(timeout)
+        if got is None:
             return None
-        codec = self.contract.codecs.get(msg.arbitration_id)
-        if codec is self.contract.pickoff or codec is self.contract.status:
-            self.counts.echo += 1  # our own frame (udp_multicast loops every frame back to its sender)
-            return True
-        self.counts.received += 1
-        if self.logger is not None:
-            self.logger.on_message_received(msg)
-        if codec is None or msg.is_error_frame or msg.is_remote_frame:
+        codec, msg = got
+        if codec is None:
             self.counts.unknown_id += 1
             self.faults |= FAULT_BAD_FRAME
             return True
@@ -186,13 +164,13 @@ class EmulatorNode:
     def _send_status(self, mode: int, repeats: int = 1) -> None:
         for _ in range(repeats):
             try:
-                self._send(self._status_frame(mode))
+                self.port.send(self._status_frame(mode))
             except can.CanError:
                 pass
 
     def _periodic(self, k: int, cmd: Command, t_wall0: float) -> None:
         if k % self.trace.every == 0:
-            self.trace.record(self.gyro.time(self.state), self.state, cmd)
+            self._record(cmd)
         if k % self.status_every == 0:
             self._send_status(MODE_RUN)
         if self.progress is not None and k % 20000 == 0 and k:
@@ -200,6 +178,16 @@ class EmulatorNode:
             wall = time.perf_counter() - t_wall0
             self.progress(f"emulator: {sim:7.1f} / {self.cycles * self.gyro.cycle_s:.1f} s simulated, "
                           f"{sim / wall:5.2f}x real time")
+
+    def _record(self, cmd: Command) -> None:
+        z = self.state.z
+        self.trace.record(self.gyro.time(self.state), z[0].real, z[0].imag, z[1].real, z[1].imag, *cmd)
+
+    def traces(self) -> dict[str, np.ndarray]:
+        """The recorded traces, with the slow variables of the plant truth."""
+        out = self.trace.arrays()
+        out.update(slow_traces(out["Cx"], out["Sx"], out["Cy"], out["Sy"]))
+        return out
 
     def _advance(self, cmd: Command) -> None:
         self.state, saturated = self.gyro.advance(self.state, cmd)
@@ -214,15 +202,11 @@ class EmulatorNode:
             self._periodic(k, cmd, t_wall0)
             cmd = self._exchange(k)
             self._advance(cmd)
-        self.trace.record(self.gyro.time(self.state), self.state, cmd)
+        self._record(cmd)
 
     def _exchange(self, k: int) -> Command:
         """Send pickoff k and return the forcer command that echoes it, re-sending on silence."""
-        frame = self._pickoff_frame(k)
-        if k in self.drop_pickoff:
-            self.counts.dropped_by_fault += 1
-        else:
-            self._send(frame)
+        frame = self._send_pickoff(k)
         want = k % self.echo_mod
         drop = k in self.drop_forcer
         limit = STARTUP_TIMEOUT_S if k == 0 else self.silence_timeout
@@ -244,7 +228,7 @@ class EmulatorNode:
                 continue
             if now - waiting_since > limit:
                 raise PeerSilent(f"controller silent for {now - waiting_since:.1f} s at cycle {k}")
-            self._send(frame)
+            self.port.send(frame)
             if k == 0:
                 self.counts.resent_startup += 1
             else:
@@ -269,11 +253,7 @@ class EmulatorNode:
                     self.faults |= FAULT_LATE
             answer = None
             self._periodic(k, applied, t_start)
-            frame = self._pickoff_frame(k)
-            if k in self.drop_pickoff:
-                self.counts.dropped_by_fault += 1
-            else:
-                self._send(frame)
+            self._send_pickoff(k)
             want = k % self.echo_mod
             deadline = tick + h
             while True:
@@ -297,14 +277,14 @@ class EmulatorNode:
             if time.monotonic() - answered_at > limit:
                 raise PeerSilent(f"controller silent for {time.monotonic() - answered_at:.1f} s at cycle {k}")
             self._advance(applied)
-        self.trace.record(self.gyro.time(self.state), self.state, applied)
+        self._record(applied)
 
     # -- results --------------------------------------------------------------------------------------
     def results(self) -> dict[str, Any]:
         cx, sx, cy, sy = (float(x) for x in (self.state.z[0].real, self.state.z[0].imag,
                                               self.state.z[1].real, self.state.z[1].imag))
         v = conventions.slow_variables(cx, sx, cy, sy)
-        tr = self.trace.arrays()
+        tr = self.traces()
         theta = float(tr["theta"][-1]) if len(tr["theta"]) else conventions.pattern_angle(v)
         return {
             "node": "emulator",
@@ -312,7 +292,7 @@ class EmulatorNode:
             "cycles": self.state.cycle,
             "sim_s": self.gyro.time(self.state),
             "wall_s": self.wall_s,
-            "frames": vars(self.counts).copy(),
+            "frames": {**self.port.counts(), **vars(self.counts)},
             "saturated_cycles": self.saturated_cycles,
             "codec_clamps": self.contract.total_saturated(),
             "final": {"E": v.E, "Q": v.Q, "Li": v.Li, "theta_deg": math.degrees(theta),

@@ -45,7 +45,7 @@ def run_inprocess(flat: dict, dbc: Path = DEFAULT_DBC):
     finally:
         emu_bus.shutdown()
         ctl_bus.shutdown()
-    return emu_results, box["r"], emu.trace.arrays()
+    return emu_results, box["r"], emu.traces()
 
 
 def tail_within_tolerance(trace: dict, t_from: float, E_cmd=0.1, Q_cmd=0.01):

@@ -1,0 +1,55 @@
+"""A node's end of the bus: sends and receives contract frames, drops its own echoes, logs, counts.
+
+python-can's ``udp_multicast`` delivers every frame to its sender too (IP multicast loop-back is what lets
+the other process on this host hear it), so frames with the ids this node sends are dropped here as echoes
+rather than counted as unexpected.  Every frame sent and every frame received from the peer goes to the
+optional ``can.Listener`` (a ``can.Logger``), stamped with the wall-clock time.
+"""
+
+from __future__ import annotations
+
+import time
+
+import can
+
+from .contract import Codec, Contract
+
+
+class Port:
+    def __init__(self, bus: can.BusABC, contract: Contract, sends: tuple[Codec, ...],
+                 logger: can.Listener | None = None):
+        self.bus = bus
+        self.contract = contract
+        self.own_ids = frozenset(c.frame_id for c in sends)
+        self.logger = logger
+        self.sent = 0
+        self.received = 0
+        self.echo = 0
+
+    def send(self, msg: can.Message) -> None:
+        msg.timestamp = time.time()
+        self.bus.send(msg)
+        self.sent += 1
+        if self.logger is not None:
+            self.logger.on_message_received(msg)
+
+    def recv(self, timeout: float) -> tuple[Codec | None, can.Message] | None:
+        """The next frame from the peer within ``timeout`` seconds, with its codec (None: not in the
+        contract, or an error/remote frame); None on timeout."""
+        deadline = time.monotonic() + max(timeout, 0.0)
+        while True:
+            msg = self.bus.recv(timeout=max(deadline - time.monotonic(), 0.0))
+            if msg is None:
+                return None
+            if msg.arbitration_id in self.own_ids and not msg.is_error_frame:
+                self.echo += 1
+                continue
+            self.received += 1
+            if self.logger is not None:
+                self.logger.on_message_received(msg)
+            codec = None if (msg.is_error_frame or msg.is_remote_frame) else \
+                self.contract.codecs.get(msg.arbitration_id)
+            return codec, msg
+
+    def counts(self) -> dict[str, int]:
+        return {"sent": self.sent, "received": self.received, "echo": self.echo}
