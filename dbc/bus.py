@@ -6,22 +6,42 @@ Bus options come from python-can's own ``can.cli.add_bus_arguments`` (``-i/--int
 ``udp_multicast`` on the IPv4 group below with ``hop_limit=0``, so no frame leaves the machine and no root
 or kernel module is needed.  Whatever names ``udp_multicast``, a missing hop limit is set to 0, never left
 at python-can's default of 1 (which sends every frame onto the network).
+
+A ``udp_multicast`` bus opened here is python-can's own ``UdpMulticastBus`` (same sockets, same msgpack
+datagrams: wire-compatible with any other python-can process on the group) with a faster send/receive
+path, :class:`FastUdpMulticastBus` (see there): the node's own frames are dropped in the kernel instead of
+being looped back to it, and a receive first polls the socket for ``spin_us`` microseconds (bus keyword
+``spin_us``, default :data:`DEFAULT_SPIN_US`; 0 blocks at once, as python-can does) before it sleeps.
+``--bus-kwargs accelerate=False`` opens the plain python-can bus.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
+import os
 import random
+import select
 import socket
-from typing import Any
+import struct
+import sys
+import time
+from typing import Any, Optional
 
 import can
 import can.cli
 from can.interfaces.udp_multicast import UdpMulticastBus
+from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
 EMBEDDED_INTERFACE = "udp_multicast"
 EMBEDDED_CHANNEL = UdpMulticastBus.DEFAULT_GROUP_IPv4
 SAFE_HOP_LIMIT = 0  # datagrams stay on this host
+# Receive polling before sleeping [us].  In lock-step the peer answers within ~20-100 us; sleeping in
+# select() and being woken costs more than that on a VM (idle exit, IPI, cold caches: measured, see
+# BENCHMARKS.md), so a receive polls this long first.  Bounded, and yields the CPU to any runnable task.
+DEFAULT_SPIN_US = 300.0
+# Our keyword arguments, taken out before python-can sees the configuration.
+FAST_KWARGS = ("spin_us", "accelerate")
 
 
 class BusError(Exception):
@@ -67,11 +87,192 @@ def configured() -> dict[str, Any]:
 
 def open_bus(namespace: argparse.Namespace) -> can.BusABC:
     """Open the bus described by the parsed python-can options (see :func:`bus_config`)."""
-    cfg = bus_config(namespace)
+    return open_bus_config(bus_config(namespace))
+
+
+def open_bus_config(cfg: dict[str, Any]) -> can.BusABC:
+    """``can.Bus(**cfg)``; a ``udp_multicast`` bus gets the fast path (:func:`accelerate`) unless
+    ``accelerate=False``."""
+    cfg = dict(cfg)
+    fast = {k: cfg.pop(k) for k in FAST_KWARGS if k in cfg}
     try:
-        return can.Bus(**cfg)
+        bus = can.Bus(**cfg)
     except Exception as exc:  # python-can raises many types (CanError, OSError, ImportError, ValueError)
         raise BusError(f"cannot open bus {describe(cfg)}: {_one_line(exc)}") from None
+    if fast.get("accelerate", True) not in (False, 0, "false", "False", "0"):
+        try:
+            spin = float(fast.get("spin_us", DEFAULT_SPIN_US))
+        except (TypeError, ValueError):
+            bus.shutdown()
+            raise BusError(f"bus keyword spin_us: expected microseconds, got {fast['spin_us']!r}") from None
+        accelerate(bus, spin)
+    return bus
+
+
+def accelerate(bus: can.BusABC, spin_us: float = DEFAULT_SPIN_US) -> can.BusABC:
+    """Give a python-can ``UdpMulticastBus`` the fast path of :class:`FastUdpMulticastBus`, in place
+    (other buses are returned unchanged)."""
+    if type(bus) is UdpMulticastBus and hasattr(getattr(bus, "_multicast", None), "_socket"):
+        bus.__class__ = FastUdpMulticastBus
+        bus._setup_fast(spin_us)
+    return bus
+
+
+# Classic BPF (SO_ATTACH_FILTER) dropping the datagrams this node sent itself: UDP source port == the
+# node's send socket's port and destination port == the bus port.  A UDP socket filter sees the UDP
+# header at offset 0; checking both ports makes a wrong offset harmless (nothing would match).
+_SO_ATTACH_FILTER = 26
+_BPF_LD_H_ABS, _BPF_JEQ_K, _BPF_RET_K = 0x28, 0x15, 0x06
+
+
+def _echo_filter(own_port: int, bus_port: int) -> tuple[bytes, Any]:
+    prog = [(_BPF_LD_H_ABS, 0, 0, 0), (_BPF_JEQ_K, 0, 3, own_port),
+            (_BPF_LD_H_ABS, 0, 0, 2), (_BPF_JEQ_K, 0, 1, bus_port),
+            (_BPF_RET_K, 0, 0, 0),            # our own frame: drop
+            (_BPF_RET_K, 0, 0, 0xFFFFFFFF)]   # anything else: keep whole
+    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *ins) for ins in prog))
+    return struct.pack("HL", len(prog), ctypes.addressof(code)), code
+
+
+class FastUdpMulticastBus(UdpMulticastBus):
+    """python-can's ``UdpMulticastBus`` with a faster path (same group, port, datagram format).
+
+    - **No echoes.**  IP multicast loops every datagram back to all group members on the host, the sender
+      included, so a stock node receives (wakes up for, unpacks, drops) each of its own frames.  Here frames
+      are sent from a second socket bound to an ephemeral port, and a kernel socket filter on the receive
+      socket drops datagrams from that port: the node never sees its own frames.  (Linux only; elsewhere,
+      or if the filter cannot be attached, frames are sent as python-can does and the echoes are dropped by
+      :class:`hrg_wire.port.Port` as before.)
+    - **Poll, then sleep.**  :meth:`recv` first tries the socket without blocking for up to ``spin_us``
+      (yielding the CPU between tries), and only then sleeps in ``select`` for the rest of the timeout.
+    - **No per-frame overhead** of ``BusABC.recv`` (filter loop, debug logging) when no filters are set.
+    """
+
+    def _setup_fast(self, spin_us: float) -> None:
+        mc = self._multicast
+        self._rx = mc._socket
+        self._tx = self._rx
+        self._dest = mc._send_destination
+        self._spin_s = max(float(spin_us), 0.0) * 1e-6
+        self._max_buffer = mc.max_buffer
+        self._anc_size = mc.received_ancillary_buffer_size if mc.timestamp_nanosecond else 0
+        self._tx_timeout: Optional[float] = None
+        self._filter_code = None
+        self.echo_filtered = False
+        if not sys.platform.startswith("linux"):
+            return
+        tx = socket.socket(self._rx.family, socket.SOCK_DGRAM)
+        try:
+            hops = struct.pack("@I", mc.hop_limit)
+            if self._rx.family == socket.AF_INET:
+                tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, hops)
+                tx.bind(("", 0))
+            else:
+                tx.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, hops)
+                tx.bind(("::", 0))
+            prog, self._filter_code = _echo_filter(tx.getsockname()[1], mc.port)
+            self._rx.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, prog)
+        except OSError:
+            tx.close()
+            return
+        self._tx = tx
+        self.echo_filtered = True
+
+    def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
+        if not msg.is_fd or self._can_protocol is can.CanProtocol.CAN_FD:
+            data = pack_message(msg)
+            if timeout != self._tx_timeout:
+                self._tx_timeout = timeout
+                self._tx.settimeout(timeout)
+            try:
+                if self._tx.sendto(data, self._dest) < len(data):
+                    raise can.CanTimeoutError()
+            except TimeoutError:
+                raise can.CanTimeoutError() from None
+            except OSError as error:
+                raise can.CanOperationError("failed to send via socket") from error
+            return
+        super().send(msg, timeout)  # raises: FD frame on a bus without FD
+
+    def recv(self, timeout: Optional[float] = None) -> Optional[can.Message]:
+        if self._filters is not None or self._can_protocol is not can.CanProtocol.CAN_FD:
+            return super().recv(timeout)
+        msg, _ = self._recv_internal(timeout)
+        return msg
+
+    def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[can.Message], bool]:
+        got = self._read(timeout)
+        if got is None:
+            return None, False
+        data, timestamp = got
+        try:
+            msg = unpack_message(data, replace={"timestamp": timestamp}, check=True)
+        except Exception as exception:
+            raise can.CanOperationError("could not unpack received message") from exception
+        if self._can_protocol is not can.CanProtocol.CAN_FD and msg.is_fd:
+            return None, False
+        return msg, False
+
+    def _read(self, timeout: Optional[float]) -> Optional[tuple[bytes, float]]:
+        """One datagram and its receive time, or None after ``timeout`` seconds (None: no limit)."""
+        sock = self._rx
+        try:
+            return self._take(sock.recvmsg(self._max_buffer, self._anc_size, socket.MSG_DONTWAIT))
+        except BlockingIOError:
+            pass
+        except OSError as exc:
+            raise can.CanOperationError(f"Failed to read IP/UDP socket: {exc}") from exc
+        spin = self._spin_s if timeout is None else min(self._spin_s, timeout)
+        if spin > 0.0:
+            now = time.perf_counter
+            end = now() + spin
+            recvmsg, flags, yield_ = sock.recvmsg, socket.MSG_DONTWAIT, os.sched_yield
+            while now() < end:
+                yield_()
+                try:
+                    return self._take(recvmsg(self._max_buffer, self._anc_size, flags))
+                except BlockingIOError:
+                    continue
+                except OSError as exc:
+                    raise can.CanOperationError(f"Failed to read IP/UDP socket: {exc}") from exc
+            if timeout is not None:
+                timeout = max(timeout - spin, 0.0)
+        try:
+            ready, _, _ = select.select([sock], [], [], timeout)
+        except OSError as exc:
+            raise can.CanOperationError(f"Failed to wait for IP/UDP socket: {exc}") from exc
+        if not ready:
+            return None
+        try:
+            return self._take(sock.recvmsg(self._max_buffer, self._anc_size, socket.MSG_DONTWAIT))
+        except BlockingIOError:
+            return None
+        except OSError as exc:
+            raise can.CanOperationError(f"Failed to read IP/UDP socket: {exc}") from exc
+
+    def _take(self, got: tuple[bytes, list, int, Any]) -> tuple[bytes, float]:
+        data, ancillary, _, _ = got
+        if self._anc_size:
+            if len(ancillary) != 1:
+                raise can.CanOperationError("Only requested a single extra field but got a different amount")
+            level, kind, cmsg = ancillary[0]
+            if level != socket.SOL_SOCKET or kind != _SO_TIMESTAMPNS:
+                raise can.CanOperationError("received control message type that was not requested")
+            seconds, nanoseconds = _TIMESPEC.unpack(cmsg)
+            return data, seconds + nanoseconds * 1.0e-9
+        return data, time.time()
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        if getattr(self, "_tx", None) is not None and self._tx is not self._rx:
+            try:
+                self._tx.close()
+            except OSError:
+                pass
+
+
+_SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@ll")
 
 
 def describe(cfg: dict[str, Any]) -> str:
