@@ -7,8 +7,12 @@ from typing import Any
 
 from hrg_wire.scenario import EMULATOR_SECTIONS, RUN_SCHEMA, SHARED_SECTIONS, Key, ScenarioError, Schema, resolve
 
-from .loops import TABLE1_AMPLITUDE, TABLE1_PLL, TABLE1_QUADRATURE, ControllerParams
+from .loops import COMPENSATIONS, ESTIMATORS, TABLE1_AMPLITUDE, TABLE1_PLL, TABLE1_QUADRATURE, ControllerParams
+from .model import ModelParams
+from .observer import ObserverGains
 from .pi import PIGains
+
+INF = math.inf
 
 CONTROLLER_SCHEMA: Schema = {
     "controller.E_cmd": Key("float", 0.1, "", "energy command E_cmd (Table 1)", positive=True),
@@ -24,6 +28,33 @@ CONTROLLER_SCHEMA: Schema = {
                                   positive=True),
     "controller.gains.K_Li": Key("float", TABLE1_PLL.K, "", "PLL gain (Table 1)", positive=True),
     "controller.gains.tau_Li": Key("float", TABLE1_PLL.tau, "s", "PLL tau_Li (Table 1)", positive=True),
+    "controller.gains.K1": Key("float", 1e4, "", "tau observer gain K1 (Table 1)", positive=True),
+    "controller.gains.K2": Key("float", 1e4, "", "tau observer gain K2 (Table 1)", positive=True),
+    "controller.gains.K3": Key("float", 1e3, "", "omega observer gain K3 (Table 1)", positive=True),
+    "controller.gains.K4": Key("float", 1e3, "", "omega observer gain K4 (Table 1)", positive=True),
+    "controller.model.omega_hz": Key("float", 7412.0, "Hz", "nominal mean resonance frequency the controller "
+                                     "assumes", positive=True),
+    "controller.model.q_factor": Key("float", 1e5, "", "nominal quality factor the controller assumes",
+                                     positive=True),
+    "controller.startup_s": Key("float", 0.0, "s", "start-up stage: PI loops and theta-hold only; the "
+                                "schedule's times count from its end", lo=0.0),
+    "controller.theta_hold_until_s": Key("float", INF, "s", "release the theta-hold at this time "
+                                         "(angle-measurement mode after it)", infinite=True),
+    "controller.estimator": Key("str", "off", "", "imperfection estimator", choices=ESTIMATORS),
+    "controller.omega_observer_s": Key("float_pair", (10.0, 50.0), "s", "paper: omega observer on in [from, to)"),
+    "controller.tau_observer_s": Key("float_pair", (50.0, 120.0), "s", "paper: tau observer on in [from, to)"),
+    "controller.improved_window_s": Key("float_pair", (10.0, 120.0), "s", "improved: joint estimator on in "
+                                        "[from, to)"),
+    "controller.forgetting_s": Key("float", 20.0, "s", "improved: forgetting time constant", positive=True),
+    "controller.compensation": Key("str", "off", "", "drift compensation (eq. 19, or exact)",
+                                   choices=COMPENSATIONS),
+    "controller.allow_no_excitation": Key("bool", False, "", "run the omega observer with Q_cmd <= 0 "
+                                          "(violates eq. 14; the paper's Fig. 6)"),
+    "controller.compensation_from_s": Key("float", 0.0, "s", "compensation on from this time"),
+    "controller.estimates.omega_c": Key("float", 0.0, "rad/s", "initial estimate of omega_c"),
+    "controller.estimates.omega_s": Key("float", 0.0, "rad/s", "initial estimate of omega_s"),
+    "controller.estimates.tau_c": Key("float", 0.0, "1/s", "initial estimate of tau_c"),
+    "controller.estimates.tau_s": Key("float", 0.0, "1/s", "initial estimate of tau_s"),
 }
 
 SCHEMA: Schema = {**CONTROLLER_SCHEMA, **RUN_SCHEMA}
@@ -35,13 +66,30 @@ def resolve_controller(flat: dict[str, Any]) -> dict[str, Any]:
     if not abs(cfg["controller.Q_cmd"]) < cfg["controller.E_cmd"]:
         raise ScenarioError(f"controller.Q_cmd: |Q_cmd| must be below E_cmd = {cfg['controller.E_cmd']:g}, "
                             f"got {cfg['controller.Q_cmd']!r}")
+    if cfg["controller.estimator"] == "paper" and not cfg["controller.Q_cmd"] > 0 and \
+            cfg["controller.omega_observer_s"][1] > cfg["controller.omega_observer_s"][0]:
+        # eq. 14: L_omega = Q diag(K3, K4) must be positive definite.  The paper's Fig. 6 shows what happens
+        # otherwise; running it anyway is allowed, but only when asked for explicitly.
+        if not cfg["controller.allow_no_excitation"]:
+            raise ScenarioError("controller.Q_cmd: the omega observer needs E_cmd > Q_cmd > 0 (eq. 14); set "
+                                "controller.allow_no_excitation = true to run it without (Fig. 6)")
     return cfg
 
 
 def controller_params(cfg: dict[str, Any]) -> ControllerParams:
     g = lambda k, t: PIGains(cfg[f"controller.gains.{k}"], cfg[f"controller.gains.{t}"])  # noqa: E731
+    omega = 2 * math.pi * cfg["controller.model.omega_hz"]
     return ControllerParams(
         dt=1.0 / cfg["run.cycle_hz"], E_cmd=cfg["controller.E_cmd"], Q_cmd=cfg["controller.Q_cmd"],
         theta_cmd=math.radians(cfg["controller.theta_cmd_deg"]), theta_hold=cfg["controller.theta_hold"],
         angular_gain=cfg["controller.angular_gain"], amplitude=g("K_E", "tau_E"),
-        quadrature=g("K_Q", "tau_Q"), pll=g("K_Li", "tau_Li"))
+        quadrature=g("K_Q", "tau_Q"), pll=g("K_Li", "tau_Li"),
+        model=ModelParams(omega=omega, inv_tau=omega / (2 * cfg["controller.model.q_factor"])),
+        startup_s=cfg["controller.startup_s"], theta_hold_until_s=cfg["controller.theta_hold_until_s"],
+        estimator=cfg["controller.estimator"],
+        observer_gains=ObserverGains(*(cfg[f"controller.gains.K{i}"] for i in (1, 2, 3, 4))),
+        omega_window=cfg["controller.omega_observer_s"], tau_window=cfg["controller.tau_observer_s"],
+        improved_window=cfg["controller.improved_window_s"],
+        forgetting_s=cfg["controller.forgetting_s"], compensation=cfg["controller.compensation"],
+        compensation_from_s=cfg["controller.compensation_from_s"],
+        initial_estimates=tuple(cfg[f"controller.estimates.{n}"] for n in ("omega_c", "omega_s", "tau_c", "tau_s")))

@@ -1,18 +1,25 @@
-"""The reference controller's control cycle: eq. 15 PI loops plus the theta-hold loop of section 5.1.
+"""The reference controller's control cycle: the paper's full controller (eq. 15 PI loops, observers of
+eq. 6-14, drift compensation of eq. 16-19) with the staged procedure of section 5.1, and an improved
+estimation and compensation mode.
 
     f_as   =  K_E [ (E - E_cmd) + 1/(2 tau_E) int(E - E_cmd) ]          amplitude
     f_qc   = -K_Q [ (Q - Q_cmd) + 1/(2 tau_Q) int(Q - Q_cmd) ]          quadrature
-    f_qs   =  K_Q [ (th - th_cmd) + 1/(2 tau_Q) int(th - th_cmd) ]      pattern-angle hold (Lynch's PI,
-                                                                        the quadrature loop's gains)
+    f_qs   =  K_Q [ (th - th_cmd) + 1/(2 tau_Q) int(th - th_cmd) ]      pattern-angle hold (Lynch's PI with
+                                                                        the quadrature loop's gains, sec. 5.1)
+             + f_qs^FL                                                   drift compensation (eq. 19)
     phi'   = -K_Li [ Li + 1/(2 tau_Li) int(Li) ]                         PLL (:mod:`.pll`)
 
 The signs give negative feedback with the averaged dynamics (E' ~ -(a/w) f_as cos dphi,
-Q' ~ (a/w) f_qc cos dphi, th' ~ -a f_qs cos dphi / (2 w sqrt(E^2-Q^2)), dphi' ~ nu; see
-``hrg_emulator``'s docs only for the derivation -- this package reads nothing of it).  The pattern-frame
-forces are rotated into x/y by the *tracked* (continuous) pattern angle (shared/docs/equations.md, note 8).
+Q' ~ (a/w) f_qc cos dphi, th' ~ -a f_qs cos dphi / (2 w sqrt(E^2-Q^2)), dphi' ~ nu; :mod:`.model`).  The
+pattern-frame forces are rotated into x/y by the *tracked* pattern angle (shared/docs/equations.md, note 8).
 
-Pure: :func:`step` takes the parameters, the state and one pickoff sample, and returns the new state,
-the forcer command and the readout.
+Schedule (times after the start-up stage of ``startup_s``, during which only the PI loops and the
+theta-hold run): the paper's observers on in their windows (omega 10-50 s, tau 50-120 s; outside a window
+an estimate is held), or in improved mode the joint estimator in ``improved_window``; the theta-hold
+released after ``theta_hold_until_s``; compensation on from ``compensation_from_s``.
+
+Pure: :func:`step` takes the parameters, the state, one pickoff sample and the command that was applied
+over the last cycle (as it went on the wire), and returns the new state, the command and the readout.
 """
 
 from __future__ import annotations
@@ -23,6 +30,9 @@ from typing import NamedTuple
 
 from hrg_wire import conventions
 
+from . import compensation, observer
+from .model import ModelParams
+from .observer import LeastSquares, ObserverGains, Sample
 from .pi import PIGains, pi_step
 from .pll import pll_step
 
@@ -30,6 +40,13 @@ from .pll import pll_step
 TABLE1_AMPLITUDE = PIGains(K=2e5, tau=1.7)
 TABLE1_QUADRATURE = PIGains(K=2e5, tau=1.7)
 TABLE1_PLL = PIGains(K=5e3, tau=1.7)
+TABLE1_OMEGA = 2 * math.pi * 7412.0
+TABLE1_MODEL = ModelParams(omega=TABLE1_OMEGA, inv_tau=TABLE1_OMEGA / (2 * 1e5))
+
+INF = math.inf
+ESTIMATORS = ("off", "paper", "improved")
+COMPENSATIONS = ("off", "paper", "improved")
+JOINT_SOLVE_EVERY = 50  # cycles between solves of the joint estimator's normal equations
 
 
 @dataclass(frozen=True)
@@ -43,6 +60,24 @@ class ControllerParams:
     amplitude: PIGains = TABLE1_AMPLITUDE
     quadrature: PIGains = TABLE1_QUADRATURE
     pll: PIGains = TABLE1_PLL
+    model: ModelParams = TABLE1_MODEL
+    startup_s: float = 0.0
+    theta_hold_until_s: float = INF
+    estimator: str = "off"
+    observer_gains: ObserverGains = ObserverGains()
+    omega_window: tuple[float, float] = (10.0, 50.0)
+    tau_window: tuple[float, float] = (50.0, 120.0)
+    improved_window: tuple[float, float] = (10.0, 120.0)
+    forgetting_s: float = 20.0
+    compensation: str = "off"
+    compensation_from_s: float = 0.0
+    initial_estimates: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
+        if self.compensation not in COMPENSATIONS:
+            raise ValueError(f"compensation must be one of {COMPENSATIONS}, got {self.compensation!r}")
 
 
 class ControllerState(NamedTuple):
@@ -52,6 +87,11 @@ class ControllerState(NamedTuple):
     i_theta: float = 0.0
     theta: float = 0.0     # tracked pattern angle [rad]
     cycles: int = 0        # samples processed
+    p_hat: tuple[float, float, float, float] | None = None   # (omega_c, omega_s, tau_c, tau_s) estimate
+    joint: LeastSquares | None = None                        # improved estimator's normal equations
+    prev: Sample | None = None                               # last sample
+    last_out: "Output | None" = None                         # last command (unquantised)
+    fl_withheld: int = 0   # cycles where the compensation could not be computed
 
 
 class Output(NamedTuple):
@@ -71,26 +111,74 @@ class Readout(NamedTuple):
     theta: float   # rad, continuous
     dphi: float    # rad
     angle: float   # input-angle readout -theta/k [rad]
+    omega_c: float  # estimates [rad/s], [1/s]
+    omega_s: float
+    tau_c: float
+    tau_s: float
+    f_qs_fl: float  # drift compensation force (0 when off or withheld)
 
 
-def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: float, sy: float
-         ) -> tuple[ControllerState, Output, Readout]:
-    """One control cycle on one pickoff sample."""
+def _within(t: float, window: tuple[float, float]) -> bool:
+    return window[0] <= t < window[1]
+
+
+def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: float, sy: float,
+         applied: Output | None = None) -> tuple[ControllerState, Output, Readout]:
+    """One control cycle on one pickoff sample; ``applied`` is the command of the last cycle as the
+    electronics received it (default: as computed)."""
     v = conventions.slow_variables(cx, sx, cy, sy)
     raw = conventions.pattern_angle(v)
     theta = raw if s.cycles == 0 else conventions.track_angle(raw, s.theta)
     dphi = conventions.phase_error(v)
+    cur = Sample((complex(cx, sx), complex(cy, sy)), v.E, v.Q, theta)
+    t = s.cycles * p.dt - p.startup_s          # time of this sample after the start-up stage
+    p_hat = s.p_hat if s.p_hat is not None else tuple(p.initial_estimates)
+    joint = s.joint
 
+    # -- estimation over the last cycle [t - dt, t] ------------------------------------------------------
+    last = applied if applied is not None else s.last_out
+    if s.prev is not None and last is not None and t > 0.0:
+        t_mid = t - 0.5 * p.dt
+        w = (complex(last.fxc, last.fxs), complex(last.fyc, last.fys))
+        nu = 2.0 * math.pi * last.nco_hz
+        if p.estimator == "paper":
+            p_hat = observer.paper_step(p.model, p.observer_gains, p_hat, s.prev, cur, w, nu, p.dt,
+                                        _within(t_mid, p.omega_window), _within(t_mid, p.tau_window))
+        elif p.estimator == "improved" and _within(t_mid, p.improved_window):
+            H, y = observer.joint_rows(p.model, s.prev, cur, w, nu, p.dt)
+            joint = observer.joint_step(joint or LeastSquares.empty(), H, y, math.exp(-p.dt / p.forgetting_s))
+            if joint.samples % JOINT_SOLVE_EVERY == 0 or not _within(t_mid + p.dt, p.improved_window):
+                est, _ = observer.joint_solve(joint)
+                if all(math.isfinite(x) for x in est):
+                    p_hat = tuple(float(x) for x in est)
+
+    # -- loops ---------------------------------------------------------------------------------------------
     f_as, i_E = pi_step(p.amplitude, s.i_E, v.E - p.E_cmd, p.dt)
     u_q, i_Q = pi_step(p.quadrature, s.i_Q, v.Q - p.Q_cmd, p.dt)
     f_qc = -u_q
-    if p.theta_hold:
+    if p.theta_hold and t < p.theta_hold_until_s:
         f_qs, i_theta = pi_step(p.quadrature, s.i_theta, theta - p.theta_cmd, p.dt)
     else:
         f_qs, i_theta = 0.0, s.i_theta
     nco_hz, i_Li = pll_step(p.pll, s.i_Li, v.Li, p.dt)
 
+    f_fl, withheld = 0.0, s.fl_withheld
+    if p.compensation != "off" and t >= p.compensation_from_s:
+        if p.compensation == "paper":
+            fl = compensation.fl_paper(p.model, v.E, v.Q, theta, dphi, p_hat)
+        else:
+            # evaluate at mid-cycle, where the command acts on average: z extrapolated half a cycle
+            z = cur.z
+            if s.prev is not None:
+                z = (1.5 * z[0] - 0.5 * s.prev.z[0], 1.5 * z[1] - 0.5 * s.prev.z[1])
+            fl = compensation.fl_exact(p.model, z, v.E, v.Q, theta, f_as, f_qc, p_hat)
+        if fl is None:
+            withheld += 1
+        else:
+            f_fl = fl
+    f_qs += f_fl
+
     out = Output(*conventions.forces_xy(theta, f_as, f_qc, f_qs), nco_hz)
-    state = ControllerState(i_E, i_Q, i_Li, i_theta, theta, s.cycles + 1)
-    readout = Readout(v.E, v.Q, v.Li, theta, dphi, -theta / p.angular_gain if p.angular_gain else math.nan)
+    state = ControllerState(i_E, i_Q, i_Li, i_theta, theta, s.cycles + 1, p_hat, joint, cur, out, withheld)
+    readout = Readout(v.E, v.Q, v.Li, theta, dphi, -theta / p.angular_gain, *p_hat, f_fl)
     return state, out, readout

@@ -25,7 +25,7 @@ from hrg_wire.contract import MODE_DONE, MODE_SAFE, Contract, FrameError
 from hrg_wire.port import Port
 from hrg_wire.trace import Trace
 
-from .loops import ControllerParams, ControllerState, Readout, step
+from .loops import ControllerParams, ControllerState, Output, Readout, step
 
 # Time the emulator process gets to start and send its first pickoff frame.
 STARTUP_TIMEOUT_S = 30.0
@@ -40,7 +40,8 @@ class FrameCounts:
     status: int = 0
 
 
-TRACE_NAMES = ("t", "E", "Q", "Li", "theta", "dphi", "angle", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz")
+TRACE_NAMES = ("t", "E", "Q", "Li", "theta", "dphi", "angle", "omega_c", "omega_s", "tau_c", "tau_s", "f_qs_fl",
+               "Fxc", "Fxs", "Fyc", "Fys", "nco_hz")
 
 
 class ControllerNode:
@@ -61,6 +62,7 @@ class ControllerNode:
         self.last_counter: int | None = None
         self.cached: can.Message | None = None
         self.readout: Readout | None = None
+        self.applied: Output | None = None
         self.electronics_status: dict[str, float] = {}
         self.error: str | None = None
         self.wall_s = 0.0
@@ -117,24 +119,25 @@ class ControllerNode:
         if self.last_counter is not None:
             self.counts.missing += (counter - self.last_counter - 1) % self.counter_mod
         self.last_counter = counter
-        self.state, out, readout = step(self.params, self.state, v["Cx"], v["Sx"], v["Cy"], v["Sy"])
+        self.state, out, readout = step(self.params, self.state, v["Cx"], v["Sx"], v["Cy"], v["Sy"], self.applied)
         self.readout = readout
         self.cached = self.contract.forcer.encode({
             "CounterEcho": counter % self.echo_mod, "Fxc": out.fxc, "Fxs": out.fxs, "Fyc": out.fyc,
             "Fys": out.fys, "NcoFreqOffset": out.nco_hz})
         self.port.send(self.cached)
+        # the command as the electronics will apply it: what the wire carries, not our float
+        f = self.contract.forcer.decode(self.cached)
+        self.applied = Output(f["Fxc"], f["Fxs"], f["Fyc"], f["Fys"], f["NcoFreqOffset"])
         n = self.state.cycles - 1
         if n % self.trace.every == 0:
-            self.trace.record(n * self.params.dt, readout.E, readout.Q, readout.Li, readout.theta, readout.dphi,
-                              readout.angle, *out)
+            self.trace.record(n * self.params.dt, *readout, *out)
         if self.telemetry_every and n % self.telemetry_every == 0:
             self.port.send(self._telemetry(counter, readout))
 
     def _telemetry(self, counter: int, r: Readout) -> can.Message:
-        # The observer (paper eq. 6-14) is not part of this controller yet: its estimates are sent as 0.
         return self.contract.telemetry.encode({
             "Counter": counter % self.tele_mod, "E": r.E, "Q": r.Q, "Theta": r.theta, "DeltaPhi": r.dphi,
-            "OmegaCHat": 0.0, "OmegaSHat": 0.0, "TauCHat": 0.0, "TauSHat": 0.0,
+            "OmegaCHat": r.omega_c, "OmegaSHat": r.omega_s, "TauCHat": r.tau_c, "TauSHat": r.tau_s,
             "AngleReadout": math.degrees(r.angle)})
 
     def traces(self) -> dict[str, np.ndarray]:
@@ -151,6 +154,9 @@ class ControllerNode:
             "codec_clamps": self.contract.total_saturated(),
             "final": None if r is None else {"E": r.E, "Q": r.Q, "Li": r.Li, "theta_deg": math.degrees(r.theta),
                                              "dphi_deg": math.degrees(r.dphi)},
+            "estimates": None if r is None else {"omega_c": r.omega_c, "omega_s": r.omega_s, "tau_c": r.tau_c,
+                                                 "tau_s": r.tau_s},
+            "compensation_withheld_cycles": self.state.fl_withheld,
             "electronics_status": self.electronics_status,
             "error": self.error,
         }

@@ -34,7 +34,7 @@ class ScenarioError(Exception):
 class Key:
     """One scenario key: its type, default, unit and check.
 
-    kind: "float", "int", "bool", "str" or "int_list"; lo/hi: inclusive bounds (numbers); choices: allowed
+    kind: "float", "int", "bool", "str", "float_pair" ([from, to]) or "int_list"; lo/hi: inclusive bounds (numbers); choices: allowed
     strings; positive: > 0 strictly.
     """
 
@@ -46,6 +46,7 @@ class Key:
     hi: float | None = None
     positive: bool = False
     choices: tuple[str, ...] = ()
+    infinite: bool = False  # inf allowed (a time that never comes)
 
     def check(self, name: str, value: Any) -> Any:
         if self.kind == "float":
@@ -53,7 +54,7 @@ class Key:
                 unit = f" [{self.unit}]" if self.unit else ""
                 raise ScenarioError(f"{name}: expected a number{unit}, got {value!r}")
             value = float(value)
-            if not math.isfinite(value):
+            if math.isnan(value) or (math.isinf(value) and not self.infinite):
                 raise ScenarioError(f"{name}: must be finite, got {value!r}")
         elif self.kind == "int":
             if isinstance(value, bool) or not isinstance(value, int):
@@ -66,6 +67,15 @@ class Key:
                 raise ScenarioError(f"{name}: expected a string, got {value!r}")
             if self.choices and value not in self.choices:
                 raise ScenarioError(f"{name}: {value!r} is not one of {', '.join(self.choices)}")
+        elif self.kind == "float_pair":
+            if (not isinstance(value, (list, tuple)) or len(value) != 2
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+                raise ScenarioError(f"{name}: expected [from, to] in {self.unit or 'numbers'}, got {value!r}")
+            if any(math.isnan(v) for v in value) or math.isinf(value[0]):
+                raise ScenarioError(f"{name}: 'from' must be finite and neither may be nan, got {value!r}")
+            if not value[0] <= value[1]:
+                raise ScenarioError(f"{name}: needs from <= to, got {value!r}")
+            return (float(value[0]), float(value[1]))
         elif self.kind == "int_list":
             if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool)
                                                       for v in value):
@@ -190,7 +200,7 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, float):
         return repr(value) if math.isfinite(value) else ("nan" if math.isnan(value) else
                                                           ("inf" if value > 0 else "-inf"))
-    if isinstance(value, list):
+    if isinstance(value, (list, tuple)):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     return str(value)
 
