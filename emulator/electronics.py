@@ -30,19 +30,33 @@ def detuning(p: ElectronicsParams, omega: float, nco_offset_hz: float) -> float:
     return TWO_PI * (p.nco_nominal_hz + nco_offset_hz) - omega
 
 
-def pickoff(p: ElectronicsParams, z: np.ndarray, rng: np.random.Generator | None) -> tuple[float, ...]:
-    """Measured (Cx, Sx, Cy, Sy) of plant state z."""
-    v = np.array([z[0].real, z[0].imag, z[1].real, z[1].imag]) * p.pickoff_gain
+def pickoff(p: ElectronicsParams, z, rng: np.random.Generator | None) -> tuple[float, ...]:
+    """Measured (Cx, Sx, Cy, Sy) of plant state z = (z0, z1) (complex; a tuple or an array).
+
+    Python floats throughout (numpy only for the noise draw): the same arithmetic as element-wise numpy,
+    without its per-call overhead.
+    """
+    z0, z1 = z[0], z[1]
+    g = p.pickoff_gain
+    v = [z0.real * g, z0.imag * g, z1.real * g, z1.imag * g]
     if p.pickoff_noise_rms > 0.0 and rng is not None:
-        v = v + rng.normal(0.0, p.pickoff_noise_rms, 4)
+        n = rng.normal(0.0, p.pickoff_noise_rms, 4).tolist()
+        v = [v[0] + n[0], v[1] + n[1], v[2] + n[2], v[3] + n[3]]
     if p.pickoff_lsb > 0.0:
-        v = np.round(v / p.pickoff_lsb) * p.pickoff_lsb
-    return tuple(float(x) for x in v)
+        lsb = p.pickoff_lsb
+        v = [_rint(x / lsb) * lsb for x in v]
+    return float(v[0]), float(v[1]), float(v[2]), float(v[3])
 
 
-def forcer(p: ElectronicsParams, fxc: float, fxs: float, fyc: float, fys: float) -> tuple[np.ndarray, bool]:
-    """Complex forcer amplitudes w = [Fxc + i Fxs, Fyc + i Fys] after saturation, and whether it saturated."""
+def _rint(x: float) -> float:
+    """Round half to even, as numpy.round; non-finite values unchanged."""
+    return float(round(x)) if math.isfinite(x) else x
+
+
+def forcer(p: ElectronicsParams, fxc: float, fxs: float, fyc: float, fys: float
+           ) -> tuple[tuple[complex, complex], bool]:
+    """Complex forcer amplitudes w = (Fxc + i Fxs, Fyc + i Fys) after saturation, and whether it saturated."""
     lim = p.force_limit
     vals = [min(max(f, -lim), lim) for f in (fxc, fxs, fyc, fys)]
     saturated = vals != [fxc, fxs, fyc, fys]
-    return np.array([vals[0] + 1j * vals[1], vals[2] + 1j * vals[3]]), saturated
+    return (vals[0] + 1j * vals[1], vals[2] + 1j * vals[3]), saturated

@@ -33,8 +33,8 @@ SAFE_COMMAND = Command()  # forcers off, NCO at nominal
 
 @dataclass(frozen=True)
 class GyroState:
-    z: np.ndarray   # plant state (A1), complex (2,)
-    cycle: int      # control cycles done
+    z: tuple[complex, complex]   # plant state (A1): (Cx + i Sx, Cy + i Sy)
+    cycle: int                   # control cycles done
 
 
 class GyroEmulator:
@@ -48,7 +48,8 @@ class GyroEmulator:
         self.rng = np.random.default_rng(seed) if elec.pickoff_noise_rms > 0 else None
 
     def initial_state(self, E: float, Q: float, theta: float, dphi: float) -> GyroState:
-        return GyroState(state_from_slow(E, Q, theta, dphi), 0)
+        z = state_from_slow(E, Q, theta, dphi)
+        return GyroState((complex(z[0]), complex(z[1])), 0)
 
     def sense(self, s: GyroState) -> tuple[float, float, float, float]:
         """Pickoff (Cx, Sx, Cy, Sy) at the start of cycle ``s.cycle``."""
@@ -58,7 +59,8 @@ class GyroEmulator:
         """State one cycle later with ``cmd`` held over the cycle; and whether the forcers saturated."""
         w, saturated = electronics.forcer(self.elec, cmd.fxc, cmd.fxs, cmd.fyc, cmd.fys)
         nu = electronics.detuning(self.elec, self.plant.omega, cmd.nco_hz)
-        return GyroState(self.propagator.step(s.z, w, nu, self.rate), s.cycle + 1), saturated
+        z = self.propagator.step2(s.z[0], s.z[1], w[0], w[1], nu, self.rate)
+        return GyroState(z, s.cycle + 1), saturated
 
     def time(self, s: GyroState) -> float:
         return s.cycle * self.cycle_s

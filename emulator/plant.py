@@ -40,6 +40,13 @@ rate Omega) both terms are V diag(.) V^-1 with exp((lam + i nu) h) and h phi1((l
 phi1(x) = expm1(x)/x.  Where M0 is (nearly) defective -- V ill-conditioned, e.g. at a lock-in rate --
 the step falls back to scipy.linalg.expm of the augmented matrix [[M, g], [0, 0]] h.
 
+The modal step runs on Python complex scalars (:meth:`Propagator.step2`): for 2x2 blocks numpy's
+per-call overhead (array creation, ufunc dispatch, matmul) is ~4x the arithmetic.  exp and expm1 of a
+complex argument use numpy's own formulas (npy_cexp, nc_expm1) and the products are taken in the order of
+the numpy expression, so the two agree to rounding (~1e-15 relative per step; numpy's SIMD complex
+multiply fuses multiply-adds where the CPU has FMA, plain IEEE arithmetic here does not, which also makes
+the result independent of the CPU).
+
 Everything is SI: rad/s, 1/s, s.  The state is passed in and returned (no hidden state), so a chunked
 run equals a whole one.
 """
@@ -136,6 +143,7 @@ class Propagator:
         self.h = float(h)
         self._rate: float | None = None
         self._modal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._scalars: tuple[complex, ...] | None = None
         self._m0 = np.zeros((2, 2), complex)
 
     def _prepare(self, rate: float) -> None:
@@ -146,26 +154,64 @@ class Propagator:
         lam, vec = np.linalg.eig(self._m0)
         if np.linalg.cond(vec) > MAX_EIGENVECTOR_COND:
             self._modal = None
+            self._scalars = None
         else:
-            self._modal = (lam, vec, np.linalg.inv(vec))
+            inv = np.linalg.inv(vec)
+            self._modal = (lam, vec, inv)
+            self._scalars = tuple(complex(x) for x in (*lam, *vec.ravel(), *inv.ravel()))
 
     def step(self, z: np.ndarray, w: np.ndarray, nu: float, rate: float = 0.0) -> np.ndarray:
         """State after one cycle with forcer amplitudes ``w`` and detuning ``nu`` [rad/s] held.
 
         z, w: complex arrays of shape (2,) as in (A1).  Returns a new array.
         """
-        self._prepare(rate)
-        g = (0.5j / self.params.omega) * np.asarray(w, complex)
+        w = np.asarray(w, complex)
+        return np.array(self.step2(complex(z[0]), complex(z[1]), complex(w[0]), complex(w[1]), nu, rate))
+
+    def step2(self, z0: complex, z1: complex, w0: complex, w1: complex, nu: float, rate: float = 0.0
+              ) -> tuple[complex, complex]:
+        """:meth:`step` on scalars: z = (z0, z1), w = (w0, w1); returns the new (z0, z1)."""
+        if rate != self._rate:
+            self._prepare(rate)
+        c = 0.5j / self.params.omega
+        g0, g1 = c * w0, c * w1
         h = self.h
-        if self._modal is not None:
-            lam, vec, inv = self._modal
-            x = (lam + 1j * nu) * h
-            return vec @ (np.exp(x) * (inv @ z) + h * _phi1(x) * (inv @ g))
-        aug = np.zeros((3, 3), complex)
-        aug[:2, :2] = self._m0 + 1j * nu * np.eye(2)
-        aug[:2, 2] = g
-        ex = scipy.linalg.expm(aug * h)
-        return ex[:2, :2] @ z + ex[:2, 2]
+        sc = self._scalars
+        if sc is None:
+            aug = np.zeros((3, 3), complex)
+            aug[:2, :2] = self._m0 + 1j * nu * np.eye(2)
+            aug[:2, 2] = (g0, g1)
+            ex = scipy.linalg.expm(aug * h)
+            out = ex[:2, :2] @ np.array([z0, z1]) + ex[:2, 2]
+            return complex(out[0]), complex(out[1])
+        l0, l1, v00, v01, v10, v11, i00, i01, i10, i11 = sc
+        inu = 1j * nu
+        x0 = (l0 + inu) * h
+        x1 = (l1 + inu) * h
+        m0 = _exp(x0) * (i00 * z0 + i01 * z1) + h * _phi1_scalar(x0) * (i00 * g0 + i01 * g1)
+        m1 = _exp(x1) * (i10 * z0 + i11 * z1) + h * _phi1_scalar(x1) * (i10 * g0 + i11 * g1)
+        return v00 * m0 + v01 * m1, v10 * m0 + v11 * m1
+
+
+def _exp(x: complex) -> complex:
+    """exp of a complex argument, as npy_cexp for finite x: exp(re) (cos im + i sin im)."""
+    try:
+        r = math.exp(x.real)
+        return complex(r * math.cos(x.imag), r * math.sin(x.imag))
+    except (OverflowError, ValueError):  # non-finite or huge arguments: numpy's IEEE results
+        return complex(np.exp(x))
+
+
+def _phi1_scalar(x: complex) -> complex:
+    """expm1(x)/x, continuous at 0; complex expm1 as numpy's nc_expm1."""
+    if abs(x) > 1e-300:
+        try:
+            a = math.sin(x.imag / 2)
+            em1 = complex(math.expm1(x.real) * math.cos(x.imag) - 2 * a * a, math.exp(x.real) * math.sin(x.imag))
+        except (OverflowError, ValueError):
+            em1 = complex(np.expm1(x))
+        return em1 / x
+    return 1 + 0j
 
 
 def state_from_slow(E: float, Q: float, theta: float, dphi: float) -> np.ndarray:
