@@ -8,11 +8,14 @@ Frame ids, lengths, CAN FD flags, scaling and cycle times all come from the DBC.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import can
 import cantools
+from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
 
 DEFAULT_DBC = Path(__file__).with_name("hrg.dbc")
 
@@ -47,16 +50,27 @@ class FrameError(Exception):
 
 @dataclass
 class Codec:
-    """Encoder/decoder of one message: clamps values to the signals' ranges and counts the clamps."""
+    """Encoder/decoder of one message: clamps values to the signals' ranges and counts the clamps.
+
+    Where the DBC lays the message out in whole bytes (every signal 8/16/32/64 bits on a byte boundary,
+    one byte order, no multiplexing), frames are packed with one precompiled ``struct`` built from the
+    cantools message definition (:class:`_Layout`), with cantools' own scaled<->raw conversions; any
+    other layout, and any value the fast path does not take as is, goes through cantools.  Both give the
+    same bytes and the same values (tested signal by signal against cantools).
+    """
 
     message: cantools.database.Message
     saturated: int = 0
     _ranges: dict[str, tuple[float, float]] = field(default_factory=dict, repr=False)
+    _layout: "_Layout | None" = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         for sig in self.message.signals:
             lo, hi = _signal_range(sig)
             self._ranges[sig.name] = (lo, hi)
+        self._layout = _Layout.build(self.message, self._ranges)
+        self._can_kwargs = dict(arbitration_id=self.message.frame_id, is_extended_id=self.message.is_extended_frame,
+                                is_fd=self.message.is_fd, bitrate_switch=self.message.is_fd)
 
     @property
     def frame_id(self) -> int:
@@ -83,6 +97,12 @@ class Codec:
 
         Non-finite values are refused: nothing undefined goes on the bus.
         """
+        if self._layout is not None:
+            got = self._layout.encode(values)
+            if got is not None:
+                data, clamps = got
+                self.saturated += clamps
+                return can.Message(data=data, timestamp=timestamp, **self._can_kwargs)
         clamped = {}
         for name, value in values.items():
             if not math.isfinite(value):
@@ -102,10 +122,106 @@ class Codec:
         """Physical values of a received frame; :class:`FrameError` if its length or payload is wrong."""
         if len(msg.data) != self.message.length:
             raise FrameError(f"{self.name}: {len(msg.data)} bytes, expected {self.message.length}")
+        if self._layout is not None:
+            return self._layout.decode(msg.data)
         try:
             return self.message.decode(msg.data, decode_choices=False, scaling=True)
         except Exception as exc:  # cantools raises several types for bad payloads
             raise FrameError(f"{self.name}: {exc}") from None
+
+
+class _Layout:
+    """A byte-aligned message as one ``struct.Struct``, built from its cantools definition.
+
+    :meth:`build` checks the layout and generates two straight-line functions for the message (as
+    ``collections.namedtuple`` and ``dataclasses`` do): per signal, in the message's signal order, the
+    finiteness check, the clamp to the signal's range and cantools' scaled->raw conversion; and back.
+    cantools' ``LinearConversion`` is inlined exactly as cantools computes it, ``(v - offset) / scale``
+    rounded unless the raw value is a float, and ``raw * scale + offset``; other conversion classes are
+    called (``numeric_scaled_to_raw`` / ``raw_to_scaled``), so the semantics are cantools' own.
+    """
+
+    _INT = {8: "b", 16: "h", 32: "i", 64: "q"}
+    _FLOAT = {32: "f", 64: "d"}
+
+    def __init__(self, encode, decode, fmt: str):
+        self.encode = encode  # values -> (payload, clamps), or None: leave this call to cantools
+        self.decode = decode  # payload -> {signal: physical value}
+        self.format = fmt
+
+    @classmethod
+    def build(cls, message, ranges) -> "_Layout | None":
+        if message.is_container or message.is_multiplexed() or not message.signals:
+            return None
+        orders = {s.byte_order for s in message.signals}
+        if len(orders) != 1:
+            return None
+        big = orders == {"big_endian"}
+        spans = []
+        for sig in message.signals:
+            table = cls._FLOAT if sig.is_float else cls._INT
+            if sig.length not in table or sig.start % 8 != (7 if big else 0):
+                return None  # cantools' start bit: the LSB (little endian), the MSB in sawtooth order (big)
+            code = table[sig.length]
+            spans.append((sig.start // 8, sig.start // 8 + sig.length // 8,
+                          code if sig.is_float or sig.is_signed else code.upper()))
+        ordered = sorted(range(len(spans)), key=lambda i: spans[i][0])
+        fmt, pos, slot = ">" if big else "<", 0, [0] * len(spans)
+        for k, i in enumerate(ordered):
+            first, end, code = spans[i]
+            if first < pos or end > message.length:
+                return None  # overlapping, or outside the frame
+            fmt += "x" * (first - pos) + code
+            slot[i] = k
+            pos = end
+        fmt += "x" * (message.length - pos)
+
+        ns: dict[str, Any] = {"_pack": struct.Struct(fmt).pack, "_unpack": struct.Struct(fmt).unpack,
+                              "_isfinite": math.isfinite, "_num": (int, float), "_round": round,
+                              "_errors": (KeyError, struct.error, OverflowError, TypeError, ValueError)}
+        enc = [f"def encode(values):",
+               f"    if len(values) != {len(spans)}:",
+               f"        return None",
+               f"    clamps = 0",
+               f"    try:"]
+        dec = [f"def decode(data):",
+               f"    r = _unpack(data)",
+               f"    return {{"]
+        for i, sig in enumerate(message.signals):
+            conv = getattr(sig.conversion, "_conversion", sig.conversion)  # NamedSignalConversion: its numbers
+            lo, hi = ranges[sig.name]
+            ns.update({f"lo{i}": lo, f"hi{i}": hi, f"off{i}": conv.offset, f"sc{i}": conv.scale,
+                       f"to_raw{i}": conv.numeric_scaled_to_raw, f"to_phys{i}": conv.raw_to_scaled})
+            if type(conv) is LinearConversion:
+                raw = f"(v - off{i}) / sc{i}" if conv.is_float else f"_round((v - off{i}) / sc{i})"
+            else:
+                raw = f"to_raw{i}(v)"
+            if type(conv) in (LinearConversion, LinearIntegerConversion):
+                phys = f"r[{slot[i]}] * sc{i} + off{i}"
+            elif type(conv) is IdentityConversion:
+                phys = f"r[{slot[i]}]"
+            else:
+                phys = f"to_phys{i}(r[{slot[i]}], False)"
+            enc += [f"        v = values[{sig.name!r}]",
+                    f"        if not isinstance(v, _num):",
+                    f"            return None",
+                    f"        if lo{i} <= v <= hi{i}:",  # the common case; False for NaN
+                    f"            pass" if math.isfinite(lo) and math.isfinite(hi) else
+                    f"            if not _isfinite(v): return None",
+                    f"        elif not _isfinite(v):",
+                    f"            return None",
+                    f"        elif v < lo{i}:",
+                    f"            v = lo{i}; clamps += 1",
+                    f"        else:",
+                    f"            v = hi{i}; clamps += 1",
+                    f"        r{i} = {raw}"]
+            dec += [f"        {sig.name!r}: {phys},"]
+        enc += [f"        return _pack({', '.join(f'r{i}' for i in ordered)}), clamps",
+                f"    except _errors:",
+                f"        return None"]
+        dec += [f"    }}"]
+        exec(compile("\n".join(enc + dec), f"<codec {message.name}>", "exec"), ns)
+        return cls(ns["encode"], ns["decode"], fmt)
 
 
 def _signal_range(sig) -> tuple[float, float]:

@@ -1,0 +1,237 @@
+"""The fast paths of issue 4 against their references, and a smoke run of scripts/bench.
+
+- codec: the struct layout of :class:`hrg_wire.contract.Codec` against the cantools path, for every signal of
+  every message of both DBCs and of layouts the project's DBC does not use (big endian, float, scale/offset,
+  fallback for unaligned signals): same bytes, same clamp counts, same errors, same decoded values and types;
+- plant: :meth:`Propagator.step2` against the numpy expression it replaced, and the expm fallback;
+- bus: the fast udp_multicast path talks to a stock python-can bus, and drops its own frames in the kernel.
+"""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from hrg_wire.contract import DEFAULT_DBC, Codec, Contract, ContractError
+
+from conftest import RESHUFFLED_DBC
+
+ROOT = Path(__file__).resolve().parents[1]
+
+EXTRA_DBC = '''VERSION ""
+NS_ :
+BS_:
+BU_: A B
+BO_ 100 BIG: 16 A
+ SG_ U16 : 7|16@0+ (0.5,10) [10|32777.5] "" B
+ SG_ S32 : 23|32@0- (1e-3,-2) [-2147485.648|2147481.647] "" B
+ SG_ U8 : 63|8@0+ (1,0) [0|200] "" B
+ SG_ S64 : 71|64@0- (1,0) [-9223372036854775808|9223372036854775807] "" B
+BO_ 101 FLOATS: 16 A
+ SG_ F32 : 0|32@1- (1,0) [0|0] "" B
+ SG_ F64 : 64|64@1- (2,1) [-1e300|1e300] "" B
+ SG_ I16 : 32|16@1- (3,-7) [-98311|98297] "" B
+BO_ 102 UNALIGNED: 8 A
+ SG_ Nibble : 0|4@1+ (1,0) [0|15] "" B
+ SG_ Rest : 8|16@1+ (0.1,0) [0|6553.5] "" B
+BO_ 103 CHOICES: 8 A
+ SG_ Mode : 0|8@1+ (1,0) [0|3] "" B
+ SG_ Int : 8|16@1- (2,4) [-65532|65538] "" B
+VAL_ 103 Mode 0 "A" 1 "B" 2 "C" 3 "D" ;
+SIG_VALTYPE_ 101 F32 : 1;
+SIG_VALTYPE_ 101 F64 : 2;
+'''
+
+
+def _codecs(tmp_path):
+    out = []
+    for dbc in (DEFAULT_DBC, RESHUFFLED_DBC):
+        c = Contract.load(dbc)
+        out += [(f"{Path(dbc).stem}.{x.name}", x.message) for x in c.codecs.values()]
+    path = tmp_path / "extra.dbc"
+    path.write_text(EXTRA_DBC)
+    db = cantools.database.load_file(str(path), strict=True)
+    out += [(f"extra.{m.name}", m) for m in db.messages]
+    return out
+
+
+def _pair(message):
+    fast, slow = Codec(message), Codec(message)
+    slow._layout = None
+    return fast, slow
+
+
+def _outcome(codec, values):
+    try:
+        msg = codec.encode(values)
+    except Exception as exc:  # noqa: BLE001 -- the point is to compare whatever happens
+        return ("raised", type(exc), str(exc), codec.saturated)
+    return ("ok", bytes(msg.data), msg.arbitration_id, msg.is_fd, msg.bitrate_switch, msg.is_extended_id,
+            codec.saturated)
+
+
+def _values(message, ranges, rng, trial):
+    values = {}
+    for sig in message.signals:
+        lo, hi = ranges[sig.name]
+        lo_f, hi_f = max(lo, -1e15), min(hi, 1e15)
+        pick = trial % 7
+        if pick == 0:
+            v = lo_f
+        elif pick == 1:
+            v = hi_f
+        elif pick == 2:  # out of range on either side: clamped
+            v = float(rng.choice([lo_f - abs(lo_f) - 1.0, hi_f + abs(hi_f) + 1.0]))
+        else:
+            v = float(rng.uniform(lo_f, hi_f))
+        if trial % 5 == 0 and not sig.is_float:
+            v = int(round(v))  # ints as well as floats
+        values[sig.name] = v
+    return values
+
+
+def test_struct_codec_is_cantools_for_every_signal(tmp_path):
+    rng = np.random.default_rng(4)
+    fast_layouts = 0
+    for label, message in _codecs(tmp_path):
+        fast, slow = _pair(message)
+        fast_layouts += fast._layout is not None
+        for trial in range(300):
+            values = _values(message, fast._ranges, rng, trial)
+            a, b = _outcome(fast, values), _outcome(slow, values)
+            assert a == b, (label, values)
+            if a[0] == "ok":
+                msg = can.Message(arbitration_id=message.frame_id, data=a[1], is_fd=True)
+                da, db_ = fast.decode(msg), slow.decode(msg)
+                assert list(da) == list(db_), label  # same signals, same order
+                for k in da:
+                    assert type(da[k]) is type(db_[k]) and (da[k] == db_[k] or (da[k] != da[k] and db_[k] != db_[k])), \
+                        (label, k, da[k], db_[k])
+        # random payloads decode to the same values as cantools
+        for _ in range(300):
+            msg = can.Message(arbitration_id=message.frame_id, data=rng.bytes(message.length), is_fd=True)
+            da, db_ = fast.decode(msg), slow.decode(msg)
+            assert list(da) == list(db_)
+            for k in da:
+                same = da[k] == db_[k] or (isinstance(da[k], float) and math.isnan(da[k]) and math.isnan(db_[k]))
+                assert type(da[k]) is type(db_[k]) and same, (label, k, da[k], db_[k])
+    # the project's messages, the reshuffled ones and the extra big-endian/float ones take the struct path
+    # (HRG_STATUS, with its 4-bit Mode, and UNALIGNED do not)
+    assert fast_layouts == 3 + 3 + 3
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, "1.0", None, np.int64(3)])
+def test_struct_codec_refuses_and_falls_back_like_cantools(tmp_path, bad):
+    for label, message in _codecs(tmp_path):
+        for victim in [s.name for s in message.signals][:3]:
+            fast, slow = _pair(message)
+            values = {s.name: 0.0 if s.is_float else int(max(fast._ranges[s.name][0], 0)) for s in message.signals}
+            values[next(iter(values))] = 1e30  # a clamp counted before the bad value, in either path
+            values[victim] = bad
+            assert _outcome(fast, values) == _outcome(slow, values), (label, victim)
+            # missing and extra signals
+            missing = dict(values)
+            missing.pop(victim)
+            assert _outcome(fast, missing) == _outcome(slow, missing)
+            extra = {**values, "NoSuchSignal": 1.0}
+            assert _outcome(fast, extra) == _outcome(slow, extra)
+
+
+def test_non_finite_is_still_refused_on_the_fast_path():
+    c = Contract.load()
+    assert c.forcer._layout is not None
+    with pytest.raises(ContractError, match="non-finite"):
+        c.forcer.encode({"CounterEcho": 1, "Fxc": 0.0, "Fxs": math.inf, "Fyc": 0.0, "Fys": 0.0, "NcoFreqOffset": 0.0})
+
+
+def _numpy_step(prop, z, w, nu):
+    """The numpy expression Propagator.step used before step2 (modal branch)."""
+    lam, vec, inv = prop._modal
+    g = (0.5j / prop.params.omega) * np.asarray(w, complex)
+    x = (lam + 1j * nu) * prop.h
+    phi1 = np.expm1(x) / x
+    return vec @ (np.exp(x) * (inv @ z) + prop.h * phi1 * (inv @ g))
+
+
+@pytest.mark.parametrize("rate", [0.0, 0.3, math.radians(45)])
+def test_scalar_plant_step_is_the_numpy_step(rate):
+    from hrg_emulator import plant
+    p = plant.PlantParams.from_table(7412, 1.0, 1e5, -0.02334, -5, 5, 0.3)
+    prop = plant.Propagator(p, 5e-4)
+    rng = np.random.default_rng(2)
+    z = plant.state_from_slow(0.1, 0.01, 0.3, 0.1)
+    for _ in range(3000):
+        w = rng.normal(0, 3000, 2) + 1j * rng.normal(0, 3000, 2)
+        nu = float(rng.normal(0, 3))
+        got = np.array(prop.step2(complex(z[0]), complex(z[1]), complex(w[0]), complex(w[1]), nu, rate))
+        ref = _numpy_step(prop, z, w, nu)
+        assert np.max(np.abs(got - ref)) <= 4e-15 * np.max(np.abs(ref))
+        assert np.array_equal(prop.step(z, w, nu, rate), got)
+        z = got
+
+
+def test_scalar_plant_step_on_the_expm_fallback():
+    import scipy.linalg
+    from hrg_emulator import plant
+    p = plant.PlantParams(omega=1000.0, inv_tau=0.2, split=0.0, theta_omega=0.0, damping_split=0.4, theta_tau=0.0,
+                          k=1.0)
+    prop = plant.Propagator(p, 1e-3)
+    z0, w = (0.3 + 0.1j, -0.2 + 0.05j), (3.0 + 1j, 0.5 - 2j)
+    got = prop.step2(*z0, *w, 0.7, p.tau_c / 2)
+    assert prop._scalars is None
+    aug = np.zeros((3, 3), complex)
+    aug[:2, :2] = plant.generator(p, p.tau_c / 2) + 0.7j * np.eye(2)
+    aug[:2, 2] = 0.5j / p.omega * np.array(w)
+    ex = scipy.linalg.expm(aug * 1e-3)
+    assert np.allclose(got, ex[:2, :2] @ np.array(z0) + ex[:2, 2], rtol=1e-13, atol=1e-16)
+
+
+def test_fast_udp_bus_talks_to_stock_python_can_and_drops_its_own_frames():
+    from hrg_wire.bus import FastUdpMulticastBus, free_udp_port, open_bus_config
+    port = free_udp_port()
+    cfg = dict(interface="udp_multicast", channel="239.74.163.2", port=port, hop_limit=0, fd=True)
+    fast = open_bus_config(cfg)
+    stock = can.Bus(**cfg)  # hop_limit=0 given
+    try:
+        assert isinstance(fast, FastUdpMulticastBus)
+        frame = can.Message(arbitration_id=0x100, data=bytes(range(20)), is_fd=True, bitrate_switch=True,
+                            is_extended_id=False)
+        fast.send(frame)
+        got = stock.recv(2.0)
+        assert got is not None and got.arbitration_id == 0x100 and bytes(got.data) == bytes(range(20))
+        assert got.is_fd and got.bitrate_switch
+        stock.send(can.Message(arbitration_id=0x110, data=bytes(24), is_fd=True, is_extended_id=False))
+        got = fast.recv(2.0)
+        assert got is not None and got.arbitration_id == 0x110 and len(got.data) == 24
+        assert got.timestamp > 1e9  # the kernel's receive time, as python-can stamps it
+        if fast.echo_filtered:
+            assert fast.recv(0.05) is None  # its own frame never came back
+        assert fast.recv(0.01) is None  # timeouts still time out
+    finally:
+        fast.shutdown()
+        stock.shutdown()
+    plain = open_bus_config({**cfg, "accelerate": False})
+    try:
+        assert type(plain) is not FastUdpMulticastBus
+    finally:
+        plain.shutdown()
+
+
+@pytest.mark.skipif(not (ROOT / "scripts" / "bench").exists(), reason="scripts/bench not present")
+def test_bench_quick_writes_json_lines_and_markdown(tmp_path):
+    md = tmp_path / "BENCHMARKS.md"
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench"), "--smoke", "--markdown", str(md)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    lines = [json.loads(ln) for ln in p.stdout.splitlines() if ln.strip()]
+    names = {ln["bench"] for ln in lines}
+    assert {"machine", "codec", "plant_step", "controller_step", "lockstep_udp_multicast", "transport_rtt",
+            "inprocess_virtual", "direct_calls", "socketcan"} <= names, names
+    text = md.read_text()
+    assert "nproc" in text and "python" in text and "numpy" in text
