@@ -5,9 +5,12 @@ shared/docs/equations.md notes 2-3):
 
     f_qs^FL = omega / (a cos dphi) [ E (tau_c sin 2th - tau_s cos 2th) + Q (omega_c cos 2th + omega_s sin 2th) ]
 
-Improved mode: the f_qs that makes the model's theta' (without the unknown -k Omega) vanish given the
-commanded f_as and f_qc, i.e. the terms eq. 19 drops (q f_as sin dphi and a f_qc sin dphi) are cancelled
-too; theta' is affine in f_qs, so two evaluations of the model give it exactly.
+Improved mode: feedback linearisation of E, Q and theta together (:func:`linearising_forces`): the
+imperfections and the mean damping are cancelled in all three equations, the PI loops keep only the
+residuals, and theta' is zero but for the unknown -k Omega; the terms eq. 19 drops (q f_as sin dphi,
+a f_qc sin dphi) are cancelled too.  Cancelling the imperfections in Q' matters under rotation: the
+quadrature drive of the split turns with the pattern, at twice its rate, and the Table-1 quadrature loop
+(~1.4 1/s) cannot follow it on its own.
 
 Both divide by the forcer's leverage on theta' (a cos dphi): below ``MIN_LEVERAGE`` of its nominal size
 the compensation is withheld (f_qs = 0) and the cycle is counted, never a huge or undefined force.
@@ -22,7 +25,7 @@ from hrg_wire.conventions import forces_xy
 from . import model
 from .model import ModelParams
 
-MIN_LEVERAGE = 0.05  # |cos dphi| (paper) or |d theta'/d f_qs| relative to a/(2 omega sqrt(E^2-Q^2)) (improved)
+MIN_LEVERAGE = 0.05  # |cos dphi| (paper), or each direct lever relative to its dphi = 0 value (improved)
 
 
 def fl_paper(m: ModelParams, E: float, Q: float, theta: float, dphi: float, p) -> float | None:
@@ -36,20 +39,50 @@ def fl_paper(m: ModelParams, E: float, Q: float, theta: float, dphi: float, p) -
     return m.omega / lever * (E * (tc * s2 - ts * c2) + Q * (wc * c2 + ws * s2))
 
 
-def fl_exact(m: ModelParams, z, E: float, Q: float, theta: float, f_as: float, f_qc: float, p) -> float | None:
-    """f_qs cancelling the model's theta' at state z; None where the forcer has too little leverage."""
+def linearising_forces(m: ModelParams, z, E: float, Q: float, theta: float, p, f_as_pi: float, f_qc_pi: float
+                       ) -> tuple[float, float, float] | None:
+    """Pattern-frame forces (f_as, f_qc, f_qs) with which the model moves E and Q as the PI forces alone
+    would through their direct levers, with the mean damping and the imperfections cancelled, and keeps
+    theta' = 0 but for the unknown -k Omega; None where the forcer's leverage is too small.
+
+    The slow rates are affine in the three forces at a given state, so four evaluations of the model give
+    the 3x3 system J f = r_des - r0 exactly (r0: the rates without forces, J: their force Jacobian)."""
     imp = model.imperfection_rate(z, p)
 
-    def theta_rate(f_qs: float) -> float:
+    def rates(f_as: float, f_qc: float, f_qs: float) -> tuple[float, float, float]:
         fxc, fxs, fyc, fys = forces_xy(theta, f_as, f_qc, f_qs)
         kz = model.known_rate(m, z, (complex(fxc, fxs), complex(fyc, fys)), 0.0)
-        return model.slow_rates(z, (kz[0] + imp[0], kz[1] + imp[1]))[2]
+        e, q, th, _ = model.slow_rates(z, (kz[0] + imp[0], kz[1] + imp[1]))
+        return e, q, th
 
-    base = theta_rate(0.0)
-    slope = theta_rate(1.0) - base
+    r0 = rates(0.0, 0.0, 0.0)
+    cols = [rates(1.0, 0.0, 0.0), rates(0.0, 1.0, 0.0), rates(0.0, 0.0, 1.0)]
+    J = [[cols[j][i] - r0[i] for j in range(3)] for i in range(3)]
     root = math.sqrt(max(E * E - Q * Q, 0.0))
     a = 0.5 * (math.sqrt(max(E + Q, 0.0)) + math.sqrt(max(E - Q, 0.0)))
-    nominal = a / (2.0 * m.omega * root) if root > 0 else 0.0
-    if not abs(slope) > MIN_LEVERAGE * nominal or nominal == 0.0:
+    if root <= 0.0 or a <= 0.0:
         return None
-    return -base / slope
+    nominal_theta = a / (2.0 * m.omega * root)  # |d theta'/d f_qs| at dphi = 0
+    nominal_eq = a / m.omega                    # |d E'/d f_as|, |d Q'/d f_qc| at dphi = 0
+    if not (abs(J[2][2]) > MIN_LEVERAGE * nominal_theta and abs(J[0][0]) > MIN_LEVERAGE * nominal_eq
+            and abs(J[1][1]) > MIN_LEVERAGE * nominal_eq):
+        return None
+    rhs = [J[0][0] * f_as_pi - r0[0], J[1][1] * f_qc_pi - r0[1], -r0[2]]
+    return _solve3(J, rhs)
+
+
+def _solve3(A: list[list[float]], b: list[float]) -> tuple[float, float, float] | None:
+    """Cramer's rule for a 3x3 system (None if singular)."""
+    def det(M):
+        return (M[0][0] * (M[1][1] * M[2][2] - M[1][2] * M[2][1]) - M[0][1] * (M[1][0] * M[2][2] - M[1][2] * M[2][0])
+                + M[0][2] * (M[1][0] * M[2][1] - M[1][1] * M[2][0]))
+    d = det(A)
+    if d == 0.0 or not math.isfinite(d):
+        return None
+    out = []
+    for j in range(3):
+        M = [row[:] for row in A]
+        for i in range(3):
+            M[i][j] = b[i]
+        out.append(det(M) / d)
+    return out[0], out[1], out[2]

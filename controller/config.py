@@ -38,6 +38,9 @@ CONTROLLER_SCHEMA: Schema = {
                                      positive=True),
     "controller.startup_s": Key("float", 0.0, "s", "start-up stage: PI loops and theta-hold only; the "
                                 "schedule's times count from its end", lo=0.0),
+    "controller.startup_gain": Key("float", 1.0, "", "amplitude, quadrature and theta-hold gains are "
+                                   "multiplied by this during the start-up stage (bumpless back to Table 1)",
+                                   positive=True),
     "controller.theta_hold_until_s": Key("float", INF, "s", "release the theta-hold at this time "
                                          "(angle-measurement mode after it)", infinite=True),
     "controller.estimator": Key("str", "off", "", "imperfection estimator", choices=ESTIMATORS),
@@ -85,7 +88,8 @@ def controller_params(cfg: dict[str, Any]) -> ControllerParams:
         angular_gain=cfg["controller.angular_gain"], amplitude=g("K_E", "tau_E"),
         quadrature=g("K_Q", "tau_Q"), pll=g("K_Li", "tau_Li"),
         model=ModelParams(omega=omega, inv_tau=omega / (2 * cfg["controller.model.q_factor"])),
-        startup_s=cfg["controller.startup_s"], theta_hold_until_s=cfg["controller.theta_hold_until_s"],
+        startup_s=cfg["controller.startup_s"], startup_gain=cfg["controller.startup_gain"],
+        theta_hold_until_s=cfg["controller.theta_hold_until_s"],
         estimator=cfg["controller.estimator"],
         observer_gains=ObserverGains(*(cfg[f"controller.gains.K{i}"] for i in (1, 2, 3, 4))),
         omega_window=cfg["controller.omega_observer_s"], tau_window=cfg["controller.tau_observer_s"],

@@ -62,6 +62,7 @@ class ControllerParams:
     pll: PIGains = TABLE1_PLL
     model: ModelParams = TABLE1_MODEL
     startup_s: float = 0.0
+    startup_gain: float = 1.0      # amplitude, quadrature and theta-hold gains x this during start-up
     theta_hold_until_s: float = INF
     estimator: str = "off"
     observer_gains: ObserverGains = ObserverGains()
@@ -153,30 +154,55 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
                     p_hat = tuple(float(x) for x in est)
 
     # -- loops ---------------------------------------------------------------------------------------------
-    f_as, i_E = pi_step(p.amplitude, s.i_E, v.E - p.E_cmd, p.dt)
-    u_q, i_Q = pi_step(p.quadrature, s.i_Q, v.Q - p.Q_cmd, p.dt)
+    amp, quad = p.amplitude, p.quadrature
+    i_E, i_Q, i_theta = s.i_E, s.i_Q, s.i_theta
+    e_E, e_Q, e_th = v.E - p.E_cmd, v.Q - p.Q_cmd, theta - p.theta_cmd
+    if t < 0.0 and p.startup_gain != 1.0:
+        amp, quad = PIGains(amp.K * p.startup_gain, amp.tau), PIGains(quad.K * p.startup_gain, quad.tau)
+    elif t >= 0.0 and t - p.dt < 0.0 and p.startup_gain != 1.0 and s.cycles > 0:
+        # end of the start-up stage: bumpless transfer to the nominal gains (same command this cycle)
+        r = p.startup_gain
+        i_E = r * i_E + 2.0 * amp.tau * e_E * (r - 1.0)
+        i_Q = r * i_Q + 2.0 * quad.tau * e_Q * (r - 1.0)
+        i_theta = r * i_theta + 2.0 * quad.tau * e_th * (r - 1.0)
+    f_as, i_E = pi_step(amp, i_E, e_E, p.dt)
+    u_q, i_Q = pi_step(quad, i_Q, e_Q, p.dt)
     f_qc = -u_q
     if p.theta_hold and t < p.theta_hold_until_s:
-        f_qs, i_theta = pi_step(p.quadrature, s.i_theta, theta - p.theta_cmd, p.dt)
+        f_qs, i_theta = pi_step(quad, i_theta, e_th, p.dt)
     else:
-        f_qs, i_theta = 0.0, s.i_theta
+        f_qs = 0.0
     nco_hz, i_Li = pll_step(p.pll, s.i_Li, v.Li, p.dt)
 
     f_fl, withheld = 0.0, s.fl_withheld
     if p.compensation != "off" and t >= p.compensation_from_s:
         if p.compensation == "paper":
             fl = compensation.fl_paper(p.model, v.E, v.Q, theta, dphi, p_hat)
+            if fl is None:
+                withheld += 1
+            else:
+                f_fl = fl
+                f_qs += fl
         else:
             # evaluate at mid-cycle, where the command acts on average: z extrapolated half a cycle
             z = cur.z
             if s.prev is not None:
                 z = (1.5 * z[0] - 0.5 * s.prev.z[0], 1.5 * z[1] - 0.5 * s.prev.z[1])
-            fl = compensation.fl_exact(p.model, z, v.E, v.Q, theta, f_as, f_qc, p_hat)
-        if fl is None:
-            withheld += 1
-        else:
-            f_fl = fl
-    f_qs += f_fl
+            if t - p.dt < p.compensation_from_s:
+                # switching on: the PI integrators carry what the linearisation now provides; hand it over
+                # bumplessly (the same total command this cycle)
+                ff = compensation.linearising_forces(p.model, z, v.E, v.Q, theta, p_hat, 0.0, 0.0)
+                if ff is not None:
+                    i_E -= 2.0 * amp.tau * ff[0] / amp.K
+                    i_Q += 2.0 * quad.tau * ff[1] / quad.K
+                    f_as -= ff[0]
+                    f_qc -= ff[1]
+            lin = compensation.linearising_forces(p.model, z, v.E, v.Q, theta, p_hat, f_as, f_qc)
+            if lin is None:
+                withheld += 1
+            else:
+                f_as, f_qc, f_fl = lin
+                f_qs += f_fl
 
     out = Output(*conventions.forces_xy(theta, f_as, f_qc, f_qs), nco_hz)
     state = ControllerState(i_E, i_Q, i_Li, i_theta, theta, s.cycles + 1, p_hat, joint, cur, out, withheld)

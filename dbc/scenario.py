@@ -76,6 +76,13 @@ class Key:
             if not value[0] <= value[1]:
                 raise ScenarioError(f"{name}: needs from <= to, got {value!r}")
             return (float(value[0]), float(value[1]))
+        elif self.kind == "point_list":
+            ok = isinstance(value, list) and all(
+                isinstance(pt, list) and len(pt) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                              and math.isfinite(v) for v in pt) for pt in value)
+            if not ok:
+                raise ScenarioError(f"{name}: expected [[x, y], ...] of finite numbers {self.unit}, got {value!r}")
+            return [[float(a), float(b)] for a, b in value]
         elif self.kind == "int_list":
             if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool)
                                                       for v in value):

@@ -7,7 +7,7 @@ import sys
 
 from hrg_wire.cli import node_main
 
-from .config import SCHEMA, electronics_params, plant_params, rate_rad_s, resolve_emulator
+from .config import SCHEMA, electronics_params, plant_params, rate_profile, resolve_emulator
 from .gyro import GyroEmulator, GyroState
 from .node import EmulatorNode, stderr_progress
 
@@ -17,7 +17,7 @@ DESCRIPTION = ("HRG resonator and electronics emulator on a CAN bus: sends demod
 
 
 def build_gyro(cfg: dict) -> tuple[GyroEmulator, GyroState]:
-    gyro = GyroEmulator(plant_params(cfg), electronics_params(cfg), 1.0 / cfg["run.cycle_hz"], rate_rad_s(cfg),
+    gyro = GyroEmulator(plant_params(cfg), electronics_params(cfg), 1.0 / cfg["run.cycle_hz"], rate_profile(cfg),
                         seed=cfg["electronics.seed"])
     state = gyro.initial_state(cfg["plant.initial.E"], cfg["plant.initial.Q"],
                                math.radians(cfg["plant.initial.theta_deg"]),

@@ -11,6 +11,7 @@ from typing import Any
 from hrg_wire.scenario import CONTROLLER_SECTIONS, RUN_SCHEMA, Key, ScenarioError, Schema, resolve
 
 from .electronics import ElectronicsParams
+from .gyro import RateProfile
 from .plant import PlantParams
 
 PLANT_SCHEMA: Schema = {
@@ -21,7 +22,9 @@ PLANT_SCHEMA: Schema = {
     "plant.theta_omega_deg": Key("float", -5.0, "deg", "frequency axis theta_omega (Table 1)"),
     "plant.theta_tau_deg": Key("float", 5.0, "deg", "damping axis theta_tau (Table 1)"),
     "plant.angular_gain": Key("float", 0.3, "", "angular gain k (Bryan factor) (Table 1)"),
-    "plant.rate_deg_s": Key("float", 0.0, "deg/s", "input rate Omega"),
+    "plant.rate_deg_s": Key("float", 0.0, "deg/s", "input rate Omega (constant)"),
+    "plant.rate_profile": Key("point_list", [], "[s, deg/s]", "input rate profile: [[t, rate], ...], "
+                              "piecewise linear, held beyond the ends (instead of plant.rate_deg_s)"),
     "plant.initial.E": Key("float", 0.1, "", "initial energy", lo=0.0),
     "plant.initial.Q": Key("float", 0.0, "", "initial quadrature, |Q| <= E"),
     "plant.initial.theta_deg": Key("float", 0.0, "deg", "initial pattern angle"),
@@ -49,6 +52,11 @@ SCHEMA: Schema = {**PLANT_SCHEMA, **ELECTRONICS_SCHEMA, **FAULTS_SCHEMA, **RUN_S
 def resolve_emulator(flat: dict[str, Any]) -> dict[str, Any]:
     """Checked emulator and run keys of a raw scenario (the controller section is left to the controller)."""
     cfg = resolve(flat, SCHEMA, foreign=CONTROLLER_SECTIONS)
+    pts = cfg["plant.rate_profile"]
+    if pts and cfg["plant.rate_deg_s"] != 0.0:
+        raise ScenarioError("plant.rate_profile: give either plant.rate_deg_s or plant.rate_profile, not both")
+    if any(b[0] <= a[0] for a, b in zip(pts, pts[1:])):
+        raise ScenarioError(f"plant.rate_profile: times must increase, got {[p[0] for p in pts]}")
     if abs(cfg["plant.initial.Q"]) > cfg["plant.initial.E"]:
         raise ScenarioError(f"plant.initial.Q: |Q| must not exceed plant.initial.E = {cfg['plant.initial.E']:g}, "
                             f"got {cfg['plant.initial.Q']!r}")
@@ -69,5 +77,6 @@ def electronics_params(cfg: dict[str, Any]) -> ElectronicsParams:
         pickoff_lsb=cfg["electronics.pickoff_lsb"], force_limit=cfg["electronics.force_limit"])
 
 
-def rate_rad_s(cfg: dict[str, Any]) -> float:
-    return math.radians(cfg["plant.rate_deg_s"])
+def rate_profile(cfg: dict[str, Any]) -> RateProfile:
+    pts = cfg["plant.rate_profile"]
+    return RateProfile(math.radians(cfg["plant.rate_deg_s"]), [(t, math.radians(r)) for t, r in pts])

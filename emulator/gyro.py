@@ -35,15 +35,31 @@ SAFE_COMMAND = Command()  # forcers off, NCO at nominal
 class GyroState:
     z: tuple[complex, complex]   # plant state (A1): (Cx + i Sx, Cy + i Sy)
     cycle: int                   # control cycles done
+    angle: float = 0.0  # input angle, the integral of the input rate [rad]
+
+
+class RateProfile:
+    """Input rate Omega(t) [rad/s]: piecewise linear through breakpoints (t [s], rate [rad/s]), held
+    beyond the ends; a single constant without breakpoints."""
+
+    def __init__(self, constant: float = 0.0, points: list[tuple[float, float]] | None = None):
+        self.constant = constant
+        self.t = np.array([pt[0] for pt in points or []], float)
+        self.r = np.array([pt[1] for pt in points or []], float)
+        if len(self.t) and np.any(np.diff(self.t) <= 0):
+            raise ValueError("rate profile times must increase")
+
+    def __call__(self, t: float) -> float:
+        return float(np.interp(t, self.t, self.r)) if len(self.t) else self.constant
 
 
 class GyroEmulator:
-    def __init__(self, plant: PlantParams, elec: ElectronicsParams, cycle_s: float, rate: float = 0.0,
-                 seed: int = 0):
+    def __init__(self, plant: PlantParams, elec: ElectronicsParams, cycle_s: float,
+                 rate: RateProfile | None = None, seed: int = 0):
         self.plant = plant
         self.elec = elec
         self.cycle_s = cycle_s
-        self.rate = rate  # input rate Omega [rad/s]
+        self.rate = rate or RateProfile()  # input rate Omega(t) [rad/s]
         self.propagator = Propagator(plant, cycle_s)
         self.rng = np.random.default_rng(seed) if elec.pickoff_noise_rms > 0 else None
 
@@ -59,8 +75,10 @@ class GyroEmulator:
         """State one cycle later with ``cmd`` held over the cycle; and whether the forcers saturated."""
         w, saturated = electronics.forcer(self.elec, cmd.fxc, cmd.fxs, cmd.fyc, cmd.fys)
         nu = electronics.detuning(self.elec, self.plant.omega, cmd.nco_hz)
-        z = self.propagator.step2(s.z[0], s.z[1], w[0], w[1], nu, self.rate)
-        return GyroState(z, s.cycle + 1), saturated
+        # Omega at mid-cycle, held over the cycle: exact for the input angle of a piecewise-linear profile
+        rate = self.rate((s.cycle + 0.5) * self.cycle_s)
+        z = self.propagator.step2(s.z[0], s.z[1], w[0], w[1], nu, rate)
+        return GyroState(z, s.cycle + 1, s.angle + rate * self.cycle_s), saturated
 
     def time(self, s: GyroState) -> float:
         return s.cycle * self.cycle_s

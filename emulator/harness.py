@@ -4,6 +4,7 @@ one bus, waits for them, and collects their results into ``OUT/summary.json`` an
 Subcommands
   loop        closed loop, emulator + controller, on the chosen bus (default: embedded udp_multicast,
               hop_limit=0, on a port of its own)
+  paper       every simulation of section 5 of the paper, over the bus (:mod:`.paper`)
   dbc-report  worst-case bus load of a DBC at its declared cycle times
 
 The harness reads the controller's results only as files; it imports nothing of ``hrg_controller``.
@@ -61,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
                       "name goes into --out")
     add_bus_arguments(loop)
 
+    from .paper import build_parser as paper_parser
+    paper_parser(sub)
+    add_bus_arguments(sub.choices["paper"])
+
     rep = sub.add_parser("dbc-report", help="worst-case bus load of a DBC",
                          description="Bits per frame with worst-case stuffing and the bus load at the DBC's "
                          "cycle times (GenMsgCycleTimeUs, else GenMsgCycleTime).")
@@ -77,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "dbc-report":
         return guarded(PROG, lambda: dbc_report(args))
+    if args.command == "paper":
+        from .paper import run_paper
+        return guarded(PROG, lambda: run_paper(args))
     return guarded(PROG, lambda: run_loop(args))
 
 
@@ -139,55 +147,65 @@ def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
 
 def run_loop(args: argparse.Namespace) -> int:
     flat = scenario.load(args.scenario, args.overrides)
+    code, summary = run_pair(flat, Path(args.out), args, dbc=args.dbc, log=args.log)
+    if summary is not None:
+        _print_summary(summary, Path(args.out))
+    return code
+
+
+def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: str | None = None,
+             log: str | None = None, quiet: bool = False, plot: bool = True) -> tuple[int, dict[str, Any] | None]:
+    """One closed-loop run: both nodes as processes on a bus of their own; results in ``out``.
+
+    Returns (exit code, summary); the summary is None when a node refused its input (exit code 2)."""
     emu_cfg = resolve_emulator(flat)
-    Contract.load(args.dbc)
-    bus_args, bus_cfg = child_bus_args(args)
-    out = Path(args.out)
+    Contract.load(dbc)
+    bus_args, bus_cfg = child_bus_args(bus_ns)
     out.mkdir(parents=True, exist_ok=True)
     scen_path = out / "scenario.toml"
     scen_path.write_text(scenario.to_toml(flat))
 
     common = ["--scenario", str(scen_path), *bus_args]
-    if args.dbc:
-        common += ["--dbc", args.dbc]
+    if dbc:
+        common += ["--dbc", dbc]
     emu_cmd = [sys.executable, "-m", "hrg_emulator.cli", *common, "--results", str(out / "emulator.json"),
                "--trace", str(out / "emulator_trace.npz")]
-    if args.log:
-        log = Path(args.log) if os.sep in args.log else out / args.log
-        emu_cmd += ["--log", str(log)]
+    if quiet:
+        emu_cmd.append("--quiet")
+    if log:
+        emu_cmd += ["--log", str(Path(log) if os.sep in log else out / log)]
     ctl_cmd = [sys.executable, "-m", "hrg_controller.cli", *common, "--quiet",
                "--results", str(out / "controller.json"), "--trace", str(out / "controller_trace.npz")]
     # Each node checks its own scenario keys, DBC and log options before any bus is opened.
     problem = check_nodes({"controller": ctl_cmd, "emulator": emu_cmd})
     if problem:
         print(f"{PROG}: error: {problem}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_USAGE, None
     for stale in ("emulator.json", "controller.json"):
         (out / stale).unlink(missing_ok=True)
 
-    dur = emu_cfg["run.duration_s"]
-    print(f"{PROG}: {dur:g} s at {emu_cfg['run.cycle_hz']:g} Hz, {emu_cfg['run.mode']}, bus "
-          f"{bus_cfg.get('interface')} {bus_cfg.get('channel', '')}"
-          f"{' port ' + str(bus_cfg['port']) if 'port' in bus_cfg else ''} -> {out}/", file=sys.stderr, flush=True)
+    if not quiet:
+        print(f"{PROG}: {emu_cfg['run.duration_s']:g} s at {emu_cfg['run.cycle_hz']:g} Hz, {emu_cfg['run.mode']}, "
+              f"bus {bus_cfg.get('interface')} {bus_cfg.get('channel', '')}"
+              f"{' port ' + str(bus_cfg['port']) if 'port' in bus_cfg else ''} -> {out}/", file=sys.stderr,
+              flush=True)
     t0 = time.perf_counter()
     codes = supervise({"controller": ctl_cmd, "emulator": emu_cmd})
     wall = time.perf_counter() - t0
 
-    for name, code in codes.items():
-        if code == EXIT_USAGE:
-            return EXIT_USAGE  # the node printed its one-line error
+    if any(code == EXIT_USAGE for code in codes.values()):
+        return EXIT_USAGE, None  # the node printed its one-line error
     results = {name: _read_json(out / f"{name}.json") for name in ("emulator", "controller")}
     summary = summarise(emu_cfg, results, bus_cfg, wall, out)
     write_json(out / "summary.json", summary)
-    if summary.get("trace_available"):
+    if plot and summary.get("trace_available"):
         from .plots import plot_loops
         plot_loops(out / "emulator_trace.npz", summary, out / "loops.png")
-    _print_summary(summary, out)
     failed = {n: c for n, c in codes.items() if c != EXIT_OK}
     if failed:
         print(f"{PROG}: error: " + ", ".join(f"{n} exited with {c}" for n, c in failed.items()), file=sys.stderr)
-        return EXIT_FAULT
-    return EXIT_OK
+        return EXIT_FAULT, summary
+    return EXIT_OK, summary
 
 
 def check_nodes(commands: dict[str, list[str]]) -> str | None:

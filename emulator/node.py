@@ -58,7 +58,7 @@ class FrameCounts:
     telemetry: int = 0
 
 
-TRACE_NAMES = ("t", "Cx", "Sx", "Cy", "Sy", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz")
+TRACE_NAMES = ("t", "Cx", "Sx", "Cy", "Sy", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz", "input_angle")
 
 
 def slow_traces(cx, sx, cy, sy) -> dict[str, np.ndarray]:
@@ -181,7 +181,8 @@ class EmulatorNode:
 
     def _record(self, cmd: Command) -> None:
         z = self.state.z
-        self.trace.record(self.gyro.time(self.state), z[0].real, z[0].imag, z[1].real, z[1].imag, *cmd)
+        self.trace.record(self.gyro.time(self.state), z[0].real, z[0].imag, z[1].real, z[1].imag, *cmd,
+                          self.state.angle)
 
     def traces(self) -> dict[str, np.ndarray]:
         """The recorded traces, with the slow variables of the plant truth."""

@@ -47,3 +47,128 @@ def plot_loops(trace_path: Path, summary: dict[str, Any], out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+def _load(run_dir: Path, node: str) -> dict[str, np.ndarray]:
+    return dict(np.load(run_dir / f"{node}_trace.npz"))
+
+
+def _since(tr: dict[str, np.ndarray], t0: float) -> tuple[np.ndarray, np.ndarray]:
+    m = tr["t"] >= t0 - 1e-9
+    return m, tr["t"][m] - t0
+
+
+def _estimate_figure(path: Path, tr, t0: float, names, truth, labels, units, title, stages=(10.0, 50.0)) -> None:
+    m, t = _since(tr, t0)
+    fig, axes = plt.subplots(len(names), 1, figsize=(9, 6), sharex=True)
+    for ax, n, lab, unit in zip(axes, names, labels, units):
+        ax.plot(t, tr[n][m], lw=1.2, label="estimate")
+        ax.axhline(truth[n], color="k", ls="--", lw=0.9, label="truth")
+        for st in stages:
+            ax.axvline(st, color="0.6", lw=0.7, ls=":")
+        ax.set_ylabel(f"{lab} [{unit}]")
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    axes[-1].set_xlabel("time after start-up [s]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _angle_figure(path: Path, runs: list[tuple[str, dict, str]], t0: float, title: str, log: bool = False) -> None:
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    for label, tr, style in runs:
+        m, t = _since(tr, t0)
+        th = np.degrees(tr["theta"][m] - tr["theta"][m][0])
+        ax.plot(t, th, style, lw=1.2, label=label)
+    ax.set_xlabel("time after release of the theta-hold [s]")
+    ax.set_ylabel("pattern angle θ − θ0 [deg]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def paper_figures(out: Path, s: dict[str, Any]) -> None:
+    """fig2.png ... fig8.png of the paper, plus drift_sweep.png and rotation.png."""
+    t0 = s["startup_s"]
+    truth = s["truth"]
+    emu = _load(out / "observer", "emulator")
+    m, t = _since(emu, t0)
+    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    for ax, (y, lab) in zip(axes, [(emu["E"][m], "E [-]"), (emu["Q"][m], "Q [-]"),
+                                   (np.degrees(emu["theta"][m]), "θ [deg]"), (np.degrees(emu["dphi"][m]), "δφ [deg]")]):
+        ax.plot(t, y, lw=1.1)
+        ax.set_ylabel(lab)
+        ax.grid(True, alpha=0.3)
+        for st in (10.0, 50.0):
+            ax.axvline(st, color="0.6", lw=0.7, ls=":")
+    axes[-1].set_xlabel("time after start-up [s]")
+    fig.suptitle("Fig. 2: imperfection parameter observer, slow variables (E_cmd > Q_cmd > 0, θ held)")
+    fig.tight_layout()
+    fig.savefig(out / "fig2.png", dpi=110)
+    plt.close(fig)
+
+    ctl = _load(out / "observer", "controller")
+    _estimate_figure(out / "fig3.png", ctl, t0, ("omega_c", "omega_s"), truth, ("ω̂c", "ω̂s"), ("rad/s", "rad/s"),
+                     "Fig. 3: frequency-mismatch observer (on 10-50 s, then frozen)")
+    _estimate_figure(out / "fig4.png", ctl, t0, ("tau_c", "tau_s"), truth, ("τ̂c", "τ̂s"), ("1/s", "1/s"),
+                     "Fig. 4: damping-asymmetry observer (on 50-120 s) with the estimated ω̂", stages=(50.0,))
+    f5 = _load(out / "fig5", "controller")
+    _estimate_figure(out / "fig5.png", f5, t0, ("tau_c", "tau_s"), truth, ("τ̂c", "τ̂s"), ("1/s", "1/s"),
+                     "Fig. 5: damping-asymmetry observer with the exact ω", stages=(50.0,))
+    f6 = _load(out / "fig6", "controller")
+    _estimate_figure(out / "fig6.png", f6, t0, ("omega_c", "omega_s"), truth, ("ω̂c", "ω̂s"), ("rad/s", "rad/s"),
+                     "Fig. 6: frequency-mismatch observer with Q_cmd = 0 (no persistent excitation)")
+    off = _load(out / "drift_off_0", "emulator")
+    _angle_figure(out / "fig7.png", [("without compensation", off, "C3-")], t0,
+                  f"Fig. 7: angle mode without compensation, Ω = 0, θ0 = 0: "
+                  f"{s['drift']['uncompensated_deg_per_h']:.4g} deg/h")
+    pap = _load(out / "drift_paper_0", "emulator")
+    imp = _load(out / "drift_improved_0", "emulator")
+    _angle_figure(out / "fig8.png", [("paper's estimates (eq. 19)", pap, "C0-"),
+                                     ("improved estimates (exact FL)", imp, "C2--")], t0,
+                  f"Fig. 8: with compensation, θ0 = 0: {s['drift']['compensated_deg_per_h']:.3g} deg/h (paper), "
+                  f"{s['improved']['drift']['compensated_deg_per_h']:.2g} deg/h (improved)")
+
+    ds, ids, conv = s["drift_sweep"], s["improved"]["drift_sweep"], s["improved"]["conventional"]
+    fig, ax = plt.subplots(figsize=(9, 5))
+    floor = 1e-9
+    ax.semilogy(ds["theta0_deg"], np.maximum(ds["uncompensated_deg_per_h"], floor), "C3o-", label="uncompensated")
+    ax.semilogy(ds["theta0_deg"], np.maximum(ds["compensated_deg_per_h"], floor), "C0s-", label="paper's estimates")
+    ax.semilogy(ids["theta0_deg"], np.maximum(ids["compensated_deg_per_h"], floor), "C2^-", label="improved")
+    ax.semilogy(conv["theta0_deg"], np.maximum(conv["uncompensated_deg_per_h"], floor), "C3o:",
+                label="uncompensated, Q_cmd = 0")
+    ax.semilogy(conv["theta0_deg"], np.maximum(conv["compensated_deg_per_h"], floor), "C2^:",
+                label="improved, Q_cmd = 0")
+    ax.axhline(0.01, color="k", lw=0.8, ls="--", label="0.01 deg/h")
+    ax.set_xlabel("θ0 [deg]")
+    ax.set_ylabel("drift |θ(60 s) − θ0| / 60 s [deg/h]")
+    ax.set_title("Drift over the circle (Ω = 0)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "drift_sweep.png", dpi=110)
+    plt.close(fig)
+
+    re_, rc = _load(out / "rotation", "emulator"), _load(out / "rotation", "controller")
+    m, t = _since(rc, t0)
+    readout = np.degrees(rc["angle"][m] - rc["angle"][m][0])
+    inp = np.degrees(np.interp(rc["t"][m], re_["t"], re_["input_angle"]) - np.interp(t0, re_["t"], re_["input_angle"]))
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    axes[0].plot(t, inp, "k-", lw=2, label="input angle ∫Ω dt")
+    axes[0].plot(t, readout, "C2--", lw=1.2, label="controller readout −θ/k")
+    axes[0].set_ylabel("angle [deg]")
+    axes[0].legend(fontsize=8)
+    axes[1].plot(t, readout - inp, "C2-", lw=1)
+    axes[1].set_ylabel("readout error [deg]")
+    axes[1].set_xlabel("time after start-up [s]")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    fig.suptitle("Angle readout under rotation (improved compensation, Q_cmd = 0)")
+    fig.tight_layout()
+    fig.savefig(out / "rotation.png", dpi=110)
+    plt.close(fig)
