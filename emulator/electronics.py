@@ -57,6 +57,9 @@ def forcer(p: ElectronicsParams, fxc: float, fxs: float, fyc: float, fys: float
            ) -> tuple[tuple[complex, complex], bool]:
     """Complex forcer amplitudes w = (Fxc + i Fxs, Fyc + i Fys) after saturation, and whether it saturated."""
     lim = p.force_limit
+    nlim = -lim
+    if nlim <= fxc <= lim and nlim <= fxs <= lim and nlim <= fyc <= lim and nlim <= fys <= lim:
+        return (fxc + 1j * fxs, fyc + 1j * fys), False  # nothing to clamp (NaN takes the path below)
     vals = [min(max(f, -lim), lim) for f in (fxc, fxs, fyc, fys)]
     saturated = vals != [fxc, fxs, fyc, fys]
     return (vals[0] + 1j * vals[1], vals[2] + 1j * vals[3]), saturated

@@ -8,7 +8,6 @@ adapter (:mod:`.node`) decides when to call them, in lock-step or real time.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -31,8 +30,9 @@ class Command(NamedTuple):
 SAFE_COMMAND = Command()  # forcers off, NCO at nominal
 
 
-@dataclass(frozen=True)
-class GyroState:
+class GyroState(NamedTuple):
+    """Immutable (a NamedTuple: built every cycle, ~3x cheaper than a frozen dataclass)."""
+
     z: tuple[complex, complex]   # plant state (A1): (Cx + i Sx, Cy + i Sy)
     cycle: int                   # control cycles done
     angle: float = 0.0  # input angle, the integral of the input rate [rad]

@@ -144,6 +144,7 @@ class Propagator:
         self._rate: float | None = None
         self._modal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._scalars: tuple[complex, ...] | None = None
+        self._c = 0.5j / params.omega  # g = c w of (A1)
         self._m0 = np.zeros((2, 2), complex)
 
     def _prepare(self, rate: float) -> None:
@@ -173,7 +174,7 @@ class Propagator:
         """:meth:`step` on scalars: z = (z0, z1), w = (w0, w1); returns the new (z0, z1)."""
         if rate != self._rate:
             self._prepare(rate)
-        c = 0.5j / self.params.omega
+        c = self._c
         g0, g1 = c * w0, c * w1
         h = self.h
         sc = self._scalars
@@ -188,8 +189,20 @@ class Propagator:
         inu = 1j * nu
         x0 = (l0 + inu) * h
         x1 = (l1 + inu) * h
-        m0 = _exp(x0) * (i00 * z0 + i01 * z1) + h * _phi1_scalar(x0) * (i00 * g0 + i01 * g1)
-        m1 = _exp(x1) * (i10 * z0 + i11 * z1) + h * _phi1_scalar(x1) * (i10 * g0 + i11 * g1)
+        try:
+            # exp(x) and expm1(x)/x of each modal exponent: _exp and _phi1_scalar inlined (same operations)
+            re, im = x0.real, x0.imag
+            r, co, si, a = math.exp(re), math.cos(im), math.sin(im), math.sin(im / 2)
+            e0 = complex(r * co, r * si)
+            p0 = complex(math.expm1(re) * co - 2 * a * a, r * si) / x0 if abs(x0) > 1e-300 else 1 + 0j
+            re, im = x1.real, x1.imag
+            r, co, si, a = math.exp(re), math.cos(im), math.sin(im), math.sin(im / 2)
+            e1 = complex(r * co, r * si)
+            p1 = complex(math.expm1(re) * co - 2 * a * a, r * si) / x1 if abs(x1) > 1e-300 else 1 + 0j
+        except (OverflowError, ValueError):  # non-finite or huge exponents
+            e0, e1, p0, p1 = _exp(x0), _exp(x1), _phi1_scalar(x0), _phi1_scalar(x1)
+        m0 = e0 * (i00 * z0 + i01 * z1) + h * p0 * (i00 * g0 + i01 * g1)
+        m1 = e1 * (i10 * z0 + i11 * z1) + h * p1 * (i10 * g0 + i11 * g1)
         return v00 * m0 + v01 * m1, v10 * m0 + v11 * m1
 
 
