@@ -235,3 +235,32 @@ def test_bench_quick_writes_json_lines_and_markdown(tmp_path):
             "inprocess_virtual", "direct_calls", "socketcan"} <= names, names
     text = md.read_text()
     assert "nproc" in text and "python" in text and "numpy" in text
+
+
+def test_port_logs_received_frames_after_answering_and_on_stop(tmp_path):
+    """Received frames reach the log after the node's next send (off the lock-step critical path), in
+    order, and at the latest when the logger is stopped."""
+    from hrg_wire.port import Port
+    c = Contract.load()
+    channel = f"bench-port-{id(tmp_path)}"
+    a, b = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
+    try:
+        logger = can.Logger(str(tmp_path / "log.asc"))
+        port = Port(a, c, (c.pickoff,), logger)
+        pick = c.pickoff.encode({"Counter": 1, "Cx": 0.1, "Sx": 0.0, "Cy": 0.0, "Sy": 0.0})
+        force = c.forcer.encode({"CounterEcho": 1, "Fxc": 1.0, "Fxs": 2.0, "Fyc": 3.0, "Fys": 4.0,
+                                 "NcoFreqOffset": 0.5})
+        port.send(pick)
+        b.recv(1.0)
+        b.send(force)
+        b.send(force)
+        assert port.recv(1.0)[0] is c.forcer
+        port.send(pick)                       # the forcer frame is logged here, before this pickoff
+        assert port.recv(1.0)[0] is c.forcer  # received last: logged when the logger stops
+        logger.stop()
+    finally:
+        a.shutdown()
+        b.shutdown()
+    ids = [m.arbitration_id for m in can.LogReader(str(tmp_path / "log.asc"))]
+    assert ids == [c.pickoff.frame_id, c.forcer.frame_id, c.pickoff.frame_id, c.forcer.frame_id]
+    assert port.counts() == {"sent": 2, "received": 2, "echo": 0}
