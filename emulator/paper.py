@@ -17,7 +17,7 @@ Runs
   drift_*           section 5.2: theta-hold released at t = 0, Omega = 0, 60 s; without compensation, with
                     the paper's estimates (eq. 19), with the improved estimates (exact FL); for
                     theta0 = 0, 10, ..., 80 deg at the estimation operating point, and in conventional
-                    operation (Q_cmd = 0) for the improved mode and its uncompensated reference
+                    operation (Q_cmd = 0) for theta0 = 0, 20, ..., 80 deg
   rotation          improved compensation, Q_cmd = 0, under an input-rate profile: the angle readout
                     -theta/k against the input angle
 The estimates are handed from the observer runs to the drift runs as scenario keys.
@@ -80,6 +80,7 @@ def plan_second(paper_est: dict, improved_est: dict, Q_cmd: float) -> dict[str, 
         runs[f"drift_paper_{th}"] = drift_run(th, Q_cmd, "paper", paper_est)
         runs[f"drift_improved_{th}"] = drift_run(th, Q_cmd, "improved", improved_est)
     for th in CONVENTIONAL_THETA0_DEG:
+        runs[f"conv_paper_{th}"] = drift_run(th, 0.0, "paper", paper_est)
         runs[f"conv_improved_{th}"] = drift_run(th, 0.0, "improved", improved_est)
     runs["rotation"] = {**drift_run(0, 0.0, "improved", improved_est),
                         "plant.rate_profile": [[STARTUP_S + t, r] for t, r in ROTATION_PROFILE]}
@@ -123,14 +124,13 @@ def run_paper(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     done: dict[str, dict] = {}
     first = plan_first(truth, Q_cmd)
-    code = _execute(first, base, out, args, done, t0, total=len(first) + 2 * len(THETA0_DEG)
-                    + len(CONVENTIONAL_THETA0_DEG) + 1)
+    total = len(first) + 2 * len(THETA0_DEG) + 2 * len(CONVENTIONAL_THETA0_DEG) + 1
+    code = _execute(first, base, out, args, done, t0, total)
     if code != EXIT_OK:
         return code
     paper_est = _estimates_at(out / "observer", STARTUP_S + OBSERVER_S)
     improved_est = _estimates_at(out / "improved", STARTUP_S + OBSERVER_S)
-    code = _execute(plan_second(paper_est, improved_est, Q_cmd), base, out, args, done, t0,
-                    total=len(first) + 2 * len(THETA0_DEG) + len(CONVENTIONAL_THETA0_DEG) + 1)
+    code = _execute(plan_second(paper_est, improved_est, Q_cmd), base, out, args, done, t0, total)
     if code != EXIT_OK:
         return code
     summary = summarise(out, truth, done, time.perf_counter() - t0)
@@ -207,6 +207,7 @@ def summarise(out: Path, truth: dict[str, float], done: dict[str, dict], wall: f
     sweep_imp = _sweep(out, "drift_improved", THETA0_DEG)
     conv_off = _sweep(out, "conv_off", CONVENTIONAL_THETA0_DEG)
     conv_imp = _sweep(out, "conv_improved", CONVENTIONAL_THETA0_DEG)
+    conv_paper = _sweep(out, "conv_paper", CONVENTIONAL_THETA0_DEG)
     rot_e = _trace(out / "rotation", "emulator")
     rot_c = _trace(out / "rotation", "controller")
     m = rot_c["t"] >= STARTUP_S
@@ -232,6 +233,11 @@ def summarise(out: Path, truth: dict[str, float], done: dict[str, dict], wall: f
                         "worst_uncompensated_deg_per_h": sweep_off["worst_deg_per_h"],
                         "worst_compensated_deg_per_h": sweep_paper["worst_deg_per_h"],
                         "worst_compensated_theta0_deg": sweep_paper["worst_theta0_deg"]},
+        "drift_conventional": {"Q_cmd": 0.0, "theta0_deg": list(CONVENTIONAL_THETA0_DEG),
+                               "uncompensated_deg_per_h": conv_off["deg_per_h"],
+                               "compensated_deg_per_h": conv_paper["deg_per_h"],
+                               "worst_uncompensated_deg_per_h": conv_off["worst_deg_per_h"],
+                               "worst_compensated_deg_per_h": conv_paper["worst_deg_per_h"]},
         "improved": {
             **imp,
             "relative_error": {k: abs(imp[k] - truth[k]) / abs(truth[k]) for k in PARAMS},
@@ -275,7 +281,8 @@ def format_summary(s: dict[str, Any], out: Path) -> str:
         f"paper ({d['reduction']:.0f}x), {imp['drift']['compensated_deg_per_h']:.3g} improved",
         f"  worst over theta0: {ds['worst_uncompensated_deg_per_h']:.4g} uncompensated, "
         f"{ds['worst_compensated_deg_per_h']:.4g} paper, {ids['worst_compensated_deg_per_h']:.3g} improved; "
-        f"Q_cmd=0: {imp['conventional']['worst_uncompensated_deg_per_h']:.4g} vs "
+        f"Q_cmd=0: {imp['conventional']['worst_uncompensated_deg_per_h']:.4g} uncompensated, "
+        f"{s['drift_conventional']['worst_compensated_deg_per_h']:.4g} paper, "
         f"{imp['conventional']['worst_compensated_deg_per_h']:.3g} improved",
         f"  rotation: readout error max {imp['rotation']['max_readout_error_deg']:.2e} deg over "
         f"{imp['rotation']['input_angle_end_deg']:.1f} deg input",

@@ -130,7 +130,7 @@ def paper_figures(out: Path, s: dict[str, Any]) -> None:
     pap = _load(out / "drift_paper_0", "emulator")
     imp = _load(out / "drift_improved_0", "emulator")
     _angle_figure(out / "fig8.png", [("paper's estimates (eq. 19)", pap, "C0-"),
-                                     ("improved estimates (exact FL)", imp, "C2--")], t0,
+                                     ("improved (E, Q, θ linearised)", imp, "C2--")], t0,
                   f"Fig. 8: with compensation, θ0 = 0: {s['drift']['compensated_deg_per_h']:.3g} deg/h (paper), "
                   f"{s['improved']['drift']['compensated_deg_per_h']:.2g} deg/h (improved)")
 
@@ -142,6 +142,8 @@ def paper_figures(out: Path, s: dict[str, Any]) -> None:
     ax.semilogy(ids["theta0_deg"], np.maximum(ids["compensated_deg_per_h"], floor), "C2^-", label="improved")
     ax.semilogy(conv["theta0_deg"], np.maximum(conv["uncompensated_deg_per_h"], floor), "C3o:",
                 label="uncompensated, Q_cmd = 0")
+    ax.semilogy(conv["theta0_deg"], np.maximum(s["drift_conventional"]["compensated_deg_per_h"], floor), "C0s:",
+                label="paper's estimates, Q_cmd = 0")
     ax.semilogy(conv["theta0_deg"], np.maximum(conv["compensated_deg_per_h"], floor), "C2^:",
                 label="improved, Q_cmd = 0")
     ax.axhline(0.01, color="k", lw=0.8, ls="--", label="0.01 deg/h")

@@ -168,3 +168,23 @@ def test_observer_scenario_needs_persistent_excitation():
         resolve_controller({"controller.estimator": "paper", "controller.Q_cmd": 0.0})
     with pytest.raises(ScenarioError, match="below E_cmd"):
         resolve_controller({"controller.estimator": "paper", "controller.Q_cmd": 0.2})
+
+
+def test_improved_estimates_over_the_bus_two_processes(tmp_path):
+    """The improved estimation stage as hrg-run paper runs it: emulator and controller as two processes
+    over udp_multicast, the estimates read from the controller's results."""
+    import json
+    import subprocess
+    import sys
+    out = tmp_path / "improved"
+    sets = {"controller.startup_s": S, "controller.startup_gain": STARTUP_GAIN, "controller.estimator": "improved",
+            "run.duration_s": S + 120}
+    cmd = [sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(out)]
+    for k, v in sets.items():
+        cmd += ["--set", f"{k}={json.dumps(v)}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr
+    est = json.loads((out / "controller.json").read_text())["estimates"]
+    truth = dict(omega_c=TRUTH.omega_c, omega_s=TRUTH.omega_s, tau_c=TRUTH.tau_c, tau_s=TRUTH.tau_s)
+    for k in truth:
+        assert abs(est[k] - truth[k]) < 0.01 * abs(truth[k]), (k, est[k], truth[k])
