@@ -40,6 +40,12 @@ SAFE_HOP_LIMIT = 0  # datagrams stay on this host
 # select() and being woken costs more than that on a VM (idle exit, IPI, cold caches: measured, see
 # BENCHMARKS.md), so a receive polls this long first.  Bounded, and yields the CPU to any runnable task.
 DEFAULT_SPIN_US = 300.0
+# Polling only pays while this process has a CPU to itself.  Every CONTENTION_CHECK_S the bus reads how long
+# the process was runnable but not running (/proc/thread-self/schedstat); above CONTENTION_HIGH of the wall
+# time it stops polling (other tasks want the CPU: a second loop, a test run), below CONTENTION_LOW it
+# polls again.
+CONTENTION_CHECK_S = 0.02
+CONTENTION_HIGH, CONTENTION_LOW = 0.05, 0.02
 # Our keyword arguments, taken out before python-can sees the configuration.
 FAST_KWARGS = ("spin_us", "accelerate")
 
@@ -145,6 +151,8 @@ class FastUdpMulticastBus(UdpMulticastBus):
       :class:`hrg_wire.port.Port` as before.)
     - **Poll, then sleep.**  :meth:`recv` first tries the socket without blocking for up to ``spin_us``
       (yielding the CPU between tries), and only then sleeps in ``select`` for the rest of the timeout.
+      Polling is suspended while the process waits for a CPU more than :data:`CONTENTION_HIGH` of the
+      time (Linux schedstat), so parallel runs and other jobs on the host are not starved.
     - **No per-frame overhead** of ``BusABC.recv`` (filter loop, debug logging) when no filters are set.
     """
 
@@ -153,7 +161,18 @@ class FastUdpMulticastBus(UdpMulticastBus):
         self._rx = mc._socket
         self._tx = self._rx
         self._dest = mc._send_destination
-        self._spin_s = max(float(spin_us), 0.0) * 1e-6
+        self._spin_max = self._spin_s = max(float(spin_us), 0.0) * 1e-6
+        self.spin_suspended = 0  # contention checks that suspended polling
+        self._stat = None
+        if self._spin_max > 0.0:
+            for path in ("/proc/thread-self/schedstat", "/proc/self/schedstat"):
+                try:
+                    self._stat = open(path, "rb", buffering=0)
+                    self._stat_last = (time.perf_counter(), self._runqueue_wait_s())
+                    break
+                except (OSError, ValueError, IndexError):
+                    self._stat = None
+            self._stat_next = time.perf_counter() + CONTENTION_CHECK_S
         self._max_buffer = mc.max_buffer
         self._anc_size = mc.received_ancillary_buffer_size if mc.timestamp_nanosecond else 0
         self._tx_timeout: Optional[float] = None
@@ -222,6 +241,8 @@ class FastUdpMulticastBus(UdpMulticastBus):
             pass
         except OSError as exc:
             raise can.CanOperationError(f"Failed to read IP/UDP socket: {exc}") from exc
+        if self._stat is not None and time.perf_counter() >= self._stat_next:
+            self._check_contention()
         spin = self._spin_s if timeout is None else min(self._spin_s, timeout)
         if spin > 0.0:
             now = time.perf_counter
@@ -237,18 +258,43 @@ class FastUdpMulticastBus(UdpMulticastBus):
                     raise can.CanOperationError(f"Failed to read IP/UDP socket: {exc}") from exc
             if timeout is not None:
                 timeout = max(timeout - spin, 0.0)
+        end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                ready, _, _ = select.select([sock], [], [], timeout)
+            except OSError as exc:
+                raise can.CanOperationError(f"Failed to wait for IP/UDP socket: {exc}") from exc
+            if not ready:
+                return None
+            try:
+                return self._take(sock.recvmsg(self._max_buffer, self._anc_size, socket.MSG_DONTWAIT))
+            except BlockingIOError:  # readable, then not (a datagram dropped on checksum): wait on
+                if end is not None:
+                    timeout = end - time.monotonic()
+                    if timeout <= 0.0:
+                        return None
+            except OSError as exc:
+                raise can.CanOperationError(f"Failed to read IP/UDP socket: {exc}") from exc
+
+    def _runqueue_wait_s(self) -> float:
+        self._stat.seek(0)
+        return int(self._stat.read().split()[1]) * 1e-9
+
+    def _check_contention(self) -> None:
         try:
-            ready, _, _ = select.select([sock], [], [], timeout)
-        except OSError as exc:
-            raise can.CanOperationError(f"Failed to wait for IP/UDP socket: {exc}") from exc
-        if not ready:
-            return None
-        try:
-            return self._take(sock.recvmsg(self._max_buffer, self._anc_size, socket.MSG_DONTWAIT))
-        except BlockingIOError:
-            return None
-        except OSError as exc:
-            raise can.CanOperationError(f"Failed to read IP/UDP socket: {exc}") from exc
+            now, wait = time.perf_counter(), self._runqueue_wait_s()
+        except (OSError, ValueError, IndexError):
+            self._stat = None
+            return
+        t0, w0 = self._stat_last
+        self._stat_last = (now, wait)
+        self._stat_next = now + CONTENTION_CHECK_S
+        share = (wait - w0) / (now - t0) if now > t0 else 0.0
+        if share > CONTENTION_HIGH and self._spin_s:
+            self._spin_s = 0.0
+            self.spin_suspended += 1
+        elif share < CONTENTION_LOW:
+            self._spin_s = self._spin_max
 
     def _take(self, got: tuple[bytes, list, int, Any]) -> tuple[bytes, float]:
         data, ancillary, _, _ = got
@@ -264,6 +310,9 @@ class FastUdpMulticastBus(UdpMulticastBus):
 
     def shutdown(self) -> None:
         super().shutdown()
+        if getattr(self, "_stat", None) is not None:
+            self._stat.close()
+            self._stat = None
         if getattr(self, "_tx", None) is not None and self._tx is not self._rx:
             try:
                 self._tx.close()
