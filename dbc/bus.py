@@ -45,7 +45,7 @@ DEFAULT_SPIN_US = 300.0
 # time it stops polling (other tasks want the CPU: a second loop, a test run), below CONTENTION_LOW it
 # polls again.
 CONTENTION_CHECK_S = 0.02
-CONTENTION_HIGH, CONTENTION_LOW = 0.05, 0.02
+CONTENTION_HIGH, CONTENTION_LOW = 0.15, 0.05
 # Our keyword arguments, taken out before python-can sees the configuration.
 FAST_KWARGS = ("spin_us", "accelerate")
 
