@@ -146,8 +146,8 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
             p_hat = observer.paper_step(p.model, p.observer_gains, p_hat, s.prev, cur, w, nu, p.dt,
                                         _within(t_mid, p.omega_window), _within(t_mid, p.tau_window))
         elif p.estimator == "improved" and _within(t_mid, p.improved_window):
-            H, y = observer.joint_rows(p.model, s.prev, cur, w, nu, p.dt)
-            joint = observer.joint_step(joint or LeastSquares.empty(), H, y, math.exp(-p.dt / p.forgetting_s))
+            joint = observer.joint_step(p.model, joint or LeastSquares.empty(), s.prev, cur, w, nu, p.dt,
+                                        math.exp(-p.dt / p.forgetting_s))
             if joint.samples % JOINT_SOLVE_EVERY == 0 or not _within(t_mid + p.dt, p.improved_window):
                 est, _ = observer.joint_solve(joint)
                 if all(math.isfinite(x) for x in est):

@@ -72,27 +72,27 @@ def phi_tau(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[float, 
     return -g.K1 * r * math.cos(2 * theta), -g.K2 * r * math.sin(2 * theta)
 
 
-def Phi_omega(g: ObserverGains, E: float, Q: float, theta: float) -> np.ndarray:
+def Phi_omega(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[tuple[float, ...], ...]:
     """Jacobian of phi_omega in (E, Q, theta, dphi) (eq. 12)."""
     r = _root(E, Q)
     s, c = math.sin(2 * theta), math.cos(2 * theta)
-    return np.array([[g.K3 * E * s / r, -g.K3 * Q * s / r, 2 * g.K3 * r * c, 0.0],
-                     [-g.K4 * E * c / r, g.K4 * Q * c / r, 2 * g.K4 * r * s, 0.0]])
+    return ((g.K3 * E * s / r, -g.K3 * Q * s / r, 2 * g.K3 * r * c, 0.0),
+            (-g.K4 * E * c / r, g.K4 * Q * c / r, 2 * g.K4 * r * s, 0.0))
 
 
-def Phi_tau(g: ObserverGains, E: float, Q: float, theta: float) -> np.ndarray:
+def Phi_tau(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[tuple[float, ...], ...]:
     """Jacobian of phi_tau in (E, Q, theta, dphi) (eq. 12)."""
     r = _root(E, Q)
     s, c = math.sin(2 * theta), math.cos(2 * theta)
-    return np.array([[-g.K1 * E * c / r, g.K1 * Q * c / r, 2 * g.K1 * r * s, 0.0],
-                     [-g.K2 * E * s / r, g.K2 * Q * s / r, -2 * g.K2 * r * c, 0.0]])
+    return ((-g.K1 * E * c / r, g.K1 * Q * c / r, 2 * g.K1 * r * s, 0.0),
+            (-g.K2 * E * s / r, g.K2 * Q * s / r, -2 * g.K2 * r * c, 0.0))
 
 
-def slow_model(m: ModelParams, z, w, nu: float, p) -> np.ndarray:
+def slow_model(m: ModelParams, z, w, nu: float, p) -> tuple[float, float, float, float]:
     """f(x, u, p) of eq. 7: (E', Q', theta', dphi') of the model with parameters p (4)."""
     kz = model.known_rate(m, z, w, nu)
     iz = model.imperfection_rate(z, p)
-    return np.array(model.slow_rates(z, (kz[0] + iz[0], kz[1] + iz[1])))
+    return model.slow_rates(z, (kz[0] + iz[0], kz[1] + iz[1]))
 
 
 def paper_step(m: ModelParams, g: ObserverGains, p_hat: tuple[float, float, float, float], prev: Sample,
@@ -103,55 +103,71 @@ def paper_step(m: ModelParams, g: ObserverGains, p_hat: tuple[float, float, floa
         return p_hat
     zm = ((prev.z[0] + cur.z[0]) * 0.5, (prev.z[1] + cur.z[1]) * 0.5)
     Em, Qm, thm = (prev.E + cur.E) * 0.5, (prev.Q + cur.Q) * 0.5, (prev.theta + cur.theta) * 0.5
+    if _root(Em, Qm) <= 0.0:
+        return p_hat
     f = slow_model(m, zm, w, nu, p_hat)
     wc, ws, tc, ts = p_hat
     if omega_on:
         a1, b1 = phi_omega(g, cur.E, cur.Q, cur.theta)
         a0, b0 = phi_omega(g, prev.E, prev.Q, prev.theta)
-        d = Phi_omega(g, Em, Qm, thm) @ f
-        wc, ws = wc + (a1 - a0) - h * d[0], ws + (b1 - b0) - h * d[1]
+        d0, d1 = (_dot(row, f) for row in Phi_omega(g, Em, Qm, thm))
+        wc, ws = wc + (a1 - a0) - h * d0, ws + (b1 - b0) - h * d1
     if tau_on:
         a1, b1 = phi_tau(g, cur.E, cur.Q, cur.theta)
         a0, b0 = phi_tau(g, prev.E, prev.Q, prev.theta)
-        d = Phi_tau(g, Em, Qm, thm) @ f
-        tc, ts = tc + (a1 - a0) - h * d[0], ts + (b1 - b0) - h * d[1]
+        d0, d1 = (_dot(row, f) for row in Phi_tau(g, Em, Qm, thm))
+        tc, ts = tc + (a1 - a0) - h * d0, ts + (b1 - b0) - h * d1
     return wc, ws, tc, ts
 
 
-class LeastSquares(NamedTuple):
-    """Exponentially weighted normal equations A p = b of the joint estimator."""
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
 
-    A: np.ndarray  # (4, 4)
-    b: np.ndarray  # (4,)
+
+class LeastSquares(NamedTuple):
+    """Exponentially weighted normal equations A p = b of the joint estimator (A as 16 floats, row-major)."""
+
+    A: tuple[float, ...]
+    b: tuple[float, ...]
     samples: int = 0
 
     @classmethod
     def empty(cls) -> "LeastSquares":
-        return cls(np.zeros((N_JOINT, N_JOINT)), np.zeros(N_JOINT), 0)
+        return cls((0.0,) * (N_JOINT * N_JOINT), (0.0,) * N_JOINT, 0)
 
 
-def joint_rows(m: ModelParams, prev: Sample, cur: Sample, w, nu: float, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """Regressor H (4, 4) and measurement y (4,) of one cycle: y = H p."""
+def joint_step(m: ModelParams, ls: LeastSquares, prev: Sample, cur: Sample, w, nu: float, h: float,
+               forget: float) -> LeastSquares:
+    """Accumulate one cycle's four real equations y = H p with forgetting factor ``forget``.
+
+    The rows are the real and imaginary parts of the two complex equations
+    (z_{k+1} - z_k)/h - known(z_mid, u_k) = sum_j c_j(z_mid) p_j, so (H^T H)_ij = Re(c_i . conj c_j)
+    and (H^T y)_i = Re(y . conj c_i), summed over the two axes."""
     zm = ((prev.z[0] + cur.z[0]) * 0.5, (prev.z[1] + cur.z[1]) * 0.5)
     kz = model.known_rate(m, zm, w, nu)
-    yx = (cur.z[0] - prev.z[0]) / h - kz[0]
-    yy = (cur.z[1] - prev.z[1]) / h - kz[1]
+    y0 = (cur.z[0] - prev.z[0]) / h - kz[0]
+    y1 = (cur.z[1] - prev.z[1]) / h - kz[1]
     cols = model.regressor_columns(zm)
-    H = np.array([[c[0].real for c in cols], [c[0].imag for c in cols],
-                  [c[1].real for c in cols], [c[1].imag for c in cols]])
-    return H, np.array([yx.real, yx.imag, yy.real, yy.imag])
-
-
-def joint_step(ls: LeastSquares, H: np.ndarray, y: np.ndarray, forget: float) -> LeastSquares:
-    """Accumulate one cycle's equations with forgetting factor ``forget`` (0 < forget <= 1)."""
-    return LeastSquares(forget * ls.A + H.T @ H, forget * ls.b + H.T @ y, ls.samples + 1)
+    A = [forget * a for a in ls.A]
+    b = [forget * x for x in ls.b]
+    for i, ci in enumerate(cols):
+        ci0, ci1 = ci[0].conjugate(), ci[1].conjugate()
+        b[i] += (y0 * ci0 + y1 * ci1).real
+        for j in range(i, N_JOINT):
+            cj = cols[j]
+            v = (cj[0] * ci0 + cj[1] * ci1).real
+            A[i * N_JOINT + j] += v
+            if j != i:
+                A[j * N_JOINT + i] += v
+    return LeastSquares(tuple(A), tuple(b), ls.samples + 1)
 
 
 def joint_solve(ls: LeastSquares) -> tuple[np.ndarray, float]:
     """Least-squares estimate of the four parameters and the condition number of the normal equations."""
     if ls.samples == 0:
         return np.zeros(N_JOINT), math.inf
-    cond = float(np.linalg.cond(ls.A))
+    A = np.array(ls.A).reshape(N_JOINT, N_JOINT)
+    cond = float(np.linalg.cond(A))
     if not math.isfinite(cond) or cond > 1e14:
         return np.full(N_JOINT, math.nan), cond
-    return np.linalg.solve(ls.A, ls.b), cond
+    return np.linalg.solve(A, np.array(ls.b)), cond

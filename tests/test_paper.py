@@ -39,7 +39,7 @@ def test_jacobians_are_eq10_and_PhiF_is_eq13(E, Q, theta):
     F_tau = np.array([[-r * c2, -r * s2], [0, 0], [E / 2 / r * s2, -E / 2 / r * c2], [Q / 2 / r * s2, -Q / 2 / r * c2]])
     assert np.allclose(F[:, :2], F_omega, atol=1e-12)  # eq. 10 as printed (it agrees with eq. 3)
     assert np.allclose(F[:, 2:], F_tau, atol=1e-12)
-    Po, Pt = observer.Phi_omega(G, E, Q, theta), observer.Phi_tau(G, E, Q, theta)
+    Po, Pt = np.array(observer.Phi_omega(G, E, Q, theta)), np.array(observer.Phi_tau(G, E, Q, theta))
     assert np.allclose(Po @ F_omega, Q * np.diag([G.K3, G.K4]), rtol=1e-10, atol=1e-9)   # eq. 13
     assert np.allclose(Pt @ F_tau, E * np.diag([G.K1, G.K2]), rtol=1e-10, atol=1e-9)     # eq. 13
     # cross terms (shared/docs/equations.md, note 4): the source of the paper's steady errors
@@ -50,7 +50,7 @@ def test_jacobians_are_eq10_and_PhiF_is_eq13(E, Q, theta):
 def test_phi_jacobian_matches_finite_differences():
     x = (0.1, 0.01, 0.3)
     for phi, Phi in ((observer.phi_omega, observer.Phi_omega), (observer.phi_tau, observer.Phi_tau)):
-        J = Phi(G, *x)
+        J = np.array(Phi(G, *x))
         for j in range(3):
             d = np.zeros(3)
             d[j] = 1e-7
