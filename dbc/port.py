@@ -1,6 +1,6 @@
 """A node's end of the bus: sends and receives contract frames, drops its own echoes, logs, counts.
 
-python-can's ``udp_multicast`` delivers every frame to its sender too (IP multicast loop-back is what lets
+python-can's ``udp_multicast`` (opened by :mod:`hrg_wire.bus` with hop_limit=0) delivers every frame to its sender too (IP multicast loop-back is what lets
 the other process on this host hear it), so frames with the ids this node sends are dropped here as echoes
 rather than counted as unexpected (the bus :mod:`hrg_wire.bus` opens drops them in the kernel already;
 other buses may not).  Every frame sent and every frame received from the peer goes to the optional
