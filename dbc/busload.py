@@ -58,6 +58,7 @@ __all__ = [
     "frame_time_s",
     "bus_load_report",
     "format_report",
+    "message_cycle_us",
 ]
 
 #: Payload lengths a CAN FD frame can carry (DLC 0..15).
@@ -188,7 +189,8 @@ def _dbc_attributes(obj: Any) -> Mapping[str, Any] | None:
     return getattr(dbc, "attributes", None) if dbc is not None else None
 
 
-def _message_cycle_us(message: Any) -> float | None:
+def message_cycle_us(message: Any) -> float | None:
+    """Cycle time [us] of a cantools message: GenMsgCycleTimeUs if set, else GenMsgCycleTime [ms] * 1000."""
     us = _attr(_dbc_attributes(message), "GenMsgCycleTimeUs")
     if us:
         return float(us)
@@ -256,7 +258,7 @@ def bus_load_report(
             if cyc <= 0:
                 raise ValueError(f"cycle_us override for {m.name} must be > 0, got {cyc}")
         else:
-            cyc = _message_cycle_us(m)
+            cyc = message_cycle_us(m)
         bits_n, bits_d = frame_bits(m.length, fd=fd, extended_id=ext, brs=fd)
         frame_us = (bits_n / nominal_bitrate + bits_d / data_bitrate) * 1e6
         load = frame_us / cyc if cyc else 0.0

@@ -15,6 +15,8 @@ from typing import Any
 
 import can
 import cantools
+
+from .busload import message_cycle_us
 from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
 
 DEFAULT_DBC = Path(__file__).with_name("hrg.dbc")
@@ -81,12 +83,9 @@ class Codec:
         return self.message.name
 
     @property
-    def cycle_us(self) -> int | None:
-        """Cycle time [us]: GenMsgCycleTimeUs if the DBC has it, else GenMsgCycleTime [ms] * 1000."""
-        attrs = self.message.dbc.attributes if self.message.dbc else {}
-        if "GenMsgCycleTimeUs" in attrs and attrs["GenMsgCycleTimeUs"].value:
-            return int(attrs["GenMsgCycleTimeUs"].value)
-        return int(self.message.cycle_time) * 1000 if self.message.cycle_time else None
+    def cycle_us(self) -> float | None:
+        """Cycle time [us] from the DBC (:func:`hrg_wire.busload.message_cycle_us`)."""
+        return message_cycle_us(self.message)
 
     def modulo(self, signal: str) -> int:
         """Wrap-around of an unsigned integer counter signal (2**length)."""
