@@ -7,7 +7,8 @@ import sys
 
 from hrg_wire.cli import node_main
 
-from .config import SCHEMA, electronics_params, plant_params, rate_profile, resolve_emulator
+from .carrier import CarrierGyroEmulator, CarrierState
+from .config import SCHEMA, electronics_params, plant_params, rate_profile, resolve_emulator, samples_per_cycle
 from .gyro import GyroEmulator, GyroState
 from .node import EmulatorNode, stderr_progress
 
@@ -16,9 +17,15 @@ DESCRIPTION = ("HRG resonator and electronics emulator on a CAN bus: sends demod
                "forcer frames (DBC contract).")
 
 
-def build_gyro(cfg: dict) -> tuple[GyroEmulator, GyroState]:
-    gyro = GyroEmulator(plant_params(cfg), electronics_params(cfg), 1.0 / cfg["run.cycle_hz"], rate_profile(cfg),
-                        seed=cfg["electronics.seed"])
+def build_gyro(cfg: dict) -> tuple[GyroEmulator | CarrierGyroEmulator, GyroState | CarrierState]:
+    """The gyro core of ``plant.model`` and its initial state."""
+    h = 1.0 / cfg["run.cycle_hz"]
+    if cfg["plant.model"] == "carrier":
+        gyro = CarrierGyroEmulator(plant_params(cfg), electronics_params(cfg), h, samples_per_cycle(cfg),
+                                   rate_profile(cfg), seed=cfg["electronics.seed"], adc_lsb=cfg["electronics.adc_lsb"])
+    else:
+        gyro = GyroEmulator(plant_params(cfg), electronics_params(cfg), h, rate_profile(cfg),
+                            seed=cfg["electronics.seed"])
     state = gyro.initial_state(cfg["plant.initial.E"], cfg["plant.initial.Q"],
                                math.radians(cfg["plant.initial.theta_deg"]),
                                math.radians(cfg["plant.initial.dphi_deg"]))

@@ -15,6 +15,9 @@ from .gyro import RateProfile
 from .plant import PlantParams
 
 PLANT_SCHEMA: Schema = {
+    "plant.model": Key("str", "averaged", "", "resonator model: averaged = (A1) stepped exactly, ideal demodulation "
+                       "(emulator/plant.py); carrier = eq. 3 at the carrier behind a sampled forcer DAC, pickoff "
+                       "ADC and sine-fit demodulator (emulator/carrier.py)", choices=("averaged", "carrier")),
     "plant.omega_hz": Key("float", 7412.0, "Hz", "mean resonance frequency (Table 1)", positive=True),
     "plant.split_hz": Key("float", 1.0, "Hz", "frequency split Delta omega / 2pi (Table 1)", lo=0.0),
     "plant.q_factor": Key("float", 1e5, "", "quality factor, 1/tau = omega / (2 Q) (Table 1)", positive=True),
@@ -38,6 +41,9 @@ ELECTRONICS_SCHEMA: Schema = {
     "electronics.pickoff_noise_rms": Key("float", 0.0, "", "white noise on each demodulated signal", lo=0.0),
     "electronics.pickoff_lsb": Key("float", 0.0, "", "demodulator quantisation step (0: wire only)", lo=0.0),
     "electronics.force_limit": Key("float", 2.0e5, "1/s^2", "forcer saturation per amplitude", positive=True),
+    "electronics.adc_rate_hz": Key("float", 128000.0, "Hz", "ADC and DAC sample rate of the carrier model, an "
+                                   "integer multiple of run.cycle_hz", positive=True),
+    "electronics.adc_lsb": Key("float", 0.0, "", "ADC quantisation step of the carrier model (0: none)", lo=0.0),
     "electronics.seed": Key("int", 0, "", "noise generator seed", lo=0),
 }
 
@@ -60,7 +66,28 @@ def resolve_emulator(flat: dict[str, Any]) -> dict[str, Any]:
     if abs(cfg["plant.initial.Q"]) > cfg["plant.initial.E"]:
         raise ScenarioError(f"plant.initial.Q: |Q| must not exceed plant.initial.E = {cfg['plant.initial.E']:g}, "
                             f"got {cfg['plant.initial.Q']!r}")
+    if cfg["plant.model"] == "carrier":
+        samples_per_cycle(cfg)
     return cfg
+
+
+# The carrier model's DAC holds each forcer sample; below 4 samples per carrier period its gain x / sin(x)
+# (calibrated out, emulator/carrier.py) exceeds 1.11 and the hold's images crowd the carrier.
+MIN_SAMPLES_PER_PERIOD = 4
+
+
+def samples_per_cycle(cfg: dict[str, Any]) -> int:
+    """ADC samples per control cycle of the carrier model, checked: an integer, enough per carrier period."""
+    rate, cycle = cfg["electronics.adc_rate_hz"], cfg["run.cycle_hz"]
+    n = round(rate / cycle)
+    if abs(rate / cycle - n) > 1e-9 * n or n < 2:
+        raise ScenarioError(f"electronics.adc_rate_hz: must be an integer multiple (>= 2) of run.cycle_hz = "
+                            f"{cycle:g} Hz, got {rate:g} Hz")
+    nco_hz = cfg["plant.omega_hz"] + cfg["electronics.nco_offset_hz"]
+    if rate < MIN_SAMPLES_PER_PERIOD * nco_hz:
+        raise ScenarioError(f"electronics.adc_rate_hz: need at least {MIN_SAMPLES_PER_PERIOD} samples per carrier "
+                            f"period ({MIN_SAMPLES_PER_PERIOD * nco_hz:g} Hz at {nco_hz:g} Hz), got {rate:g} Hz")
+    return int(n)
 
 
 def plant_params(cfg: dict[str, Any]) -> PlantParams:

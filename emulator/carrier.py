@@ -1,0 +1,207 @@
+"""Carrier-resolved gyro: eq. 3 of Pi & Bang (2013) at the carrier, behind sampled electronics.
+
+Where :mod:`.gyro` steps the averaged model (A1) and reads the demodulated amplitudes off its state, this
+model keeps the two modal displacements and velocities s = (x, y, x', y') of eq. 3 and lets the
+electronics do what real ones do, at an ADC/DAC rate f_s = N x the control rate:
+
+- **NCO** (reference oscillator): phase phi advancing at omega_ref = 2 pi (nco_nominal_hz + NcoFreqOffset)
+  over each cycle, continuous across cycles (a phase accumulator), kept mod 2 pi in the state.
+- **Forcer DAC**: sample j of a cycle holds fx = Fxc cos(phi) + Fxs sin(phi) (fy alike) over
+  T_s = 1/f_s (zero-order hold).  The samples are computed at the NCO phase of the middle of the hold,
+  which cancels the hold's half-sample lag, and scaled by the inverse of its gain at the nominal NCO
+  frequency, x / sin(x) with x = omega_nominal T_s / 2 (1.0055 at 17 samples per period): the forcer
+  chain is calibrated to unit gain, as a real one is, so a commanded amplitude means what it means in (A1).
+- **Pickoff ADC**: x and y sampled at the end of each hold (N samples per cycle, the last one at the
+  cycle boundary), optionally quantised to ``adc_lsb``.
+- **Demodulator**: over each cycle, the least-squares fit of x_j = Cx cos(phi_j) + Sx sin(phi_j) (y alike)
+  to the cycle's N samples (a one-cycle sine-fit FIR).  It rejects the 2 phi mixing product exactly for
+  any NCO frequency, where a plain mix-and-average over a non-integer number of carrier periods leaves a
+  ripple of up to 1 / (omega h) (4 % at 2 kHz).  What it reports at the start of cycle k is the fit over
+  cycle k-1: the amplitudes at mid-cycle, i.e. half a cycle of latency that the averaged model does not
+  have.  Demodulator gain, noise and quantisation (:func:`.electronics.pickoff`) act on its output, as in
+  the averaged model.
+
+The resonator is stepped exactly: within a cycle the input rate Omega is held (its mid-cycle value, as in
+:mod:`.gyro`) and the DAC holds each sample, so eq. 3 is linear time-invariant between samples and
+s_{j+1} = Phi s_j + Gamma u_j with Phi, Gamma from one matrix exponential.  The N ADC samples and the state
+at the end of the cycle are one linear map of (s_0, u_0..u_{N-1}), built once per input rate (cached) and
+applied with one matrix product per cycle.  The state goes in and out explicitly (chunked runs equal a
+whole one); the averaged model's truth z is reported as the osculating amplitudes of s on the NCO phase.
+
+Everything is SI: rad/s, 1/s, s; displacements and forces in the units of eq. 3.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from typing import NamedTuple
+
+import numpy as np
+import scipy.linalg
+
+from . import electronics
+from .electronics import ElectronicsParams
+from .gyro import Command, RateProfile
+from .plant import PlantParams, state_from_slow
+
+RATE_CACHE_SIZE = 8  # cycle maps kept for the last input rates (a piecewise-constant profile reuses them)
+
+
+def resonator_matrix(p: PlantParams, rate: float) -> np.ndarray:
+    """A of eq. 3, ds/dt = A s + B (fx, fy), s = (x, y, x', y'), for input rate Omega = ``rate`` [rad/s].
+
+    x'' = -(omega^2 - omega omega_c) x + omega omega_s y - (2/tau + tau_c) x' + (2 k Omega - tau_s) y' + fx
+    y'' = omega omega_s x - (omega^2 + omega omega_c) y - (2 k Omega + tau_s) x' - (2/tau - tau_c) y' + fy
+    """
+    W = p.omega
+    two_k_om = 2.0 * p.k * rate
+    return np.array([
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+        [-(W * W - W * p.omega_c), W * p.omega_s, -(2.0 * p.inv_tau + p.tau_c), two_k_om - p.tau_s],
+        [W * p.omega_s, -(W * W + W * p.omega_c), -(two_k_om + p.tau_s), -(2.0 * p.inv_tau - p.tau_c)],
+    ])
+
+
+def cycle_map(p: PlantParams, rate: float, ts: float, n: int) -> np.ndarray:
+    """The exact linear map of one cycle of ``n`` holds of ``ts`` seconds at input rate ``rate`` [rad/s].
+
+    Returns M of shape (2n + 4, 4 + 2n):  [x_1..x_n, y_1..y_n, s_n] = M [s_0, fx_0..fx_{n-1}, fy_0..fy_{n-1}],
+    x_j, y_j the displacements at the end of hold j-1, s_n the state at the end of the cycle.
+    With Phi = exp(A ts), Gamma = int_0^ts exp(A r) dr B:  s_j = Phi^j s_0 + sum_{i<j} Phi^{j-1-i} Gamma u_i.
+    """
+    aug = np.zeros((6, 6))
+    aug[:4, :4] = resonator_matrix(p, rate)
+    aug[2, 4] = aug[3, 5] = 1.0  # B: the forces drive the accelerations
+    ex = scipy.linalg.expm(aug * ts)
+    phi, gamma = ex[:4, :4], ex[:4, 4:]
+    powers = np.empty((n + 1, 4, 4))  # Phi^0 .. Phi^n, by doubling
+    powers[0] = np.eye(4)
+    powers[1] = phi
+    filled = 2
+    while filled <= n:
+        cnt = min(filled, n + 1 - filled)
+        powers[filled:filled + cnt] = (powers[filled - 1] @ phi) @ powers[:cnt]
+        filled += cnt
+    markov = np.concatenate([powers[:n] @ gamma, np.zeros((1, 4, 2))])  # Phi^m Gamma, m < n; then 0
+    lag = np.arange(n)[:, None] - np.arange(n)[None, :]
+    resp = markov[np.where(lag >= 0, lag, n)]  # (n, n, 4, 2): response at the end of hold r to input i
+    m = np.zeros((2 * n + 4, 4 + 2 * n))
+    for row, axis in ((0, 0), (n, 1)):  # x rows, y rows
+        m[row:row + n, :4] = powers[1:, axis, :]
+        m[row:row + n, 4:4 + n] = resp[:, :, axis, 0]
+        m[row:row + n, 4 + n:] = resp[:, :, axis, 1]
+    m[2 * n:, :4] = powers[n]
+    m[2 * n:, 4:4 + n] = resp[n - 1, :, :, 0].T
+    m[2 * n:, 4 + n:] = resp[n - 1, :, :, 1].T
+    return m
+
+
+def sine_fit(samples: np.ndarray, basis: np.ndarray) -> tuple[complex, complex]:
+    """Least-squares fit of samples[r, j] = C_r cos(phi_j) + S_r sin(phi_j) + e_rj for the two rows r:
+    (C_0 + i S_0, C_1 + i S_1).  ``basis``: the rows cos(phi_j) and sin(phi_j).
+
+    The normal equations [[cc, cs], [cs, ss]] (C, S) = (xc, xs) are solved in closed form (2 x 2).
+    """
+    (cc, cs), (_, ss) = (basis @ basis.T).tolist()
+    (x0c, x0s), (x1c, x1s) = (samples @ basis.T).tolist()
+    det = cc * ss - cs * cs
+    return (complex((ss * x0c - cs * x0s) / det, (cc * x0s - cs * x0c) / det),
+            complex((ss * x1c - cs * x1s) / det, (cc * x1s - cs * x1c) / det))
+
+
+def osculating(s, phase: float, omega_ref: float) -> tuple[complex, complex]:
+    """Demodulated amplitudes z = (Cx + i Sx, Cy + i Sy) of s = (x, y, x', y') on NCO phase and rate:
+    Cx = x cos(phi) - x'/omega_ref sin(phi), Sx = x sin(phi) + x'/omega_ref cos(phi) (the inverse of
+    x = Cx cos(phi) + Sx sin(phi), x' = omega_ref (-Cx sin(phi) + Sx cos(phi)))."""
+    c, sn = math.cos(phase), math.sin(phase)
+    x, y, xd, yd = s
+    xd, yd = xd / omega_ref, yd / omega_ref
+    return complex(x * c - xd * sn, x * sn + xd * c), complex(y * c - yd * sn, y * sn + yd * c)
+
+
+class CarrierState(NamedTuple):
+    z: tuple[complex, complex]      # truth: osculating amplitudes of s on the NCO (as z of gyro.GyroState)
+    cycle: int                      # control cycles done
+    angle: float                    # input angle, the integral of the input rate [rad]
+    s: tuple[float, float, float, float]  # (x, y, x', y') of eq. 3 at the cycle start
+    phase: float                    # NCO phase at the cycle start [rad], in [0, 2 pi)
+    demod: tuple[complex, complex]  # demodulator output over the last cycle, before gain / noise / LSB
+
+
+class CarrierGyroEmulator:
+    """Same interface as :class:`.gyro.GyroEmulator` (initial_state, sense, advance, time)."""
+
+    def __init__(self, plant: PlantParams, elec: ElectronicsParams, cycle_s: float, samples_per_cycle: int,
+                 rate: RateProfile | None = None, seed: int = 0, adc_lsb: float = 0.0):
+        if samples_per_cycle < 2:
+            raise ValueError(f"need at least 2 ADC samples per cycle, got {samples_per_cycle}")
+        self.plant = plant
+        self.elec = elec
+        self.cycle_s = cycle_s
+        self.n = n = int(samples_per_cycle)
+        self.ts = ts = cycle_s / n
+        self.rate = rate or RateProfile()
+        self.adc_lsb = adc_lsb
+        self.rng = np.random.default_rng(seed) if elec.pickoff_noise_rms > 0 else None
+        x = math.pi * elec.nco_nominal_hz * ts  # half the NCO phase advance per hold, at nominal
+        self.dac_gain = x / math.sin(x)
+        # times within a cycle of the DAC samples (mid-hold) and of the ADC samples (end of hold)
+        self._times = ts * np.concatenate((np.arange(n) + 0.5, np.arange(1, n + 1)))
+        self._maps: OrderedDict[float, np.ndarray] = OrderedDict()
+        self._v = np.empty(4 + 2 * n)  # input vector of the cycle map (s_0, fx, fy), reused
+        self._v_forces = self._v[4:].reshape(2, n)
+        self._trig = np.empty((3, 2 * n))  # cos, sin and phase of the NCO at self._times
+
+    def _map(self, rate: float) -> np.ndarray:
+        m = self._maps.get(rate)
+        if m is None:
+            m = self._maps[rate] = cycle_map(self.plant, rate, self.ts, self.n)
+            if len(self._maps) > RATE_CACHE_SIZE:
+                self._maps.popitem(last=False)
+        else:
+            self._maps.move_to_end(rate)
+        return m
+
+    def initial_state(self, E: float, Q: float, theta: float, dphi: float) -> CarrierState:
+        """The state whose osculating amplitudes at NCO phase 0 and nominal frequency are those of (E, Q,
+        theta, dphi); the first pickoff reports them exactly (no cycle demodulated yet)."""
+        z = state_from_slow(E, Q, theta, dphi)
+        wr = electronics.TWO_PI * self.elec.nco_nominal_hz
+        z0, z1 = complex(z[0]), complex(z[1])
+        s = (z0.real, z1.real, wr * z0.imag, wr * z1.imag)
+        return CarrierState((z0, z1), 0, 0.0, s, 0.0, (z0, z1))
+
+    def sense(self, st: CarrierState) -> tuple[float, float, float, float]:
+        """Pickoff (Cx, Sx, Cy, Sy) at the start of cycle ``st.cycle``: the demodulated last cycle."""
+        return electronics.pickoff(self.elec, st.demod, self.rng)
+
+    def advance(self, st: CarrierState, cmd: Command) -> tuple[CarrierState, bool]:
+        """State one cycle later with ``cmd`` held over the cycle; and whether the forcers saturated."""
+        w, saturated = electronics.forcer(self.elec, cmd.fxc, cmd.fxs, cmd.fyc, cmd.fys)
+        wr = electronics.TWO_PI * (self.elec.nco_nominal_hz + cmd.nco_hz)
+        rate = self.rate((st.cycle + 0.5) * self.cycle_s)
+        n = self.n
+        trig = self._trig
+        np.multiply(self._times, wr, out=trig[2])
+        trig[2] += st.phase
+        np.cos(trig[2], out=trig[0])
+        np.sin(trig[2], out=trig[1])
+        g = self.dac_gain
+        dac = np.array(((g * w[0].real, g * w[0].imag), (g * w[1].real, g * w[1].imag)))
+        v = self._v
+        v[:4] = st.s
+        np.matmul(dac, trig[:2, :n], out=self._v_forces)  # (fx, fy) at mid-hold phases: the DAC samples
+        out = self._map(rate) @ v
+        samples = out[:2 * n].reshape(2, n)  # x_1..x_n, y_1..y_n: the ADC samples
+        if self.adc_lsb > 0.0:
+            samples = np.round(samples / self.adc_lsb) * self.adc_lsb
+        demod = sine_fit(samples, trig[:2, n:])
+        s = tuple(out[2 * n:].tolist())
+        phase = math.fmod(st.phase + wr * self.cycle_s, electronics.TWO_PI)
+        return CarrierState(osculating(s, phase, wr), st.cycle + 1, st.angle + rate * self.cycle_s, s, phase,
+                            demod), saturated
+
+    def time(self, st: CarrierState) -> float:
+        return st.cycle * self.cycle_s
