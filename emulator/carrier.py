@@ -74,7 +74,10 @@ def cycle_map(p: PlantParams, rate: float, ts: float, n: int) -> np.ndarray:
     aug = np.zeros((6, 6))
     aug[:4, :4] = resonator_matrix(p, rate)
     aug[2, 4] = aug[3, 5] = 1.0  # B: the forces drive the accelerations
-    ex = scipy.linalg.expm(aug * ts)
+    # expm of the balanced matrix D^-1 aug D, D = diag(1, 1, omega, omega, omega^2, omega^2) (entries ~omega
+    # instead of omega^2: ~10 fewer squarings, ~10x faster), then exp(aug ts) = D exp(D^-1 aug D ts) D^-1
+    d = np.array([1.0, 1.0, p.omega, p.omega, p.omega ** 2, p.omega ** 2])
+    ex = scipy.linalg.expm((aug * d[None, :] / d[:, None]) * ts) * d[:, None] / d[None, :]
     phi, gamma = ex[:4, :4], ex[:4, 4:]
     powers = np.empty((n + 1, 4, 4))  # Phi^0 .. Phi^n, by doubling
     powers[0] = np.eye(4)
@@ -84,18 +87,22 @@ def cycle_map(p: PlantParams, rate: float, ts: float, n: int) -> np.ndarray:
         cnt = min(filled, n + 1 - filled)
         powers[filled:filled + cnt] = (powers[filled - 1] @ phi) @ powers[:cnt]
         filled += cnt
-    markov = np.concatenate([powers[:n] @ gamma, np.zeros((1, 4, 2))])  # Phi^m Gamma, m < n; then 0
-    lag = np.arange(n)[:, None] - np.arange(n)[None, :]
-    resp = markov[np.where(lag >= 0, lag, n)]  # (n, n, 4, 2): response at the end of hold r to input i
+    markov = powers[:n] @ gamma  # Phi^m Gamma, m = 0 .. n-1: the response to one held sample, m holds later
     m = np.zeros((2 * n + 4, 4 + 2 * n))
     for row, axis in ((0, 0), (n, 1)):  # x rows, y rows
         m[row:row + n, :4] = powers[1:, axis, :]
-        m[row:row + n, 4:4 + n] = resp[:, :, axis, 0]
-        m[row:row + n, 4 + n:] = resp[:, :, axis, 1]
+        for col, inp in ((4, 0), (4 + n, 1)):
+            m[row:row + n, col:col + n] = _lower_toeplitz(markov[:, axis, inp])
     m[2 * n:, :4] = powers[n]
-    m[2 * n:, 4:4 + n] = resp[n - 1, :, :, 0].T
-    m[2 * n:, 4 + n:] = resp[n - 1, :, :, 1].T
+    m[2 * n:, 4:4 + n] = markov[::-1, :, 0].T
+    m[2 * n:, 4 + n:] = markov[::-1, :, 1].T
     return m
+
+
+def _lower_toeplitz(h: np.ndarray) -> np.ndarray:
+    """T[r, i] = h[r - i] for r >= i, else 0 (a view: windows of [0 .. 0, h] read backwards)."""
+    n = len(h)
+    return np.lib.stride_tricks.sliding_window_view(np.concatenate((np.zeros(n - 1), h)), n)[:, ::-1]
 
 
 def sine_fit(samples: np.ndarray, basis: np.ndarray) -> tuple[complex, complex]:
