@@ -233,8 +233,11 @@ def test_bench_quick_writes_json_lines_and_markdown(tmp_path):
     names = {ln["bench"] for ln in lines}
     assert {"machine", "codec", "plant_step", "controller_step", "lockstep_udp_multicast", "transport_rtt",
             "inprocess_virtual", "direct_calls", "socketcan"} <= names, names
+    models = {(ln["bench"], ln.get("model")) for ln in lines}
+    assert {("plant_step", "carrier"), ("direct_calls", "carrier")} <= models, models
     text = md.read_text()
     assert "nproc" in text and "python" in text and "numpy" in text
+    assert "carrier-resolved model" in text
 
 
 def test_port_logs_received_frames_after_answering_and_on_stop(tmp_path):
