@@ -24,9 +24,11 @@ electronics do what real ones do, at an ADC/DAC rate f_s = N x the control rate:
 The resonator is stepped exactly: within a cycle the input rate Omega is held (its mid-cycle value, as in
 :mod:`.gyro`) and the DAC holds each sample, so eq. 3 is linear time-invariant between samples and
 s_{j+1} = Phi s_j + Gamma u_j with Phi, Gamma from one matrix exponential.  The N ADC samples and the state
-at the end of the cycle are one linear map of (s_0, u_0..u_{N-1}), built once per input rate (cached) and
-applied with one matrix product per cycle.  The state goes in and out explicitly (chunked runs equal a
-whole one); the averaged model's truth z is reported as the osculating amplitudes of s on the NCO phase.
+at the end of the cycle are one linear map of (s_0, u_0..u_{N-1}), applied with one matrix product per
+cycle.  The map is built (~0.2 ms) at the points of a fine grid of input rates (RATE_GRID_RAD_S, cached)
+and interpolated linearly in between, to ~3e-15 relative: a rate profile costs one build per grid step
+crossed rather than one per cycle.  The state goes in and out explicitly (chunked runs equal a whole one);
+the averaged model's truth z is reported as the osculating amplitudes of s on the NCO phase.
 
 Everything is SI: rad/s, 1/s, s; displacements and forces in the units of eq. 3.
 """
@@ -45,7 +47,12 @@ from .electronics import ElectronicsParams
 from .gyro import Command, RateProfile
 from .plant import PlantParams, state_from_slow
 
-RATE_CACHE_SIZE = 8  # cycle maps kept for the last input rates (a piecewise-constant profile reuses them)
+# The cycle map is built exactly at input rates on a grid of this step [rad/s] and interpolated linearly in
+# between: the error is ~ (step * 2 k h)^2 / 8 relative (second derivative of the map in Omega), measured
+# 2.5e-13 at 1e-2 rad/s and scaling as step^2, so ~3e-15 here: at the rounding level of the map product
+# itself.  A rate ramp then costs one map build per 0.057 deg/s instead of one per cycle.
+RATE_GRID_RAD_S = 1e-3
+RATE_CACHE_SIZE = 8  # grid maps kept (a ramp needs two at a time; a profile that comes back reuses them)
 
 
 def resonator_matrix(p: PlantParams, rate: float) -> np.ndarray:
@@ -161,15 +168,26 @@ class CarrierGyroEmulator:
         self._v_forces = self._v[4:].reshape(2, n)
         self._trig = np.empty((3, 2 * n))  # cos, sin and phase of the NCO at self._times
 
-    def _map(self, rate: float) -> np.ndarray:
-        m = self._maps.get(rate)
+    def _map(self, i: int) -> np.ndarray:
+        """The exact cycle map at the grid rate i * RATE_GRID_RAD_S (cached)."""
+        m = self._maps.get(i)
         if m is None:
-            m = self._maps[rate] = cycle_map(self.plant, rate, self.ts, self.n)
+            m = self._maps[i] = cycle_map(self.plant, i * RATE_GRID_RAD_S, self.ts, self.n)
             if len(self._maps) > RATE_CACHE_SIZE:
                 self._maps.popitem(last=False)
         else:
-            self._maps.move_to_end(rate)
+            self._maps.move_to_end(i)
         return m
+
+    def apply_map(self, rate: float, v: np.ndarray) -> np.ndarray:
+        """(cycle map at ``rate`` [rad/s]) @ v: exact on the rate grid, linear between its two neighbours."""
+        x = rate / RATE_GRID_RAD_S
+        i = math.floor(x)
+        f = x - i
+        out = self._map(i) @ v
+        if f != 0.0:
+            out += f * (self._map(i + 1) @ v - out)
+        return out
 
     def initial_state(self, E: float, Q: float, theta: float, dphi: float) -> CarrierState:
         """The state whose osculating amplitudes at NCO phase 0 and nominal frequency are those of (E, Q,
@@ -200,7 +218,7 @@ class CarrierGyroEmulator:
         v = self._v
         v[:4] = st.s
         np.matmul(dac, trig[:2, :n], out=self._v_forces)  # (fx, fy) at mid-hold phases: the DAC samples
-        out = self._map(rate) @ v
+        out = self.apply_map(rate, v)
         samples = out[:2 * n].reshape(2, n)  # x_1..x_n, y_1..y_n: the ADC samples
         if self.adc_lsb > 0.0:
             samples = np.round(samples / self.adc_lsb) * self.adc_lsb

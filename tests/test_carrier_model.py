@@ -186,3 +186,22 @@ def test_chunked_run_equals_whole_run():
     for _ in range(35):
         part, _ = second.advance(part, cmd)
     assert part == st
+
+
+def test_rate_grid_interpolation_is_at_rounding_level():
+    """Between the grid rates the map is interpolated; against the map built at the rate itself the ADC
+    samples and the end state differ by < 1e-13 relative (bound ~3e-15; rounding of the products ~1e-15)."""
+    from hrg_emulator import carrier
+    n = 64
+    cg = CarrierGyroEmulator(TABLE1, ELEC, H, n)
+    rng = np.random.default_rng(2)
+    v = np.concatenate([[0.3, -0.2, 0.1 * TABLE1.omega, 0.25 * TABLE1.omega], rng.normal(0.0, 3e3, 2 * n)])
+    scale = np.concatenate([np.ones(2 * n), [1.0, 1.0, TABLE1.omega, TABLE1.omega]])
+    for rate in (0.0123456, math.radians(30.0) + 0.3 * carrier.RATE_GRID_RAD_S, -1.7):
+        exact = cycle_map(TABLE1, rate, H / n, n) @ v
+        err = np.max(np.abs(cg.apply_map(rate, v) - exact) / scale) / np.max(np.abs(exact[:2 * n]))
+        assert err < 1e-13, f"rate {rate}: {err:.1e}"
+    # and the grid is fine enough to matter: a map at the neighbouring grid rate is far off
+    i = math.floor(0.0123456 / carrier.RATE_GRID_RAD_S)
+    off = cycle_map(TABLE1, i * carrier.RATE_GRID_RAD_S, H / n, n) @ v - cycle_map(TABLE1, 0.0123456, H / n, n) @ v
+    assert np.max(np.abs(off[:2 * n])) > 1e3 * 1e-13 * np.max(np.abs(v[:2]))
