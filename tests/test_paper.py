@@ -134,12 +134,14 @@ def test_improved_compensation_beats_drift_by_100x_and_stays_below_001_deg_h(imp
     assert cs.fl_withheld == 0
 
 
-def test_angle_readout_follows_the_input_angle(improved_estimates):
+@pytest.mark.parametrize("model", ["averaged", "carrier"])
+def test_angle_readout_follows_the_input_angle(improved_estimates, model):
+    """Over > 300 deg of a rate profile (ramps of 6 deg/s^2 to 30 deg/s and back), on either plant model."""
     est = {f"controller.estimates.{k}": v for k, v in improved_estimates.items()}
     prof = [[S, 0.0], [S + 5, 30.0], [S + 15, 30.0], [S + 20, -10.0]]
     c, e, _ = run_direct({"controller.startup_s": S, "controller.startup_gain": STARTUP_GAIN, "controller.theta_hold_until_s": 0.0, "run.duration_s": S + 25,
                           "controller.Q_cmd": 0.0, "controller.compensation": "improved", "plant.rate_profile": prof,
-                          **est})
+                          "plant.model": model, **est})
     m = c["t"] >= S
     readout = np.degrees(c["angle"][m] - c["angle"][m][0])
     truth = np.degrees(e["input_angle"][m] - e["input_angle"][m][0])
