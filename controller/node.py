@@ -79,8 +79,8 @@ class ControllerNode:
                     break
                 codec, msg = got
                 if codec is self.contract.pickoff:
-                    heard, limit = time.monotonic(), self.silence_timeout
                     self._on_pickoff(msg)
+                    heard, limit = time.monotonic(), self.silence_timeout
                 elif codec is self.contract.status:
                     heard = time.monotonic()
                     if self._on_status(msg):
@@ -106,6 +106,8 @@ class ControllerNode:
         return v["Mode"] == MODE_DONE
 
     def _on_pickoff(self, msg: can.Message) -> None:
+        """Decode, step, encode, send; only then what the reply does not need (the command as the wire
+        carries it, for the next step; trace; telemetry), while the emulator steps the plant."""
         try:
             v = self.contract.pickoff.decode(msg)
         except FrameError:

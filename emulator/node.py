@@ -39,6 +39,7 @@ from .gyro import SAFE_COMMAND, Command, GyroEmulator, GyroState
 # imports take ~1 s on the 2-core reference machine; this leaves a wide margin for a loaded CI host).
 STARTUP_TIMEOUT_S = 30.0
 DONE_REPEATS = 3  # HRG_STATUS Mode DONE is sent this many times at the end, to survive a lost frame
+_new = tuple.__new__
 
 
 class PeerSilent(Exception):
@@ -105,14 +106,12 @@ class EmulatorNode:
         return self.contract.pickoff.encode(
             {"Counter": k % self.counter_mod, "Cx": cx, "Sx": sx, "Cy": cy, "Sy": sy})
 
-    def _send_pickoff(self, k: int) -> can.Message:
-        """Send pickoff k (unless a fault drops it) and return the frame, for re-sending."""
-        frame = self._pickoff_frame(k)
+    def _send_pickoff(self, k: int, frame: can.Message) -> None:
+        """Send pickoff k (unless a fault drops it)."""
         if k in self.drop_pickoff:
             self.counts.dropped_by_fault += 1
         else:
             self.port.send(frame)
-        return frame
 
     def _status_frame(self, mode: int) -> can.Message:
         c = self.counts
@@ -142,7 +141,8 @@ class EmulatorNode:
             self.counts.bad += 1
             self.faults |= FAULT_BAD_FRAME
             return True
-        return int(v["CounterEcho"]), Command(v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"], v["NcoFreqOffset"])
+        # on the critical path: tuple.__new__ is Command(...) without its Python-level __new__
+        return int(v["CounterEcho"]), _new(Command, (v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"], v["NcoFreqOffset"]))
 
     # -- schedules ------------------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
@@ -197,17 +197,24 @@ class EmulatorNode:
             self.faults |= FAULT_SATURATED
 
     def _run_lockstep(self) -> None:
+        """Only the reply's work lies between receiving forcer k and sending pickoff k+1 (plant step, sense,
+        encode); the periodic work of cycle k (trace, HRG_STATUS, progress) is done after pickoff k is
+        sent, while the controller computes."""
         t_wall0 = time.perf_counter()
         cmd = SAFE_COMMAND
+        frame = self._pickoff_frame(0)
+        last = self.cycles - 1
         for k in range(self.cycles):
+            self._send_pickoff(k, frame)
             self._periodic(k, cmd, t_wall0)
-            cmd = self._exchange(k)
+            cmd = self._exchange(k, frame)
             self._advance(cmd)
+            if k < last:
+                frame = self._pickoff_frame(k + 1)
         self._record(cmd)
 
-    def _exchange(self, k: int) -> Command:
-        """Send pickoff k and return the forcer command that echoes it, re-sending on silence."""
-        frame = self._send_pickoff(k)
+    def _exchange(self, k: int, frame: can.Message) -> Command:
+        """The forcer command that echoes pickoff k (sent already as ``frame``), re-sending on silence."""
         want = k % self.echo_mod
         drop = k in self.drop_forcer
         limit = STARTUP_TIMEOUT_S if k == 0 else self.silence_timeout
@@ -254,7 +261,7 @@ class EmulatorNode:
                     self.faults |= FAULT_LATE
             answer = None
             self._periodic(k, applied, t_start)
-            self._send_pickoff(k)
+            self._send_pickoff(k, self._pickoff_frame(k))
             want = k % self.echo_mod
             deadline = tick + h
             while True:
