@@ -9,6 +9,9 @@ estimation and compensation mode.
              + f_qs^FL                                                   drift compensation (eq. 19)
     phi'   = -K_Li [ Li + 1/(2 tau_Li) int(Li) ]                         PLL (:mod:`.pll`)
 
+each the PI law of :mod:`.pi`, inlined in :func:`step` (integral a forward sum: cycle k's command uses
+cycle k's error).
+
 The signs give negative feedback with the averaged dynamics (E' ~ -(a/w) f_as cos dphi,
 Q' ~ (a/w) f_qc cos dphi, th' ~ -a f_qs cos dphi / (2 w sqrt(E^2-Q^2)), dphi' ~ nu; :mod:`.model`).  The
 pattern-frame forces are rotated into x/y by the *tracked* pattern angle (shared/docs/equations.md, note 8).
@@ -33,8 +36,8 @@ from hrg_wire import conventions
 from . import compensation, observer
 from .model import ModelParams
 from .observer import LeastSquares, ObserverGains, Sample
-from .pi import PIGains, pi_step
-from .pll import pll_step
+from .pi import PIGains
+from .pll import LI_CMD
 
 # Table 1 of Pi & Bang (2013).
 TABLE1_AMPLITUDE = PIGains(K=2e5, tau=1.7)
@@ -44,6 +47,7 @@ TABLE1_OMEGA = 2 * math.pi * 7412.0
 TABLE1_MODEL = ModelParams(omega=TABLE1_OMEGA, inv_tau=TABLE1_OMEGA / (2 * 1e5))
 
 INF = math.inf
+TWO_PI = 2.0 * math.pi
 ESTIMATORS = ("off", "paper", "improved")
 COMPENSATIONS = ("off", "paper", "improved")
 JOINT_SOLVE_EVERY = 50  # cycles between solves of the joint estimator's normal equations
@@ -90,7 +94,7 @@ class ControllerState(NamedTuple):
     cycles: int = 0        # samples processed
     p_hat: tuple[float, float, float, float] | None = None   # (omega_c, omega_s, tau_c, tau_s) estimate
     joint: LeastSquares | None = None                        # improved estimator's normal equations
-    prev: Sample | None = None                               # last sample
+    prev: Sample | None = None                               # last sample (estimators, improved compensation)
     last_out: "Output | None" = None                         # last command (unquantised)
     fl_withheld: int = 0   # cycles where the compensation could not be computed
 
@@ -123,61 +127,78 @@ def _within(t: float, window: tuple[float, float]) -> bool:
     return window[0] <= t < window[1]
 
 
+# The hot path builds its NamedTuples with tuple.__new__ (what their generated __new__ does, without the
+# Python-level call): ~0.1-0.3 us less per tuple, three tuples a cycle.
+_new = tuple.__new__
+
+
 def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: float, sy: float,
          applied: Output | None = None) -> tuple[ControllerState, Output, Readout]:
     """One control cycle on one pickoff sample; ``applied`` is the command of the last cycle as the
     electronics received it (default: as computed)."""
     v = conventions.slow_variables(cx, sx, cy, sy)
+    E, Q, Li = v.E, v.Q, v.Li
     raw = conventions.pattern_angle(v)
     theta = raw if s.cycles == 0 else conventions.track_angle(raw, s.theta)
     dphi = conventions.phase_error(v)
-    cur = Sample((complex(cx, sx), complex(cy, sy)), v.E, v.Q, theta)
-    t = s.cycles * p.dt - p.startup_s          # time of this sample after the start-up stage
+    dt = p.dt
+    t = s.cycles * dt - p.startup_s          # time of this sample after the start-up stage
     p_hat = s.p_hat if s.p_hat is not None else tuple(p.initial_estimates)
     joint = s.joint
+    # the sample in the estimators' form: kept only for the estimators and the improved compensation
+    cur = Sample((complex(cx, sx), complex(cy, sy)), E, Q, theta) \
+        if p.estimator != "off" or p.compensation == "improved" else None
 
     # -- estimation over the last cycle [t - dt, t] ------------------------------------------------------
-    last = applied if applied is not None else s.last_out
-    if s.prev is not None and last is not None and t > 0.0:
-        t_mid = t - 0.5 * p.dt
-        w = (complex(last.fxc, last.fxs), complex(last.fyc, last.fys))
-        nu = 2.0 * math.pi * last.nco_hz
-        if p.estimator == "paper":
-            p_hat = observer.paper_step(p.model, p.observer_gains, p_hat, s.prev, cur, w, nu, p.dt,
-                                        _within(t_mid, p.omega_window), _within(t_mid, p.tau_window))
-        elif p.estimator == "improved" and _within(t_mid, p.improved_window):
-            joint = observer.joint_step(p.model, joint or LeastSquares.empty(), s.prev, cur, w, nu, p.dt,
-                                        math.exp(-p.dt / p.forgetting_s))
-            if joint.samples % JOINT_SOLVE_EVERY == 0 or not _within(t_mid + p.dt, p.improved_window):
-                est, _ = observer.joint_solve(joint)
-                if all(math.isfinite(x) for x in est):
-                    p_hat = tuple(float(x) for x in est)
+    if p.estimator != "off":
+        last = applied if applied is not None else s.last_out
+        if s.prev is not None and last is not None and t > 0.0:
+            t_mid = t - 0.5 * dt
+            w = (complex(last.fxc, last.fxs), complex(last.fyc, last.fys))
+            nu = TWO_PI * last.nco_hz
+            if p.estimator == "paper":
+                p_hat = observer.paper_step(p.model, p.observer_gains, p_hat, s.prev, cur, w, nu, dt,
+                                            _within(t_mid, p.omega_window), _within(t_mid, p.tau_window))
+            elif p.estimator == "improved" and _within(t_mid, p.improved_window):
+                joint = observer.joint_step(p.model, joint or LeastSquares.empty(), s.prev, cur, w, nu, dt,
+                                            math.exp(-dt / p.forgetting_s))
+                if joint.samples % JOINT_SOLVE_EVERY == 0 or not _within(t_mid + dt, p.improved_window):
+                    est, _ = observer.joint_solve(joint)
+                    if all(math.isfinite(x) for x in est):
+                        p_hat = tuple(float(x) for x in est)
 
-    # -- loops ---------------------------------------------------------------------------------------------
+    # -- loops: the PI law of eq. 15, inlined ------------------------------------------------------------
     amp, quad = p.amplitude, p.quadrature
+    K_E, tau_E, K_Q, tau_Q = amp.K, amp.tau, quad.K, quad.tau
     i_E, i_Q, i_theta = s.i_E, s.i_Q, s.i_theta
-    e_E, e_Q, e_th = v.E - p.E_cmd, v.Q - p.Q_cmd, theta - p.theta_cmd
-    if t < 0.0 and p.startup_gain != 1.0:
-        amp, quad = PIGains(amp.K * p.startup_gain, amp.tau), PIGains(quad.K * p.startup_gain, quad.tau)
-    elif t >= 0.0 and t - p.dt < 0.0 and p.startup_gain != 1.0 and s.cycles > 0:
-        # end of the start-up stage: bumpless transfer to the nominal gains (same command this cycle)
+    e_E, e_Q, e_th = E - p.E_cmd, Q - p.Q_cmd, theta - p.theta_cmd
+    if p.startup_gain != 1.0:
         r = p.startup_gain
-        i_E = r * i_E + 2.0 * amp.tau * e_E * (r - 1.0)
-        i_Q = r * i_Q + 2.0 * quad.tau * e_Q * (r - 1.0)
-        i_theta = r * i_theta + 2.0 * quad.tau * e_th * (r - 1.0)
-    f_as, i_E = pi_step(amp, i_E, e_E, p.dt)
-    u_q, i_Q = pi_step(quad, i_Q, e_Q, p.dt)
-    f_qc = -u_q
+        if t < 0.0:
+            K_E, K_Q = K_E * r, K_Q * r
+        elif t - dt < 0.0 and s.cycles > 0:
+            # end of the start-up stage: bumpless transfer to the nominal gains (same command this cycle)
+            i_E = r * i_E + 2.0 * tau_E * e_E * (r - 1.0)
+            i_Q = r * i_Q + 2.0 * tau_Q * e_Q * (r - 1.0)
+            i_theta = r * i_theta + 2.0 * tau_Q * e_th * (r - 1.0)
+    i_E = i_E + e_E * dt
+    f_as = K_E * (e_E + i_E / (2.0 * tau_E))
+    i_Q = i_Q + e_Q * dt
+    f_qc = -(K_Q * (e_Q + i_Q / (2.0 * tau_Q)))
     if p.theta_hold and t < p.theta_hold_until_s:
-        f_qs, i_theta = pi_step(quad, i_theta, e_th, p.dt)
+        i_theta = i_theta + e_th * dt
+        f_qs = K_Q * (e_th + i_theta / (2.0 * tau_Q))
     else:
         f_qs = 0.0
-    nco_hz, i_Li = pll_step(p.pll, s.i_Li, v.Li, p.dt)
+    pll = p.pll
+    e_Li = Li - LI_CMD
+    i_Li = s.i_Li + e_Li * dt
+    nco_hz = -(pll.K * (e_Li + i_Li / (2.0 * pll.tau))) / TWO_PI
 
     f_fl, withheld = 0.0, s.fl_withheld
     if p.compensation != "off" and t >= p.compensation_from_s:
         if p.compensation == "paper":
-            fl = compensation.fl_paper(p.model, v.E, v.Q, theta, dphi, p_hat)
+            fl = compensation.fl_paper(p.model, E, Q, theta, dphi, p_hat)
             if fl is None:
                 withheld += 1
             else:
@@ -188,23 +209,25 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
             z = cur.z
             if s.prev is not None:
                 z = (1.5 * z[0] - 0.5 * s.prev.z[0], 1.5 * z[1] - 0.5 * s.prev.z[1])
-            if t - p.dt < p.compensation_from_s:
+            if t - dt < p.compensation_from_s:
                 # switching on: the PI integrators carry what the linearisation now provides; hand it over
                 # bumplessly (the same total command this cycle)
-                ff = compensation.linearising_forces(p.model, z, v.E, v.Q, theta, p_hat, 0.0, 0.0)
+                ff = compensation.linearising_forces(p.model, z, E, Q, theta, p_hat, 0.0, 0.0)
                 if ff is not None:
-                    i_E -= 2.0 * amp.tau * ff[0] / amp.K
-                    i_Q += 2.0 * quad.tau * ff[1] / quad.K
+                    i_E -= 2.0 * tau_E * ff[0] / K_E
+                    i_Q += 2.0 * tau_Q * ff[1] / K_Q
                     f_as -= ff[0]
                     f_qc -= ff[1]
-            lin = compensation.linearising_forces(p.model, z, v.E, v.Q, theta, p_hat, f_as, f_qc)
+            lin = compensation.linearising_forces(p.model, z, E, Q, theta, p_hat, f_as, f_qc)
             if lin is None:
                 withheld += 1
             else:
                 f_as, f_qc, f_fl = lin
                 f_qs += f_fl
 
-    out = Output(*conventions.forces_xy(theta, f_as, f_qc, f_qs), nco_hz)
-    state = ControllerState(i_E, i_Q, i_Li, i_theta, theta, s.cycles + 1, p_hat, joint, cur, out, withheld)
-    readout = Readout(v.E, v.Q, v.Li, theta, dphi, -theta / p.angular_gain, *p_hat, f_fl)
+    fxc, fxs, fyc, fys = conventions.forces_xy(theta, f_as, f_qc, f_qs)
+    out = _new(Output, (fxc, fxs, fyc, fys, nco_hz))
+    state = _new(ControllerState, (i_E, i_Q, i_Li, i_theta, theta, s.cycles + 1, p_hat, joint, cur, out, withheld))
+    wc, ws, tc, ts = p_hat
+    readout = _new(Readout, (E, Q, Li, theta, dphi, -theta / p.angular_gain, wc, ws, tc, ts, f_fl))
     return state, out, readout

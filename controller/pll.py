@@ -3,19 +3,10 @@
     phi_dot = -K_Li [ Li - Li_cmd + 1/(2 tau_Li) integral(Li - Li_cmd) dt ],   Li_cmd = 0
 
 Li = sqrt(E^2 - Q^2) sin(2 dphi) and dphi' = nu + ... (plant (A1)), so the minus sign is negative
-feedback.  phi_dot is in rad/s; the wire carries Hz (HRG_FORCER.NcoFreqOffset), hence the 2 pi.
+feedback.  phi_dot is in rad/s; the wire carries Hz (HRG_FORCER.NcoFreqOffset), hence the 2 pi.  The law
+(the PI law of :mod:`.pi`) is applied, inlined, in :func:`.loops.step`.
 """
 
 from __future__ import annotations
 
-import math
-
-from .pi import PIGains, pi_step
-
 LI_CMD = 0.0  # eq. 15 (shared/docs/equations.md, note 5)
-
-
-def pll_step(g: PIGains, integral: float, li: float, dt: float) -> tuple[float, float]:
-    """(NCO offset [Hz], new integral) for a measured Li."""
-    u, integral = pi_step(g, integral, li - LI_CMD, dt)
-    return -u / (2.0 * math.pi), integral
