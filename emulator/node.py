@@ -9,7 +9,9 @@ the HRG_FORCER frame that echoes k.  The two schedules differ only in the clock:
   run is deterministic and survives frame loss.
 - **realtime** (wall clock): pickoff k goes out at t0 + k h; the command applied over cycle k is the answer
   to pickoff k-1 that arrived before tick k (one cycle of transport delay, as on real hardware).  Answers
-  after their deadline are counted late, cycles without one missing (the previous command is held).
+  after their deadline are counted late, cycles without one missing (the previous command is held) --
+  from the controller's first answer on; the ticks before it, while the controller process starts, are
+  counted apart (``startup_unanswered``), so that missing and late describe the steady state.
 
 Frames that do not decode, unknown ids and stale counters are counted, logged and ignored.  A controller
 silent for ``run.silence_timeout_s`` puts the electronics in the safe state (forcers off, HRG_STATUS
@@ -57,6 +59,7 @@ class FrameCounts:
     missing: int = 0
     dropped_by_fault: int = 0
     telemetry: int = 0
+    startup_unanswered: int = 0  # realtime: ticks before the controller's first answer
 
 
 TRACE_NAMES = ("t", "Cx", "Sx", "Cy", "Sy", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz", "input_angle")
@@ -99,6 +102,8 @@ class EmulatorNode:
         self.faults = 0
         self.error: str | None = None
         self.wall_s = 0.0
+        self._started_at = 0.0                   # realtime: monotonic start of the run (start-up timeout)
+        self._answered_at: float | None = None   # realtime: when the controller last answered
 
     # -- frames ---------------------------------------------------------------------------------------
     def _pickoff_frame(self, k: int) -> can.Message:
@@ -148,10 +153,7 @@ class EmulatorNode:
     def run(self) -> dict[str, Any]:
         t0 = time.perf_counter()
         try:
-            if self.mode == "lockstep":
-                self._run_lockstep()
-            else:
-                self._run_realtime()
+            self._run_cycles()
             self._send_status(MODE_DONE, DONE_REPEATS)
         except PeerSilent as exc:
             self.error = str(exc)
@@ -196,25 +198,38 @@ class EmulatorNode:
             self.saturated_cycles += 1
             self.faults |= FAULT_SATURATED
 
-    def _run_lockstep(self) -> None:
-        """Only the reply's work lies between receiving forcer k and sending pickoff k+1 (plant step, sense,
-        encode); the periodic work of cycle k (trace, HRG_STATUS, progress) is done after pickoff k is
-        sent, while the controller computes."""
+    def _run_cycles(self) -> None:
+        """Both schedules: cycle k sends pickoff k, does the periodic work of cycle k (trace, HRG_STATUS,
+        progress) while the controller computes, steps the plant over the cycle with the command for cycle
+        k and senses and encodes pickoff k+1 at once.  They differ only in the clock, i.e. in where the
+        command comes from: lockstep waits for the forcer frame echoing k (re-sending pickoff k on
+        silence), so only the reply's work (plant step, sense, encode) lies between receiving forcer k and
+        sending pickoff k+1; realtime waits for tick k = t0 + k h and applies the answer to pickoff k-1
+        that arrived before it (the last command held if none did)."""
+        realtime = self.mode == "realtime"
+        h = self.gyro.cycle_s
         t_wall0 = time.perf_counter()
-        cmd = SAFE_COMMAND
+        t_start = t_wall0 + 0.05   # realtime: tick 0
+        self._started_at = time.monotonic()
+        cmd = applied = SAFE_COMMAND   # the command applied over the last cycle / over this one
         frame = self._pickoff_frame(0)
         last = self.cycles - 1
         for k in range(self.cycles):
+            if realtime:
+                applied = self._command_at_tick(k, t_start + k * h, cmd)
             self._send_pickoff(k, frame)
             self._periodic(k, cmd, t_wall0)
-            cmd = self._exchange(k, frame)
+            cmd = applied if realtime else self._exchange(k, frame)
             self._advance(cmd)
             if k < last:
                 frame = self._pickoff_frame(k + 1)
+        if realtime:  # the run lasts its simulated time: up to tick N, where the last state is
+            self._command_at_tick(self.cycles, t_start + self.cycles * h, cmd)
         self._record(cmd)
 
     def _exchange(self, k: int, frame: can.Message) -> Command:
-        """The forcer command that echoes pickoff k (sent already as ``frame``), re-sending on silence."""
+        """Lockstep: the forcer command that echoes pickoff k (sent already as ``frame``), re-sending on
+        silence."""
         want = k % self.echo_mod
         drop = k in self.drop_forcer
         limit = STARTUP_TIMEOUT_S if k == 0 else self.silence_timeout
@@ -243,49 +258,47 @@ class EmulatorNode:
                 self.counts.resent += 1
             next_resend = now + self.resend_timeout
 
-    def _run_realtime(self) -> None:
-        h = self.gyro.cycle_s
-        applied = SAFE_COMMAND
-        answer: Command | None = None
-        t_start = time.perf_counter() + 0.05
-        answered_at = time.monotonic()
-        limit = STARTUP_TIMEOUT_S
-        for k in range(self.cycles):
-            tick = t_start + k * h
-            _sleep_until(tick)
-            if k > 0:
-                if answer is not None:
-                    applied = answer
-                else:
-                    self.counts.missing += 1
-                    self.faults |= FAULT_LATE
-            answer = None
-            self._periodic(k, applied, t_start)
-            self._send_pickoff(k, self._pickoff_frame(k))
-            want = k % self.echo_mod
-            deadline = tick + h
-            while True:
-                remaining = deadline - time.perf_counter()
-                if remaining <= 0:
-                    break
-                got = self._receive(remaining)
-                if isinstance(got, tuple):
-                    counter, cmd = got
-                    if counter == want and answer is None:
-                        if k in self.drop_forcer:
-                            self.drop_forcer.discard(k)
-                            self.counts.dropped_by_fault += 1
-                            continue
-                        answer = cmd
-                        answered_at = time.monotonic()
-                        limit = self.silence_timeout
-                    else:
-                        self.counts.late += 1
-                        self.faults |= FAULT_LATE
-            if time.monotonic() - answered_at > limit:
-                raise PeerSilent(f"controller silent for {time.monotonic() - answered_at:.1f} s at cycle {k}")
-            self._advance(applied)
-        self._record(applied)
+    def _command_at_tick(self, k: int, tick: float, held: Command) -> Command:
+        """Realtime: receive until wall time ``tick`` (tick k); the command for cycle k is the answer to
+        pickoff k-1 received by then, else ``held``.
+
+        Any other answer (to an older pickoff, or a repeat) is late.  A tick without an answer is missing
+        once the controller has answered at all; before its first answer (its process still starting) it
+        is counted apart, as startup_unanswered, so that missing and late measure the steady state."""
+        want = (k - 1) % self.echo_mod
+        answer = None
+        while True:
+            remaining = tick - time.perf_counter()
+            if remaining <= 0.0:
+                break
+            got = self._receive(remaining)
+            if not isinstance(got, tuple):
+                continue
+            self._answered_at = time.monotonic()
+            counter, cmd = got
+            if k > 0 and counter == want and answer is None:
+                if k - 1 in self.drop_forcer:
+                    self.drop_forcer.discard(k - 1)
+                    self.counts.dropped_by_fault += 1
+                    continue
+                answer = cmd
+            else:
+                self.counts.late += 1
+                self.faults |= FAULT_LATE
+        if k == 0 or k == self.cycles:
+            pass  # no command is due at tick 0, none is applied after tick N
+        elif answer is not None:
+            held = answer
+        elif self._answered_at is not None:
+            self.counts.missing += 1
+            self.faults |= FAULT_LATE
+        else:
+            self.counts.startup_unanswered += 1
+        heard, limit = ((self._started_at, STARTUP_TIMEOUT_S) if self._answered_at is None else
+                        (self._answered_at, self.silence_timeout))
+        if time.monotonic() - heard > limit:
+            raise PeerSilent(f"controller silent for {time.monotonic() - heard:.1f} s at cycle {k}")
+        return held
 
     # -- results --------------------------------------------------------------------------------------
     def results(self) -> dict[str, Any]:
@@ -307,16 +320,6 @@ class EmulatorNode:
                       "dphi_deg": math.degrees(conventions.phase_error(v))},
             "error": self.error,
         }
-
-
-def _sleep_until(t: float) -> None:
-    """Sleep to wall time t (perf_counter), the last 1 ms spinning for accuracy."""
-    while True:
-        left = t - time.perf_counter()
-        if left <= 0:
-            return
-        if left > 1e-3:
-            time.sleep(left - 1e-3)
 
 
 def stderr_progress(text: str) -> None:

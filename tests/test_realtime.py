@@ -1,0 +1,65 @@
+"""Real-time schedule of the emulator node: what it counts as start-up, missing and late."""
+
+import itertools
+import os
+import threading
+
+import can
+
+from hrg_emulator.cli import build_gyro
+from hrg_emulator.config import resolve_emulator
+from hrg_emulator.node import EmulatorNode
+from hrg_wire.contract import Contract
+
+_channels = itertools.count()
+
+
+def run_with_scripted_controller(flat: dict, answer) -> dict:
+    """The emulator node in real time against a scripted controller on a virtual bus: for each pickoff
+    counter k it sends the forcer frames echoing the counters ``answer(k)`` returns (none, k, k twice, an
+    older one...)."""
+    channel = f"hrg-rt-test-{os.getpid()}-{next(_channels)}"
+    cfg = resolve_emulator(flat)
+    emu_bus, ctl_bus = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
+    contract = Contract.load()
+    stop = threading.Event()
+
+    def controller():
+        while not stop.is_set():
+            msg = ctl_bus.recv(0.05)
+            if msg is None or msg.arbitration_id != contract.pickoff.frame_id:
+                continue
+            for echo in answer(int(contract.pickoff.decode(msg)["Counter"])):
+                ctl_bus.send(contract.forcer.encode({"CounterEcho": echo, "Fxc": 0.0, "Fxs": 0.0, "Fyc": 0.0,
+                                                     "Fys": 0.0, "NcoFreqOffset": 0.0}))
+
+    th = threading.Thread(target=controller, daemon=True)
+    th.start()
+    try:
+        gyro, state = build_gyro(cfg)
+        return EmulatorNode(emu_bus, contract, gyro, state, cfg).run()
+    finally:
+        stop.set()
+        th.join(5)
+        emu_bus.shutdown()
+        ctl_bus.shutdown()
+
+
+def test_ticks_before_the_first_answer_are_start_up_not_misses():
+    """The controller answers from pickoff 100 on (before: its process starting), never pickoffs 150 and
+    151, pickoff 200 twice and, with pickoff 250, pickoff 240 once more.  Ticks 1..100 have no answer to
+    apply: start-up.  After the first answer, ticks 151 and 152 are missing and the repeat and the old
+    answer are late."""
+    def answer(k):
+        if k < 100 or k in (150, 151):
+            return []
+        return {200: [200, 200], 250: [250, 240]}.get(k, [k])
+
+    r = run_with_scripted_controller({"run.mode": "realtime", "run.cycle_hz": 200.0, "run.duration_s": 2.0},
+                                     answer)
+    f = r["frames"]
+    assert r["error"] is None and r["cycles"] == 400
+    assert f["startup_unanswered"] >= 100
+    assert f["missing"] >= 2 and f["late"] >= 2
+    # the start-up ticks are not among the misses (the scripted controller answers within its 5 ms cycle)
+    assert f["missing"] < 100, f
