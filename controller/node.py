@@ -22,7 +22,7 @@ import can
 import numpy as np
 
 from hrg_wire.contract import MODE_DONE, MODE_SAFE, Contract, FrameError
-from hrg_wire.port import Port
+from hrg_wire.port import Port, cycle_loop
 from hrg_wire.trace import Trace
 
 from .loops import ControllerParams, ControllerState, Output, Readout, step
@@ -51,6 +51,7 @@ class ControllerNode:
         self.params = params
         self.state = ControllerState()
         self.silence_timeout = cfg["run.silence_timeout_s"]
+        self.realtime = cfg["run.mode"] == "realtime"
         self.counts = FrameCounts()
         self.trace = Trace(TRACE_NAMES, cfg["run.cycle_hz"], cfg["run.trace_hz"])
         tele_us = contract.telemetry.cycle_us
@@ -69,27 +70,33 @@ class ControllerNode:
 
     def run(self) -> dict[str, Any]:
         t0 = time.perf_counter()
-        limit = STARTUP_TIMEOUT_S
-        heard = time.monotonic()
         try:
-            while True:
-                got = self.port.recv(limit - (time.monotonic() - heard))
-                if got is None:
-                    self.error = f"electronics silent for {time.monotonic() - heard:.1f} s"
-                    break
-                codec, msg = got
-                if codec is self.contract.pickoff:
-                    self._on_pickoff(msg)
-                    heard, limit = time.monotonic(), self.silence_timeout
-                elif codec is self.contract.status:
-                    heard = time.monotonic()
-                    if self._on_status(msg):
-                        break
-                else:
-                    self.counts.unknown_id += 1
+            with cycle_loop():
+                self._serve()
         finally:
             self.wall_s = time.perf_counter() - t0
         return self.results()
+
+    def _serve(self) -> None:
+        """Answer pickoff frames until HRG_STATUS ends the run or the emulator falls silent; in real time
+        it polls once the emulator has sent its first pickoff (:class:`hrg_wire.port.Port`)."""
+        limit = STARTUP_TIMEOUT_S
+        heard = time.monotonic()
+        while True:
+            got = self.port.recv(limit - (time.monotonic() - heard), self.realtime and self.last_counter is not None)
+            if got is None:
+                self.error = f"electronics silent for {time.monotonic() - heard:.1f} s"
+                return
+            codec, msg = got
+            if codec is self.contract.pickoff:
+                self._on_pickoff(msg)
+                heard, limit = time.monotonic(), self.silence_timeout
+            elif codec is self.contract.status:
+                heard = time.monotonic()
+                if self._on_status(msg):
+                    return
+            else:
+                self.counts.unknown_id += 1
 
     def _on_status(self, msg: can.Message) -> bool:
         """True when the run is over."""

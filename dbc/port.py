@@ -6,6 +6,11 @@ rather than counted as unexpected (the bus :mod:`hrg_wire.bus` opens drops them 
 other buses may not).  Every frame sent and every frame received from the peer goes to the optional
 ``can.Listener`` (a ``can.Logger``), stamped with the wall-clock time.
 
+In real time, while its peer runs, a node polls for the next frame instead of sleeping
+(``recv(poll=True)``): the next frame is due within a cycle, and a sleeping process is woken late.  In
+lock-step the next frame is due within a round trip, which the bus's own polling covers (and polling on
+would take the CPUs from parallel runs).
+
 Logging is kept off the lock-step critical path: a received frame is handed to the logger just after this
 node's next send (or at its next receive, or when the logger is stopped), so the log has every frame, in the
 same order and with the same time stamps, but the node answers first.
@@ -13,11 +18,25 @@ same order and with the same time stamps, but the node answers first.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import gc
+import sys
 import time
+from typing import Iterator
 
 import can
 
 from .contract import Codec, Contract
+
+
+# Longest single bus receive while polling (Port.recv poll=True): below the bus's default polling time
+# (hrg_wire.bus.DEFAULT_SPIN_US, 300 us), so that the bus polls through it.  Why poll at all: a process
+# sleeping between frames is woken late, sometimes by milliseconds, on the reference VM.  Real time,
+# steady-state ticks missed, 4 alternating pairs of 10 s runs: 1 kHz 1.3-21 % sleeping between frames,
+# 0.6-0.9 % polling; 2 kHz 3.3-35 % -> 1.1-1.6 %; 4 kHz (the bus's 300 us of polling already span the
+# 250 us cycle) 2.5-3.7 % -> 1.4-3.6 %.
+POLL_SLICE_S = 200e-6
 
 
 class Port:
@@ -43,15 +62,23 @@ class Port:
                 self.flush_log()
             self.logger.on_message_received(msg)
 
-    def recv(self, timeout: float) -> tuple[Codec | None, can.Message] | None:
+    def recv(self, timeout: float, poll: bool = False) -> tuple[Codec | None, can.Message] | None:
         """The next frame from the peer within ``timeout`` seconds, with its codec (None: not in the
-        contract, or an error/remote frame); None on timeout."""
+        contract, or an error/remote frame); None on timeout.
+
+        ``poll``: the peer is running, a frame is due within a cycle: keep the bus polling up to the
+        timeout instead of sleeping, by receiving in slices of :data:`POLL_SLICE_S`, each of which the bus
+        polls through before it would sleep (:mod:`hrg_wire.bus`, ``spin_us``; where the bus does not
+        poll, or has suspended polling under CPU contention, a slice is a short sleep)."""
         if self._unlogged:
             self.flush_log()
         deadline = time.monotonic() + max(timeout, 0.0)
         while True:
-            msg = self.bus.recv(timeout=max(deadline - time.monotonic(), 0.0))
+            left = max(deadline - time.monotonic(), 0.0)
+            msg = self.bus.recv(timeout=POLL_SLICE_S if poll and left > POLL_SLICE_S else left)
             if msg is None:
+                if poll and left > POLL_SLICE_S:
+                    continue
                 return None
             if msg.arbitration_id in self.own_ids and not msg.is_error_frame:
                 self.echo += 1
@@ -83,3 +110,44 @@ def _flush_before_stop(logger: can.Listener, port: Port) -> None:
         stop()
 
     logger.stop = stop_after_flush  # type: ignore[method-assign]
+
+
+# Timer slack (Linux prctl): how late the kernel may end a timed wait to batch wake-ups; 50 us by default.
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
+CYCLE_TIMER_SLACK_NS = 1000
+
+
+@contextlib.contextmanager
+def cycle_loop() -> Iterator[None]:
+    """What a node's cycle loop runs under (both nodes, both schedules), undone on exit:
+
+    - the cyclic garbage collector paused: in a node its collections took 0.3-1.2 ms each (several per
+      20 s run), more than a 4 kHz cycle; the nodes make no reference cycles per cycle (checked: the
+      unreachable objects found after a run do not grow with its length), so memory does not grow;
+    - on Linux a timer slack of 1 us for this thread instead of 50 us: a timed wait (the real-time tick)
+      then ends ~30 us after its deadline instead of ~90 us (measured on the 2-core reference VM).
+    """
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    slack = _timer_slack(CYCLE_TIMER_SLACK_NS)
+    try:
+        yield
+    finally:
+        if slack is not None:
+            _timer_slack(slack)
+        if gc_was_enabled:
+            gc.enable()
+
+
+def _timer_slack(ns: int) -> int | None:
+    """Set this thread's timer slack; the previous value, or None where that is not possible."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+        old = prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+        if old < 0 or prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) != 0:
+            return None
+        return old
+    except (OSError, AttributeError):
+        return None

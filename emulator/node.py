@@ -32,7 +32,7 @@ import numpy as np
 from hrg_wire import conventions
 from hrg_wire.contract import (FAULT_BAD_FRAME, FAULT_LATE, FAULT_PEER_SILENT, FAULT_SATURATED, MODE_DONE,
                                MODE_RUN, MODE_SAFE, Contract, ContractError, FrameError)
-from hrg_wire.port import Port
+from hrg_wire.port import Port, cycle_loop
 from hrg_wire.trace import Trace
 
 from .gyro import SAFE_COMMAND, Command, GyroEmulator, GyroState
@@ -102,6 +102,8 @@ class EmulatorNode:
         self.faults = 0
         self.error: str | None = None
         self.wall_s = 0.0
+        self._realtime = self.mode == "realtime"
+        self._polling = False                    # realtime, once the controller has answered
         self._started_at = 0.0                   # realtime: monotonic start of the run (start-up timeout)
         self._answered_at: float | None = None   # realtime: when the controller last answered
 
@@ -128,8 +130,8 @@ class EmulatorNode:
 
     def _receive(self, timeout: float) -> tuple[int, Command] | None | bool:
         """One frame: (echoed counter, command) for a forcer frame, True for any other frame heard,
-        None on timeout."""
-        got = self.port.recv(timeout)
+        None on timeout.  In real time it polls once the controller has answered (:class:`hrg_wire.port.Port`)."""
+        got = self.port.recv(timeout, self._polling)
         if got is None:
             return None
         codec, msg = got
@@ -146,6 +148,7 @@ class EmulatorNode:
             self.counts.bad += 1
             self.faults |= FAULT_BAD_FRAME
             return True
+        self._polling = self._realtime
         # on the critical path: tuple.__new__ is Command(...) without its Python-level __new__
         return int(v["CounterEcho"]), _new(Command, (v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"], v["NcoFreqOffset"]))
 
@@ -153,7 +156,8 @@ class EmulatorNode:
     def run(self) -> dict[str, Any]:
         t0 = time.perf_counter()
         try:
-            self._run_cycles()
+            with cycle_loop():
+                self._run_cycles()
             self._send_status(MODE_DONE, DONE_REPEATS)
         except PeerSilent as exc:
             self.error = str(exc)
