@@ -210,7 +210,7 @@ class EmulatorNode:
         silence), so only the reply's work (plant step, sense, encode) lies between receiving forcer k and
         sending pickoff k+1; realtime waits for tick k = t0 + k h and applies the answer to pickoff k-1
         that arrived before it (the last command held if none did)."""
-        realtime = self.mode == "realtime"
+        realtime = self._realtime
         h = self.gyro.cycle_s
         t_wall0 = time.perf_counter()
         t_start = t_wall0 + 0.05   # realtime: tick 0
