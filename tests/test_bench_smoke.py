@@ -238,6 +238,14 @@ def test_bench_quick_writes_json_lines_and_markdown(tmp_path):
     text = md.read_text()
     assert "nproc" in text and "python" in text and "numpy" in text
     assert "carrier-resolved model" in text
+    # --render writes the same markdown from the JSON lines, measuring nothing
+    jsonl = tmp_path / "bench.jsonl"
+    jsonl.write_text(p.stdout)
+    again = tmp_path / "again.md"
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench"), "--render", str(jsonl), "--markdown",
+                        str(again)], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert again.read_text() == text
 
 
 def test_port_logs_received_frames_after_answering_and_on_stop(tmp_path):
