@@ -103,9 +103,8 @@ class EmulatorNode:
         self.error: str | None = None
         self.wall_s = 0.0
         self._realtime = self.mode == "realtime"
-        self._polling = False                    # realtime, once the controller has answered
         self._started_at = 0.0                   # realtime: monotonic start of the run (start-up timeout)
-        self._answered_at: float | None = None   # realtime: when the controller last answered
+        self._answered_at: float | None = None   # realtime: when the controller last answered (then: poll)
 
     # -- frames ---------------------------------------------------------------------------------------
     def _pickoff_frame(self, k: int) -> can.Message:
@@ -131,7 +130,7 @@ class EmulatorNode:
     def _receive(self, timeout: float) -> tuple[int, Command] | None | bool:
         """One frame: (echoed counter, command) for a forcer frame, True for any other frame heard,
         None on timeout.  In real time it polls once the controller has answered (:class:`hrg_wire.port.Port`)."""
-        got = self.port.recv(timeout, self._polling)
+        got = self.port.recv(timeout, self._answered_at is not None)
         if got is None:
             return None
         codec, msg = got
@@ -148,7 +147,6 @@ class EmulatorNode:
             self.counts.bad += 1
             self.faults |= FAULT_BAD_FRAME
             return True
-        self._polling = self._realtime
         # on the critical path: tuple.__new__ is Command(...) without its Python-level __new__
         return int(v["CounterEcho"]), _new(Command, (v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"], v["NcoFreqOffset"]))
 
