@@ -1,12 +1,16 @@
 """Bus adapter of the reference controller: the HRG_CONTROLLER node.
 
-For each new HRG_PICKOFF counter it runs one control cycle (:func:`.loops.step`) and answers with
-HRG_FORCER echoing the counter.  A repeated counter is the emulator re-sending after a lost frame: it is
-answered with the cached command, without stepping, which keeps lock-step runs deterministic.  A counter
-jump (real-time frame loss) is counted as missing cycles and the new sample is processed.
-HRG_CTRL_TELEMETRY goes out at its DBC cycle time.  HRG_STATUS Mode DONE ends the run, Mode SAFE ends it
-with an error; frames that do not decode and unknown ids are counted, logged and ignored; an emulator
-silent for ``run.silence_timeout_s`` ends the run with an error.
+Every HRG_PICKOFF and HRG_STATUS frame is checked end to end (AUTOSAR E2E profile 5, :mod:`hrg_wire.e2e`);
+a frame whose CRC fails, or whose E2E counter is not new, is never used as data (counted by its E2E
+status).  For each new pickoff sample whose ``Counter`` is ahead of the last one it runs one control cycle
+(:func:`.loops.step`) and answers with HRG_FORCER echoing the counter.  The same frame again (same
+``Counter``, same E2E counter) is the emulator re-sending after a lost frame: it is answered with the
+cached command, without stepping, which keeps lock-step runs deterministic.  A counter jump (real-time
+frame loss) is counted as missing cycles; a counter behind the last one (an old or replayed frame) is
+stale and ignored.  HRG_CTRL_TELEMETRY goes out at its DBC cycle time.  An E2E-valid HRG_STATUS with Mode
+DONE ends the run, Mode SAFE ends it with an error; anything else the bus yields is classified and counted
+by :class:`hrg_wire.port.Port`; an emulator silent for ``run.silence_timeout_s`` (``run.startup_timeout_s``
+before its first frame) ends the run with an error.
 
 This module reads only the DBC contract (``hrg_wire``); it imports nothing of the emulator.
 """
@@ -21,23 +25,20 @@ from typing import Any
 import can
 import numpy as np
 
+from hrg_wire import e2e
 from hrg_wire.contract import MODE_DONE, MODE_SAFE, Contract, FrameError
 from hrg_wire.port import Port, cycle_loop
 from hrg_wire.trace import Trace
 
 from .loops import ControllerParams, ControllerState, Output, Readout, step
 
-# Time the emulator process gets to start and send its first pickoff frame.
-STARTUP_TIMEOUT_S = 30.0
-
 
 @dataclass
 class FrameCounts:
-    resent: int = 0
-    bad: int = 0
-    unknown_id: int = 0
-    missing: int = 0
-    status: int = 0
+    resent: int = 0     # pickoff frames answered again from the cache (the emulator re-sent them)
+    missing: int = 0    # pickoff counters skipped (real-time frame loss)
+    stale: int = 0      # E2E-valid pickoff frames with a counter not ahead of the last one
+    status: int = 0     # E2E-valid status frames
 
 
 TRACE_NAMES = ("t", "E", "Q", "Li", "theta", "dphi", "angle", "omega_c", "omega_s", "tau_c", "tau_s", "f_qs_fl",
@@ -51,6 +52,7 @@ class ControllerNode:
         self.params = params
         self.state = ControllerState()
         self.silence_timeout = cfg["run.silence_timeout_s"]
+        self.startup_timeout = cfg["run.startup_timeout_s"]
         self.realtime = cfg["run.mode"] == "realtime"
         self.counts = FrameCounts()
         self.trace = Trace(TRACE_NAMES, cfg["run.cycle_hz"], cfg["run.trace_hz"])
@@ -59,8 +61,10 @@ class ControllerNode:
         self.counter_mod = contract.pickoff.modulo("Counter")
         self.echo_mod = contract.forcer.modulo("CounterEcho")
         self.tele_mod = contract.telemetry.modulo("Counter")
-        self.port = Port(bus, contract, (contract.forcer, contract.telemetry), logger)
+        self.port = Port(bus, contract, (contract.forcer, contract.telemetry), (contract.pickoff, contract.status),
+                         logger)
         self.last_counter: int | None = None
+        self.last_e2e: int | None = None     # E2E counter of the pickoff frame last answered
         self.cached: can.Message | None = None
         self.readout: Readout | None = None
         self.applied: Output | None = None
@@ -80,7 +84,7 @@ class ControllerNode:
     def _serve(self) -> None:
         """Answer pickoff frames until HRG_STATUS ends the run or the emulator falls silent; in real time
         it polls once the emulator has sent its first pickoff (:class:`hrg_wire.port.Port`)."""
-        limit = STARTUP_TIMEOUT_S
+        limit = self.startup_timeout
         heard = time.monotonic()
         while True:
             got = self.port.recv(limit - (time.monotonic() - heard), self.realtime and self.last_counter is not None)
@@ -88,23 +92,27 @@ class ControllerNode:
                 self.error = f"electronics silent for {time.monotonic() - heard:.1f} s"
                 return
             codec, msg = got
+            status = codec.check(msg)
+            if not codec.receiver.fresh(msg.data, status):
+                if status == e2e.REPEATED and codec is self.contract.pickoff:
+                    self._on_repeat(msg)   # a re-sent pickoff frame: the cached answer
+                continue
             if codec is self.contract.pickoff:
-                self._on_pickoff(msg)
-                heard, limit = time.monotonic(), self.silence_timeout
-            elif codec is self.contract.status:
+                if self._on_pickoff(msg):
+                    heard, limit = time.monotonic(), self.silence_timeout
+            else:
                 heard = time.monotonic()
                 if self._on_status(msg):
                     return
-            else:
-                self.counts.unknown_id += 1
 
     def _on_status(self, msg: can.Message) -> bool:
-        """True when the run is over."""
+        """An E2E-valid status frame; True when the run is over."""
         try:
             v = self.contract.status.decode(msg)
         except FrameError:
-            self.counts.bad += 1
+            self.port._reject("undecodable", msg, "status payload does not decode")
             return False
+        self.contract.status.receiver.take(msg.data)
         self.counts.status += 1
         self.electronics_status = v
         if v["Mode"] == MODE_SAFE:
@@ -112,21 +120,44 @@ class ControllerNode:
             return True
         return v["Mode"] == MODE_DONE
 
-    def _on_pickoff(self, msg: can.Message) -> None:
-        """Decode, step, encode, send; only then what the reply does not need (the command as the wire
-        carries it, for the next step; trace; telemetry), while the emulator steps the plant."""
-        try:
-            v = self.contract.pickoff.decode(msg)
-        except FrameError:
-            self.counts.bad += 1
+    def _on_repeat(self, msg: can.Message) -> None:
+        """A pickoff frame with the E2E counter of the one last answered: the same frame re-sent (lock-step
+        after a lost frame), answered with the cached command if its cycle counter is that one's too."""
+        if self.cached is None or msg.data[self.contract.pickoff.e2e_offset_byte + 2] != self.last_e2e:
             return
-        counter = int(v["Counter"])
-        if counter == self.last_counter and self.cached is not None:
+        try:
+            counter = int(self.contract.pickoff.decode(msg)["Counter"])
+        except FrameError:
+            return
+        if counter == self.last_counter:
             self.counts.resent += 1
             self.port.send(self.cached)
-            return
+        else:
+            self.counts.stale += 1
+
+    def _on_pickoff(self, msg: can.Message) -> bool:
+        """An E2E-fresh pickoff frame: decode, step, encode, send; only then what the reply does not need
+        (the command as the wire carries it, for the next step; trace; telemetry), while the emulator steps
+        the plant.  False if the frame was not used (its counter is not ahead of the last one)."""
+        codec = self.contract.pickoff
+        try:
+            v = codec.decode(msg)
+        except FrameError:
+            self.port._reject("undecodable", msg, "pickoff payload does not decode")
+            return False
+        counter = int(v["Counter"])
         if self.last_counter is not None:
-            self.counts.missing += (counter - self.last_counter - 1) % self.counter_mod
+            ahead = (counter - self.last_counter) % self.counter_mod
+            if counter == self.last_counter and self.cached is not None:
+                # the same cycle in a frame with a new E2E counter: not a re-send of the frame answered
+                self.counts.stale += 1
+                return False
+            if ahead >= self.counter_mod // 2:
+                self.counts.stale += 1   # behind the last sample: an old or replayed frame
+                return False
+            self.counts.missing += ahead - 1
+        codec.receiver.take(msg.data)
+        self.last_e2e = msg.data[codec.e2e_offset_byte + 2]
         self.last_counter = counter
         self.state, out, readout = step(self.params, self.state, v["Cx"], v["Sx"], v["Cy"], v["Sy"], self.applied)
         self.readout = readout
@@ -142,6 +173,7 @@ class ControllerNode:
             self.trace.record(n * self.params.dt, *readout, *out)
         if self.telemetry_every and n % self.telemetry_every == 0:
             self.port.send(self._telemetry(counter, readout))
+        return True
 
     def _telemetry(self, counter: int, r: Readout) -> can.Message:
         return self.contract.telemetry.encode({
@@ -159,7 +191,10 @@ class ControllerNode:
             "cycles": self.state.cycles,
             "sim_s": self.state.cycles * self.params.dt,
             "wall_s": self.wall_s,
-            "frames": {**self.port.counts(), **vars(self.counts)},
+            "frames": {**self.port.counts(), **vars(self.counts),
+                       "e2e": {c.name: dict(c.receiver.counts) for c in (self.contract.pickoff,
+                                                                           self.contract.status)}},
+            "rx_samples": self.port.rx_samples,
             "codec_clamps": self.contract.total_saturated(),
             "final": None if r is None else {"E": r.E, "Q": r.Q, "Li": r.Li, "theta_deg": math.degrees(r.theta),
                                              "dphi_deg": math.degrees(r.dphi)},

@@ -91,11 +91,6 @@ def configured() -> dict[str, Any]:
     return merged
 
 
-def open_bus(namespace: argparse.Namespace) -> can.BusABC:
-    """Open the bus described by the parsed python-can options (see :func:`bus_config`)."""
-    return open_bus_config(bus_config(namespace))
-
-
 def open_bus_config(cfg: dict[str, Any]) -> can.BusABC:
     """``can.Bus(**cfg)``; a ``udp_multicast`` bus gets the fast path (:func:`accelerate`) unless
     ``accelerate=False``."""

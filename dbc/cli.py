@@ -1,13 +1,20 @@
 """Command-line plumbing both nodes share: scenario, DBC, bus and log options; one-line errors.
 
 Exit codes: 0 success, 2 bad input (scenario, DBC, bus options, log path), 3 fault at run time (a silent
-peer, the safe state).
+peer, the safe state), 4 (``hrg-run``) the run ended but its loops did not hold lock, 130 interrupted.
+
+Results are strict JSON (RFC 8259): a non-finite number is written as ``null`` (NaN) or the string
+``"inf"`` / ``"-inf"`` (a time that never comes, e.g. ``controller.theta_hold_until_s``), never as the
+``NaN``/``Infinity`` literals strict parsers refuse.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
+import signal
 import sys
 from pathlib import Path
 from typing import Any, Callable, Protocol
@@ -16,12 +23,16 @@ import can
 import numpy as np
 
 from . import scenario
-from .bus import BusError, add_bus_arguments, open_bus
+from .bus import BusError, add_bus_arguments, bus_config, describe, open_bus_config
 from .contract import Contract, ContractError
 from .scenario import ScenarioError
 
-EXIT_OK, EXIT_USAGE, EXIT_FAULT = 0, 2, 3
-INPUT_ERRORS = (ScenarioError, ContractError, BusError)
+EXIT_OK, EXIT_USAGE, EXIT_FAULT, EXIT_UNLOCKED, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
+class OutputError(Exception):
+    """An output path that cannot be written; the message is one line."""
+
+
+INPUT_ERRORS = (ScenarioError, ContractError, BusError, OutputError)
 
 
 def add_node_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,9 +68,32 @@ def check_logger(path: str | None) -> None:
             Path(path).unlink(missing_ok=True)
 
 
+def strict(obj: Any) -> Any:
+    """``obj`` with every non-finite float made strict-JSON: NaN -> None, +-inf -> "inf" / "-inf"."""
+    if isinstance(obj, float):
+        if math.isfinite(obj):
+            return obj
+        return None if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    if isinstance(obj, dict):
+        return {k: strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return strict(obj.item())
+    return obj
+
+
+def dumps(obj: Any) -> str:
+    return json.dumps(strict(obj), indent=2, allow_nan=False)
+
+
 def write_json(path: str | Path, obj: Any) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+    """Write ``obj`` as strict JSON, atomically (a reader never sees half a file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(dumps(obj) + "\n")
+    os.replace(tmp, path)
 
 
 def guarded(prog: str, body: Callable[[], int]) -> int:
@@ -71,7 +105,20 @@ def guarded(prog: str, body: Callable[[], int]) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised where the program is, like SIGINT's KeyboardInterrupt."""
+
+
+def raise_on_signals() -> None:
+    """SIGTERM and SIGHUP interrupt the program as SIGINT does (so ``timeout N prog`` and a closed terminal
+    stop it through the same clean-up: children stopped, results written, exit 130)."""
+    def handler(signum, frame):
+        raise Interrupted(signal.Signals(signum).name)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, handler)
 
 
 class Node(Protocol):
@@ -94,6 +141,7 @@ def node_main(prog: str, description: str, schema: scenario.Schema,
     if args.help_keys:
         print(scenario.describe(schema))
         return EXIT_OK
+    raise_on_signals()
     return guarded(prog, lambda: _run_node(prog, args, resolve_cfg, make_node))
 
 
@@ -104,20 +152,34 @@ def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeF
         check_logger(args.log)
         return EXIT_OK
     logger = open_logger(args.log)
-    bus = open_bus(args)
+    bus_cfg = bus_config(args)
+    bus = open_bus_config(bus_cfg)
+    bus_text = f"bus {describe(bus_cfg)}"
+    if not args.quiet:
+        print(f"{prog}: {bus_text}", file=sys.stderr, flush=True)
+    node = make_node(bus, contract, cfg, logger, args.quiet)
+    interrupted = None
     try:
-        node = make_node(bus, contract, cfg, logger, args.quiet)
         results = node.run()
+    except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM/SIGHUP (raise_on_signals): results all the same
+        interrupted = str(exc) or "SIGINT"
+        results = node.results()
+        results["error"] = f"interrupted ({interrupted})"
+        results["interrupted"] = interrupted
     finally:
         bus.shutdown()
         if logger is not None:
             logger.stop()
     results["config"] = cfg
+    results["bus"] = {k: v for k, v in bus_cfg.items() if k != "can_filters"}
     if args.results:
         write_json(args.results, results)
     if args.trace:
         Path(args.trace).parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(args.trace, **node.traces())
+    if interrupted:
+        print(f"{prog}: interrupted ({interrupted})", file=sys.stderr)
+        return EXIT_INTERRUPTED
     if results["error"]:
         print(f"{prog}: error: {results['error']}", file=sys.stderr)
         return EXIT_FAULT

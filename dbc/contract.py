@@ -16,8 +16,10 @@ from typing import Any
 import can
 import cantools
 
-from .busload import message_cycle_us
 from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
+
+from . import e2e
+from .busload import message_cycle_us
 
 DEFAULT_DBC = Path(__file__).with_name("hrg.dbc")
 
@@ -26,18 +28,34 @@ FORCER = "HRG_FORCER"
 STATUS = "HRG_STATUS"
 TELEMETRY = "HRG_CTRL_TELEMETRY"
 
+# End-to-end protection (AUTOSAR E2E profile 5, :mod:`hrg_wire.e2e`): the header's signals and the message
+# attributes that configure it.  Every message of the contract carries them.
+E2E_CRC, E2E_COUNTER = "E2eCrc", "E2eCounter"
+E2E_SIGNALS = (E2E_CRC, E2E_COUNTER)
+E2E_PROFILE_ATTR, E2E_DATA_ID_ATTR, E2E_MAX_DELTA_ATTR = "E2EProfile", "E2EDataID", "E2EMaxDeltaCounter"
+
+# HRG_STATUS counters: (name in a node's results, HRG_STATUS signal), one naming everywhere (docs/firmware.md).
+STATUS_COUNTERS: tuple[tuple[str, str], ...] = (
+    ("resent", "ResentFrames"), ("late", "LateFrames"), ("missing", "MissingFrames"), ("stale", "StaleFrames"),
+    ("e2e_error", "E2eErrors"), ("e2e_repeated", "E2eRepeated"), ("e2e_wrong_sequence", "E2eWrongSequence"),
+    ("e2e_ok_some_lost", "E2eOkSomeLost"), ("unknown_id", "UnknownIdFrames"), ("undecodable", "UndecodableFrames"),
+    ("wrong_format", "WrongFormatFrames"), ("wrong_length", "WrongLengthFrames"), ("error_frame", "ErrorFrames"),
+    ("remote_frame", "RemoteFrames"), ("foreign_own_id", "ForeignOwnIdFrames"),
+)
+
 # The signals each message must carry: the contract's vocabulary.
 REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
-    PICKOFF: ("Counter", "Cx", "Sx", "Cy", "Sy"),
-    FORCER: ("CounterEcho", "Fxc", "Fxs", "Fyc", "Fys", "NcoFreqOffset"),
-    STATUS: ("Mode", "FaultFlags", "BadFrames", "LateFrames", "MissingFrames", "ResentFrames", "Cycle"),
-    TELEMETRY: ("Counter", "E", "Q", "Theta", "DeltaPhi", "OmegaCHat", "OmegaSHat", "TauCHat", "TauSHat",
-                "AngleReadout"),
+    PICKOFF: (*E2E_SIGNALS, "Counter", "Cx", "Sx", "Cy", "Sy"),
+    FORCER: (*E2E_SIGNALS, "CounterEcho", "Fxc", "Fxs", "Fyc", "Fys", "NcoFreqOffset"),
+    STATUS: (*E2E_SIGNALS, "Mode", "FaultFlags", "Cycle", *(sig for _, sig in STATUS_COUNTERS)),
+    TELEMETRY: (*E2E_SIGNALS, "Counter", "E", "Q", "Theta", "DeltaPhi", "OmegaCHat", "OmegaSHat", "TauCHat",
+                "TauSHat", "AngleReadout"),
 }
 
-# HRG_STATUS Mode values (VAL_ table of the DBC) and FaultFlags bits.
+# HRG_STATUS Mode values (VAL_ table of the DBC) and FaultFlags bits (sticky over a run).
 MODE_STARTUP, MODE_RUN, MODE_SAFE, MODE_DONE = 0, 1, 2, 3
-FAULT_PEER_SILENT, FAULT_SATURATED, FAULT_BAD_FRAME, FAULT_LATE = 1, 2, 4, 8
+(FAULT_PEER_SILENT, FAULT_SATURATED, FAULT_BAD_FRAME, FAULT_LATE, FAULT_E2E,
+ FAULT_INJECTING) = 1, 2, 4, 8, 16, 32
 
 COUNTER_MODULO = 1 << 16  # the cycle counters' width in hrg.dbc; a DBC may choose another (see Codec)
 
@@ -52,7 +70,9 @@ class FrameError(Exception):
 
 @dataclass
 class Codec:
-    """Encoder/decoder of one message: clamps values to the signals' ranges and counts the clamps.
+    """Encoder/decoder of one message: clamps values to the signals' ranges and counts the clamps, and
+    protects (sends) or checks (receives) the frame end to end (AUTOSAR E2E profile 5, :mod:`hrg_wire.e2e`,
+    configured by the message's E2E attributes and the position of its ``E2eCrc`` signal).
 
     Where the DBC lays the message out in whole bytes (every signal 8/16/32/64 bits on a byte boundary,
     one byte order, no multiplexing), frames are packed with one precompiled ``struct`` built from the
@@ -71,6 +91,10 @@ class Codec:
             lo, hi = _signal_range(sig)
             self._ranges[sig.name] = (lo, hi)
         self._layout = _Layout.build(self.message, self._ranges)
+        offset, data_id, max_delta = _e2e_config(self.message)
+        self.e2e_offset_byte, self.data_id = offset, data_id
+        self.sender = e2e.Sender(offset, data_id)
+        self.receiver = e2e.Receiver(offset, data_id, max_delta)
         self._can_kwargs = dict(arbitration_id=self.message.frame_id, is_extended_id=self.message.is_extended_frame,
                                 is_fd=self.message.is_fd, bitrate_switch=self.message.is_fd)
 
@@ -92,16 +116,33 @@ class Codec:
         return 1 << self.message.get_signal_by_name(signal).length
 
     def encode(self, values: dict[str, float], timestamp: float = 0.0) -> can.Message:
-        """A can.Message carrying ``values`` (physical units of the DBC), each clamped to its range.
+        """A can.Message carrying ``values`` (physical units of the DBC; every signal but the E2E header),
+        each clamped to its range, protected with the next E2E counter.
 
         Non-finite values are refused: nothing undefined goes on the bus.
         """
+        data = self.pack(values)
+        self.sender.protect(data)
+        return can.Message(data=data, timestamp=timestamp, **self._can_kwargs)
+
+    def reprotect(self, msg: can.Message, counter: int) -> can.Message:
+        """A copy of ``msg`` protected again with E2E counter ``counter`` (fault injection)."""
+        data = e2e.protect(bytearray(msg.data), self.e2e_offset_byte, self.data_id, counter)
+        return can.Message(data=data, timestamp=msg.timestamp, **self._can_kwargs)
+
+    def check(self, msg: can.Message) -> str:
+        """The E2E status (:data:`hrg_wire.e2e.STATUSES`) of a received frame of the right length."""
+        return self.receiver.check(msg.data)
+
+    def pack(self, values: dict[str, float]) -> bytearray:
+        """The payload of ``values`` (E2E header zero), clamped; :class:`ContractError` if not finite."""
+        values = {**values, E2E_CRC: 0, E2E_COUNTER: 0}
         if self._layout is not None:
             got = self._layout.encode(values)
             if got is not None:
                 data, clamps = got
                 self.saturated += clamps
-                return can.Message(data=data, timestamp=timestamp, **self._can_kwargs)
+                return bytearray(data)
         clamped = {}
         for name, value in values.items():
             if not math.isfinite(value):
@@ -112,10 +153,7 @@ class Codec:
             elif value > hi:
                 value, self.saturated = hi, self.saturated + 1
             clamped[name] = value
-        data = self.message.encode(clamped, scaling=True, strict=False)
-        return can.Message(arbitration_id=self.message.frame_id, data=data,
-                           is_extended_id=self.message.is_extended_frame, is_fd=self.message.is_fd,
-                           bitrate_switch=self.message.is_fd, timestamp=timestamp)
+        return bytearray(self.message.encode(clamped, scaling=True, strict=False))
 
     def decode(self, msg: can.Message) -> dict[str, float]:
         """Physical values of a received frame; :class:`FrameError` if its length or payload is wrong."""
@@ -223,6 +261,39 @@ class _Layout:
         return cls(ns["encode"], ns["decode"], fmt)
 
 
+def _e2e_config(message) -> tuple[int, int, int]:
+    """(header byte offset, Data ID, MaxDeltaCounter) of a message protected with E2E profile 5; the DBC
+    must say so (attributes) and lay the header out as the profile does (16-bit little-endian CRC at a byte
+    boundary, the 8-bit counter in the byte after it)."""
+    where = f"{message.name}"
+    attrs = message.dbc.attributes if message.dbc is not None else {}
+
+    def attr(name):
+        a = attrs.get(name)
+        return None if a is None else a.value
+
+    if attr(E2E_PROFILE_ATTR) != "P05":
+        raise ContractError(f"{where}: needs attribute {E2E_PROFILE_ATTR} \"P05\" (AUTOSAR E2E profile 5, "
+                            f"docs/firmware.md), got {attr(E2E_PROFILE_ATTR)!r}")
+    data_id, max_delta = attr(E2E_DATA_ID_ATTR), attr(E2E_MAX_DELTA_ATTR)
+    if not isinstance(data_id, int) or not 0 <= data_id <= 0xFFFF:
+        raise ContractError(f"{where}: attribute {E2E_DATA_ID_ATTR} must be an integer 0..65535, got {data_id!r}")
+    if not isinstance(max_delta, int) or not 1 <= max_delta <= 255:
+        raise ContractError(f"{where}: attribute {E2E_MAX_DELTA_ATTR} must be an integer 1..255, got {max_delta!r}")
+    crc, cnt = message.get_signal_by_name(E2E_CRC), message.get_signal_by_name(E2E_COUNTER)
+    if not (crc.length == 16 and crc.byte_order == "little_endian" and not crc.is_signed and crc.start % 8 == 0
+            and crc.scale == 1 and crc.offset == 0):
+        raise ContractError(f"{where}.{E2E_CRC}: must be 16 bits, unsigned, little endian, raw (scale 1, offset 0), "
+                            f"on a byte boundary (E2E profile 5)")
+    if not (cnt.length == 8 and not cnt.is_signed and cnt.start == crc.start + 16 and cnt.scale == 1
+            and cnt.offset == 0):
+        raise ContractError(f"{where}.{E2E_COUNTER}: must be 8 bits, unsigned, raw, in the byte after {E2E_CRC} "
+                            f"(E2E profile 5)")
+    if crc.start // 8 + e2e.HEADER_BYTES > message.length:
+        raise ContractError(f"{where}: the E2E header lies outside the frame")
+    return crc.start // 8, data_id, max_delta
+
+
 def _signal_range(sig) -> tuple[float, float]:
     """Physical range of a signal: its declared [min|max], narrowed to what its raw bits can carry."""
     if sig.is_float:
@@ -256,13 +327,20 @@ class Contract:
             missing += [f"{msg_name}.{s}" for s in signals if s not in names]
         if missing:
             raise ContractError(f"{source}: DBC lacks {', '.join(missing)}")
-        self.pickoff = Codec(db.get_message_by_name(PICKOFF))
-        self.forcer = Codec(db.get_message_by_name(FORCER))
-        self.status = Codec(db.get_message_by_name(STATUS))
-        self.telemetry = Codec(db.get_message_by_name(TELEMETRY))
-        self.codecs = {c.frame_id: c for c in (self.pickoff, self.forcer, self.status, self.telemetry)}
+        try:
+            self.pickoff = Codec(db.get_message_by_name(PICKOFF))
+            self.forcer = Codec(db.get_message_by_name(FORCER))
+            self.status = Codec(db.get_message_by_name(STATUS))
+            self.telemetry = Codec(db.get_message_by_name(TELEMETRY))
+        except ContractError as exc:
+            raise ContractError(f"{source}: {exc}") from None
+        self.codecs = {(c.frame_id, c.message.is_extended_frame): c
+                       for c in (self.pickoff, self.forcer, self.status, self.telemetry)}
         if len(self.codecs) != 4:
             raise ContractError(f"{source}: the contract's messages need distinct frame ids")
+        if len({c.data_id for c in self.codecs.values()}) != 4:
+            raise ContractError(f"{source}: the contract's messages need distinct {E2E_DATA_ID_ATTR}s (a frame of one "
+                                f"message must fail the E2E check of another)")
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> "Contract":

@@ -1,4 +1,19 @@
-"""A node's end of the bus: sends and receives contract frames, drops its own echoes, logs, counts.
+"""A node's end of the bus: sends and receives contract frames, classifies and counts everything else, logs.
+
+Whatever a bus yields, :meth:`Port.recv` returns only frames the node can use: a contract message the node
+receives, with the contract's id (and id length), CAN FD flag and data length.  Everything else is counted
+by kind (:data:`RX_KINDS`) and ignored -- never raised:
+
+- ``undecodable``: the bus raised while receiving (e.g. a datagram on a udp_multicast group that is not a
+  python-can frame, or a frame python-can refuses to build); ``error_frame``, ``remote_frame``;
+- ``unknown_id``: an id (11- or 29-bit, compared with its length) the contract does not have;
+- ``wrong_format``: a contract id as a classic CAN frame where the DBC says CAN FD (or the reverse);
+- ``wrong_length``: a contract id with a data length other than the DBC's;
+- ``foreign_own_id``: a frame on an id this node sends, that this node did not send (another node
+  transmitting on it).  Frames that are byte for byte one of the node's last :data:`ECHO_MEMORY` frames
+  on that id are its own echoes (``echo``, see below).
+
+What a returned frame says is then for the node to judge (E2E check, counters: :mod:`hrg_wire.contract`).
 
 python-can's ``udp_multicast`` (opened by :mod:`hrg_wire.bus` with hop_limit=0) delivers every frame to its sender too (IP multicast loop-back is what lets
 the other process on this host hear it), so frames with the ids this node sends are dropped here as echoes
@@ -23,11 +38,17 @@ import ctypes
 import gc
 import sys
 import time
+from collections import deque
 from typing import Iterator
 
 import can
 
 from .contract import Codec, Contract
+
+RX_KINDS = ("undecodable", "error_frame", "remote_frame", "unknown_id", "wrong_format", "wrong_length",
+            "foreign_own_id")
+ECHO_MEMORY = 64       # frames sent remembered to tell the node's own echoes from foreign frames on its ids
+RX_SAMPLES = 20        # rejected receptions described in the results, the first ones of a run
 
 
 # Longest single bus receive while polling (Port.recv poll=True): below the bus's default polling time
@@ -41,30 +62,36 @@ POLL_SLICE_S = 200e-6
 
 class Port:
     def __init__(self, bus: can.BusABC, contract: Contract, sends: tuple[Codec, ...],
-                 logger: can.Listener | None = None):
+                 receives: tuple[Codec, ...], logger: can.Listener | None = None):
         self.bus = bus
         self.contract = contract
-        self.own_ids = frozenset(c.frame_id for c in sends)
+        self.own = {(c.frame_id, c.message.is_extended_frame) for c in sends}
+        self.accepts = {(c.frame_id, c.message.is_extended_frame): c for c in receives}
         self.logger = logger
         self.sent = 0
         self.received = 0
         self.echo = 0
+        self.rx = dict.fromkeys(RX_KINDS, 0)
+        self.rx_samples: list[dict] = []  # the first rejected receptions, described
+        self._recent = deque(maxlen=ECHO_MEMORY)  # (id, payload) of frames sent: echo detection
         self._unlogged: list[can.Message] = []  # received, not yet handed to the logger
         if logger is not None:
             _flush_before_stop(logger, self)
 
     def send(self, msg: can.Message) -> None:
         msg.timestamp = time.time()
+        msg.is_rx = False
         self.bus.send(msg)
         self.sent += 1
+        self._recent.append((msg.arbitration_id, bytes(msg.data)))
         if self.logger is not None:
             if self._unlogged:
                 self.flush_log()
             self.logger.on_message_received(msg)
 
-    def recv(self, timeout: float, poll: bool = False) -> tuple[Codec | None, can.Message] | None:
-        """The next frame from the peer within ``timeout`` seconds, with its codec (None: not in the
-        contract, or an error/remote frame); None on timeout.
+    def recv(self, timeout: float, poll: bool = False) -> tuple[Codec, can.Message] | None:
+        """The next usable frame (see the module's doc) within ``timeout`` seconds, with its codec; None on
+        timeout.  Anything else received meanwhile is counted in :attr:`rx` and skipped.
 
         ``poll``: the peer is running, a frame is due within a cycle: keep the bus polling up to the
         timeout instead of sleeping, by receiving in slices of :data:`POLL_SLICE_S`, each of which the bus
@@ -75,20 +102,58 @@ class Port:
         deadline = time.monotonic() + max(timeout, 0.0)
         while True:
             left = max(deadline - time.monotonic(), 0.0)
-            msg = self.bus.recv(timeout=POLL_SLICE_S if poll and left > POLL_SLICE_S else left)
+            try:
+                msg = self.bus.recv(timeout=POLL_SLICE_S if poll and left > POLL_SLICE_S else left)
+            except Exception as exc:  # noqa: BLE001 -- whatever a bus raises on a bad reception, never ours
+                self._reject("undecodable", None, f"{type(exc).__name__}: {_cause(exc)}")
+                if time.monotonic() >= deadline:
+                    return None
+                continue
             if msg is None:
                 if poll and left > POLL_SLICE_S:
                     continue
                 return None
-            if msg.arbitration_id in self.own_ids and not msg.is_error_frame:
+            key = (msg.arbitration_id, msg.is_extended_id)
+            codec = self.accepts.get(key)
+            if codec is not None and not msg.is_error_frame and not msg.is_remote_frame:
+                if msg.is_fd == codec.message.is_fd and len(msg.data) == codec.message.length:
+                    self.received += 1
+                    if self.logger is not None:
+                        self._unlogged.append(msg)
+                    return codec, msg
+            if key in self.own and not msg.is_error_frame and (key[0], bytes(msg.data)) in self._recent:
                 self.echo += 1
                 continue
             self.received += 1
             if self.logger is not None:
                 self._unlogged.append(msg)
-            codec = None if (msg.is_error_frame or msg.is_remote_frame) else \
-                self.contract.codecs.get(msg.arbitration_id)
-            return codec, msg
+            self._reject(self._kind(msg, key, codec), msg)
+
+    def _kind(self, msg: can.Message, key: tuple[int, bool], codec: Codec | None) -> str:
+        if msg.is_error_frame:
+            return "error_frame"
+        if msg.is_remote_frame:
+            return "remote_frame"
+        if key in self.own:
+            return "foreign_own_id"
+        if codec is None:
+            return "unknown_id"
+        return "wrong_format" if msg.is_fd != codec.message.is_fd else "wrong_length"
+
+    def _reject(self, kind: str, msg: can.Message | None, why: str = "") -> None:
+        self.rx[kind] += 1
+        if len(self.rx_samples) < RX_SAMPLES:
+            sample = {"kind": kind, "wall_time": time.time()}
+            if msg is not None:
+                sample.update(id=msg.arbitration_id, extended=msg.is_extended_id, fd=msg.is_fd,
+                              length=len(msg.data), data=bytes(msg.data).hex())
+            if why:
+                sample["error"] = why
+            self.rx_samples.append(sample)
+
+    def rejected(self) -> int:
+        """Receptions counted and ignored so far (all kinds)."""
+        return sum(self.rx.values())
 
     def flush_log(self) -> None:
         """Hand the received frames not yet logged to the logger."""
@@ -97,7 +162,16 @@ class Port:
             self.logger.on_message_received(msg)
 
     def counts(self) -> dict[str, int]:
-        return {"sent": self.sent, "received": self.received, "echo": self.echo}
+        return {"sent": self.sent, "received": self.received, "echo": self.echo, **self.rx}
+
+
+def _cause(exc: BaseException) -> str:
+    """One line: the exception's text and, where it wraps another (python-can does), the wrapped one's."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    inner = exc.__cause__ or exc.__context__
+    if inner is not None and str(inner).strip():
+        text = f"{text} ({str(inner).strip().splitlines()[0]})" if text else str(inner).strip().splitlines()[0]
+    return text[:200]
 
 
 def _flush_before_stop(logger: can.Listener, port: Port) -> None:

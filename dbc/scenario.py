@@ -47,8 +47,11 @@ class Key:
     positive: bool = False
     choices: tuple[str, ...] = ()
     infinite: bool = False  # inf allowed (a time that never comes)
+    parse: Any = None       # kind "tables": the checker of the list of tables, (name, value) -> checked value
 
     def check(self, name: str, value: Any) -> Any:
+        if self.kind == "tables":
+            return self.parse(name, value)
         if self.kind == "float":
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 unit = f" [{self.unit}]" if self.unit else ""
@@ -114,6 +117,13 @@ RUN_SCHEMA: Schema = {
                                  positive=True),
     "run.silence_timeout_s": Key("float", 5.0, "s", "a peer silent this long is gone: safe state, exit",
                                  positive=True),
+    "run.lock_window_s": Key("float", 10.0, "s", "hrg-run: the loops must hold lock over this last part of the "
+                             "run (E, Q, Li, theta where held within the README's tolerances)", positive=True),
+    "run.max_late_fraction": Key("float", 0.01, "", "hrg-run, real time: at most this share of cycles late or "
+                                 "missing for lock", lo=0.0, hi=1.0),
+    "run.require_lock": Key("bool", True, "", "hrg-run exits with 4 when the loops did not hold lock"),
+    "run.startup_timeout_s": Key("float", 30.0, "s", "time the peer gets to start and answer first (an "
+                                 "interpreter and its imports take ~1 s; a loaded CI host more)", positive=True),
 }
 
 
@@ -200,6 +210,8 @@ def to_toml(flat: dict[str, Any]) -> str:
 
 
 def _toml_value(value: Any) -> str:
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items() if v is not None) + "}"
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):

@@ -10,6 +10,7 @@ from typing import Any
 
 from hrg_wire.scenario import CONTROLLER_SECTIONS, RUN_SCHEMA, Key, ScenarioError, Schema, resolve
 
+from . import faults
 from .electronics import ElectronicsParams
 from .gyro import RateProfile
 from .plant import PlantParams
@@ -48,8 +49,9 @@ ELECTRONICS_SCHEMA: Schema = {
 }
 
 FAULTS_SCHEMA: Schema = {
-    "faults.drop_pickoff_cycles": Key("int_list", [], "", "cycles whose first pickoff frame is not sent"),
-    "faults.drop_forcer_cycles": Key("int_list", [], "", "cycles whose first forcer frame received is dropped"),
+    "faults.inject": Key("tables", [], "", "scripted faults, a list of tables {fault, frame, at_cycles | from_s, "
+                         "to_s, ...}: drop, delay, reorder, duplicate, corrupt, freeze_counter, babble, silence, "
+                         "stuck, gain_step, noise_burst (emulator/faults.py, README)", parse=faults.parse),
 }
 
 SCHEMA: Schema = {**PLANT_SCHEMA, **ELECTRONICS_SCHEMA, **FAULTS_SCHEMA, **RUN_SCHEMA}

@@ -13,12 +13,14 @@ The harness reads the controller's results only as files; it imports nothing of 
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import math
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -26,8 +28,9 @@ from typing import Any
 import numpy as np
 
 from hrg_wire import busload, quantisation, scenario
-from hrg_wire.bus import EMBEDDED_INTERFACE, BusError, add_bus_arguments, bus_config, free_udp_port
-from hrg_wire.cli import EXIT_FAULT, EXIT_OK, EXIT_USAGE, guarded, write_json
+from hrg_wire.bus import EMBEDDED_INTERFACE, BusError, add_bus_arguments, bus_config, configured, free_udp_port
+from hrg_wire.cli import (EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, EXIT_USAGE, OutputError, guarded,
+                          raise_on_signals, write_json)
 from hrg_wire.contract import Contract
 
 from .config import resolve_emulator
@@ -41,7 +44,11 @@ Q_ABS_TOL = 5e-4
 LI_ABS_TOL = 1e-4
 THETA_TOL_DEG = 0.1
 
-CHILD_GRACE_S = 5.0  # a node that outlives its peer's failure by this long is terminated
+CHILD_GRACE_S = 5.0  # a node that outlives its peer's failure (or an interrupt) by this long is terminated
+LOCK_FILE = ".hrg-run.lock"  # in OUT: held while a run writes there, so no two runs share files
+
+# Set when hrg-run is interrupted (SIGINT, SIGTERM, SIGHUP): every supervised run stops its nodes.
+STOP = threading.Event()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,6 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    raise_on_signals()
     args = build_parser().parse_args(argv)
     if args.command == "dbc-report":
         return guarded(PROG, lambda: dbc_report(args))
@@ -126,7 +134,10 @@ def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
         raise BusError("the virtual interface only connects buses inside one process; for two processes "
                        "use udp_multicast (the default) or socketcan")
     kwargs = dict(getattr(ns, "bus_kwargs", {}) or {})
-    if cfg.get("interface") == EMBEDDED_INTERFACE and "port" not in cfg:
+    interface = cfg.get("interface") or configured().get("interface")
+    if interface == EMBEDDED_INTERFACE and "port" not in kwargs:
+        # however udp_multicast was named (flag, config file, CAN_* variables), a run gets a port of its own
+        # unless the command line gives one: parallel runs never hear each other
         kwargs["port"] = cfg["port"] = free_udp_port()
     if "hop_limit" in cfg:
         kwargs["hop_limit"] = cfg["hop_limit"]
@@ -161,7 +172,37 @@ def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: s
     emu_cfg = resolve_emulator(flat)
     Contract.load(dbc)
     bus_args, bus_cfg = child_bus_args(bus_ns)
-    out.mkdir(parents=True, exist_ok=True)
+    with exclusive(out):
+        return _run_pair(flat, emu_cfg, out, bus_args, bus_cfg, dbc, log, quiet, plot)
+
+
+def exclusive(out: Path):
+    """Hold ``OUT/.hrg-run.lock`` for the run: a second run on the same folder is refused (one line)."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def held():
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            fd = os.open(out / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise OutputError(f"--out {out}: {exc.strerror}") from None
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+                raise OutputError(f"--out {out}: another hrg-run (pid {other}) is writing there; give each run "
+                                  f"its own folder") from None
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            yield
+        finally:
+            os.close(fd)
+    return held()
+
+
+def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot):
     scen_path = out / "scenario.toml"
     scen_path.write_text(scenario.to_toml(flat))
 
@@ -181,7 +222,8 @@ def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: s
     if problem:
         print(f"{PROG}: error: {problem}", file=sys.stderr)
         return EXIT_USAGE, None
-    for stale in ("emulator.json", "controller.json"):
+    for stale in ("emulator.json", "controller.json", "summary.json", "loops.png", "emulator_trace.npz",
+                  "controller_trace.npz"):
         (out / stale).unlink(missing_ok=True)
 
     if not quiet:
@@ -193,18 +235,29 @@ def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: s
     codes = supervise({"controller": ctl_cmd, "emulator": emu_cmd})
     wall = time.perf_counter() - t0
 
-    if any(code == EXIT_USAGE for code in codes.values()):
+    if not STOP.is_set() and any(code == EXIT_USAGE for code in codes.values()):
         return EXIT_USAGE, None  # the node printed its one-line error
     results = {name: _read_json(out / f"{name}.json") for name in ("emulator", "controller")}
     summary = summarise(emu_cfg, results, bus_cfg, wall, out)
+    summary["exit_codes"] = codes
+    if STOP.is_set():
+        summary["interrupted"] = getattr(STOP, "reason", "interrupted")
     write_json(out / "summary.json", summary)
     if plot and summary.get("trace_available"):
         from .plots import plot_loops
         plot_loops(out / "emulator_trace.npz", summary, out / "loops.png")
+    if STOP.is_set():
+        print(f"{PROG}: interrupted ({summary['interrupted']}): nodes stopped, partial results in {out}/",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED, summary
     failed = {n: c for n, c in codes.items() if c != EXIT_OK}
     if failed:
         print(f"{PROG}: error: " + ", ".join(f"{n} exited with {c}" for n, c in failed.items()), file=sys.stderr)
         return EXIT_FAULT, summary
+    lock = summary.get("lock") or {}
+    if emu_cfg["run.require_lock"] and not lock.get("locked", False):
+        print(f"{PROG}: error: the loops did not hold lock: {lock.get('reason', 'no trace')}", file=sys.stderr)
+        return EXIT_UNLOCKED, summary
     return EXIT_OK, summary
 
 
@@ -223,30 +276,44 @@ def check_nodes(commands: dict[str, list[str]]) -> str | None:
 
 
 def supervise(commands: dict[str, list[str]]) -> dict[str, int]:
-    """Start the processes, wait for all; when one fails, the others get CHILD_GRACE_S, then SIGTERM."""
+    """Start the processes, wait for all; when one fails, the others get CHILD_GRACE_S, then SIGTERM.
+
+    When hrg-run is interrupted (SIGINT, SIGTERM, SIGHUP: :data:`STOP`), every node gets SIGTERM (it
+    writes its results marked interrupted and exits) and, CHILD_GRACE_S later, SIGKILL: no orphans."""
     procs = {name: subprocess.Popen(cmd) for name, cmd in commands.items()}
     failed_at: float | None = None
-    try:
-        while True:
+    stopped_at: float | None = None
+    while True:
+        try:
             codes = [p.poll() for p in procs.values()]  # poll every process, every time
             if all(c is not None for c in codes):
                 break
+            now = time.monotonic()
+            if STOP.is_set():
+                if stopped_at is None:
+                    stopped_at = now
+                    _signal_all(procs, signal.SIGTERM)
+                elif now - stopped_at > CHILD_GRACE_S:
+                    _signal_all(procs, signal.SIGKILL)
             if failed_at is None and any(c not in (None, 0) for c in codes):
-                failed_at = time.monotonic()
-            if failed_at is not None and time.monotonic() - failed_at > CHILD_GRACE_S:
-                for p in procs.values():
-                    if p.poll() is None:
-                        p.send_signal(signal.SIGTERM)
+                failed_at = now
+            if failed_at is not None and now - failed_at > CHILD_GRACE_S:
+                _signal_all(procs, signal.SIGTERM)
                 failed_at = math.inf
             time.sleep(0.05)
-    except KeyboardInterrupt:
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in procs.values():
-            p.wait()
-        raise
+        except KeyboardInterrupt as exc:  # in the main thread: SIGINT, or SIGTERM/SIGHUP (raise_on_signals)
+            STOP.reason = str(exc) or "SIGINT"
+            STOP.set()
     return {name: p.returncode for name, p in procs.items()}
+
+
+def _signal_all(procs: dict[str, subprocess.Popen], sig: int) -> None:
+    for p in procs.values():
+        if p.poll() is None:
+            try:
+                p.send_signal(sig)
+            except ProcessLookupError:
+                pass
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -256,16 +323,46 @@ def _read_json(path: Path) -> dict[str, Any] | None:
         return None
 
 
-def settling(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float) -> float | None:
-    """First time after which E, Q, Li and theta all stay within the convergence tolerances to the end
-    of the trace; None if they are not all within them at the end."""
-    ok = ((np.abs(trace["E"] - E_cmd) <= E_REL_TOL * E_cmd) & (np.abs(trace["Q"] - Q_cmd) <= Q_ABS_TOL)
-          & (np.abs(trace["Li"]) <= LI_ABS_TOL)
-          & (np.abs(np.degrees(trace["theta"]) - theta_cmd_deg) <= THETA_TOL_DEG))
+def within(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None) -> dict:
+    """Per trace sample, whether E, Q, Li (and theta, where it is held: ``theta_cmd_deg`` not None) are within
+    the convergence tolerances; by variable, and ``all``."""
+    ok = {"E": np.abs(trace["E"] - E_cmd) <= E_REL_TOL * E_cmd, "Q": np.abs(trace["Q"] - Q_cmd) <= Q_ABS_TOL,
+          "Li": np.abs(trace["Li"]) <= LI_ABS_TOL}
+    if theta_cmd_deg is not None:
+        ok["theta"] = np.abs(np.degrees(trace["theta"]) - theta_cmd_deg) <= THETA_TOL_DEG
+    ok["all"] = np.logical_and.reduce(list(ok.values()))
+    return ok
+
+
+def settling(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None) -> float | None:
+    """First time after which E, Q, Li and theta (where held) all stay within the convergence tolerances to
+    the end of the trace; None if they are not all within them at the end."""
+    ok = within(trace, E_cmd, Q_cmd, theta_cmd_deg)["all"]
     if not len(ok) or not ok[-1]:
         return None
     bad = np.flatnonzero(~ok)
     return float(trace["t"][bad[-1] + 1]) if len(bad) else float(trace["t"][0])
+
+
+def lock_report(trace: dict[str, np.ndarray], cmd: dict[str, Any], emu: dict[str, Any], cfg: dict[str, Any]) -> dict:
+    """The lock criterion of a run: over the last ``run.lock_window_s`` of the plant's trace, E, Q, Li (and
+    theta, where it is held to the end) within the convergence tolerances at every sample; in real time
+    also late + missing answers at most ``run.max_late_fraction`` of the cycles after the first answer."""
+    window = min(cfg["run.lock_window_s"], cfg["run.duration_s"])
+    t = trace["t"]
+    m = t >= (t[-1] - window) if len(t) else np.zeros(0, bool)
+    ok = within(trace, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"])
+    checks: dict[str, Any] = {name: bool(np.all(v[m])) and bool(np.any(m)) for name, v in ok.items() if name != "all"}
+    reasons = [f"{name} out of tolerance in the last {window:g} s" for name, good in checks.items() if not good]
+    if cfg["run.mode"] == "realtime":
+        f = emu.get("frames") or {}
+        answered = max((emu.get("cycles") or 0) - f.get("startup_unanswered", 0), 1)
+        share = (f.get("late", 0) + f.get("missing", 0)) / answered
+        checks["late_missing_fraction"] = share
+        if share > cfg["run.max_late_fraction"]:
+            reasons.append(f"{100 * share:.1f} % of the cycles late or missing (limit "
+                           f"{100 * cfg['run.max_late_fraction']:g} %)")
+    return {"locked": not reasons, "window_s": window, "checks": checks, "reason": "; ".join(reasons) or None}
 
 
 def summarise(emu_cfg: dict[str, Any], results: dict[str, Any], bus_cfg: dict[str, Any], wall: float,
@@ -287,17 +384,25 @@ def summarise(emu_cfg: dict[str, Any], results: dict[str, Any], bus_cfg: dict[st
     }
     if summary["trace_available"] and "controller.E_cmd" in ctl_cfg:
         tr = dict(np.load(out / "emulator_trace.npz"))
+        held = ctl_cfg.get("controller.theta_hold") and \
+            _as_float(ctl_cfg.get("controller.theta_hold_until_s", math.inf)) >= emu_cfg["run.duration_s"]
         cmd = {"E_cmd": ctl_cfg["controller.E_cmd"], "Q_cmd": ctl_cfg["controller.Q_cmd"],
-               "theta_cmd_deg": ctl_cfg["controller.theta_cmd_deg"] if ctl_cfg.get("controller.theta_hold")
-               else None}
+               "theta_cmd_deg": ctl_cfg["controller.theta_cmd_deg"] if held else None}
         summary["commands"] = cmd
-        if cmd["theta_cmd_deg"] is not None:
-            settle = settling(tr, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"])
-            summary["settled_s"] = settle
-            summary["converged"] = settle is not None
+        settle = settling(tr, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"])
+        summary["settled_s"] = settle
+        summary["converged"] = settle is not None
         summary["tolerances"] = {"E_rel": E_REL_TOL, "Q_abs": Q_ABS_TOL, "Li_abs": LI_ABS_TOL,
                                  "theta_deg": THETA_TOL_DEG}
+        summary["lock"] = lock_report(tr, cmd, emu, emu_cfg)
+    else:
+        summary["lock"] = {"locked": False, "reason": "no trace (a node failed before the end of the run)"}
     return summary
+
+
+def _as_float(v: Any) -> float:
+    """A number from a node's results (strict JSON writes inf as "inf")."""
+    return float(v) if isinstance(v, (int, float, str)) else math.nan
 
 
 def _print_summary(s: dict[str, Any], out: Path) -> None:
@@ -310,6 +415,8 @@ def _print_summary(s: dict[str, Any], out: Path) -> None:
     if "converged" in s:
         lines.append(f"  converged: {s['converged']}" + (f", settled after {s['settled_s']:.1f} s"
                                                          if s["converged"] else ""))
+    lock = s.get("lock") or {}
+    lines.append(f"  lock: {'held' if lock.get('locked') else 'LOST: ' + str(lock.get('reason'))}")
     for n, e in s["errors"].items():
         lines.append(f"  {n}: {e}")
     lines.append(f"  {out / 'summary.json'}" + (f", {out / 'loops.png'}" if s.get("trace_available") else ""))

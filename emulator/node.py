@@ -13,9 +13,14 @@ the HRG_FORCER frame that echoes k.  The two schedules differ only in the clock:
   from the controller's first answer on; the ticks before it, while the controller process starts, are
   counted apart (``startup_unanswered``), so that missing and late describe the steady state.
 
-Frames that do not decode, unknown ids and stale counters are counted, logged and ignored.  A controller
-silent for ``run.silence_timeout_s`` puts the electronics in the safe state (forcers off, HRG_STATUS
-Mode SAFE) and ends the run with an error.
+Every forcer frame is checked end to end (AUTOSAR E2E profile 5, :mod:`hrg_wire.e2e`) and taken only if
+its CRC is right, its E2E counter new and its ``CounterEcho`` the cycle awaited: a command that fails is
+never applied (lock-step waits on, re-sending; real time holds the last good command), and is counted by
+its E2E status.  Anything else the bus yields is classified and counted by :class:`hrg_wire.port.Port`.
+HRG_STATUS says Mode STARTUP until the controller's first valid answer (``run.startup_timeout_s``), RUN
+after it.  A controller silent for ``run.silence_timeout_s`` puts the electronics in the safe state
+(forcers off, HRG_STATUS Mode SAFE) and ends the run with an error.  Scripted faults (``faults.inject``,
+:mod:`.faults`) act on the frames and signals at the points named there.
 """
 
 from __future__ import annotations
@@ -23,24 +28,25 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import can
 import numpy as np
 
-from hrg_wire import conventions
-from hrg_wire.contract import (FAULT_BAD_FRAME, FAULT_LATE, FAULT_PEER_SILENT, FAULT_SATURATED, MODE_DONE,
-                               MODE_RUN, MODE_SAFE, Contract, ContractError, FrameError)
+from hrg_wire import conventions, e2e
+from hrg_wire.contract import (FAULT_BAD_FRAME, FAULT_E2E, FAULT_INJECTING, FAULT_LATE, FAULT_PEER_SILENT,
+                               FAULT_SATURATED, MODE_DONE, MODE_RUN, MODE_SAFE, MODE_STARTUP, STATUS_COUNTERS,
+                               Contract, ContractError, FrameError)
 from hrg_wire.port import Port, cycle_loop
 from hrg_wire.trace import Trace
 
+from .faults import MAX_DELAY_CYCLES, FaultPlan
 from .gyro import SAFE_COMMAND, Command, GyroEmulator, GyroState
 
-# Time a controller process gets to start and answer the first pickoff frame (interpreter start-up and
-# imports take ~1 s on the 2-core reference machine; this leaves a wide margin for a loaded CI host).
-STARTUP_TIMEOUT_S = 30.0
 DONE_REPEATS = 3  # HRG_STATUS Mode DONE is sent this many times at the end, to survive a lost frame
+STATUS_SATURATION = 65535  # HRG_STATUS counters are 16-bit, saturating
 _new = tuple.__new__
 
 
@@ -50,14 +56,11 @@ class PeerSilent(Exception):
 
 @dataclass
 class FrameCounts:
-    resent: int = 0
-    resent_startup: int = 0
-    bad: int = 0
-    unknown_id: int = 0
-    stale: int = 0
-    late: int = 0
-    missing: int = 0
-    dropped_by_fault: int = 0
+    resent: int = 0              # lock-step: pickoff frames re-sent after silence
+    resent_startup: int = 0      # the same for pickoff 0, while the controller starts
+    stale: int = 0               # E2E-valid forcer frames for another cycle than the one awaited
+    late: int = 0                # realtime: answers after their deadline
+    missing: int = 0             # realtime: cycles without a valid answer (after the first one)
     telemetry: int = 0
     startup_unanswered: int = 0  # realtime: ticks before the controller's first answer
 
@@ -88,67 +91,121 @@ class EmulatorNode:
         self.mode = cfg["run.mode"]
         self.resend_timeout = cfg["run.resend_timeout_ms"] * 1e-3
         self.silence_timeout = cfg["run.silence_timeout_s"]
-        self.drop_pickoff = set(cfg["faults.drop_pickoff_cycles"])
-        self.drop_forcer = set(cfg["faults.drop_forcer_cycles"])
+        self.startup_timeout = cfg["run.startup_timeout_s"]
+        self.faults = FaultPlan(cfg["faults.inject"], gyro.cycle_s,
+                                {"pickoff": contract.pickoff, "status": contract.status, "forcer": contract.forcer},
+                                cfg["electronics.seed"])
         self.counts = FrameCounts()
         self.trace = Trace(TRACE_NAMES, cfg["run.cycle_hz"], cfg["run.trace_hz"])
         status_us = contract.status.cycle_us or 100_000
         self.status_every = max(1, int(round(status_us * 1e-6 * cfg["run.cycle_hz"])))
         self.counter_mod = contract.pickoff.modulo("Counter")
         self.echo_mod = contract.forcer.modulo("CounterEcho")
-        self.port = Port(bus, contract, (contract.pickoff, contract.status), logger)
+        self.port = Port(bus, contract, (contract.pickoff, contract.status), (contract.forcer, contract.telemetry),
+                         logger)
         self.progress = progress
         self.saturated_cycles = 0
-        self.faults = 0
+        self.flags = 0             # HRG_STATUS FaultFlags, sticky
         self.error: str | None = None
         self.wall_s = 0.0
         self._realtime = self.mode == "realtime"
-        self._started_at = 0.0                   # realtime: monotonic start of the run (start-up timeout)
-        self._answered_at: float | None = None   # realtime: when the controller last answered (then: poll)
+        self._k = 0                              # the cycle being run (fault windows of received frames)
+        self._started_at = 0.0                   # monotonic start of the run (start-up timeout)
+        self._answered_at: float | None = None   # when the controller last answered validly (realtime: poll)
+        self._pending: list[can.Message] = []    # forcer frames a fault made us take twice
+        self._later: list[tuple[int, float | None, can.Message]] = []  # delayed frames: (cycle, wall time, frame)
+        self._history: deque[Command] = deque(maxlen=MAX_DELAY_CYCLES + 1)  # commands by cycle (forcer delay)
+        self._wall_next = 0.0                    # lock-step silence: when the next silent cycle ends
 
     # -- frames ---------------------------------------------------------------------------------------
     def _pickoff_frame(self, k: int) -> can.Message:
         cx, sx, cy, sy = self.gyro.sense(self.state)
+        if self.faults:
+            cx, sx, cy, sy = self.faults.signal(k, (cx, sx, cy, sy))
         return self.contract.pickoff.encode(
             {"Counter": k % self.counter_mod, "Cx": cx, "Sx": sx, "Cy": cy, "Sy": sy})
 
-    def _send_pickoff(self, k: int, frame: can.Message) -> None:
-        """Send pickoff k (unless a fault drops it)."""
-        if k in self.drop_pickoff:
-            self.counts.dropped_by_fault += 1
-        else:
+    def _emit(self, k: int, name: str, frame: can.Message) -> None:
+        """Send the frame of cycle k through the fault injector."""
+        if not self.faults:
             self.port.send(frame)
+            return
+        now, later = self.faults.outgoing(k, name, frame)
+        for m in now:
+            self.port.send(m)
+        for due, delay_s, m in later:
+            self._later.append((due, time.monotonic() + delay_s if delay_s else None, m))
+
+    def _send_due(self, k: int) -> float | None:
+        """Send the delayed frames due by cycle k and now; the monotonic time the next one is due, if any."""
+        if not self._later:
+            return None
+        now, keep, next_at = time.monotonic(), [], None
+        for due, at, m in self._later:
+            if due <= k and (at is None or at <= now):
+                self.port.send(m)
+            else:
+                keep.append((due, at, m))
+                if due <= k and at is not None:
+                    next_at = at if next_at is None else min(next_at, at)
+        self._later = keep
+        return next_at
 
     def _status_frame(self, mode: int) -> can.Message:
-        c = self.counts
-        sat = 65535
-        return self.contract.status.encode({
-            "Mode": mode, "FaultFlags": self.faults, "BadFrames": min(c.bad + c.unknown_id, sat),
-            "LateFrames": min(c.late, sat), "MissingFrames": min(c.missing, sat),
-            "ResentFrames": min(c.resent, sat), "Cycle": self.state.cycle})
+        values: dict[str, float] = {"Mode": mode, "FaultFlags": self.flags, "Cycle": self.state.cycle}
+        totals = self.status_counts()
+        for name, signal in STATUS_COUNTERS:
+            values[signal] = min(totals[name], STATUS_SATURATION)
+        return self.contract.status.encode(values)
 
-    def _receive(self, timeout: float) -> tuple[int, Command] | None | bool:
-        """One frame: (echoed counter, command) for a forcer frame, True for any other frame heard,
-        None on timeout.  In real time it polls once the controller has answered (:class:`hrg_wire.port.Port`)."""
-        got = self.port.recv(timeout, self._answered_at is not None)
-        if got is None:
-            return None
-        codec, msg = got
-        if codec is None:
-            self.counts.unknown_id += 1
-            self.faults |= FAULT_BAD_FRAME
-            return True
-        if codec is self.contract.telemetry:
+    def status_counts(self) -> dict[str, int]:
+        """The HRG_STATUS counters (:data:`hrg_wire.contract.STATUS_COUNTERS`), unsaturated."""
+        c = self.counts
+        e2e_counts = [self.contract.forcer.receiver.counts, self.contract.telemetry.receiver.counts]
+        out = {"resent": c.resent + c.resent_startup, "late": c.late, "missing": c.missing, "stale": c.stale,
+               **{f"e2e_{s}": sum(x[s] for x in e2e_counts)
+                  for s in (e2e.ERROR, e2e.REPEATED, e2e.WRONG_SEQUENCE, e2e.OK_SOME_LOST)},
+               **self.port.rx}
+        return out
+
+    def _receive(self, timeout: float) -> tuple[int, Command, bytes] | None | bool:
+        """One frame: (echoed counter, command, payload) for a forcer frame that passes the E2E check and is
+        new data, True for any other frame heard, None on timeout.  In real time it polls once the
+        controller has answered (:class:`hrg_wire.port.Port`)."""
+        forcer = self.contract.forcer
+        if self._pending:
+            codec, msg = forcer, self._pending.pop(0)
+        else:
+            got = self.port.recv(timeout, self._answered_at is not None)
+            if got is None:
+                return None
+            codec, msg = got
+            if codec is forcer and self.faults:
+                taken = self.faults.incoming(self._k, msg)
+                if not taken:
+                    return True
+                msg, self._pending = taken[0], taken[1:]
+        status = codec.check(msg)
+        if codec is not forcer:
             self.counts.telemetry += 1
+            return True
+        if not codec.receiver.fresh(msg.data, status):
+            if status in (e2e.ERROR, e2e.WRONG_SEQUENCE):
+                self.flags |= FAULT_E2E
             return True
         try:
             v = codec.decode(msg)
         except FrameError:
-            self.counts.bad += 1
-            self.faults |= FAULT_BAD_FRAME
+            self.port._reject("undecodable", msg, "forcer payload does not decode")
             return True
         # on the critical path: tuple.__new__ is Command(...) without its Python-level __new__
-        return int(v["CounterEcho"]), _new(Command, (v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"], v["NcoFreqOffset"]))
+        return (int(v["CounterEcho"]), _new(Command, (v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"], v["NcoFreqOffset"])),
+                msg.data)
+
+    def _answered(self, data: bytes) -> None:
+        """A forcer frame was taken: the controller runs."""
+        self.contract.forcer.receiver.take(data)
+        self._answered_at = time.monotonic()
 
     # -- schedules ------------------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
@@ -159,7 +216,7 @@ class EmulatorNode:
             self._send_status(MODE_DONE, DONE_REPEATS)
         except PeerSilent as exc:
             self.error = str(exc)
-            self.faults |= FAULT_PEER_SILENT
+            self.flags |= FAULT_PEER_SILENT
             self._send_status(MODE_SAFE, DONE_REPEATS)
         finally:
             self.wall_s = time.perf_counter() - t0
@@ -172,11 +229,13 @@ class EmulatorNode:
             except can.CanError:
                 pass
 
-    def _periodic(self, k: int, cmd: Command, t_wall0: float) -> None:
+    def _periodic(self, k: int, cmd: Command, t_wall0: float, silent: bool) -> None:
         if k % self.trace.every == 0:
             self._record(cmd)
-        if k % self.status_every == 0:
-            self._send_status(MODE_RUN)
+        if k % self.status_every == 0 and not silent:
+            if self.port.rejected():
+                self.flags |= FAULT_BAD_FRAME
+            self._emit(k, "status", self._status_frame(MODE_RUN if self._answered_at is not None else MODE_STARTUP))
         if self.progress is not None and k % 20000 == 0 and k:
             sim = self.gyro.time(self.state)
             wall = time.perf_counter() - t_wall0
@@ -198,7 +257,7 @@ class EmulatorNode:
         self.state, saturated = self.gyro.advance(self.state, cmd)
         if saturated:
             self.saturated_cycles += 1
-            self.faults |= FAULT_SATURATED
+            self.flags |= FAULT_SATURATED
 
     def _run_cycles(self) -> None:
         """Both schedules: cycle k sends pickoff k, does the periodic work of cycle k (trace, HRG_STATUS,
@@ -207,8 +266,10 @@ class EmulatorNode:
         command comes from: lockstep waits for the forcer frame echoing k (re-sending pickoff k on
         silence), so only the reply's work (plant step, sense, encode) lies between receiving forcer k and
         sending pickoff k+1; realtime waits for tick k = t0 + k h and applies the answer to pickoff k-1
-        that arrived before it (the last command held if none did)."""
+        that arrived before it (the last command held if none did).  Scripted faults act at the marked
+        points (:mod:`.faults`)."""
         realtime = self._realtime
+        faults = self.faults
         h = self.gyro.cycle_s
         t_wall0 = time.perf_counter()
         t_start = t_wall0 + 0.05   # realtime: tick 0
@@ -217,86 +278,126 @@ class EmulatorNode:
         frame = self._pickoff_frame(0)
         last = self.cycles - 1
         for k in range(self.cycles):
+            self._k = k
+            silent = False
+            if faults:
+                silent = faults.silent(k)
+                if faults.active_any(k):
+                    self.flags |= FAULT_INJECTING
             if realtime:
-                applied = self._command_at_tick(k, t_start + k * h, cmd)
-            self._send_pickoff(k, frame)
-            self._periodic(k, cmd, t_wall0)
-            cmd = applied if realtime else self._exchange(k, frame)
+                applied = self._command_at_tick(k, t_start + k * h, cmd, silent)
+            if not silent:
+                self._emit(k, "pickoff", frame)
+                if faults:
+                    for m in faults.babble(k):
+                        self.port.send(m)
+            if self._later:
+                self._send_due(k)
+            self._periodic(k, cmd, t_wall0, silent)
+            if realtime:
+                cmd = applied
+            elif silent:
+                self._silent_cycle(h)
+            else:
+                cmd = self._exchange(k, frame)
+            if faults:
+                cmd = self._delayed(k, cmd)
             self._advance(cmd)
             if k < last:
                 frame = self._pickoff_frame(k + 1)
         if realtime:  # the run lasts its simulated time: up to tick N, where the last state is
-            self._command_at_tick(self.cycles, t_start + self.cycles * h, cmd)
+            self._command_at_tick(self.cycles, t_start + self.cycles * h, cmd, False)
         self._record(cmd)
+
+    def _delayed(self, k: int, cmd: Command) -> Command:
+        """The command applied in cycle k under a forcer delay fault (the one of cycle k - N)."""
+        self._history.append(cmd)
+        n = self.faults.command_delay(k)
+        return self._history[-1 - min(n, len(self._history) - 1)] if n else cmd
+
+    def _silent_cycle(self, h: float) -> None:
+        """Lock-step, electronics off the bus: the cycle takes its real duration (firmware timeouts)."""
+        now = time.perf_counter()
+        self._wall_next = max(self._wall_next, now) + h
+        time.sleep(max(self._wall_next - now, 0.0))
+        if self._answered_at is not None:
+            self._answered_at = time.monotonic()
 
     def _exchange(self, k: int, frame: can.Message) -> Command:
         """Lockstep: the forcer command that echoes pickoff k (sent already as ``frame``), re-sending on
-        silence."""
+        silence (the re-sent frame is the cycle's frame as encoded, without the faults of its first send)."""
         want = k % self.echo_mod
-        drop = k in self.drop_forcer
-        limit = STARTUP_TIMEOUT_S if k == 0 else self.silence_timeout
+        limit = self.startup_timeout if self._answered_at is None else self.silence_timeout
         waiting_since = time.monotonic()
         next_resend = waiting_since + self.resend_timeout
         while True:
-            got = self._receive(next_resend - time.monotonic())
+            wait = next_resend - time.monotonic()
+            if self._later:
+                due = self._send_due(k)
+                if due is not None:
+                    wait = min(wait, due - time.monotonic())
+            got = self._receive(wait)
             if isinstance(got, tuple):
-                counter, cmd = got
-                if counter != want:
-                    self.counts.stale += 1
-                elif drop:
-                    drop = False
-                    self.counts.dropped_by_fault += 1
-                else:
+                counter, cmd, data = got
+                if counter == want:
+                    self._answered(data)
                     return cmd
+                self.counts.stale += 1
             now = time.monotonic()
             if now < next_resend:
                 continue
             if now - waiting_since > limit:
-                raise PeerSilent(f"controller silent for {now - waiting_since:.1f} s at cycle {k}")
+                raise PeerSilent(f"controller silent for {now - waiting_since:.1f} s at cycle {k} (no valid "
+                                 f"forcer frame echoing it)")
             self.port.send(frame)
-            if k == 0:
+            if self._answered_at is None:
                 self.counts.resent_startup += 1
             else:
                 self.counts.resent += 1
             next_resend = now + self.resend_timeout
 
-    def _command_at_tick(self, k: int, tick: float, held: Command) -> Command:
+    def _command_at_tick(self, k: int, tick: float, held: Command, silent: bool) -> Command:
         """Realtime: receive until wall time ``tick`` (tick k); the command for cycle k is the answer to
         pickoff k-1 received by then, else ``held``.
 
         Any other answer (to an older pickoff, or a repeat) is late.  A tick without an answer is missing
         once the controller has answered at all; before its first answer (its process still starting) it
-        is counted apart, as startup_unanswered, so that missing and late measure the steady state."""
+        is counted apart, as startup_unanswered, so that missing and late measure the steady state.  Ticks
+        in a silence fault (the electronics off the bus) are neither."""
         want = (k - 1) % self.echo_mod
         answer = None
         while True:
             remaining = tick - time.perf_counter()
+            if self._later:
+                due = self._send_due(k)
+                if due is not None:
+                    remaining = min(remaining, due - time.monotonic())
             if remaining <= 0.0:
-                break
+                if tick - time.perf_counter() <= 0.0:
+                    break
+                continue
             got = self._receive(remaining)
             if not isinstance(got, tuple):
                 continue
-            self._answered_at = time.monotonic()
-            counter, cmd = got
+            counter, cmd, data = got
+            self._answered(data)
             if k > 0 and counter == want and answer is None:
-                if k - 1 in self.drop_forcer:
-                    self.drop_forcer.discard(k - 1)
-                    self.counts.dropped_by_fault += 1
-                    continue
                 answer = cmd
             else:
                 self.counts.late += 1
-                self.faults |= FAULT_LATE
-        if k == 0 or k == self.cycles:
-            pass  # no command is due at tick 0, none is applied after tick N
+                self.flags |= FAULT_LATE
+        if k == 0 or k == self.cycles or silent:
+            if silent and self._answered_at is not None:
+                self._answered_at = time.monotonic()
         elif answer is not None:
             held = answer
         elif self._answered_at is not None:
             self.counts.missing += 1
-            self.faults |= FAULT_LATE
+            self.contract.forcer.receiver.no_new_data()
+            self.flags |= FAULT_LATE
         else:
             self.counts.startup_unanswered += 1
-        heard, limit = ((self._started_at, STARTUP_TIMEOUT_S) if self._answered_at is None else
+        heard, limit = ((self._started_at, self.startup_timeout) if self._answered_at is None else
                         (self._answered_at, self.silence_timeout))
         if time.monotonic() - heard > limit:
             raise PeerSilent(f"controller silent for {time.monotonic() - heard:.1f} s at cycle {k}")
@@ -315,7 +416,13 @@ class EmulatorNode:
             "cycles": self.state.cycle,
             "sim_s": self.gyro.time(self.state),
             "wall_s": self.wall_s,
-            "frames": {**self.port.counts(), **vars(self.counts)},
+            "frames": {**self.port.counts(), **vars(self.counts),
+                       "e2e": {c.name: dict(c.receiver.counts) for c in (self.contract.forcer,
+                                                                           self.contract.telemetry)}},
+            "status_counters": self.status_counts(),
+            "fault_flags": self.flags,
+            "rx_samples": self.port.rx_samples,
+            "faults": self.faults.results(),
             "saturated_cycles": self.saturated_cycles,
             "codec_clamps": self.contract.total_saturated(),
             "final": {"E": v.E, "Q": v.Q, "Li": v.Li, "theta_deg": math.degrees(theta),

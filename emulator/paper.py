@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from hrg_wire import scenario
-from hrg_wire.cli import EXIT_FAULT, EXIT_OK, write_json
+from hrg_wire.cli import EXIT_FAULT, EXIT_OK, EXIT_UNLOCKED, write_json
 
 from .config import plant_params, resolve_emulator
 from .harness import PROG, run_pair
@@ -152,12 +152,13 @@ def _execute(runs: dict[str, dict], base: dict, out: Path, args, done: dict, t0:
         for fut in as_completed([pool.submit(one, name) for name in runs]):
             name, code, summary = fut.result()
             done[name] = summary or {}
-            status = "ok" if code == EXIT_OK else f"FAILED (exit {code})"
+            # a run whose loops lost lock (exit 4) is a result here (e.g. eq. 19 running away), not a failure
+            status = {EXIT_OK: "ok", EXIT_UNLOCKED: "ok, lock lost"}.get(code, f"FAILED (exit {code})")
             rt = (summary or {}).get("realtime_factor") or 0.0
             print(f"{PROG} paper: [{len(done):2d}/{total}] {name:20s} {status}, "
                   f"{(summary or {}).get('sim_s') or 0:6.1f} s simulated in {(summary or {}).get('wall_s', 0):5.1f} s "
                   f"({rt:.2f}x), {time.perf_counter() - t0:6.0f} s elapsed", file=sys.stderr, flush=True)
-            if code != EXIT_OK:
+            if code not in (EXIT_OK, EXIT_UNLOCKED):
                 failures.append(name)
     return EXIT_FAULT if failures else EXIT_OK
 

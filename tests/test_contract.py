@@ -1,5 +1,6 @@
 """The DBC contract: loads in cantools, declares what the design needs, and round-trips every signal."""
 
+import binascii
 import math
 import struct
 
@@ -7,7 +8,7 @@ import cantools
 import numpy as np
 import pytest
 
-from hrg_wire.contract import DEFAULT_DBC, REQUIRED_SIGNALS, Contract, ContractError, FrameError
+from hrg_wire.contract import DEFAULT_DBC, E2E_SIGNALS, REQUIRED_SIGNALS, Contract, ContractError, FrameError
 
 from conftest import RESHUFFLED_DBC
 
@@ -40,9 +41,10 @@ def test_every_signal_round_trips_at_its_resolution(dbc):
     c = Contract.load(dbc)
     rng = np.random.default_rng(1)
     for codec in c.codecs.values():
+        data_signals = [sig for sig in codec.message.signals if sig.name not in E2E_SIGNALS]
         for trial in range(200):
             values = {}
-            for sig in codec.message.signals:
+            for sig in data_signals:
                 lo, hi = codec._ranges[sig.name]
                 if trial == 0:
                     v = lo
@@ -51,8 +53,10 @@ def test_every_signal_round_trips_at_its_resolution(dbc):
                 else:
                     v = rng.uniform(lo, hi)
                 values[sig.name] = int(round(v)) if sig.scale == 1 and not sig.is_float else v
-            decoded = codec.decode(codec.encode(values))
-            for sig in codec.message.signals:
+            msg = codec.encode(values)
+            assert codec.check(msg) in ("ok", "ok_some_lost")  # protected with the next E2E counter
+            decoded = codec.decode(msg)
+            for sig in data_signals:
                 assert abs(decoded[sig.name] - values[sig.name]) <= sig.scale / 2 * (1 + 1e-9) + 1e-15, sig.name
     assert c.total_saturated() == 0
 
@@ -61,15 +65,21 @@ def test_pickoff_frame_byte_for_byte(contract):
     msg = contract.pickoff.encode({"Counter": 0x1234, "Cx": 0.316227766, "Sx": -1e-9, "Cy": 0.0,
                                    "Sy": -2.0})
     raw = (316227766, -1, 0, -2_000_000_000)
-    assert bytes(msg.data) == struct.pack("<H4i", 0x1234, *raw) + b"\x00\x00"
+    e2e_counter = contract.pickoff.sender.counter - 1
+    body = struct.pack("<BH4i", e2e_counter, 0x1234, *raw) + b"\x00\x00\x00"
+    # E2E profile 5: CRC-16/CCITT-FALSE over the bytes after it, then Data ID 0x0A01 low, high; little endian
+    crc = binascii.crc_hqx(body + b"\x01\x0a", 0xFFFF)
+    assert bytes(msg.data) == struct.pack("<H", crc) + body
     assert msg.arbitration_id == 0x100 and msg.is_fd and msg.bitrate_switch and not msg.is_extended_id
-    assert len(msg.data) == 20
+    assert len(msg.data) == 24
 
 
 def test_forcer_frame_byte_for_byte(contract):
     msg = contract.forcer.encode({"CounterEcho": 7, "Fxc": 1.0, "Fxs": -6860.1234, "Fyc": 0.00005,
                                   "Fys": 214748.3647, "NcoFreqOffset": -0.4923})
-    assert bytes(msg.data) == struct.pack("<H5i", 7, 10000, -68601234, 0, 2147483647, -492300) + b"\x00\x00"
+    body = struct.pack("<BH5i", contract.forcer.sender.counter - 1, 7, 10000, -68601234, 0, 2147483647, -492300)
+    body += bytes(32 - 2 - len(body))
+    assert bytes(msg.data) == struct.pack("<H", binascii.crc_hqx(body + b"\x02\x0a", 0xFFFF)) + body
 
 
 def test_out_of_range_values_are_clamped_and_counted(contract):
@@ -89,7 +99,7 @@ def test_non_finite_values_never_reach_the_bus(contract):
 
 def test_wrong_length_frame_is_a_frame_error(contract):
     import can
-    with pytest.raises(FrameError, match="expected 20"):
+    with pytest.raises(FrameError, match="expected 24"):
         contract.pickoff.decode(can.Message(arbitration_id=0x100, data=bytes(8), is_fd=True))
 
 

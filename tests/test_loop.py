@@ -33,16 +33,22 @@ def test_closed_loop_converges_inprocess_on_a_reshuffled_dbc():
     emu, ctl, tr = run_inprocess({"run.duration_s": RUN_S}, dbc=RESHUFFLED_DBC)
     assert_converged(tr)
     assert emu["cycles"] == ctl["cycles"] == int(RUN_S * 2000)
-    assert emu["frames"]["bad"] == emu["frames"]["unknown_id"] == 0
+    assert sum(emu["status_counters"].values()) == 0  # nothing rejected, re-sent, stale, late or missing
+    assert emu["frames"]["e2e"]["HRG_FORCER"]["ok"] == int(RUN_S * 2000)
+    assert ctl["frames"]["e2e"]["HRG_PICKOFF"]["ok"] == int(RUN_S * 2000)
     assert ctl["frames"]["missing"] == 0 and ctl["error"] is None
 
 
 def test_lost_frames_are_recovered_and_the_run_is_unchanged():
     base = {"run.duration_s": 1.0, "run.resend_timeout_ms": 5.0}
     ref, _, ref_tr = run_inprocess(base)
-    lossy, ctl, tr = run_inprocess({**base, "faults.drop_pickoff_cycles": [0, 10, 999, 1500],
-                                    "faults.drop_forcer_cycles": [11, 700, 1999]})
-    assert lossy["frames"]["dropped_by_fault"] == 7
+    lossy, ctl, tr = run_inprocess({**base, "faults.inject": [
+        {"fault": "drop", "frame": "pickoff", "at_cycles": [0, 10, 999, 1500]},
+        {"fault": "drop", "frame": "forcer", "at_cycles": [11, 700, 1999]}]})
+    assert [f["count"] for f in lossy["faults"]["inject"]] == [4, 3]
+    assert [(e["cycle"], e["frame"]) for e in lossy["faults"]["events"]] == [
+        (0, "pickoff"), (10, "pickoff"), (11, "forcer"), (700, "forcer"), (999, "pickoff"), (1500, "pickoff"),
+        (1999, "forcer")]
     assert lossy["frames"]["resent"] + lossy["frames"]["resent_startup"] >= 7
     assert ctl["frames"]["resent"] == 3  # forcer losses: the controller answered a repeated counter
     assert lossy["final"] == ref["final"]  # bit-for-bit: lock-step is deterministic
@@ -63,8 +69,11 @@ def test_closed_loop_converges_two_processes_over_udp_multicast(tmp_path):
     assert s["cycles"] == int(RUN_S * 2000)
     f = s["final"]
     assert abs(f["E"] - 0.1) < E_REL * 0.1 and abs(f["Q"] - 0.01) < Q_ABS and abs(f["Li"]) < LI_ABS
+    assert s["lock"]["locked"] and s["lock"]["reason"] is None
     emu, ctl = s["frames"]["emulator"], s["frames"]["controller"]
-    assert emu["bad"] == emu["unknown_id"] == ctl["bad"] == ctl["unknown_id"] == 0
+    from hrg_wire.port import RX_KINDS
+    assert all(emu[k] == ctl[k] == 0 for k in RX_KINDS)
+    assert emu["e2e"]["HRG_FORCER"]["ok"] == ctl["e2e"]["HRG_PICKOFF"]["ok"] == int(RUN_S * 2000)
     assert (out / "loops.png").stat().st_size > 10_000
     # the bus log has every frame the emulator sent and received
     import can
@@ -76,7 +85,8 @@ def test_realtime_mode_keeps_the_loop(tmp_path):
     """Real time over udp_multicast: wall clock equals simulated time, loop stays locked."""
     out = tmp_path / "rt"
     proc = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(out),
-                           "--set", "run.duration_s=4", "--set", "run.mode=realtime"],
+                           "--set", "run.duration_s=4", "--set", "run.mode=realtime",
+                           "--set", "run.require_lock=false"],  # 4 s from a cold start cannot be locked yet
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     s = json.loads((out / "summary.json").read_text())

@@ -73,7 +73,7 @@ def test_polling_receive_waits_out_its_timeout():
     channel = f"hrg-rt-test-{os.getpid()}-{next(_channels)}"
     a, b = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
     try:
-        port = Port(a, contract, (contract.pickoff,))
+        port = Port(a, contract, (contract.pickoff,), (contract.forcer,))
         frame = contract.forcer.encode({"CounterEcho": 1, "Fxc": 0.0, "Fxs": 0.0, "Fyc": 0.0, "Fys": 0.0,
                                         "NcoFreqOffset": 0.0})
         timer = threading.Timer(100 * POLL_SLICE_S, b.send, (frame,))

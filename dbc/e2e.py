@@ -1,0 +1,142 @@
+"""AUTOSAR E2E protection, profile 5: the pure core (no I/O), used by both nodes through the contract.
+
+Profile 5 (AUTOSAR Classic Platform, E2E Library SWS / E2E Protocol PRS, "E2E Profile 5") protects one
+CAN (FD) frame of fixed length with a 3-byte header at a byte-aligned bit ``offset``:
+
+- ``Data[offset/8 + 0..1]``: CRC-16, **little endian** (low byte first);
+- ``Data[offset/8 + 2]``: an 8-bit sequence counter, incremented by the sender after each protected frame
+  (0xFF wraps to 0x00);
+- the CRC is CRC-16/CCITT-FALSE (polynomial 0x1021, start value 0xFFFF, not reflected, no final XOR; the
+  AUTOSAR ``Crc_CalculateCRC16``), computed over the frame's bytes *before* the CRC
+  (``Data[0 : offset/8]``), then the bytes *after* it (``Data[offset/8 + 2 : length]``, the counter
+  included), then the 16-bit Data ID as two implicit bytes, low byte first, high byte second.  The Data
+  ID is never sent: a frame of another message (another Data ID) fails the check (masquerade).
+  ``binascii.crc_hqx(data, crc)`` is exactly this CRC, continued from ``crc``.
+
+The receiver's check (``E2E_P05Check``) classifies each received frame against the counter of the last
+frame whose CRC was right (initially 0xFF, so that a first counter of 0 is OK):
+
+============== ============================================================================
+ERROR          the CRC is wrong (the stored counter is left as it was)
+REPEATED       CRC right, counter equal to the stored one (delta 0): no new data
+OK             CRC right, delta 1
+OKSOMELOST     CRC right, 1 < delta <= max_delta_counter: frames were lost, data usable
+WRONGSEQUENCE  CRC right, delta > max_delta_counter (an old, replayed or far-out frame)
+NONEWDATA      no frame arrived when one was due (the caller reports it: :meth:`Receiver.no_new_data`)
+============== ============================================================================
+
+and stores the received counter on every frame whose CRC is right (delta counted modulo 256).
+
+On top of the check, a receiver takes a frame as **new data** only if its CRC is right and its counter is
+ahead of the last frame it *took* by 1..max_delta_counter (:meth:`Receiver.fresh`), or the check says OK
+or OKSOMELOST.  The first rule keeps a replayed frame from costing the genuine one after it (the check
+stores the replay's counter, so the genuine frame comes out WRONGSEQUENCE); the second lets a receiver
+that starts late, or after a long gap, take up the stream again at the next frame.
+
+The test vectors in ``docs/firmware.md`` and the C reference in ``examples/e2e/`` are checked against
+this module and against cantools' independent profile-5 CRC (``cantools.autosar.end_to_end``).
+"""
+
+from __future__ import annotations
+
+from binascii import crc_hqx
+
+CRC_START = 0xFFFF           # AUTOSAR Crc_CalculateCRC16 start value
+COUNTER_MODULO = 0x100       # profile 5: 8-bit counter
+INITIAL_RX_COUNTER = 0xFF    # E2E_P05CheckInit: so that a first counter of 0 is OK
+HEADER_BYTES = 3             # CRC (2) + counter (1)
+
+OK, REPEATED, OK_SOME_LOST, WRONG_SEQUENCE, ERROR, NO_NEW_DATA = (
+    "ok", "repeated", "ok_some_lost", "wrong_sequence", "error", "no_new_data")
+STATUSES = (OK, OK_SOME_LOST, REPEATED, WRONG_SEQUENCE, ERROR, NO_NEW_DATA)
+# E2E_P05CheckStatusType values, for reports that want AUTOSAR's numbers
+AUTOSAR_STATUS_CODE = {OK: 0x00, NO_NEW_DATA: 0x01, ERROR: 0x07, REPEATED: 0x08, OK_SOME_LOST: 0x20,
+                       WRONG_SEQUENCE: 0x40}
+
+
+def crc(data: bytes | bytearray, offset_byte: int, data_id: int) -> int:
+    """The profile-5 CRC of a frame whose header starts at byte ``offset_byte`` (E2E_P05ComputeCRC)."""
+    value = crc_hqx(data[:offset_byte], CRC_START) if offset_byte else CRC_START
+    value = crc_hqx(data[offset_byte + 2:], value)
+    return crc_hqx(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), value)
+
+
+def protect(data: bytearray, offset_byte: int, data_id: int, counter: int) -> bytearray:
+    """Write ``counter`` and then the CRC into the header of ``data`` (in place; returned)."""
+    data[offset_byte + 2] = counter & 0xFF
+    value = crc(data, offset_byte, data_id)
+    data[offset_byte] = value & 0xFF
+    data[offset_byte + 1] = value >> 8
+    return data
+
+
+def received_crc(data: bytes | bytearray, offset_byte: int) -> int:
+    return data[offset_byte] | (data[offset_byte + 1] << 8)
+
+
+class Sender:
+    """E2E_P05Protect's state: the next counter to send."""
+
+    __slots__ = ("offset_byte", "data_id", "counter")
+
+    def __init__(self, offset_byte: int, data_id: int):
+        self.offset_byte = offset_byte
+        self.data_id = data_id
+        self.counter = 0
+
+    def protect(self, data: bytearray) -> bytearray:
+        protect(data, self.offset_byte, self.data_id, self.counter)
+        self.counter = (self.counter + 1) % COUNTER_MODULO
+        return data
+
+
+class Receiver:
+    """E2E_P05Check's state and the count of each status it returned."""
+
+    __slots__ = ("offset_byte", "data_id", "max_delta", "counter", "taken", "counts")
+
+    def __init__(self, offset_byte: int, data_id: int, max_delta_counter: int):
+        self.offset_byte = offset_byte
+        self.data_id = data_id
+        self.max_delta = max_delta_counter
+        self.counter = INITIAL_RX_COUNTER
+        self.taken: int | None = None   # counter of the last frame taken as new data
+        self.counts = dict.fromkeys(STATUSES, 0)
+
+    def check(self, data: bytes | bytearray) -> str:
+        """The status of one received frame (the caller has checked its length)."""
+        o = self.offset_byte
+        if received_crc(data, o) != crc(data, o, self.data_id):
+            status = ERROR
+        else:
+            received = data[o + 2]
+            delta = (received - self.counter) % COUNTER_MODULO
+            if delta > self.max_delta:
+                status = WRONG_SEQUENCE
+            elif delta == 0:
+                status = REPEATED
+            elif delta == 1:
+                status = OK
+            else:
+                status = OK_SOME_LOST
+            self.counter = received
+        self.counts[status] += 1
+        return status
+
+    def fresh(self, data: bytes | bytearray, status: str) -> bool:
+        """Whether a checked frame may be taken as new data (see the module's doc)."""
+        if status == ERROR:
+            return False
+        if status in (OK, OK_SOME_LOST):
+            return True
+        return self.taken is not None and 1 <= (data[self.offset_byte + 2] - self.taken) % COUNTER_MODULO \
+            <= self.max_delta
+
+    def take(self, data: bytes | bytearray) -> None:
+        """Record that this frame was taken as new data."""
+        self.taken = data[self.offset_byte + 2]
+
+    def no_new_data(self) -> str:
+        """A frame was due and none arrived (E2E_P05Check with NewDataAvailable = FALSE)."""
+        self.counts[NO_NEW_DATA] += 1
+        return NO_NEW_DATA
