@@ -91,10 +91,14 @@ class Codec:
             lo, hi = _signal_range(sig)
             self._ranges[sig.name] = (lo, hi)
         self._layout = _Layout.build(self.message, self._ranges)
-        offset, data_id, max_delta = _e2e_config(self.message)
-        self.e2e_offset_byte, self.data_id = offset, data_id
-        self.sender = e2e.Sender(offset, data_id)
-        self.receiver = e2e.Receiver(offset, data_id, max_delta)
+        self.sender: e2e.Sender | None = None      # None: the message is not E2E-protected
+        self.receiver: e2e.Receiver | None = None
+        config = _e2e_config(self.message)
+        if config is not None:
+            offset, data_id, max_delta = config
+            self.e2e_offset_byte, self.data_id = offset, data_id
+            self.sender = e2e.Sender(offset, data_id)
+            self.receiver = e2e.Receiver(offset, data_id, max_delta)
         self._can_kwargs = dict(arbitration_id=self.message.frame_id, is_extended_id=self.message.is_extended_frame,
                                 is_fd=self.message.is_fd, bitrate_switch=self.message.is_fd)
 
@@ -122,7 +126,8 @@ class Codec:
         Non-finite values are refused: nothing undefined goes on the bus.
         """
         data = self.pack(values)
-        self.sender.protect(data)
+        if self.sender is not None:
+            self.sender.protect(data)
         return can.Message(data=data, timestamp=timestamp, **self._can_kwargs)
 
     def reprotect(self, msg: can.Message, counter: int) -> can.Message:
@@ -136,7 +141,8 @@ class Codec:
 
     def pack(self, values: dict[str, float]) -> bytearray:
         """The payload of ``values`` (E2E header zero), clamped; :class:`ContractError` if not finite."""
-        values = {**values, E2E_CRC: 0, E2E_COUNTER: 0}
+        if self.sender is not None:
+            values = {**values, E2E_CRC: 0, E2E_COUNTER: 0}
         if self._layout is not None:
             got = self._layout.encode(values)
             if got is not None:
@@ -261,10 +267,10 @@ class _Layout:
         return cls(ns["encode"], ns["decode"], fmt)
 
 
-def _e2e_config(message) -> tuple[int, int, int]:
-    """(header byte offset, Data ID, MaxDeltaCounter) of a message protected with E2E profile 5; the DBC
-    must say so (attributes) and lay the header out as the profile does (16-bit little-endian CRC at a byte
-    boundary, the 8-bit counter in the byte after it)."""
+def _e2e_config(message) -> tuple[int, int, int] | None:
+    """(header byte offset, Data ID, MaxDeltaCounter) of a message protected with E2E profile 5 (None if its
+    DBC entry has no ``E2EProfile``); the DBC must lay the header out as the profile does (16-bit
+    little-endian CRC at a byte boundary, the 8-bit counter in the byte after it)."""
     where = f"{message.name}"
     attrs = message.dbc.attributes if message.dbc is not None else {}
 
@@ -272,6 +278,8 @@ def _e2e_config(message) -> tuple[int, int, int]:
         a = attrs.get(name)
         return None if a is None else a.value
 
+    if not attr(E2E_PROFILE_ATTR):
+        return None
     if attr(E2E_PROFILE_ATTR) != "P05":
         raise ContractError(f"{where}: needs attribute {E2E_PROFILE_ATTR} \"P05\" (AUTOSAR E2E profile 5, "
                             f"docs/firmware.md), got {attr(E2E_PROFILE_ATTR)!r}")
@@ -280,7 +288,10 @@ def _e2e_config(message) -> tuple[int, int, int]:
         raise ContractError(f"{where}: attribute {E2E_DATA_ID_ATTR} must be an integer 0..65535, got {data_id!r}")
     if not isinstance(max_delta, int) or not 1 <= max_delta <= 255:
         raise ContractError(f"{where}: attribute {E2E_MAX_DELTA_ATTR} must be an integer 1..255, got {max_delta!r}")
-    crc, cnt = message.get_signal_by_name(E2E_CRC), message.get_signal_by_name(E2E_COUNTER)
+    try:
+        crc, cnt = message.get_signal_by_name(E2E_CRC), message.get_signal_by_name(E2E_COUNTER)
+    except KeyError:
+        raise ContractError(f"{where}: E2E profile 5 needs signals {E2E_CRC} and {E2E_COUNTER}") from None
     if not (crc.length == 16 and crc.byte_order == "little_endian" and not crc.is_signed and crc.start % 8 == 0
             and crc.scale == 1 and crc.offset == 0):
         raise ContractError(f"{where}.{E2E_CRC}: must be 16 bits, unsigned, little endian, raw (scale 1, offset 0), "
@@ -334,6 +345,10 @@ class Contract:
             self.telemetry = Codec(db.get_message_by_name(TELEMETRY))
         except ContractError as exc:
             raise ContractError(f"{source}: {exc}") from None
+        for c in (self.pickoff, self.forcer, self.status, self.telemetry):
+            if c.sender is None:
+                raise ContractError(f"{source}: {c.name} needs attribute {E2E_PROFILE_ATTR} \"P05\" (every message "
+                                    f"of the contract is protected end to end: docs/firmware.md)")
         self.codecs = {(c.frame_id, c.message.is_extended_frame): c
                        for c in (self.pickoff, self.forcer, self.status, self.telemetry)}
         if len(self.codecs) != 4:

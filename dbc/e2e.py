@@ -27,11 +27,18 @@ NONEWDATA      no frame arrived when one was due (the caller reports it: :meth:`
 
 and stores the received counter on every frame whose CRC is right (delta counted modulo 256).
 
-On top of the check, a receiver takes a frame as **new data** only if its CRC is right and its counter is
-ahead of the last frame it *took* by 1..max_delta_counter (:meth:`Receiver.fresh`), or the check says OK
-or OKSOMELOST.  The first rule keeps a replayed frame from costing the genuine one after it (the check
-stores the replay's counter, so the genuine frame comes out WRONGSEQUENCE); the second lets a receiver
-that starts late, or after a long gap, take up the stream again at the next frame.
+On top of the check, a receiver takes a frame as **new data** (:meth:`Receiver.fresh`) only if its CRC is
+right and its counter is not that of the frame it took last, and either
+
+- the counter is ahead of the last frame it *took* by 1..max_delta_counter, or
+- the check says OK or OKSOMELOST (two CRC-valid frames in sequence: how a receiver that starts late, or
+  after a gap longer than max_delta_counter frames, takes up the stream again).
+
+The check alone would not do: it stores the counter of every CRC-valid frame, so one replayed old frame
+rewinds it, the genuine frame after it comes out WRONGSEQUENCE, and a copy of the last frame taken would
+then come out OK.  What E2E cannot tell apart is a node that builds valid frames with the next counter on
+purpose (that takes authentication, e.g. AUTOSAR SecOC); the nodes' own cycle counters (``Counter``,
+``CounterEcho``) then still reject frames for other cycles.
 
 The test vectors in ``docs/firmware.md`` and the C reference in ``examples/e2e/`` are checked against
 this module and against cantools' independent profile-5 CRC (``cantools.autosar.end_to_end``).
@@ -127,10 +134,13 @@ class Receiver:
         """Whether a checked frame may be taken as new data (see the module's doc)."""
         if status == ERROR:
             return False
-        if status in (OK, OK_SOME_LOST):
-            return True
-        return self.taken is not None and 1 <= (data[self.offset_byte + 2] - self.taken) % COUNTER_MODULO \
-            <= self.max_delta
+        if self.taken is not None:
+            ahead = (data[self.offset_byte + 2] - self.taken) % COUNTER_MODULO
+            if ahead == 0:
+                return False
+            if ahead <= self.max_delta:
+                return True
+        return status in (OK, OK_SOME_LOST)
 
     def take(self, data: bytes | bytearray) -> None:
         """Record that this frame was taken as new data."""

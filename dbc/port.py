@@ -10,8 +10,9 @@ by kind (:data:`RX_KINDS`) and ignored -- never raised:
 - ``wrong_format``: a contract id as a classic CAN frame where the DBC says CAN FD (or the reverse);
 - ``wrong_length``: a contract id with a data length other than the DBC's;
 - ``foreign_own_id``: a frame on an id this node sends, that this node did not send (another node
-  transmitting on it).  Frames that are byte for byte one of the node's last :data:`ECHO_MEMORY` frames
-  on that id are its own echoes (``echo``, see below).
+  transmitting on it).  On a bus that loops a node's frames back to it (python-can's stock udp_multicast,
+  or ``receive_own_messages``), frames byte for byte one of the node's last :data:`ECHO_MEMORY` frames on
+  that id are taken for its own echoes (``echo``, see below) -- there, a replay of one of them is too.
 
 What a returned frame says is then for the node to judge (E2E check, counters: :mod:`hrg_wire.contract`).
 
@@ -73,7 +74,8 @@ class Port:
         self.echo = 0
         self.rx = dict.fromkeys(RX_KINDS, 0)
         self.rx_samples: list[dict] = []  # the first rejected receptions, described
-        self._recent = deque(maxlen=ECHO_MEMORY)  # (id, payload) of frames sent: echo detection
+        # (id, payload) of frames sent, where the bus loops them back (echo detection); else None
+        self._recent = deque(maxlen=ECHO_MEMORY) if _loops_back(bus) else None
         self._unlogged: list[can.Message] = []  # received, not yet handed to the logger
         if logger is not None:
             _flush_before_stop(logger, self)
@@ -83,7 +85,8 @@ class Port:
         msg.is_rx = False
         self.bus.send(msg)
         self.sent += 1
-        self._recent.append((msg.arbitration_id, bytes(msg.data)))
+        if self._recent is not None:
+            self._recent.append((msg.arbitration_id, bytes(msg.data)))
         if self.logger is not None:
             if self._unlogged:
                 self.flush_log()
@@ -121,7 +124,8 @@ class Port:
                     if self.logger is not None:
                         self._unlogged.append(msg)
                     return codec, msg
-            if key in self.own and not msg.is_error_frame and (key[0], bytes(msg.data)) in self._recent:
+            if self._recent is not None and key in self.own and not msg.is_error_frame \
+                    and (key[0], bytes(msg.data)) in self._recent:
                 self.echo += 1
                 continue
             self.received += 1
@@ -163,6 +167,14 @@ class Port:
 
     def counts(self) -> dict[str, int]:
         return {"sent": self.sent, "received": self.received, "echo": self.echo, **self.rx}
+
+
+def _loops_back(bus: can.BusABC) -> bool:
+    """Whether the bus delivers this node's own frames back to it."""
+    from can.interfaces.udp_multicast import UdpMulticastBus
+    if isinstance(bus, UdpMulticastBus):
+        return not getattr(bus, "echo_filtered", False)  # hrg_wire.bus drops them in the kernel
+    return bool(getattr(bus, "receive_own_messages", False))
 
 
 def _cause(exc: BaseException) -> str:

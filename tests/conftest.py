@@ -23,12 +23,18 @@ RESHUFFLED_DBC = ROOT / "tests" / "data" / "reshuffled.dbc"
 _channels = itertools.count()
 
 
-def run_inprocess(flat: dict, dbc: Path = DEFAULT_DBC):
+def run_inprocess(flat: dict, dbc: Path = DEFAULT_DBC, third=None):
     """Run emulator and controller nodes in two threads over a private virtual bus.
 
-    Returns (emulator results, controller results, emulator trace arrays).
+    ``third(bus, stop)``: a third node (e.g. a fuzzer), run in its own thread on its own bus of the same
+    channel until the threading.Event ``stop`` is set (after the emulator's run).  Returns (emulator results,
+    controller results, emulator trace arrays).
     """
     channel = f"hrg-test-{os.getpid()}-{next(_channels)}"
+    if third is not None:
+        stop = threading.Event()
+        third_bus = can.Bus(interface="virtual", channel=channel)
+        third_thread = threading.Thread(target=third, args=(third_bus, stop), daemon=True)
     emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
     emu_bus = can.Bus(interface="virtual", channel=channel)
     ctl_bus = can.Bus(interface="virtual", channel=channel)
@@ -39,10 +45,16 @@ def run_inprocess(flat: dict, dbc: Path = DEFAULT_DBC):
         box = {}
         th = threading.Thread(target=lambda: box.update(r=ctl.run()), daemon=True)
         th.start()
+        if third is not None:
+            third_thread.start()
         emu_results = emu.run()
         th.join(timeout=30)
         assert not th.is_alive(), "controller node did not stop after the emulator's DONE"
     finally:
+        if third is not None:
+            stop.set()
+            third_thread.join(timeout=30)
+            third_bus.shutdown()
         emu_bus.shutdown()
         ctl_bus.shutdown()
     return emu_results, box["r"], emu.traces()

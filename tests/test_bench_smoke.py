@@ -257,7 +257,7 @@ def test_port_logs_received_frames_after_answering_and_on_stop(tmp_path):
     a, b = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
     try:
         logger = can.Logger(str(tmp_path / "log.asc"))
-        port = Port(a, c, (c.pickoff,), logger)
+        port = Port(a, c, (c.pickoff,), (c.forcer,), logger)
         pick = c.pickoff.encode({"Counter": 1, "Cx": 0.1, "Sx": 0.0, "Cy": 0.0, "Sy": 0.0})
         force = c.forcer.encode({"CounterEcho": 1, "Fxc": 1.0, "Fxs": 2.0, "Fyc": 3.0, "Fys": 4.0,
                                  "NcoFreqOffset": 0.5})
@@ -274,4 +274,5 @@ def test_port_logs_received_frames_after_answering_and_on_stop(tmp_path):
         b.shutdown()
     ids = [m.arbitration_id for m in can.LogReader(str(tmp_path / "log.asc"))]
     assert ids == [c.pickoff.frame_id, c.forcer.frame_id, c.pickoff.frame_id, c.forcer.frame_id]
-    assert port.counts() == {"sent": 2, "received": 2, "echo": 0}
+    from hrg_wire.port import RX_KINDS
+    assert port.counts() == {"sent": 2, "received": 2, "echo": 0, **dict.fromkeys(RX_KINDS, 0)}
