@@ -401,10 +401,10 @@ def test_stale_frames_reach_hrg_status(clean):
 
     emu, ctl, _ = got = run_inprocess(RUN, third=third)
     assert_same_run(got, clean)
-    # taken as fresh and stale, or not fresh (the counter of the frame taken last) when it came after the
-    # genuine frame of its cycle
-    assert emu["frames"]["stale"] + emu["frames"]["e2e"]["HRG_FORCER"]["repeated"] >= sent["n"] > 500
-    assert emu["frames"]["stale"] > 100
+    # each went through the E2E check: taken as fresh and then stale, or (when it came after the genuine frame
+    # of its cycle: the counter of the frame taken last) not fresh
+    assert sum(emu["frames"]["e2e"]["HRG_FORCER"].values()) == ctl["cycles"] + ctl["frames"]["resent"] + sent["n"]
+    assert sent["n"] > 500 and emu["frames"]["stale"] > 100
     assert emu["status_counters"]["stale"] == emu["frames"]["stale"]
     assert ctl["electronics_status"]["StaleFrames"] == emu["frames"]["stale"]
 
