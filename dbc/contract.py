@@ -135,6 +135,11 @@ class Codec:
         data = e2e.protect(bytearray(msg.data), self.e2e_offset_byte, self.data_id, counter)
         return can.Message(data=data, timestamp=msg.timestamp, **self._can_kwargs)
 
+    def release(self, msg: can.Message) -> None:
+        """Give back the E2E counter of ``msg``, the last frame protected, which was never sent: the next frame
+        takes it, so that the counter counts frames on the bus."""
+        self.sender.counter = msg.data[self.e2e_offset_byte + 2]
+
     def check(self, msg: can.Message) -> str:
         """The E2E status (:data:`hrg_wire.e2e.STATUSES`) of a received frame of the right length."""
         return self.receiver.check(msg.data)

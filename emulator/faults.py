@@ -23,8 +23,8 @@ corrupt         pickoff,     bit ``bit`` of the frame is flipped (default: the l
                 forcer       (forcer: before the electronics' own check)
 freeze_counter  pickoff,     the E2E counter stays at its value before the window (CRC recomputed): the
                 status       receiver sees REPEATED frames with new data
-babble          --           frames of ``length`` random bytes (default 64) on ``id`` (default the pickoff
-                             id; ``extended = true`` for 29 bits) at ``rate_hz``, CAN FD
+babble          --           CAN FD frames of ``length`` random bytes on ``id`` (default: the pickoff id
+                             and its length; ``extended = true`` for 29 bits) at ``rate_hz``
 silence         --           the electronics are off the bus (bus off): no frame sent or taken; the plant
                              runs on with the last command; in lock-step each silent cycle lasts its
                              real duration, so the firmware's own silence timeout can be tested
@@ -83,15 +83,18 @@ class Fault:
     bit: int | None = None
     rate_hz: float = 0.0
     id: int | None = None
-    length: int = 64
+    length: int | None = None
     extended: bool = False
     gain: float = 1.0
     rms: float = 0.0
 
     def active(self, k: int, h: float) -> bool:
+        """Whether cycle k is in the window; [from_s, to_s) taken in whole cycles: cycle k starts at k h,
+        and k h >= from_s is decided on the integer k >= ceil(from_s / h) (to 1e-6 of a cycle), never on
+        a float product."""
         if self.at_cycles is not None:
             return k in self.at_cycles
-        return self.from_s <= k * h < self.to_s
+        return _first_cycle(self.from_s, h) <= k < _first_cycle(self.to_s, h)
 
     def describe(self) -> dict[str, Any]:
         out: dict[str, Any] = {"index": self.index, "fault": self.kind}
@@ -169,8 +172,8 @@ def _check(where: str, e: dict[str, Any]) -> dict[str, Any]:
             raise ScenarioError(f"{where}.rate_hz: babble needs a rate [Hz]")
         out["extended"] = bool(e.get("extended", False))
         out["id"] = _num(where, e, "id", None, lo=0, hi=(1 << 29) - 1 if out["extended"] else 0x7FF, integer=True)
-        out["length"] = _num(where, e, "length", 64, lo=0, hi=64, integer=True)
-        if out["length"] not in (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64):
+        out["length"] = _num(where, e, "length", None, lo=0, hi=64, integer=True)
+        if out["length"] is not None and out["length"] not in (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64):
             raise ScenarioError(f"{where}.length: not a CAN FD data length, got {out['length']!r}")
     if kind == "gain_step":
         out["gain"] = float(_num(where, e, "gain", 1.0, lo=-1e3, hi=1e3))
@@ -246,11 +249,10 @@ class FaultPlan:
                 continue
             if f.kind == "freeze_counter":
                 if f.active(k, self.h):
+                    # the counter of the last frame before the window (this one was protected with the next)
                     held = self._frozen.setdefault(f.index, (codec.sender.counter - 2) % 256)
                     now = [codec.reprotect(m, held) for m in now]
                     self._event(k, f)
-                    # the sender's counter does not move either
-                    codec.sender.counter = (held + 1) % 256
                 else:
                     self._frozen.pop(f.index, None)
                 continue
@@ -303,9 +305,10 @@ class FaultPlan:
             n = int(self._babble_due[f.index])
             self._babble_due[f.index] -= n
             arb = f.id if f.id is not None else self.codecs["pickoff"].frame_id
+            length = f.length if f.length is not None else self.codecs["pickoff"].message.length
             for _ in range(n):
                 out.append(can.Message(arbitration_id=arb, is_extended_id=f.extended, is_fd=True,
-                                       bitrate_switch=True, data=self.rng.bytes(f.length)))
+                                       bitrate_switch=True, data=self.rng.bytes(length)))
                 self._event(k, f, id=arb)
         return out
 
@@ -316,6 +319,11 @@ class FaultPlan:
     def results(self) -> dict[str, Any]:
         return {"inject": [{**f.describe(), "count": n} for f, n in zip(self.faults, self.counts)],
                 "events": self.events}
+
+
+def _first_cycle(t_s: float, h: float) -> float:
+    """The first cycle starting at or after t_s (inf for inf)."""
+    return math.ceil(t_s / h - 1e-6) if math.isfinite(t_s) else math.inf
 
 
 def _copy(m: can.Message) -> can.Message:

@@ -291,6 +291,8 @@ class EmulatorNode:
                 if faults:
                     for m in faults.babble(k):
                         self.port.send(m)
+            else:
+                self.contract.pickoff.release(frame)  # never sent: its E2E counter goes to the next frame
             if self._later:
                 self._send_due(k)
             self._periodic(k, cmd, t_wall0, silent)
