@@ -36,10 +36,10 @@ from typing import Any
 import numpy as np
 
 from hrg_wire import scenario
-from hrg_wire.cli import EXIT_FAULT, EXIT_OK, EXIT_UNLOCKED, write_json
+from hrg_wire.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, write_json
 
 from .config import plant_params, resolve_emulator
-from .harness import PROG, run_pair
+from .harness import PROG, STOP, exclusive, run_pair
 
 STARTUP_S = 30.0        # cold start to settled (E, Q within 1e-5 of their commands) at STARTUP_GAIN
 STARTUP_GAIN = 10.0
@@ -117,10 +117,14 @@ def run_paper(args: argparse.Namespace) -> int:
     truth = {"omega_c": pp.omega_c, "omega_s": pp.omega_s, "tau_c": pp.tau_c, "tau_s": pp.tau_s}
     Q_cmd = float(base.get("controller.Q_cmd", 0.01))
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     if args.jobs < 1:
         print(f"{PROG}: error: --jobs must be >= 1, got {args.jobs}", file=sys.stderr)
         return 2
+    with exclusive(out):  # one hrg-run paper per folder; each run below holds its own folder too
+        return _run_all(args, base, truth, Q_cmd, out)
+
+
+def _run_all(args, base, truth, Q_cmd, out: Path) -> int:
     t0 = time.perf_counter()
     done: dict[str, dict] = {}
     first = plan_first(truth, Q_cmd)
@@ -148,8 +152,10 @@ def _execute(runs: dict[str, dict], base: dict, out: Path, args, done: dict, t0:
         return name, code, summary
 
     failures = []
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        for fut in as_completed([pool.submit(one, name) for name in runs]):
+    pool = ThreadPoolExecutor(max_workers=args.jobs)
+    futures = [pool.submit(one, name) for name in runs]
+    try:
+        for fut in as_completed(futures):
             name, code, summary = fut.result()
             done[name] = summary or {}
             # a run whose loops lost lock (exit 4) is a result here (e.g. eq. 19 running away), not a failure
@@ -160,6 +166,13 @@ def _execute(runs: dict[str, dict], base: dict, out: Path, args, done: dict, t0:
                   f"({rt:.2f}x), {time.perf_counter() - t0:6.0f} s elapsed", file=sys.stderr, flush=True)
             if code not in (EXIT_OK, EXIT_UNLOCKED):
                 failures.append(name)
+    except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM/SIGHUP: the runs under way stop their nodes
+        STOP.reason = str(exc) or "SIGINT"
+        STOP.set()
+        pool.shutdown(wait=True, cancel_futures=True)
+        print(f"{PROG} paper: interrupted ({STOP.reason}); finished runs are in {out}/", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    pool.shutdown()
     return EXIT_FAULT if failures else EXIT_OK
 
 

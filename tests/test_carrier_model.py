@@ -131,7 +131,8 @@ def test_closed_loop_over_the_bus_follows_averaged_model():
     runs = {m: run_inprocess({**flat, "plant.model": m}) for m in ("averaged", "carrier")}
     for emu, ctl, _ in runs.values():
         assert emu["error"] is None and ctl["error"] is None
-        assert emu["frames"]["bad"] == 0 and emu["frames"]["missing"] == 0 and ctl["frames"]["bad"] == 0
+        assert sum(emu["status_counters"].values()) == 0 and ctl["frames"]["missing"] == 0
+        assert ctl["frames"]["e2e"]["HRG_PICKOFF"]["error"] == 0
     fa, fc = runs["averaged"][0]["final"], runs["carrier"][0]["final"]
     assert fc["E"] == pytest.approx(fa["E"], rel=1e-4)
     assert fc["Q"] == pytest.approx(fa["Q"], abs=1e-6)
