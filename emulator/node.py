@@ -28,7 +28,6 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -42,8 +41,9 @@ from hrg_wire.contract import (FAULT_BAD_FRAME, FAULT_E2E, FAULT_INJECTING, FAUL
 from hrg_wire.port import Port, cycle_loop
 from hrg_wire.trace import Trace
 
-from .faults import MAX_DELAY_CYCLES, FaultPlan
+from .faults import FaultPlan
 from .gyro import SAFE_COMMAND, Command, GyroEmulator, GyroState
+from .injector import Injector
 
 DONE_REPEATS = 3  # HRG_STATUS Mode DONE is sent this many times at the end, to survive a lost frame
 STATUS_SATURATION = 65535  # HRG_STATUS counters are 16-bit, saturating
@@ -103,6 +103,7 @@ class EmulatorNode:
         self.echo_mod = contract.forcer.modulo("CounterEcho")
         self.port = Port(bus, contract, (contract.pickoff, contract.status), (contract.forcer, contract.telemetry),
                          logger)
+        self.link = Injector(self.port, self.faults, contract.forcer)
         self.progress = progress
         self.saturated_cycles = 0
         self.flags = 0             # HRG_STATUS FaultFlags, sticky
@@ -112,9 +113,6 @@ class EmulatorNode:
         self._k = 0                              # the cycle being run (fault windows of received frames)
         self._started_at = 0.0                   # monotonic start of the run (start-up timeout)
         self._answered_at: float | None = None   # when the controller last answered validly (realtime: poll)
-        self._pending: list[can.Message] = []    # forcer frames a fault made us take twice
-        self._later: list[tuple[int, float | None, can.Message]] = []  # delayed frames: (cycle, wall time, frame)
-        self._history: deque[Command] = deque(maxlen=MAX_DELAY_CYCLES + 1)  # commands by cycle (forcer delay)
         self._wall_next = 0.0                    # lock-step silence: when the next silent cycle ends
 
     # -- frames ---------------------------------------------------------------------------------------
@@ -124,32 +122,6 @@ class EmulatorNode:
             cx, sx, cy, sy = self.faults.signal(k, (cx, sx, cy, sy))
         return self.contract.pickoff.encode(
             {"Counter": k % self.counter_mod, "Cx": cx, "Sx": sx, "Cy": cy, "Sy": sy})
-
-    def _emit(self, k: int, name: str, frame: can.Message) -> None:
-        """Send the frame of cycle k through the fault injector."""
-        if not self.faults:
-            self.port.send(frame)
-            return
-        now, later = self.faults.outgoing(k, name, frame)
-        for m in now:
-            self.port.send(m)
-        for due, delay_s, m in later:
-            self._later.append((due, time.monotonic() + delay_s if delay_s else None, m))
-
-    def _send_due(self, k: int) -> float | None:
-        """Send the delayed frames due by cycle k and now; the monotonic time the next one is due, if any."""
-        if not self._later:
-            return None
-        now, keep, next_at = time.monotonic(), [], None
-        for due, at, m in self._later:
-            if due <= k and (at is None or at <= now):
-                self.port.send(m)
-            else:
-                keep.append((due, at, m))
-                if due <= k and at is not None:
-                    next_at = at if next_at is None else min(next_at, at)
-        self._later = keep
-        return next_at
 
     def _status_frame(self, mode: int) -> can.Message:
         values: dict[str, float] = {"Mode": mode, "FaultFlags": self.flags, "Cycle": self.state.cycle}
@@ -173,18 +145,10 @@ class EmulatorNode:
         new data, True for any other frame heard, None on timeout.  In real time it polls once the
         controller has answered (:class:`hrg_wire.port.Port`)."""
         forcer = self.contract.forcer
-        if self._pending:
-            codec, msg = forcer, self._pending.pop(0)
-        else:
-            got = self.port.recv(timeout, self._answered_at is not None)
-            if got is None:
-                return None
-            codec, msg = got
-            if codec is forcer and self.faults:
-                taken = self.faults.incoming(self._k, msg)
-                if not taken:
-                    return True
-                msg, self._pending = taken[0], taken[1:]
+        got = self.link.recv(self._k, timeout, self._answered_at is not None)
+        if got is None:
+            return None
+        codec, msg = got
         status = codec.check(msg)
         if codec is not forcer:
             self.counts.telemetry += 1
@@ -235,7 +199,7 @@ class EmulatorNode:
         if k % self.status_every == 0 and not silent:
             if self.port.rejected():
                 self.flags |= FAULT_BAD_FRAME
-            self._emit(k, "status", self._status_frame(MODE_RUN if self._answered_at is not None else MODE_STARTUP))
+            self.link.send(k, "status", self._status_frame(MODE_RUN if self._answered_at is not None else MODE_STARTUP))
         if self.progress is not None and k % 20000 == 0 and k:
             sim = self.gyro.time(self.state)
             wall = time.perf_counter() - t_wall0
@@ -287,14 +251,11 @@ class EmulatorNode:
             if realtime:
                 applied = self._command_at_tick(k, t_start + k * h, cmd, silent)
             if not silent:
-                self._emit(k, "pickoff", frame)
+                self.link.send(k, "pickoff", frame)
                 if faults:
-                    for m in faults.babble(k):
-                        self.port.send(m)
+                    self.link.send_extra(k)
             else:
                 self.contract.pickoff.release(frame)  # never sent: its E2E counter goes to the next frame
-            if self._later:
-                self._send_due(k)
             self._periodic(k, cmd, t_wall0, silent)
             if realtime:
                 cmd = applied
@@ -303,19 +264,13 @@ class EmulatorNode:
             else:
                 cmd = self._exchange(k, frame)
             if faults:
-                cmd = self._delayed(k, cmd)
+                cmd = self.link.applied(k, cmd)
             self._advance(cmd)
             if k < last:
                 frame = self._pickoff_frame(k + 1)
         if realtime:  # the run lasts its simulated time: up to tick N, where the last state is
             self._command_at_tick(self.cycles, t_start + self.cycles * h, cmd, False)
         self._record(cmd)
-
-    def _delayed(self, k: int, cmd: Command) -> Command:
-        """The command applied in cycle k under a forcer delay fault (the one of cycle k - N)."""
-        self._history.append(cmd)
-        n = self.faults.command_delay(k)
-        return self._history[-1 - min(n, len(self._history) - 1)] if n else cmd
 
     def _silent_cycle(self, h: float) -> None:
         """Lock-step, electronics off the bus: the cycle takes its real duration (firmware timeouts)."""
@@ -333,12 +288,7 @@ class EmulatorNode:
         waiting_since = time.monotonic()
         next_resend = waiting_since + self.resend_timeout
         while True:
-            wait = next_resend - time.monotonic()
-            if self._later:
-                due = self._send_due(k)
-                if due is not None:
-                    wait = min(wait, due - time.monotonic())
-            got = self._receive(wait)
+            got = self._receive(self.link.wait_limit(k, next_resend - time.monotonic()))
             if isinstance(got, tuple):
                 counter, cmd, data = got
                 if counter == want:
@@ -369,11 +319,7 @@ class EmulatorNode:
         want = (k - 1) % self.echo_mod
         answer = None
         while True:
-            remaining = tick - time.perf_counter()
-            if self._later:
-                due = self._send_due(k)
-                if due is not None:
-                    remaining = min(remaining, due - time.monotonic())
+            remaining = self.link.wait_limit(k, tick - time.perf_counter())
             if remaining <= 0.0:
                 if tick - time.perf_counter() <= 0.0:
                     break
