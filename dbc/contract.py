@@ -90,10 +90,10 @@ class Codec:
         for sig in self.message.signals:
             lo, hi = _signal_range(sig)
             self._ranges[sig.name] = (lo, hi)
-        self._layout = _Layout.build(self.message, self._ranges)
         self.sender: e2e.Sender | None = None      # None: the message is not E2E-protected
         self.receiver: e2e.Receiver | None = None
         config = _e2e_config(self.message)
+        self._layout = _Layout.build(self.message, self._ranges, E2E_SIGNALS if config is not None else ())
         if config is not None:
             offset, data_id, max_delta = config
             self.e2e_offset_byte, self.data_id = offset, data_id
@@ -146,14 +146,14 @@ class Codec:
 
     def pack(self, values: dict[str, float]) -> bytearray:
         """The payload of ``values`` (E2E header zero), clamped; :class:`ContractError` if not finite."""
-        if self.sender is not None:
-            values = {**values, E2E_CRC: 0, E2E_COUNTER: 0}
         if self._layout is not None:
             got = self._layout.encode(values)
             if got is not None:
                 data, clamps = got
                 self.saturated += clamps
                 return bytearray(data)
+        if self.sender is not None:
+            values = {**values, E2E_CRC: 0, E2E_COUNTER: 0}
         clamped = {}
         for name, value in values.items():
             if not math.isfinite(value):
@@ -198,7 +198,9 @@ class _Layout:
         self.format = fmt
 
     @classmethod
-    def build(cls, message, ranges) -> "_Layout | None":
+    def build(cls, message, ranges, zero: tuple[str, ...] = ()) -> "_Layout | None":
+        """The layout of ``message``, or None where it is not byte-aligned; the signals in ``zero`` (the E2E
+        header) are packed as raw 0 and not read from the values."""
         if message.is_container or message.is_multiplexed() or not message.signals:
             return None
         orders = {s.byte_order for s in message.signals}
@@ -228,7 +230,7 @@ class _Layout:
                               "_isfinite": math.isfinite, "_num": (int, float), "_round": round,
                               "_errors": (KeyError, struct.error, OverflowError, TypeError, ValueError)}
         enc = [f"def encode(values):",
-               f"    if len(values) != {len(spans)}:",
+               f"    if len(values) != {len(spans) - len(zero)}:",
                f"        return None",
                f"    clamps = 0",
                f"    try:"]
@@ -250,6 +252,10 @@ class _Layout:
                 phys = f"r[{slot[i]}]"
             else:
                 phys = f"to_phys{i}(r[{slot[i]}], False)"
+            if sig.name in zero:
+                enc += [f"        r{i} = 0"]
+                dec += [f"        {sig.name!r}: {phys},"]
+                continue
             enc += [f"        v = values[{sig.name!r}]",
                     f"        if not isinstance(v, _num):",
                     f"            return None",
