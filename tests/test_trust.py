@@ -180,51 +180,77 @@ def _udp_run(tmp_path: Path, name: str, port: int, sets: dict, env=None):
                                  env={**os.environ, **(env or {})})
 
 
-def _send_datagrams(port: int, datagrams: list[bytes], until: threading.Event, every_s: float = 0.002) -> int:
-    """Send the datagrams round robin to the run's group (TTL 0: they never leave the host)."""
+def _send_datagrams(port: int, datagrams: list[bytes], until: threading.Event, every_s: float = 0.002,
+                    count: int | None = None) -> int:
+    """Send the datagrams round robin to the run's group (TTL 0: they never leave the host), every
+    ``every_s`` on average, until ``until`` is set or ``count`` are sent; the number sent."""
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
     s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
     n = 0
+    next_t = time.perf_counter()
     try:
-        while not until.is_set():
+        while not until.is_set() and (count is None or n < count):
             s.sendto(datagrams[n % len(datagrams)], (EMBEDDED_CHANNEL, port))
             n += 1
-            time.sleep(every_s)
+            next_t += every_s
+            time.sleep(max(next_t - time.perf_counter(), 0.0))
     finally:
         s.close()
     return n
 
 
-def test_malformed_datagrams_are_counted_and_change_nothing(tmp_path):
-    sets = {"run.duration_s": 2.0}
+def _wait_for_forcer(port: int, timeout: float = 60.0) -> None:
+    """Return once a forcer frame is on the run's bus: both nodes run."""
+    bus = can.Bus(interface="udp_multicast", channel=EMBEDDED_CHANNEL, port=port, hop_limit=0, fd=True)
+    try:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                msg = bus.recv(0.5)
+            except can.CanError:
+                continue
+            if msg is not None and msg.arbitration_id == FORCER.frame_id:
+                return
+        raise AssertionError("the run never started")
+    finally:
+        bus.shutdown()
+
+
+def test_malformed_datagrams_and_random_frames_at_3000_per_s_are_counted_and_change_nothing(tmp_path):
+    """Over udp_multicast (two processes): a mix of datagrams that are no python-can frame at all, a frame
+    python-can refuses (id 0xFFF as an 11-bit id) and the random frames of the fuzz run, 1500 of them at
+    3000/s while both nodes run."""
+    sets = {"run.duration_s": 20.0}
     ref_out, ref = _udp_run(tmp_path, "clean", free_udp_port(), sets)
-    _, err = ref.communicate(timeout=300)
+    _, err = ref.communicate(timeout=600)
     assert ref.returncode == 0, err
     port = free_udp_port()
+    rng = np.random.default_rng(11)
     bad_id = can.Message(arbitration_id=0xFFF, is_extended_id=False, data=bytes(8), check=False)
-    datagrams = [b"not msgpack at all", b"\x81\xa3foo\xa3bar", pack_message(bad_id), b""]
+    garbage = [b"not msgpack at all", b"\x81\xa3foo\xa3bar", pack_message(bad_id), b""]
+    n = 1500
+    datagrams = [garbage[i % 4] if i % 3 == 0 else pack_message(random_frame(rng)) for i in range(n)]
     out, proc = _udp_run(tmp_path, "fuzzed", port, sets)
-    stop = threading.Event()
-    box = {}
-    sender = threading.Thread(target=lambda: box.update(n=_send_datagrams(port, datagrams, stop)))
-    sender.start()
-    try:
-        _, err = proc.communicate(timeout=300)
-    finally:
-        stop.set()
-        sender.join()
+    _wait_for_forcer(port)
+    sent = _send_datagrams(port, datagrams, threading.Event(), 1 / 3000, count=n)
+    _, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err
     assert "Traceback" not in err
     s = json.loads((out / "summary.json").read_text())
     r = json.loads((ref_out / "summary.json").read_text())
+    assert s["cycles"] == r["cycles"] and s["wall_s"] > 1.0   # the datagrams all came while both ran
     assert s["final"] == r["final"]  # lock-step over udp_multicast: bit for bit the clean run
     for node in ("emulator", "controller"):
         f = s["frames"][node]
-        assert f["undecodable"] >= 10, (node, f)      # both nodes heard the datagrams ...
-        assert f["undecodable"] <= box["n"]           # ... and counted no more than were sent
+        assert f["undecodable"] >= n // 3 * 0.98, (node, f)
+        heard = sum(f[k] for k in RX_KINDS) + sum(v["error"] for v in f["e2e"].values())
+        # every datagram counted once, by kind (a loopback datagram is lost only when a socket buffer
+        # overflows: 2 % allowed)
+        assert 0.98 * sent <= heard <= sent, (node, heard, sent, f)
     samples = json.loads((out / "emulator.json").read_text())["rx_samples"]
-    assert samples and all(x["kind"] == "undecodable" and x["error"] for x in samples)
+    assert samples and all(x["kind"] in RX_KINDS for x in samples)
+    assert any(x["kind"] == "undecodable" and x["error"] for x in samples)
 
 
 # -- 2. random, extreme or replayed pickoff frames destroyed the loop --------------------------------------
