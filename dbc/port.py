@@ -27,16 +27,22 @@ In real time, while its peer runs, a node polls for the next frame instead of sl
 lock-step the next frame is due within a round trip, which the bus's own polling covers (and polling on
 would take the CPUs from parallel runs).
 
-Logging is kept off the lock-step critical path: a received frame is handed to the logger just after this
-node's next send (or at its next receive, or when the logger is stopped), so the log has every frame, in the
-same order and with the same time stamps, but the node answers first.
+Logging: every frame sent (marked ``is_rx = False``, stamped at the send) and every frame received from
+the bus (stamped by the bus: the kernel, where it can) goes to the optional ``can.Listener`` (a
+``can.Logger``), **in time-stamp order**: a node reads a frame some time after it arrived, and may have
+sent its own frames meanwhile, so frames are held for :data:`LOG_HORIZON_S` and handed over sorted, in
+batches, off the lock-step critical path; the rest when the logger is stopped.  (A frame read more than
+LOG_HORIZON_S after it arrived, a node stalled that long, could still come out of order.)
 """
 
 from __future__ import annotations
 
+import bisect
 import contextlib
+import copy
 import ctypes
 import gc
+import math
 import sys
 import time
 from collections import deque
@@ -50,6 +56,8 @@ RX_KINDS = ("undecodable", "error_frame", "remote_frame", "unknown_id", "wrong_f
             "foreign_own_id")
 ECHO_MEMORY = 64       # frames sent remembered to tell the node's own echoes from foreign frames on its ids
 RX_SAMPLES = 20        # rejected receptions described in the results, the first ones of a run
+LOG_HORIZON_S = 0.2    # frames are held this long before they are logged, to be logged in time order
+LOG_BATCH = 256        # ... and handed to the logger in batches of about this many
 
 
 # Longest single bus receive while polling (Port.recv poll=True): below the bus's default polling time
@@ -76,7 +84,7 @@ class Port:
         self.rx_samples: list[dict] = []  # the first rejected receptions, described
         # (id, payload) of frames sent, where the bus loops them back (echo detection); else None
         self._recent = deque(maxlen=ECHO_MEMORY) if _loops_back(bus) else None
-        self._unlogged: list[can.Message] = []  # received, not yet handed to the logger
+        self._unlogged: list[can.Message] = []  # sent and received, not yet handed to the logger
         if logger is not None:
             _flush_before_stop(logger, self)
 
@@ -88,9 +96,9 @@ class Port:
         if self._recent is not None:
             self._recent.append((msg.arbitration_id, bytes(msg.data)))
         if self.logger is not None:
-            if self._unlogged:
-                self.flush_log()
-            self.logger.on_message_received(msg)
+            self._unlogged.append(copy.copy(msg))  # the node may send the same object again (re-send)
+            if len(self._unlogged) >= LOG_BATCH:
+                self.flush_log(msg.timestamp - LOG_HORIZON_S)
 
     def recv(self, timeout: float, poll: bool = False) -> tuple[Codec, can.Message] | None:
         """The next usable frame (see the module's doc) within ``timeout`` seconds, with its codec; None on
@@ -100,8 +108,6 @@ class Port:
         timeout instead of sleeping, by receiving in slices of :data:`POLL_SLICE_S`, each of which the bus
         polls through before it would sleep (:mod:`hrg_wire.bus`, ``spin_us``; where the bus does not
         poll, or has suspended polling under CPU contention, a slice is a short sleep)."""
-        if self._unlogged:
-            self.flush_log()
         deadline = time.monotonic() + max(timeout, 0.0)
         while True:
             left = max(deadline - time.monotonic(), 0.0)
@@ -159,14 +165,20 @@ class Port:
         """Receptions counted and ignored so far (all kinds)."""
         return sum(self.rx.values())
 
-    def flush_log(self) -> None:
-        """Hand the received frames not yet logged to the logger."""
-        pending, self._unlogged = self._unlogged, []
+    def flush_log(self, until: float = math.inf) -> None:
+        """Hand the frames stamped up to ``until`` (all: the default) to the logger, in time-stamp order."""
+        self._unlogged.sort(key=_stamp)
+        n = bisect.bisect_right(self._unlogged, until, key=_stamp)
+        pending, self._unlogged = self._unlogged[:n], self._unlogged[n:]
         for msg in pending:
             self.logger.on_message_received(msg)
 
     def counts(self) -> dict[str, int]:
         return {"sent": self.sent, "received": self.received, "echo": self.echo, **self.rx}
+
+
+def _stamp(msg: can.Message) -> float:
+    return msg.timestamp
 
 
 def _loops_back(bus: can.BusABC) -> bool:

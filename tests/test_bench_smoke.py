@@ -249,8 +249,8 @@ def test_bench_quick_writes_json_lines_and_markdown(tmp_path):
 
 
 def test_port_logs_received_frames_after_answering_and_on_stop(tmp_path):
-    """Received frames reach the log after the node's next send (off the lock-step critical path), in
-    order, and at the latest when the logger is stopped."""
+    """Sent and received frames reach the log in time-stamp order, marked Tx or Rx, at the latest when the
+    logger is stopped (off the lock-step critical path)."""
     from hrg_wire.port import Port
     c = Contract.load()
     channel = f"bench-port-{id(tmp_path)}"
@@ -266,13 +266,16 @@ def test_port_logs_received_frames_after_answering_and_on_stop(tmp_path):
         b.send(force)
         b.send(force)
         assert port.recv(1.0)[0] is c.forcer
-        port.send(pick)                       # the forcer frame is logged here, before this pickoff
-        assert port.recv(1.0)[0] is c.forcer  # received last: logged when the logger stops
+        port.send(pick)                       # sent after b sent its second forcer frame
+        assert port.recv(1.0)[0] is c.forcer  # read last, but stamped before that pickoff
         logger.stop()
     finally:
         a.shutdown()
         b.shutdown()
-    ids = [m.arbitration_id for m in can.LogReader(str(tmp_path / "log.asc"))]
-    assert ids == [c.pickoff.frame_id, c.forcer.frame_id, c.pickoff.frame_id, c.forcer.frame_id]
+    logged = list(can.LogReader(str(tmp_path / "log.asc")))
+    assert [m.arbitration_id for m in logged] == [c.pickoff.frame_id, c.forcer.frame_id, c.forcer.frame_id,
+                                                  c.pickoff.frame_id]
+    assert [m.is_rx for m in logged] == [False, True, True, False]
+    assert all(b.timestamp >= a.timestamp for a, b in zip(logged, logged[1:]))
     from hrg_wire.port import RX_KINDS
     assert port.counts() == {"sent": 2, "received": 2, "echo": 0, **dict.fromkeys(RX_KINDS, 0)}

@@ -1,0 +1,55 @@
+"""The pytest plugin (fixture ``hrg_rig``, emulator/pytest_plugin.py) as a firmware team uses it: the
+reference controller plays "the firmware", started with the bus options the rig hands out. This file is
+the README's example."""
+
+import subprocess
+import sys
+
+import can
+import pytest
+
+FAST_LOCK = {"run.duration_s": 10.0, "controller.startup_s": 1000.0, "controller.startup_gain": 30.0}
+
+
+def start_firmware(rig, sets):
+    """Your firmware here: anything that takes python-can's bus options (or ``can.Bus(**rig.bus_config)``)."""
+    cmd = [sys.executable, "-m", "hrg_controller.cli", "--quiet", *rig.cli_args()]
+    for k, v in sets.items():
+        cmd += ["--set", f"{k}={v}"]
+    return subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+
+
+def test_reference_firmware_locks_on_the_rig(hrg_rig):
+    rig = hrg_rig({"run.duration_s": FAST_LOCK["run.duration_s"]})
+    fw = start_firmware(rig, FAST_LOCK)
+    res = rig.wait(timeout=600)
+    fw.wait(timeout=60)
+    assert res.error is None and res.exit_code == 0, res.stderr
+    assert res.locked(E_cmd=0.1, Q_cmd=0.01, theta_cmd_deg=0.0, window_s=2.0), res.lock_reason
+    assert res.final["E"] == pytest.approx(0.1, rel=5e-3)
+    assert res.frames["e2e"]["HRG_FORCER"]["ok"] == 20000 and res.frames["e2e"]["HRG_FORCER"]["error"] == 0
+    # every frame is in the log, time-stamped, marked as sent or received by the electronics
+    frames = list(can.LogReader(str(res.log)))
+    assert len(frames) == res.frames["sent"] + res.frames["received"]
+    assert all(b.timestamp >= a.timestamp for a, b in zip(frames, frames[1:]))
+    assert {m.is_rx for m in frames} == {True, False}
+    # too early a window: not locked, and the reason says what
+    assert not res.locked(E_cmd=0.1, Q_cmd=0.01, theta_cmd_deg=0.0, window_s=9.0)
+    assert "out of tolerance" in res.lock_reason
+
+
+def test_a_firmware_that_never_comes_is_reported(hrg_rig):
+    rig = hrg_rig({"run.duration_s": 1.0, "run.startup_timeout_s": 1.0})
+    res = rig.wait(timeout=120)
+    assert res.exit_code == 3 and "silent" in res.error
+
+
+def test_faults_are_scripted_per_rig(hrg_rig):
+    rig = hrg_rig({"run.duration_s": 0.5, "faults.inject": [{"fault": "corrupt", "frame": "pickoff",
+                                                             "at_cycles": [10, 20]}]})
+    fw = start_firmware(rig, {})
+    res = rig.wait(timeout=300)
+    fw.wait(timeout=60)
+    assert res.faults["inject"][0]["count"] == 2
+    assert [e["cycle"] for e in res.faults["events"]] == [10, 20]
+    assert res.frames["resent"] >= 2  # the reference firmware refused both frames; the rig re-sent them
