@@ -70,6 +70,9 @@ def resolve_emulator(flat: dict[str, Any]) -> dict[str, Any]:
                             f"got {cfg['plant.initial.Q']!r}")
     if cfg["plant.model"] == "carrier":
         samples_per_cycle(cfg)
+        if any(f["fault"] == "perturb" for f in cfg["faults.inject"]):
+            raise ScenarioError("faults.inject: perturb acts on the averaged model's slow variables; it needs "
+                                "plant.model = \"averaged\"")
     return cfg
 
 

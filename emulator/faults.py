@@ -31,6 +31,9 @@ silence         --           the electronics are off the bus (bus off): no frame
 stuck           --           the pickoff signals keep their value of the window's first cycle
 gain_step       --           the pickoff signals are multiplied by ``gain``
 noise_burst     --           white noise of ``rms`` (displacement units) is added to each pickoff signal
+perturb         --           the resonator is moved at the start of each cycle of the window by ``dE``,
+                             ``dQ``, ``dtheta_deg``, ``dphi_deg`` (a step of its slow variables: the
+                             probes of ``hrg-run conformance``; averaged model only)
 =============== ============ ===========================================================================
 
 A frame fault acts on the first transmission of a cycle's frame (and, for the forcer, on the first forcer
@@ -59,7 +62,8 @@ from hrg_wire.scenario import ScenarioError
 FRAME_FAULTS = ("drop", "delay", "reorder", "duplicate", "corrupt", "freeze_counter")
 SIGNAL_FAULTS = ("stuck", "gain_step", "noise_burst")
 BUS_FAULTS = ("babble", "silence")
-KINDS = FRAME_FAULTS + BUS_FAULTS + SIGNAL_FAULTS
+PLANT_FAULTS = ("perturb",)
+KINDS = FRAME_FAULTS + BUS_FAULTS + SIGNAL_FAULTS + PLANT_FAULTS
 SENT_FRAMES = ("pickoff", "status")       # frames the electronics send
 RECEIVED_FRAMES = ("forcer",)              # frames the electronics take from the firmware
 FORCER_FAULTS = ("drop", "delay", "duplicate", "corrupt")
@@ -67,7 +71,8 @@ MAX_DELAY_CYCLES = 10_000
 MAX_BABBLE_HZ = 100_000.0                 # beyond any CAN FD bus (a 64-byte frame takes ~120 us at 5 Mbit/s)
 
 _FIELDS = {"fault", "frame", "at_cycles", "from_s", "to_s", "delay_cycles", "delay_us", "bit", "rate_hz", "id",
-           "length", "extended", "gain", "rms"}
+           "length", "extended", "gain", "rms", "dE", "dQ", "dtheta_deg", "dphi_deg"}
+PERTURB_FIELDS = ("dE", "dQ", "dtheta_deg", "dphi_deg")
 
 
 @dataclass(frozen=True)
@@ -87,6 +92,10 @@ class Fault:
     extended: bool = False
     gain: float = 1.0
     rms: float = 0.0
+    dE: float = 0.0
+    dQ: float = 0.0
+    dtheta_deg: float = 0.0
+    dphi_deg: float = 0.0
 
     def active(self, k: int, h: float) -> bool:
         """Whether cycle k is in the window; [from_s, to_s) taken in whole cycles: cycle k starts at k h,
@@ -179,6 +188,11 @@ def _check(where: str, e: dict[str, Any]) -> dict[str, Any]:
         out["gain"] = float(_num(where, e, "gain", 1.0, lo=-1e3, hi=1e3))
     if kind == "noise_burst":
         out["rms"] = float(_num(where, e, "rms", 0.0, positive=True, lo=0.0, hi=1.0))
+    if kind == "perturb":
+        for key, bound in zip(PERTURB_FIELDS, (1.0, 1.0, 90.0, 90.0)):
+            out[key] = float(_num(where, e, key, 0.0, lo=-bound, hi=bound))
+        if not any(out[key] for key in PERTURB_FIELDS):
+            raise ScenarioError(f"{where}: perturb needs one of {', '.join(PERTURB_FIELDS)}")
     return out
 
 
@@ -296,6 +310,16 @@ class FaultPlan:
         for f in hit:
             self._event(k, f)
         return max((f.delay_cycles for f in hit), default=0)
+
+    def perturbation(self, k: int) -> tuple[float, float, float, float] | None:
+        """(dE, dQ, dtheta [rad], dphi [rad]) to apply to the resonator at the start of cycle k, if any."""
+        hit = self._active(k, PLANT_FAULTS)
+        if not hit:
+            return None
+        for f in hit:
+            self._event(k, f)
+        return (sum(f.dE for f in hit), sum(f.dQ for f in hit), math.radians(sum(f.dtheta_deg for f in hit)),
+                math.radians(sum(f.dphi_deg for f in hit)))
 
     def babble(self, k: int) -> list[can.Message]:
         """The babbled frames of cycle k (rate_hz x cycle, the fraction carried over)."""

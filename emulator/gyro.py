@@ -12,6 +12,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from hrg_wire import conventions
+
 from . import electronics
 from .electronics import ElectronicsParams
 from .plant import PlantParams, Propagator, state_from_slow
@@ -79,6 +81,18 @@ class GyroEmulator:
         rate = self.rate((s.cycle + 0.5) * self.cycle_s)
         z = self.propagator.step2(s.z[0], s.z[1], w[0], w[1], nu, rate)
         return GyroState(z, s.cycle + 1, s.angle + rate * self.cycle_s), saturated
+
+    def perturbed(self, s: GyroState, dE: float, dQ: float, dtheta: float, dphi: float) -> GyroState:
+        """The state with its slow variables stepped by dE, dQ, dtheta, dphi [rad] (fault ``perturb``)."""
+        cx, sx, cy, sy = s.z[0].real, s.z[0].imag, s.z[1].real, s.z[1].imag
+        v = conventions.slow_variables(cx, sx, cy, sy)
+        th, dp = conventions.pattern_angle(v), conventions.phase_error(v)
+        here = state_from_slow(v.E, v.Q, th, dp)
+        sign = 1.0 if (here[0] * complex(cx, -sx) + here[1] * complex(cy, -sy)).real >= 0 else -1.0  # theta mod pi
+        E = max(v.E + dE, 0.0)
+        Q = max(min(v.Q + dQ, E), -E)
+        z = sign * state_from_slow(E, Q, th + dtheta, dp + dphi)
+        return GyroState((complex(z[0]), complex(z[1])), s.cycle, s.angle)
 
     def time(self, s: GyroState) -> float:
         return s.cycle * self.cycle_s

@@ -5,6 +5,7 @@ Subcommands
   loop        closed loop, emulator + controller, on the chosen bus (default: embedded udp_multicast,
               hop_limit=0, on a port of its own)
   paper       every simulation of section 5 of the paper, over the bus (:mod:`.paper`)
+  conformance a firmware against the contract of docs/firmware.md, one probe per clause (:mod:`.conformance`)
   dbc-report  worst-case bus load of a DBC at its declared cycle times
 
 The harness reads the controller's results only as files; it imports nothing of ``hrg_controller``.
@@ -73,6 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
     paper_parser(sub)
     add_bus_arguments(sub.choices["paper"])
 
+    from .conformance import add_parser as conformance_parser
+    conformance_parser(sub)
+    add_bus_arguments(sub.choices["conformance"])
+
     rep = sub.add_parser("dbc-report", help="worst-case bus load of a DBC",
                          description="Bits per frame with worst-case stuffing and the bus load at the DBC's "
                          "cycle times (GenMsgCycleTimeUs, else GenMsgCycleTime).")
@@ -93,6 +98,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "paper":
         from .paper import run_paper
         return guarded(PROG, lambda: run_paper(args))
+    if args.command == "conformance":
+        from .conformance import main_args_check, run_conformance
+        return main_args_check(args) or guarded(PROG, lambda: run_conformance(args))
     return guarded(PROG, lambda: run_loop(args))
 
 

@@ -266,6 +266,10 @@ class EmulatorNode:
             if faults:
                 cmd = self.link.applied(k, cmd)
             self._advance(cmd)
+            if faults:
+                step = faults.perturbation(k + 1)
+                if step is not None:
+                    self.state = self.gyro.perturbed(self.state, *step)
             if k < last:
                 frame = self._pickoff_frame(k + 1)
         if realtime:  # the run lasts its simulated time: up to tick N, where the last state is
