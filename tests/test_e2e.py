@@ -85,10 +85,11 @@ def test_check_states_follow_the_profile():
     assert [rx.check(good[0]), rx.check(bad), rx.check(good[1])] == [e2e.OK, e2e.ERROR, e2e.OK]
 
 
-def run_receiver(counters_or_frames, max_delta=3):
-    rx = e2e.Receiver(0, 0x0A01, max_delta)
+def run_receiver(fs, data_id=0x0A01, max_delta=3):
+    """(status, taken) per frame of a receiver that takes every fresh frame."""
+    rx = e2e.Receiver(0, data_id, max_delta)
     out = []
-    for f in counters_or_frames:
+    for f in fs:
         s = rx.check(f)
         fresh = rx.fresh(f, s)
         if fresh:
@@ -165,20 +166,8 @@ def test_c_reference_checks_like_python(c_tool, counters, corrupt):
     out = subprocess.run([str(c_tool), "check", "3", "0", "0x0A02", *(f.hex() for f in fs)], capture_output=True,
                          text=True, check=True).stdout.split("\n")
     got = [tuple(int(x) for x in line.split()) for line in out if line]
-    want = [(CODE[s], int(fresh)) for s, fresh in run_receiver_id(fs, 0x0A02)]
+    want = [(CODE[s], int(fresh)) for s, fresh in run_receiver(fs, 0x0A02)]
     assert got == want
-
-
-def run_receiver_id(fs, data_id):
-    rx = e2e.Receiver(0, data_id, 3)
-    out = []
-    for f in fs:
-        s = rx.check(f)
-        fresh = rx.fresh(f, s)
-        if fresh:
-            rx.take(f)
-        out.append((s, fresh))
-    return out
 
 
 # -- no frame crashes the receive path -------------------------------------------------------------------

@@ -64,6 +64,25 @@ def pickoff_counter(msg: can.Message) -> int | None:
     return int(PICKOFF.decode(msg)["Counter"])
 
 
+def pickoffs_with_last_forcer(bus, stop, until_cycle: int):
+    """For a third node: (k, the last genuine forcer frame seen) for each pickoff frame k seen, until cycle
+    ``until_cycle`` or ``stop``."""
+    last = None
+    while not stop.is_set():
+        msg = bus.recv(timeout=0.05)
+        if msg is None:
+            continue
+        if msg.arbitration_id == FORCER.frame_id and not msg.is_extended_id:
+            last = msg
+            continue
+        k = pickoff_counter(msg)
+        if k is None or last is None:
+            continue
+        if k >= until_cycle:
+            return
+        yield k, last
+
+
 def spoil_crc(codec, data: bytearray) -> bytearray:
     """``data`` with a CRC that is certainly wrong for ``codec``'s Data ID."""
     o = codec.e2e_offset_byte
@@ -330,19 +349,7 @@ class ForcerForger:
 
     def __call__(self, bus, stop):
         codec = Contract.load(DEFAULT_DBC).forcer
-        last = None
-        while not stop.is_set():
-            msg = bus.recv(timeout=0.05)
-            if msg is None:
-                continue
-            if msg.arbitration_id == FORCER.frame_id and not msg.is_extended_id:
-                last = msg
-                continue
-            k = pickoff_counter(msg)
-            if k is None or last is None:
-                continue
-            if k >= self.until:
-                return
+        for k, last in pickoffs_with_last_forcer(bus, stop, self.until):
             v = codec.decode(last)
             data = bytearray(last.data)
             fxc = codec.message.get_signal_by_name("Fxc").start // 8
@@ -404,17 +411,7 @@ def test_stale_frames_reach_hrg_status(clean):
 
     def third(bus, stop):
         codec = Contract.load(DEFAULT_DBC).forcer
-        last = None
-        while not stop.is_set():
-            msg = bus.recv(timeout=0.05)
-            if msg is None:
-                continue
-            if msg.arbitration_id == FORCER.frame_id and not msg.is_extended_id:
-                last = msg
-                continue
-            k = pickoff_counter(msg)
-            if k is None or last is None or k >= 1600:
-                continue
+        for k, last in pickoffs_with_last_forcer(bus, stop, 1600):
             data = bytearray(last.data)
             echo = codec.message.get_signal_by_name("CounterEcho").start // 8
             # a cycle the run never reaches (a valid frame echoing the awaited cycle would be a forgery E2E
