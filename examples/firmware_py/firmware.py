@@ -1,0 +1,596 @@
+#!/usr/bin/env python3
+"""Stand-alone HRG controller firmware for the hrg-hil emulator, written from docs/firmware.md alone.
+
+Loops (eq. 15 of Pi & Bang 2013 as docs/firmware.md section 3 states them):
+    f_as = +K_E [(E - E_cmd)     + I_E  / (2 tau_E)]    amplitude
+    f_qc = -K_Q [(Q - Q_cmd)     + I_Q  / (2 tau_Q)]    quadrature
+    f_qs = +K_Q [(th - th_cmd)   + I_th / (2 tau_Q)]    pattern-angle hold
+    NcoFreqOffset = -K_Li [Li + I_Li / (2 tau_Li)] / (2 pi)   PLL, in Hz
+with I the forward sum of e*dt (the current sample included), as in the worked cycle of the docs.
+The integrators are kept in force units (A += g*K*e*dt/(2 tau)) so that a change of the gain
+factor g (optional start-up boost) is bumpless; with g = 1 this is exactly the law above.
+
+Only python-can, cantools (to read the DBC), and the standard library are used.
+"""
+from __future__ import annotations
+
+import argparse
+import binascii
+import gc
+import json
+import math
+import os
+import signal
+import sys
+import time
+
+import can
+import can.cli
+import cantools
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+DEFAULT_DBC = os.path.normpath(os.path.join(HERE, "..", "..", "dbc", "hrg.dbc"))
+DEFAULT_GROUP = "239.74.163.2"
+
+# E2E check statuses (AUTOSAR E2E_P05Check)
+ERROR, REPEATED, OK, OKSOMELOST, WRONGSEQUENCE = "error", "repeated", "ok", "ok_some_lost", "wrong_sequence"
+
+
+# --------------------------------------------------------------------------------------------
+# Frame codec built from the DBC (ids, lengths, scales, E2E attributes read, not copied)
+# --------------------------------------------------------------------------------------------
+class Codec:
+    """Fast pack/unpack of one DBC message (Intel signals, any bit position) plus its E2E P05 header."""
+
+    def __init__(self, msg):
+        self.name = msg.name
+        self.frame_id = msg.frame_id
+        self.length = msg.length
+        self.is_fd = bool(msg.is_fd)
+        self.is_extended = bool(msg.is_extended_frame)
+        attrs = {k: v.value for k, v in msg.dbc.attributes.items()} if msg.dbc else {}
+        if attrs.get("E2EProfile") != "P05":
+            raise ValueError(f"{msg.name}: E2EProfile {attrs.get('E2EProfile')!r}, only P05 supported")
+        self.data_id = int(attrs["E2EDataID"])
+        self.max_delta = int(attrs.get("E2EMaxDeltaCounter", 3))
+        self.cycle_time_us = attrs.get("GenMsgCycleTimeUs")
+        self.sigs = {}
+        for s in msg.signals:
+            if s.byte_order != "little_endian":
+                raise ValueError(f"{msg.name}.{s.name}: only Intel signals supported")
+            self.sigs[s.name] = (s.start, s.length, bool(s.is_signed), float(s.scale), float(s.offset),
+                                 s.choices)
+        crc = self.sigs["E2eCrc"]
+        cnt = self.sigs["E2eCounter"]
+        if crc[0] % 8 or crc[1] != 16 or cnt[0] % 8 or cnt[1] != 8:
+            raise ValueError(f"{msg.name}: E2E header not byte aligned")
+        self.crc_off = crc[0] // 8
+        self.cnt_off = cnt[0] // 8
+        if self.cnt_off != self.crc_off + 2:
+            raise ValueError(f"{msg.name}: E2eCounter must follow E2eCrc (profile 5 header)")
+        self.id_bytes = bytes((self.data_id & 0xFF, (self.data_id >> 8) & 0xFF))
+        self.payload = [n for n in self.sigs if n not in ("E2eCrc", "E2eCounter")]
+
+    # --- signals ---
+    def decode(self, data) -> dict:
+        raw = int.from_bytes(data, "little")
+        out = {}
+        for name in self.payload:
+            start, length, signed, scale, offset, _ = self.sigs[name]
+            v = (raw >> start) & ((1 << length) - 1)
+            if signed and v >> (length - 1):
+                v -= 1 << length
+            out[name] = v * scale + offset if scale != 1.0 or offset != 0.0 else v
+        return out
+
+    def pack(self, values: dict) -> bytearray:
+        """Payload with the E2E header zero; padding bytes zero; values saturated to the raw range."""
+        raw = 0
+        for name, phys in values.items():
+            start, length, signed, scale, offset, _ = self.sigs[name]
+            v = int(round((phys - offset) / scale))
+            if signed:
+                lo, hi = -(1 << (length - 1)), (1 << (length - 1)) - 1
+            else:
+                lo, hi = 0, (1 << length) - 1
+            v = lo if v < lo else hi if v > hi else v
+            raw |= (v & ((1 << length) - 1)) << start
+        return bytearray(raw.to_bytes(self.length, "little"))
+
+    # --- E2E profile 5 ---
+    def crc(self, frame) -> int:
+        o = self.crc_off
+        return binascii.crc_hqx(bytes(frame[:o]) + bytes(frame[o + 2:]) + self.id_bytes, 0xFFFF)
+
+    def protect(self, frame: bytearray, counter: int) -> bytearray:
+        """E2E_P05Protect: header zero on entry; write counter, then CRC (little endian)."""
+        frame[self.cnt_off] = counter & 0xFF
+        c = self.crc(frame)
+        frame[self.crc_off] = c & 0xFF
+        frame[self.crc_off + 1] = c >> 8
+        return frame
+
+    def counter_of(self, frame) -> int:
+        return frame[self.cnt_off]
+
+    def crc_ok(self, frame) -> bool:
+        o = self.crc_off
+        return (frame[o] | (frame[o + 1] << 8)) == self.crc(frame)
+
+
+class E2EChecker:
+    """E2E_P05Check plus the contract's rule for taking a frame as new data (docs section 2)."""
+
+    def __init__(self, codec: Codec):
+        self.codec = codec
+        self.stored = 0xFF          # counter of the last frame whose CRC was right
+        self.taken = None           # E2E counter of the frame taken last
+        self.counts = {ERROR: 0, REPEATED: 0, OK: 0, OKSOMELOST: 0, WRONGSEQUENCE: 0}
+
+    def check(self, frame) -> str:
+        if not self.codec.crc_ok(frame):
+            st = ERROR
+        else:
+            c = self.codec.counter_of(frame)
+            d = (c - self.stored) & 0xFF
+            st = REPEATED if d == 0 else OK if d == 1 else OKSOMELOST if d <= self.codec.max_delta \
+                else WRONGSEQUENCE
+            self.stored = c
+        self.counts[st] += 1
+        return st
+
+    def takes(self, frame, st: str) -> bool:
+        """May this frame (already checked, status st) be taken as new data?"""
+        if st == ERROR:
+            return False
+        c = self.codec.counter_of(frame)
+        if self.taken is None:
+            return st in (OK, OKSOMELOST)
+        if c == self.taken:
+            return False
+        d = (c - self.taken) & 0xFF
+        return 1 <= d <= self.codec.max_delta or st in (OK, OKSOMELOST)
+
+    def take(self, frame):
+        self.taken = self.codec.counter_of(frame)
+
+
+# --------------------------------------------------------------------------------------------
+# The control law (pure; no bus)
+# --------------------------------------------------------------------------------------------
+class Loops:
+    def __init__(self, a):
+        self.E_cmd, self.Q_cmd = a.E_cmd, a.Q_cmd
+        self.th_cmd = math.radians(a.theta_cmd_deg)
+        self.theta_hold = not a.no_theta_hold
+        self.K_E, self.tau_E = a.K_E, a.tau_E
+        self.K_Q, self.tau_Q = a.K_Q, a.tau_Q
+        self.K_Li, self.tau_Li = a.K_Li, a.tau_Li
+        self.limit = a.force_limit
+        self.k_ang = a.angular_gain
+        self.boost, self.boost_tau = a.boost_gain, a.boost_tau
+        self.boost_s, self.ramp_s = a.boost_s, a.boost_ramp_s
+        self.A_E = self.A_Q = self.A_th = self.A_Li = 0.0   # integrators, in output units
+        self.theta = None
+        self.dphi = None
+        self.t = 0.0
+
+    def gain_factor(self):
+        """(factor on K_E, K_Q; divisor of every tau) of the optional start-up stage, else (1, 1)."""
+        if self.t >= self.boost_s + self.ramp_s or (self.boost == 1.0 and self.boost_tau == 1.0):
+            return 1.0, 1.0
+        if self.t < self.boost_s:
+            return self.boost, self.boost_tau
+        # logarithmic ramp to Table 1 (bumpless: the integrators are kept in force units)
+        x = 1.0 - (self.t - self.boost_s) / self.ramp_s
+        return self.boost ** x, self.boost_tau ** x
+
+    @staticmethod
+    def _nearest(raw, prev):
+        if prev is None:
+            return raw
+        return raw + math.pi * round((prev - raw) / math.pi)
+
+    def measure(self, Cx, Sx, Cy, Sy):
+        E = Cx * Cx + Sx * Sx + Cy * Cy + Sy * Sy
+        Q = 2.0 * (Cx * Sy - Cy * Sx)
+        R = Cx * Cx + Sx * Sx - Cy * Cy - Sy * Sy
+        S = 2.0 * (Cx * Cy + Sx * Sy)
+        Lr = Cx * Cx + Cy * Cy - Sx * Sx - Sy * Sy
+        Li = 2.0 * (Cx * Sx + Cy * Sy)
+        self.theta = self._nearest(0.5 * math.atan2(S, R), self.theta)   # continuous branch
+        self.dphi = self._nearest(0.5 * math.atan2(Li, Lr), self.dphi)
+        return E, Q, Li
+
+    def _pi(self, K, tau, e, acc_name, dt, sign):
+        """sign*K*(e + I/(2 tau)) with the integrator (forward sum) in output units, clamped."""
+        acc = getattr(self, acc_name) + sign * K * e * dt / (2.0 * tau)
+        u = sign * K * e + acc
+        if abs(u) > self.limit:                      # conditional integration (anti-windup)
+            u = math.copysign(self.limit, u)
+            if (acc > getattr(self, acc_name)) == (u > 0):
+                acc = getattr(self, acc_name)
+        setattr(self, acc_name, acc)
+        return u
+
+    def step(self, Cx, Sx, Cy, Sy, dt):
+        E, Q, Li = self.measure(Cx, Sx, Cy, Sy)
+        return self.law(E, Q, Li, self.theta, dt)
+
+    def law(self, E, Q, Li, th, dt):
+        g, gt = self.gain_factor()
+        f_as = self._pi(g * self.K_E, self.tau_E / gt, E - self.E_cmd, "A_E", dt, +1.0)
+        f_qc = self._pi(g * self.K_Q, self.tau_Q / gt, Q - self.Q_cmd, "A_Q", dt, -1.0)
+        f_qs = self._pi(g * self.K_Q, self.tau_Q / gt, th - self.th_cmd, "A_th", dt, +1.0) \
+            if self.theta_hold else 0.0
+        # PLL: NcoFreqOffset = -K_Li [Li + I/(2 tau_Li)] / (2 pi), in Hz
+        self.A_Li += -self.K_Li * Li * dt / (2.0 * self.tau_Li / gt)
+        nco_hz = (-self.K_Li * Li + self.A_Li) / (2.0 * math.pi)
+        self.t += dt
+        c, s = math.cos(th), math.sin(th)
+        L = self.limit
+
+        def clamp(v):
+            return L if v > L else -L if v < -L else v
+
+        forces = {
+            "Fxc": clamp(-s * f_qc),
+            "Fxs": clamp(c * f_as - s * f_qs),
+            "Fyc": clamp(c * f_qc),
+            "Fys": clamp(s * f_as + c * f_qs),
+            "NcoFreqOffset": nco_hz,
+        }
+        meas = {"E": E, "Q": Q, "Li": Li, "theta": th, "dphi": self.dphi,
+                "f_as": f_as, "f_qc": f_qc, "f_qs": f_qs, "gain_factor": g, "tau_divisor": gt}
+        return forces, meas
+
+
+# --------------------------------------------------------------------------------------------
+# Self test: the docs' E2E test vectors and the worked cycle
+# --------------------------------------------------------------------------------------------
+VECTORS = [
+    ("HRG_PICKOFF", 0,
+     "0000003412b640d912ffffffff00000000807be1ff000000",
+     "6f90003412b640d912ffffffff00000000807be1ff000000",
+     {"Counter": 0x1234, "Cx": 0.316227766, "Sx": -1e-9, "Cy": 0, "Sy": -0.002}),
+    ("HRG_FORCER", 1,
+     "0000003412102700006e3ae9fb00000000a8610000f47cf8ff00000000000000",
+     "ebd4013412102700006e3ae9fb00000000a8610000f47cf8ff00000000000000",
+     {"CounterEcho": 0x1234, "Fxc": 1, "Fxs": -6860.1234, "Fyc": 0, "Fys": 2.5, "NcoFreqOffset": -0.4923}),
+    ("HRG_STATUS", 255,
+     "00000001040080a903000000000000000000000000000000000003000000000000000000000000000000000000000000",
+     "b11aff01040080a903000000000000000000000000000000000003000000000000000000000000000000000000000000",
+     None),
+    ("HRG_CTRL_TELEMETRY", 17,
+     "000000341200e1f505809698000000000000000000342cb003788459ffd846a1fef827c2ff0000000000000000000000",
+     "c49d11341200e1f505809698000000000000000000342cb003788459ffd846a1fef827c2ff0000000000000000000000",
+     None),
+]
+
+
+def self_test(db, args) -> int:
+    ok = True
+    assert binascii.crc_hqx(b"123456789", 0xFFFF) == 0x29B1
+    for name, counter, plain, prot, values in VECTORS:
+        cod = Codec(db.get_message_by_name(name))
+        plain_b, prot_b = bytes.fromhex(plain), bytes.fromhex(prot)
+        got = bytes(cod.protect(bytearray(plain_b), counter))
+        r = got == prot_b
+        if values is not None:   # our packer from the signal values must give the same payload
+            r2 = bytes(cod.pack(values)) == plain_b
+            r3 = bytes(db.get_message_by_name(name).encode({"E2eCrc": 0, "E2eCounter": 0, **values})) == plain_b
+            r = r and r2 and r3
+        chk = E2EChecker(cod)
+        chk.stored = (counter - 1) & 0xFF
+        r = r and chk.check(prot_b) == OK and E2EChecker(cod).check(plain_b) == ERROR
+        print(f"E2E vector {name:20s} counter {counter:3d}: {'ok' if r else 'FAIL'}")
+        ok &= r
+    # worked cycle of docs section 3
+    fcod = Codec(db.get_message_by_name("HRG_FORCER"))
+    want = {"Fxc": -173.6737, "Fxs": -6062.3563, "Fyc": 984.9526, "Fys": 34381.3309, "NcoFreqOffset": 0.0}
+    want_hex = "130e000000df7fe5ff35f562fcb64a9600bd2c7e140000000000000000000000"
+    # (a) from the pickoff frame of step 1, as a firmware receives it
+    loops = Loops(args)
+    loops.boost = loops.boost_tau = 1.0
+    forces, meas = loops.step(0.311326160, -0.001373239, 0.054895202, 0.007788025, 0.0005)
+    frame = bytes(fcod.protect(fcod.pack({"CounterEcho": 0, **forces}), 0))
+    r = all(abs(forces[k] - v) < 1.5e-4 for k, v in want.items())
+    print(f"worked cycle (a) from the pickoff frame: E={meas['E']:.10f} Q={meas['Q']:.10f} "
+          f"theta={math.degrees(meas['theta']):.6f} deg f_qc={meas['f_qc']:.4f} f_qs={meas['f_qs']:.2f}\n"
+          f"    forces {', '.join(f'{k}={v:.5f}' for k, v in forces.items())}\n"
+          f"    frame {frame.hex()} ({'identical' if frame.hex() == want_hex else 'differs from the docs by <= 1 LSB'})"
+          f" {'ok' if r else 'FAIL'}")
+    ok &= r
+    # (b) from the exact state of step 2 (E = 0.1, Q = 0.005, theta = 10 deg, Li = 0): the docs' frame bit for bit
+    loops = Loops(args)
+    loops.boost = loops.boost_tau = 1.0
+    forces, _ = loops.law(0.1, 0.005, 0.0, math.radians(10.0), 0.0005)
+    frame = bytes(fcod.protect(fcod.pack({"CounterEcho": 0, **forces}), 0))
+    r = frame.hex() == want_hex
+    print(f"worked cycle (b) from the exact state:   frame {frame.hex()} {'ok' if r else 'FAIL'}")
+    ok &= r
+    return 0 if ok else 1
+
+
+# --------------------------------------------------------------------------------------------
+# The node
+# --------------------------------------------------------------------------------------------
+class Firmware:
+    def __init__(self, bus, db, args):
+        self.bus, self.args = bus, args
+        self.pick = Codec(db.get_message_by_name("HRG_PICKOFF"))
+        self.stat = Codec(db.get_message_by_name("HRG_STATUS"))
+        self.forc = Codec(db.get_message_by_name("HRG_FORCER"))
+        self.tele = Codec(db.get_message_by_name("HRG_CTRL_TELEMETRY"))
+        self.pick_chk = E2EChecker(self.pick)
+        self.stat_chk = E2EChecker(self.stat)
+        self.own_ids = {self.forc.frame_id, self.tele.frame_id}
+        modes = self.stat.sigs["Mode"][5] or {}
+        self.mode_names = {int(k): str(v) for k, v in modes.items()}
+        self.end_modes = {k for k, v in self.mode_names.items() if v in ("DONE", "SAFE")}
+        cyc_us = self.pick.cycle_time_us
+        self.dt = 1.0 / args.cycle_hz if args.cycle_hz else (cyc_us * 1e-6 if cyc_us else 0.0005)
+        tele_us = self.tele.cycle_time_us or 10000
+        self.tele_every = max(1, int(round(tele_us * 1e-6 / self.dt)))
+        self.loops = Loops(args)
+        self.forcer_ctr = 0
+        self.tele_ctr = 0
+        self.last_pick_bytes = None     # raw bytes of the pickoff frame taken last
+        self.last_answer = None         # the can.Message answering it
+        self.last_counter = None
+        self.tele_acc = 0
+        self.n = {"pickoff_taken": 0, "pickoff_not_taken": 0, "resent_answers": 0, "forcer_sent": 0,
+                  "telemetry_sent": 0, "status_taken": 0, "status_not_taken": 0, "lost_cycles": 0,
+                  "own_echo": 0, "unknown_id": 0, "wrong_format": 0, "wrong_length": 0,
+                  "error_frame": 0, "remote_frame": 0, "undecodable": 0, "send_errors": 0,
+                  "status_e2e_bad": 0, "pickoff_e2e_bad": 0}
+        self.last_meas = None
+        self.last_status = None
+        self.end_reason = None
+
+    def send(self, msg):
+        try:
+            self.bus.send(msg)
+        except Exception as exc:       # a full TX queue must not kill the node
+            self.n["send_errors"] += 1
+            if not self.args.quiet and self.n["send_errors"] <= 5:
+                print(f"firmware: send failed: {exc}", file=sys.stderr)
+
+    def msg(self, codec, data):
+        return can.Message(arbitration_id=codec.frame_id, is_extended_id=codec.is_extended,
+                           is_fd=True, bitrate_switch=True, data=data, dlc=codec.length)
+
+    # --- pickoff ---
+    def on_pickoff(self, data) -> bool:
+        chk = self.pick_chk
+        st = chk.check(data)
+        if st == ERROR:
+            self.n["pickoff_e2e_bad"] += 1
+            return False
+        if self.last_answer is not None and data == self.last_pick_bytes:
+            # the same frame again (lock-step re-send): its first answer was lost -> same bytes again
+            self.send(self.last_answer)
+            self.n["resent_answers"] += 1
+            return True
+        if not chk.takes(data, st):
+            self.n["pickoff_not_taken"] += 1
+            return False
+        chk.take(data)
+        v = self.pick.decode(data)
+        k = int(v["Counter"])
+        jump = 1 if self.last_counter is None else (k - self.last_counter) & 0xFFFF
+        if jump > 1:
+            self.n["lost_cycles"] += jump - 1
+        self.last_counter = k
+        steps = min(max(jump, 1), 20)     # integrate over the cycles that passed (capped)
+        forces, meas = self.loops.step(v["Cx"], v["Sx"], v["Cy"], v["Sy"], self.dt * steps)
+        frame = self.forc.pack({"CounterEcho": k, **forces})
+        self.forc.protect(frame, self.forcer_ctr)
+        self.forcer_ctr = (self.forcer_ctr + 1) & 0xFF
+        answer = self.msg(self.forc, bytes(frame))
+        self.send(answer)                               # reply first, bookkeeping after
+        self.last_answer, self.last_pick_bytes = answer, bytes(data)
+        self.n["pickoff_taken"] += 1
+        self.n["forcer_sent"] += 1
+        self.last_meas = meas
+        self.tele_acc += steps
+        if self.tele_acc >= self.tele_every:
+            self.tele_acc %= self.tele_every
+            self.telemetry(k, meas)
+        return True
+
+    def telemetry(self, k, meas):
+        th = meas["theta"]
+        tv = {"Counter": k, "E": meas["E"], "Q": meas["Q"], "Theta": th, "DeltaPhi": meas["dphi"],
+              "OmegaCHat": 0.0, "OmegaSHat": 0.0, "TauCHat": 0.0, "TauSHat": 0.0,   # no observer here
+              "AngleReadout": -math.degrees(th) / self.args.angular_gain}
+        frame = self.tele.protect(self.tele.pack(tv), self.tele_ctr)
+        self.tele_ctr = (self.tele_ctr + 1) & 0xFF
+        self.send(self.msg(self.tele, bytes(frame)))
+        self.n["telemetry_sent"] += 1
+
+    # --- status ---
+    def on_status(self, data):
+        chk = self.stat_chk
+        st = chk.check(data)
+        if not chk.takes(data, st):      # ERROR never ends a run, nor a replayed / out-of-sequence frame
+            self.n["status_e2e_bad" if st == ERROR else "status_not_taken"] += 1
+            return
+        chk.take(data)
+        self.n["status_taken"] += 1
+        v = self.stat.decode(data)
+        self.last_status = v
+        mode = int(v["Mode"])
+        if mode in self.end_modes:
+            self.end_reason = self.mode_names.get(mode, str(mode))
+
+    # --- main loop ---
+    def run(self) -> int:
+        a = self.args
+        t_start = time.monotonic()
+        t_last_valid = None
+        pick_id, stat_id = self.pick.frame_id, self.stat.frame_id
+        pick_len, stat_len = self.pick.length, self.stat.length
+        recv = self.bus.recv
+        while self.end_reason is None:
+            now = time.monotonic()
+            if t_last_valid is None:
+                left = a.startup_timeout_s - (now - t_start)
+            else:
+                left = a.silence_timeout_s - (now - t_last_valid)
+            if left <= 0:
+                self.end_reason = "silence" if t_last_valid is not None else "startup_timeout"
+                break
+            try:
+                m = recv(timeout=min(left, 0.5))
+            except can.CanError:
+                self.n["undecodable"] += 1
+                continue
+            if m is None:
+                continue
+            if m.is_error_frame:
+                self.n["error_frame"] += 1
+                continue
+            if m.is_remote_frame:
+                self.n["remote_frame"] += 1
+                continue
+            aid = m.arbitration_id
+            if m.is_extended_id:
+                self.n["unknown_id"] += 1
+                continue
+            if aid in self.own_ids:           # our own frames, looped back by udp_multicast
+                self.n["own_echo"] += 1
+                continue
+            if aid != pick_id and aid != stat_id:
+                self.n["unknown_id"] += 1
+                continue
+            if not m.is_fd:
+                self.n["wrong_format"] += 1
+                continue
+            data = bytes(m.data)
+            if aid == pick_id:
+                if len(data) != pick_len:
+                    self.n["wrong_length"] += 1
+                    continue
+                if self.on_pickoff(data) or self.pick.crc_ok(data):
+                    t_last_valid = time.monotonic()
+            else:
+                if len(data) != stat_len:
+                    self.n["wrong_length"] += 1
+                    continue
+                self.on_status(data)
+        return {"DONE": 0}.get(self.end_reason, 3)
+
+    def results(self, code):
+        m = self.last_meas or {}
+        return {
+            "end": self.end_reason, "exit_code": code, "dt_s": self.dt,
+            "frames": self.n,
+            "e2e": {"HRG_PICKOFF": self.pick_chk.counts, "HRG_STATUS": self.stat_chk.counts},
+            "final": {k: m.get(k) for k in ("E", "Q", "Li", "theta", "dphi")} |
+                     {"theta_deg": math.degrees(m["theta"]) if m else None, "t_s": self.loops.t},
+            "last_status": self.last_status,
+        }
+
+
+def open_bus(ns):
+    """python-can bus from the CLI; else config file / CAN_* env; else the embedded udp_multicast default."""
+    if "interface" not in ns:
+        try:
+            cfg = can.util.load_config()
+        except Exception:
+            cfg = {}
+        if not cfg.get("interface"):
+            ns.interface = "udp_multicast"
+            if "channel" not in ns:
+                ns.channel = DEFAULT_GROUP
+    kwargs = dict(getattr(ns, "bus_kwargs", {}) or {})
+    iface = getattr(ns, "interface", None) or can.util.load_config().get("interface")
+    if iface == "udp_multicast" and "hop_limit" not in kwargs:
+        kwargs["hop_limit"] = 0                    # nothing leaves the host
+    ns.bus_kwargs = kwargs
+    if "fd" not in ns:
+        ns.fd = True                               # the contract is CAN FD only
+    return can.cli.create_bus_from_namespace(ns)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description="HRG controller firmware (eq. 15 PI loops + theta hold) "
+                                            "for the hrg-hil emulator, per docs/firmware.md.")
+    p.add_argument("--dbc", default=DEFAULT_DBC, help="DBC contract (default: %(default)s)")
+    p.add_argument("--E-cmd", dest="E_cmd", type=float, default=0.1)
+    p.add_argument("--Q-cmd", dest="Q_cmd", type=float, default=0.01)
+    p.add_argument("--theta-cmd-deg", type=float, default=0.0)
+    p.add_argument("--no-theta-hold", action="store_true")
+    p.add_argument("--K-E", dest="K_E", type=float, default=2e5)
+    p.add_argument("--tau-E", dest="tau_E", type=float, default=1.7)
+    p.add_argument("--K-Q", dest="K_Q", type=float, default=2e5)
+    p.add_argument("--tau-Q", dest="tau_Q", type=float, default=1.7)
+    p.add_argument("--K-Li", dest="K_Li", type=float, default=5e3)
+    p.add_argument("--tau-Li", dest="tau_Li", type=float, default=1.7)
+    p.add_argument("--cycle-hz", type=float, default=None,
+                   help="control rate (default: from the DBC's GenMsgCycleTimeUs of HRG_PICKOFF, 2000 Hz)")
+    p.add_argument("--force-limit", type=float, default=2e5, help="clamp of each force (electronics.force_limit)")
+    p.add_argument("--angular-gain", type=float, default=0.3, help="k for AngleReadout = -theta/k")
+    p.add_argument("--boost-gain", type=float, default=1.0,
+                   help="start-up factor on K_E and K_Q (not part of Table 1; default 1 = off)")
+    p.add_argument("--boost-tau", type=float, default=1.0,
+                   help="start-up divisor of tau_E, tau_Q, tau_Li (integral rates; default 1 = off)")
+    p.add_argument("--boost-s", type=float, default=0.0, help="simulated seconds of boosted gains")
+    p.add_argument("--boost-ramp-s", type=float, default=2.0, help="ramp from boosted to Table-1 gains [s]")
+    p.add_argument("--silence-timeout-s", type=float, default=5.0, help="give up with no valid pickoff [s]")
+    p.add_argument("--startup-timeout-s", type=float, default=30.0, help="give up before the first pickoff [s]")
+    p.add_argument("--results", metavar="JSON", help="write this node's results here")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--self-test", action="store_true", help="check E2E test vectors and the worked cycle, exit")
+    can.cli.add_bus_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        db = cantools.database.load_file(args.dbc)
+    except Exception as exc:
+        p.error(f"cannot load DBC {args.dbc}: {exc}")
+    if args.self_test:
+        return self_test(db, args)
+    try:
+        bus = open_bus(args)
+    except Exception as exc:
+        p.error(f"cannot open bus: {exc.__cause__ or exc}")
+    fw = Firmware(bus, db, args)
+    if not args.quiet:
+        print(f"firmware: bus {bus.channel_info}, dt {fw.dt * 1e3:g} ms, telemetry every {fw.tele_every} cycles",
+              flush=True)
+
+    def _stop(signum, frame):
+        raise KeyboardInterrupt
+
+    for s in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, _stop)
+    gc.collect()
+    gc.freeze()
+    gc.disable()                       # no collector pauses inside the control cycle
+    code = 130
+    t0 = time.monotonic()
+    try:
+        code = fw.run()
+    except KeyboardInterrupt:
+        fw.end_reason = "interrupted"
+        code = 130
+    finally:
+        try:
+            bus.shutdown()
+        except Exception:
+            pass
+    res = fw.results(code)
+    res["wall_s"] = time.monotonic() - t0
+    if args.results:
+        with open(args.results, "w") as f:
+            json.dump(res, f, indent=1, default=str)
+    if not args.quiet:
+        fin = res["final"]
+        print(f"firmware: end {fw.end_reason}, {fw.n['pickoff_taken']} cycles, "
+              f"{fw.n['resent_answers']} re-sent answers, E={fin['E']} Q={fin['Q']} Li={fin['Li']}", flush=True)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
