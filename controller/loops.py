@@ -79,6 +79,12 @@ class ControllerParams:
     initial_estimates: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self):
+        # the schedule's switching points in whole cycles, decided once: a float time compared cycle by
+        # cycle (k dt - startup_s) can meet a threshold on two successive cycles
+        start = round(self.startup_s / self.dt)
+        object.__setattr__(self, "startup_cycles", start)
+        object.__setattr__(self, "compensation_cycle",
+                           max(start + math.ceil(self.compensation_from_s / self.dt - 1e-9), 0))
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
         if self.compensation not in COMPENSATIONS:
@@ -174,9 +180,9 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
     e_E, e_Q, e_th = E - p.E_cmd, Q - p.Q_cmd, theta - p.theta_cmd
     if p.startup_gain != 1.0:
         r = p.startup_gain
-        if t < 0.0:
+        if s.cycles < p.startup_cycles:
             K_E, K_Q = K_E * r, K_Q * r
-        elif t - dt < 0.0 and s.cycles > 0:
+        elif s.cycles == p.startup_cycles and s.cycles > 0:
             # end of the start-up stage: bumpless transfer to the nominal gains (same command this cycle)
             i_E = r * i_E + 2.0 * tau_E * e_E * (r - 1.0)
             i_Q = r * i_Q + 2.0 * tau_Q * e_Q * (r - 1.0)
@@ -196,7 +202,7 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
     nco_hz = -(pll.K * (e_Li + i_Li / (2.0 * pll.tau))) / TWO_PI
 
     f_fl, withheld = 0.0, s.fl_withheld
-    if p.compensation != "off" and t >= p.compensation_from_s:
+    if p.compensation != "off" and s.cycles >= p.compensation_cycle:
         if p.compensation == "paper":
             fl = compensation.fl_paper(p.model, E, Q, theta, dphi, p_hat)
             if fl is None:
@@ -209,7 +215,7 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
             z = cur.z
             if s.prev is not None:
                 z = (1.5 * z[0] - 0.5 * s.prev.z[0], 1.5 * z[1] - 0.5 * s.prev.z[1])
-            if t - dt < p.compensation_from_s:
+            if s.cycles == p.compensation_cycle:
                 # switching on: the PI integrators carry what the linearisation now provides; hand it over
                 # bumplessly (the same total command this cycle)
                 ff = compensation.linearising_forces(p.model, z, E, Q, theta, p_hat, 0.0, 0.0)

@@ -97,3 +97,27 @@ def test_realtime_mode_keeps_the_loop(tmp_path):
     # here beyond "most cycles were answered in time"; the loop must stay locked either way.
     assert emu["missing"] < 8000 // 2, emu
     assert abs(s["final"]["Li"]) < 1e-3 and 0.07 < s["final"]["E"] < 0.13
+
+
+@pytest.mark.parametrize("cycle_hz", [500.0, 1000.0, 2000.0, 4000.0])
+def test_startup_hand_over_happens_once_and_bumplessly_for_every_length(cycle_hz):
+    """Issue "Fidelity", item 1: the hand-over from the start-up gains fired on two successive cycles for
+    about a third of the start-up lengths (a float time compared with 0 each cycle). Now it happens on one
+    cycle, and the command stays continuous across it: at a constant error no step of the command around the
+    hand-over exceeds the steps of the start-up stage (a second transfer scales the integrators by the gain
+    ratio again: a jump of ~(r - 1) times the command)."""
+    from hrg_controller.loops import ControllerParams, ControllerState, step
+    from hrg_emulator.plant import state_from_slow
+    z = state_from_slow(0.095, 0.006, 0.02, 0.001)
+    sample = (z[0].real, z[0].imag, z[1].real, z[1].imag)
+    dt = 1.0 / cycle_hz
+    for startup_s in np.arange(0.05, 20.0, 0.2371):
+        p = ControllerParams(dt=dt, startup_s=float(startup_s), startup_gain=10.0)
+        s = ControllerState(i_E=1e-4, i_Q=-2e-4, i_theta=1e-5, cycles=round(startup_s * cycle_hz) - 4)
+        cmds = []
+        for _ in range(8):
+            s, out, _ = step(p, s, *sample, None)
+            cmds.append(np.array(out[:4]))
+        jumps = [float(np.max(np.abs(b - a))) for a, b in zip(cmds, cmds[1:])]
+        # the steps of the start-up stage (its gains r x nominal) bound every step, the hand-over's included
+        assert max(jumps) <= 1.5 * max(jumps[:2]), (startup_s, jumps)
