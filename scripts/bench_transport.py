@@ -7,6 +7,11 @@ frame (id 0x100, as HRG_PICKOFF) and waits for the ``pong_bytes``-byte answer (i
 ``count`` times; it prints one JSON line with the round-trip statistics.  Nothing but python-can: no
 codec, no plant, no controller -- the floor a lock-step cycle is compared with.
 
+The ping side gives up with a one-line error and exit code 1 when the pong side dies (or never becomes
+ready), or when no answer has come for ``--give-up-s`` seconds; a bus that cannot be opened is a one-line
+error and exit code 2.  (It used to re-send for ever: for socketcan it started its child with
+``--port None``, which the child refused.)
+
 ``--bus fast`` opens the bus the way the nodes do (:func:`hrg_wire.bus.open_bus_config`: for
 udp_multicast the fast path, see ``hrg_wire.bus.FastUdpMulticastBus``); ``--bus stock`` opens python-can's
 own bus (``can.Bus``), frames this side sent itself are skipped by id.  udp_multicast always gets
@@ -17,25 +22,37 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import statistics
 import subprocess
 import sys
+import threading
 import time
 
 import can
 
 PING_ID, PONG_ID, STOP_ID = 0x100, 0x110, 0x1FF
 WARMUP = 200
+EXIT_FAILED, EXIT_USAGE = 1, 2
+
+
+class PingError(Exception):
+    """The ping-pong could not be done; the message is one line."""
 
 
 def open_bus(kind: str, interface: str, channel: str, port: int | None):
     cfg = {"interface": interface, "channel": channel, "fd": True}
     if interface == "udp_multicast":
         cfg.update(port=port, hop_limit=0)
-    if kind == "fast":
-        from hrg_wire.bus import open_bus_config
-        return open_bus_config(cfg)
-    return can.Bus(**cfg)
+    try:
+        if kind == "fast":
+            from hrg_wire.bus import open_bus_config
+            return open_bus_config(cfg)
+        return can.Bus(**cfg)
+    except Exception as exc:  # python-can raises many types (CanError, OSError, ValueError); hrg_wire BusError
+        text = str(exc).strip().splitlines()
+        raise PingError(f"cannot open the {interface} bus {channel}: {text[0] if text else type(exc).__name__}") \
+            from None
 
 
 def frame(arb_id: int, size: int) -> can.Message:
@@ -44,8 +61,8 @@ def frame(arb_id: int, size: int) -> can.Message:
 
 
 def pong(args) -> int:
-    bus = open_bus(args.bus, args.interface, args.channel, args.port)
     reply = frame(PONG_ID, args.pong_bytes)
+    bus = open_bus(args.bus, args.interface, args.channel, args.port)
     try:
         print("ready", flush=True)
         while True:
@@ -60,19 +77,43 @@ def pong(args) -> int:
 
 def ping(args) -> int:
     bus = open_bus(args.bus, args.interface, args.channel, args.port)
-    child = subprocess.Popen([sys.executable, __file__, "pong", "--bus", args.bus, "--port", str(args.port),
-                              "--interface", args.interface, "--channel", args.channel,
-                              "--pong-bytes", str(args.pong_bytes)], stdout=subprocess.PIPE, text=True)
+    cmd = [sys.executable, __file__, "pong", "--bus", args.bus, "--interface", args.interface,
+           "--channel", args.channel, "--pong-bytes", str(args.pong_bytes)]
+    if args.port is not None:  # udp_multicast only: other interfaces have no port
+        cmd += ["--port", str(args.port)]
+    child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err_lines: list[str] = []
+    drain = threading.Thread(target=lambda: err_lines.extend(child.stderr), daemon=True)
+    drain.start()
+
+    def child_failed(what: str) -> PingError:
+        child.wait(5)
+        drain.join(2)
+        lines = [ln.strip() for ln in err_lines if ln.strip()]
+        errors = [ln for ln in lines if re.match(r"^[\w.]*(Error|Exception)\b", ln) or ": error: " in ln]
+        last = (errors or lines)[-1:]
+        return PingError(f"{what}: pong side exited with code {child.returncode}"
+                         + (f" ({last[0]})" if last else ""))
+
     try:
-        child.stdout.readline()  # "ready": its socket is open
+        ready = _readline(child, args.give_up_s)
+        if ready != "ready":
+            if child.poll() is None:
+                raise PingError(f"pong side not ready within {args.give_up_s:g} s")
+            raise child_failed("no pong side")
         out = frame(PING_ID, args.ping_bytes)
         rtts, lost = [], 0
         for _ in range(args.count + WARMUP):
             t0 = time.perf_counter()
             bus.send(out)
+            answered_by = time.monotonic() + args.give_up_s
             while True:
                 msg = bus.recv(0.05)
-                if msg is None:  # a lost datagram (or the child is slow to start): ask again
+                if msg is None:  # a lost datagram (or the child is slow to start): ask again, if it lives
+                    if child.poll() is not None:
+                        raise child_failed("pong side died")
+                    if time.monotonic() > answered_by:
+                        raise PingError(f"no answer for {args.give_up_s:g} s ({len(rtts)} round trips done)")
                     lost += 1
                     bus.send(out)
                     continue
@@ -84,13 +125,24 @@ def ping(args) -> int:
     finally:
         if child.poll() is None:
             child.kill()
+            child.wait()
         bus.shutdown()
     rtts = sorted(rtts[WARMUP:])
     us = [r * 1e6 for r in rtts]
     print(json.dumps({"median_us": statistics.median(us), "p10_us": us[len(us) // 10],
                       "p90_us": us[len(us) * 9 // 10], "mean_us": statistics.fmean(us), "count": len(us),
-                      "resent": lost, "ping_bytes": args.ping_bytes, "pong_bytes": args.pong_bytes}))
+                      "resent": lost, "ping_bytes": args.ping_bytes, "pong_bytes": args.pong_bytes,
+                      "interface": args.interface, "channel": args.channel}))
     return 0
+
+
+def _readline(child: subprocess.Popen, timeout: float) -> str:
+    """The child's first stdout line (stripped), or "" if it ends or says nothing within ``timeout``."""
+    box: list[str] = []
+    t = threading.Thread(target=lambda: box.append(child.stdout.readline()), daemon=True)
+    t.start()
+    t.join(timeout)
+    return box[0].strip() if box else ""
 
 
 def main(argv=None) -> int:
@@ -103,11 +155,17 @@ def main(argv=None) -> int:
     p.add_argument("--count", type=int, default=20000)
     p.add_argument("--ping-bytes", type=int, default=20)
     p.add_argument("--pong-bytes", type=int, default=24)
+    p.add_argument("--give-up-s", type=float, default=30.0, help="ping side: give up after this long without "
+                   "an answer or without the pong side ready (default 30)")
     args = p.parse_args(argv)
     if args.interface == "udp_multicast" and args.port is None:
         from hrg_wire.bus import free_udp_port
         args.port = free_udp_port()
-    return ping(args) if args.role == "ping" else pong(args)
+    try:
+        return ping(args) if args.role == "ping" else pong(args)
+    except PingError as exc:
+        print(f"bench_transport: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE if str(exc).startswith("cannot open") else EXIT_FAILED
 
 
 if __name__ == "__main__":

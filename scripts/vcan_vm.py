@@ -442,15 +442,15 @@ def _job_script(command: str, cwd: str, python_dir: str, rw: list[str], env: dic
 
 
 def _qemu_cmd(vmlinux: Path, initrd: Path, ctl: Path, rw: list[str], smp: int) -> list[str]:
-    cmd = ["qemu-system-x86_64", "-M", "pc", "-accel", "tcg,thread=multi", "-cpu", "max", "-smp", str(smp),
+    cmd = ["qemu-system-x86_64", "-M", "pc", "-accel", "tcg,thread=multi", "-cpu", os.environ.get("VCAN_VM_CPU", "max"), "-smp", str(smp),
            "-m", str(GUEST_MEMORY_MB), "-nodefaults", "-no-user-config", "-display", "none", "-no-reboot",
            "-serial", f"file:{ctl / 'console.log'}", "-monitor", "none", "-nic", "none",
            "-kernel", str(vmlinux), "-initrd", str(initrd),
            "-append", "console=ttyS0 quiet loglevel=3 panic=-1 rdinit=/init tsc=reliable",
-           "-virtfs", "local,path=/,mount_tag=host,security_model=none,readonly=on",
-           "-virtfs", f"local,path={ctl},mount_tag=ctl,security_model=none"]
+           "-virtfs", "local,path=/,mount_tag=host,security_model=none,readonly=on,multidevs=remap",
+           "-virtfs", f"local,path={ctl},mount_tag=ctl,security_model=none,multidevs=remap"]
     for i, d in enumerate(rw):
-        cmd += ["-virtfs", f"local,path={d},mount_tag=rw{i},security_model=none"]
+        cmd += ["-virtfs", f"local,path={d},mount_tag=rw{i},security_model=none,multidevs=remap"]
     return cmd
 
 
