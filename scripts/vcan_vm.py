@@ -432,7 +432,11 @@ def _job_script(command: str, cwd: str, python_dir: str, rw: list[str], env: dic
     lines.append(f"chroot /host /usr/bin/env -i {envargs} /bin/sh -c "
                  "'ip link set lo up && ip link add dev vcan0 type vcan && ip link set vcan0 mtu 72 up' "
                  "> /ctl/vcan.err 2>&1 || fail \"cannot create vcan0: $(tail -n1 /ctl/vcan.err)\"")
-    lines.append("mkdir -p /host/tmp/home")
+    lines.append("mkdir -p /host/tmp/home/.cache")
+    # matplotlib's font cache: building it takes many seconds under emulation; the caller's is reused
+    mpl = Path.home() / ".cache" / "matplotlib"
+    if mpl.is_dir():
+        lines.append(f"cp -r /host{q(str(mpl))} /host/tmp/home/.cache/ 2>/dev/null")
     lines.append("echo \"$(cut -d' ' -f1 /proc/uptime)\" > /ctl/started")
     inner = f"cd {q(cwd)} || exit 125; {command}"
     lines.append(f"chroot /host /usr/bin/env -i {envargs} /bin/sh -c {q(inner)} "

@@ -1,0 +1,317 @@
+"""The SocketCAN path on a REAL vcan0 (issue #10): closed loop, frame format, candump / cantools decode,
+malformed and foreign frames, canplayer, and the bench's socketcan round trip.
+
+Where the vcan0 comes from (``scripts/vcan_vm.py``): the host's own if its kernel has vcan (a laptop),
+else a small Linux VM under qemu (TCG, no KVM needed) that mounts the host's ``/`` read-only over 9p and
+runs this checkout and this test's python (``sys.executable``) there.  Nothing is mocked.  If neither can
+be had (no vcan, no qemu and no way to install it, no kernel package), every test here is skipped with
+the reason (``-ra`` prints it).
+
+One boot for the whole file: the module fixture runs one guest script doing every step in turn, each
+step's output in its own files in a shared directory; the tests read them.  Software emulation is slow
+(python starts in ~1-3 s, ``import can`` ~3 s, one ``hrg-run loop`` of 0.5 s simulated ~45 s, mostly
+the five python start-ups), so the guest runs are short.
+
+Time budget (measured on the 2-core reference machine, shared with other jobs, guest kernel and
+initramfs cached): the whole file ~3.5 min wall -- boot ~4 s, the guest script ~3 min, the host
+reference loop ~3 s.  A first run on a fresh machine adds ~1 min (apt-get install of qemu, busybox-static,
+can-utils, the kernel package download).  Within the ~10 min CI budget on 2 cores.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import cantools
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DBC = ROOT / "dbc" / "hrg.dbc"
+SIM_S = 0.5          # simulated seconds per guest loop (1000 lock-step cycles at 2 kHz)
+TRACE_HZ = 10        # low: fewer trace rows to write in the slow guest
+GUEST_TIMEOUT_S = 900
+FD_LENGTHS = (8, 12, 16, 20, 24, 32, 48, 64)
+
+_spec = importlib.util.spec_from_file_location("vcan_vm", ROOT / "scripts" / "vcan_vm.py")
+vcan_vm = sys.modules.setdefault("vcan_vm", importlib.util.module_from_spec(_spec))
+_spec.loader.exec_module(vcan_vm)
+
+
+# -- what the DBC says (never hard-coded: the contract changes) ------------------------------------------
+def _db():
+    return cantools.database.load_file(str(DBC))
+
+
+def _contract():
+    from hrg_wire.contract import Contract
+    return Contract.load(DBC)
+
+
+def injections() -> list[tuple[str, str]]:
+    """(what, cansend frame) for the malformed and foreign frames injected during a run, from the DBC:
+    an unknown id (CAN FD), the forcer id with a wrong FD length, a classic frame on the forcer's FD id
+    (with a length the DBC does not give it), an unknown id as a classic frame.  None of them has an id
+    the emulator sends, so the emulator receives all four."""
+    db, c = _db(), _contract()
+    ids = {m.frame_id for m in db.messages}
+    unknown = next(i for i in range(0x700, 0x800) if i not in ids and i + 1 not in ids)
+    forcer = c.forcer.message
+    wrong_fd = next(n for n in FD_LENGTHS if n != forcer.length)
+    classic = 8 if forcer.length != 8 else 7
+    return [("unknown id, CAN FD", f"{unknown:03X}##1{'A5' * 12}"),
+            ("forcer id, wrong length", f"{forcer.frame_id:03X}##1{'00' * wrong_fd}"),
+            ("forcer id, classic frame", f"{forcer.frame_id:03X}#{'00' * classic}"),
+            ("unknown id, classic frame", f"{unknown + 1:03X}#0102")]
+
+
+def numeric_pins() -> dict[str, str]:
+    """Environment that makes numpy and OpenBLAS pick the same floating-point kernels on any x86-64 CPU.
+
+    Lock-step is deterministic on one machine, but not across CPUs: OpenBLAS (DYNAMIC_ARCH) and numpy's
+    SIMD dispatch choose kernels by CPU, and their roundings differ in the last digits (measured: the
+    VM's emulated CPU has no AVX-512, the host has; after 0.2 s the plant's E differs in the 16th digit
+    without these pins, and is bit-identical with them).  So the reference run on the host and the run
+    in the VM both run with: OpenBLAS's portable Prescott kernels, numpy's baseline code paths."""
+    try:
+        from numpy._core import _multiarray_umath as umath
+    except ImportError:  # numpy < 2
+        from numpy.core import _multiarray_umath as umath
+    return {"OPENBLAS_CORETYPE": "Prescott", "NPY_DISABLE_CPU_FEATURES": " ".join(umath.__cpu_dispatch__)}
+
+
+def loop_args(out: str, iface: list[str]) -> list[str]:
+    return ["loop", *iface, "--set", f"run.duration_s={SIM_S}", "--set", f"run.trace_hz={TRACE_HZ}", "--out", out]
+
+
+# -- the guest script ------------------------------------------------------------------------------------
+def guest_script() -> str:
+    """Every step, in order; each writes NAME.out / NAME.err / NAME.rc in the working directory."""
+    q = shlex.quote
+    c = _contract()
+    pick = f"{c.pickoff.frame_id:03X}"
+    hrg = f"python -m hrg_emulator.harness {' '.join(q(a) for a in loop_args('OUT', ['-i', 'socketcan', '-c', 'vcan0']))}"
+    inject = "\n".join(f"cansend vcan0 {frame} >> inject_cansend.err 2>&1; echo $? >> inject_cansend.rc"
+                       for _, frame in injections())
+    return f"""
+set -u
+nraw() {{ grep -c ' raw$' /proc/net/can/rcvlist_$1 2>/dev/null || echo 0; }}
+# wait until one more raw socket listens (rx list $1) than $2: candump has bound its socket
+listening() {{ i=0; while [ "$(nraw $1)" -le "$2" ]; do i=$((i+1)); [ $i -gt 400 ] && return 1; sleep 0.05; done; }}
+
+# 1. the closed loop over vcan0, logged by candump
+n=$(nraw all); candump -L -r 8388608 vcan0 > loop.log 2> candump.err & CD=$!
+listening all $n || echo "candump did not start" >> candump.err
+{hrg.replace('OUT', 'loop')} > loop.out 2> loop.err; echo $? > loop.rc
+sleep 0.3; kill $CD; wait $CD 2>/dev/null
+cantools decode --single-line {q(str(DBC))} < loop.log > decode.out 2> decode.err; echo $? > decode.rc
+
+# 2. the same run with malformed and foreign frames injected once the nodes run
+n=$(nraw all); candump -L -r 8388608 vcan0 > inject.log 2>> candump.err & CD=$!
+listening all $n || echo "candump did not start" >> candump.err
+{hrg.replace('OUT', 'inject')} > inject.out 2> inject.err & RUN=$!
+timeout 300 candump -n 1 vcan0,{pick}:7FF > first_pickoff.out 2>&1
+{inject}
+wait $RUN; echo $? > inject.rc
+sleep 0.3; kill $CD; wait $CD 2>/dev/null
+
+# 3. canplayer: replay the logged pickoff frames; a listener must see them all, in order
+grep ' vcan0 {pick}#' loop.log | head -n 50 > replay.log
+n=$(nraw fil); timeout 120 candump -L -r 8388608 -n "$(wc -l < replay.log)" vcan0,{pick}:7FF > replayed.log 2> replayed.err & CD=$!
+listening fil $n || echo "candump did not start" >> replayed.err
+canplayer -I replay.log > canplayer.out 2> canplayer.err; echo $? > canplayer.rc
+wait $CD; echo $? > replayed.rc
+
+# 4. the bench's socketcan round trip
+python {q(str(ROOT / 'scripts' / 'bench_transport.py'))} ping --interface socketcan --channel vcan0 --count 300 \
+  --give-up-s 60 > bench.out 2> bench.err; echo $? > bench.rc
+"""
+
+
+class Guest:
+    """The guest run's files, and how and where it ran."""
+
+    def __init__(self, work: Path, result, ref: Path):
+        self.work, self.result, self.ref = work, result, ref
+
+    def text(self, name: str) -> str:
+        return (self.work / name).read_text()
+
+    def rc(self, name: str) -> int:
+        return int(self.text(f"{name}.rc").split()[0])
+
+    def json(self, name: str) -> dict:
+        return json.loads(self.text(name))
+
+    def err(self, name: str) -> str:
+        p = self.work / f"{name}.err"
+        return p.read_text()[-2000:] if p.exists() else ""
+
+
+@pytest.fixture(scope="module")
+def guest(tmp_path_factory) -> Guest:
+    """Boot once (or use the host's vcan0), run every step; skip the module if no vcan0 can be had."""
+    try:
+        vcan_vm.ensure_image() if not vcan_vm.host_vcan()[0] else None
+    except vcan_vm.VmError as exc:
+        pytest.skip(f"no real vcan0 here: host kernel has no vcan, and no VM: {exc}")
+    work = tmp_path_factory.mktemp("vcan")
+    pins = numeric_pins()
+    # the reference: the same lock-step run on the host over the default bus (udp_multicast)
+    ref = work / "ref"
+    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", *loop_args(str(ref), [])], cwd=work,
+                       capture_output=True, text=True, timeout=300, env={**os.environ, **pins})
+    assert p.returncode == 0, p.stderr[-2000:]
+    (work / "guest.sh").write_text(guest_script())
+    try:
+        result = vcan_vm.run("sh guest.sh", cwd=str(work), python=sys.executable, env=pins,
+                             timeout=GUEST_TIMEOUT_S, stream=False)
+    except vcan_vm.VmError as exc:
+        if exc.code == vcan_vm.EXIT_TIMEOUT:
+            pytest.fail(f"vcan0 guest run: {exc}")
+        pytest.skip(f"no real vcan0 here: {exc}")
+    assert result.returncode == 0, result.stderr[-2000:]
+    return Guest(work, result, ref)
+
+
+# -- candump -L lines --------------------------------------------------------------------------------------
+LINE = re.compile(r"^\((\d+\.\d+)\) (\S+) ([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})(##([0-9A-Fa-f])|#)([0-9A-Fa-f]*)\s*$")
+
+
+def frames(text: str) -> list[dict]:
+    """candump -L lines as dicts: t, id, fd, brs, data (bytes); every line must parse."""
+    out = []
+    for line in text.splitlines():
+        m = LINE.match(line)
+        assert m, f"not a candump -L data frame line: {line!r}"
+        flags = int(m.group(5), 16) if m.group(5) else 0
+        out.append({"t": float(m.group(1)), "id": int(m.group(3), 16), "fd": m.group(4).startswith("##"),
+                    "brs": bool(flags & 1), "data": bytes.fromhex(m.group(6))})
+    return out
+
+
+# -- the tests ---------------------------------------------------------------------------------------------
+def test_closed_loop_on_vcan0_equals_host_run(guest):
+    """hrg-run loop -i socketcan -c vcan0: both nodes as processes on a real kernel CAN bus end in exactly
+    the state of the same lock-step run on the host over udp_multicast (to the last digit)."""
+    assert guest.rc("loop") == 0, guest.err("loop")
+    s, ref = guest.json("loop/summary.json"), json.loads((guest.ref / "summary.json").read_text())
+    assert s["config"]["bus"]["interface"] == "socketcan" and s["config"]["bus"]["channel"] == "vcan0"
+    assert s["cycles"] == ref["cycles"] == round(SIM_S * 2000)
+    assert s["final"] == ref["final"]                       # exact: every digit of E, Q, Li, theta, dphi
+    assert guest.json("loop/emulator.json")["final"] == s["final"]
+    assert s["controller_final"] == ref["controller_final"]
+    assert not s["errors"]
+
+
+def test_every_frame_is_can_fd_brs_with_dbc_id_and_length(guest):
+    """candump of the whole run: every frame CAN FD with bit-rate switch, its id in the DBC and its length
+    the DBC's; and the log holds every frame both nodes sent (candump -r 8388608: none dropped)."""
+    log = frames(guest.text("loop.log"))
+    length = {m.frame_id: m.length for m in _db().messages}
+    assert log
+    for f in log:
+        assert f["fd"] and f["brs"], f
+        assert f["id"] in length, hex(f["id"])
+        assert len(f["data"]) == length[f["id"]], (hex(f["id"]), len(f["data"]))
+    s = guest.json("loop/summary.json")
+    sent = s["frames"]["emulator"]["sent"] + s["frames"]["controller"]["sent"]
+    assert len(log) == sent
+    c = _contract()
+    counters = [int.from_bytes(f["data"][:2], "little") for f in log if f["id"] == c.pickoff.frame_id]
+    assert len(counters) >= s["cycles"]
+    # every DBC frame the nodes send in a run appears
+    assert {c.pickoff.frame_id, c.forcer.frame_id, c.status.frame_id} <= {f["id"] for f in log}
+
+
+def test_candump_log_decodes_with_cantools(guest):
+    """cantools decode of the candump -L log: one decoded line per frame, every one a DBC message, the
+    pickoff counters 0, 1, 2 ... in order, and the last status frame says DONE at the last cycle."""
+    assert guest.rc("decode") == 0, guest.err("decode")
+    lines = guest.text("decode.out").splitlines()
+    log = frames(guest.text("loop.log"))
+    assert len(lines) == len(log)
+    db, c = _db(), _contract()
+    names = {m.name for m in db.messages}
+    decoded = []
+    for line in lines:
+        m = re.search(r"::\s*(\w+)\((.*)\)\s*$", line)
+        assert m and m.group(1) in names, line
+        decoded.append((m.group(1), dict(kv.split(": ", 1) for kv in m.group(2).split(", "))))
+    counters = [int(v["Counter"]) for n, v in decoded if n == c.pickoff.name]
+    cycles = guest.json("loop/summary.json")["cycles"]
+    assert counters == [k % c.pickoff.modulo("Counter") for k in range(cycles)]
+    status = [v for n, v in decoded if n == c.status.name]
+    assert status[-1]["Mode"] == "DONE" and int(status[-1]["Cycle"]) == cycles
+
+
+def test_malformed_and_foreign_frames_are_counted_and_ignored(guest):
+    """cansend of an unknown id, a wrong length, a classic frame on the FD forcer id, ... while the loop
+    runs: the run ends normally, its final state is that of the clean run, and the emulator counted them.
+
+    The counter names are changing (today ``unknown_id`` and ``bad``), so the assertion is name-free:
+    the clean run and this one are the same lock-step run, so the sum of the emulator's frame counters
+    other than ``sent`` must have grown by at least the number of frames injected into it."""
+    inj = injections()
+    assert guest.text("inject_cansend.rc").split() == ["0"] * len(inj), guest.err("inject_cansend")
+    assert guest.rc("inject") == 0, guest.err("inject")
+    clean, hit = guest.json("loop/emulator.json"), guest.json("inject/emulator.json")
+    assert hit["final"] == clean["final"]
+    assert hit["cycles"] == clean["cycles"]
+    # the injected frames went onto vcan0 while the emulator was running (between its first and last pickoff)
+    log, c = frames(guest.text("inject.log")), _contract()
+    picks = [i for i, f in enumerate(log) if f["id"] == c.pickoff.frame_id]
+    wanted = [frames(f"(0.0) vcan0 {fr}")[0] for _, fr in inj]
+    at = [next(i for i, f in enumerate(log) if (f["id"], f["fd"], f["data"]) == (w["id"], w["fd"], w["data"]))
+          for w in wanted]
+    assert all(picks[0] < i < picks[-1] for i in at), (at, picks[0], picks[-1])
+    grown = {k: hit["frames"][k] - clean["frames"].get(k, 0) for k in hit["frames"] if k != "sent"}
+    assert sum(grown.values()) >= len(inj), grown
+    assert hit["frames"]["sent"] == clean["frames"]["sent"]
+
+
+def test_canplayer_replay_is_heard_in_order(guest):
+    """canplayer of a recorded candump log (50 pickoff frames of the run) onto vcan0: a listener receives
+    each frame, FD with BRS, same id and payload, in the recorded order."""
+    assert guest.rc("canplayer") == 0, guest.err("canplayer")
+    assert guest.rc("replayed") == 0, guest.err("replayed")
+    sent, heard = frames(guest.text("replay.log")), frames(guest.text("replayed.log"))
+    assert len(sent) == 50
+    assert [(f["id"], f["fd"], f["brs"], f["data"]) for f in heard] == \
+           [(f["id"], f["fd"], f["brs"], f["data"]) for f in sent]
+
+
+def test_bench_socketcan_round_trip(guest):
+    """scripts/bench_transport.py ping on socketcan vcan0 prints one JSON line with a round-trip figure."""
+    assert guest.rc("bench") == 0, guest.err("bench")
+    lines = [ln for ln in guest.text("bench.out").splitlines() if ln.strip()]
+    assert len(lines) == 1, lines
+    r = json.loads(lines[0])
+    assert r["interface"] == "socketcan" and r["channel"] == "vcan0" and r["count"] == 300
+    assert 0 < r["p10_us"] <= r["median_us"] <= r["p90_us"]
+
+
+def test_bench_ping_gives_up_when_its_child_dies():
+    """The ping side used to re-send for ever when its pong child died (socketcan: ``--port None``).  Now:
+    one error line and exit 1, within seconds.  Runs anywhere: udp_multicast, a child that cannot start."""
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench_transport.py"), "ping", "--count", "10",
+                        "--pong-bytes", "-1", "--give-up-s", "20"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1
+    err = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("bench_transport: error: ") and "pong side exited" in err[0], err
+
+
+def test_bench_ping_without_the_socketcan_channel_fails_at_once():
+    """A socketcan channel that is not there: one error line, exit 2, no hang (host side, no vcan needed)."""
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench_transport.py"), "ping", "--interface",
+                        "socketcan", "--channel", "nosuchcan9", "--count", "1"], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 2
+    err = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("bench_transport: error: cannot open the socketcan bus nosuchcan9"), err
