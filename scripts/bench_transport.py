@@ -97,9 +97,9 @@ def ping(args) -> int:
 
     try:
         ready = _readline(child, args.give_up_s)
-        if ready != "ready":
-            if child.poll() is None:
-                raise PingError(f"pong side not ready within {args.give_up_s:g} s")
+        if ready is None:
+            raise PingError(f"pong side not ready within {args.give_up_s:g} s")
+        if ready != "ready":  # its stdout ended: it is exiting
             raise child_failed("no pong side")
         out = frame(PING_ID, args.ping_bytes)
         rtts, lost = [], 0
@@ -136,13 +136,13 @@ def ping(args) -> int:
     return 0
 
 
-def _readline(child: subprocess.Popen, timeout: float) -> str:
-    """The child's first stdout line (stripped), or "" if it ends or says nothing within ``timeout``."""
+def _readline(child: subprocess.Popen, timeout: float) -> str | None:
+    """The child's first stdout line (stripped; "" if its stdout ended), None if none came within ``timeout``."""
     box: list[str] = []
     t = threading.Thread(target=lambda: box.append(child.stdout.readline()), daemon=True)
     t.start()
     t.join(timeout)
-    return box[0].strip() if box else ""
+    return box[0].strip() if box else None
 
 
 def main(argv=None) -> int:

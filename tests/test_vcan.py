@@ -36,6 +36,10 @@ ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "hrg.dbc"
 SIM_S = 0.5          # simulated seconds per guest loop (1000 lock-step cycles at 2 kHz)
 TRACE_HZ = 10        # low: fewer trace rows to write in the slow guest
+# Lock-step re-sends a pickoff frame after run.resend_timeout_ms (20 ms by default) without an answer; under
+# emulation an answer can take longer than that, and re-sends, which do not change the result, would make
+# the frame counts differ from run to run.  A long timeout keeps them at zero.
+RESEND_MS = 5000
 GUEST_TIMEOUT_S = 900
 FD_LENGTHS = (8, 12, 16, 20, 24, 32, 48, 64)
 
@@ -86,51 +90,71 @@ def numeric_pins() -> dict[str, str]:
     return {"OPENBLAS_CORETYPE": "Prescott", "NPY_DISABLE_CPU_FEATURES": " ".join(umath.__cpu_dispatch__)}
 
 
-def loop_args(out: str, iface: list[str]) -> list[str]:
-    return ["loop", *iface, "--set", f"run.duration_s={SIM_S}", "--set", f"run.trace_hz={TRACE_HZ}", "--out", out]
-
-
 # -- the guest script ------------------------------------------------------------------------------------
+def scenario_args() -> list[str]:
+    return ["--set", f"run.duration_s={SIM_S}", "--set", f"run.trace_hz={TRACE_HZ}",
+            "--set", f"run.resend_timeout_ms={RESEND_MS}"]
+
+
+def loop_args(out: str, iface: list[str]) -> list[str]:
+    return ["loop", *iface, *scenario_args(), "--out", out]
+
+
 def guest_script() -> str:
-    """Every step, in order; each writes NAME.out / NAME.err / NAME.rc in the working directory."""
+    """Every step, in order; each writes NAME.out / NAME.err / NAME.rc in the working directory (times.txt:
+    the guest's uptime at each step).  Python start-ups are what costs under emulation, so step 2 starts
+    the two nodes itself (two processes, not hrg-run's five) and the log is decoded on the host."""
     q = shlex.quote
     c = _contract()
     pick = f"{c.pickoff.frame_id:03X}"
-    hrg = f"python -m hrg_emulator.harness {' '.join(q(a) for a in loop_args('OUT', ['-i', 'socketcan', '-c', 'vcan0']))}"
+    bus = "-i socketcan -c vcan0"
+    hrg = f"python -m hrg_emulator.harness {' '.join(q(a) for a in loop_args('loop', bus.split()))}"
+    node = f"{bus} {' '.join(q(a) for a in scenario_args())} -q"
     inject = "\n".join(f"cansend vcan0 {frame} >> inject_cansend.err 2>&1; echo $? >> inject_cansend.rc"
                        for _, frame in injections())
     return f"""
 set -u
-nraw() {{ grep -c ' raw$' /proc/net/can/rcvlist_$1 2>/dev/null || echo 0; }}
-# wait until one more raw socket listens (rx list $1) than $2: candump has bound its socket
-listening() {{ i=0; while [ "$(nraw $1)" -le "$2" ]; do i=$((i+1)); [ $i -gt 400 ] && return 1; sleep 0.05; done; }}
+stamp() {{ echo "$1 $(cut -d' ' -f1 /proc/uptime)" >> times.txt; }}
+# raw CAN sockets registered on any receive list (a one-id filter goes to rx_sff, no filter to rx_all)
+nraw() {{ cat /proc/net/can/rcvlist_* 2>/dev/null | grep -c ' raw$' || true; }}
+# wait until more raw sockets listen than $1 (at most $2 x 50 ms): the program just started has bound its socket
+listening() {{ i=0; while [ "$(nraw)" -le "$1" ]; do i=$((i+1)); [ $i -gt "${{2:-400}}" ] && return 1; sleep 0.05; done; }}
 
+stamp loop
 # 1. the closed loop over vcan0, logged by candump
-n=$(nraw all); candump -L -r 8388608 vcan0 > loop.log 2> candump.err & CD=$!
-listening all $n || echo "candump did not start" >> candump.err
-{hrg.replace('OUT', 'loop')} > loop.out 2> loop.err; echo $? > loop.rc
+n=$(nraw); candump -L -r 8388608 vcan0 > loop.log 2> candump.err & CD=$!
+listening $n || echo "candump did not start" >> candump.err
+{hrg} > loop.out 2> loop.err; echo $? > loop.rc
 sleep 0.3; kill $CD; wait $CD 2>/dev/null
-cantools decode --single-line {q(str(DBC))} < loop.log > decode.out 2> decode.err; echo $? > decode.rc
 
-# 2. the same run with malformed and foreign frames injected once the nodes run
-n=$(nraw all); candump -L -r 8388608 vcan0 > inject.log 2>> candump.err & CD=$!
-listening all $n || echo "candump did not start" >> candump.err
-{hrg.replace('OUT', 'inject')} > inject.out 2> inject.err & RUN=$!
+stamp inject
+# 2. the same run, the two nodes started directly, with malformed and foreign frames injected while they run
+mkdir -p inject
+n=$(nraw); candump -L -r 8388608 vcan0 > inject.log 2>> candump.err & CD=$!
+listening $n || echo "candump did not start" >> candump.err
+# the controller first: once its socket is bound the emulator's first pickoff is answered (no start-up re-send)
+n=$(nraw); python -m hrg_controller.cli {node} --results inject/controller.json > inject_ctl.out 2> inject_ctl.err & CTL=$!
+listening $n 2400 || echo "hrg-controller did not open the bus" >> inject_ctl.err
+python -m hrg_emulator.cli {node} --results inject/emulator.json > inject.out 2> inject.err & EMU=$!
 timeout 300 candump -n 1 vcan0,{pick}:7FF > first_pickoff.out 2>&1
 {inject}
-wait $RUN; echo $? > inject.rc
+wait $EMU; echo $? > inject.rc
+wait $CTL; echo $? > inject_ctl.rc
 sleep 0.3; kill $CD; wait $CD 2>/dev/null
 
+stamp canplayer
 # 3. canplayer: replay the logged pickoff frames; a listener must see them all, in order
 grep ' vcan0 {pick}#' loop.log | head -n 50 > replay.log
-n=$(nraw fil); timeout 120 candump -L -r 8388608 -n "$(wc -l < replay.log)" vcan0,{pick}:7FF > replayed.log 2> replayed.err & CD=$!
-listening fil $n || echo "candump did not start" >> replayed.err
+n=$(nraw); timeout 120 candump -L -r 8388608 -n "$(wc -l < replay.log)" vcan0,{pick}:7FF > replayed.log 2> replayed.err & CD=$!
+listening $n || echo "candump did not start" >> replayed.err
 canplayer -I replay.log > canplayer.out 2> canplayer.err; echo $? > canplayer.rc
 wait $CD; echo $? > replayed.rc
 
+stamp bench
 # 4. the bench's socketcan round trip
-python {q(str(ROOT / 'scripts' / 'bench_transport.py'))} ping --interface socketcan --channel vcan0 --count 300 \
+python {q(str(ROOT / 'scripts' / 'bench_transport.py'))} ping --interface socketcan --channel vcan0 --count 300 \\
   --give-up-s 60 > bench.out 2> bench.err; echo $? > bench.rc
+stamp end
 """
 
 
@@ -233,8 +257,10 @@ def test_every_frame_is_can_fd_brs_with_dbc_id_and_length(guest):
 def test_candump_log_decodes_with_cantools(guest):
     """cantools decode of the candump -L log: one decoded line per frame, every one a DBC message, the
     pickoff counters 0, 1, 2 ... in order, and the last status frame says DONE at the last cycle."""
-    assert guest.rc("decode") == 0, guest.err("decode")
-    lines = guest.text("decode.out").splitlines()
+    p = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC)],
+                       input=guest.text("loop.log"), capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    lines = p.stdout.splitlines()
     log = frames(guest.text("loop.log"))
     assert len(lines) == len(log)
     db, c = _db(), _contract()
@@ -246,7 +272,7 @@ def test_candump_log_decodes_with_cantools(guest):
         decoded.append((m.group(1), dict(kv.split(": ", 1) for kv in m.group(2).split(", "))))
     counters = [int(v["Counter"]) for n, v in decoded if n == c.pickoff.name]
     cycles = guest.json("loop/summary.json")["cycles"]
-    assert counters == [k % c.pickoff.modulo("Counter") for k in range(cycles)]
+    assert counters == [k % c.pickoff.modulo("Counter") for k in range(cycles)]  # no re-sends (RESEND_MS)
     status = [v for n, v in decoded if n == c.status.name]
     assert status[-1]["Mode"] == "DONE" and int(status[-1]["Cycle"]) == cycles
 
@@ -256,13 +282,16 @@ def test_malformed_and_foreign_frames_are_counted_and_ignored(guest):
     runs: the run ends normally, its final state is that of the clean run, and the emulator counted them.
 
     The counter names are changing (today ``unknown_id`` and ``bad``), so the assertion is name-free:
-    the clean run and this one are the same lock-step run, so the sum of the emulator's frame counters
-    other than ``sent`` must have grown by at least the number of frames injected into it."""
+    this run and the host's reference run are the same lock-step run (same scenario; in both the
+    controller is up before the emulator's first pickoff frame, so there are no start-up re-sends), so
+    the emulator sent exactly as many frames, and the sum of its other frame counters must have grown by
+    at least the number of frames injected."""
     inj = injections()
     assert guest.text("inject_cansend.rc").split() == ["0"] * len(inj), guest.err("inject_cansend")
     assert guest.rc("inject") == 0, guest.err("inject")
-    clean, hit = guest.json("loop/emulator.json"), guest.json("inject/emulator.json")
-    assert hit["final"] == clean["final"]
+    assert guest.rc("inject_ctl") == 0, guest.err("inject_ctl")
+    clean, hit = json.loads((guest.ref / "emulator.json").read_text()), guest.json("inject/emulator.json")
+    assert hit["final"] == clean["final"] == guest.json("loop/emulator.json")["final"]
     assert hit["cycles"] == clean["cycles"]
     # the injected frames went onto vcan0 while the emulator was running (between its first and last pickoff)
     log, c = frames(guest.text("inject.log")), _contract()
