@@ -500,7 +500,7 @@ def run_vm(command: str, *, timeout: float = DEFAULT_TIMEOUT_S, cwd: str | None 
                  _Tail(ctl / "stderr", sys.stderr.buffer if stream else None)]
         try:
             proc = subprocess.Popen(_qemu_cmd(vmlinux, initrd, ctl, shares, smp), stdin=subprocess.DEVNULL,
-                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
         except OSError as exc:
             raise VmError(f"cannot start qemu-system-x86_64: {exc}") from None
         boot_s = None
@@ -541,6 +541,17 @@ def run_vm(command: str, *, timeout: float = DEFAULT_TIMEOUT_S, cwd: str | None 
                           f"{_console_hint(ctl)}", EXIT_BOOT)
         raise VmError(f"the guest stopped before the command finished (qemu exit {proc.returncode})"
                       f"{_console_hint(ctl)}", EXIT_BOOT)
+
+
+def _die_with_parent() -> None:
+    """In the qemu child before exec: SIGKILL it when we die, however we die (Linux PR_SET_PDEATHSIG), so
+    that no guest outlives its hard timeout."""
+    try:
+        import ctypes
+        import signal
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _rw_shares(dirs: list[str]) -> list[str]:

@@ -344,3 +344,35 @@ def test_bench_ping_without_the_socketcan_channel_fails_at_once():
     assert p.returncode == 2
     err = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(err) == 1 and err[0].startswith("bench_transport: error: cannot open the socketcan bus nosuchcan9"), err
+
+
+# -- scripts/vcan-vm itself ---------------------------------------------------------------------------------
+def _vcan_vm_or_skip() -> None:
+    if vcan_vm.host_vcan()[0]:
+        return
+    try:
+        vcan_vm.ensure_image()
+    except vcan_vm.VmError as exc:
+        pytest.skip(f"no real vcan0 here: host kernel has no vcan, and no VM: {exc}")
+
+
+def test_vcan_vm_run_passes_output_and_exit_code_through():
+    """scripts/vcan-vm run: the command's stdout, stderr and exit code come back; cwd is the caller's;
+    vcan0 is there, CAN FD (mtu 72)."""
+    _vcan_vm_or_skip()
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "vcan-vm"), "run", "--timeout", "120", "--",
+                        "pwd; cat /sys/class/net/vcan0/mtu; echo to-stderr >&2; exit 7"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert p.returncode == 7, p.stderr
+    assert p.stdout.split() == [str(ROOT), "72"]
+    assert p.stderr.strip() == "to-stderr"
+
+
+def test_vcan_vm_timeout_kills_the_guest():
+    """A command that outlives --timeout: one error line, exit 124, and scripts/vcan-vm returns promptly."""
+    _vcan_vm_or_skip()
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "vcan-vm"), "run", "--timeout", "15", "--",
+                        "sleep 300"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == vcan_vm.EXIT_TIMEOUT
+    err = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("vcan-vm: error: timeout"), err
