@@ -62,6 +62,11 @@ GUEST_MODULES = ("virtio_pci", "9pnet_virtio", "9p", "can", "can-raw", "vcan")
 GUEST_MEMORY_MB = 1024   # an upper limit: qemu only backs what the guest touches (~300-450 MB measured)
 BOOT_TIMEOUT_S = 60.0    # from qemu start to the guest's "booted" mark (measured ~2-3 s under TCG)
 DEFAULT_TIMEOUT_S = 600.0
+# One guest CPU by default.  Measured on the 2-core host shared with other jobs, same guest script: -smp 1
+# 92 s, bare socketcan round trip 2.3 ms, a 0.5 s hrg-run loop 73 s; -smp 2 208 s, 8.0 ms, 171 s (and twice
+# the host CPU time).  Lock-step nodes take turns, so a second vCPU adds nothing but cross-vCPU wake-ups,
+# each of which waits for the host to schedule another qemu thread.
+DEFAULT_SMP = 1
 MSIZE = 512000           # 9p message size: the default (8 KiB) makes python start-up over 9p far slower
 LAYOUT_VERSION = "1"     # bump when the initramfs layout changes: cached images are then rebuilt
 
@@ -446,7 +451,7 @@ def _job_script(command: str, cwd: str, python_dir: str, rw: list[str], env: dic
 
 
 def _qemu_cmd(vmlinux: Path, initrd: Path, ctl: Path, rw: list[str], smp: int) -> list[str]:
-    cmd = ["qemu-system-x86_64", "-M", "pc", "-accel", "tcg,thread=multi", "-cpu", os.environ.get("VCAN_VM_CPU", "max"), "-smp", str(smp),
+    cmd = ["qemu-system-x86_64", "-M", "pc", "-accel", "tcg,thread=multi", "-cpu", "max", "-smp", str(smp),
            "-m", str(GUEST_MEMORY_MB), "-nodefaults", "-no-user-config", "-display", "none", "-no-reboot",
            "-serial", f"file:{ctl / 'console.log'}", "-monitor", "none", "-nic", "none",
            "-kernel", str(vmlinux), "-initrd", str(initrd),
@@ -484,7 +489,7 @@ class _Tail:
 
 def run_vm(command: str, *, timeout: float = DEFAULT_TIMEOUT_S, cwd: str | None = None,
            python: str | None = None, rw: list[str] | None = None, env: dict[str, str] | None = None,
-           stream: bool = True, smp: int = 2) -> Result:
+           stream: bool = True, smp: int = DEFAULT_SMP) -> Result:
     """Boot the VM, run ``command`` (``sh -c``) in it with vcan0 up; the result.  Raises :class:`VmError`
     when the VM itself fails (no qemu, boot, vcan0, timeout)."""
     vmlinux, initrd = ensure_image()
@@ -652,7 +657,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="also make DIR writable in the guest (the working directory always is; / is read-only)")
     r.add_argument("--python", default=None, metavar="PATH", help="python whose bin/ goes first on PATH "
                    "(default: the python running this script)")
-    r.add_argument("--smp", type=int, default=2, help="guest CPUs (default 2)")
+    r.add_argument("--smp", type=int, default=DEFAULT_SMP, help=f"guest CPUs (default {DEFAULT_SMP})")
     r.add_argument("command", nargs=argparse.REMAINDER, metavar="-- CMD ...")
     a = p.parse_args(argv)
     try:
