@@ -60,7 +60,7 @@ KERNEL_META = "linux-image-amd64"
 # Modules the guest loads, in dependency order once resolved (each module's modinfo depends= is read).
 GUEST_MODULES = ("virtio_pci", "9pnet_virtio", "9p", "can", "can-raw", "vcan")
 GUEST_MEMORY_MB = 1024   # an upper limit: qemu only backs what the guest touches (~300-450 MB measured)
-BOOT_TIMEOUT_S = 60.0    # from qemu start to the guest's "booted" mark (measured ~2-3 s under TCG)
+BOOT_TIMEOUT_S = 60.0    # from qemu start to the guest's "booted" mark (measured 3-5 s under TCG)
 DEFAULT_TIMEOUT_S = 600.0
 # One guest CPU by default.  Measured on the 2-core host shared with other jobs, same guest script: -smp 1
 # 92 s, bare socketcan round trip 2.3 ms, a 0.5 s hrg-run loop 73 s; -smp 2 208 s, 8.0 ms, 171 s (and twice

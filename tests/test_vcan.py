@@ -8,14 +8,17 @@ be had (no vcan, no qemu and no way to install it, no kernel package), every tes
 the reason (``-ra`` prints it).
 
 One boot for the whole file: the module fixture runs one guest script doing every step in turn, each
-step's output in its own files in a shared directory; the tests read them.  Software emulation is slow
-(python starts in ~1-3 s, ``import can`` ~3 s, one ``hrg-run loop`` of 0.5 s simulated ~45 s, mostly
-the five python start-ups), so the guest runs are short.
+step's output in its own files in a shared directory; the tests read them.  Software emulation is slow:
+emulated code runs ~7x slower than on the host, python start-up far more (``import numpy`` 4-15 s, reads
+over 9p), a bare socketcan round trip takes ~2-8 ms; so the guest runs are short (0.5 s simulated).
 
-Time budget (measured on the 2-core reference machine, shared with other jobs, guest kernel and
-initramfs cached): the whole file ~3.5 min wall -- boot ~4 s, the guest script ~3 min, the host
-reference loop ~3 s.  A first run on a fresh machine adds ~1 min (apt-get install of qemu, busybox-static,
-can-utils, the kernel package download).  Within the ~10 min CI budget on 2 cores.
+Time budget, measured on the 2-core reference machine while other jobs loaded it (load average 4-5),
+guest kernel and initramfs cached: the whole file 3 min 39 s wall (10 tests) -- host reference loop ~3 s;
+boot to the guest script ~4 s; guest script 183 s: 1. ``hrg-run loop`` with candump 93 s (five python
+start-ups, 1000 lock-step cycles, the plot), 2. the two nodes with injections 61 s, 3. canplayer 3 s,
+4. bench ping 23 s; the two vcan-vm tests (two more boots) ~25 s.  A
+first run on a fresh machine adds ~1 min (apt-get install of qemu-system-x86, busybox-static, can-utils;
+kernel package download and unpacking ~15 s).  Within the ~10 min CI budget on 2 cores.
 """
 
 from __future__ import annotations
