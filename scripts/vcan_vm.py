@@ -259,8 +259,8 @@ def ensure_kernel() -> Path:
         try:
             (staging / "vmlinux").write_bytes(extract_vmlinux(vmlinuz.read_bytes()))
             mods = _mkdirs(staging / "modules")
-            for ko in _module_closure(moddir):
-                shutil.copy2(ko, mods / ko.name)
+            for ko in _module_closure(moddir):  # cached uncompressed: busybox insmod loads plain .ko
+                (mods / (ko.name.split(".ko")[0] + ".ko")).write_bytes(_module_bytes(ko))
             (staging / "kernel-version").write_text(moddir.name + "\n")
             if dest.exists():
                 shutil.rmtree(dest)
@@ -301,8 +301,22 @@ def extract_vmlinux(bzimage: bytes) -> bytes:
 
 def modinfo_depends(ko: Path) -> list[str]:
     """The ``depends=`` entry of a module's .modinfo (what ``modinfo -F depends`` prints)."""
-    m = re.search(rb"(?:^|\x00)depends=([^\x00]*)\x00", ko.read_bytes())
+    m = re.search(rb"(?:^|\x00)depends=([^\x00]*)\x00", _module_bytes(ko))
     return [d for d in (m.group(1).decode().split(",") if m else []) if d]
+
+
+def _module_bytes(ko: Path) -> bytes:
+    """A module's ELF image: ``.ko`` as is, ``.ko.xz`` and ``.ko.gz`` (newer Debian kernels) decompressed."""
+    data = ko.read_bytes()
+    if ko.name.endswith(".ko.xz"):
+        return lzma.decompress(data)
+    if ko.name.endswith(".ko.gz"):
+        import gzip
+        return gzip.decompress(data)
+    return data
+
+
+_MODULE_SUFFIXES = (".ko", ".ko.xz", ".ko.gz")
 
 
 def _norm(name: str) -> str:
@@ -313,8 +327,9 @@ def _module_closure(moddir: Path) -> list[Path]:
     """The guest's modules and everything they depend on, dependencies first."""
     index = {}
     for ko in moddir.rglob("*.ko*"):
-        if ko.name.endswith(".ko"):
-            index[_norm(ko.name[:-3])] = ko
+        for suffix in _MODULE_SUFFIXES:
+            if ko.name.endswith(suffix):
+                index[_norm(ko.name[:-len(suffix)])] = ko
     order: list[Path] = []
     seen: set[str] = set()
 
@@ -323,8 +338,8 @@ def _module_closure(moddir: Path) -> list[Path]:
         if n in seen:
             return
         if n not in index:
-            raise VmError(f"kernel module {name} not found in {moddir} (needed by {' <- '.join(chain) or 'the guest'}); "
-                          "compressed modules are not supported")
+            raise VmError(f"kernel module {name} not found in {moddir} (needed by {' <- '.join(chain) or 'the guest'}; "
+                          f"looked for {', '.join(_MODULE_SUFFIXES)})")
         seen.add(n)
         for dep in modinfo_depends(index[n]):
             visit(dep, (name, *chain))
