@@ -16,6 +16,8 @@ from each module's ``depends=``) and a static busybox make a small initramfs.  B
 The guest mounts the host's ``/`` read-only over 9p and ``chroot``\\ s into it, so the host's programs,
 python and virtualenv run there unchanged, with a tmpfs on ``/tmp`` and ``/run``; the caller's working
 directory (and any ``--rw DIR``) is mounted writable at the same path, so results land on the host.
+The command starts from a clean environment (``PATH``, ``HOME=/tmp/home``, ``TMPDIR=/tmp``, ``LANG``,
+``MPLBACKEND=Agg``, ``VCAN_VM=1``, and ``--env``): the caller's python-can configuration is not read.
 ``vcan0`` is created with iproute2's ``ip`` (``type vcan``, ``mtu 72``: CAN FD).  The command runs with
 cwd = the caller's cwd and the caller's python first on ``PATH``; its stdout and stderr are streamed
 back and its exit code returned; then the guest powers off.  A hard timeout kills qemu.
@@ -444,7 +446,6 @@ def _job_script(command: str, cwd: str, python_dir: str, rw: list[str], env: dic
     for i, d in enumerate(rw):
         lines.append(f"mkdir -p /host{q(d)} && mount -t 9p -o $O,cache=none rw{i} /host{q(d)} "
                      f"|| fail {q('cannot mount ' + d + ' writable')}")
-    lines.append("mkdir -p /host/run/vcan-vm && mount -o bind /ctl /host/run/vcan-vm || fail 'cannot bind /ctl'")
     path = ":".join([python_dir, "/usr/local/sbin", "/usr/local/bin", "/usr/sbin", "/usr/bin", "/sbin", "/bin"])
     envs = {"PATH": path, "HOME": "/tmp/home", "TMPDIR": "/tmp", "LANG": "C.UTF-8", "MPLBACKEND": "Agg",
             "VCAN_VM": "1", **env}
@@ -658,9 +659,16 @@ def check(where: str = "auto") -> tuple[bool, str]:
     return True, f"{host_why}; VM boots ({r.boot_s:.1f} s to the command, {r.wall_s:.1f} s in all), vcan0 up with mtu 72"
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one ``vcan-vm: error: ...`` line (exit 2), like every other failure."""
+
+    def error(self, message: str):
+        self.exit(EXIT_SETUP, f"{PROG}: error: {message}\n")
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    p = _Parser(prog=PROG, description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND", parser_class=_Parser)
     c = sub.add_parser("check", help="can a vcan0 be had here (host or VM)? prints how, or why not")
     r = sub.add_parser("run", help="run a command with vcan0 up (host if it has vcan, else in the VM)")
     for s in (c, r):
@@ -673,6 +681,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--python", default=None, metavar="PATH", help="python whose bin/ goes first on PATH "
                    "(default: the python running this script)")
     r.add_argument("--smp", type=int, default=DEFAULT_SMP, help=f"guest CPUs (default {DEFAULT_SMP})")
+    r.add_argument("--env", action="append", default=[], metavar="NAME=VALUE",
+                   help="set an environment variable for the command (repeatable; the guest starts from a clean "
+                   "environment: PATH, HOME=/tmp/home, TMPDIR=/tmp, LANG, MPLBACKEND=Agg, VCAN_VM=1)")
     r.add_argument("command", nargs=argparse.REMAINDER, metavar="-- CMD ...")
     a = p.parse_args(argv)
     try:
@@ -683,7 +694,10 @@ def main(argv: list[str] | None = None) -> int:
         words = a.command[1:] if a.command[:1] == ["--"] else a.command
         if not words:
             p.error("run: no command given (vcan-vm run -- CMD ...)")
-        kw = {"timeout": a.timeout, "python": a.python}
+        bad = [e for e in a.env if "=" not in e or not e.split("=", 1)[0]]
+        if bad:
+            p.error(f"--env {bad[0]}: expected NAME=VALUE")
+        kw = {"timeout": a.timeout, "python": a.python, "env": dict(e.split("=", 1) for e in a.env)}
         if a.where != "host":
             kw.update(rw=a.rw, smp=a.smp)
         res = run(" ".join(words), where=a.where, **kw)
