@@ -199,9 +199,15 @@ def ensure_packages() -> None:
                       f"{' '.join(pkgs)}) or run as root on a Debian-like system", EXIT_SETUP)
     _say(f"installing {' '.join(pkgs)} (apt-get) ...")
     p = _apt_retry_after_update(["install", "-y", "--no-install-recommends", *pkgs], "installing packages")
-    if p.returncode != 0 or missing_packages():
+    if p.returncode != 0:
         last = (p.stderr.strip().splitlines() or ["?"])[-1]
         raise VmError(f"apt-get install {' '.join(pkgs)} failed: {last}", EXIT_SETUP)
+    still = [t for t, pkg in HOST_TOOLS.items() if shutil.which(t) is None]
+    if _static_busybox() is None:
+        still.append("a static busybox")
+    if still:
+        raise VmError(f"apt-get install {' '.join(pkgs)} succeeded, but {', '.join(still)} still not found "
+                      "(not on PATH?)", EXIT_SETUP)
 
 
 # -- kernel and initramfs --------------------------------------------------------------------------------
