@@ -526,8 +526,9 @@ def run_vm(command: str, *, timeout: float = DEFAULT_TIMEOUT_S, cwd: str | None 
         tails = [_Tail(ctl / "stdout", sys.stdout.buffer if stream else None),
                  _Tail(ctl / "stderr", sys.stderr.buffer if stream else None)]
         try:
-            proc = subprocess.Popen(_qemu_cmd(vmlinux, initrd, ctl, shares, smp), stdin=subprocess.DEVNULL,
-                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
+            with open(ctl / "qemu.log", "wb") as qlog:  # qemu's own messages (a file: a pipe could fill up)
+                proc = subprocess.Popen(_qemu_cmd(vmlinux, initrd, ctl, shares, smp), stdin=subprocess.DEVNULL,
+                                        stdout=qlog, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
         except OSError as exc:
             raise VmError(f"cannot start qemu-system-x86_64: {exc}") from None
         boot_s = None
@@ -560,7 +561,7 @@ def run_vm(command: str, *, timeout: float = DEFAULT_TIMEOUT_S, cwd: str | None 
             return Result(int(rc_file.read_text().strip() or 125), tails[0].text(), tails[1].text(), "vm",
                           boot_s, wall)
         err = (ctl / "error").read_text().strip() if (ctl / "error").exists() else None
-        qout = (proc.stdout.read().decode(errors="replace").strip().splitlines() or [""])[-1] if proc.stdout else ""
+        qout = ((ctl / "qemu.log").read_text(errors="replace").strip().splitlines() or [""])[-1]
         if err:
             raise VmError(f"guest: {err}", EXIT_BOOT)
         if not (ctl / "booted").exists():
@@ -656,7 +657,8 @@ def check(where: str = "auto") -> tuple[bool, str]:
     else:
         host_why = "VM forced"
     try:
-        r = run_vm("ip -d link show vcan0", timeout=120, stream=False, cwd=tempfile.gettempdir())
+        with tempfile.TemporaryDirectory(prefix="vcan-vm-check-") as cwd:
+            r = run_vm("ip -d link show vcan0", timeout=120, stream=False, cwd=cwd)
     except VmError as exc:
         return False, f"{host_why}; no VM either: {exc}"
     m = re.search(r"mtu (\d+)", r.stdout)
