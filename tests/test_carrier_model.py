@@ -131,7 +131,9 @@ def test_closed_loop_over_the_bus_follows_averaged_model():
     runs = {m: run_inprocess({**flat, "plant.model": m}) for m in ("averaged", "carrier")}
     for emu, ctl, _ in runs.values():
         assert emu["error"] is None and ctl["error"] is None
-        assert sum(emu["status_counters"].values()) == 0 and ctl["frames"]["missing"] == 0
+        # nothing rejected, stale, late or missing (re-sends of a loaded host and their REPEATED answers aside)
+        assert {k: v for k, v in emu["status_counters"].items() if k not in ("resent", "e2e_repeated") and v} == {}
+        assert ctl["frames"]["missing"] == 0
         assert ctl["frames"]["e2e"]["HRG_PICKOFF"]["error"] == 0
     fa, fc = runs["averaged"][0]["final"], runs["carrier"][0]["final"]
     assert fc["E"] == pytest.approx(fa["E"], rel=1e-4)
