@@ -64,7 +64,7 @@ class ControllerNode:
         self.port = Port(bus, contract, (contract.forcer, contract.telemetry), (contract.pickoff, contract.status),
                          logger)
         self.last_counter: int | None = None
-        self.last_e2e: int | None = None     # E2E counter of the pickoff frame last answered
+        self.last_pickoff: bytes | None = None  # the pickoff frame last taken, as received
         self.cached: can.Message | None = None
         self.readout: Readout | None = None
         self.applied: Output | None = None
@@ -94,8 +94,8 @@ class ControllerNode:
             codec, msg = got
             status = codec.check(msg)
             if not codec.receiver.fresh(msg.data, status):
-                if status == e2e.REPEATED and codec is self.contract.pickoff:
-                    self._on_repeat(msg)   # a re-sent pickoff frame: the cached answer
+                if status != e2e.ERROR and codec is self.contract.pickoff and self._on_repeat(msg):
+                    heard = time.monotonic()
                 continue
             if codec is self.contract.pickoff:
                 if self._on_pickoff(msg):
@@ -120,20 +120,15 @@ class ControllerNode:
             return True
         return v["Mode"] == MODE_DONE
 
-    def _on_repeat(self, msg: can.Message) -> None:
-        """A pickoff frame with the E2E counter of the one last answered: the same frame re-sent (lock-step
-        after a lost frame), answered with the cached command if its cycle counter is that one's too."""
-        if self.cached is None or msg.data[self.contract.pickoff.e2e_offset_byte + 2] != self.last_e2e:
-            return
-        try:
-            counter = int(self.contract.pickoff.decode(msg)["Counter"])
-        except FrameError:
-            return
-        if counter == self.last_counter:
-            self.counts.resent += 1
-            self.port.send(self.cached)
-        else:
-            self.counts.stale += 1
+    def _on_repeat(self, msg: can.Message) -> bool:
+        """A pickoff frame (CRC right) not taken as new data: if it is byte for byte the one last taken, the
+        electronics re-sent it (lock-step, after a lost or late answer): answered with the cached command,
+        without a control step (docs/firmware.md, section 4).  Whether it was."""
+        if self.cached is None or bytes(msg.data) != self.last_pickoff:
+            return False
+        self.counts.resent += 1
+        self.port.send(self.cached)
+        return True
 
     def _on_pickoff(self, msg: can.Message) -> bool:
         """An E2E-fresh pickoff frame: decode, step, encode, send; only then what the reply does not need
@@ -157,7 +152,7 @@ class ControllerNode:
                 return False
             self.counts.missing += ahead - 1
         codec.receiver.take(msg.data)
-        self.last_e2e = msg.data[codec.e2e_offset_byte + 2]
+        self.last_pickoff = bytes(msg.data)
         self.last_counter = counter
         self.state, out, readout = step(self.params, self.state, v["Cx"], v["Sx"], v["Cy"], v["Sy"], self.applied)
         self.readout = readout

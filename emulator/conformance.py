@@ -24,7 +24,7 @@ sign_quadrature    Q stepped up: f_qc falls (Q' ~ (a/w) f_qc)                   
 sign_angle         theta stepped up: f_qs grows (theta-hold; n/a without one)                       3
 sign_nco           delta-phi stepped up: NcoFreqOffset falls (delta-phi' ~ 2 pi NcoFreqOffset)      3
 late_start         the firmware started first (run 1) and last (run 2)                              4
-deadline           real time: at most 1 % of the cycles late or missing                             4
+deadline           real time: at most 1 % of the cycles without an answer by their tick             4
 =================  =============================================================================  =======
 
 The pattern-frame forces are recovered from the x/y amplitudes by the inverse of docs/firmware.md's
@@ -148,9 +148,10 @@ def run_conformance(args: argparse.Namespace) -> int:
                                          f"{emu2.get('error') or 'ran'}")
         f = emu2.get("frames", {})
         answered = max(emu2.get("cycles", 0) - f.get("startup_unanswered", 0), 1)
-        share = (f.get("late", 0) + f.get("missing", 0)) / answered
+        share = f.get("missing", 0) / answered
         results["deadline"] = _verdict(emu2.get("error") is None and share <= 0.01,
-                                       f"{100 * share:.2f} % of {answered} cycles late or missing (limit 1 %)")
+                                       f"{100 * share:.2f} % of {answered} cycles without an answer by their tick "
+                                       f"(limit 1 %; {f.get('late', 0)} answers late)")
     else:
         for clause in ("late_start", "deadline"):
             results[clause] = {"result": "not run", "detail": "needs --firmware" if not firmware else

@@ -355,7 +355,8 @@ def settling(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd
 def lock_report(trace: dict[str, np.ndarray], cmd: dict[str, Any], emu: dict[str, Any], cfg: dict[str, Any]) -> dict:
     """The lock criterion of a run: over the last ``run.lock_window_s`` of the plant's trace, E, Q, Li (and
     theta, where it is held to the end) within the convergence tolerances at every sample; in real time
-    also late + missing answers at most ``run.max_late_fraction`` of the cycles after the first answer."""
+    also at most ``run.max_late_fraction`` of the cycles after the first answer without an answer by their
+    tick (``missing``; a late answer's cycle is one of them)."""
     window = min(cfg["run.lock_window_s"], cfg["run.duration_s"])
     t = trace["t"]
     m = t >= (t[-1] - window) if len(t) else np.zeros(0, bool)
@@ -365,10 +366,10 @@ def lock_report(trace: dict[str, np.ndarray], cmd: dict[str, Any], emu: dict[str
     if cfg["run.mode"] == "realtime":
         f = emu.get("frames") or {}
         answered = max((emu.get("cycles") or 0) - f.get("startup_unanswered", 0), 1)
-        share = (f.get("late", 0) + f.get("missing", 0)) / answered
+        share = f.get("missing", 0) / answered
         checks["late_missing_fraction"] = share
         if share > cfg["run.max_late_fraction"]:
-            reasons.append(f"{100 * share:.1f} % of the cycles late or missing (limit "
+            reasons.append(f"{100 * share:.1f} % of the cycles without an answer by their tick (limit "
                            f"{100 * cfg['run.max_late_fraction']:g} %)")
     return {"locked": not reasons, "window_s": window, "checks": checks, "reason": "; ".join(reasons) or None}
 

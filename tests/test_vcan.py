@@ -95,8 +95,9 @@ def numeric_pins() -> dict[str, str]:
 
 # -- the guest script ------------------------------------------------------------------------------------
 def scenario_args() -> list[str]:
+    # a run of SIM_S from a cold start has not locked yet: hrg-run's lock criterion is not asked for
     return ["--set", f"run.duration_s={SIM_S}", "--set", f"run.trace_hz={TRACE_HZ}",
-            "--set", f"run.resend_timeout_ms={RESEND_MS}"]
+            "--set", f"run.resend_timeout_ms={RESEND_MS}", "--set", "run.require_lock=false"]
 
 
 def loop_args(out: str, iface: list[str]) -> list[str]:
@@ -290,11 +291,9 @@ def test_malformed_and_foreign_frames_are_counted_and_ignored(guest):
     """cansend of an unknown id, a wrong length, a classic frame on the FD forcer id, ... while the loop
     runs: the run ends normally, its final state is that of the clean run, and the emulator counted them.
 
-    The counter names are changing (today ``unknown_id`` and ``bad``), so the assertion is name-free:
-    this run and the host's reference run are the same lock-step run (same scenario; in both the
-    controller is up before the emulator's first pickoff frame, so there are no start-up re-sends), so
-    the emulator sent exactly as many frames, and the sum of its other frame counters must have grown by
-    at least the number of frames injected."""
+    Each is counted by its kind (docs/firmware.md, section 6): the two unknown ids as ``unknown_id``, the
+    forcer id with a wrong FD length as ``wrong_length``, the classic frame on the forcer's FD id as
+    ``wrong_format``."""
     inj = injections()
     assert guest.text("inject_cansend.rc").split() == ["0"] * len(inj), guest.err("inject_cansend")
     assert guest.rc("inject") == 0, guest.err("inject")
@@ -309,8 +308,10 @@ def test_malformed_and_foreign_frames_are_counted_and_ignored(guest):
     at = [next(i for i, f in enumerate(log) if (f["id"], f["fd"], f["data"]) == (w["id"], w["fd"], w["data"]))
           for w in wanted]
     assert all(picks[0] < i < picks[-1] for i in at), (at, picks[0], picks[-1])
-    grown = {k: hit["frames"][k] - clean["frames"].get(k, 0) for k in hit["frames"] if k != "sent"}
-    assert sum(grown.values()) >= len(inj), grown
+    from hrg_wire.port import RX_KINDS
+    want = {**dict.fromkeys(RX_KINDS, 0), "unknown_id": 2, "wrong_length": 1, "wrong_format": 1}
+    assert {k: hit["frames"][k] for k in RX_KINDS} == want
+    assert {k: clean["frames"][k] for k in RX_KINDS} == dict.fromkeys(RX_KINDS, 0)
     assert hit["frames"]["sent"] == clean["frames"]["sent"]
 
 

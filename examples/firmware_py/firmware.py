@@ -347,6 +347,7 @@ class Firmware:
         self.last_meas = None
         self.last_status = None
         self.end_reason = None
+        self.wake_us, self.proc_us = [], []     # latency statistics (results only)
 
     def send(self, msg):
         try:
@@ -432,6 +433,8 @@ class Firmware:
         pick_id, stat_id = self.pick.frame_id, self.stat.frame_id
         pick_len, stat_len = self.pick.length, self.stat.length
         recv = self.bus.recv
+        wall, perf = time.time, time.perf_counter
+        wake, proc = self.wake_us, self.proc_us
         while self.end_reason is None:
             now = time.monotonic()
             if t_last_valid is None:
@@ -472,8 +475,13 @@ class Firmware:
                 if len(data) != pick_len:
                     self.n["wrong_length"] += 1
                     continue
+                t_in = perf()
+                w = wall() - m.timestamp if m.timestamp else None   # kernel rx stamp -> we run
                 if self.on_pickoff(data) or self.pick.crc_ok(data):
                     t_last_valid = time.monotonic()
+                    if w is not None and len(proc) < 400000:
+                        wake.append(w * 1e6)
+                        proc.append((perf() - t_in) * 1e6)
             else:
                 if len(data) != stat_len:
                     self.n["wrong_length"] += 1
@@ -485,12 +493,66 @@ class Firmware:
         m = self.last_meas or {}
         return {
             "end": self.end_reason, "exit_code": code, "dt_s": self.dt,
+            "kernel_filter": getattr(self, "kernel_filter", False),
             "frames": self.n,
             "e2e": {"HRG_PICKOFF": self.pick_chk.counts, "HRG_STATUS": self.stat_chk.counts},
             "final": {k: m.get(k) for k in ("E", "Q", "Li", "theta", "dphi")} |
                      {"theta_deg": math.degrees(m["theta"]) if m else None, "t_s": self.loops.t},
             "last_status": self.last_status,
+            "latency_us": {name: _pct(v) for name, v in (("rx_to_run", self.wake_us),
+                                                            ("run_to_sent", self.proc_us))},
         }
+
+
+def _pct(v):
+    if not v:
+        return None
+    v = sorted(v)
+    return {f"p{p}": round(v[min(len(v) - 1, int(len(v) * p / 100))], 1) for p in (50, 90, 99)} | \
+        {"max": round(v[-1], 1), "n": len(v)}
+
+
+def drop_own_frames_in_kernel(bus, own_ids) -> bool:
+    """udp_multicast loops our own frames back to us: drop them in the kernel with a classic BPF socket
+    filter, so that they cost no wake-up (the docs say the project's nodes do the same).
+
+    python-can's udp_multicast datagram is a msgpack map whose first entries are "timestamp" (always a
+    float64) and "arbitration_id"; the id's encoding (0xcd + uint16 big endian) then sits at a fixed
+    offset. A UDP socket filter sees the UDP header (8 bytes) first. If the layout were different the
+    filter would match nothing and the frames would be dropped in Python instead (as they still are)."""
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is None or not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+    import socket as _socket
+    from can.interfaces.udp_multicast.utils import pack_message
+    probe = pack_message(can.Message(arbitration_id=0x7FF, is_extended_id=False, is_fd=True, dlc=0))
+    head = probe.index(b"\xcd\x07\xff")               # offset of the id's encoding
+    if probe[0] != 0x8B or any(i > 0xFFFF for i in own_ids):
+        return False
+    # BPF: A = byte[8]; if A != 0x8b accept; A = word[8+head]; if A == id0 or id1 drop; accept
+    BPF_LD_B_ABS, BPF_LD_W_ABS, BPF_JEQ_K, BPF_RET_K = 0x30, 0x20, 0x15, 0x06
+    ids = sorted(own_ids)
+    words = [((0xCD << 24) | (i << 8) | probe[head + 3]) for i in ids]
+    n = len(words)
+    prog = [(BPF_LD_B_ABS, 0, 0, 8), (BPF_JEQ_K, 0, n + 1, 0x8B), (BPF_LD_W_ABS, 0, 0, 8 + head)]
+    for j, w in enumerate(words):
+        prog.append((BPF_JEQ_K, n - j, 0, w))        # match -> jump to "drop"
+    prog += [(BPF_RET_K, 0, 0, 0xFFFFFFFF), (BPF_RET_K, 0, 0, 0)]
+    buf = b"".join(ctypes.c_uint16(c).value.to_bytes(2, sys.byteorder) + bytes((jt, jf)) +
+                   k.to_bytes(4, sys.byteorder) for c, jt, jf, k in prog)
+    filt = ctypes.create_string_buffer(buf, len(buf))
+
+    class SockFprog(ctypes.Structure):
+        _fields_ = [("len", ctypes.c_ushort), ("filter", ctypes.c_void_p)]
+
+    fprog = SockFprog(len(prog), ctypes.addressof(filt))
+    SO_ATTACH_FILTER = 26
+    try:
+        sock.setsockopt(_socket.SOL_SOCKET, SO_ATTACH_FILTER, bytes(memoryview(fprog)))
+    except OSError:
+        return False
+    return True
 
 
 def open_bus(ns):
@@ -511,7 +573,11 @@ def open_bus(ns):
     ns.bus_kwargs = kwargs
     if "fd" not in ns:
         ns.fd = True                               # the contract is CAN FD only
-    return can.cli.create_bus_from_namespace(ns)
+    bus = can.cli.create_bus_from_namespace(ns)
+    bus_desc = {k: getattr(ns, k) for k in ("interface", "channel", "bitrate", "fd", "data_bitrate")
+                if k in ns}
+    bus_desc.update(kwargs)
+    return bus, bus_desc
 
 
 def main(argv=None) -> int:
@@ -540,6 +606,10 @@ def main(argv=None) -> int:
     p.add_argument("--boost-ramp-s", type=float, default=2.0, help="ramp from boosted to Table-1 gains [s]")
     p.add_argument("--silence-timeout-s", type=float, default=5.0, help="give up with no valid pickoff [s]")
     p.add_argument("--startup-timeout-s", type=float, default=30.0, help="give up before the first pickoff [s]")
+    p.add_argument("--no-kernel-filter", action="store_true",
+                   help="udp_multicast: do not drop our own looped-back frames with a socket filter")
+    p.add_argument("--sched-fifo", type=int, metavar="PRIO", default=0,
+                   help="Linux: run under SCHED_FIFO at this priority (needs the right; default 0 = off)")
     p.add_argument("--results", metavar="JSON", help="write this node's results here")
     p.add_argument("-q", "--quiet", action="store_true")
     p.add_argument("--self-test", action="store_true", help="check E2E test vectors and the worked cycle, exit")
@@ -552,12 +622,18 @@ def main(argv=None) -> int:
     if args.self_test:
         return self_test(db, args)
     try:
-        bus = open_bus(args)
+        bus, bus_desc = open_bus(args)
     except Exception as exc:
         p.error(f"cannot open bus: {exc.__cause__ or exc}")
+    if args.sched_fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.sched_fifo))
+        except (AttributeError, OSError) as exc:
+            print(f"firmware: SCHED_FIFO not set: {exc}", file=sys.stderr)
     fw = Firmware(bus, db, args)
+    fw.kernel_filter = drop_own_frames_in_kernel(bus, fw.own_ids) if not args.no_kernel_filter else False
     if not args.quiet:
-        print(f"firmware: bus {bus.channel_info}, dt {fw.dt * 1e3:g} ms, telemetry every {fw.tele_every} cycles",
+        print(f"firmware: bus {bus_desc} (own frames dropped in the kernel: {fw.kernel_filter}), dt {fw.dt * 1e3:g} ms, telemetry every {fw.tele_every} cycles",
               flush=True)
 
     def _stop(signum, frame):
@@ -582,6 +658,8 @@ def main(argv=None) -> int:
             pass
     res = fw.results(code)
     res["wall_s"] = time.monotonic() - t0
+    res["bus"] = bus_desc
+    res["argv"] = sys.argv[1:]
     if args.results:
         with open(args.results, "w") as f:
             json.dump(res, f, indent=1, default=str)
