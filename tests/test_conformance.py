@@ -11,6 +11,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 HARNESS = [sys.executable, "-m", "hrg_emulator.harness", "conformance"]
 REFERENCE = f"{sys.executable} -m hrg_controller.cli --quiet"
+# written from docs/firmware.md, README.md and the DBC alone, by someone who had not read the source
+DOCS_ONLY = f"{sys.executable} {ROOT / 'examples' / 'firmware_py' / 'firmware.py'} --quiet"
 BROKEN = f"{sys.executable} {ROOT / 'tests' / 'data' / 'broken_firmware.py'}"
 
 
@@ -22,8 +24,9 @@ def conformance(tmp_path, firmware, *extra):
     return p, {c: r["result"] for c, r in report["clauses"].items()}
 
 
-def test_the_reference_controller_conforms(tmp_path):
-    p, res = conformance(tmp_path, REFERENCE)
+@pytest.mark.parametrize("firmware", [REFERENCE, DOCS_ONLY], ids=["reference", "docs_only"])
+def test_the_reference_and_a_firmware_from_the_docs_alone_conform(tmp_path, firmware):
+    p, res = conformance(tmp_path, firmware)
     assert p.returncode == 0, p.stderr
     assert all(v == "pass" for c, v in res.items() if c not in ("late_start", "deadline")), res
     assert "PASS" in p.stderr and "sign_quadrature" in p.stderr
@@ -40,3 +43,23 @@ def test_a_broken_controller_fails_the_clause_it_breaks(tmp_path, brk, clause):
 def test_without_a_firmware_the_bus_port_is_required(tmp_path):
     p = subprocess.run([*HARNESS, "--out", str(tmp_path / "c")], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "port" in p.stderr
+
+
+def test_the_firmware_from_the_docs_alone_locks(hrg_rig):
+    """examples/firmware_py with its own start-up boost (x30 K_E, K_Q and 1/30 tau for 4 s, ramped back to
+    Table 1 over 3 s): locked within the tolerances over the last 2 s of a 10 s run."""
+    import subprocess as sp
+    rig = hrg_rig({"run.duration_s": 10.0})
+    fw = sp.Popen([*DOCS_ONLY.split(), "--boost-gain", "30", "--boost-tau", "30", "--boost-s", "4",
+                   "--boost-ramp-s", "3", *rig.cli_args()], stderr=sp.PIPE, text=True)
+    res = rig.wait(timeout=600)
+    _, err = fw.communicate(timeout=60)
+    assert fw.returncode == 0, err        # it stopped on DONE
+    assert res.error is None and res.frames["e2e"]["HRG_FORCER"]["error"] == 0
+    assert res.locked(E_cmd=0.1, Q_cmd=0.01, theta_cmd_deg=0.0, window_s=2.0), res.lock_reason
+
+
+def test_the_firmware_from_the_docs_alone_checks_the_documented_vectors():
+    p = subprocess.run([*DOCS_ONLY.split(), "--self-test"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert p.stdout.count(": ok") == 4 and "FAIL" not in p.stdout

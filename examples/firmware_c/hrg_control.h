@@ -9,8 +9,8 @@
  * i the forward sum of e dt (cycle k's command uses cycle k's error), th the pattern angle tracked
  * continuously (the branch nearest the previous value), the forces rotated into x/y by th.
  *
- * Start-up gain (optional): for the first startup_cycles samples K_E and K_Q (so the theta-hold too) are
- * multiplied by startup_gain; at sample startup_cycles the integrators are scaled once,
+ * Start-up gain (optional): for the first startup_cycles cycles K_E and K_Q (so the theta-hold too) are
+ * multiplied by startup_gain; at the first sample after them the integrators are scaled once,
  * i -> r i + 2 tau e (r - 1), which leaves that cycle's command what the start-up gains would have given
  * (bumpless), and Table 1 runs from there.
  *
@@ -38,7 +38,8 @@ typedef struct {
 typedef struct {
     double i_E, i_Q, i_Li, i_th;     /* integrals (forward sums of e dt) */
     double theta;                    /* tracked pattern angle [rad] */
-    unsigned long cycles;            /* samples processed */
+    unsigned long cycles;            /* cycles elapsed: the cycle index of the next sample */
+    int handed_over;                 /* the start-up stage's hand-over has happened */
 } hrg_ctl_state;
 
 typedef struct {
@@ -75,6 +76,7 @@ static inline void hrg_ctl_init(hrg_ctl_state *s)
     s->i_E = s->i_Q = s->i_Li = s->i_th = 0.0;
     s->theta = 0.0;
     s->cycles = 0;
+    s->handed_over = 0;
 }
 
 /* x mod y with the sign of y (Python's float %). */
@@ -114,20 +116,24 @@ static inline void hrg_ctl_measure(const hrg_ctl_state *s, double cx, double sx,
     r->dphi = 0.5 * atan2(Li, Lr);
 }
 
-/* One control cycle from the measured slow variables r (E, Q, Li, theta): integrators, forces, NCO. */
-static inline void hrg_ctl_law(const hrg_ctl_params *p, hrg_ctl_state *s, hrg_ctl_readout *r, hrg_ctl_out *o)
+/* One control cycle from the measured slow variables r (E, Q, Li, theta): integrators, forces, NCO.
+ * steps: the cycles since the last sample (1; more when frames were lost: integrated over all of them). */
+static inline void hrg_ctl_law(const hrg_ctl_params *p, hrg_ctl_state *s, hrg_ctl_readout *r, unsigned steps,
+                               hrg_ctl_out *o)
 {
-    const double dt = p->dt;
+    const double dt = p->dt * (double)steps;
+    const unsigned long k = s->cycles + steps - 1u;   /* this sample's cycle */
     double K_E = p->K_E, tau_E = p->tau_E, K_Q = p->K_Q, tau_Q = p->tau_Q;
     double i_E = s->i_E, i_Q = s->i_Q, i_th = s->i_th;
     double e_E = r->E - p->E_cmd, e_Q = r->Q - p->Q_cmd, e_th = r->theta - p->theta_cmd;
     if (p->startup_gain != 1.0) {
         double g = p->startup_gain;
-        if ((long)s->cycles < p->startup_cycles) {
+        if ((long)k < p->startup_cycles) {
             K_E = K_E * g;
             K_Q = K_Q * g;
-        } else if ((long)s->cycles == p->startup_cycles && s->cycles > 0) {
+        } else if (!s->handed_over && p->startup_cycles > 0) {
             /* the hand-over, once: the same command this cycle with the Table-1 gains */
+            s->handed_over = 1;
             i_E = g * i_E + 2.0 * tau_E * e_E * (g - 1.0);
             i_Q = g * i_Q + 2.0 * tau_Q * e_Q * (g - 1.0);
             i_th = g * i_th + 2.0 * tau_Q * e_th * (g - 1.0);
@@ -161,15 +167,15 @@ static inline void hrg_ctl_law(const hrg_ctl_params *p, hrg_ctl_state *s, hrg_ct
     s->i_th = i_th;
     s->i_Li = i_Li;
     s->theta = r->theta;
-    s->cycles += 1;
+    s->cycles = k + 1u;
 }
 
 /* measure + law: one control step on one pickoff sample. */
 static inline void hrg_ctl_step(const hrg_ctl_params *p, hrg_ctl_state *s, double cx, double sx, double cy,
-                                double sy, hrg_ctl_readout *r, hrg_ctl_out *o)
+                                double sy, unsigned steps, hrg_ctl_readout *r, hrg_ctl_out *o)
 {
     hrg_ctl_measure(s, cx, sx, cy, sy, r);
-    hrg_ctl_law(p, s, r, o);
+    hrg_ctl_law(p, s, r, steps, o);
 }
 
 #endif

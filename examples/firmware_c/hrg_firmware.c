@@ -9,14 +9,16 @@
  * Per HRG_PICKOFF frame taken as new data (E2E check + "taking a frame", docs section 2): one control
  * step (hrg_control.h: eq. 15 amplitude, quadrature and PLL loops, theta-hold) and one HRG_FORCER frame,
  * CounterEcho = Counter, E2E protected, CAN FD with BRS, 32 bytes; every 10 ms (the DBC's cycle time of
- * HRG_CTRL_TELEMETRY) a telemetry frame.  A re-sent pickoff frame (E2E status REPEATED, the bytes of the
- * frame answered last) gets the cached forcer frame again, byte for byte, without a control step.
- * The run ends on an E2E-valid HRG_STATUS with Mode DONE (exit 0) or SAFE (exit 3), or when no pickoff
- * (or status) frame has been taken for --silence-s (5 s; --startup-timeout-s, 30 s, before the first
- * pickoff frame): exit 4.  Exit 2: bad usage or the bus could not be opened.
+ * HRG_CTRL_TELEMETRY) a telemetry frame.  A re-sent pickoff frame (byte for byte the frame taken last, its
+ * CRC right: E2E status REPEATED, or OK after a replay moved the check's counter) gets the cached forcer
+ * frame again, byte for byte, without a control step.
+ * The run ends on an HRG_STATUS frame taken (E2E check + taking rules) with Mode DONE (exit 0) or SAFE
+ * (exit 3), or when no pickoff frame has been taken or answered from the cache for --silence-s (5 s;
+ * --startup-timeout-s, 30 s, before the first one): exit 3.  Exit 2: bad usage or the bus could not be
+ * opened.  A Counter jump (cycles lost) is integrated over the cycles that passed (at most 20).
  *
- * Offline (no bus), for tests: --cycle0 Cx Sx Cy Sy and --cycle0-state E Q Li theta_deg print the forcer
- * frame (hex) the firmware sends for a first pickoff frame (Counter 0) of these values / slow variables.
+ * Offline (no bus), for tests: --cycle0-frame HEX (a pickoff frame) and --cycle0 Cx Sx Cy Sy (its values,
+ * Counter 0) print the forcer frame (hex) the firmware answers to it as the first frame of a run.
  */
 #define _POSIX_C_SOURCE 200809L
 
@@ -57,10 +59,11 @@
 #define TELE_LEN HRG_HRG_CTRL_TELEMETRY_LENGTH
 #define TELE_OFF HRG_ATTR_HRG_CTRL_TELEMETRY_E2E_OFFSET
 
+#define MAX_STEPS 20u   /* at most this many cycles integrated over one Counter jump */
 #define EXIT_DONE 0
 #define EXIT_USAGE 2
 #define EXIT_SAFE 3
-#define EXIT_SILENT 4
+#define EXIT_SILENT 3   /* docs/firmware.md section 4: 3 after SAFE or the own silence timeout */
 
 typedef struct {
     unsigned long ok, repeated, ok_some_lost, wrong_sequence, error;
@@ -244,15 +247,16 @@ typedef struct {
     const char *results;
     double cycle_hz, startup_s, silence_s, startup_timeout_s;
     int quiet, telemetry;
-    int cycle0, cycle0_state;
+    int cycle0;
     double cycle0_v[4];
+    const char *cycle0_frame;
 } options;
 
 static void usage(FILE *f)
 {
     fprintf(f,
             "usage: " PROG " IFACE [--startup-gain R --startup-s S] [options]\n"
-            "       " PROG " --cycle0 Cx Sx Cy Sy | --cycle0-state E Q Li theta_deg   (offline: print forcer frame)\n"
+            "       " PROG " --cycle0 Cx Sx Cy Sy | --cycle0-frame PICKOFF_HEX   (offline: print the first forcer frame)\n"
             "  IFACE                 SocketCAN interface, CAN FD (e.g. vcan0, can0)\n"
             "  --startup-gain R      K_E, K_Q and the theta-hold x R during the start-up stage (default 1)\n"
             "  --startup-s S         length of the start-up stage [s], bumpless hand-over to Table 1 (default 0)\n"
@@ -266,7 +270,7 @@ static void usage(FILE *f)
             "  --startup-timeout-s T ... before the first one (default 30)\n"
             "  --results FILE        write counts and the last sample's slow variables as JSON\n"
             "  -q, --quiet           no progress lines\n"
-            "exit: 0 DONE, 3 SAFE, 4 electronics silent, 2 usage or bus error\n");
+            "exit: 0 DONE, 3 SAFE or electronics silent, 2 usage or bus error\n");
 }
 
 static int parse_double(const char *s, double *out)
@@ -318,7 +322,9 @@ static int parse_args(int argc, char **argv, options *o, hrg_ctl_params *p)
             o->telemetry = 0;
         } else if (strcmp(a, "--results") == 0 && i + 1 < argc) {
             o->results = argv[++i];
-        } else if (strcmp(a, "--cycle0") == 0 || strcmp(a, "--cycle0-state") == 0) {
+        } else if (strcmp(a, "--cycle0-frame") == 0 && i + 1 < argc) {
+            o->cycle0_frame = argv[++i];
+        } else if (strcmp(a, "--cycle0") == 0) {
             if (i + 4 >= argc) {
                 fprintf(stderr, PROG ": error: %s needs four numbers\n", a);
                 return -1;
@@ -328,10 +334,7 @@ static int parse_args(int argc, char **argv, options *o, hrg_ctl_params *p)
                     fprintf(stderr, PROG ": error: %s needs four numbers\n", a);
                     return -1;
                 }
-            if (strcmp(a, "--cycle0") == 0)
-                o->cycle0 = 1;
-            else
-                o->cycle0_state = 1;
+            o->cycle0 = 1;
             i += 4;
         } else if (a[0] != '-' && !o->iface) {
             o->iface = a;
@@ -350,7 +353,7 @@ static int parse_args(int argc, char **argv, options *o, hrg_ctl_params *p)
     p->dt = 1.0 / o->cycle_hz;
     /* the hand-over cycle in whole cycles, decided once (as the reference controller does) */
     p->startup_cycles = (long)nearbyint(o->startup_s / p->dt);
-    if (!o->iface && !o->cycle0 && !o->cycle0_state) {
+    if (!o->iface && !o->cycle0 && !o->cycle0_frame) {
         usage(stderr);
         return -1;
     }
@@ -402,24 +405,50 @@ static int offline_cycle0(const options *o, const hrg_ctl_params *p)
     hrg_ctl_readout r;
     hrg_ctl_out out;
     hrg_ctl_init(&s);
-    if (o->cycle0) {
-        hrg_ctl_measure(&s, o->cycle0_v[0], o->cycle0_v[1], o->cycle0_v[2], o->cycle0_v[3], &r);
+    double v[4];
+    uint16_t counter = 0;
+    if (o->cycle0_frame) {
+        /* the frame as received: E2E check and taking rules, then the generated unpack */
+        uint8_t b[PICK_LEN];
+        if (strlen(o->cycle0_frame) != 2 * PICK_LEN) {
+            fprintf(stderr, PROG ": error: --cycle0-frame needs %u bytes in hex\n", (unsigned)PICK_LEN);
+            return EXIT_USAGE;
+        }
+        for (size_t i = 0; i < PICK_LEN; i++) {
+            unsigned x;
+            if (sscanf(o->cycle0_frame + 2 * i, "%2x", &x) != 1) {
+                fprintf(stderr, PROG ": error: --cycle0-frame: not hex\n");
+                return EXIT_USAGE;
+            }
+            b[i] = (uint8_t)x;
+        }
+        hrg_e2e_rx rx;
+        hrg_e2e_p05_rx_init(&rx, HRG_ATTR_HRG_PICKOFF_E2E_MAX_DELTA);
+        hrg_e2e_status st = hrg_e2e_p05_check(&rx, b, PICK_LEN, PICK_OFF, HRG_ATTR_HRG_PICKOFF_E2E_DATA_ID);
+        if (!hrg_e2e_p05_fresh(&rx, b, PICK_OFF, st)) {
+            fprintf(stderr, PROG ": error: --cycle0-frame: not taken as a first frame (E2E status 0x%02X)\n",
+                    (unsigned)st);
+            return 1;
+        }
+        struct hrg_hrg_pickoff_t m;
+        hrg_hrg_pickoff_unpack(&m, b, PICK_LEN);
+        counter = m.counter;
+        v[0] = hrg_hrg_pickoff_cx_decode(m.cx);
+        v[1] = hrg_hrg_pickoff_sx_decode(m.sx);
+        v[2] = hrg_hrg_pickoff_cy_decode(m.cy);
+        v[3] = hrg_hrg_pickoff_sy_decode(m.sy);
     } else {
-        memset(&r, 0, sizeof r);
-        r.E = o->cycle0_v[0];
-        r.Q = o->cycle0_v[1];
-        r.Li = o->cycle0_v[2];
-        r.theta = o->cycle0_v[3] * (HRG_PI / 180.0);
+        memcpy(v, o->cycle0_v, sizeof v);
     }
-    hrg_ctl_law(p, &s, &r, &out);
+    hrg_ctl_step(p, &s, v[0], v[1], v[2], v[3], 1, &r, &out);
     uint8_t frame[FORC_LEN];
     uint8_t e2e = 0;
     unsigned long clamps = 0;
-    build_forcer(frame, 0, &out, &e2e, &clamps);
+    build_forcer(frame, counter, &out, &e2e, &clamps);
     hex_line(stdout, frame, FORC_LEN);
-    printf("E=%.9f Q=%.9f Li=%.3g theta_deg=%.6f f_as=%.4f f_qc=%.4f f_qs=%.4f\n", r.E, r.Q, r.Li,
+    printf("E=%.10f Q=%.10f Li=%.3g theta_deg=%.7f f_as=%.3g f_qc=%.4f f_qs=%.4f\n", r.E, r.Q, r.Li,
            r.theta * (180.0 / HRG_PI), r.f_as, r.f_qc, r.f_qs);
-    printf("Fxc=%.4f Fxs=%.4f Fyc=%.4f Fys=%.4f NcoFreqOffset=%.6f\n", out.fxc, out.fxs, out.fyc, out.fys,
+    printf("Fxc=%.4f Fxs=%.4f Fyc=%.4f Fys=%.4f NcoFreqOffset=%.3g\n", out.fxc, out.fxs, out.fyc, out.fys,
            out.nco_hz);
     return 0;
 }
@@ -437,7 +466,7 @@ int main(int argc, char **argv)
     hrg_ctl_defaults(&p, o.cycle_hz);
     if (parse_args(argc, argv, &o, &p) < 0)
         return EXIT_USAGE;
-    if (o.cycle0 || o.cycle0_state)
+    if (o.cycle0 || o.cycle0_frame)
         return offline_cycle0(&o, &p);
 
     int fd = open_bus(o.iface);
@@ -470,6 +499,7 @@ int main(int argc, char **argv)
     uint16_t last_counter = 0;
     int mode = -1;
     const char *end = "signal";
+    unsigned long tele_acc = tele_every ? tele_every - 1 : 0;   /* the first sample's telemetry goes out */
     int rc = EXIT_SILENT;
 
     const double t0 = now_s();
@@ -522,14 +552,16 @@ int main(int argc, char **argv)
             hrg_e2e_status st = hrg_e2e_p05_check(&pick_rx, f.data, PICK_LEN, PICK_OFF,
                                                   HRG_ATTR_HRG_PICKOFF_E2E_DATA_ID);
             count_e2e(&n.pick_e2e, st);
+            if (st != HRG_E2E_ERROR && have_cache && memcmp(f.data, last_pick, PICK_LEN) == 0) {
+                /* the frame taken last, sent again (REPEATED; or OK after a replayed frame moved the check's
+                 * counter): its first answer was lost or late, so the same bytes again, no control step */
+                send_fd(fd, FORC_ID, cached, FORC_LEN, &n.send_errors);
+                n.resent++;
+                heard = now_s();
+                continue;
+            }
             if (!hrg_e2e_p05_fresh(&pick_rx, f.data, PICK_OFF, st)) {
-                if (st == HRG_E2E_REPEATED && have_cache && memcmp(f.data, last_pick, PICK_LEN) == 0) {
-                    /* the frame answered last, sent again: the first answer was lost; same bytes again */
-                    send_fd(fd, FORC_ID, cached, FORC_LEN, &n.send_errors);
-                    n.resent++;
-                } else {
-                    n.not_taken++;
-                }
+                n.not_taken++;
                 continue;
             }
             struct hrg_hrg_pickoff_t m;
@@ -538,18 +570,22 @@ int main(int argc, char **argv)
                 continue;
             }
             const uint16_t counter = m.counter;
+            unsigned steps = 1;
             if (have_cache) {
                 uint16_t ahead = (uint16_t)(counter - last_counter);
                 if (ahead == 0 || ahead >= 0x8000u) {   /* the same cycle again, or behind: old or replayed */
                     n.stale++;
                     continue;
                 }
+                /* cycles lost on the way (real time), or the electronics off the bus: count them and
+                 * integrate over the cycles that passed (capped, as examples/firmware_py does) */
                 n.lost_cycles += (unsigned long)(ahead - 1u);
+                steps = ahead < MAX_STEPS ? ahead : MAX_STEPS;
             }
             hrg_e2e_p05_take(&pick_rx, f.data, PICK_OFF);
             hrg_ctl_out out;
             hrg_ctl_step(&p, &s, hrg_hrg_pickoff_cx_decode(m.cx), hrg_hrg_pickoff_sx_decode(m.sx),
-                         hrg_hrg_pickoff_cy_decode(m.cy), hrg_hrg_pickoff_sy_decode(m.sy), &r, &out);
+                         hrg_hrg_pickoff_cy_decode(m.cy), hrg_hrg_pickoff_sy_decode(m.sy), steps, &r, &out);
             build_forcer(cached, counter, &out, &forcer_e2e, &n.clamps);
             send_fd(fd, FORC_ID, cached, FORC_LEN, &n.send_errors);   /* the answer first */
             memcpy(last_pick, f.data, PICK_LEN);
@@ -560,7 +596,9 @@ int main(int argc, char **argv)
             n.forcer_sent++;
             heard = now_s();
             limit = o.silence_s;
-            if (o.telemetry && tele_every && (s.cycles - 1) % tele_every == 0) {
+            tele_acc += steps;
+            if (o.telemetry && tele_every && tele_acc >= tele_every) {
+                tele_acc %= tele_every;
                 uint8_t tele[TELE_LEN];
                 build_telemetry(tele, counter, &r, p.angular_gain, &tele_e2e, &n.clamps);
                 if (send_fd(fd, TELE_ID, tele, TELE_LEN, &n.send_errors) == 0)
@@ -583,7 +621,6 @@ int main(int argc, char **argv)
                 continue;
             hrg_e2e_p05_take(&stat_rx, f.data, STAT_OFF);
             n.status_taken++;
-            heard = now_s();
             mode = m.mode;
             if (m.mode == HRG_HRG_STATUS_MODE_DONE_CHOICE) {
                 end = "done";

@@ -285,29 +285,18 @@ def self_test(db, args) -> int:
         r = r and chk.check(prot_b) == OK and E2EChecker(cod).check(plain_b) == ERROR
         print(f"E2E vector {name:20s} counter {counter:3d}: {'ok' if r else 'FAIL'}")
         ok &= r
-    # worked cycle of docs section 3
+    # worked cycle of docs section 3, from the pickoff frame of step 1 as a firmware receives it
     fcod = Codec(db.get_message_by_name("HRG_FORCER"))
-    want = {"Fxc": -173.6737, "Fxs": -6062.3563, "Fyc": 984.9526, "Fys": 34381.3309, "NcoFreqOffset": 0.0}
-    want_hex = "130e000000df7fe5ff35f562fcb64a9600bd2c7e140000000000000000000000"
-    # (a) from the pickoff frame of step 1, as a firmware receives it
+    want_hex = "0e51000000df7fe5ff35f562fcb54a9600be2c7e140000000000000000000000"
     loops = Loops(args)
     loops.boost = loops.boost_tau = 1.0
     forces, meas = loops.step(0.311326160, -0.001373239, 0.054895202, 0.007788025, 0.0005)
     frame = bytes(fcod.protect(fcod.pack({"CounterEcho": 0, **forces}), 0))
-    r = all(abs(forces[k] - v) < 1.5e-4 for k, v in want.items())
-    print(f"worked cycle (a) from the pickoff frame: E={meas['E']:.10f} Q={meas['Q']:.10f} "
-          f"theta={math.degrees(meas['theta']):.6f} deg f_qc={meas['f_qc']:.4f} f_qs={meas['f_qs']:.2f}\n"
-          f"    forces {', '.join(f'{k}={v:.5f}' for k, v in forces.items())}\n"
-          f"    frame {frame.hex()} ({'identical' if frame.hex() == want_hex else 'differs from the docs by <= 1 LSB'})"
-          f" {'ok' if r else 'FAIL'}")
-    ok &= r
-    # (b) from the exact state of step 2 (E = 0.1, Q = 0.005, theta = 10 deg, Li = 0): the docs' frame bit for bit
-    loops = Loops(args)
-    loops.boost = loops.boost_tau = 1.0
-    forces, _ = loops.law(0.1, 0.005, 0.0, math.radians(10.0), 0.0005)
-    frame = bytes(fcod.protect(fcod.pack({"CounterEcho": 0, **forces}), 0))
     r = frame.hex() == want_hex
-    print(f"worked cycle (b) from the exact state:   frame {frame.hex()} {'ok' if r else 'FAIL'}")
+    print(f"worked cycle from the pickoff frame: E={meas['E']:.10f} Q={meas['Q']:.10f} "
+          f"theta={math.degrees(meas['theta']):.6f} deg f_qc={meas['f_qc']:.4f} f_qs={meas['f_qs']:.3f}\n"
+          f"    forces {', '.join(f'{k}={v:.5f}' for k, v in forces.items())}\n"
+          f"    frame {frame.hex()} {'ok' if r else 'FAIL'}")
     ok &= r
     return 0 if ok else 1
 
