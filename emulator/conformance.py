@@ -46,7 +46,7 @@ from typing import Any
 import can
 
 from hrg_wire import conventions, scenario
-from hrg_wire.bus import EMBEDDED_INTERFACE, bus_config, free_udp_port
+from hrg_wire.bus import EMBEDDED_INTERFACE, bus_config
 from hrg_wire.cli import EXIT_OK, EXIT_USAGE, OutputError, strict, write_json
 from hrg_wire.contract import Contract
 
@@ -109,17 +109,6 @@ def _emulator(folder: Path, sets: dict[str, Any], bus_args: list[str], dbc: str 
     return cmd + (["--dbc", dbc] if dbc else [])
 
 
-def _bus_args(cfg: dict[str, Any]) -> list[str]:
-    cfg = {k: v for k, v in cfg.items() if k != "can_filters"}
-    out = ["--interface", str(cfg.pop("interface"))]
-    if cfg.get("channel") is not None:
-        out += ["--channel", str(cfg.pop("channel"))]
-    cfg.pop("channel", None)
-    if cfg.pop("fd", False):
-        out.append("--fd")
-    return out + (["--bus-kwargs", *(f"{k}={v}" for k, v in cfg.items())] if cfg else [])
-
-
 def run_conformance(args: argparse.Namespace) -> int:
     contract = Contract.load(args.dbc)
     base = scenario.load(None, args.overrides)
@@ -127,13 +116,11 @@ def run_conformance(args: argparse.Namespace) -> int:
     main_sets = {**base, "run.cycle_hz": CYCLE_HZ, "run.duration_s": RUN_S, "run.mode": "lockstep",
                  "faults.inject": _probe_faults(contract)}
     resolve_emulator(main_sets)
-    cfg = bus_config(args)
-    if cfg.get("interface") == EMBEDDED_INTERFACE and "port" not in (getattr(args, "bus_kwargs", {}) or {}):
-        if args.firmware:
-            cfg["port"] = free_udp_port()
-        else:
-            raise OutputError("without --firmware give the bus the firmware listens on, e.g. --bus-kwargs port=N")
-    bus_args = _bus_args(cfg)
+    from .harness import child_bus_args
+    if (not args.firmware and bus_config(args).get("interface") == EMBEDDED_INTERFACE
+            and "port" not in (getattr(args, "bus_kwargs", {}) or {})):
+        raise OutputError("without --firmware give the bus the firmware listens on, e.g. --bus-kwargs port=N")
+    bus_args, cfg = child_bus_args(args)   # with --firmware: a port of its own on udp_multicast
     firmware = shlex.split(args.firmware) if args.firmware else None
     out = Path(args.out)
     results: dict[str, dict[str, Any]] = {}
@@ -159,7 +146,8 @@ def run_conformance(args: argparse.Namespace) -> int:
     for clause, r in results.items():
         r["section"] = SECTION[clause]
     failed = [c for c, r in results.items() if r["result"] == "FAIL"]
-    report = {"firmware": args.firmware, "bus": cfg, "clauses": results, "passed": not failed}
+    report = {"firmware": args.firmware, "bus": {k: v for k, v in cfg.items() if k != "can_filters"},
+              "clauses": results, "passed": not failed}
     write_json(out / "conformance.json", report)
     if args.json:
         print(json.dumps(strict(report), indent=2))

@@ -7,7 +7,6 @@ adapter (:mod:`.node`) decides when to call them, in lock-step or real time.
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np

@@ -147,7 +147,6 @@ def c_tool(tmp_path_factory):
 
 
 def test_c_reference_protects_like_python(c_tool):
-    c = Contract.load()
     for name, data_id, counter, unprotected, protected in vectors_from_docs():
         out = subprocess.run([str(c_tool), "protect", "0", data_id, counter, unprotected], capture_output=True,
                              text=True, check=True).stdout.strip()

@@ -10,7 +10,6 @@ bit for bit.
 
 from __future__ import annotations
 
-import binascii
 import json
 import os
 import signal
