@@ -120,6 +120,9 @@ class Port:
                 if poll and left > POLL_SLICE_S:
                     continue
                 return None
+            # received by this node (python-can's socketcan marks every frame a local socket sent, on vcan all
+            # of them, is_rx = False: in this node's log a frame is Rx when this node received it)
+            msg.is_rx = True
             key = (msg.arbitration_id, msg.is_extended_id)
             codec = self.accepts.get(key)
             if codec is not None and not msg.is_error_frame and not msg.is_remote_frame:

@@ -251,8 +251,10 @@ def check_lockstep(folder: Path, emu: dict[str, Any], contract: Contract) -> dic
             r[clause] = _verdict(False, f"cycle {c}: the spoiled frame was answered (no re-send was needed)")
             continue
         resent_at = clean[1] if clause == "e2e_counter" else clean[0]
-        first_answer = min((m.timestamp for m in answers.get(c, [])), default=math.inf)
-        ok = first_answer >= resent_at
+        if not answers.get(c):
+            r[clause] = _verdict(False, f"cycle {c}: never answered")
+            continue
+        ok = min(m.timestamp for m in answers[c]) >= resent_at
         r[clause] = _verdict(ok, f"cycle {c}: first answer {'after' if ok else 'before'} the clean re-sent frame")
     resent = 0
     window = 0
