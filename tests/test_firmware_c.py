@@ -15,12 +15,17 @@ STARTUP_S and hands over bumplessly to Table 1 (the PLL at Table 1 throughout); 
 (E within 0.5 %, Q within 5e-4, |Li| < 1e-4).  The same schedule run by the reference controller
 (``controller.startup_gain``/``controller.startup_s``) over the host's default bus is the reference: the
 C firmware is written operation for operation like controller/loops.py, so the plant ends in the same
-state to the last digit (lock-step is deterministic; numpy pinned as in test_vcan.py).
+state to the last digit (lock-step is deterministic; numpy pinned as in test_vcan.py).  Every python
+process of the test imports this checkout (``checkout_path``), wherever the package was installed from.
 
-Time budget, measured on the 2-core shared host (load average ~3), guest kernel and initramfs cached:
-build ~5 s; host reference run ~10 s; boot ~4 s; guest script ~95 s: firmware up <1 s, the emulator's
-python start-up ~15 s, then lock-step at ~225 cycles/s (2000 cycles = 1 s simulated in 8.9 s; the
-16000 cycles of SIM_S = 8 s in ~72 s).  The whole file: about 2 min.
+Time budget, measured on the 2-core shared host, guest kernel and initramfs cached, two runs (load
+average ~3 / lower): the whole file 1 min 39 s / 58 s (5 tests): build ~5 s; host reference run (hrg-run
+loop, 8 s simulated) ~10 s; boot 4-6 s; guest script 80 s / 46 s: firmware up <1 s, then the emulator
+79 s / 45 s, of which 24 s / 12 s its python start-up and 54 s / 33 s the 16000 lock-step cycles of
+SIM_S = 8 s (~300-490 cycles/s; a first trial of 2000 cycles: 8.9 s).
+Lock needs ~6.2 s simulated at this schedule, so SIM_S cannot be much shorter; each extra simulated second
+costs ~7 s.  ``hrg-run conformance --firmware`` is not run here: its lock-step run alone is 34 s simulated
+(68000 cycles, ~4 min in the guest) and its real-time run cannot keep 2 kHz under emulation.
 """
 
 from __future__ import annotations
@@ -35,7 +40,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import cantools
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,6 +68,22 @@ def numeric_pins() -> dict[str, str]:
     except ImportError:  # numpy < 2
         from numpy.core import _multiarray_umath as umath
     return {"OPENBLAS_CORETYPE": "Prescott", "NPY_DISABLE_CPU_FEATURES": " ".join(umath.__cpu_dispatch__)}
+
+
+def checkout_path(work: Path) -> dict[str, str]:
+    """PYTHONPATH that makes the python processes of this test import THIS checkout's packages (symlinks per
+    pyproject's package-dir in ``work``, which the guest shares), whatever checkout the package was last
+    installed from in editable mode (an editable install from a tmp dir is invisible in the guest, whose
+    /tmp is its own)."""
+    import tomllib
+    dirs = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+    path = work / "pypath"
+    path.mkdir(exist_ok=True)
+    for pkg, sub in dirs.items():
+        link = path / pkg
+        if not link.exists():
+            link.symlink_to(ROOT / sub, target_is_directory=True)
+    return {"PYTHONPATH": str(path)}
 
 
 def scenario_args() -> list[str]:
@@ -100,7 +120,7 @@ def _worked_cycle() -> tuple[bytes, list[float], bytes]:
     text = DOCS.read_text()
     sec = text[text.index("### One cycle worked through"):]
     step1 = re.search(r"1\. Pickoff frame `([0-9a-f]+)`:(.*?)\n2\.", sec, re.S)
-    vals = [float(re.search(rf"`{n}` = ([−-]?[0-9.]+)", step1.group(2)).group(1).replace("−", "-"))
+    vals = [float(re.search(rf"`{n}` = ([−-]?[0-9]+\.[0-9]+)", step1.group(2)).group(1).replace("−", "-"))
             for n in ("Cx", "Sx", "Cy", "Sy")]
     frame = bytes.fromhex(re.search(r"6\. Forcer frame \(E2E counter 0\): `([0-9a-f]+)`", sec).group(1))
     return bytes.fromhex(step1.group(1)), vals, frame
@@ -191,7 +211,7 @@ def guest(firmware, tmp_path_factory) -> Guest:
     work = tmp_path_factory.mktemp("firmware_c_vcan")
     exe = work / "hrg_firmware"          # the guest's /tmp is its own: the binary goes in the shared cwd
     shutil.copy2(firmware, exe)
-    pins = numeric_pins()
+    pins = {**numeric_pins(), **checkout_path(work)}
     # the reference: the reference controller with the same start-up schedule, over the host's default bus
     ref = work / "ref"
     p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", *scenario_args(),

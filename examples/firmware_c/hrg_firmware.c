@@ -257,7 +257,9 @@ static void usage(FILE *f)
     fprintf(f,
             "usage: " PROG " IFACE [--startup-gain R --startup-s S] [options]\n"
             "       " PROG " --cycle0 Cx Sx Cy Sy | --cycle0-frame PICKOFF_HEX   (offline: print the first forcer frame)\n"
-            "  IFACE                 SocketCAN interface, CAN FD (e.g. vcan0, can0)\n"
+            "  IFACE                 SocketCAN interface, CAN FD (e.g. vcan0, can0); or --channel IFACE\n"
+            "  --interface socketcan --channel IFACE [--fd] [--bus-kwargs K=V ...]   python-can's bus options,\n"
+            "                        as hrg-run conformance --firmware appends them (bit rates are ignored)\n"
             "  --startup-gain R      K_E, K_Q and the theta-hold x R during the start-up stage (default 1)\n"
             "  --startup-s S         length of the start-up stage [s], bumpless hand-over to Table 1 (default 0)\n"
             "  --K-E --tau-E --K-Q --tau-Q --K-Li --tau-Li V   loop gains (default Table 1: 2e5 1.7 2e5 1.7 5e3 1.7)\n"
@@ -322,6 +324,22 @@ static int parse_args(int argc, char **argv, options *o, hrg_ctl_params *p)
             o->telemetry = 0;
         } else if (strcmp(a, "--results") == 0 && i + 1 < argc) {
             o->results = argv[++i];
+        } else if ((strcmp(a, "--interface") == 0 || strcmp(a, "-i") == 0) && i + 1 < argc) {
+            /* python-can's bus options, as hrg-run conformance --firmware appends them */
+            if (strcmp(argv[++i], "socketcan") != 0) {
+                fprintf(stderr, PROG ": error: --interface %s: only socketcan is supported\n", argv[i]);
+                return -1;
+            }
+        } else if ((strcmp(a, "--channel") == 0 || strcmp(a, "-c") == 0) && i + 1 < argc) {
+            o->iface = argv[++i];
+        } else if (strcmp(a, "--fd") == 0) {
+            /* always CAN FD */
+        } else if ((strcmp(a, "--bitrate") == 0 || strcmp(a, "-b") == 0 || strcmp(a, "--data-bitrate") == 0) &&
+                   i + 1 < argc) {
+            i++;   /* bit rates are the interface's (ip link), not the socket's */
+        } else if (strcmp(a, "--bus-kwargs") == 0) {
+            while (i + 1 < argc && argv[i + 1][0] != '-')
+                i++;   /* python-can keyword arguments: nothing to do on a raw socket */
         } else if (strcmp(a, "--cycle0-frame") == 0 && i + 1 < argc) {
             o->cycle0_frame = argv[++i];
         } else if (strcmp(a, "--cycle0") == 0) {
