@@ -5,7 +5,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from hrg_wire.scenario import EMULATOR_SECTIONS, RUN_SCHEMA, SHARED_SECTIONS, Key, ScenarioError, Schema, resolve
+from hrg_wire.scenario import (EMULATOR_SECTIONS, MAX_DURATION_S, RUN_SCHEMA, SHARED_SECTIONS, Key, ScenarioError,
+                               Schema, check_run, resolve)
 
 from .loops import COMPENSATIONS, ESTIMATORS, TABLE1_AMPLITUDE, TABLE1_PLL, TABLE1_QUADRATURE, ControllerParams
 from .model import ModelParams
@@ -14,33 +15,56 @@ from .pi import PIGains
 
 INF = math.inf
 
+# Plausibility ranges of the controller's physical keys (reasons with each; --help-keys prints them).
+# Energy command: 1000x the Table-1 E_cmd = 0.1 (model units); the DBC's pickoff range narrows it.
+MAX_ENERGY = 100.0
+# Loop and observer gains: 5000x the largest of Table 1 (2e5); beyond that any loop at any cycle rate here
+# is unstable and only saturates.
+MAX_GAIN = 1e9
+# PI time constants and the forgetting time: 1 ms (a cycle at 1 kHz) to the longest run.
+TIME_CONSTANT_RANGE = (1e-3, MAX_DURATION_S)
+# The model the controller assumes: the same resonators as the emulator's plant.omega_hz / q_factor.
+OMEGA_HZ_RANGE = (100.0, 100_000.0)
+Q_FACTOR_RANGE = (10.0, 1e9)
+# Initial estimates: a split of 10 % of the highest mean frequency, 2 pi 1e4 rad/s; damping splits alike.
+MAX_ESTIMATE = 2 * math.pi * 1e4
+# Schedule times (finite ones): within the longest run either way.
+_TIME = dict(lo=-MAX_DURATION_S, hi=MAX_DURATION_S, why="the longest run")
+_GAIN = dict(positive=True, hi=MAX_GAIN, why="5000x Table 1's largest gain")
+_TAU = dict(lo=TIME_CONSTANT_RANGE[0], hi=TIME_CONSTANT_RANGE[1], why="1 ms to the longest run")
+_EST = dict(lo=-MAX_ESTIMATE, hi=MAX_ESTIMATE, why="a split of 10 % of 100 kHz")
+
 CONTROLLER_SCHEMA: Schema = {
-    "controller.E_cmd": Key("float", 0.1, "", "energy command E_cmd (Table 1)", positive=True),
+    "controller.E_cmd": Key("float", 0.1, "", "energy command E_cmd (Table 1)", positive=True, hi=MAX_ENERGY,
+                             why="1000x Table 1; the DBC's pickoff range narrows it"),
     "controller.Q_cmd": Key("float", 0.01, "", "quadrature command Q_cmd (Table 1), |Q_cmd| < E_cmd"),
     "controller.theta_hold": Key("bool", True, "", "pattern-angle hold PI loop (section 5.1)"),
-    "controller.theta_cmd_deg": Key("float", 0.0, "deg", "pattern-angle hold command"),
-    "controller.angular_gain": Key("float", 0.3, "", "k used by the angle readout -theta/k", positive=True),
-    "controller.gains.K_E": Key("float", TABLE1_AMPLITUDE.K, "", "amplitude loop gain (Table 1)", positive=True),
+    "controller.theta_cmd_deg": Key("float", 0.0, "deg", "pattern-angle hold command", lo=-180.0, hi=180.0,
+                                     why="defined mod 180 deg"),
+    "controller.angular_gain": Key("float", 0.3, "", "k used by the angle readout -theta/k", positive=True, hi=1.0,
+                                    why="a Bryan factor lies in (0, 1]"),
+    "controller.gains.K_E": Key("float", TABLE1_AMPLITUDE.K, "", "amplitude loop gain (Table 1)", **_GAIN),
     "controller.gains.tau_E": Key("float", TABLE1_AMPLITUDE.tau, "s", "amplitude loop tau_E (Table 1)",
-                                  positive=True),
-    "controller.gains.K_Q": Key("float", TABLE1_QUADRATURE.K, "", "quadrature loop gain (Table 1)", positive=True),
+                                  **_TAU),
+    "controller.gains.K_Q": Key("float", TABLE1_QUADRATURE.K, "", "quadrature loop gain (Table 1)", **_GAIN),
     "controller.gains.tau_Q": Key("float", TABLE1_QUADRATURE.tau, "s", "quadrature loop tau_Q (Table 1)",
-                                  positive=True),
-    "controller.gains.K_Li": Key("float", TABLE1_PLL.K, "", "PLL gain (Table 1)", positive=True),
-    "controller.gains.tau_Li": Key("float", TABLE1_PLL.tau, "s", "PLL tau_Li (Table 1)", positive=True),
-    "controller.gains.K1": Key("float", 1e4, "", "tau observer gain K1 (Table 1)", positive=True),
-    "controller.gains.K2": Key("float", 1e4, "", "tau observer gain K2 (Table 1)", positive=True),
-    "controller.gains.K3": Key("float", 1e3, "", "omega observer gain K3 (Table 1)", positive=True),
-    "controller.gains.K4": Key("float", 1e3, "", "omega observer gain K4 (Table 1)", positive=True),
+                                  **_TAU),
+    "controller.gains.K_Li": Key("float", TABLE1_PLL.K, "", "PLL gain (Table 1)", **_GAIN),
+    "controller.gains.tau_Li": Key("float", TABLE1_PLL.tau, "s", "PLL tau_Li (Table 1)", **_TAU),
+    "controller.gains.K1": Key("float", 1e4, "", "tau observer gain K1 (Table 1)", **_GAIN),
+    "controller.gains.K2": Key("float", 1e4, "", "tau observer gain K2 (Table 1)", **_GAIN),
+    "controller.gains.K3": Key("float", 1e3, "", "omega observer gain K3 (Table 1)", **_GAIN),
+    "controller.gains.K4": Key("float", 1e3, "", "omega observer gain K4 (Table 1)", **_GAIN),
     "controller.model.omega_hz": Key("float", 7412.0, "Hz", "nominal mean resonance frequency the controller "
-                                     "assumes", positive=True),
+                                     "assumes", lo=OMEGA_HZ_RANGE[0], hi=OMEGA_HZ_RANGE[1],
+                                     why="as plant.omega_hz"),
     "controller.model.q_factor": Key("float", 1e5, "", "nominal quality factor the controller assumes",
-                                     positive=True),
+                                     lo=Q_FACTOR_RANGE[0], hi=Q_FACTOR_RANGE[1], why="as plant.q_factor"),
     "controller.startup_s": Key("float", 0.0, "s", "start-up stage: PI loops and theta-hold only; the "
-                                "schedule's times count from its end", lo=0.0),
+                                "schedule's times count from its end", lo=0.0, hi=MAX_DURATION_S, why="the longest run"),
     "controller.startup_gain": Key("float", 1.0, "", "amplitude, quadrature and theta-hold gains are "
                                    "multiplied by this during the start-up stage (bumpless back to Table 1)",
-                                   positive=True),
+                                   positive=True, hi=1e3, why="1000x; the paper's start-up uses 10x"),
     "controller.theta_hold_until_s": Key("float", INF, "s", "release the theta-hold at this time "
                                          "(angle-measurement mode after it)", infinite=True),
     "controller.estimator": Key("str", "off", "", "imperfection estimator", choices=ESTIMATORS),
@@ -48,16 +72,16 @@ CONTROLLER_SCHEMA: Schema = {
     "controller.tau_observer_s": Key("float_pair", (50.0, 120.0), "s", "paper: tau observer on in [from, to)"),
     "controller.improved_window_s": Key("float_pair", (10.0, 120.0), "s", "improved: joint estimator on in "
                                         "[from, to)"),
-    "controller.forgetting_s": Key("float", 20.0, "s", "improved: forgetting time constant", positive=True),
+    "controller.forgetting_s": Key("float", 20.0, "s", "improved: forgetting time constant", **_TAU),
     "controller.compensation": Key("str", "off", "", "drift compensation (eq. 19, or exact)",
                                    choices=COMPENSATIONS),
     "controller.allow_no_excitation": Key("bool", False, "", "run the omega observer with Q_cmd <= 0 "
                                           "(violates eq. 14; the paper's Fig. 6)"),
-    "controller.compensation_from_s": Key("float", 0.0, "s", "compensation on from this time"),
-    "controller.estimates.omega_c": Key("float", 0.0, "rad/s", "initial estimate of omega_c"),
-    "controller.estimates.omega_s": Key("float", 0.0, "rad/s", "initial estimate of omega_s"),
-    "controller.estimates.tau_c": Key("float", 0.0, "1/s", "initial estimate of tau_c"),
-    "controller.estimates.tau_s": Key("float", 0.0, "1/s", "initial estimate of tau_s"),
+    "controller.compensation_from_s": Key("float", 0.0, "s", "compensation on from this time", **_TIME),
+    "controller.estimates.omega_c": Key("float", 0.0, "rad/s", "initial estimate of omega_c", **_EST),
+    "controller.estimates.omega_s": Key("float", 0.0, "rad/s", "initial estimate of omega_s", **_EST),
+    "controller.estimates.tau_c": Key("float", 0.0, "1/s", "initial estimate of tau_c", **_EST),
+    "controller.estimates.tau_s": Key("float", 0.0, "1/s", "initial estimate of tau_s", **_EST),
 }
 
 SCHEMA: Schema = {**CONTROLLER_SCHEMA, **RUN_SCHEMA}
@@ -66,6 +90,14 @@ FOREIGN = tuple(s for s in EMULATOR_SECTIONS if s not in SHARED_SECTIONS)
 
 def resolve_controller(flat: dict[str, Any]) -> dict[str, Any]:
     cfg = resolve(flat, SCHEMA, foreign=FOREIGN)
+    check_run(cfg)
+    t = cfg["controller.theta_hold_until_s"]
+    if math.isfinite(t) and abs(t) > MAX_DURATION_S:
+        raise ScenarioError(f"controller.theta_hold_until_s: a time within +-{MAX_DURATION_S:g} s or inf, got {t!r}")
+    for key in ("controller.omega_observer_s", "controller.tau_observer_s", "controller.improved_window_s"):
+        lo, hi = cfg[key]
+        if abs(lo) > MAX_DURATION_S or (math.isfinite(hi) and abs(hi) > MAX_DURATION_S):
+            raise ScenarioError(f"{key}: times within +-{MAX_DURATION_S:g} s (or inf for 'to'), got {[lo, hi]}")
     if not abs(cfg["controller.Q_cmd"]) < cfg["controller.E_cmd"]:
         raise ScenarioError(f"controller.Q_cmd: |Q_cmd| must be below E_cmd = {cfg['controller.E_cmd']:g}, "
                             f"got {cfg['controller.Q_cmd']!r}")

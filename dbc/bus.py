@@ -346,3 +346,193 @@ def free_udp_port() -> int:
                 continue
             return port
     raise BusError("no free UDP port found for the run's bus")
+
+
+# -- checking a bus configuration before anything opens it ------------------------------------------------
+# Keys that python-can's configuration handling (can.util.load_config / _create_bus_config, can.Bus) takes
+# for every interface, besides the backend class's own __init__ parameters and the bit-timing keys of
+# can.typechecking.BitTimingDict / BitTimingFdDict (read from python-can below).
+COMMON_BUS_KEYS = ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing", "can_filters", "state",
+                   "receive_own_messages", "auto_reset")
+# Integer bus keywords whose range the protocol fixes: a UDP port is 16 bits and python-can's own check
+# (can.util._create_bus_config: 0 < port < 65535) refuses 0 and 65535; the IPv4 TTL / IPv6 hop limit is
+# one byte.
+BUS_KWARG_RANGES: dict[str, tuple[int, int]] = {"port": (1, 65534), "hop_limit": (0, 255)}
+# spin_us (ours): poll at most this long before sleeping; beyond 1 s it is a busy loop, not a poll.
+SPIN_US_MAX = 1e6
+
+
+def effective_bus_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    """What ``can.Bus(**cfg)`` will see: ``cfg`` over python-can's configuration (``can.rc``, ``CAN_*``
+    environment, config files), merged in python-can's order (the given keys first)."""
+    merged = dict(cfg)
+    for key, value in configured().items():
+        merged.setdefault(key, value)
+    return merged
+
+
+def _bit_timing_keys() -> tuple[str, ...]:
+    keys: list[str] = []
+    for name in ("BitTimingDict", "BitTimingFdDict"):
+        keys += list(getattr(getattr(can.typechecking, name, None), "__annotations__", {}))
+    return tuple(keys)
+
+
+def _kwargs_read_in(cls: type) -> tuple[set[str], bool]:
+    """Names a backend reads from ``**kwargs`` in its ``__init__`` (``kwargs.get("x")``, ``kwargs["x"]``,
+    ``kwargs.pop("x")``), over its classes up to BusABC: keys it accepts without naming them; and whether
+    that list is complete (False where it also reads keys by computed names, ``kwargs[key]``, ``in kwargs``,
+    or its source cannot be read: then unknown keys cannot be told from known ones)."""
+    import inspect
+    import re
+    names: set[str] = set()
+    complete = True
+    literal = re.compile(r"""kwargs(?:\.get|\.pop|\.setdefault)?\s*[\[(]\s*["'](\w+)["']""")
+    computed = re.compile(r"""kwargs\[\s*[^"'\s]|kwargs\.(?:get|pop)\(\s*[^"'\s)]|\bin\s+kwargs\b|kwargs\.(?:items|keys)\(""")
+    for klass in cls.__mro__:
+        if klass is can.BusABC or klass is object:
+            break
+        init = klass.__dict__.get("__init__")
+        if init is None:
+            continue
+        try:
+            source = inspect.getsource(init)
+        except (OSError, TypeError):
+            complete = False
+            continue
+        names.update(literal.findall(source))
+        complete = complete and not computed.search(source)
+    return names, complete
+
+
+def bus_class(interface: Any) -> type:
+    """The python-can class of ``interface``, imported; :class:`BusError` if unknown or not importable."""
+    from can.interface import _get_class_for_interface
+    from can.interfaces import BACKENDS
+    if not isinstance(interface, str) or interface not in BACKENDS:
+        raise BusError(f"interface {interface!r} is not one of python-can's: {', '.join(sorted(BACKENDS))}")
+    try:
+        return _get_class_for_interface(interface)
+    except Exception as exc:  # CanInterfaceNotImplementedError: a missing driver or extra
+        raise BusError(f"interface {interface}: {_one_line(exc)}") from None
+
+
+def accepted_bus_keys(interface: str) -> dict[str, Any]:
+    """Keyword -> its ``__init__`` parameter (``inspect.Parameter``, or None where python-can's common
+    handling or the backend's ``**kwargs`` takes it) for every key a bus of ``interface`` accepts."""
+    import inspect
+    cls = bus_class(interface)
+    read, _ = _kwargs_read_in(cls)
+    keys: dict[str, Any] = {k: None for k in (*COMMON_BUS_KEYS, *_bit_timing_keys(), *read)}
+    try:
+        params = inspect.signature(cls.__init__).parameters
+    except (TypeError, ValueError):
+        params = {}
+    for name, p in list(params.items())[1:]:  # skip self
+        if p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL):
+            keys[name] = p
+    if interface == EMBEDDED_INTERFACE:
+        keys.update({k: None for k in FAST_KWARGS})
+    return keys
+
+
+def _expected_type(p: Any) -> type | None:
+    """int, float, bool or str where the parameter's annotation or default says so plainly."""
+    import inspect
+    if p is None:
+        return None
+    ann = p.annotation
+    if isinstance(ann, str):
+        ann = {"int": int, "float": float, "bool": bool, "str": str}.get(ann, inspect.Parameter.empty)
+    if ann in (int, float, bool, str):
+        return ann
+    if ann is inspect.Parameter.empty and type(p.default) in (int, float, bool, str):
+        return type(p.default)
+    return None
+
+
+def _coerce(key: str, value: Any, kind: type) -> Any:
+    """``value`` as ``kind`` (config files and CAN_* variables give strings), or :class:`BusError`."""
+    if kind is bool:
+        if isinstance(value, bool) or value in (0, 1):
+            return bool(value)
+        if isinstance(value, str) and value.lower() in ("true", "false", "0", "1"):
+            return value.lower() in ("true", "1")
+        raise BusError(f"bus keyword {key}: expected true or false, got {value!r}")
+    if kind is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.strip().lstrip("+-").isdigit():
+            return int(value)
+        lo_hi = BUS_KWARG_RANGES.get(key)
+        span = f" {lo_hi[0]}..{lo_hi[1]}" if lo_hi else ""
+        raise BusError(f"bus keyword {key}: expected an integer{span}, got {value!r}")
+    if kind is float:
+        try:
+            if isinstance(value, bool):
+                raise ValueError
+            return float(value)
+        except (TypeError, ValueError):
+            raise BusError(f"bus keyword {key}: expected a number, got {value!r}") from None
+    if kind is str and not isinstance(value, str):
+        raise BusError(f"bus keyword {key}: expected a string, got {value!r}")
+    return value
+
+
+def check_bus_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    """Check what a bus would be opened with, without opening it; returns the effective configuration.
+
+    The interface must be python-can's and importable; every key must be one that interface accepts
+    (:func:`accepted_bus_keys`: its ``__init__`` parameters, the keys its ``**kwargs`` reads, python-can's
+    common keys); values of the types its signature states, in :data:`BUS_KWARG_RANGES`; the channel
+    present (a SocketCAN network interface in ``/sys/class/net``, a multicast group for udp_multicast).
+    """
+    eff = effective_bus_config(cfg)
+    interface = eff.get("interface")
+    if interface is None:
+        raise BusError("no bus interface configured (give -i/--interface)")
+    known = accepted_bus_keys(interface)
+    unknown = [k for k in eff if k not in known]
+    if unknown and _kwargs_read_in(bus_class(interface))[1]:
+        raise BusError(f"bus keyword {unknown[0]!r} is not accepted by interface {interface} "
+                       f"(known: {', '.join(sorted(k for k in known if k != 'interface'))})")
+    for key, value in list(eff.items()):
+        kind = _expected_type(known[key])
+        if key in BUS_KWARG_RANGES:
+            kind = int
+        elif key == "spin_us":
+            kind = float
+        elif key == "accelerate":
+            kind = bool
+        if kind is None or value is None or (key == "channel"):
+            continue
+        eff[key] = value = _coerce(key, value, kind)
+        if key in BUS_KWARG_RANGES:
+            lo, hi = BUS_KWARG_RANGES[key]
+            if not lo <= value <= hi:
+                raise BusError(f"bus keyword {key}: must be within {lo}..{hi}, got {value}")
+        if key == "spin_us" and not (0.0 <= value <= SPIN_US_MAX):
+            raise BusError(f"bus keyword spin_us: must be within 0..{SPIN_US_MAX:g} us, got {value!r}")
+    _check_channel(interface, eff.get("channel"))
+    return eff
+
+
+def _check_channel(interface: str, channel: Any) -> None:
+    if interface == "socketcan" and sys.platform.startswith("linux"):
+        if not channel:
+            raise BusError("interface socketcan needs -c/--channel (a CAN network interface, e.g. vcan0)")
+        if not os.path.exists(f"/sys/class/net/{channel}"):
+            present = sorted(n for n in os.listdir("/sys/class/net")
+                             if os.path.exists(f"/sys/class/net/{n}/type")
+                             and open(f"/sys/class/net/{n}/type").read().strip() == "280")  # ARPHRD_CAN
+            raise BusError(f"-c/--channel {channel}: no such CAN network interface on this host "
+                           f"(/sys/class/net/{channel}; CAN interfaces here: {', '.join(present) or 'none'})")
+    elif interface == EMBEDDED_INTERFACE and channel is not None:
+        import ipaddress
+        try:
+            ok = ipaddress.ip_address(str(channel)).is_multicast
+        except ValueError:
+            ok = False
+        if not ok:
+            raise BusError(f"-c/--channel {channel}: udp_multicast needs an IPv4 or IPv6 multicast group "
+                           f"address, e.g. {EMBEDDED_CHANNEL}")

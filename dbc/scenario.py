@@ -47,6 +47,7 @@ class Key:
     positive: bool = False
     choices: tuple[str, ...] = ()
     infinite: bool = False  # inf allowed (a time that never comes)
+    why: str = ""  # the reason for lo/hi (shown by --help-keys)
 
     def check(self, name: str, value: Any) -> Any:
         if self.kind == "float":
@@ -103,18 +104,51 @@ class Key:
 
 Schema = dict  # dotted key -> Key
 
+# Plausibility bounds shared by both sides (each finite value inside them keeps every quantity on the wire
+# and in the summaries finite; the DBC check, hrg_wire.headroom, narrows them to what a DBC carries).
+# Longest run: 1e5 s (27.8 h) of simulated time is 4.4 h of wall time at the ~6x real time of a lock-step
+# loop, and its traces at the default run.trace_hz = 200 Hz hold 2e7 samples per signal (1.8 GB for the
+# emulator's 11): beyond that a run is not an experiment anyone waits for.
+MAX_DURATION_S = 1e5
+# Trace memory bound: run.duration_s x run.trace_hz samples per signal (2e7 = the longest run at 200 Hz).
+MAX_TRACE_SAMPLES = 2e7
+# The control cycle: 10 Hz (slower and Table 1's loops, ~1.4 1/s and the PLL's ~1000 1/s, are not
+# sampled) to 100 kHz (above it no CAN FD bus carries two frames per cycle).
+CYCLE_HZ_RANGE = (10.0, 100_000.0)
+# Silences, timeouts: an hour is longer than any bus hiccup; beyond it a peer is gone.
+MAX_TIMEOUT_S = 3600.0
+
 RUN_SCHEMA: Schema = {
-    "run.duration_s": Key("float", 120.0, "s", "simulated duration", positive=True),
+    "run.duration_s": Key("float", 120.0, "s", "simulated duration", positive=True, hi=MAX_DURATION_S,
+                          why="27.8 h; 4.4 h of wall time at ~6x real time, 2e7 trace samples at 200 Hz"),
     "run.cycle_hz": Key("float", 2000.0, "Hz", "control cycle rate (pickoff and forcer frames)",
-                        lo=10.0, hi=100_000.0),
+                        lo=CYCLE_HZ_RANGE[0], hi=CYCLE_HZ_RANGE[1],
+                        why="slower does not sample Table 1's PLL; faster no CAN FD bus carries"),
     "run.mode": Key("str", "lockstep", "", "lockstep: simulated time, deterministic; realtime: wall clock",
                     choices=("lockstep", "realtime")),
-    "run.trace_hz": Key("float", 200.0, "Hz", "sample rate of the recorded traces", positive=True),
+    "run.trace_hz": Key("float", 200.0, "Hz", "sample rate of the recorded traces (at most run.cycle_hz, "
+                        "run.duration_s x run.trace_hz <= 2e7)", positive=True, hi=CYCLE_HZ_RANGE[1],
+                        why="one sample per cycle at most"),
     "run.resend_timeout_ms": Key("float", 20.0, "ms", "lock-step: re-send a pickoff frame after this silence",
-                                 positive=True),
+                                 positive=True, hi=MAX_TIMEOUT_S * 1e3, why="an hour: longer is no re-send"),
     "run.silence_timeout_s": Key("float", 5.0, "s", "a peer silent this long is gone: safe state, exit",
-                                 positive=True),
+                                 positive=True, hi=MAX_TIMEOUT_S, why="an hour: longer is a hung run"),
 }
+
+
+def check_run(cfg: dict[str, Any]) -> None:
+    """Cross-key checks of the shared ``run.*`` keys (both sides call it on their resolved values)."""
+    if cfg["run.trace_hz"] > cfg["run.cycle_hz"]:
+        raise ScenarioError(f"run.trace_hz: at most one sample per cycle, run.cycle_hz = {cfg['run.cycle_hz']:g} "
+                            f"Hz, got {cfg['run.trace_hz']:g} Hz")
+    samples = cfg["run.duration_s"] * cfg["run.trace_hz"]
+    if samples > MAX_TRACE_SAMPLES:
+        raise ScenarioError(f"run.duration_s: {cfg['run.duration_s']:g} s at run.trace_hz = {cfg['run.trace_hz']:g} "
+                            f"Hz is {samples:.3g} trace samples per signal, more than {MAX_TRACE_SAMPLES:g}; "
+                            f"lower run.duration_s or run.trace_hz")
+    if cfg["run.resend_timeout_ms"] * 1e-3 >= cfg["run.silence_timeout_s"]:
+        raise ScenarioError(f"run.resend_timeout_ms: must be shorter than run.silence_timeout_s = "
+                            f"{cfg['run.silence_timeout_s']:g} s, got {cfg['run.resend_timeout_ms']:g} ms")
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -218,6 +252,14 @@ def describe(schema: Schema) -> str:
     for name, key in schema.items():
         unit = f" [{key.unit}]" if key.unit else ""
         choices = f" ({'|'.join(key.choices)})" if key.choices else ""
-        rows.append(f"  {name} = {_toml_value(key.default)}{unit}{choices}  {key.doc}")
+        bounds = ""
+        if key.kind == "float" or key.kind == "int":
+            lo = key.lo if key.lo is not None else (0 if key.positive else None)
+            if lo is not None or key.hi is not None:
+                left = "(" if key.positive and key.lo is None else "["
+                lo_s = f"{lo:g}" if lo is not None else "-inf"
+                hi_s = f"{key.hi:g}]" if key.hi is not None else "inf)"
+                bounds = f"; range {left}{lo_s}, {hi_s}" + (f": {key.why}" if key.why else "")
+        rows.append(f"  {name} = {_toml_value(key.default)}{unit}{choices}  {key.doc}{bounds}")
     return "\n".join(rows)
 

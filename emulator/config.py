@@ -8,43 +8,92 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from hrg_wire.scenario import CONTROLLER_SECTIONS, RUN_SCHEMA, Key, ScenarioError, Schema, resolve
+from hrg_wire.scenario import (CONTROLLER_SECTIONS, MAX_DURATION_S, RUN_SCHEMA, Key, ScenarioError, Schema,
+                               check_run, resolve)
 
 from .electronics import ElectronicsParams
 from .gyro import RateProfile
 from .plant import PlantParams
 
+# Plausibility ranges of the physical keys (each with its reason; --help-keys prints them).  Inside them,
+# every finite value keeps the plant, the wire and the summaries finite; hrg_wire.headroom narrows the
+# amplitudes, forces and angles further to what the DBC's signals carry.
+# Mean resonance frequency: HRGs resonate at 3-10 kHz, MEMS Coriolis vibratory gyros up to ~50 kHz; below
+# 100 Hz the carrier is no longer much faster than the loops, above 100 kHz no such resonator is built.
+OMEGA_HZ_RANGE = (100.0, 100_000.0)
+# The averaged model drops terms of order split/omega (and nco offset/omega): keep them below 10 %.
+MAX_SPLIT_FRACTION = 0.1
+# Quality factor: the averaged model needs 1/tau << omega (Q >> 1); fused-silica HRGs reach ~2.6e7.
+Q_FACTOR_RANGE = (10.0, 1e9)
+# Input rate: 10x the +-1000 deg/s of tactical-grade gyros; the averaged model needs k Omega << omega.
+MAX_RATE_DEG_S = 1e4
+# Energy: 1000x the Table-1 operating point E = 0.1 (model units); the DBC's pickoff range narrows it.
+MAX_ENERGY = 100.0
+# An angle key (axis, pattern, phase): one half-turn either way; all of them are defined mod 180 deg.
+MAX_ANGLE_DEG = 180.0
+# Forcer saturation: 5000x the bundled 2e5; the DBC's forcer range narrows it.
+MAX_FORCE_LIMIT = 1e9
+# Quantisation steps and noise: at most 1/3 of the Table-1 amplitude sqrt(0.1) = 0.32 (a coarser step
+# leaves the signal mostly zero; more noise is a pickoff made of noise).
+MAX_PICKOFF_STEP = 0.1
+# Pickoff gain: three decades either way of the ideal 1.
+PICKOFF_GAIN_RANGE = (1e-3, 1e3)
+# ADC rate of the carrier model: 100 MHz, the fastest ADCs; at 10 Hz cycles that is 1e7 samples a cycle.
+MAX_ADC_RATE_HZ = 1e8
+
+_ANGLE = dict(lo=-MAX_ANGLE_DEG, hi=MAX_ANGLE_DEG, why="defined mod 180 deg")
+
 PLANT_SCHEMA: Schema = {
     "plant.model": Key("str", "averaged", "", "resonator model: averaged = (A1) stepped exactly, ideal demodulation "
                        "(emulator/plant.py); carrier = eq. 3 at the carrier behind a sampled forcer DAC, pickoff "
                        "ADC and sine-fit demodulator (emulator/carrier.py)", choices=("averaged", "carrier")),
-    "plant.omega_hz": Key("float", 7412.0, "Hz", "mean resonance frequency (Table 1)", positive=True),
-    "plant.split_hz": Key("float", 1.0, "Hz", "frequency split Delta omega / 2pi (Table 1)", lo=0.0),
-    "plant.q_factor": Key("float", 1e5, "", "quality factor, 1/tau = omega / (2 Q) (Table 1)", positive=True),
-    "plant.damping_split_per_s": Key("float", -0.02334, "1/s", "damping split Delta(1/tau) (Table 1)"),
-    "plant.theta_omega_deg": Key("float", -5.0, "deg", "frequency axis theta_omega (Table 1)"),
-    "plant.theta_tau_deg": Key("float", 5.0, "deg", "damping axis theta_tau (Table 1)"),
-    "plant.angular_gain": Key("float", 0.3, "", "angular gain k (Bryan factor) (Table 1)"),
-    "plant.rate_deg_s": Key("float", 0.0, "deg/s", "input rate Omega (constant)"),
+    "plant.omega_hz": Key("float", 7412.0, "Hz", "mean resonance frequency (Table 1)", lo=OMEGA_HZ_RANGE[0],
+                          hi=OMEGA_HZ_RANGE[1], why="HRGs 3-10 kHz, MEMS gyros up to ~50 kHz"),
+    "plant.split_hz": Key("float", 1.0, "Hz", "frequency split Delta omega / 2pi (Table 1), at most 10 % of "
+                          "plant.omega_hz", lo=0.0, hi=MAX_SPLIT_FRACTION * OMEGA_HZ_RANGE[1],
+                          why="the averaged model drops terms of order split/omega"),
+    "plant.q_factor": Key("float", 1e5, "", "quality factor, 1/tau = omega / (2 Q) (Table 1)", lo=Q_FACTOR_RANGE[0],
+                          hi=Q_FACTOR_RANGE[1], why="averaging needs Q >> 1; fused silica reaches ~2.6e7"),
+    "plant.damping_split_per_s": Key("float", -0.02334, "1/s", "damping split Delta(1/tau) (Table 1), "
+                                     "|Delta(1/tau)| <= 2/tau = omega/Q", lo=-2 * math.pi * OMEGA_HZ_RANGE[1] / Q_FACTOR_RANGE[0],
+                                     hi=2 * math.pi * OMEGA_HZ_RANGE[1] / Q_FACTOR_RANGE[0],
+                                     why="neither axis may have negative damping"),
+    "plant.theta_omega_deg": Key("float", -5.0, "deg", "frequency axis theta_omega (Table 1)", **_ANGLE),
+    "plant.theta_tau_deg": Key("float", 5.0, "deg", "damping axis theta_tau (Table 1)", **_ANGLE),
+    "plant.angular_gain": Key("float", 0.3, "", "angular gain k (Bryan factor) (Table 1)", lo=0.0, hi=1.0,
+                              why="a Bryan factor lies in [0, 1] (0.277-0.3 for a hemisphere)"),
+    "plant.rate_deg_s": Key("float", 0.0, "deg/s", "input rate Omega (constant)", lo=-MAX_RATE_DEG_S,
+                            hi=MAX_RATE_DEG_S, why="10x a tactical gyro's range; k Omega << omega"),
     "plant.rate_profile": Key("point_list", [], "[s, deg/s]", "input rate profile: [[t, rate], ...], "
-                              "piecewise linear, held beyond the ends (instead of plant.rate_deg_s)"),
-    "plant.initial.E": Key("float", 0.1, "", "initial energy", lo=0.0),
+                              "piecewise linear, held beyond the ends (instead of plant.rate_deg_s); rates "
+                              f"within +-{MAX_RATE_DEG_S:g} deg/s, times within +-{MAX_DURATION_S:g} s"),
+    "plant.initial.E": Key("float", 0.1, "", "initial energy", lo=0.0, hi=MAX_ENERGY,
+                           why="1000x Table 1; the DBC's pickoff range narrows it"),
     "plant.initial.Q": Key("float", 0.0, "", "initial quadrature, |Q| <= E"),
-    "plant.initial.theta_deg": Key("float", 0.0, "deg", "initial pattern angle"),
-    "plant.initial.dphi_deg": Key("float", 0.0, "deg", "initial phase of the NCO ahead of the resonator"),
+    "plant.initial.theta_deg": Key("float", 0.0, "deg", "initial pattern angle", **_ANGLE),
+    "plant.initial.dphi_deg": Key("float", 0.0, "deg", "initial phase of the NCO ahead of the resonator", **_ANGLE),
 }
 
 ELECTRONICS_SCHEMA: Schema = {
     "electronics.nco_offset_hz": Key("float", 0.0, "Hz",
-                                     "nominal NCO frequency minus the true mean resonance frequency"),
-    "electronics.pickoff_gain": Key("float", 1.0, "", "pickoff demodulator gain", positive=True),
-    "electronics.pickoff_noise_rms": Key("float", 0.0, "", "white noise on each demodulated signal", lo=0.0),
-    "electronics.pickoff_lsb": Key("float", 0.0, "", "demodulator quantisation step (0: wire only)", lo=0.0),
-    "electronics.force_limit": Key("float", 2.0e5, "1/s^2", "forcer saturation per amplitude", positive=True),
+                                     "nominal NCO frequency minus the true mean resonance frequency, at most 10 % "
+                                     "of plant.omega_hz", lo=-MAX_SPLIT_FRACTION * OMEGA_HZ_RANGE[1],
+                                     hi=MAX_SPLIT_FRACTION * OMEGA_HZ_RANGE[1],
+                                     why="the averaged model drops terms of order offset/omega"),
+    "electronics.pickoff_gain": Key("float", 1.0, "", "pickoff demodulator gain", lo=PICKOFF_GAIN_RANGE[0],
+                                    hi=PICKOFF_GAIN_RANGE[1], why="three decades either way of 1"),
+    "electronics.pickoff_noise_rms": Key("float", 0.0, "", "white noise on each demodulated signal", lo=0.0,
+                                         hi=MAX_PICKOFF_STEP, why="1/3 of the Table-1 amplitude"),
+    "electronics.pickoff_lsb": Key("float", 0.0, "", "demodulator quantisation step (0: wire only)", lo=0.0,
+                                   hi=MAX_PICKOFF_STEP, why="1/3 of the Table-1 amplitude"),
+    "electronics.force_limit": Key("float", 2.0e5, "1/s^2", "forcer saturation per amplitude", positive=True,
+                                   hi=MAX_FORCE_LIMIT, why="5000x the default; the DBC's forcer range narrows it"),
     "electronics.adc_rate_hz": Key("float", 128000.0, "Hz", "ADC and DAC sample rate of the carrier model, an "
-                                   "integer multiple of run.cycle_hz", positive=True),
-    "electronics.adc_lsb": Key("float", 0.0, "", "ADC quantisation step of the carrier model (0: none)", lo=0.0),
-    "electronics.seed": Key("int", 0, "", "noise generator seed", lo=0),
+                                   "integer multiple of run.cycle_hz", positive=True, hi=MAX_ADC_RATE_HZ,
+                                   why="the fastest ADCs"),
+    "electronics.adc_lsb": Key("float", 0.0, "", "ADC quantisation step of the carrier model (0: none)", lo=0.0,
+                               hi=MAX_PICKOFF_STEP, why="1/3 of the Table-1 amplitude"),
+    "electronics.seed": Key("int", 0, "", "noise generator seed", lo=0, hi=2**63 - 1, why="a 64-bit seed"),
 }
 
 FAULTS_SCHEMA: Schema = {
@@ -58,7 +107,23 @@ SCHEMA: Schema = {**PLANT_SCHEMA, **ELECTRONICS_SCHEMA, **FAULTS_SCHEMA, **RUN_S
 def resolve_emulator(flat: dict[str, Any]) -> dict[str, Any]:
     """Checked emulator and run keys of a raw scenario (the controller section is left to the controller)."""
     cfg = resolve(flat, SCHEMA, foreign=CONTROLLER_SECTIONS)
+    check_run(cfg)
+    omega_hz = cfg["plant.omega_hz"]
+    for key in ("plant.split_hz", "electronics.nco_offset_hz"):
+        if abs(cfg[key]) > MAX_SPLIT_FRACTION * omega_hz:
+            raise ScenarioError(f"{key}: at most {MAX_SPLIT_FRACTION:g} x plant.omega_hz = "
+                                f"{MAX_SPLIT_FRACTION * omega_hz:g} Hz (the averaged model drops terms of order "
+                                f"{key.split('.')[1].removesuffix('_hz')}/omega), got {cfg[key]:g} Hz")
+    two_over_tau = 2 * math.pi * omega_hz / cfg["plant.q_factor"]
+    if abs(cfg["plant.damping_split_per_s"]) > two_over_tau:
+        raise ScenarioError(f"plant.damping_split_per_s: |Delta(1/tau)| must not exceed 2/tau = omega/Q = "
+                            f"{two_over_tau:g} 1/s (an axis with negative damping), got "
+                            f"{cfg['plant.damping_split_per_s']:g}")
     pts = cfg["plant.rate_profile"]
+    for t, r in pts:
+        if abs(r) > MAX_RATE_DEG_S or abs(t) > MAX_DURATION_S:
+            raise ScenarioError(f"plant.rate_profile: rates within +-{MAX_RATE_DEG_S:g} deg/s and times within "
+                                f"+-{MAX_DURATION_S:g} s, got [{t:g}, {r:g}]")
     if pts and cfg["plant.rate_deg_s"] != 0.0:
         raise ScenarioError("plant.rate_profile: give either plant.rate_deg_s or plant.rate_profile, not both")
     if any(b[0] <= a[0] for a, b in zip(pts, pts[1:])):

@@ -1,0 +1,106 @@
+"""Checks of output paths and bus logs before anything runs: a bad path is one line, not a lost run.
+
+Every check here leaves nothing behind in the user's tree: writability is tried with a temporary entry
+that is removed at once, and a log format is tried by opening python-can's writer in a private temporary
+folder.  Errors are :class:`hrg_wire.bus.BusError` (log) or :class:`OutputError` (paths), one line each,
+naming the option.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import can
+
+from .bus import BusError
+
+
+class OutputError(Exception):
+    """An output path that cannot be written; the message is one line naming the option."""
+
+
+def _nearest_existing(path: Path) -> Path:
+    """``path`` itself or its closest ancestor that exists (the one a ``mkdir -p`` would start from)."""
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def _reason(exc: OSError) -> str:
+    return exc.strerror or type(exc).__name__
+
+
+def _try_create_dir_in(folder: Path, what: str) -> None:
+    """Raise :class:`OutputError` unless a folder can be created in ``folder`` (tried, then removed)."""
+    try:
+        probe = tempfile.mkdtemp(prefix=".hrg-check-", dir=folder)
+    except OSError as exc:
+        raise OutputError(f"{what}: cannot create anything in {folder}: {_reason(exc)}") from None
+    os.rmdir(probe)
+
+
+def check_output_dir(path: str | Path, option: str) -> None:
+    """``path`` is, or can be made, a writable folder.
+
+    Refused: an existing non-folder, a path under a file, a folder (or the nearest existing ancestor)
+    in which nothing can be created (``/proc``, read-only file systems, permissions)."""
+    path = Path(path)
+    what = f"{option} {path}"
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{what}: exists and is not a folder")
+    base = _nearest_existing(path)
+    if not base.is_dir():
+        raise OutputError(f"{what}: {base} is not a folder")
+    _try_create_dir_in(base, what)
+
+
+def check_output_file(path: str | Path, option: str) -> None:
+    """``path`` can be written as a file: not a folder, its folder exists or can be created, and a file
+    can be created there."""
+    path = Path(path)
+    what = f"{option} {path}"
+    if path.is_dir():
+        raise OutputError(f"{what}: is a folder, expected a file name")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise OutputError(f"{what}: exists and is not writable")
+    parent = path.parent
+    base = _nearest_existing(parent)
+    if not base.is_dir():
+        raise OutputError(f"{what}: {base} is not a folder")
+    if base != parent:
+        _try_create_dir_in(base, what)
+        return
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".hrg-check-", dir=parent)
+    except OSError as exc:
+        raise OutputError(f"{what}: cannot create a file in {parent}: {_reason(exc)}") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def check_log(path: str | Path | None, option: str = "--log") -> None:
+    """A bus log python-can can write under this name: a known format (by extension, as ``can.Logger``
+    chooses it, its extra installed) and a writable place.  Nothing is left behind."""
+    if not path:
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise BusError(f"{option} {path}: is a folder; give a file name whose extension chooses the format "
+                       f"(.asc, .blf, .csv, .log, .mf4, .trc, ...)")
+    tmp = tempfile.mkdtemp(prefix="hrg-log-check-")
+    try:
+        logger = can.Logger(str(Path(tmp) / path.name))
+        logger.stop()
+    except Exception as exc:  # unknown suffix (ValueError), missing extra (ImportError), ...
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise BusError(f"{option} {path}: {text}") from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        check_output_file(path, option)
+    except OutputError as exc:
+        raise BusError(str(exc)) from None
