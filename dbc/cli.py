@@ -15,13 +15,14 @@ from typing import Any, Callable, Protocol
 import can
 import numpy as np
 
-from . import scenario
-from .bus import BusError, add_bus_arguments, open_bus
+from . import headroom, preflight, scenario
+from .bus import BusError, add_bus_arguments, bus_config, check_bus_config, open_bus
 from .contract import Contract, ContractError
+from .preflight import OutputError
 from .scenario import ScenarioError
 
 EXIT_OK, EXIT_USAGE, EXIT_FAULT = 0, 2, 3
-INPUT_ERRORS = (ScenarioError, ContractError, BusError)
+INPUT_ERRORS = (ScenarioError, ContractError, BusError, OutputError)
 
 
 def add_node_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,8 +35,11 @@ def add_node_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log", metavar="FILE", help="log every frame sent and received; format by "
                         "extension as python-can's can.Logger (.asc, .blf, .csv, .log, .mf4, .trc, ...)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
-    parser.add_argument("--check", action="store_true", help="check the scenario, DBC and log options, "
-                        "then exit (0 if usable) without opening the bus")
+    parser.add_argument("--check", action="store_true", help="check the scenario, DBC, output paths, log and "
+                        "bus options, then exit (0 if usable) without opening the bus")
+    parser.add_argument("--check-each", action="store_true", help="read {name: {key: value}} scenarios as JSON "
+                        "on stdin, check each as --check does (the first failure is the error, named), print "
+                        "{name: resolved values} as JSON on stdout; opens no bus, writes nothing")
     add_bus_arguments(parser)
 
 
@@ -49,12 +53,9 @@ def open_logger(path: str | None) -> can.Listener | None:
 
 
 def check_logger(path: str | None) -> None:
-    """Raise :class:`BusError` unless python-can can write a log of this name (no file is left behind)."""
-    if path and not Path(path).exists():
-        logger = open_logger(path)
-        if logger is not None:
-            logger.stop()
-            Path(path).unlink(missing_ok=True)
+    """Raise :class:`BusError` unless python-can can write a log of this name there (nothing is left
+    behind; :func:`hrg_wire.preflight.check_log`)."""
+    preflight.check_log(path)
 
 
 def write_json(path: str | Path, obj: Any) -> None:
@@ -97,11 +98,38 @@ def node_main(prog: str, description: str, schema: scenario.Schema,
     return guarded(prog, lambda: _run_node(prog, args, resolve_cfg, make_node))
 
 
+def check_each(resolve_cfg: Callable[[dict[str, Any]], dict[str, Any]], text: str) -> dict[str, Any]:
+    """Resolve every scenario of ``{name: flat}`` (JSON); the first failure is one line naming its run
+    (none for the name ""), as :class:`ScenarioError`."""
+    try:
+        runs = json.loads(text)
+    except ValueError as exc:
+        raise ScenarioError(f"--check-each: stdin is not JSON: {exc}") from None
+    if not isinstance(runs, dict) or not all(isinstance(v, dict) for v in runs.values()):
+        raise ScenarioError("--check-each: expected {name: {key: value}} on stdin")
+    out = {}
+    for name, flat in runs.items():
+        try:
+            out[name] = resolve_cfg(flat)
+        except ScenarioError as exc:
+            raise ScenarioError(f"{exc} (run {name})" if name else str(exc)) from None
+    return out
+
+
 def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeFactory) -> int:
+    if args.check_each:
+        print(json.dumps(check_each(resolve_cfg, sys.stdin.read())))
+        return EXIT_OK
     cfg = resolve_cfg(scenario.load(args.scenario, args.overrides))
     contract = Contract.load(args.dbc)
+    headroom.check(contract, cfg)
+    if args.results:
+        preflight.check_output_file(args.results, "--results")
+    if args.trace:
+        preflight.check_output_file(args.trace, "--trace")
+    check_logger(args.log)
+    check_bus_config(bus_config(args))
     if args.check:
-        check_logger(args.log)
         return EXIT_OK
     logger = open_logger(args.log)
     bus = open_bus(args)

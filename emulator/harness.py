@@ -25,10 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from hrg_wire import busload, quantisation, scenario
-from hrg_wire.bus import EMBEDDED_INTERFACE, BusError, add_bus_arguments, bus_config, free_udp_port
+from hrg_wire import busload, headroom, preflight, quantisation, scenario
+from hrg_wire.bus import (EMBEDDED_INTERFACE, BusError, add_bus_arguments, bus_config, check_bus_config,
+                          free_udp_port)
 from hrg_wire.cli import EXIT_FAULT, EXIT_OK, EXIT_USAGE, guarded, write_json
-from hrg_wire.contract import Contract
+from hrg_wire.contract import Contract, ContractError
+from hrg_wire.scenario import ScenarioError
 
 from .config import resolve_emulator
 
@@ -122,11 +124,12 @@ def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
     so parallel runs never hear each other.
     """
     cfg = bus_config(ns)
-    if cfg.get("interface") == "virtual":
+    effective = check_bus_config(cfg)  # what can.Bus would see: flags over config files and CAN_* variables
+    if effective.get("interface") == "virtual":
         raise BusError("the virtual interface only connects buses inside one process; for two processes "
                        "use udp_multicast (the default) or socketcan")
     kwargs = dict(getattr(ns, "bus_kwargs", {}) or {})
-    if cfg.get("interface") == EMBEDDED_INTERFACE and "port" not in cfg:
+    if effective.get("interface") == EMBEDDED_INTERFACE and "port" not in effective:
         kwargs["port"] = cfg["port"] = free_udp_port()
     if "hop_limit" in cfg:
         kwargs["hop_limit"] = cfg["hop_limit"]
@@ -158,9 +161,8 @@ def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: s
     """One closed-loop run: both nodes as processes on a bus of their own; results in ``out``.
 
     Returns (exit code, summary); the summary is None when a node refused its input (exit code 2)."""
-    emu_cfg = resolve_emulator(flat)
-    Contract.load(dbc)
-    bus_args, bus_cfg = child_bus_args(bus_ns)
+    checked = validate_runs({"": flat}, bus_ns, dbc, out=out, log=log)
+    emu_cfg, bus_args, bus_cfg = checked.emulator[""], checked.bus_args, checked.bus_cfg
     out.mkdir(parents=True, exist_ok=True)
     scen_path = out / "scenario.toml"
     scen_path.write_text(scenario.to_toml(flat))
@@ -173,14 +175,9 @@ def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: s
     if quiet:
         emu_cmd.append("--quiet")
     if log:
-        emu_cmd += ["--log", str(Path(log) if os.sep in log else out / log)]
+        emu_cmd += ["--log", str(log_path(out, log))]
     ctl_cmd = [sys.executable, "-m", "hrg_controller.cli", *common, "--quiet",
                "--results", str(out / "controller.json"), "--trace", str(out / "controller_trace.npz")]
-    # Each node checks its own scenario keys, DBC and log options before any bus is opened.
-    problem = check_nodes({"controller": ctl_cmd, "emulator": emu_cmd})
-    if problem:
-        print(f"{PROG}: error: {problem}", file=sys.stderr)
-        return EXIT_USAGE, None
     for stale in ("emulator.json", "controller.json"):
         (out / stale).unlink(missing_ok=True)
 
@@ -208,18 +205,72 @@ def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: s
     return EXIT_OK, summary
 
 
-def check_nodes(commands: dict[str, list[str]]) -> str | None:
-    """Run each node with ``--check`` (in parallel); the first node's error line, or None if all pass."""
-    procs = {name: subprocess.Popen([*cmd, "--check"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                    text=True) for name, cmd in commands.items()}
-    problems = []
-    for name, p in procs.items():
-        _, err = p.communicate()
-        if p.returncode != EXIT_OK:
-            lines = [ln for ln in err.splitlines() if ln.strip()]
-            last = lines[-1] if lines else f"exit code {p.returncode}"
-            problems.append(f"{name}: {last.split(': error: ', 1)[-1]}")
-    return "; ".join(problems) or None
+def log_path(out: Path, log: str) -> Path:
+    """Where a run's bus log goes: a bare file name into the run's folder, a path as given."""
+    return Path(log) if os.sep in log else out / log
+
+
+class Checked:
+    """The result of :func:`validate_runs`: resolved configurations per run, the nodes' bus options."""
+
+    def __init__(self, emulator: dict[str, dict], controller: dict[str, dict], bus_args: list[str],
+                 bus_cfg: dict[str, Any]):
+        self.emulator, self.controller, self.bus_args, self.bus_cfg = emulator, controller, bus_args, bus_cfg
+
+
+def validate_runs(runs: dict[str, dict[str, Any]], bus_ns: argparse.Namespace, dbc: str | None, out: Path,
+                  log: str | None = None, run_dirs: bool = False) -> Checked:
+    """The validation pass before any process starts, for one run (``{"": flat}``) or all of ``paper``'s.
+
+    Checks every run's scenario on both sides (the emulator's keys here; the controller's by
+    ``hrg-controller --check-each``, one subprocess for all runs, started first so that it runs while
+    this process checks the rest: the harness imports nothing of hrg_controller), the DBC and its headroom
+    for each run (:mod:`hrg_wire.headroom`, on both sides' values), the output folder, the bus log's format
+    and place, and the bus options (:func:`hrg_wire.bus.check_bus_config`).  Nothing is written.  Every
+    failure is one line (:class:`ScenarioError`, :class:`ContractError`, :class:`BusError`,
+    :class:`OutputError`), naming the run when there are several.  ``run_dirs``: each run writes into
+    ``out/NAME`` (paper), else into ``out``.
+    """
+    ctl = subprocess.Popen([sys.executable, "-m", "hrg_controller.cli", "--check-each"], stdin=subprocess.PIPE,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ctl.stdin.write(json.dumps(runs))
+        ctl.stdin.close()
+    except (BrokenPipeError, OSError):
+        pass
+    try:
+        emu = {}
+        for name, flat in runs.items():
+            try:
+                emu[name] = resolve_emulator(flat)
+            except ScenarioError as exc:
+                raise ScenarioError(f"{exc} (run {name})" if name else str(exc)) from None
+        contract = Contract.load(dbc)
+        preflight.check_output_dir(out, "--out")
+        if log:
+            first = next((n for n in runs if n), "")
+            preflight.check_log(log_path(out / first if run_dirs and first else out, log))
+        bus_args, bus_cfg = child_bus_args(bus_ns)
+        reply, err = ctl.stdout.read(), ctl.stderr.read()  # stderr has a line only when stdout is empty
+        ctl.wait()
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+            ctl.wait()
+    if ctl.returncode != EXIT_OK:
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        last = lines[-1] if lines else f"exit code {ctl.returncode}"
+        raise ScenarioError(f"controller: {last.split(': error: ', 1)[-1]}")
+    try:
+        controller = json.loads(reply)
+    except ValueError:
+        raise ScenarioError("controller: hrg-controller --check-each gave no JSON") from None
+    for name in runs:
+        try:
+            headroom.check(contract, {**emu[name], **controller.get(name, {})})
+        except ContractError as exc:
+            raise ContractError(f"{exc} (run {name})" if name else str(exc)) from None
+    return Checked(emu, controller, bus_args, bus_cfg)
 
 
 def supervise(commands: dict[str, list[str]]) -> dict[str, int]:

@@ -1,0 +1,197 @@
+"""DBC against scenario: can the contract's signals carry the values a run will put on them?
+
+A signal whose range is narrower than the values a run needs is clamped by the codec, silently (a forcer
+range of +-3.28 clamps nearly every command; a pickoff range of +-1.28e-7 blinds the controller); one
+whose step is too coarse quantises the loops away; cycle counters of different widths stall the
+lock-step handshake at the narrower one's wrap.  :func:`requirements` derives, from a resolved scenario
+(the emulator's keys, the controller's, or both merged; a missing key falls back to the other side's
+equivalent or its Table-1 default), what each signal must carry; :func:`check` refuses the first one that
+does not fit with one line naming the signal and the scenario key to change; ``hrg-run dbc-report``
+prints them all with their headroom (range / need).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from .contract import FORCER, PICKOFF, TELEMETRY, Contract, ContractError, _signal_range
+
+# Cycle counters: a late answer is recognised as late only while it arrives within 2**bits - 1 cycles;
+# 4 bits (the alive counter of the AUTOSAR E2E profiles) is the narrowest in use.
+MIN_COUNTER_BITS = 4
+# A transient may take E above its command (cold start, hand-over from the start-up gains): the pickoffs,
+# E and Q must carry up to AMPLITUDE_MARGIN x sqrt(E) (2.25x in E).
+AMPLITUDE_MARGIN = 1.5
+# Pickoff noise: the range must carry 5 sigma beyond the amplitude (exceeded by 6e-7 of the samples).
+NOISE_SIGMAS = 5.0
+# Resolution: the operating amplitude sqrt(E_cmd) spans at least MIN_STEPS pickoff steps, so that the
+# quadrature readout error |dQ| <= 2 sqrt(E) LSB (dbc/README.md) stays below 2e-3 E: 2e-4 at Table 1,
+# inside the 5e-4 lock tolerance of Q.  The same number of steps for the force that holds the amplitude.
+MIN_STEPS = 1000.0
+# Table-1 values used where neither side's key is in the scenario (Pi & Bang 2013).
+TABLE1 = {"E": 0.1, "k": 0.3, "omega_hz": 7412.0, "q_factor": 1e5}
+
+
+@dataclass(frozen=True)
+class Need:
+    """What one signal must carry: magnitude ``need`` (and, if ``step`` is set, a step no coarser)."""
+
+    signal: str          # MESSAGE.Signal
+    need: float          # largest magnitude the run puts on it [signal unit]
+    keys: str            # the scenario keys that set it (the ones to change)
+    why: str
+    step: float | None = None  # coarsest acceptable scale (LSB)
+
+
+def _get(cfg: dict[str, Any], *names: str, default: float) -> float:
+    for n in names:
+        if n in cfg and cfg[n] is not None:
+            return float(cfg[n])
+    return default
+
+
+def expected_travel_deg(cfg: dict[str, Any]) -> float:
+    """Largest input angle [deg] reached over the run: |Omega| x duration, or the largest |integral| of
+    the rate profile (piecewise linear, held beyond its ends) over [0, run.duration_s]."""
+    duration = _get(cfg, "run.duration_s", default=120.0)
+    pts = cfg.get("plant.rate_profile") or []
+    if not pts:
+        return abs(_get(cfg, "plant.rate_deg_s", default=0.0)) * duration
+    ts = sorted({0.0, duration, *(min(max(t, 0.0), duration) for t, _ in pts)})
+
+    def rate(t: float) -> float:
+        if t <= pts[0][0]:
+            return pts[0][1]
+        for (t0, r0), (t1, r1) in zip(pts, pts[1:]):
+            if t <= t1:
+                return r0 + (r1 - r0) * (t - t0) / (t1 - t0)
+        return pts[-1][1]
+
+    angle = peak = 0.0
+    for a, b in zip(ts, ts[1:]):  # the rate is linear on each piece: the trapezoid is exact
+        angle += 0.5 * (rate(a) + rate(b)) * (b - a)
+        peak = max(peak, abs(angle))
+    return peak
+
+
+def requirements(cfg: dict[str, Any]) -> list[Need]:
+    """What a run with resolved scenario ``cfg`` puts on each signal the scenario sizes."""
+    E_cmd = _get(cfg, "controller.E_cmd", "plant.initial.E", default=TABLE1["E"])
+    E_max = max(E_cmd, _get(cfg, "plant.initial.E", default=0.0))
+    gain = _get(cfg, "electronics.pickoff_gain", default=1.0)
+    noise = _get(cfg, "electronics.pickoff_noise_rms", default=0.0)
+    k_plant = _get(cfg, "plant.angular_gain", "controller.angular_gain", default=TABLE1["k"])
+    k_ctl = _get(cfg, "controller.angular_gain", "plant.angular_gain", default=TABLE1["k"])
+    omega = 2 * math.pi * _get(cfg, "plant.omega_hz", "controller.model.omega_hz", default=TABLE1["omega_hz"])
+    q_factor = _get(cfg, "plant.q_factor", "controller.model.q_factor", default=TABLE1["q_factor"])
+    split_hz = _get(cfg, "plant.split_hz", default=0.0)
+    theta0 = max(abs(_get(cfg, "plant.initial.theta_deg", default=0.0)),
+                 abs(_get(cfg, "controller.theta_cmd_deg", default=0.0)))
+    travel = expected_travel_deg(cfg)
+
+    amp = gain * AMPLITUDE_MARGIN * math.sqrt(E_max) + NOISE_SIGMAS * noise
+    needs = [Need(f"{PICKOFF}.{s}", amp, "plant.initial.E, controller.E_cmd, electronics.pickoff_gain",
+                  f"{AMPLITUDE_MARGIN:g} sqrt(E) + {NOISE_SIGMAS:g} noise rms",
+                  step=gain * math.sqrt(E_cmd) / MIN_STEPS) for s in ("Cx", "Sx", "Cy", "Sy")]
+    if "electronics.force_limit" in cfg:
+        hold = omega * omega * math.sqrt(E_cmd) / q_factor  # 2 omega a / tau: the force that holds the amplitude
+        needs += [Need(f"{FORCER}.{s}", float(cfg["electronics.force_limit"]), "electronics.force_limit",
+                       "the forcer saturation", step=hold / MIN_STEPS) for s in ("Fxc", "Fxs", "Fyc", "Fys")]
+    if "electronics.nco_offset_hz" in cfg or "plant.split_hz" in cfg:
+        needs.append(Need(f"{FORCER}.NcoFreqOffset", abs(_get(cfg, "electronics.nco_offset_hz", default=0.0))
+                          + split_hz, "electronics.nco_offset_hz, plant.split_hz", "|NCO offset| + split [Hz]"))
+    needs += [
+        Need(f"{TELEMETRY}.E", AMPLITUDE_MARGIN ** 2 * E_max, "plant.initial.E, controller.E_cmd",
+             f"{AMPLITUDE_MARGIN ** 2:g} E"),
+        Need(f"{TELEMETRY}.Q", AMPLITUDE_MARGIN ** 2 * E_max, "plant.initial.E, controller.E_cmd",
+             f"|Q| <= {AMPLITUDE_MARGIN ** 2:g} E"),
+        Need(f"{TELEMETRY}.DeltaPhi", math.pi / 2, "-", "delta phi is defined mod pi [rad]"),
+        Need(f"{TELEMETRY}.Theta", math.radians(theta0 + k_plant * travel),
+             "plant.rate_deg_s / plant.rate_profile, run.duration_s, plant.initial.theta_deg",
+             "|theta0| + k x input travel [rad]"),
+        Need(f"{TELEMETRY}.AngleReadout", (theta0 + k_plant * travel) / k_ctl,
+             "plant.rate_deg_s / plant.rate_profile, run.duration_s, plant.initial.theta_deg",
+             "(|theta0| + k x input travel) / k [deg]"),
+    ]
+    if "plant.split_hz" in cfg or any(k.startswith("controller.estimates.") for k in cfg):
+        w = max(2 * math.pi * split_hz, abs(_get(cfg, "controller.estimates.omega_c", default=0.0)),
+                abs(_get(cfg, "controller.estimates.omega_s", default=0.0)))
+        t = max(abs(_get(cfg, "plant.damping_split_per_s", default=0.0)),
+                abs(_get(cfg, "controller.estimates.tau_c", default=0.0)),
+                abs(_get(cfg, "controller.estimates.tau_s", default=0.0)))
+        needs += [Need(f"{TELEMETRY}.{s}", w, "plant.split_hz, controller.estimates.*", "|split| [rad/s]")
+                  for s in ("OmegaCHat", "OmegaSHat")]
+        needs += [Need(f"{TELEMETRY}.{s}", t, "plant.damping_split_per_s, controller.estimates.*",
+                       "|damping split| [1/s]") for s in ("TauCHat", "TauSHat")]
+    return needs
+
+
+def _signal(contract: Contract, full: str):
+    msg, sig = full.split(".")
+    return contract.db.get_message_by_name(msg).get_signal_by_name(sig)
+
+
+def counter_problems(contract: Contract) -> list[str]:
+    """The cycle counters: unsigned integers (scale 1, offset 0) of at least MIN_COUNTER_BITS, and the
+    pickoff's Counter as wide as the forcer's CounterEcho (the echo must wrap where the counter does)."""
+    problems = []
+    sigs = {f"{PICKOFF}.Counter": contract.pickoff.message.get_signal_by_name("Counter"),
+            f"{FORCER}.CounterEcho": contract.forcer.message.get_signal_by_name("CounterEcho"),
+            f"{TELEMETRY}.Counter": contract.telemetry.message.get_signal_by_name("Counter")}
+    for name, s in sigs.items():
+        if s.is_float or s.is_signed or s.scale != 1 or s.offset != 0:
+            problems.append(f"{name}: a cycle counter must be an unsigned integer with scale 1 and offset 0")
+        elif s.length < MIN_COUNTER_BITS:
+            problems.append(f"{name}: {s.length} bits, a cycle counter needs at least {MIN_COUNTER_BITS}")
+    a, b = sigs[f"{PICKOFF}.Counter"], sigs[f"{FORCER}.CounterEcho"]
+    if a.length != b.length:
+        problems.append(f"{PICKOFF}.Counter is {a.length} bits but {FORCER}.CounterEcho {b.length}: the echo "
+                        f"must wrap where the counter does (the lock-step handshake stalls at cycle {1 << min(a.length, b.length)})")
+    return problems
+
+
+def report(contract: Contract, cfg: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per need: signal, need, range, headroom (range / need), scale, coarsest step, ok."""
+    rows = []
+    for n in requirements(cfg):
+        sig = _signal(contract, n.signal)
+        lo, hi = _signal_range(sig)
+        carry = hi if lo >= 0 else min(-lo, hi)
+        head = carry / n.need if n.need > 0 else math.inf
+        step_ok = n.step is None or sig.is_float or sig.scale <= n.step
+        rows.append({"signal": n.signal, "need": n.need, "range": [lo, hi], "headroom": head,
+                     "scale": None if sig.is_float else sig.scale, "max_scale": n.step, "keys": n.keys,
+                     "why": n.why, "ok": head >= 1.0 and step_ok})
+    return rows
+
+
+def check(contract: Contract, cfg: dict[str, Any]) -> None:
+    """:class:`ContractError` (one line) for the first counter or signal that cannot carry the run."""
+    problems = counter_problems(contract)
+    if problems:
+        raise ContractError(f"{contract.source}: {problems[0]}")
+    for row in report(contract, cfg):
+        if row["ok"]:
+            continue
+        lo, hi = row["range"]
+        if row["headroom"] < 1.0:
+            raise ContractError(
+                f"{contract.source}: {row['signal']} carries [{lo:g}, {hi:g}] but the scenario needs up to "
+                f"{row['need']:.4g} ({row['why']}); widen the signal in the DBC or change {row['keys']}")
+        raise ContractError(
+            f"{contract.source}: {row['signal']} has a step of {row['scale']:g}, the scenario needs at most "
+            f"{row['max_scale']:.3g} ({MIN_STEPS:g} steps per operating value); refine the signal in the DBC "
+            f"or change {row['keys']}")
+
+
+def format_report(rows: list[dict[str, Any]], counters: list[str]) -> str:
+    lines = ["signal                              need          range            headroom  step / max step"]
+    for r in rows:
+        lo, hi = r["range"]
+        step = "" if r["max_scale"] is None or r["scale"] is None else f"{r['scale']:g} / {r['max_scale']:.3g}"
+        flag = "" if r["ok"] else "  <-- NOT ENOUGH"
+        lines.append(f"{r['signal']:32s} {r['need']:12.4g}  [{lo:.4g}, {hi:.4g}]  {r['headroom']:9.3g}x  {step}{flag}")
+    lines += [f"counter: {c}  <-- NOT OK" for c in counters] or ["counters: Counter / CounterEcho of equal width"]
+    return "\n".join(lines)
