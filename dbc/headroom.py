@@ -161,7 +161,8 @@ def report(contract: Contract, cfg: dict[str, Any]) -> list[dict[str, Any]]:
         carry = hi if lo >= 0 else min(-lo, hi)
         head = carry / n.need if n.need > 0 else math.inf
         step_ok = n.step is None or sig.is_float or sig.scale <= n.step
-        rows.append({"signal": n.signal, "need": n.need, "range": [lo, hi], "headroom": head,
+        rows.append({"signal": n.signal, "need": n.need, "range": [lo, hi],
+                     "headroom": head if math.isfinite(head) else None,  # None: the run puts nothing on it
                      "scale": None if sig.is_float else sig.scale, "max_scale": n.step, "keys": n.keys,
                      "why": n.why, "ok": head >= 1.0 and step_ok})
     return rows
@@ -176,7 +177,7 @@ def check(contract: Contract, cfg: dict[str, Any]) -> None:
         if row["ok"]:
             continue
         lo, hi = row["range"]
-        if row["headroom"] < 1.0:
+        if row["headroom"] is not None and row["headroom"] < 1.0:
             raise ContractError(
                 f"{contract.source}: {row['signal']} carries [{lo:g}, {hi:g}] but the scenario needs up to "
                 f"{row['need']:.4g} ({row['why']}); widen the signal in the DBC or change {row['keys']}")
@@ -187,11 +188,12 @@ def check(contract: Contract, cfg: dict[str, Any]) -> None:
 
 
 def format_report(rows: list[dict[str, Any]], counters: list[str]) -> str:
-    lines = ["signal                              need          range            headroom  step / max step"]
+    lines = [f"{'signal':30s} {'need':>10s}  {'range':24s} {'headroom':>9s}  step / coarsest allowed"]
     for r in rows:
         lo, hi = r["range"]
         step = "" if r["max_scale"] is None or r["scale"] is None else f"{r['scale']:g} / {r['max_scale']:.3g}"
         flag = "" if r["ok"] else "  <-- NOT ENOUGH"
-        lines.append(f"{r['signal']:32s} {r['need']:12.4g}  [{lo:.4g}, {hi:.4g}]  {r['headroom']:9.3g}x  {step}{flag}")
+        head = "-" if r["headroom"] is None else f"{r['headroom']:.3g}x"
+        lines.append(f"{r['signal']:30s} {r['need']:10.4g}  {f'[{lo:.4g}, {hi:.4g}]':24s} {head:>9s}  {step}{flag}")
     lines += [f"counter: {c}  <-- NOT OK" for c in counters] or ["counters: Counter / CounterEcho of equal width"]
     return "\n".join(lines)

@@ -77,6 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--nominal-bitrate", type=int, metavar="BIT/S", help="default: the DBC's Baudrate")
     rep.add_argument("--data-bitrate", type=int, metavar="BIT/S", help="default: the DBC's BaudrateCANFD")
     rep.add_argument("--json", action="store_true", help="print the report as JSON")
+    rep.add_argument("--scenario", metavar="TOML", help="scenario whose values the signals must carry "
+                     "(headroom; default: Table 1)")
+    rep.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a scenario key (repeatable)")
     return p
 
 
@@ -92,7 +96,18 @@ def main(argv: list[str] | None = None) -> int:
 
 # -- dbc-report -----------------------------------------------------------------------------------------
 def dbc_report(args: argparse.Namespace) -> int:
-    contract = Contract.load(args.dbc)
+    flat = scenario.load(args.scenario, args.overrides)
+    ctl = start_controller_check({"": flat})
+    try:
+        emu_cfg = resolve_emulator(flat)
+        contract = Contract.load(args.dbc)
+        ctl_cfg = finish_controller_check(ctl)[""]
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+            ctl.wait()
+    cfg = {**emu_cfg, **ctl_cfg}
+    rows, counters = headroom.report(contract, cfg), headroom.counter_problems(contract)
     override = None
     if args.cycle_hz is not None:
         if not args.cycle_hz > 0:
@@ -106,6 +121,7 @@ def dbc_report(args: argparse.Namespace) -> int:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     report["quantisation_drift_deg_h"] = drift = quantisation.drift_bound_deg_h(contract)
+    report["headroom"] = {"signals": rows, "counter_problems": counters}
     if args.json:
         print(json.dumps(report, indent=2))
     else:
@@ -113,6 +129,9 @@ def dbc_report(args: argparse.Namespace) -> int:
         print(f"wire quantisation, worst-case pattern-angle drift at Table 1 (E=0.1): pickoff LSB "
               f"{drift['pickoff_lsb']:g} -> {drift['pickoff_deg_h']:.4f} deg/h, forcer LSB {drift['forcer_lsb']:g} -> "
               f"{drift['forcer_deg_h']:.4f} deg/h, total {drift['total_deg_h']:.4f} deg/h")
+        print("what the scenario puts on each signal (headroom = range / need):")
+        print(headroom.format_report(rows, counters))
+    headroom.check(contract, cfg)  # the first signal that cannot carry the run: one error line, exit 2
     return EXIT_OK
 
 
@@ -218,6 +237,32 @@ class Checked:
         self.emulator, self.controller, self.bus_args, self.bus_cfg = emulator, controller, bus_args, bus_cfg
 
 
+def start_controller_check(runs: dict[str, dict[str, Any]]) -> subprocess.Popen:
+    """``hrg-controller --check-each`` on ``runs`` ({name: flat scenario}), started, not waited for."""
+    ctl = subprocess.Popen([sys.executable, "-m", "hrg_controller.cli", "--check-each"], stdin=subprocess.PIPE,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ctl.stdin.write(json.dumps(runs))
+        ctl.stdin.close()
+    except OSError:  # it exited already: its stderr says why
+        pass
+    return ctl
+
+
+def finish_controller_check(ctl: subprocess.Popen) -> dict[str, dict[str, Any]]:
+    """The controller's resolved configurations per run, or its one error line as :class:`ScenarioError`."""
+    reply, err = ctl.stdout.read(), ctl.stderr.read()  # stderr has a line only when stdout is empty
+    ctl.wait()
+    if ctl.returncode != EXIT_OK:
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        last = lines[-1] if lines else f"exit code {ctl.returncode}"
+        raise ScenarioError(f"controller: {last.split(': error: ', 1)[-1]}")
+    try:
+        return json.loads(reply)
+    except ValueError:
+        raise ScenarioError("controller: hrg-controller --check-each gave no JSON") from None
+
+
 def validate_runs(runs: dict[str, dict[str, Any]], bus_ns: argparse.Namespace, dbc: str | None, out: Path,
                   log: str | None = None, run_dirs: bool = False) -> Checked:
     """The validation pass before any process starts, for one run (``{"": flat}``) or all of ``paper``'s.
@@ -231,13 +276,7 @@ def validate_runs(runs: dict[str, dict[str, Any]], bus_ns: argparse.Namespace, d
     :class:`OutputError`), naming the run when there are several.  ``run_dirs``: each run writes into
     ``out/NAME`` (paper), else into ``out``.
     """
-    ctl = subprocess.Popen([sys.executable, "-m", "hrg_controller.cli", "--check-each"], stdin=subprocess.PIPE,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        ctl.stdin.write(json.dumps(runs))
-        ctl.stdin.close()
-    except (BrokenPipeError, OSError):
-        pass
+    ctl = start_controller_check(runs)
     try:
         emu = {}
         for name, flat in runs.items():
@@ -251,20 +290,11 @@ def validate_runs(runs: dict[str, dict[str, Any]], bus_ns: argparse.Namespace, d
             first = next((n for n in runs if n), "")
             preflight.check_log(log_path(out / first if run_dirs and first else out, log))
         bus_args, bus_cfg = child_bus_args(bus_ns)
-        reply, err = ctl.stdout.read(), ctl.stderr.read()  # stderr has a line only when stdout is empty
-        ctl.wait()
+        controller = finish_controller_check(ctl)
     finally:
         if ctl.poll() is None:
             ctl.kill()
             ctl.wait()
-    if ctl.returncode != EXIT_OK:
-        lines = [ln for ln in err.splitlines() if ln.strip()]
-        last = lines[-1] if lines else f"exit code {ctl.returncode}"
-        raise ScenarioError(f"controller: {last.split(': error: ', 1)[-1]}")
-    try:
-        controller = json.loads(reply)
-    except ValueError:
-        raise ScenarioError("controller: hrg-controller --check-each gave no JSON") from None
     for name in runs:
         try:
             headroom.check(contract, {**emu[name], **controller.get(name, {})})

@@ -39,7 +39,7 @@ from hrg_wire import scenario
 from hrg_wire.cli import EXIT_FAULT, EXIT_OK, write_json
 
 from .config import plant_params, resolve_emulator
-from .harness import PROG, run_pair
+from .harness import PROG, run_pair, validate_runs
 
 STARTUP_S = 30.0        # cold start to settled (E, Q within 1e-5 of their commands) at STARTUP_GAIN
 STARTUP_GAIN = 10.0
@@ -111,19 +111,26 @@ def build_parser(sub) -> None:
 
 
 def run_paper(args: argparse.Namespace) -> int:
+    if args.jobs < 1:
+        print(f"{PROG}: error: --jobs must be >= 1, got {args.jobs}", file=sys.stderr)
+        return 2
     base = scenario.load(args.scenario, args.overrides)
     cfg = resolve_emulator(base)
     pp = plant_params(cfg)
     truth = {"omega_c": pp.omega_c, "omega_s": pp.omega_s, "tau_c": pp.tau_c, "tau_s": pp.tau_s}
-    Q_cmd = float(base.get("controller.Q_cmd", 0.01))
     out = Path(args.out)
+    # Every run's scenario, both sides, before the first starts: the second plan's estimates are not known
+    # yet, so the truth stands in for them (same keys, values of the same size).  The base's Q_cmd is taken
+    # as given when it is a number; it is checked with the rest.
+    q = base.get("controller.Q_cmd", 0.01)
+    Q_cmd = float(q) if isinstance(q, (int, float)) and not isinstance(q, bool) else 0.01
+    first = plan_first(truth, Q_cmd)
+    every = {"": base, **{n: {**base, **r} for n, r in {**first, **plan_second(truth, truth, Q_cmd)}.items()}}
+    checked = validate_runs(every, args, None, out=out, log=args.log, run_dirs=True)
+    Q_cmd = checked.controller[""]["controller.Q_cmd"]
     out.mkdir(parents=True, exist_ok=True)
-    if args.jobs < 1:
-        print(f"{PROG}: error: --jobs must be >= 1, got {args.jobs}", file=sys.stderr)
-        return 2
     t0 = time.perf_counter()
     done: dict[str, dict] = {}
-    first = plan_first(truth, Q_cmd)
     total = len(first) + 2 * len(THETA0_DEG) + 2 * len(CONVENTIONAL_THETA0_DEG) + 1
     code = _execute(first, base, out, args, done, t0, total)
     if code != EXIT_OK:
