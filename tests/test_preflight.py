@@ -1,0 +1,308 @@
+"""Issue #8: every bad input is caught before a node starts: one ``prog: error: ...`` line, exit 2, fast.
+
+Each row of the issue's table is a case here, run through the real console entry point in a subprocess.
+The real assertions are behaviour: exit code 2, exactly one stderr line naming the key or option, no
+traceback, and nothing written (no output folder, no results) -- i.e. no node ran.  The issue's goal is
+< 2 s per case; the measured time is printed (``pytest -s``) and only a generous bound (SLOW_S) is
+asserted, so that a loaded machine does not make the suite flaky while a run that did start a node
+(>= 5 s silence timeouts, full runs) still fails.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import pytest
+
+from test_bad_input import BUNDLED_DBC, CONTROLLER, EMULATOR, HARNESS, _env, assert_input_error, bus_kwargs, run  # noqa: F401 (fixture)
+
+import subprocess
+import sys
+
+SLOW_S = 10.0  # the goal is 2 s (issue #8); anything that starts a node takes longer than this
+
+
+def timed(module: str, args: list[str], cwd: Path, env: dict | None = None) -> tuple[subprocess.CompletedProcess, float]:
+    t0 = time.monotonic()
+    if env is None:
+        proc = run(module, args, cwd)
+    else:
+        proc = subprocess.run([sys.executable, "-m", module, *args], cwd=cwd, env=env, capture_output=True,
+                              text=True, timeout=60)
+    elapsed = time.monotonic() - t0
+    print(f"{module} {' '.join(args)}: exit {proc.returncode} in {elapsed:.2f} s")
+    assert elapsed < SLOW_S, f"took {elapsed:.1f} s (goal 2 s): something ran before the check"
+    return proc, elapsed
+
+
+def assert_nothing_written(folder: Path, before: set[str]) -> None:
+    after = {str(p.relative_to(folder)) for p in folder.rglob("*")}
+    assert after == before, f"files written by a refused run: {sorted(after - before)}"
+
+
+def listing(folder: Path) -> set[str]:
+    return {str(p.relative_to(folder)) for p in folder.rglob("*")}
+
+
+# -- output paths ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("out, names", [
+    ("afile", ["--out", "afile", "not a folder"]),
+    ("/proc/x", ["--out", "/proc/x", "/proc"]),
+    ("afile/sub", ["--out", "afile/sub", "not a folder"]),
+], ids=["existing-file", "under-proc", "under-a-file"])
+def test_loop_out_unwritable(out, names, tmp_path):
+    (tmp_path / "afile").write_text("keep me\n")
+    before = listing(tmp_path)
+    proc, _ = timed(HARNESS[0], ["loop", "--out", out], tmp_path)
+    assert_input_error(proc, HARNESS[1], *names)
+    assert_nothing_written(tmp_path, before)
+    assert (tmp_path / "afile").read_text() == "keep me\n"
+
+
+@pytest.mark.parametrize("program, option, name", [
+    (EMULATOR, "--results", "e.json"), (EMULATOR, "--trace", "e.npz"),
+    (CONTROLLER, "--results", "c.json"), (CONTROLLER, "--trace", "c.npz"),
+], ids=["emu-results", "emu-trace", "ctl-results", "ctl-trace"])
+def test_node_output_unwritable_refused_before_the_run(program, option, name, tmp_path, bus_kwargs):
+    module, prog = program
+    proc, _ = timed(module, [option, f"/proc/x/{name}", *bus_kwargs], tmp_path)
+    assert_input_error(proc, prog, option, f"/proc/x/{name}")
+    assert_nothing_written(tmp_path, set())
+
+
+def test_node_results_is_a_folder(tmp_path, bus_kwargs):
+    (tmp_path / "d").mkdir()
+    proc, _ = timed(EMULATOR[0], ["--results", "d", *bus_kwargs], tmp_path)
+    assert_input_error(proc, EMULATOR[1], "--results", "folder")
+
+
+# -- paper: every run's keys before the first run -------------------------------------------------------
+@pytest.mark.parametrize("args, names", [
+    (["--set", "controller.Q_cmd=abc"], ["controller.Q_cmd", "abc"]),
+    (["--set", "controller.foo=1"], ["controller.foo", "unknown key"]),
+    (["--set", "controller.E_cmd=0"], ["controller.E_cmd"]),
+    (["--log", "bus.xyz"], ["--log", "bus.xyz"]),
+    (["--set", "plant.omega_hz=1e-300"], ["plant.omega_hz"]),
+    (["--bus-kwargs", "port=abc"], ["port", "abc"]),
+], ids=["Q_cmd-abc", "unknown-controller-key", "E_cmd-zero", "log-format", "omega-tiny", "port-abc"])
+def test_paper_refuses_before_any_run(args, names, tmp_path):
+    out = tmp_path / "paper"
+    proc, _ = timed(HARNESS[0], ["paper", "--out", str(out), *args], tmp_path)
+    assert_input_error(proc, HARNESS[1], *names)
+    assert not out.exists(), "a run folder was made for a refused paper run"
+
+
+# -- bus options ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("args, names", [
+    (["--bus-kwargs", "port=abc"], ["port", "abc"]),
+    (["--bus-kwargs", "port=-5"], ["port", "-5", "1..65534"]),
+    (["--bus-kwargs", "port=70000"], ["port", "70000", "1..65534"]),
+    (["--bus-kwargs", "hop_limit=abc"], ["hop_limit", "abc"]),
+    (["--bus-kwargs", "hop_limit=300"], ["hop_limit", "300", "0..255"]),
+    (["--bus-kwargs", "bogus=1"], ["bogus", "known:", "port", "hop_limit"]),
+    (["-i", "socketcan", "-c", "nosuchcan0"], ["nosuchcan0", "CAN network interface"]),
+    (["-i", "socketcan", "-c", "vcan0"], ["vcan0", "CAN network interface"]),
+    (["-c", "10.0.0.1"], ["10.0.0.1", "multicast"]),
+], ids=["port-abc", "port-negative", "port-70000", "hop-limit-abc", "hop-limit-300", "unknown-key",
+        "socketcan-missing", "socketcan-vcan0-absent", "udp-not-multicast"])
+def test_loop_bad_bus_option(args, names, tmp_path):
+    if "vcan0" in args and Path("/sys/class/net/vcan0").exists():
+        pytest.skip("this host has a vcan0")
+    out = tmp_path / "out"
+    proc, _ = timed(HARNESS[0], ["loop", "--out", str(out), *args], tmp_path)
+    assert_input_error(proc, HARNESS[1], *names)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("program", [EMULATOR, CONTROLLER], ids=["emulator", "controller"])
+def test_node_bad_bus_option(program, tmp_path):
+    module, prog = program
+    proc, _ = timed(module, ["--bus-kwargs", "port=70000"], tmp_path)
+    assert_input_error(proc, prog, "port", "70000")
+
+
+def test_loop_log_is_a_folder(tmp_path):
+    (tmp_path / "logs").mkdir()
+    out = tmp_path / "out"
+    proc, _ = timed(HARNESS[0], ["loop", "--out", str(out), "--log", str(tmp_path / "logs")], tmp_path)
+    assert_input_error(proc, HARNESS[1], "--log", "folder")
+    assert not out.exists()
+
+
+def test_virtual_refused_from_environment(tmp_path):
+    env = {**_env(), "CAN_INTERFACE": "virtual"}
+    out = tmp_path / "out"
+    proc, _ = timed(HARNESS[0], ["loop", "--out", str(out)], tmp_path, env=env)
+    assert_input_error(proc, HARNESS[1], "virtual", "process")
+    assert not out.exists()
+
+
+def test_virtual_refused_from_config_file(tmp_path):
+    (tmp_path / ".canrc").write_text("[default]\ninterface = virtual\nchannel = x\n")
+    env = {**_env(), "HOME": str(tmp_path)}
+    out = tmp_path / "out"
+    proc, _ = timed(HARNESS[0], ["loop", "--out", str(out)], tmp_path, env=env)
+    assert_input_error(proc, HARNESS[1], "virtual", "process")
+    assert not out.exists()
+
+
+# -- DBC against the scenario ---------------------------------------------------------------------------
+PICKOFF_COUNTER = ' SG_ Counter : 0|16@1+ (1,0) [0|65535] "" HRG_CONTROLLER'
+DBC_EDITS = {
+    "counter-4-bits": (PICKOFF_COUNTER, ' SG_ Counter : 0|4@1+ (1,0) [0|15] "" HRG_CONTROLLER',
+                       ["HRG_PICKOFF.Counter", "4 bits", "CounterEcho", "16"]),
+    "fxc-3.28": ("SG_ Fxc : 16|32@1- (0.0001,0) [-214748.3648|214748.3647]",
+                 "SG_ Fxc : 16|32@1- (0.0001,0) [-3.28|3.28]", ["HRG_FORCER.Fxc", "3.28", "electronics.force_limit"]),
+    "cx-1.28e-7": ("SG_ Cx : 16|32@1- (1e-09,0) [-2.147483648|2.147483647]",
+                   "SG_ Cx : 16|32@1- (1e-09,0) [-1.28e-07|1.28e-07]", ["HRG_PICKOFF.Cx", "1.28e-07", "E_cmd"]),
+    "cx-coarse-step": ("SG_ Cx : 16|32@1- (1e-09,0) [-2.147483648|2.147483647]",
+                       "SG_ Cx : 16|32@1- (0.01,0) [-2.147483648|2.147483647]", ["HRG_PICKOFF.Cx", "step", "0.01"]),
+}
+
+
+def _edited_dbc(tmp_path: Path, case: str) -> Path:
+    old, new, _ = DBC_EDITS[case]
+    text = BUNDLED_DBC.read_text()
+    assert text.count(old) >= 1, old
+    path = tmp_path / f"{case}.dbc"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+@pytest.mark.parametrize("case", list(DBC_EDITS))
+def test_loop_refuses_dbc_that_cannot_carry_the_run(case, tmp_path):
+    dbc = _edited_dbc(tmp_path, case)
+    out = tmp_path / "out"
+    proc, _ = timed(HARNESS[0], ["loop", "--dbc", str(dbc), "--out", str(out)], tmp_path)
+    assert_input_error(proc, HARNESS[1], *DBC_EDITS[case][2])
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("case", list(DBC_EDITS))
+def test_dbc_report_shows_missing_headroom(case, tmp_path):
+    dbc = _edited_dbc(tmp_path, case)
+    proc, _ = timed(HARNESS[0], ["dbc-report", str(dbc)], tmp_path)
+    assert_input_error(proc, HARNESS[1], *DBC_EDITS[case][2])
+    assert "NOT" in proc.stdout, proc.stdout  # the report flags the signal (or counter) that does not fit
+
+
+@pytest.mark.parametrize("program", [EMULATOR, CONTROLLER], ids=["emulator", "controller"])
+def test_node_refuses_counter_width_mismatch(program, tmp_path, bus_kwargs):
+    module, prog = program
+    dbc = _edited_dbc(tmp_path, "counter-4-bits")
+    proc, _ = timed(module, ["--dbc", str(dbc), *bus_kwargs], tmp_path)
+    assert_input_error(proc, prog, "Counter", "CounterEcho")
+
+
+def test_dbc_report_headroom_of_the_bundled_dbc(tmp_path):
+    proc, _ = timed(HARNESS[0], ["dbc-report", "--json"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    import json
+    rows = {r["signal"]: r for r in json.loads(proc.stdout)["headroom"]["signals"]}
+    assert rows["HRG_FORCER.Fxc"]["need"] == 2e5 and 1.0 < rows["HRG_FORCER.Fxc"]["headroom"] < 1.1
+    assert rows["HRG_PICKOFF.Cx"]["headroom"] > 4
+    assert all(r["ok"] for r in rows.values())
+
+
+def test_angle_travel_beyond_the_readout_range(tmp_path):
+    # 20 deg/s for 120 s: 2400 deg of input, the bundled AngleReadout carries +-2147 deg (Theta: 720 deg, fits)
+    out = tmp_path / "out"
+    proc, _ = timed(HARNESS[0], ["loop", "--set", "plant.rate_deg_s=20", "--out", str(out)], tmp_path)
+    assert_input_error(proc, HARNESS[1], "AngleReadout", "plant.rate_deg_s", "run.duration_s")
+    assert not out.exists()
+
+
+# -- plausibility ranges --------------------------------------------------------------------------------
+@pytest.mark.parametrize("override, names", [
+    ("plant.omega_hz=1e-300", ["plant.omega_hz", "100"]),
+    ("plant.split_hz=1e300", ["plant.split_hz"]),
+    ("plant.rate_deg_s=1e300", ["plant.rate_deg_s"]),
+    ("run.duration_s=1e12", ["run.duration_s", "100000"]),
+    ("plant.q_factor=1", ["plant.q_factor"]),
+    ("plant.angular_gain=-1", ["plant.angular_gain"]),
+    ("controller.gains.K_E=1e300", ["controller.gains.K_E"]),
+    ("controller.estimates.omega_c=1e300", ["controller.estimates.omega_c"]),
+], ids=["omega-tiny", "split-huge", "rate-huge", "duration-huge", "q-factor-1", "k-negative", "gain-huge",
+        "estimate-huge"])
+def test_loop_refuses_implausible_value(override, names, tmp_path):
+    out = tmp_path / "out"
+    proc, _ = timed(HARNESS[0], ["loop", "--set", override, "--out", str(out)], tmp_path)
+    assert_input_error(proc, HARNESS[1], *names)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("overrides, names", [
+    (["plant.omega_hz=1000", "plant.split_hz=200"], ["plant.split_hz", "plant.omega_hz"]),
+    (["plant.q_factor=100", "plant.damping_split_per_s=1000"], ["plant.damping_split_per_s", "omega/Q"]),
+    (["run.duration_s=100000", "run.trace_hz=1000"], ["run.duration_s", "run.trace_hz"]),
+    (["run.trace_hz=5000"], ["run.trace_hz", "run.cycle_hz"]),
+], ids=["split-above-10pc-of-omega", "negative-axis-damping", "trace-too-long", "trace-faster-than-cycle"])
+def test_loop_refuses_cross_key_conflict(overrides, names, tmp_path):
+    out = tmp_path / "out"
+    args = [a for o in overrides for a in ("--set", o)]
+    proc, _ = timed(HARNESS[0], ["loop", *args, "--out", str(out)], tmp_path)
+    assert_input_error(proc, HARNESS[1], *names)
+    assert not out.exists()
+
+
+def test_help_keys_states_ranges(tmp_path):
+    proc = run(EMULATOR[0], ["--help-keys"], tmp_path)
+    lines = {ln.split(" = ")[0].strip(): ln for ln in proc.stdout.splitlines()}
+    assert "range [100, 100000]" in lines["plant.omega_hz"]
+    assert "range (0, 100000]" in lines["run.duration_s"]
+    proc = run(CONTROLLER[0], ["--help-keys"], tmp_path)
+    lines = {ln.split(" = ")[0].strip(): ln for ln in proc.stdout.splitlines()}
+    assert "range (0, 1e+09]" in lines["controller.gains.K_E"]
+
+
+def _physical_keys():
+    from hrg_controller.config import CONTROLLER_SCHEMA
+    from hrg_emulator.config import SCHEMA
+    return {**SCHEMA, **CONTROLLER_SCHEMA}
+
+
+def test_every_physical_key_has_a_stated_range():
+    """Every float key with a unit or a physical meaning has both bounds (or |x| <= another key)."""
+    relative = {"plant.initial.Q", "controller.Q_cmd"}  # |Q| <= E, |Q_cmd| < E_cmd
+    times = {"controller.theta_hold_until_s"}  # inf allowed; finite values checked within +-1e5 s
+    for name, key in _physical_keys().items():
+        if key.kind != "float" or name in relative | times:
+            continue
+        assert key.hi is not None, f"{name}: no upper bound"
+        assert key.lo is not None or key.positive, f"{name}: no lower bound"
+        assert key.why, f"{name}: bound without a reason"
+
+
+def test_bounds_keep_everything_finite():
+    """Each physical key at each end of its range (others at their defaults): if both sides and the DBC
+    accept it, 0.1 s of the closed loop in one process stays finite."""
+    from conftest import run_direct
+
+    from hrg_controller.config import resolve_controller
+    from hrg_emulator.config import resolve_emulator
+    from hrg_wire import headroom
+    from hrg_wire.contract import Contract
+    from hrg_wire.scenario import ScenarioError
+    contract = Contract.load()
+    tried = 0
+    for name, key in _physical_keys().items():
+        if key.kind != "float" or name.startswith("run.") or name.startswith("electronics.adc"):
+            continue
+        for value in (key.lo, key.hi):
+            if value is None or not math.isfinite(value):
+                continue
+            flat = {name: value, "run.duration_s": 0.1}
+            try:
+                cfg = {**resolve_emulator(flat), **resolve_controller(flat)}
+                headroom.check(contract, cfg)
+            except (ScenarioError, Exception) as exc:
+                assert type(exc).__name__ in ("ScenarioError", "ContractError"), exc
+                continue
+            ctl, emu, _ = run_direct(flat, every=10)
+            for tr in (ctl, emu):
+                for sig, arr in tr.items():
+                    assert all(math.isfinite(v) for v in arr), f"{name}={value:g}: {sig} not finite"
+            tried += 1
+    assert tried > 40
