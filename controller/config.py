@@ -33,6 +33,12 @@ _TIME = dict(lo=-MAX_DURATION_S, hi=MAX_DURATION_S, why="the longest run")
 _GAIN = dict(positive=True, hi=MAX_GAIN, why="5000x Table 1's largest gain")
 _TAU = dict(lo=TIME_CONSTANT_RANGE[0], hi=TIME_CONSTANT_RANGE[1], why="1 ms to the longest run")
 _EST = dict(lo=-MAX_ESTIMATE, hi=MAX_ESTIMATE, why="a split of 10 % of 100 kHz")
+# The paper's observers, stepped once a cycle, have the error dynamics e_{k+1} = (1 - L h) e_k with
+# L_omega = |Q| K3,4 and L_tau = E K1,2 (eq. 13), h = 1/run.cycle_hz: they diverge (to inf, within seconds)
+# for L h > 2.  Q is not at Q_cmd during a cold start (|Q| <= E), so the bound takes E_cmd for both and
+# allows half of 2.  Measured (Table 1, 2 kHz, 60 s from a cold start): K3 = 2e4 (E_cmd K3 h = 1) converges,
+# K3 = 1e5 (|Q_cmd| K3 h = 0.5, E_cmd K3 h = 5) ends in NaN.
+MAX_OBSERVER_STEP = 1.0
 
 CONTROLLER_SCHEMA: Schema = {
     "controller.E_cmd": Key("float", 0.1, "", "energy command E_cmd (Table 1)", positive=True, hi=MAX_ENERGY,
@@ -98,6 +104,17 @@ def resolve_controller(flat: dict[str, Any]) -> dict[str, Any]:
         lo, hi = cfg[key]
         if abs(lo) > MAX_DURATION_S or (math.isfinite(hi) and abs(hi) > MAX_DURATION_S):
             raise ScenarioError(f"{key}: times within +-{MAX_DURATION_S:g} s (or inf for 'to'), got {[lo, hi]}")
+    if cfg["controller.estimator"] == "paper":
+        h = 1.0 / cfg["run.cycle_hz"]
+        amp, amp_key = cfg["controller.E_cmd"], "E_cmd"
+        for gain in ("K1", "K2", "K3", "K4"):
+            step = amp * cfg[f"controller.gains.{gain}"] * h
+            if step > MAX_OBSERVER_STEP:
+                raise ScenarioError(
+                    f"controller.gains.{gain}: the paper's observer steps its error by {amp_key} x {gain} / "
+                    f"run.cycle_hz = {step:.3g} per cycle (eq. 13), more than {MAX_OBSERVER_STEP:g}: it diverges; "
+                    f"lower controller.gains.{gain} to at most {MAX_OBSERVER_STEP / (amp * h):.3g} or raise "
+                    f"run.cycle_hz")
     if not abs(cfg["controller.Q_cmd"]) < cfg["controller.E_cmd"]:
         raise ScenarioError(f"controller.Q_cmd: |Q_cmd| must be below E_cmd = {cfg['controller.E_cmd']:g}, "
                             f"got {cfg['controller.Q_cmd']!r}")

@@ -494,7 +494,8 @@ def check_bus_config(cfg: dict[str, Any]) -> dict[str, Any]:
     known = accepted_bus_keys(interface)
     unknown = [k for k in eff if k not in known]
     if unknown and _kwargs_read_in(bus_class(interface))[1]:
-        raise BusError(f"bus keyword {unknown[0]!r} is not accepted by interface {interface} "
+        where = "" if unknown[0] in cfg else " (from python-can's configuration: CAN_* environment or config file)"
+        raise BusError(f"bus keyword {unknown[0]!r}{where} is not accepted by interface {interface} "
                        f"(known: {', '.join(sorted(k for k in known if k != 'interface'))})")
     for key, value in list(eff.items()):
         kind = _expected_type(known[key])

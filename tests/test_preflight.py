@@ -306,3 +306,27 @@ def test_bounds_keep_everything_finite():
                     assert all(math.isfinite(v) for v in arr), f"{name}={value:g}: {sig} not finite"
             tried += 1
     assert tried > 40
+
+
+def test_paper_observer_gain_that_diverges_is_refused(tmp_path):
+    out = tmp_path / "out"
+    proc, _ = timed(HARNESS[0], ["loop", "--set", "controller.estimator=paper", "--set", "controller.gains.K3=1e5",
+                                 "--out", str(out)], tmp_path)
+    assert_input_error(proc, HARNESS[1], "controller.gains.K3", "run.cycle_hz", "2e+04")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("gains", [("K3", "K4"), ("K1", "K2")], ids=["omega-observer", "tau-observer"])
+def test_paper_observer_at_its_gain_bound_stays_finite(gains):
+    """The largest observer gains the check lets through (E_cmd K h = 1), from a cold start through the
+    omega (10-50 s) and into the tau (50-120 s) observer window: everything finite."""
+    from conftest import run_direct
+
+    from hrg_controller.config import MAX_OBSERVER_STEP
+    bound = MAX_OBSERVER_STEP / (0.1 / 2000.0)
+    flat = {"controller.estimator": "paper", "run.duration_s": 60.0,
+            **{f"controller.gains.{g}": bound for g in gains}}
+    ctl, emu, _ = run_direct(flat, every=20)
+    for tr in (ctl, emu):
+        for sig, arr in tr.items():
+            assert all(math.isfinite(v) for v in arr), f"{gains}={bound:g}: {sig} not finite"
