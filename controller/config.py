@@ -28,8 +28,9 @@ OMEGA_HZ_RANGE = (100.0, 100_000.0)
 Q_FACTOR_RANGE = (10.0, 1e9)
 # Initial estimates: a split of 10 % of the highest mean frequency, 2 pi 1e4 rad/s; damping splits alike.
 MAX_ESTIMATE = 2 * math.pi * 1e4
-# Schedule times (finite ones): within the longest run either way.
-_TIME = dict(lo=-MAX_DURATION_S, hi=MAX_DURATION_S, why="the longest run")
+# Schedule times (theta_hold_until_s, compensation_from_s, the observer windows) are only compared with the
+# run's clock: any value is safe (one beyond the run means never, e.g. [0, 1e9] in scripts/bench), so they
+# have no range.
 _GAIN = dict(positive=True, hi=MAX_GAIN, why="5000x Table 1's largest gain")
 _TAU = dict(lo=TIME_CONSTANT_RANGE[0], hi=TIME_CONSTANT_RANGE[1], why="1 ms to the longest run")
 _EST = dict(lo=-MAX_ESTIMATE, hi=MAX_ESTIMATE, why="a split of 10 % of 100 kHz")
@@ -83,7 +84,7 @@ CONTROLLER_SCHEMA: Schema = {
                                    choices=COMPENSATIONS),
     "controller.allow_no_excitation": Key("bool", False, "", "run the omega observer with Q_cmd <= 0 "
                                           "(violates eq. 14; the paper's Fig. 6)"),
-    "controller.compensation_from_s": Key("float", 0.0, "s", "compensation on from this time", **_TIME),
+    "controller.compensation_from_s": Key("float", 0.0, "s", "compensation on from this time"),
     "controller.estimates.omega_c": Key("float", 0.0, "rad/s", "initial estimate of omega_c", **_EST),
     "controller.estimates.omega_s": Key("float", 0.0, "rad/s", "initial estimate of omega_s", **_EST),
     "controller.estimates.tau_c": Key("float", 0.0, "1/s", "initial estimate of tau_c", **_EST),
@@ -97,13 +98,6 @@ FOREIGN = tuple(s for s in EMULATOR_SECTIONS if s not in SHARED_SECTIONS)
 def resolve_controller(flat: dict[str, Any]) -> dict[str, Any]:
     cfg = resolve(flat, SCHEMA, foreign=FOREIGN)
     check_run(cfg)
-    t = cfg["controller.theta_hold_until_s"]
-    if math.isfinite(t) and abs(t) > MAX_DURATION_S:
-        raise ScenarioError(f"controller.theta_hold_until_s: a time within +-{MAX_DURATION_S:g} s or inf, got {t!r}")
-    for key in ("controller.omega_observer_s", "controller.tau_observer_s", "controller.improved_window_s"):
-        lo, hi = cfg[key]
-        if abs(lo) > MAX_DURATION_S or (math.isfinite(hi) and abs(hi) > MAX_DURATION_S):
-            raise ScenarioError(f"{key}: times within +-{MAX_DURATION_S:g} s (or inf for 'to'), got {[lo, hi]}")
     if cfg["controller.estimator"] == "paper":
         h = 1.0 / cfg["run.cycle_hz"]
         amp, amp_key = cfg["controller.E_cmd"], "E_cmd"

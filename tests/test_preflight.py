@@ -266,7 +266,7 @@ def _physical_keys():
 def test_every_physical_key_has_a_stated_range():
     """Every float key with a unit or a physical meaning has both bounds (or |x| <= another key)."""
     relative = {"plant.initial.Q", "controller.Q_cmd"}  # |Q| <= E, |Q_cmd| < E_cmd
-    times = {"controller.theta_hold_until_s"}  # inf allowed; finite values checked within +-1e5 s
+    times = {"controller.theta_hold_until_s", "controller.compensation_from_s"}  # only compared with the clock
     for name, key in _physical_keys().items():
         if key.kind != "float" or name in relative | times:
             continue
