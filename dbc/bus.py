@@ -411,10 +411,40 @@ def bus_class(interface: Any) -> type:
     from can.interfaces import BACKENDS
     if not isinstance(interface, str) or interface not in BACKENDS:
         raise BusError(f"interface {interface!r} is not one of python-can's: {', '.join(sorted(BACKENDS))}")
-    try:
-        return _get_class_for_interface(interface)
-    except Exception as exc:  # CanInterfaceNotImplementedError: a missing driver or extra
-        raise BusError(f"interface {interface}: {_one_line(exc)}") from None
+    with _quiet_can_logging():  # backends log a warning at import when their driver is missing
+        try:
+            return _get_class_for_interface(interface)
+        except Exception as exc:  # CanInterfaceNotImplementedError: a missing driver or extra
+            raise BusError(f"interface {interface}: {_one_line(exc)}") from None
+
+
+class _quiet_can_logging:
+    """Within: python-can's log records are kept, not printed (an error is one line: ours)."""
+
+    def __enter__(self):
+        import logging
+
+        class Keep(logging.Handler):
+            def emit(self, record):  # noqa: D102
+                pass
+
+        self._log, self._handler = logging.getLogger("can"), Keep()
+        self._propagate = self._log.propagate
+        self._log.addHandler(self._handler)
+        self._log.propagate = False
+        return self
+
+    def __exit__(self, *exc):
+        self._log.removeHandler(self._handler)
+        self._log.propagate = self._propagate
+        return False
+
+
+def probe_bus(cfg: dict[str, Any]) -> None:
+    """Open the bus of ``cfg`` and shut it down at once: a driver, device or permission problem of a
+    hardware interface becomes one :class:`BusError` line before any node starts."""
+    with _quiet_can_logging():
+        open_bus_config(cfg).shutdown()
 
 
 def accepted_bus_keys(interface: str) -> dict[str, Any]:

@@ -21,8 +21,10 @@ from .contract import FORCER, PICKOFF, TELEMETRY, Contract, ContractError, _sign
 # Cycle counters: a late answer is recognised as late only while it arrives within 2**bits - 1 cycles;
 # 4 bits (the alive counter of the AUTOSAR E2E profiles) is the narrowest in use.
 MIN_COUNTER_BITS = 4
-# A transient may take E above its command (cold start, hand-over from the start-up gains): the pickoffs,
-# E and Q must carry up to AMPLITUDE_MARGIN x sqrt(E) (2.25x in E).
+# A transient may take E above its command: the pickoffs must carry AMPLITUDE_MARGIN x sqrt(E), E and Q
+# telemetry AMPLITUDE_MARGIN**2 x E.  Measured (in-process closed loop, Table 1): peak E / E_cmd = 1.027
+# over cold starts from E0 = 0.1 and 0.01, the paper's start-up at theta0 = 0 and 40 deg and a 20 deg/s
+# rotation; 1.5 (2.25 in E) leaves room for noise and the carrier model's ripple.
 AMPLITUDE_MARGIN = 1.5
 # Pickoff noise: the range must carry 5 sigma beyond the amplitude (exceeded by 6e-7 of the samples).
 NOISE_SIGMAS = 5.0

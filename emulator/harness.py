@@ -27,7 +27,7 @@ import numpy as np
 
 from hrg_wire import busload, headroom, preflight, quantisation, scenario
 from hrg_wire.bus import (EMBEDDED_INTERFACE, BusError, add_bus_arguments, bus_config, check_bus_config,
-                          free_udp_port)
+                          free_udp_port, probe_bus)
 from hrg_wire.cli import EXIT_FAULT, EXIT_OK, EXIT_USAGE, guarded, write_json
 from hrg_wire.contract import Contract, ContractError
 from hrg_wire.scenario import ScenarioError
@@ -147,6 +147,8 @@ def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
     if effective.get("interface") == "virtual":
         raise BusError("the virtual interface only connects buses inside one process; for two processes "
                        "use udp_multicast (the default) or socketcan")
+    if effective.get("interface") != EMBEDDED_INTERFACE:
+        probe_bus(cfg)  # drivers, devices, permissions of a real interface: opened and closed once, here
     kwargs = dict(getattr(ns, "bus_kwargs", {}) or {})
     if effective.get("interface") == EMBEDDED_INTERFACE and "port" not in effective:
         kwargs["port"] = cfg["port"] = free_udp_port()

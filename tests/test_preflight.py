@@ -116,6 +116,18 @@ def test_loop_bad_bus_option(args, names, tmp_path):
     assert not out.exists()
 
 
+def test_loop_hardware_interface_without_driver(tmp_path):
+    """A real interface whose driver is missing (slcan needs pyserial) is opened once by the harness
+    before the nodes start: one line, python-can's import warnings kept off the terminal."""
+    import importlib.util
+    if importlib.util.find_spec("serial") is not None:
+        pytest.skip("pyserial is installed here")
+    out = tmp_path / "out"
+    proc, _ = timed(HARNESS[0], ["loop", "-i", "slcan", "-c", "/dev/nosuchtty", "--out", str(out)], tmp_path)
+    assert_input_error(proc, HARNESS[1], "slcan", "serial")
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("program", [EMULATOR, CONTROLLER], ids=["emulator", "controller"])
 def test_node_bad_bus_option(program, tmp_path):
     module, prog = program
