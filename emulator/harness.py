@@ -68,9 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
     paper_parser(sub)
     add_bus_arguments(sub.choices["paper"])
 
-    rep = sub.add_parser("dbc-report", help="worst-case bus load of a DBC",
+    rep = sub.add_parser("dbc-report", help="worst-case bus load of a DBC, and its headroom for a scenario",
                          description="Bits per frame with worst-case stuffing and the bus load at the DBC's "
-                         "cycle times (GenMsgCycleTimeUs, else GenMsgCycleTime).")
+                         "cycle times (GenMsgCycleTimeUs, else GenMsgCycleTime); then, per signal, what the "
+                         "scenario puts on it against its range and step (headroom), and the cycle counters. "
+                         "Exit 2 if a signal or counter cannot carry the scenario.")
     rep.add_argument("dbc", nargs="?", metavar="DBC", help="DBC file (default: the bundled hrg.dbc)")
     rep.add_argument("--cycle-hz", type=float, metavar="HZ",
                      help="control rate to assume for the pickoff and forcer frames instead of the DBC's")
