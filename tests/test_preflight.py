@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from test_bad_input import BUNDLED_DBC, CONTROLLER, EMULATOR, HARNESS, _env, assert_input_error, bus_kwargs, run  # noqa: F401 (fixture)
-
 import subprocess
 import sys
+
+from test_bad_input import BUNDLED_DBC, CONTROLLER, EMULATOR, HARNESS, _env, assert_input_error, bus_kwargs, run  # noqa: F401 (fixture)
 
 SLOW_S = 10.0  # the goal is 2 s (issue #8); anything that starts a node takes longer than this
 
@@ -37,13 +37,13 @@ def timed(module: str, args: list[str], cwd: Path, env: dict | None = None) -> t
     return proc, elapsed
 
 
-def assert_nothing_written(folder: Path, before: set[str]) -> None:
-    after = {str(p.relative_to(folder)) for p in folder.rglob("*")}
-    assert after == before, f"files written by a refused run: {sorted(after - before)}"
-
-
 def listing(folder: Path) -> set[str]:
     return {str(p.relative_to(folder)) for p in folder.rglob("*")}
+
+
+def assert_nothing_written(folder: Path, before: set[str]) -> None:
+    after = listing(folder)
+    assert after == before, f"files written by a refused run: {sorted(after - before)}"
 
 
 # -- output paths ---------------------------------------------------------------------------------------
@@ -295,7 +295,7 @@ def test_bounds_keep_everything_finite():
     from hrg_controller.config import resolve_controller
     from hrg_emulator.config import resolve_emulator
     from hrg_wire import headroom
-    from hrg_wire.contract import Contract
+    from hrg_wire.contract import Contract, ContractError
     from hrg_wire.scenario import ScenarioError
     contract = Contract.load()
     tried = 0
@@ -309,8 +309,7 @@ def test_bounds_keep_everything_finite():
             try:
                 cfg = {**resolve_emulator(flat), **resolve_controller(flat)}
                 headroom.check(contract, cfg)
-            except (ScenarioError, Exception) as exc:
-                assert type(exc).__name__ in ("ScenarioError", "ContractError"), exc
+            except (ScenarioError, ContractError):  # refused by a cross-key or headroom check: fine
                 continue
             ctl, emu, _ = run_direct(flat, every=10)
             for tr in (ctl, emu):
