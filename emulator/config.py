@@ -6,14 +6,15 @@ Units are stated per key; Table-1 values of Pi & Bang (2013) are the defaults.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hrg_wire.scenario import (CONTROLLER_SECTIONS, MAX_DURATION_S, RUN_SCHEMA, Key, ScenarioError, Schema,
                                check_run, resolve)
 
-from .electronics import ElectronicsParams
-from .gyro import RateProfile
-from .plant import PlantParams
+if TYPE_CHECKING:  # imported where used: checking a scenario (hrg-run's validation pass) needs no scipy
+    from .electronics import ElectronicsParams
+    from .gyro import RateProfile
+    from .plant import PlantParams
 
 # Plausibility ranges of the physical keys (each with its reason; --help-keys prints them).  Inside them,
 # every finite value keeps the plant, the wire and the summaries finite; hrg_wire.headroom narrows the
@@ -156,6 +157,7 @@ def samples_per_cycle(cfg: dict[str, Any]) -> int:
 
 
 def plant_params(cfg: dict[str, Any]) -> PlantParams:
+    from .plant import PlantParams
     return PlantParams.from_table(
         omega_hz=cfg["plant.omega_hz"], split_hz=cfg["plant.split_hz"], q_factor=cfg["plant.q_factor"],
         damping_split_per_s=cfg["plant.damping_split_per_s"], theta_omega_deg=cfg["plant.theta_omega_deg"],
@@ -163,6 +165,7 @@ def plant_params(cfg: dict[str, Any]) -> PlantParams:
 
 
 def electronics_params(cfg: dict[str, Any]) -> ElectronicsParams:
+    from .electronics import ElectronicsParams
     return ElectronicsParams(
         nco_nominal_hz=cfg["plant.omega_hz"] + cfg["electronics.nco_offset_hz"],
         pickoff_gain=cfg["electronics.pickoff_gain"], pickoff_noise_rms=cfg["electronics.pickoff_noise_rms"],
@@ -170,5 +173,6 @@ def electronics_params(cfg: dict[str, Any]) -> ElectronicsParams:
 
 
 def rate_profile(cfg: dict[str, Any]) -> RateProfile:
+    from .gyro import RateProfile
     pts = cfg["plant.rate_profile"]
     return RateProfile(math.radians(cfg["plant.rate_deg_s"]), [(t, math.radians(r)) for t, r in pts])
