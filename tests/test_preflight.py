@@ -11,6 +11,7 @@ asserted, so that a loaded machine does not make the suite flaky while a run tha
 from __future__ import annotations
 
 import math
+import re
 import time
 from pathlib import Path
 
@@ -161,25 +162,37 @@ def test_virtual_refused_from_config_file(tmp_path):
 
 
 # -- DBC against the scenario ---------------------------------------------------------------------------
-PICKOFF_COUNTER = ' SG_ Counter : 0|16@1+ (1,0) [0|65535] "" HRG_CONTROLLER'
+def _set_signal(message: str, signal: str, length: int | None = None, scale: str | None = None,
+                rng: str | None = None):
+    """A DBC edit: in ``message``, give ``signal`` a new bit length, scale and/or [min|max] (its start bit
+    and everything else as the bundled DBC has them, whatever its layout)."""
+    def edit(text: str) -> str:
+        head, sep, rest = text.partition(f" {message}:")
+        assert sep, message
+        pattern = re.compile(rf"( SG_ {signal} : \d+\|)(\d+)(@1[+-] \()([^,]+)(,[^)]*\) \[)([^\]]*)(\])")
+        new, n = pattern.subn(lambda m: (m.group(1) + (str(length) if length else m.group(2)) + m.group(3)
+                                         + (scale or m.group(4)) + m.group(5) + (rng or m.group(6)) + m.group(7)),
+                              rest, count=1)
+        assert n == 1, f"{message}.{signal} not found"
+        return head + sep + new
+    return edit
+
+
 DBC_EDITS = {
-    "counter-4-bits": (PICKOFF_COUNTER, ' SG_ Counter : 0|4@1+ (1,0) [0|15] "" HRG_CONTROLLER',
+    "counter-4-bits": (_set_signal("HRG_PICKOFF", "Counter", length=4, rng="0|15"),
                        ["HRG_PICKOFF.Counter", "4 bits", "CounterEcho", "16"]),
-    "fxc-3.28": ("SG_ Fxc : 16|32@1- (0.0001,0) [-214748.3648|214748.3647]",
-                 "SG_ Fxc : 16|32@1- (0.0001,0) [-3.28|3.28]", ["HRG_FORCER.Fxc", "3.28", "electronics.force_limit"]),
-    "cx-1.28e-7": ("SG_ Cx : 16|32@1- (1e-09,0) [-2.147483648|2.147483647]",
-                   "SG_ Cx : 16|32@1- (1e-09,0) [-1.28e-07|1.28e-07]", ["HRG_PICKOFF.Cx", "1.28e-07", "E_cmd"]),
-    "cx-coarse-step": ("SG_ Cx : 16|32@1- (1e-09,0) [-2.147483648|2.147483647]",
-                       "SG_ Cx : 16|32@1- (0.01,0) [-2.147483648|2.147483647]", ["HRG_PICKOFF.Cx", "step", "0.01"]),
+    "fxc-3.28": (_set_signal("HRG_FORCER", "Fxc", rng="-3.28|3.28"), ["HRG_FORCER.Fxc", "3.28", "electronics.force_limit"]),
+    "cx-1.28e-7": (_set_signal("HRG_PICKOFF", "Cx", rng="-1.28e-07|1.28e-07"), ["HRG_PICKOFF.Cx", "1.28e-07", "E_cmd"]),
+    "cx-coarse-step": (_set_signal("HRG_PICKOFF", "Cx", scale="0.01"), ["HRG_PICKOFF.Cx", "step", "0.01"]),
 }
 
 
 def _edited_dbc(tmp_path: Path, case: str) -> Path:
-    old, new, _ = DBC_EDITS[case]
+    edit, _ = DBC_EDITS[case]
     text = BUNDLED_DBC.read_text()
-    assert text.count(old) >= 1, old
     path = tmp_path / f"{case}.dbc"
-    path.write_text(text.replace(old, new, 1))
+    path.write_text(edit(text))
+    assert path.read_text() != text
     return path
 
 
@@ -188,7 +201,7 @@ def test_loop_refuses_dbc_that_cannot_carry_the_run(case, tmp_path):
     dbc = _edited_dbc(tmp_path, case)
     out = tmp_path / "out"
     proc, _ = timed(HARNESS[0], ["loop", "--dbc", str(dbc), "--out", str(out)], tmp_path)
-    assert_input_error(proc, HARNESS[1], *DBC_EDITS[case][2])
+    assert_input_error(proc, HARNESS[1], *DBC_EDITS[case][1])
     assert not out.exists()
 
 
@@ -196,7 +209,7 @@ def test_loop_refuses_dbc_that_cannot_carry_the_run(case, tmp_path):
 def test_dbc_report_shows_missing_headroom(case, tmp_path):
     dbc = _edited_dbc(tmp_path, case)
     proc, _ = timed(HARNESS[0], ["dbc-report", str(dbc)], tmp_path)
-    assert_input_error(proc, HARNESS[1], *DBC_EDITS[case][2])
+    assert_input_error(proc, HARNESS[1], *DBC_EDITS[case][1])
     assert "NOT" in proc.stdout, proc.stdout  # the report flags the signal (or counter) that does not fit
 
 
