@@ -36,10 +36,10 @@ from typing import Any
 import numpy as np
 
 from hrg_wire import scenario
-from hrg_wire.cli import EXIT_FAULT, EXIT_OK, EXIT_UNLOCKED, write_json
+from hrg_wire.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, write_json
 
 from .config import plant_params, resolve_emulator
-from .harness import PROG, run_pair, validate_runs
+from .harness import PROG, STOP, exclusive, run_pair, validate_runs
 
 STARTUP_S = 30.0        # cold start to settled (E, Q within 1e-5 of their commands) at STARTUP_GAIN
 STARTUP_GAIN = 10.0
@@ -124,13 +124,18 @@ def run_paper(args: argparse.Namespace) -> int:
     # as given when it is a number; it is checked with the rest.
     q = base.get("controller.Q_cmd", 0.01)
     Q_cmd = float(q) if isinstance(q, (int, float)) and not isinstance(q, bool) else 0.01
-    first = plan_first(truth, Q_cmd)
-    every = {"": base, **{n: {**base, **r} for n, r in {**first, **plan_second(truth, truth, Q_cmd)}.items()}}
+    every = {"": base, **{n: {**base, **r} for n, r in {**plan_first(truth, Q_cmd),
+                                                         **plan_second(truth, truth, Q_cmd)}.items()}}
     checked = validate_runs(every, args, None, out=out, log=args.log, run_dirs=True)
     Q_cmd = checked.controller[""]["controller.Q_cmd"]
-    out.mkdir(parents=True, exist_ok=True)
+    with exclusive(out):  # one hrg-run paper per folder; each run below holds its own folder too
+        return _run_all(args, base, truth, Q_cmd, out)
+
+
+def _run_all(args, base, truth, Q_cmd, out: Path) -> int:
     t0 = time.perf_counter()
     done: dict[str, dict] = {}
+    first = plan_first(truth, Q_cmd)
     total = len(first) + 2 * len(THETA0_DEG) + 2 * len(CONVENTIONAL_THETA0_DEG) + 1
     code = _execute(first, base, out, args, done, t0, total)
     if code != EXIT_OK:
@@ -155,8 +160,10 @@ def _execute(runs: dict[str, dict], base: dict, out: Path, args, done: dict, t0:
         return name, code, summary
 
     failures = []
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        for fut in as_completed([pool.submit(one, name) for name in runs]):
+    pool = ThreadPoolExecutor(max_workers=args.jobs)
+    futures = [pool.submit(one, name) for name in runs]
+    try:
+        for fut in as_completed(futures):
             name, code, summary = fut.result()
             done[name] = summary or {}
             # a run whose loops lost lock (exit 4) is a result here (e.g. eq. 19 running away), not a failure
@@ -167,6 +174,13 @@ def _execute(runs: dict[str, dict], base: dict, out: Path, args, done: dict, t0:
                   f"({rt:.2f}x), {time.perf_counter() - t0:6.0f} s elapsed", file=sys.stderr, flush=True)
             if code not in (EXIT_OK, EXIT_UNLOCKED):
                 failures.append(name)
+    except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM/SIGHUP: the runs under way stop their nodes
+        STOP.reason = str(exc) or "SIGINT"
+        STOP.set()
+        pool.shutdown(wait=True, cancel_futures=True)
+        print(f"{PROG} paper: interrupted ({STOP.reason}); finished runs are in {out}/", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    pool.shutdown()
     return EXIT_FAULT if failures else EXIT_OK
 
 
