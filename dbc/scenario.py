@@ -158,9 +158,6 @@ def check_run(cfg: dict[str, Any]) -> None:
         raise ScenarioError(f"run.duration_s: {cfg['run.duration_s']:g} s at run.trace_hz = {cfg['run.trace_hz']:g} "
                             f"Hz is {samples:.3g} trace samples per signal, more than {MAX_TRACE_SAMPLES:g}; "
                             f"lower run.duration_s or run.trace_hz")
-    if cfg["run.resend_timeout_ms"] * 1e-3 >= cfg["run.silence_timeout_s"]:
-        raise ScenarioError(f"run.resend_timeout_ms: must be shorter than run.silence_timeout_s = "
-                            f"{cfg['run.silence_timeout_s']:g} s, got {cfg['run.resend_timeout_ms']:g} ms")
 
 
 def parse_override(text: str) -> tuple[str, Any]:
