@@ -28,11 +28,13 @@ from typing import Any
 
 import numpy as np
 
-from hrg_wire import busload, quantisation, scenario
-from hrg_wire.bus import EMBEDDED_INTERFACE, BusError, add_bus_arguments, bus_config, configured, free_udp_port
+from hrg_wire import busload, headroom, preflight, quantisation, scenario
+from hrg_wire.bus import (EMBEDDED_INTERFACE, BusError, add_bus_arguments, bus_config, check_bus_config,
+                          free_udp_port, probe_bus)
 from hrg_wire.cli import (EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, EXIT_USAGE, OutputError, guarded,
                           raise_on_signals, write_json)
-from hrg_wire.contract import Contract
+from hrg_wire.contract import Contract, ContractError
+from hrg_wire.scenario import ScenarioError
 
 from .config import resolve_emulator
 
@@ -78,15 +80,21 @@ def build_parser() -> argparse.ArgumentParser:
     conformance_parser(sub)
     add_bus_arguments(sub.choices["conformance"])
 
-    rep = sub.add_parser("dbc-report", help="worst-case bus load of a DBC",
+    rep = sub.add_parser("dbc-report", help="worst-case bus load of a DBC, and its headroom for a scenario",
                          description="Bits per frame with worst-case stuffing and the bus load at the DBC's "
-                         "cycle times (GenMsgCycleTimeUs, else GenMsgCycleTime).")
+                         "cycle times (GenMsgCycleTimeUs, else GenMsgCycleTime); then, per signal, what the "
+                         "scenario puts on it against its range and step (headroom), and the cycle counters. "
+                         "Exit 2 if a signal or counter cannot carry the scenario.")
     rep.add_argument("dbc", nargs="?", metavar="DBC", help="DBC file (default: the bundled hrg.dbc)")
     rep.add_argument("--cycle-hz", type=float, metavar="HZ",
                      help="control rate to assume for the pickoff and forcer frames instead of the DBC's")
     rep.add_argument("--nominal-bitrate", type=int, metavar="BIT/S", help="default: the DBC's Baudrate")
     rep.add_argument("--data-bitrate", type=int, metavar="BIT/S", help="default: the DBC's BaudrateCANFD")
     rep.add_argument("--json", action="store_true", help="print the report as JSON")
+    rep.add_argument("--scenario", metavar="TOML", help="scenario whose values the signals must carry "
+                     "(headroom; default: Table 1)")
+    rep.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a scenario key (repeatable)")
     return p
 
 
@@ -106,7 +114,18 @@ def main(argv: list[str] | None = None) -> int:
 
 # -- dbc-report -----------------------------------------------------------------------------------------
 def dbc_report(args: argparse.Namespace) -> int:
-    contract = Contract.load(args.dbc)
+    flat = scenario.load(args.scenario, args.overrides)
+    ctl = start_controller_check({"": flat})
+    try:
+        emu_cfg = resolve_emulator(flat)
+        contract = Contract.load(args.dbc)
+        ctl_cfg = finish_controller_check(ctl)[""]
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+            ctl.wait()
+    cfg = {**emu_cfg, **ctl_cfg}
+    rows, counters = headroom.report(contract, cfg), headroom.counter_problems(contract)
     override = None
     if args.cycle_hz is not None:
         if not args.cycle_hz > 0:
@@ -120,6 +139,7 @@ def dbc_report(args: argparse.Namespace) -> int:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     report["quantisation_drift_deg_h"] = drift = quantisation.drift_bound_deg_h(contract)
+    report["headroom"] = {"signals": rows, "counter_problems": counters}
     if args.json:
         print(json.dumps(report, indent=2))
     else:
@@ -127,6 +147,9 @@ def dbc_report(args: argparse.Namespace) -> int:
         print(f"wire quantisation, worst-case pattern-angle drift at Table 1 (E=0.1): pickoff LSB "
               f"{drift['pickoff_lsb']:g} -> {drift['pickoff_deg_h']:.4f} deg/h, forcer LSB {drift['forcer_lsb']:g} -> "
               f"{drift['forcer_deg_h']:.4f} deg/h, total {drift['total_deg_h']:.4f} deg/h")
+        print("what the scenario puts on each signal (headroom = range / need):")
+        print(headroom.format_report(rows, counters))
+    headroom.check(contract, cfg)  # the first signal that cannot carry the run: one error line, exit 2
     return EXIT_OK
 
 
@@ -138,12 +161,14 @@ def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
     so parallel runs never hear each other.
     """
     cfg = bus_config(ns)
-    if cfg.get("interface") == "virtual":
+    effective = check_bus_config(cfg)  # what can.Bus would see: flags over config files and CAN_* variables
+    if effective.get("interface") == "virtual":
         raise BusError("the virtual interface only connects buses inside one process; for two processes "
                        "use udp_multicast (the default) or socketcan")
+    if effective.get("interface") != EMBEDDED_INTERFACE:
+        probe_bus(cfg)  # drivers, devices, permissions of a real interface: opened and closed once, here
     kwargs = dict(getattr(ns, "bus_kwargs", {}) or {})
-    interface = cfg.get("interface") or configured().get("interface")
-    if interface == EMBEDDED_INTERFACE and "port" not in kwargs:
+    if effective.get("interface") == EMBEDDED_INTERFACE and "port" not in kwargs:
         # however udp_multicast was named (flag, config file, CAN_* variables), a run gets a port of its own
         # unless the command line gives one: parallel runs never hear each other
         kwargs["port"] = cfg["port"] = free_udp_port()
@@ -177,9 +202,8 @@ def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: s
     """One closed-loop run: both nodes as processes on a bus of their own; results in ``out``.
 
     Returns (exit code, summary); the summary is None when a node refused its input (exit code 2)."""
-    emu_cfg = resolve_emulator(flat)
-    Contract.load(dbc)
-    bus_args, bus_cfg = child_bus_args(bus_ns)
+    checked = validate_runs({"": flat}, bus_ns, dbc, out=out, log=log)
+    emu_cfg, bus_args, bus_cfg = checked.emulator[""], checked.bus_args, checked.bus_cfg
     with exclusive(out):
         return _run_pair(flat, emu_cfg, out, bus_args, bus_cfg, dbc, log, quiet, plot)
 
@@ -222,14 +246,9 @@ def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot
     if quiet:
         emu_cmd.append("--quiet")
     if log:
-        emu_cmd += ["--log", str(Path(log) if os.sep in log else out / log)]
+        emu_cmd += ["--log", str(log_path(out, log))]
     ctl_cmd = [sys.executable, "-m", "hrg_controller.cli", *common, "--quiet",
                "--results", str(out / "controller.json"), "--trace", str(out / "controller_trace.npz")]
-    # Each node checks its own scenario keys, DBC and log options before any bus is opened.
-    problem = check_nodes({"controller": ctl_cmd, "emulator": emu_cmd})
-    if problem:
-        print(f"{PROG}: error: {problem}", file=sys.stderr)
-        return EXIT_USAGE, None
     for stale in ("emulator.json", "controller.json", "summary.json", "loops.png", "emulator_trace.npz",
                   "controller_trace.npz"):
         (out / stale).unlink(missing_ok=True)
@@ -269,18 +288,83 @@ def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot
     return EXIT_OK, summary
 
 
-def check_nodes(commands: dict[str, list[str]]) -> str | None:
-    """Run each node with ``--check`` (in parallel); the first node's error line, or None if all pass."""
-    procs = {name: subprocess.Popen([*cmd, "--check"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                    text=True) for name, cmd in commands.items()}
-    problems = []
-    for name, p in procs.items():
-        _, err = p.communicate()
-        if p.returncode != EXIT_OK:
-            lines = [ln for ln in err.splitlines() if ln.strip()]
-            last = lines[-1] if lines else f"exit code {p.returncode}"
-            problems.append(f"{name}: {last.split(': error: ', 1)[-1]}")
-    return "; ".join(problems) or None
+def log_path(out: Path, log: str) -> Path:
+    """Where a run's bus log goes: a bare file name into the run's folder, a path as given."""
+    return Path(log) if os.sep in log else out / log
+
+
+class Checked:
+    """The result of :func:`validate_runs`: resolved configurations per run, the nodes' bus options."""
+
+    def __init__(self, emulator: dict[str, dict], controller: dict[str, dict], bus_args: list[str],
+                 bus_cfg: dict[str, Any]):
+        self.emulator, self.controller, self.bus_args, self.bus_cfg = emulator, controller, bus_args, bus_cfg
+
+
+def start_controller_check(runs: dict[str, dict[str, Any]]) -> subprocess.Popen:
+    """``hrg-controller --check-each`` on ``runs`` ({name: flat scenario}), started, not waited for."""
+    ctl = subprocess.Popen([sys.executable, "-m", "hrg_controller.cli", "--check-each"], stdin=subprocess.PIPE,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ctl.stdin.write(json.dumps(runs))
+        ctl.stdin.close()
+    except OSError:  # it exited already: its stderr says why
+        pass
+    return ctl
+
+
+def finish_controller_check(ctl: subprocess.Popen) -> dict[str, dict[str, Any]]:
+    """The controller's resolved configurations per run, or its one error line as :class:`ScenarioError`."""
+    reply, err = ctl.stdout.read(), ctl.stderr.read()  # stderr has a line only when stdout is empty
+    ctl.wait()
+    if ctl.returncode != EXIT_OK:
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        last = lines[-1] if lines else f"exit code {ctl.returncode}"
+        raise ScenarioError(f"controller: {last.split(': error: ', 1)[-1]}")
+    try:
+        return json.loads(reply)
+    except ValueError:
+        raise ScenarioError("controller: hrg-controller --check-each gave no JSON") from None
+
+
+def validate_runs(runs: dict[str, dict[str, Any]], bus_ns: argparse.Namespace, dbc: str | None, out: Path,
+                  log: str | None = None, run_dirs: bool = False) -> Checked:
+    """The validation pass before any process starts, for one run (``{"": flat}``) or all of ``paper``'s.
+
+    Checks every run's scenario on both sides (the emulator's keys here; the controller's by
+    ``hrg-controller --check-each``, one subprocess for all runs, started first so that it runs while
+    this process checks the rest: the harness imports nothing of hrg_controller), the DBC and its headroom
+    for each run (:mod:`hrg_wire.headroom`, on both sides' values), the output folder, the bus log's format
+    and place, and the bus options (:func:`hrg_wire.bus.check_bus_config`).  Nothing is written.  Every
+    failure is one line (:class:`ScenarioError`, :class:`ContractError`, :class:`BusError`,
+    :class:`OutputError`), naming the run when there are several.  ``run_dirs``: each run writes into
+    ``out/NAME`` (paper), else into ``out``.
+    """
+    ctl = start_controller_check(runs)
+    try:
+        emu = {}
+        for name, flat in runs.items():
+            try:
+                emu[name] = resolve_emulator(flat)
+            except ScenarioError as exc:
+                raise ScenarioError(f"{exc} (run {name})" if name else str(exc)) from None
+        contract = Contract.load(dbc)
+        preflight.check_output_dir(out, "--out")
+        if log:
+            first = next((n for n in runs if n), "")
+            preflight.check_log(log_path(out / first if run_dirs and first else out, log))
+        bus_args, bus_cfg = child_bus_args(bus_ns)
+        controller = finish_controller_check(ctl)
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+            ctl.wait()
+    for name in runs:
+        try:
+            headroom.check(contract, {**emu[name], **controller.get(name, {})})
+        except ContractError as exc:
+            raise ContractError(f"{exc} (run {name})" if name else str(exc)) from None
+    return Checked(emu, controller, bus_args, bus_cfg)
 
 
 def supervise(commands: dict[str, list[str]]) -> dict[str, int]:

@@ -39,7 +39,7 @@ from hrg_wire import scenario
 from hrg_wire.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, write_json
 
 from .config import plant_params, resolve_emulator
-from .harness import PROG, STOP, exclusive, run_pair
+from .harness import PROG, STOP, exclusive, run_pair, validate_runs
 
 STARTUP_S = 30.0        # cold start to settled (E, Q within 1e-5 of their commands) at STARTUP_GAIN
 STARTUP_GAIN = 10.0
@@ -111,15 +111,23 @@ def build_parser(sub) -> None:
 
 
 def run_paper(args: argparse.Namespace) -> int:
+    if args.jobs < 1:
+        print(f"{PROG}: error: --jobs must be >= 1, got {args.jobs}", file=sys.stderr)
+        return 2
     base = scenario.load(args.scenario, args.overrides)
     cfg = resolve_emulator(base)
     pp = plant_params(cfg)
     truth = {"omega_c": pp.omega_c, "omega_s": pp.omega_s, "tau_c": pp.tau_c, "tau_s": pp.tau_s}
-    Q_cmd = float(base.get("controller.Q_cmd", 0.01))
     out = Path(args.out)
-    if args.jobs < 1:
-        print(f"{PROG}: error: --jobs must be >= 1, got {args.jobs}", file=sys.stderr)
-        return 2
+    # Every run's scenario, both sides, before the first starts: the second plan's estimates are not known
+    # yet, so the truth stands in for them (same keys, values of the same size).  The base's Q_cmd is taken
+    # as given when it is a number; it is checked with the rest.
+    q = base.get("controller.Q_cmd", 0.01)
+    Q_cmd = float(q) if isinstance(q, (int, float)) and not isinstance(q, bool) else 0.01
+    every = {"": base, **{n: {**base, **r} for n, r in {**plan_first(truth, Q_cmd),
+                                                         **plan_second(truth, truth, Q_cmd)}.items()}}
+    checked = validate_runs(every, args, None, out=out, log=args.log, run_dirs=True)
+    Q_cmd = checked.controller[""]["controller.Q_cmd"]
     with exclusive(out):  # one hrg-run paper per folder; each run below holds its own folder too
         return _run_all(args, base, truth, Q_cmd, out)
 
