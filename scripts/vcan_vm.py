@@ -518,7 +518,7 @@ def run_vm(command: str, *, timeout: float = DEFAULT_TIMEOUT_S, cwd: str | None 
     cwd = os.path.realpath(cwd or os.getcwd())
     python = python or sys.executable
     python_dir = os.path.dirname(os.path.abspath(python))  # not resolved: a venv's bin/ is the point
-    shares = _rw_shares([cwd, *(rw or [])])
+    shares = _rw_shares([cwd, *(rw or []), *_under_guest_tmpfs([str(REPO_ROOT), sys.prefix, python_dir])])
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="vcan-vm-") as tmp:
         ctl = Path(tmp)
@@ -580,6 +580,21 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)
     except (OSError, AttributeError):
         pass
+
+
+# This checkout: where the project's packages are imported from (an editable install points here).
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _under_guest_tmpfs(dirs: list[str]) -> list[str]:
+    """The directories the guest would not see through its ``/`` share (they lie under the tmpfs it mounts
+    on ``/tmp`` and ``/run``): a checkout or a virtualenv in a temporary folder, as a CI run may have."""
+    out = []
+    for d in dirs:
+        real = os.path.realpath(d)
+        if os.path.isdir(real) and any(real == t or real.startswith(t + "/") for t in ("/tmp", "/run")):
+            out.append(real)
+    return out
 
 
 def _rw_shares(dirs: list[str]) -> list[str]:
