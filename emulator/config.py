@@ -89,7 +89,7 @@ ELECTRONICS_SCHEMA: Schema = {
                                          hi=MAX_PICKOFF_STEP, why="1/3 of the Table-1 amplitude"),
     "electronics.pickoff_lsb": Key("float", 0.0, "", "demodulator quantisation step (0: wire only)", lo=0.0,
                                    hi=MAX_PICKOFF_STEP, why="1/3 of the Table-1 amplitude"),
-    "electronics.force_limit": Key("float", 2.0e5, "1/s^2", "forcer saturation per amplitude", positive=True,
+    "electronics.force_limit": Key("float", 2.0e5, "displacement unit/s^2", "forcer saturation per amplitude", positive=True,
                                    hi=MAX_FORCE_LIMIT, why="5000x the default; the DBC's forcer range narrows it"),
     "electronics.adc_rate_hz": Key("float", 128000.0, "Hz", "ADC and DAC sample rate of the carrier model, an "
                                    "integer multiple of run.cycle_hz", positive=True, hi=MAX_ADC_RATE_HZ,
