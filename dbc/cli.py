@@ -151,13 +151,7 @@ def check_each(resolve_cfg: Callable[[dict[str, Any]], dict[str, Any]], text: st
         raise ScenarioError(f"--check-each: stdin is not JSON: {exc}") from None
     if not isinstance(runs, dict) or not all(isinstance(v, dict) for v in runs.values()):
         raise ScenarioError("--check-each: expected {name: {key: value}} on stdin")
-    out = {}
-    for name, flat in runs.items():
-        try:
-            out[name] = resolve_cfg(flat)
-        except ScenarioError as exc:
-            raise ScenarioError(f"{exc} (run {name})" if name else str(exc)) from None
-    return out
+    return scenario.resolve_each(resolve_cfg, runs)
 
 
 def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeFactory) -> int:

@@ -274,3 +274,14 @@ def describe(schema: Schema) -> str:
         rows.append(f"  {name} = {_toml_value(key.default)}{unit}{choices}  {key.doc}{bounds}")
     return "\n".join(rows)
 
+
+
+def resolve_each(resolve_cfg, runs: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """``resolve_cfg`` of each named run; the first error names its run (no name: a single run)."""
+    out = {}
+    for name, flat in runs.items():
+        try:
+            out[name] = resolve_cfg(flat)
+        except ScenarioError as exc:
+            raise ScenarioError(f"{exc} (run {name})" if name else str(exc)) from None
+    return out

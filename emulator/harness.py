@@ -342,12 +342,7 @@ def validate_runs(runs: dict[str, dict[str, Any]], bus_ns: argparse.Namespace, d
     """
     ctl = start_controller_check(runs)
     try:
-        emu = {}
-        for name, flat in runs.items():
-            try:
-                emu[name] = resolve_emulator(flat)
-            except ScenarioError as exc:
-                raise ScenarioError(f"{exc} (run {name})" if name else str(exc)) from None
+        emu = scenario.resolve_each(resolve_emulator, runs)
         contract = Contract.load(dbc)
         preflight.check_output_dir(out, "--out")
         if log:

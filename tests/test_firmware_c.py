@@ -30,7 +30,6 @@ costs ~7 s.  ``hrg-run conformance --firmware`` is not run here: its lock-step r
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -41,6 +40,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from vcan_support import Guest, numeric_pins, vcan_vm, vcan_vm_or_skip
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "hrg.dbc"
@@ -55,19 +55,8 @@ RESEND_MS = 5000       # the slow guest: no lock-step re-sends (test_vcan.py)
 TRACE_HZ = 10
 GUEST_TIMEOUT_S = 600
 
-_spec = importlib.util.spec_from_file_location("vcan_vm", ROOT / "scripts" / "vcan_vm.py")
-vcan_vm = sys.modules.setdefault("vcan_vm", importlib.util.module_from_spec(_spec))
-if not hasattr(vcan_vm, "run"):
-    _spec.loader.exec_module(vcan_vm)
 
 
-def numeric_pins() -> dict[str, str]:
-    """numpy and OpenBLAS on the same floating-point kernels on any x86-64 CPU (test_vcan.py says why)."""
-    try:
-        from numpy._core import _multiarray_umath as umath
-    except ImportError:  # numpy < 2
-        from numpy.core import _multiarray_umath as umath
-    return {"OPENBLAS_CORETYPE": "Prescott", "NPY_DISABLE_CPU_FEATURES": " ".join(umath.__cpu_dispatch__)}
 
 
 def checkout_path(work: Path) -> dict[str, str]:
@@ -177,37 +166,14 @@ stamp end
 """
 
 
-class Guest:
-    def __init__(self, work: Path, ref: Path):
-        self.work, self.ref = work, ref
-
-    def text(self, name: str) -> str:
-        return (self.work / name).read_text()
-
-    def rc(self, name: str) -> int:
-        return int(self.text(f"{name}.rc").split()[0])
-
-    def json(self, name: str) -> dict:
-        return json.loads(self.text(name))
-
-    def err(self, name: str) -> str:
-        p = self.work / f"{name}.err"
-        return p.read_text()[-3000:] if p.exists() else ""
 
 
-def _vcan_vm_or_skip() -> None:
-    if vcan_vm.host_vcan()[0]:
-        return
-    try:
-        vcan_vm.ensure_image()
-    except vcan_vm.VmError as exc:
-        pytest.skip(f"no real vcan0 here: host kernel has no vcan, and no VM: {exc}")
 
 
 @pytest.fixture(scope="module")
 def guest(firmware, tmp_path_factory) -> Guest:
     """One boot (or the host's vcan0): the C firmware and the emulator on vcan0; and the reference run."""
-    _vcan_vm_or_skip()
+    vcan_vm_or_skip()
     work = tmp_path_factory.mktemp("firmware_c_vcan")
     exe = work / "hrg_firmware"          # the guest's /tmp is its own: the binary goes in the shared cwd
     shutil.copy2(firmware, exe)

@@ -23,7 +23,6 @@ kernel package download and unpacking ~15 s).  Within the ~10 min CI budget on 2
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -34,6 +33,7 @@ from pathlib import Path
 
 import cantools
 import pytest
+from vcan_support import Guest, numeric_pins, vcan_vm, vcan_vm_or_skip
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "hrg.dbc"
@@ -46,9 +46,6 @@ RESEND_MS = 5000
 GUEST_TIMEOUT_S = 900
 FD_LENGTHS = (8, 12, 16, 20, 24, 32, 48, 64)
 
-_spec = importlib.util.spec_from_file_location("vcan_vm", ROOT / "scripts" / "vcan_vm.py")
-vcan_vm = sys.modules.setdefault("vcan_vm", importlib.util.module_from_spec(_spec))
-_spec.loader.exec_module(vcan_vm)
 
 
 # -- what the DBC says (never hard-coded: the contract changes) ------------------------------------------
@@ -78,19 +75,6 @@ def injections() -> list[tuple[str, str]]:
             ("unknown id, classic frame", f"{unknown + 1:03X}#0102")]
 
 
-def numeric_pins() -> dict[str, str]:
-    """Environment that makes numpy and OpenBLAS pick the same floating-point kernels on any x86-64 CPU.
-
-    Lock-step is deterministic on one machine, but not across CPUs: OpenBLAS (DYNAMIC_ARCH) and numpy's
-    SIMD dispatch choose kernels by CPU, and their roundings differ in the last digits (measured: the
-    VM's emulated CPU has no AVX-512, the host has; after 0.2 s the plant's E differs in the 16th digit
-    without these pins, and is bit-identical with them).  So the reference run on the host and the run
-    in the VM both run with: OpenBLAS's portable Prescott kernels, numpy's baseline code paths."""
-    try:
-        from numpy._core import _multiarray_umath as umath
-    except ImportError:  # numpy < 2
-        from numpy.core import _multiarray_umath as umath
-    return {"OPENBLAS_CORETYPE": "Prescott", "NPY_DISABLE_CPU_FEATURES": " ".join(umath.__cpu_dispatch__)}
 
 
 # -- the guest script ------------------------------------------------------------------------------------
@@ -162,41 +146,14 @@ stamp end
 """
 
 
-class Guest:
-    """The guest run's files, and how and where it ran."""
-
-    def __init__(self, work: Path, result, ref: Path):
-        self.work, self.result, self.ref = work, result, ref
-
-    def text(self, name: str) -> str:
-        return (self.work / name).read_text()
-
-    def rc(self, name: str) -> int:
-        return int(self.text(f"{name}.rc").split()[0])
-
-    def json(self, name: str) -> dict:
-        return json.loads(self.text(name))
-
-    def err(self, name: str) -> str:
-        p = self.work / f"{name}.err"
-        return p.read_text()[-2000:] if p.exists() else ""
 
 
-def _vcan_vm_or_skip() -> None:
-    """Skip (with the reason) unless the host has vcan or the VM's kernel and initramfs can be had (installing
-    and fetching them where possible)."""
-    if vcan_vm.host_vcan()[0]:
-        return
-    try:
-        vcan_vm.ensure_image()
-    except vcan_vm.VmError as exc:
-        pytest.skip(f"no real vcan0 here: host kernel has no vcan, and no VM: {exc}")
 
 
 @pytest.fixture(scope="module")
 def guest(tmp_path_factory) -> Guest:
     """Boot once (or use the host's vcan0), run every step; skip the module if no vcan0 can be had."""
-    _vcan_vm_or_skip()
+    vcan_vm_or_skip()
     work = tmp_path_factory.mktemp("vcan")
     pins = numeric_pins()
     # the reference: the same lock-step run on the host over the default bus (udp_multicast)
@@ -213,7 +170,7 @@ def guest(tmp_path_factory) -> Guest:
             pytest.fail(f"vcan0 guest run: {exc}")
         pytest.skip(f"no real vcan0 here: {exc}")
     assert result.returncode == 0, result.stderr[-2000:]
-    return Guest(work, result, ref)
+    return Guest(work, ref, result)
 
 
 # -- candump -L lines --------------------------------------------------------------------------------------
@@ -360,7 +317,7 @@ def test_bench_ping_without_the_socketcan_channel_fails_at_once():
 def test_vcan_vm_run_passes_output_and_exit_code_through():
     """scripts/vcan-vm run: the command's stdout, stderr and exit code come back; cwd is the caller's;
     vcan0 is there, CAN FD (mtu 72)."""
-    _vcan_vm_or_skip()
+    vcan_vm_or_skip()
     p = subprocess.run([sys.executable, str(ROOT / "scripts" / "vcan-vm"), "run", "--timeout", "120", "--",
                         "pwd; cat /sys/class/net/vcan0/mtu; echo to-stderr >&2; exit 7"],
                        cwd=ROOT, capture_output=True, text=True, timeout=180)
@@ -371,7 +328,7 @@ def test_vcan_vm_run_passes_output_and_exit_code_through():
 
 def test_vcan_vm_timeout_kills_the_guest():
     """A command that outlives --timeout: one error line, exit 124, and scripts/vcan-vm returns promptly."""
-    _vcan_vm_or_skip()
+    vcan_vm_or_skip()
     p = subprocess.run([sys.executable, str(ROOT / "scripts" / "vcan-vm"), "run", "--timeout", "15", "--",
                         "sleep 300"], capture_output=True, text=True, timeout=60)
     assert p.returncode == vcan_vm.EXIT_TIMEOUT
