@@ -120,7 +120,7 @@ def run_conformance(args: argparse.Namespace) -> int:
     if (not args.firmware and bus_config(args).get("interface") == EMBEDDED_INTERFACE
             and "port" not in (getattr(args, "bus_kwargs", {}) or {})):
         raise OutputError("without --firmware give the bus the firmware listens on, e.g. --bus-kwargs port=N")
-    bus_args, cfg = child_bus_args(args)   # with --firmware: a port of its own on udp_multicast
+    bus_args, cfg = child_bus_args(args)   # with --firmware: a port of its own on udp_multicast (hop_limit=0)
     firmware = shlex.split(args.firmware) if args.firmware else None
     out = Path(args.out)
     results: dict[str, dict[str, Any]] = {}

@@ -156,7 +156,7 @@ def guest(tmp_path_factory) -> Guest:
     vcan_vm_or_skip()
     work = tmp_path_factory.mktemp("vcan")
     pins = numeric_pins()
-    # the reference: the same lock-step run on the host over the default bus (udp_multicast)
+    # the reference: the same lock-step run on the host over the default bus (udp_multicast, hop_limit=0)
     ref = work / "ref"
     p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", *loop_args(str(ref), [])], cwd=work,
                        capture_output=True, text=True, timeout=300, env={**os.environ, **pins})
