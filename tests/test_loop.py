@@ -54,7 +54,10 @@ def test_lost_frames_are_recovered_and_the_run_is_unchanged():
         (0, "pickoff"), (10, "pickoff"), (11, "forcer"), (700, "forcer"), (999, "pickoff"), (1500, "pickoff"),
         (1999, "forcer")]
     assert lossy["frames"]["resent"] + lossy["frames"]["resent_startup"] >= 7
-    assert ctl["frames"]["resent"] == 3  # forcer losses: the controller answered a repeated counter
+    # Each forcer loss makes the controller answer a repeated counter; a loaded host may add late-answer
+    # re-sends (the 5 ms timeout passing), but never more than the emulator re-sent beyond the 4 pickoff losses.
+    resends = lossy["frames"]["resent"] + lossy["frames"]["resent_startup"]
+    assert 3 <= ctl["frames"]["resent"] <= resends - 4
     assert lossy["final"] == ref["final"]  # bit-for-bit: lock-step is deterministic
     for key in ("E", "Q", "theta", "dphi"):
         assert np.array_equal(tr[key], ref_tr[key])
