@@ -20,7 +20,7 @@ z = [Cx + i Sx, Cy + i Sy] and w = [Fxc + i Fxs, Fyc + i Fys]:
 
 with omega_c, omega_s, tau_c, tau_s of eq. 4 and first-order averaging (terms of relative size nu/omega
 and Delta omega/omega dropped).  In the slow variables E, Q, theta, delta-phi (conventions of
-``hrg_controller.readout``) (A1) gives eq. 5 with the corrections listed in shared/docs/equations.md:
+``hrg_wire.conventions``) (A1) gives eq. 5 with the corrections listed in shared/docs/equations.md:
 
     E'  = -2E/tau - (tau_c cos2th + tau_s sin2th) sqrt(E^2-Q^2) - (a/omega) f_as cos dphi
           + (q/omega)(f_qc cos dphi + f_qs sin dphi)
@@ -31,13 +31,61 @@ and Delta omega/omega dropped).  In the slow variables E, Q, theta, delta-phi (c
     dphi' = nu + (omega_c cos2th + omega_s sin2th) E / (2 sqrt) + (tau_c sin2th - tau_s cos2th) Q / (2 sqrt)
           + a f_as sin dphi / (2 omega sqrt) - q (f_qs cos dphi - f_qc sin dphi) / (2 omega sqrt)
 
+Second order in the small rates (what the plant steps)
+-------------------------------------------------------
+Write eq. 3 as s'' + D s' + K s = f for s = (x, y), with J = [[0, 1], [-1, 0]],
+
+    D = (2/tau) I + T - 2 k Omega J,   T = [[tau_c, tau_s], [tau_s, -tau_c]]
+    K = omega^2 I - omega W,           W = [[omega_c, omega_s], [omega_s, -omega_c]]        (W^2 = Delta omega^2 I)
+
+and the demodulated amplitudes as the complex envelope of the displacements, s = Re(z e^{-i phi}),
+f = Re(w e^{-i phi}) (Re((C + i S) e^{-i phi}) = C cos phi + S sin phi).  The complex response z e^{-i phi}
+of eq. 3 to w e^{-i phi}, phi' = omega_ref, gives
+
+    z'' + (D - 2 i omega_ref) z' + (K - omega_ref^2 I - i omega_ref D) z = w                    (B1)
+
+and its slow solutions (the two modes near the carrier, w held) are z' = M z + G w with
+
+    M^2 + (D - 2 i omega_ref) M + K - omega_ref^2 I - i omega_ref D = 0,   G = (M + D - 2 i omega_ref I)^-1  (B2)
+
+(substitute z' = M z + G w into (B1)).  Iterating M = (i / 2 omega_ref) (omega_ref^2 - omega^2 + omega W
+- M^2 - D M) - D/2 from M = i nu I - D/2 + i W/2, with eps the size of Delta omega, 1/tau, Delta(1/tau),
+k Omega and nu (all << omega), gives to second order (the nu^2/omega and nu W/omega terms cancel):
+
+    M = i nu I + M0 + N + O(eps^3 / omega^2),     M0 = -D/2 + i W/2  (the M0 of (A1))
+    N = (i / 8 omega) (D^2 + W^2) + (1 / 8 omega) (D W - W D)                                   (A2)
+    G = (i / 2 omega) [(1 - nu / 2 omega) I + (W - i D) / (4 omega)] + O(eps^2 / omega^3)         (A3)
+
+with D^2 + W^2 = (4/tau^2 + Delta(1/tau)^2 + Delta omega^2 - 4 k^2 Omega^2) I + (4/tau) T - (8 k Omega/tau) J
+and D W - W D = 2 (tau_c omega_s - tau_s omega_c) J - 2 k Omega (J W - W J).  So N holds
+
+- a common frequency pull of both modes by -(Delta omega^2 + Delta(1/tau)^2 + 4/tau^2 - 4 k^2 Omega^2) / (8 omega)
+  (1.06e-4 rad/s at Table 1, 9.5e-4 rad/s at a 3 Hz split): the PLL follows it;
+- an apparent input rate, r J with k Omega_apparent = r = (tau_c omega_s - tau_s omega_c) / (4 omega)
+  = Delta omega Delta(1/tau) sin 2(theta_omega - theta_tau) / (4 omega): the pattern drifts by theta' = -r,
+  2.69e-7 rad/s = 0.056 deg/h at Table 1, proportional to the split (this is what the carrier model showed
+  beyond the first-order model: tests/test_plant.py);
+- (i / 2 omega tau) T: the damping split detunes the axes (5e-8 rad/s at Q = 2e4);
+- under rotation, -(k Omega / 4 omega)(J W - W J) - (i k Omega / omega tau) J: a damping anisotropy
+  k Omega Delta omega / (2 omega) along the split's axes (1e-4 1/s at 100 deg/s and 3 Hz) and a detuning.
+
+G adds to the forcer's 1/(2 omega) a relative (W - i D)/(4 omega) - nu/(2 omega): the forcer acts more
+strongly along the axis of the higher mode, by Delta omega/(4 omega) (3.4e-5 at Table 1).  z in (A2)-(A3)
+is the envelope of the displacements x, y alone: what a demodulator fitting x_j = Cx cos phi_j + Sx sin phi_j
+to samples of x delivers (:mod:`.carrier`).  (The osculating amplitudes of x and x'/omega_ref are
+(I + i M / 2 omega_ref) z, a map that commutes with M: same generator, amplitudes Delta omega/(4 omega) apart.)
+Against the exact solvent of (B2), from the eigenvectors of eq. 3, M is right to 8e-9 rad/s at a 1 Hz split and
+1.9e-7 rad/s at 3 Hz (the third-order split correction Delta omega^3/(16 omega^2)), G to 2e-9 (1 Hz) and 2e-8
+(3 Hz) relative (tests/test_plant.py).  Left out: those third-order terms, and the 2 phi ripple that
+averaging removes (the carrier model's demodulator rejects it).
+
 Exact step
 ----------
-For inputs (w, nu) held over a cycle of length h, (A1) is linear with constant coefficients, so one cycle
-is  z(h) = exp(M h) z(0) + (integral_0^h exp(M s) ds) g,  M = i nu I + M0,  g = i w / (2 omega).
-i nu I commutes with M0, so with the eigendecomposition M0 = V diag(lam) V^-1 (computed once per input
-rate Omega) both terms are V diag(.) V^-1 with exp((lam + i nu) h) and h phi1((lam + i nu) h),
-phi1(x) = expm1(x)/x.  Where M0 is (nearly) defective -- V ill-conditioned, e.g. at a lock-in rate --
+For inputs (w, nu) held over a cycle of length h, (A2) is linear with constant coefficients, so one cycle
+is  z(h) = exp(M h) z(0) + (integral_0^h exp(M s) ds) g,  M = i nu I + M0 + N,  g = G w of (A3).
+i nu I commutes with M0 + N, so with the eigendecomposition M0 + N = V diag(lam) V^-1 (computed once per
+input rate Omega) both terms are V diag(.) V^-1 with exp((lam + i nu) h) and h phi1((lam + i nu) h),
+phi1(x) = expm1(x)/x.  Where M0 + N is (nearly) defective -- V ill-conditioned, e.g. at a lock-in rate --
 the step falls back to scipy.linalg.expm of the augmented matrix [[M, g], [0, 0]] h.
 
 The modal step runs on Python complex scalars (:meth:`Propagator.step2`): for 2x2 blocks numpy's
@@ -108,30 +156,40 @@ class PlantParams:
         return self.damping_split * math.sin(2.0 * self.theta_tau)
 
 
+J = np.array([[0.0, 1.0], [-1.0, 0.0]])  # the quarter-turn of (A2)
+
+
+def _axes(p: PlantParams, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """D and W of eq. 3 written as s'' + D s' + K s = f, K = omega^2 I - omega W (module docstring)."""
+    T = np.array([[p.tau_c, p.tau_s], [p.tau_s, -p.tau_c]])
+    W = np.array([[p.omega_c, p.omega_s], [p.omega_s, -p.omega_c]])
+    return 2.0 * p.inv_tau * np.eye(2) + T - 2.0 * p.k * rate * J, W
+
+
 def generator(p: PlantParams, rate: float) -> np.ndarray:
-    """M0 of (A1) for input rate Omega = ``rate`` [rad/s]: the averaged eq. 3 without the NCO detuning."""
-    kw = p.k * rate
-    return np.array([
-        [-p.inv_tau - p.tau_c / 2 + 0.5j * p.omega_c, kw - p.tau_s / 2 + 0.5j * p.omega_s],
-        [-kw - p.tau_s / 2 + 0.5j * p.omega_s, -p.inv_tau + p.tau_c / 2 - 0.5j * p.omega_c],
-    ], dtype=complex)
+    """M0 + N of (A2) for input rate Omega = ``rate`` [rad/s]: the averaged eq. 3, to second order, without
+    the NCO detuning (which adds i nu I)."""
+    D, W = _axes(p, rate)
+    m0 = -0.5 * D + 0.5j * W
+    n = (0.125j / p.omega) * (D @ D + W @ W) + (0.125 / p.omega) * (D @ W - W @ D)
+    return m0 + n
+
+
+def forcing(p: PlantParams, rate: float) -> np.ndarray:
+    """P of (A3): G = (i / 2 omega) [(1 - nu / 2 omega) I + P], P = (W - i D) / (4 omega)."""
+    D, W = _axes(p, rate)
+    return (W - 1j * D) / (4.0 * p.omega)
 
 
 def derivative(p: PlantParams, z: np.ndarray, w: np.ndarray, nu: float, rate: float) -> np.ndarray:
-    """Right-hand side of (A1): dz/dt for state z, forcer amplitudes w, detuning nu [rad/s], rate [rad/s]."""
-    return (generator(p, rate) + 1j * nu * np.eye(2)) @ z + (0.5j / p.omega) * w
-
-
-def _phi1(x: np.ndarray) -> np.ndarray:
-    """expm1(x)/x, continuous at 0."""
-    out = np.ones_like(x)
-    nz = np.abs(x) > 1e-300
-    out[nz] = np.expm1(x[nz]) / x[nz]
-    return out
+    """Right-hand side of (A2)-(A3): dz/dt for state z, forcer amplitudes w, detuning nu [rad/s], rate [rad/s]."""
+    w = np.asarray(w, complex)
+    g = (0.5j / p.omega) * ((1.0 - nu / (2.0 * p.omega)) * w + forcing(p, rate) @ w)
+    return (generator(p, rate) + 1j * nu * np.eye(2)) @ z + g
 
 
 class Propagator:
-    """Exact one-cycle propagator of (A1) for a cycle of ``h`` seconds.
+    """Exact one-cycle propagator of (A2)-(A3) for a cycle of ``h`` seconds.
 
     Holds only caches (eigendecompositions per input rate); the state goes in and out of :meth:`step`.
     """
@@ -144,14 +202,17 @@ class Propagator:
         self._rate: float | None = None
         self._modal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._scalars: tuple[complex, ...] | None = None
-        self._c = 0.5j / params.omega  # g = c w of (A1)
+        self._c = 0.5j / params.omega  # G = c [(1 - nu / 2 omega) I + P] of (A3)
+        self._half_inv_omega = 0.5 / params.omega
         self._m0 = np.zeros((2, 2), complex)
+        self._p = (0j, 0j, 0j, 0j)  # P of (A3), row-major
 
     def _prepare(self, rate: float) -> None:
         if rate == self._rate:
             return
         self._rate = rate
         self._m0 = generator(self.params, rate)
+        self._p = tuple(complex(x) for x in forcing(self.params, rate).ravel())
         lam, vec = np.linalg.eig(self._m0)
         if np.linalg.cond(vec) > MAX_EIGENVECTOR_COND:
             self._modal = None
@@ -164,7 +225,7 @@ class Propagator:
     def step(self, z: np.ndarray, w: np.ndarray, nu: float, rate: float = 0.0) -> np.ndarray:
         """State after one cycle with forcer amplitudes ``w`` and detuning ``nu`` [rad/s] held.
 
-        z, w: complex arrays of shape (2,) as in (A1).  Returns a new array.
+        z, w: complex arrays of shape (2,) as in (A2).  Returns a new array.
         """
         w = np.asarray(w, complex)
         return np.array(self.step2(complex(z[0]), complex(z[1]), complex(w[0]), complex(w[1]), nu, rate))
@@ -174,8 +235,11 @@ class Propagator:
         """:meth:`step` on scalars: z = (z0, z1), w = (w0, w1); returns the new (z0, z1)."""
         if rate != self._rate:
             self._prepare(rate)
-        c = self._c
-        g0, g1 = c * w0, c * w1
+        p00, p01, p10, p11 = self._p
+        c = self._c * (1.0 - nu * self._half_inv_omega)
+        cp = self._c
+        g0 = c * w0 + cp * (p00 * w0 + p01 * w1)
+        g1 = c * w1 + cp * (p10 * w0 + p11 * w1)
         h = self.h
         sc = self._scalars
         if sc is None:

@@ -22,22 +22,81 @@ def test_table1_imperfection_parameters():
     assert TABLE1.inv_tau == pytest.approx(0.232856, rel=1e-5)
 
 
+def _D_W(p, rate):
+    """D and W of eq. 3 as the plant.py docstring defines them (s'' + D s' + (omega^2 I - omega W) s = f)."""
+    c2t, s2t = math.cos(2 * p.theta_tau), math.sin(2 * p.theta_tau)
+    c2w, s2w = math.cos(2 * p.theta_omega), math.sin(2 * p.theta_omega)
+    J = np.array([[0.0, 1.0], [-1.0, 0.0]])
+    D = 2 * p.inv_tau * np.eye(2) + p.damping_split * np.array([[c2t, s2t], [s2t, -c2t]]) - 2 * p.k * rate * J
+    return D, p.split * np.array([[c2w, s2w], [s2w, -c2w]])
+
+
+def _second_order(p, rate):
+    """N and P of (A2)-(A3), written here anew."""
+    D, W = _D_W(p, rate)
+    N = 1j / (8 * p.omega) * (D @ D + W @ W) + (D @ W - W @ D) / (8 * p.omega)
+    return N, (W - 1j * D) / (4 * p.omega)
+
+
 def _rhs_real(p, w, nu, rate):
-    """(A1) written out in real coordinates (Cx, Sx, Cy, Sy), independently of plant.generator."""
-    wxc, wxs, wyc, wys = w[0].real, w[0].imag, w[1].real, w[1].imag
+    """(A2)-(A3) in real coordinates (Cx, Sx, Cy, Sy): (A1) written out, plus N z and the forcer's P w,
+    independently of plant.generator."""
+    N, P = _second_order(p, rate)
+    g = 1j / (2 * p.omega) * ((1 - nu / (2 * p.omega)) * np.asarray(w) + P @ w)
     kO = p.k * rate
 
     def f(t, s):
         cx, sx, cy, sy = s
         a1, a2 = nu + p.omega_c / 2, nu - p.omega_c / 2
         b = p.omega_s / 2
-        return [
-            -(p.inv_tau + p.tau_c / 2) * cx - a1 * sx + (kO - p.tau_s / 2) * cy - b * sy - wxs / (2 * p.omega),
-            a1 * cx - (p.inv_tau + p.tau_c / 2) * sx + b * cy + (kO - p.tau_s / 2) * sy + wxc / (2 * p.omega),
-            (-kO - p.tau_s / 2) * cx - b * sx - (p.inv_tau - p.tau_c / 2) * cy - a2 * sy - wys / (2 * p.omega),
-            b * cx + (-kO - p.tau_s / 2) * sx + a2 * cy - (p.inv_tau - p.tau_c / 2) * sy + wyc / (2 * p.omega),
+        first = [
+            -(p.inv_tau + p.tau_c / 2) * cx - a1 * sx + (kO - p.tau_s / 2) * cy - b * sy,
+            a1 * cx - (p.inv_tau + p.tau_c / 2) * sx + b * cy + (kO - p.tau_s / 2) * sy,
+            (-kO - p.tau_s / 2) * cx - b * sx - (p.inv_tau - p.tau_c / 2) * cy - a2 * sy,
+            b * cx + (-kO - p.tau_s / 2) * sx + a2 * cy - (p.inv_tau - p.tau_c / 2) * sy,
         ]
+        second = N @ np.array([cx + 1j * sx, cy + 1j * sy]) + g
+        return [first[0] + second[0].real, first[1] + second[0].imag, first[2] + second[1].real,
+                first[3] + second[1].imag]
     return f
+
+
+def _exact_slow(p, rate, nu):
+    """The exact generator M and forcer map G of (B2): from the eigenvectors of eq. 3 (the carrier model's
+    matrix), the two modes near -i omega_ref, z = the envelope of their displacements."""
+    from hrg_emulator.carrier import resonator_matrix
+    lam, vec = np.linalg.eig(resonator_matrix(p, rate))
+    keep = lam.imag < 0
+    U = vec[:2, keep]
+    M = U @ np.diag(lam[keep] + 1j * (p.omega + nu)) @ np.linalg.inv(U)
+    D, _ = _D_W(p, rate)
+    G = np.linalg.inv(M + D - 2j * (p.omega + nu) * np.eye(2))
+    return M, G
+
+
+@pytest.mark.parametrize("split_hz,q_factor,rate_deg_s,nu", [(1.0, 1e5, 0.0, 0.0), (3.0, 2e4, 0.0, 2.0),
+                                                            (3.0, 1e6, 100.0, -9.0), (0.1, 1e5, 0.0, 0.06)])
+def test_second_order_model_is_the_exact_slow_dynamics_of_eq3(split_hz, q_factor, rate_deg_s, nu):
+    """(A2)-(A3) against the exact slow generator and forcer map of eq. 3: third-order close (measured 8e-9 rad/s
+    at 1 Hz, 1.9e-7 rad/s at 3 Hz; G 2e-9 .. 2e-8 relative), where the first-order (A1) is off by the
+    frequency pull split^2/(8 omega) (1e-4 .. 1e-3 rad/s), the apparent rate r and the forcer's split/(4 omega)."""
+    p = PlantParams.from_table(7412, split_hz, q_factor, -0.02334, -5, 5, 0.3)
+    rate = math.radians(rate_deg_s)
+    M, G = _exact_slow(p, rate, nu)
+    got_M = plant.generator(p, rate) + 1j * nu * np.eye(2)
+    got_G = 0.5j / p.omega * ((1 - nu / (2 * p.omega)) * np.eye(2) + plant.forcing(p, rate))
+    third = (p.split + 2 * p.inv_tau + abs(nu)) ** 3 / (8 * p.omega ** 2)  # (eps)^3 / omega^2, eps ~ split/2 ..
+    assert np.max(np.abs(got_M - M)) < third
+    rel_G = np.max(np.abs(got_G - G)) * 2 * p.omega
+    assert rel_G < ((p.split + 2 * p.inv_tau + abs(nu)) / p.omega) ** 2
+    assert np.max(np.abs(0.5j / p.omega * np.eye(2) - G)) * 2 * p.omega > 0.9 * p.split / (4 * p.omega) > 30 * rel_G
+    first_M = np.array([[-p.inv_tau - p.tau_c / 2 + 0.5j * p.omega_c, p.k * rate - p.tau_s / 2 + 0.5j * p.omega_s],
+                        [-p.k * rate - p.tau_s / 2 + 0.5j * p.omega_s, -p.inv_tau + p.tau_c / 2 - 0.5j * p.omega_c]])
+    pull = p.split ** 2 / (8 * p.omega)
+    assert np.max(np.abs(first_M + 1j * nu * np.eye(2) - M)) > 0.9 * pull > 30 * np.max(np.abs(got_M - M))
+    # the apparent rate: the antisymmetric real part, (tau_c omega_s - tau_s omega_c) / (4 omega)
+    r = (p.tau_c * p.omega_s - p.tau_s * p.omega_c) / (4 * p.omega)
+    assert (M[0, 1] - M[1, 0]).real / 2 - p.k * rate == pytest.approx(r, rel=1e-3, abs=1e-12)
 
 
 @pytest.mark.parametrize("rate_deg_s", [0.0, 45.0])
@@ -84,7 +143,7 @@ def test_defective_generator_falls_back_to_expm():
     import scipy.linalg
     aug = np.zeros((3, 3), complex)
     aug[:2, :2] = plant.generator(p, lock_in) + 0.7j * np.eye(2)
-    aug[:2, 2] = 0.5j / p.omega * w
+    aug[:2, 2] = 0.5j / p.omega * ((1 - 0.7 / (2 * p.omega)) * w + plant.forcing(p, lock_in) @ w)
     ex = scipy.linalg.expm(aug * 1e-3)
     assert np.allclose(got, ex[:2, :2] @ z0 + ex[:2, 2], rtol=1e-13, atol=1e-16)
 

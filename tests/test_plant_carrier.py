@@ -2,8 +2,9 @@
 
 This is an independent check of the averaging in ``emulator/plant.py``: eq. 3 is integrated here at
 the carrier, demodulated with the osculating transform on the NCO phase, and compared with the exact
-steps of :class:`~hrg_emulator.plant.Propagator`.  Nothing below uses ``plant.generator`` or
-``plant.derivative``; the carrier model is written out from the paper.
+steps of :class:`~hrg_emulator.plant.Propagator`.  The carrier comparisons use neither ``plant.generator``
+nor ``plant.derivative``; the carrier model is written out from the paper.  (The second-order terms of
+(A2)-(A3) against the exact slow dynamics of eq. 3: ``tests/test_plant.py``.)
 
 Choice of carrier.  The Table-1 carrier (7412 Hz) is used.  First-order averaging leaves a zero-mean
 ripple at 2 phi of relative size ~ c / (2 omega) (c below), while the imperfection effects we want to
@@ -306,12 +307,26 @@ def test_slow_variable_equations(E, Q, theta, dphi):
         (conventions.track_angle(thp, th0) - conventions.track_angle(thm, th0)) / (2 * h),
         (conventions.track_angle(dpp, dp0) - conventions.track_angle(dpm, dp0)) / (2 * h),
     ]
-    for name, terms, got in zip(("E'", "Q'", "theta'", "dphi'"),
-                                _docstring_rates(p, E0, Q0, th0, dp0, f_as, f_qc, f_qs, nu, rate), fd):
+    # the second-order part of (A2)-(A3) (N z and the forcer's correction), carried into the slow variables by
+    # the chain rule, numerically: the docstring's equations are the first-order ones
+    dz2 = plant.generator(p, rate) @ z0 - _first_order_generator(p, rate) @ z0 + (0.5j / p.omega) * (
+        -nu / (2 * p.omega) * w + plant.forcing(p, rate) @ w)
+    eps = 1e-6
+    hi, lo = _slow(z0 + eps * dz2), _slow(z0 - eps * dz2)
+    second = [(a - b) / (2 * eps) for a, b in zip(hi, lo)]
+    for name, terms, got, extra in zip(("E'", "Q'", "theta'", "dphi'"),
+                                       _docstring_rates(p, E0, Q0, th0, dp0, f_as, f_qc, f_qs, nu, rate), fd, second):
         scale = sum(abs(t) for t in terms)
-        want = sum(terms)
+        want = sum(terms) + extra
         assert abs(got - want) < SLOW_REL_TOL * scale, \
             f"{name}: finite difference {got:.9g}, docstring {want:.9g}, rel {abs(got - want) / scale:.2e}"
+
+
+def _first_order_generator(p: PlantParams, rate: float) -> np.ndarray:
+    """M0 of (A1), written out."""
+    kw = p.k * rate
+    return np.array([[-p.inv_tau - p.tau_c / 2 + 0.5j * p.omega_c, kw - p.tau_s / 2 + 0.5j * p.omega_s],
+                     [-kw - p.tau_s / 2 + 0.5j * p.omega_s, -p.inv_tau + p.tau_c / 2 - 0.5j * p.omega_c]])
 
 
 def _inverse_step(prop: Propagator, z1: np.ndarray, w: np.ndarray, nu: float, rate: float) -> np.ndarray:
