@@ -5,10 +5,13 @@ shared/docs/equations.md notes 2-3):
 
     f_qs^FL = omega / (a cos dphi) [ E (tau_c sin 2th - tau_s cos 2th) + Q (omega_c cos 2th + omega_s sin 2th) ]
 
-Improved mode: feedback linearisation of E, Q and theta together (:func:`linearising_forces`): the
-imperfections and the mean damping are cancelled in all three equations, the PI loops keep only the
-residuals, and theta' is zero but for the unknown -k Omega; the terms eq. 19 drops (q f_as sin dphi,
-a f_qc sin dphi) are cancelled too.  Cancelling the imperfections in Q' matters under rotation: the
+Improved mode: feedback linearisation of E, Q and theta together (:func:`linearising_forces`) on the
+second-order model (M2) with the estimated mean damping: the imperfections and the mean damping are
+cancelled in all three equations, the PI loops keep only the residuals, and theta' is zero but for the
+unknown -k Omega; the terms eq. 19 drops (q f_as sin dphi, a f_qc sin dphi) are cancelled too, and so are
+the second-order ones: the apparent rate r = (tau_c omega_s - tau_s omega_c) / (4 omega) (0.056 deg/h at
+Table 1, 0.17 deg/h at a 3 Hz split) and the forcer's split-dependent gain (W - i D) / (4 omega).  The
+frequency offset n does not enter E', Q' or theta' (i n z only turns the phase).  Cancelling the imperfections in Q' matters under rotation: the
 quadrature drive of the split turns with the pattern, at twice its rate, and the Table-1 quadrature loop
 (~1.4 1/s) cannot follow it on its own.
 
@@ -39,20 +42,20 @@ def fl_paper(m: ModelParams, E: float, Q: float, theta: float, dphi: float, p) -
     return m.omega / lever * (E * (tc * s2 - ts * c2) + Q * (wc * c2 + ws * s2))
 
 
-def linearising_forces(m: ModelParams, z, E: float, Q: float, theta: float, p, f_as_pi: float, f_qc_pi: float
-                       ) -> tuple[float, float, float] | None:
+def linearising_forces(m: ModelParams, z, E: float, Q: float, theta: float, est, nu: float, f_as_pi: float,
+                       f_qc_pi: float) -> tuple[float, float, float] | None:
     """Pattern-frame forces (f_as, f_qc, f_qs) with which the model moves E and Q as the PI forces alone
     would through their direct levers, with the mean damping and the imperfections cancelled, and keeps
     theta' = 0 but for the unknown -k Omega; None where the forcer's leverage is too small.
 
     The slow rates are affine in the three forces at a given state, so four evaluations of the model give
-    the 3x3 system J f = r_des - r0 exactly (r0: the rates without forces, J: their force Jacobian)."""
-    imp = model.imperfection_rate(z, p)
-
+    the 3x3 system J f = r_des - r0 exactly (r0: the rates without forces, J: their force Jacobian).
+    ``est`` = (omega_c, omega_s, tau_c, tau_s, d, n) (:mod:`.model`); ``nu`` the NCO command [rad/s] (the
+    forcer's gain depends on the detuning)."""
     def rates(f_as: float, f_qc: float, f_qs: float) -> tuple[float, float, float]:
         fxc, fxs, fyc, fys = forces_xy(theta, f_as, f_qc, f_qs)
-        kz = model.known_rate(m, z, (complex(fxc, fxs), complex(fyc, fys)), 0.0)
-        e, q, th, _ = model.slow_rates(z, (kz[0] + imp[0], kz[1] + imp[1]))
+        zd = model.rate(m, z[0], z[1], complex(fxc, fxs), complex(fyc, fys), nu, est)
+        e, q, th, _ = model.slow_rates(z, (complex(zd[0]), complex(zd[1])))
         return e, q, th
 
     r0 = rates(0.0, 0.0, 0.0)

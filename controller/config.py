@@ -80,6 +80,12 @@ CONTROLLER_SCHEMA: Schema = {
     "controller.improved_window_s": Key("float_pair", (10.0, 120.0), "s", "improved: joint estimator on in "
                                         "[from, to)"),
     "controller.forgetting_s": Key("float", 20.0, "s", "improved: forgetting time constant", **_TAU),
+    "controller.excitation_Q": Key("float", 0.01, "", "improved: amplitude of the sine added to Q_cmd while the "
+                                   "joint estimator runs (what separates the mean damping and frequency from the "
+                                   "imperfections: hrg_controller.observer); |Q_cmd| + it below E_cmd",
+                                   positive=True, hi=MAX_ENERGY, why="below E_cmd (checked with it)"),
+    "controller.excitation_period_s": Key("float", 20.0, "s", "improved: period of that sine (the Table-1 "
+                                          "quadrature loop's time constants are 1.1 s and 2.3 s)", **_TAU),
     "controller.compensation": Key("str", "off", "", "drift compensation (eq. 19, or exact)",
                                    choices=COMPENSATIONS),
     "controller.allow_no_excitation": Key("bool", False, "", "run the omega observer with Q_cmd <= 0 "
@@ -89,9 +95,16 @@ CONTROLLER_SCHEMA: Schema = {
     "controller.estimates.omega_s": Key("float", 0.0, "rad/s", "initial estimate of omega_s", **_EST),
     "controller.estimates.tau_c": Key("float", 0.0, "1/s", "initial estimate of tau_c", **_EST),
     "controller.estimates.tau_s": Key("float", 0.0, "1/s", "initial estimate of tau_s", **_EST),
+    "controller.estimates.damping_offset_per_s": Key("float", 0.0, "1/s", "initial estimate of the mean damping "
+                                                     "1/tau minus the model's (controller.model.q_factor)", **_EST),
+    "controller.estimates.nco_offset_hz": Key("float", 0.0, "Hz", "initial estimate of the NCO's nominal "
+                                              "frequency minus the resonator's", lo=-OMEGA_HZ_RANGE[1],
+                                              hi=OMEGA_HZ_RANGE[1], why="the highest mean frequency"),
 }
 
 SCHEMA: Schema = {**CONTROLLER_SCHEMA, **RUN_SCHEMA}
+# the keys of an estimate, in the order of hrg_controller.model's est (n in Hz on the key)
+ESTIMATE_KEYS = ("omega_c", "omega_s", "tau_c", "tau_s", "damping_offset_per_s", "nco_offset_hz")
 FOREIGN = tuple(s for s in EMULATOR_SECTIONS if s not in SHARED_SECTIONS)
 
 
@@ -112,6 +125,10 @@ def resolve_controller(flat: dict[str, Any]) -> dict[str, Any]:
     if not abs(cfg["controller.Q_cmd"]) < cfg["controller.E_cmd"]:
         raise ScenarioError(f"controller.Q_cmd: |Q_cmd| must be below E_cmd = {cfg['controller.E_cmd']:g}, "
                             f"got {cfg['controller.Q_cmd']!r}")
+    if cfg["controller.estimator"] == "improved" and \
+            not abs(cfg["controller.Q_cmd"]) + cfg["controller.excitation_Q"] < cfg["controller.E_cmd"]:
+        raise ScenarioError(f"controller.excitation_Q: |Q_cmd| + excitation_Q must be below E_cmd = "
+                            f"{cfg['controller.E_cmd']:g}, got {abs(cfg['controller.Q_cmd']) + cfg['controller.excitation_Q']:g}")
     if cfg["controller.estimator"] == "paper" and not cfg["controller.Q_cmd"] > 0 and \
             cfg["controller.omega_observer_s"][1] > cfg["controller.omega_observer_s"][0]:
         # eq. 14: L_omega = Q diag(K3, K4) must be positive definite.  The paper's Fig. 6 shows what happens
@@ -137,6 +154,8 @@ def controller_params(cfg: dict[str, Any]) -> ControllerParams:
         observer_gains=ObserverGains(*(cfg[f"controller.gains.K{i}"] for i in (1, 2, 3, 4))),
         omega_window=cfg["controller.omega_observer_s"], tau_window=cfg["controller.tau_observer_s"],
         improved_window=cfg["controller.improved_window_s"],
-        forgetting_s=cfg["controller.forgetting_s"], compensation=cfg["controller.compensation"],
+        forgetting_s=cfg["controller.forgetting_s"], excitation_Q=cfg["controller.excitation_Q"],
+        excitation_period_s=cfg["controller.excitation_period_s"], compensation=cfg["controller.compensation"],
         compensation_from_s=cfg["controller.compensation_from_s"],
-        initial_estimates=tuple(cfg[f"controller.estimates.{n}"] for n in ("omega_c", "omega_s", "tau_c", "tau_s")))
+        initial_estimates=(*(cfg[f"controller.estimates.{n}"] for n in ESTIMATE_KEYS[:5]),
+                           2 * math.pi * cfg["controller.estimates.nco_offset_hz"]))

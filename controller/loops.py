@@ -18,11 +18,19 @@ pattern-frame forces are rotated into x/y by the *tracked* pattern angle (shared
 
 Schedule (times after the start-up stage of ``startup_s``, during which only the PI loops and the
 theta-hold run): the paper's observers on in their windows (omega 10-50 s, tau 50-120 s; outside a window
-an estimate is held), or in improved mode the joint estimator in ``improved_window``; the theta-hold
-released after ``theta_hold_until_s``; compensation on from ``compensation_from_s``.
+an estimate is held), or in improved mode the joint estimator in ``improved_window``, with the quadrature
+command moved by its excitation (:mod:`.observer`); the theta-hold released after ``theta_hold_until_s``;
+compensation on from ``compensation_from_s``.  Every switching point is decided once, in whole cycles
+(:class:`ControllerParams`): the first cycle at or after its time; a float time compared cycle by cycle can
+meet a threshold on two successive cycles.
 
 Pure: :func:`step` takes the parameters, the state, one pickoff sample and the command that was applied
 over the last cycle (as it went on the wire), and returns the new state, the command and the readout.
+
+Timing (docs/firmware.md, section 3): the pickoff of cycle k is the demodulated mean over cycle k - 1, so
+two successive samples span the second half of cycle k - 2 and the first half of cycle k - 1: the
+estimators see the commands of both (:mod:`.observer`), and the improved compensation evaluates the model
+a whole cycle ahead of the sample, in the middle of the cycle its command acts over.
 """
 
 from __future__ import annotations
@@ -32,6 +40,8 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from hrg_wire import conventions
+
+import numpy as np
 
 from . import compensation, observer
 from .model import ModelParams
@@ -74,21 +84,34 @@ class ControllerParams:
     tau_window: tuple[float, float] = (50.0, 120.0)
     improved_window: tuple[float, float] = (10.0, 120.0)
     forgetting_s: float = 20.0
+    excitation_Q: float = 0.01         # improved estimator: amplitude of the quadrature command's sine
+    excitation_period_s: float = 20.0  # ... and its period [s]
     compensation: str = "off"
     compensation_from_s: float = 0.0
-    initial_estimates: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    # (omega_c, omega_s, tau_c, tau_s, d, n): [rad/s], [1/s], mean damping offset [1/s], NCO offset [rad/s]
+    initial_estimates: tuple[float, ...] = (0.0,) * 6
 
     def __post_init__(self):
-        # the schedule's switching points in whole cycles, decided once: a float time compared cycle by
-        # cycle (k dt - startup_s) can meet a threshold on two successive cycles
+        # the schedule's switching points in whole cycles (sample counts), decided once
         start = round(self.startup_s / self.dt)
+        at = self.cycle_at
         object.__setattr__(self, "startup_cycles", start)
-        object.__setattr__(self, "compensation_cycle",
-                           max(start + math.ceil(self.compensation_from_s / self.dt - 1e-9), 0))
+        object.__setattr__(self, "compensation_cycle", max(at(self.compensation_from_s), 0))
+        object.__setattr__(self, "hold_until_cycle", at(self.theta_hold_until_s))
+        # an estimator window [a, b): the cycles [j, j + 1] with a <= j dt - startup_s < b
+        for name in ("omega_window", "tau_window", "improved_window"):
+            a, b = getattr(self, name)
+            object.__setattr__(self, name.replace("window", "cycles"), (at(a), at(b)))
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
         if self.compensation not in COMPENSATIONS:
             raise ValueError(f"compensation must be one of {COMPENSATIONS}, got {self.compensation!r}")
+
+    def cycle_at(self, t_s: float) -> float:
+        """The first cycle (sample count) at or after ``t_s`` seconds after the start-up stage (+-inf kept)."""
+        if math.isinf(t_s):
+            return t_s
+        return round(self.startup_s / self.dt) + math.ceil(t_s / self.dt - 1e-9)
 
 
 class ControllerState(NamedTuple):
@@ -98,11 +121,12 @@ class ControllerState(NamedTuple):
     i_theta: float = 0.0
     theta: float = 0.0     # tracked pattern angle [rad]
     cycles: int = 0        # samples processed
-    p_hat: tuple[float, float, float, float] | None = None   # (omega_c, omega_s, tau_c, tau_s) estimate
+    p_hat: tuple[float, ...] | None = None  # (omega_c, omega_s, tau_c, tau_s, d, n) estimate (:mod:`.model`)
     joint: LeastSquares | None = None                        # improved estimator's normal equations
     prev: Sample | None = None                               # last sample (estimators, improved compensation)
     last_out: "Output | None" = None                         # last command (unquantised)
     fl_withheld: int = 0   # cycles where the compensation could not be computed
+    before: "Output | None" = None  # the command applied over the cycle before the last one (estimators)
 
 
 class Output(NamedTuple):
@@ -126,11 +150,13 @@ class Readout(NamedTuple):
     omega_s: float
     tau_c: float
     tau_s: float
+    inv_tau: float        # estimated mean damping 1/tau [1/s] (the model's, plus d)
+    nco_offset_hz: float  # estimated NCO offset from the resonator, n / 2 pi [Hz]
     f_qs_fl: float  # drift compensation force (0 when off or withheld)
 
 
-def _within(t: float, window: tuple[float, float]) -> bool:
-    return window[0] <= t < window[1]
+def _within(j: int, window: tuple[float, float]) -> bool:
+    return window[0] <= j < window[1]
 
 
 # The hot path builds its NamedTuples with tuple.__new__ (what their generated __new__ does, without the
@@ -148,36 +174,44 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
     theta = raw if s.cycles == 0 else conventions.track_angle(raw, s.theta)
     dphi = conventions.phase_error(v)
     dt = p.dt
-    t = s.cycles * dt - p.startup_s          # time of this sample after the start-up stage
+    k = s.cycles                             # this sample's cycle; the estimators look at cycle [k - 1, k]
     p_hat = s.p_hat if s.p_hat is not None else tuple(p.initial_estimates)
     joint = s.joint
     # the sample in the estimators' form: kept only for the estimators and the improved compensation
     cur = Sample((complex(cx, sx), complex(cy, sy)), E, Q, theta) \
         if p.estimator != "off" or p.compensation == "improved" else None
 
-    # -- estimation over the last cycle [t - dt, t] ------------------------------------------------------
+    # -- estimation over the last cycle [k - 1, k] ----------------------------------------------------
+    last = applied if applied is not None else s.last_out
     if p.estimator != "off":
-        last = applied if applied is not None else s.last_out
-        if s.prev is not None and last is not None and t > 0.0:
-            t_mid = t - 0.5 * dt
-            w = (complex(last.fxc, last.fxs), complex(last.fyc, last.fys))
-            nu = TWO_PI * last.nco_hz
+        # the cycle from sample k - 1 to sample k: half under the command before the last, half under the last
+        before = s.before
+        if s.prev is not None and last is not None and before is not None and k > p.startup_cycles:
+            w_a = (complex(before.fxc, before.fxs), complex(before.fyc, before.fys))
+            w_b = (complex(last.fxc, last.fxs), complex(last.fyc, last.fys))
+            nu_a, nu_b = TWO_PI * before.nco_hz, TWO_PI * last.nco_hz
             if p.estimator == "paper":
-                p_hat = observer.paper_step(p.model, p.observer_gains, p_hat, s.prev, cur, w, nu, dt,
-                                            _within(t_mid, p.omega_window), _within(t_mid, p.tau_window))
-            elif p.estimator == "improved" and _within(t_mid, p.improved_window):
-                joint = observer.joint_step(p.model, joint or LeastSquares.empty(), s.prev, cur, w, nu, dt,
+                w = (0.5 * (w_a[0] + w_b[0]), 0.5 * (w_a[1] + w_b[1]))
+                p_hat = observer.paper_step(p.model, p.observer_gains, p_hat, s.prev, cur, w, 0.5 * (nu_a + nu_b),
+                                            dt, _within(k - 1, p.omega_cycles), _within(k - 1, p.tau_cycles))
+            elif p.estimator == "improved" and _within(k - 1, p.improved_cycles):
+                joint = observer.joint_step(p.model, joint or LeastSquares.empty(), np.array(s.prev.z),
+                                            np.array(cur.z), np.array(w_a), np.array(w_b), nu_a, nu_b, dt,
                                             math.exp(-dt / p.forgetting_s))
-                if joint.samples % JOINT_SOLVE_EVERY == 0 or not _within(t_mid + dt, p.improved_window):
-                    est, _ = observer.joint_solve(joint)
-                    if all(math.isfinite(x) for x in est):
+                if joint.samples % JOINT_SOLVE_EVERY == 0 or k == p.improved_cycles[1]:
+                    est, _ = observer.joint_solve(p.model, joint)
+                    if np.all(np.isfinite(est)):
                         p_hat = tuple(float(x) for x in est)
 
     # -- loops: the PI law of eq. 15, inlined ------------------------------------------------------------
     amp, quad = p.amplitude, p.quadrature
     K_E, tau_E, K_Q, tau_Q = amp.K, amp.tau, quad.K, quad.tau
     i_E, i_Q, i_theta = s.i_E, s.i_Q, s.i_theta
-    e_E, e_Q, e_th = E - p.E_cmd, Q - p.Q_cmd, theta - p.theta_cmd
+    Q_cmd = p.Q_cmd
+    if p.estimator == "improved" and _within(k, p.improved_cycles):
+        # the estimator's excitation (:mod:`.observer`): a slow sine on the quadrature command
+        Q_cmd += p.excitation_Q * math.sin(TWO_PI * (k - p.improved_cycles[0]) * dt / p.excitation_period_s)
+    e_E, e_Q, e_th = E - p.E_cmd, Q - Q_cmd, theta - p.theta_cmd
     if p.startup_gain != 1.0:
         r = p.startup_gain
         if s.cycles < p.startup_cycles:
@@ -191,7 +225,7 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
     f_as = K_E * (e_E + i_E / (2.0 * tau_E))
     i_Q = i_Q + e_Q * dt
     f_qc = -(K_Q * (e_Q + i_Q / (2.0 * tau_Q)))
-    if p.theta_hold and t < p.theta_hold_until_s:
+    if p.theta_hold and k < p.hold_until_cycle:
         i_theta = i_theta + e_th * dt
         f_qs = K_Q * (e_th + i_theta / (2.0 * tau_Q))
     else:
@@ -211,20 +245,23 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
                 f_fl = fl
                 f_qs += fl
         else:
-            # evaluate at mid-cycle, where the command acts on average: z extrapolated half a cycle
+            # evaluate in the middle of this cycle, where its command acts on average: the sample (the mean
+            # over the last cycle, half a cycle old) extrapolated one cycle; the forcer's gain with the NCO
+            # command of this cycle (:mod:`.model`)
+            nu_cmd = TWO_PI * nco_hz
             z = cur.z
             if s.prev is not None:
-                z = (1.5 * z[0] - 0.5 * s.prev.z[0], 1.5 * z[1] - 0.5 * s.prev.z[1])
+                z = (2.0 * z[0] - s.prev.z[0], 2.0 * z[1] - s.prev.z[1])
             if s.cycles == p.compensation_cycle:
                 # switching on: the PI integrators carry what the linearisation now provides; hand it over
                 # bumplessly (the same total command this cycle)
-                ff = compensation.linearising_forces(p.model, z, E, Q, theta, p_hat, 0.0, 0.0)
+                ff = compensation.linearising_forces(p.model, z, E, Q, theta, p_hat, nu_cmd, 0.0, 0.0)
                 if ff is not None:
                     i_E -= 2.0 * tau_E * ff[0] / K_E
                     i_Q += 2.0 * tau_Q * ff[1] / K_Q
                     f_as -= ff[0]
                     f_qc -= ff[1]
-            lin = compensation.linearising_forces(p.model, z, E, Q, theta, p_hat, f_as, f_qc)
+            lin = compensation.linearising_forces(p.model, z, E, Q, theta, p_hat, nu_cmd, f_as, f_qc)
             if lin is None:
                 withheld += 1
             else:
@@ -233,7 +270,9 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
 
     fxc, fxs, fyc, fys = conventions.forces_xy(theta, f_as, f_qc, f_qs)
     out = _new(Output, (fxc, fxs, fyc, fys, nco_hz))
-    state = _new(ControllerState, (i_E, i_Q, i_Li, i_theta, theta, s.cycles + 1, p_hat, joint, cur, out, withheld))
-    wc, ws, tc, ts = p_hat
-    readout = _new(Readout, (E, Q, Li, theta, dphi, -theta / p.angular_gain, wc, ws, tc, ts, f_fl))
+    state = _new(ControllerState, (i_E, i_Q, i_Li, i_theta, theta, s.cycles + 1, p_hat, joint, cur, out, withheld,
+                                   last))
+    wc, ws, tc, ts, d, n = p_hat
+    readout = _new(Readout, (E, Q, Li, theta, dphi, -theta / p.angular_gain, wc, ws, tc, ts, p.model.inv_tau + d,
+                             n / TWO_PI, f_fl))
     return state, out, readout

@@ -41,7 +41,8 @@ class FrameCounts:
     status: int = 0     # E2E-valid status frames
 
 
-TRACE_NAMES = ("t", "E", "Q", "Li", "theta", "dphi", "angle", "omega_c", "omega_s", "tau_c", "tau_s", "f_qs_fl",
+TRACE_NAMES = ("t", "E", "Q", "Li", "theta", "dphi", "angle", "omega_c", "omega_s", "tau_c", "tau_s", "inv_tau",
+               "nco_offset_hz", "f_qs_fl",
                "Fxc", "Fxs", "Fyc", "Fys", "nco_hz")
 
 
@@ -193,8 +194,10 @@ class ControllerNode:
             "codec_clamps": self.contract.total_saturated(),
             "final": None if r is None else {"E": r.E, "Q": r.Q, "Li": r.Li, "theta_deg": math.degrees(r.theta),
                                              "dphi_deg": math.degrees(r.dphi)},
-            "estimates": None if r is None else {"omega_c": r.omega_c, "omega_s": r.omega_s, "tau_c": r.tau_c,
-                                                 "tau_s": r.tau_s},
+            "estimates": None if r is None else {
+                "omega_c": r.omega_c, "omega_s": r.omega_s, "tau_c": r.tau_c, "tau_s": r.tau_s,
+                "damping_offset_per_s": r.inv_tau - self.params.model.inv_tau, "inv_tau": r.inv_tau,
+                "nco_offset_hz": r.nco_offset_hz},
             "compensation_withheld_cycles": self.state.fl_withheld,
             "electronics_status": self.electronics_status,
             "error": self.error,

@@ -9,24 +9,62 @@ for P_omega = [omega_c, omega_s] and P_tau = [tau_c, tau_s] (eq. 9), x = (E, Q, 
     phi_omega = -sqrt(E^2-Q^2) [-K3 sin 2th, K4 cos 2th],  phi_tau = -sqrt(E^2-Q^2) [K1 cos 2th, K2 sin 2th]
                                                                                                (eq. 11)
 and Phi of eq. 12, so that with F of eq. 10 the error dynamics are e' = -L e, L_omega = Q diag(K3, K4),
-L_tau = E diag(K1, K2) (eq. 13).  f is the controller's model (:mod:`.model`, eq. 5 corrected) evaluated
-with the current estimates -- the other parameter pair held at its estimate, which is where the paper's
-steady errors come from (shared/docs/equations.md, note 4).
+L_tau = E diag(K1, K2) (eq. 13).  f is the controller's model (:mod:`.model`: eq. 5 corrected, to second
+order, with the nominal mean damping and frequency) evaluated with the current estimates -- the other
+parameter pair held at its estimate, which is where the paper's steady errors come from
+(shared/docs/equations.md, note 4).
 Discretely, over the cycle [k, k+1] (forcer command u_k held), the update is the exact increment of phi
 plus the midpoint rule for the integral of Phi f:
 
     p_hat_{k+1} = p_hat_k + phi(x_{k+1}) - phi(x_k) - h Phi(x_mid) f(x_mid, u_k, p_hat_k).
 
-Improved mode: joint least squares on the demodulated model
------------------------------------------------------------
-The four imperfection parameters p = [omega_c, omega_s, tau_c, tau_s] enter (M1) linearly.  Each cycle
-gives four real equations (z_{k+1} - z_k)/h - known(z_mid, u_k) = H(z_mid) p; they are accumulated with
-exponential forgetting (time constant ``forgetting_s``) and solved.  Unlike the paper's observers this
-uses all four equations -- in slow variables, the dphi row too, i.e. the PLL's NCO command, which is what
-separates omega_c from tau_s at a held pattern angle -- and estimates both pairs jointly, so no pair's
-error leaks into the other (the paper's steady errors, note 4 of shared/docs/equations.md).  The
-regressor has full rank at any held theta and any Q, Q = 0 included.  It assumes, like the paper's
-observers, the nominal mean frequency and damping of the model and a gyro at rest.
+Improved mode: joint least squares on the second-order model, with the mean damping and frequency
+------------------------------------------------------------------------------------------------------
+What a real gyro leaves unknown is more than the four imperfections: its Q-factor is known to tens of
+percent (and drifts with temperature), its mean frequency against the NCO to a fraction of the PLL's pull-in
+range.  The estimator identifies est = (omega_c, omega_s, tau_c, tau_s, d, n) of :mod:`.model`: d the mean
+damping's offset from the model's 1/tau, n the NCO's offset from the resonator.  (M2) is linear in the
+nine coefficients theta (M3).  A pickoff is the demodulated mean over the cycle before it (docs/firmware.md,
+section 3), so from sample k to sample k+1 the resonator ran the second half of cycle k-1 under u_{k-1} and
+the first half of cycle k under u_k, and its displacement envelope stepped by (u_k - u_{k-1})/(4 omega^2)
+between them (the response to a changing force, hrg_emulator.gyro).  For the means, exactly,
+(zbar_{k+1} - zbar_k)/h is z' averaged with a triangle over [k-1, k+1], i.e. half the weight on each
+command; with the midpoint rule for z each interval gives four real equations (real and imaginary parts of
+both axes)
+
+    y_k = (z_{k+1} - z_k)/h - known(z_mid, u_mid, nu_mid) - (u_k - u_{k-1}) / (4 omega^2 h) = X_k theta,
+    X_k = columns(z_mid, u_mid),  u_mid = (u_{k-1} + u_k)/2,  nu_mid = (nu_{k-1} + nu_k)/2              (E1)
+
+(the step term: 3e-7 1/s of z' while the excitation moves the forces, which biased tau_s by 3e-4 on the
+carrier model; the half-weights: without them tau_c is 1.4 % off there).
+
+accumulated with exponential forgetting (factor f per cycle) into normal equations A theta = b,
+A = f A + X^T X, b = f b + X^T y.  The six free coefficients solve
+
+    A_66 theta_6 = b_6 - A_6p theta_p(theta_6)                                                     (E2)
+
+with theta_p = (r, d tau_c, d tau_s) the products (M3), by fixed-point iteration from theta_p = 0 (they
+are ~1e-4 of the rest: SOLVE_ITERATIONS = 3 steps leave ~1e-12 relative); n = theta_5 - c(est).
+
+Identifiability.  In the slow variables (:mod:`.model`; eq. 5 corrected) d enters E' as -2 E d beside
+-(tau_c cos 2th + tau_s sin 2th) sqrt(E^2-Q^2), and Q' as -2 Q d beside (-omega_c sin 2th + omega_s cos 2th)
+sqrt(E^2-Q^2); n enters dphi' beside (omega_c cos 2th + omega_s sin 2th) E / (2 sqrt).  At one held
+(theta, Q) the four rows give four combinations of six unknowns: the damping along the pattern and the
+frequency of the pattern, not their parts.  What separates them is Q: -2 Q d grows with Q where the split's
+quadrature drive does not, and theta' = (...)E/(2 sqrt) + (omega_c cos 2th + omega_s sin 2th) Q/(2 sqrt)
+gives the frequency along the pattern from its Q-slope, which leaves n in dphi'.  So while it estimates,
+the controller moves the quadrature command, Q_cmd + excitation_Q sin(2 pi t / excitation_period_s): a slow
+sine the quadrature loop follows (its closed-loop time constants are 1.1 s and 2.3 s at Table 1, the period
+20 s), with the pattern angle held.  (Moving the pattern instead would separate them too, but the split's
+quadrature drive turns with it at 2 theta' and the Table-1 quadrature loop cannot follow: a 45 deg turn
+in 20 s leaves Q off by ~0.3, more than E.)  Then the six have full rank at any held theta and any Q_cmd,
+0 included; the four imperfections no longer absorb the mean damping and frequency (the first-order
+estimator's tau_c is 8145 % off at Q-factor 2e4 against the model's 1e5, issue 13), and the second-order
+terms (the frequency pull, the apparent rate r, the forcer's (W - iD)/(4 omega)) no longer bias tau_s by
+0.5 % and tau_c by 0.13 % (the carrier model).  It assumes a gyro at rest during estimation.
+
+Every function of the improved estimator is elementwise numpy: z, w of shape (..., 2), normal equations of
+shape (..., 9, 9): a batch of gyros steps as one.
 """
 
 from __future__ import annotations
@@ -38,9 +76,6 @@ import numpy as np
 
 from . import model
 from .model import ModelParams
-
-N_JOINT = 4  # omega_c, omega_s, tau_c, tau_s
-
 
 class ObserverGains(NamedTuple):
     K1: float = 1e4   # Table 1
@@ -89,16 +124,16 @@ def Phi_tau(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[tuple[f
 
 
 def slow_model(m: ModelParams, z, w, nu: float, p) -> tuple[float, float, float, float]:
-    """f(x, u, p) of eq. 7: (E', Q', theta', dphi') of the model with parameters p (4)."""
-    kz = model.known_rate(m, z, w, nu)
-    iz = model.imperfection_rate(z, p)
-    return model.slow_rates(z, (kz[0] + iz[0], kz[1] + iz[1]))
+    """f(x, u, p) of eq. 7: (E', Q', theta', dphi') of the model (M2) with the imperfections p (4) and the
+    nominal mean damping and frequency (d = n = 0), as the paper's observers assume."""
+    zd = model.rate(m, z[0], z[1], w[0], w[1], nu, (p[0], p[1], p[2], p[3], 0.0, 0.0))
+    return model.slow_rates(z, (complex(zd[0]), complex(zd[1])))
 
 
-def paper_step(m: ModelParams, g: ObserverGains, p_hat: tuple[float, float, float, float], prev: Sample,
-               cur: Sample, w, nu: float, h: float, omega_on: bool, tau_on: bool
-               ) -> tuple[float, float, float, float]:
-    """New (omega_c, omega_s, tau_c, tau_s) estimate over the cycle from ``prev`` to ``cur`` (command w, nu)."""
+def paper_step(m: ModelParams, g: ObserverGains, p_hat: tuple[float, ...], prev: Sample, cur: Sample, w,
+               nu: float, h: float, omega_on: bool, tau_on: bool) -> tuple[float, ...]:
+    """New estimate over the cycle from ``prev`` to ``cur`` (command w, nu): p_hat = (omega_c, omega_s, tau_c,
+    tau_s, d, n), of which the paper's observers move the first four."""
     if not (omega_on or tau_on):
         return p_hat
     zm = ((prev.z[0] + cur.z[0]) * 0.5, (prev.z[1] + cur.z[1]) * 0.5)
@@ -106,7 +141,7 @@ def paper_step(m: ModelParams, g: ObserverGains, p_hat: tuple[float, float, floa
     if _root(Em, Qm) <= 0.0:
         return p_hat
     f = slow_model(m, zm, w, nu, p_hat)
-    wc, ws, tc, ts = p_hat
+    wc, ws, tc, ts = p_hat[:4]
     if omega_on:
         a1, b1 = phi_omega(g, cur.E, cur.Q, cur.theta)
         a0, b0 = phi_omega(g, prev.E, prev.Q, prev.theta)
@@ -117,57 +152,64 @@ def paper_step(m: ModelParams, g: ObserverGains, p_hat: tuple[float, float, floa
         a0, b0 = phi_tau(g, prev.E, prev.Q, prev.theta)
         d0, d1 = (_dot(row, f) for row in Phi_tau(g, Em, Qm, thm))
         tc, ts = tc + (a1 - a0) - h * d0, ts + (b1 - b0) - h * d1
-    return wc, ws, tc, ts
+    return (wc, ws, tc, ts, *p_hat[4:])
 
 
 def _dot(a, b) -> float:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
 
 
-class LeastSquares(NamedTuple):
-    """Exponentially weighted normal equations A p = b of the joint estimator (A as 16 floats, row-major)."""
+SOLVE_ITERATIONS = 3   # fixed-point steps of (E2)
+MAX_CONDITION = 1e12   # of A_66: beyond it the estimate is not defined by the data (NaN)
 
-    A: tuple[float, ...]
-    b: tuple[float, ...]
+
+class LeastSquares(NamedTuple):
+    """Exponentially weighted normal equations A theta = b of (E1): A (..., 9, 9), b (..., 9)."""
+
+    A: np.ndarray
+    b: np.ndarray
     samples: int = 0
 
     @classmethod
-    def empty(cls) -> "LeastSquares":
-        return cls((0.0,) * (N_JOINT * N_JOINT), (0.0,) * N_JOINT, 0)
+    def empty(cls, shape: tuple[int, ...] = ()) -> "LeastSquares":
+        return cls(np.zeros((*shape, model.N_COLUMNS, model.N_COLUMNS)), np.zeros((*shape, model.N_COLUMNS)), 0)
 
 
-def joint_step(m: ModelParams, ls: LeastSquares, prev: Sample, cur: Sample, w, nu: float, h: float,
-               forget: float) -> LeastSquares:
-    """Accumulate one cycle's four real equations y = H p with forgetting factor ``forget``.
-
-    The rows are the real and imaginary parts of the two complex equations
-    (z_{k+1} - z_k)/h - known(z_mid, u_k) = sum_j c_j(z_mid) p_j, so (H^T H)_ij = Re(c_i . conj c_j)
-    and (H^T y)_i = Re(y . conj c_i), summed over the two axes."""
-    zm = ((prev.z[0] + cur.z[0]) * 0.5, (prev.z[1] + cur.z[1]) * 0.5)
-    kz = model.known_rate(m, zm, w, nu)
-    y0 = (cur.z[0] - prev.z[0]) / h - kz[0]
-    y1 = (cur.z[1] - prev.z[1]) / h - kz[1]
-    cols = model.regressor_columns(zm)
-    A = [forget * a for a in ls.A]
-    b = [forget * x for x in ls.b]
-    for i, ci in enumerate(cols):
-        ci0, ci1 = ci[0].conjugate(), ci[1].conjugate()
-        b[i] += (y0 * ci0 + y1 * ci1).real
-        for j in range(i, N_JOINT):
-            cj = cols[j]
-            v = (cj[0] * ci0 + cj[1] * ci1).real
-            A[i * N_JOINT + j] += v
-            if j != i:
-                A[j * N_JOINT + i] += v
-    return LeastSquares(tuple(A), tuple(b), ls.samples + 1)
+def regression(m: ModelParams, z0: np.ndarray, z1: np.ndarray, w_a: np.ndarray, w_b: np.ndarray, nu_a, nu_b,
+               h: float) -> tuple[np.ndarray, np.ndarray]:
+    """(X, y) of (E1) from pickoff z0 to the next, z1 (complex, (..., 2)), the commands w_a then w_b ((..., 2))
+    with NCO commands nu_a, nu_b [rad/s]: X real (..., 4, 9), y real (..., 4) (rows: real x, real y,
+    imaginary x, imaginary y)."""
+    zm = 0.5 * (z0 + z1)
+    w = 0.5 * (w_a + w_b)
+    zx, zy, wx, wy = zm[..., 0], zm[..., 1], w[..., 0], w[..., 1]
+    kx, ky = model.known(m, zx, zy, wx, wy, 0.5 * (nu_a + nu_b))
+    step = (w_b - w_a) / (4.0 * m.omega * m.omega * h)
+    yc = np.stack(((z1[..., 0] - z0[..., 0]) / h - kx - step[..., 0], (z1[..., 1] - z0[..., 1]) / h - ky - step[..., 1]),
+                  -1)
+    xc = model.columns(m, zx, zy, wx, wy)
+    return np.concatenate((xc.real, xc.imag), -2), np.concatenate((yc.real, yc.imag), -1)
 
 
-def joint_solve(ls: LeastSquares) -> tuple[np.ndarray, float]:
-    """Least-squares estimate of the four parameters and the condition number of the normal equations."""
-    if ls.samples == 0:
-        return np.zeros(N_JOINT), math.inf
-    A = np.array(ls.A).reshape(N_JOINT, N_JOINT)
-    cond = float(np.linalg.cond(A))
-    if not math.isfinite(cond) or cond > 1e14:
-        return np.full(N_JOINT, math.nan), cond
-    return np.linalg.solve(A, np.array(ls.b)), cond
+def joint_step(m: ModelParams, ls: LeastSquares, z0: np.ndarray, z1: np.ndarray, w_a: np.ndarray, w_b: np.ndarray,
+               nu_a, nu_b, h: float, forget: float) -> LeastSquares:
+    """Accumulate one interval's equations (E1) (:func:`regression`) with forgetting factor ``forget``."""
+    X, y = regression(m, z0, z1, w_a, w_b, nu_a, nu_b, h)
+    Xt = np.swapaxes(X, -1, -2)
+    return LeastSquares(forget * ls.A + Xt @ X, forget * ls.b + (Xt @ y[..., None])[..., 0], ls.samples + 1)
+
+
+def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, np.ndarray]:
+    """The estimate est = (omega_c, omega_s, tau_c, tau_s, d, n) of (E2), (..., 6), and the condition
+    number of A_66; NaN where the data do not define it (condition above MAX_CONDITION)."""
+    A6, Ap, b6 = ls.A[..., :6, :6], ls.A[..., :6, 6:], ls.b[..., :6]
+    cond = np.linalg.cond(A6)
+    try:
+        theta_p = np.zeros(b6.shape[:-1] + (model.N_COLUMNS - model.N_EST,))
+        for _ in range(SOLVE_ITERATIONS):
+            t6 = np.linalg.solve(A6, (b6 - (Ap @ theta_p[..., None])[..., 0])[..., None])[..., 0]
+            est = np.concatenate((t6[..., :5], (t6[..., 5] - model.pull(m, np.moveaxis(t6, -1, 0)))[..., None]), -1)
+            theta_p = np.stack(model.coefficients(m, np.moveaxis(est, -1, 0))[6:], -1)
+    except np.linalg.LinAlgError:  # exactly singular (no data yet)
+        return np.full(b6.shape, np.nan), cond
+    return np.where((cond < MAX_CONDITION)[..., None], est, np.nan), cond

@@ -1,6 +1,6 @@
 """Carrier-resolved gyro: eq. 3 of Pi & Bang (2013) at the carrier, behind sampled electronics.
 
-Where :mod:`.gyro` steps the averaged model (A1) and reads the demodulated amplitudes off its state, this
+Where :mod:`.gyro` steps the averaged model (A2) and reads the demodulated amplitudes off its state, this
 model keeps the two modal displacements and velocities s = (x, y, x', y') of eq. 3 and lets the
 electronics do what real ones do, at an ADC/DAC rate f_s = N x the control rate:
 
@@ -8,18 +8,23 @@ electronics do what real ones do, at an ADC/DAC rate f_s = N x the control rate:
   over each cycle, continuous across cycles (a phase accumulator), kept mod 2 pi in the state.
 - **Forcer DAC**: sample j of a cycle holds fx = Fxc cos(phi) + Fxs sin(phi) (fy alike) over
   T_s = 1/f_s (zero-order hold).  The samples are computed at the NCO phase of the middle of the hold,
-  which cancels the hold's half-sample lag, and scaled by the inverse of its gain at the nominal NCO
-  frequency, x / sin(x) with x = omega_nominal T_s / 2 (1.0055 at 17 samples per period): the forcer
-  chain is calibrated to unit gain, as a real one is, so a commanded amplitude means what it means in (A1).
-- **Pickoff ADC**: x and y sampled at the end of each hold (N samples per cycle, the last one at the
-  cycle boundary), optionally quantised to ``adc_lsb``.
+  which cancels the hold's half-sample lag, and scaled by the inverse of its gain at the cycle's NCO
+  frequency, x / sin(x) with x = omega_ref T_s / 2 (1.0055 at 17 samples per period): the forcer chain is
+  calibrated to unit gain, as a real one is, so a commanded amplitude means what it means in (A2).  (At the
+  nominal frequency alone the gain would be off by (x^2/3) nu/omega, 7e-7 where the PLL holds the NCO
+  half a 1 Hz split below it: 0.045 deg/h of the 0.31 rad/s a compensation cancels at Q = 0.01.)
+- **Pickoff ADC**: x and y sampled in the middle of each hold (N samples per cycle, symmetric about the
+  cycle's midpoint, at the NCO phases the DAC's samples are computed at), optionally quantised to
+  ``adc_lsb``.
 - **Demodulator**: over each cycle, the least-squares fit of x_j = Cx cos(phi_j) + Sx sin(phi_j) (y alike)
   to the cycle's N samples (a one-cycle sine-fit FIR).  It rejects the 2 phi mixing product exactly for
   any NCO frequency, where a plain mix-and-average over a non-integer number of carrier periods leaves a
   ripple of up to 1 / (omega h) (4 % at 2 kHz).  What it reports at the start of cycle k is the fit over
-  cycle k-1: the amplitudes at mid-cycle, i.e. half a cycle of latency that the averaged model does not
-  have.  Demodulator gain, noise and quantisation (:func:`.electronics.pickoff`) act on its output, as in
-  the averaged model.
+  cycle k-1: the amplitudes at mid-cycle (the samples are symmetric about it), the cycle's mean to
+  O((M h)^2) -- half a cycle of latency, as the averaged model's pickoff has (:mod:`.gyro`).  (Samples at the
+  ends of the holds would put the fit Ts/2 later: 0.8 % of the latency at 64 samples a cycle, which moves an
+  estimator's tau_c by 2e-4.)  Demodulator gain, noise and quantisation (:func:`.electronics.pickoff`) act
+  on its output, as in the averaged model.
 
 The resonator is stepped exactly: within a cycle the input rate Omega is held (its mid-cycle value, as in
 :mod:`.gyro`) and the DAC holds each sample, so eq. 3 is linear time-invariant between samples and
@@ -74,9 +79,10 @@ def resonator_matrix(p: PlantParams, rate: float) -> np.ndarray:
 def cycle_map(p: PlantParams, rate: float, ts: float, n: int) -> np.ndarray:
     """The exact linear map of one cycle of ``n`` holds of ``ts`` seconds at input rate ``rate`` [rad/s].
 
-    Returns M of shape (2n + 4, 4 + 2n):  [x_1..x_n, y_1..y_n, s_n] = M [s_0, fx_0..fx_{n-1}, fy_0..fy_{n-1}],
-    x_j, y_j the displacements at the end of hold j-1, s_n the state at the end of the cycle.
-    With Phi = exp(A ts), Gamma = int_0^ts exp(A r) dr B:  s_j = Phi^j s_0 + sum_{i<j} Phi^{j-1-i} Gamma u_i.
+    Returns M of shape (2n + 4, 4 + 2n):  [x_0..x_{n-1}, y_0..y_{n-1}, s_n] = M [s_0, fx_0..fx_{n-1}, fy_0..fy_{n-1}],
+    x_j, y_j the displacements in the middle of hold j, s_n the state at the end of the cycle.
+    With Phi = exp(A ts), Gamma = int_0^ts exp(A r) dr B (and Phi_h, Gamma_h the same over ts/2):
+    s_j = Phi^j s_0 + sum_{i<j} Phi^{j-1-i} Gamma u_i, and the mid-hold state Phi_h s_j + Gamma_h u_j.
     """
     aug = np.zeros((6, 6))
     aug[:4, :4] = resonator_matrix(p, rate)
@@ -84,8 +90,11 @@ def cycle_map(p: PlantParams, rate: float, ts: float, n: int) -> np.ndarray:
     # expm of the balanced matrix D^-1 aug D, D = diag(1, 1, omega, omega, omega^2, omega^2) (entries ~omega
     # instead of omega^2: ~10 fewer squarings, ~10x faster), then exp(aug ts) = D exp(D^-1 aug D ts) D^-1
     d = np.array([1.0, 1.0, p.omega, p.omega, p.omega ** 2, p.omega ** 2])
-    ex = scipy.linalg.expm((aug * d[None, :] / d[:, None]) * ts) * d[:, None] / d[None, :]
+    balanced = aug * d[None, :] / d[:, None]
+    ex = scipy.linalg.expm(balanced * ts) * d[:, None] / d[None, :]
+    half = scipy.linalg.expm(balanced * (ts / 2)) * d[:, None] / d[None, :]
     phi, gamma = ex[:4, :4], ex[:4, 4:]
+    phi_h, gamma_h = half[:4, :4], half[:4, 4:]
     powers = np.empty((n + 1, 4, 4))  # Phi^0 .. Phi^n, by doubling
     powers[0] = np.eye(4)
     powers[1] = phi
@@ -95,11 +104,14 @@ def cycle_map(p: PlantParams, rate: float, ts: float, n: int) -> np.ndarray:
         powers[filled:filled + cnt] = (powers[filled - 1] @ phi) @ powers[:cnt]
         filled += cnt
     markov = powers[:n] @ gamma  # Phi^m Gamma, m = 0 .. n-1: the response to one held sample, m holds later
+    # at mid-hold: Gamma_h for the sample being held, Phi_h Phi^(m-1) Gamma for one held m >= 1 holds before
+    sampled = np.concatenate((gamma_h[None], phi_h @ markov[:n - 1]))
+    mid = phi_h @ powers[:n]  # Phi_h Phi^j: the initial state seen in the middle of hold j
     m = np.zeros((2 * n + 4, 4 + 2 * n))
     for row, axis in ((0, 0), (n, 1)):  # x rows, y rows
-        m[row:row + n, :4] = powers[1:, axis, :]
+        m[row:row + n, :4] = mid[:, axis, :]
         for col, inp in ((4, 0), (4 + n, 1)):
-            m[row:row + n, col:col + n] = _lower_toeplitz(markov[:, axis, inp])
+            m[row:row + n, col:col + n] = _lower_toeplitz(sampled[:, axis, inp])
     m[2 * n:, :4] = powers[n]
     m[2 * n:, 4:4 + n] = markov[::-1, :, 0].T
     m[2 * n:, 4 + n:] = markov[::-1, :, 1].T
@@ -159,14 +171,13 @@ class CarrierGyroEmulator:
         self.rate = rate or RateProfile()
         self.adc_lsb = adc_lsb
         self.rng = np.random.default_rng(seed) if elec.pickoff_noise_rms > 0 else None
-        x = math.pi * elec.nco_nominal_hz * ts  # half the NCO phase advance per hold, at nominal
-        self.dac_gain = x / math.sin(x)
-        # times within a cycle of the DAC samples (mid-hold) and of the ADC samples (end of hold)
-        self._times = ts * np.concatenate((np.arange(n) + 0.5, np.arange(1, n + 1)))
+        self.dac_calibrated = True  # the DAC's hold gain divided out (at each cycle's NCO frequency)
+        # times within a cycle of the DAC samples and of the ADC samples: both mid-hold
+        self._times = ts * (np.arange(n) + 0.5)
         self._maps: OrderedDict[float, np.ndarray] = OrderedDict()
         self._v = np.empty(4 + 2 * n)  # input vector of the cycle map (s_0, fx, fy), reused
         self._v_forces = self._v[4:].reshape(2, n)
-        self._trig = np.empty((3, 2 * n))  # cos, sin and phase of the NCO at self._times
+        self._trig = np.empty((3, n))  # cos, sin and phase of the NCO at self._times
 
     def _map(self, i: int) -> np.ndarray:
         """The exact cycle map at the grid rate i * RATE_GRID_RAD_S (cached)."""
@@ -213,16 +224,17 @@ class CarrierGyroEmulator:
         trig[2] += st.phase
         np.cos(trig[2], out=trig[0])
         np.sin(trig[2], out=trig[1])
-        g = self.dac_gain
+        x = 0.5 * wr * self.ts  # half the NCO phase advance per hold
+        g = x / math.sin(x) if self.dac_calibrated else 1.0
         dac = np.array(((g * w[0].real, g * w[0].imag), (g * w[1].real, g * w[1].imag)))
         v = self._v
         v[:4] = st.s
-        np.matmul(dac, trig[:2, :n], out=self._v_forces)  # (fx, fy) at mid-hold phases: the DAC samples
+        np.matmul(dac, trig[:2], out=self._v_forces)  # (fx, fy) at mid-hold phases: the DAC samples
         out = self.apply_map(rate, v)
-        samples = out[:2 * n].reshape(2, n)  # x_1..x_n, y_1..y_n: the ADC samples
+        samples = out[:2 * n].reshape(2, n)  # x_0..x_{n-1}, y_0..y_{n-1}: the ADC samples, mid-hold
         if self.adc_lsb > 0.0:
             samples = np.round(samples / self.adc_lsb) * self.adc_lsb
-        demod = sine_fit(samples, trig[:2, n:])
+        demod = sine_fit(samples, trig[:2])
         s = tuple(out[2 * n:].tolist())
         phase = math.fmod(st.phase + wr * self.cycle_s, electronics.TWO_PI)
         return CarrierState(osculating(s, phase, wr), st.cycle + 1, st.angle + rate * self.cycle_s, s, phase,

@@ -2,7 +2,8 @@
 
 - NCO: runs at nco_nominal_hz + the controller's NcoFreqOffset [Hz]; its detuning from the resonator's
   mean frequency, nu = 2 pi f_ref - omega [rad/s], is what moves the demodulation frame (plant (A1)).
-- Pickoff: the demodulated amplitudes (Cx, Sx, Cy, Sy) times a gain, plus white noise, quantised.
+- Pickoff: the demodulated amplitudes (Cx, Sx, Cy, Sy) times a gain, plus white noise, quantised (the
+  demodulation itself, the mean over the last cycle: :mod:`.gyro`, :mod:`.carrier`).
 - Forcer: the commanded amplitudes (Fxc, Fxs, Fyc, Fys), each saturated at +-force_limit.
 """
 

@@ -3,6 +3,15 @@
 A pure core: :meth:`GyroEmulator.sense` maps a state to the pickoff signals and :meth:`GyroEmulator.advance`
 maps (state, forcer command) to the next state, one control cycle later.  No I/O, no clock: the bus
 adapter (:mod:`.node`) decides when to call them, in lock-step or real time.
+
+What the pickoff reports is what a demodulator delivers (and :mod:`.carrier`'s does): the amplitudes over
+the last cycle, their mean, i.e. half a cycle old (docs/firmware.md, section 3); the first pickoff, before
+any cycle was demodulated, the initial state.  The plant's state z is the envelope of the displacements at
+the cycle boundary.  When the command changes, z steps by (w_new - w_old) / (4 omega^2): with z' = M z + G w
+of (A2)-(A3), the slow solution of (B1) under a varying w has z' = M z + G w - G^2 w', and -G^2 = 1/(4 omega^2)
+to leading order (substitute into (B1); the carrier model shows it as the mean over the switching phases
+of the step its displacement envelope takes).  It is 3e-6 of the amplitude per 1e4 of force, and while an
+estimator moves the forces it is 3e-7 1/s of z' that would bias tau_s by 3e-4 (issue 13).
 """
 
 from __future__ import annotations
@@ -34,9 +43,11 @@ SAFE_COMMAND = Command()  # forcers off, NCO at nominal
 class GyroState(NamedTuple):
     """Immutable (a NamedTuple: built every cycle, ~3x cheaper than a frozen dataclass)."""
 
-    z: tuple[complex, complex]   # plant state (A1): (Cx + i Sx, Cy + i Sy)
+    z: tuple[complex, complex]   # plant state (A2) at the cycle start: (Cx + i Sx, Cy + i Sy)
     cycle: int                   # control cycles done
     angle: float = 0.0  # input angle, the integral of the input rate [rad]
+    w: tuple[complex, complex] = (0j, 0j)  # forcer amplitudes applied over the last cycle
+    demod: tuple[complex, complex] | None = None  # mean of z over the last cycle (None: z, no cycle yet)
 
 
 class RateProfile:
@@ -62,6 +73,7 @@ class GyroEmulator:
         self.cycle_s = cycle_s
         self.rate = rate or RateProfile()  # input rate Omega(t) [rad/s]
         self.propagator = Propagator(plant, cycle_s)
+        self.step_gain = 0.25 / (plant.omega * plant.omega)  # the step of z per step of w, 1/(4 omega^2)
         self.rng = np.random.default_rng(seed) if elec.pickoff_noise_rms > 0 else None
 
     def initial_state(self, E: float, Q: float, theta: float, dphi: float) -> GyroState:
@@ -69,8 +81,8 @@ class GyroEmulator:
         return GyroState((complex(z[0]), complex(z[1])), 0)
 
     def sense(self, s: GyroState) -> tuple[float, float, float, float]:
-        """Pickoff (Cx, Sx, Cy, Sy) at the start of cycle ``s.cycle``."""
-        return electronics.pickoff(self.elec, s.z, self.rng)
+        """Pickoff (Cx, Sx, Cy, Sy) at the start of cycle ``s.cycle``: the mean over the cycle before."""
+        return electronics.pickoff(self.elec, s.z if s.demod is None else s.demod, self.rng)
 
     def advance(self, s: GyroState, cmd: Command) -> tuple[GyroState, bool]:
         """State one cycle later with ``cmd`` held over the cycle; and whether the forcers saturated."""
@@ -78,8 +90,10 @@ class GyroEmulator:
         nu = electronics.detuning(self.elec, self.plant.omega, cmd.nco_hz)
         # Omega at mid-cycle, held over the cycle: exact for the input angle of a piecewise-linear profile
         rate = self.rate((s.cycle + 0.5) * self.cycle_s)
-        z = self.propagator.step2(s.z[0], s.z[1], w[0], w[1], nu, rate)
-        return GyroState(z, s.cycle + 1, s.angle + rate * self.cycle_s), saturated
+        k = self.step_gain
+        z0, z1, m0, m1 = self.propagator.step_mean2(s.z[0] + k * (w[0] - s.w[0]), s.z[1] + k * (w[1] - s.w[1]),
+                                                    w[0], w[1], nu, rate)
+        return GyroState((z0, z1), s.cycle + 1, s.angle + rate * self.cycle_s, w, (m0, m1)), saturated
 
     def perturbed(self, s: GyroState, dE: float, dQ: float, dtheta: float, dphi: float) -> GyroState:
         """The state with its slow variables stepped by dE, dQ, dtheta, dphi [rad] (fault ``perturb``)."""
@@ -91,7 +105,7 @@ class GyroEmulator:
         E = max(v.E + dE, 0.0)
         Q = max(min(v.Q + dQ, E), -E)
         z = sign * state_from_slow(E, Q, th + dtheta, dp + dphi)
-        return GyroState((complex(z[0]), complex(z[1])), s.cycle, s.angle)
+        return s._replace(z=(complex(z[0]), complex(z[1])))
 
     def time(self, s: GyroState) -> float:
         return s.cycle * self.cycle_s

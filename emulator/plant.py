@@ -233,6 +233,14 @@ class Propagator:
     def step2(self, z0: complex, z1: complex, w0: complex, w1: complex, nu: float, rate: float = 0.0
               ) -> tuple[complex, complex]:
         """:meth:`step` on scalars: z = (z0, z1), w = (w0, w1); returns the new (z0, z1)."""
+        return self.step_mean2(z0, z1, w0, w1, nu, rate)[:2]
+
+    def step_mean2(self, z0: complex, z1: complex, w0: complex, w1: complex, nu: float, rate: float = 0.0
+                   ) -> tuple[complex, complex, complex, complex]:
+        """:meth:`step2` and the mean of z over the cycle: (z0, z1) at its end, then (mean0, mean1).
+
+        The mean is (1/h) int_0^h z dt = phi1(M h) z(0) + h phi2(M h) g, phi2(x) = (expm1(x)/x - 1)/x: what a
+        demodulator averaging over the cycle delivers (:mod:`.gyro`)."""
         if rate != self._rate:
             self._prepare(rate)
         p00, p01, p10, p11 = self._p
@@ -243,12 +251,15 @@ class Propagator:
         h = self.h
         sc = self._scalars
         if sc is None:
-            aug = np.zeros((3, 3), complex)
-            aug[:2, :2] = self._m0 + 1j * nu * np.eye(2)
-            aug[:2, 2] = (g0, g1)
-            ex = scipy.linalg.expm(aug * h)
-            out = ex[:2, :2] @ np.array([z0, z1]) + ex[:2, 2]
-            return complex(out[0]), complex(out[1])
+            # [[M h, g h, 0], [0, 0, 0]] and its phi1 through the block exponential [[X, I], [0, 0]]
+            aug = np.zeros((6, 6), complex)
+            aug[:2, :2] = (self._m0 + 1j * nu * np.eye(2)) * h
+            aug[:2, 2] = (g0 * h, g1 * h)
+            aug[:3, 3:] = np.eye(3)
+            ex = scipy.linalg.expm(aug)
+            y0 = np.array([z0, z1, 1.0])
+            out, mean = ex[:3, :3] @ y0, ex[:3, 3:] @ y0
+            return complex(out[0]), complex(out[1]), complex(mean[0]), complex(mean[1])
         l0, l1, v00, v01, v10, v11, i00, i01, i10, i11 = sc
         inu = 1j * nu
         x0 = (l0 + inu) * h
@@ -265,9 +276,26 @@ class Propagator:
             p1 = complex(math.expm1(re) * co - 2 * a * a, r * si) / x1 if abs(x1) > 1e-300 else 1 + 0j
         except (OverflowError, ValueError):  # non-finite or huge exponents
             e0, e1, p0, p1 = _exp(x0), _exp(x1), _phi1_scalar(x0), _phi1_scalar(x1)
-        m0 = e0 * (i00 * z0 + i01 * z1) + h * p0 * (i00 * g0 + i01 * g1)
-        m1 = e1 * (i10 * z0 + i11 * z1) + h * p1 * (i10 * g0 + i11 * g1)
-        return v00 * m0 + v01 * m1, v10 * m0 + v11 * m1
+        q0, q1 = _phi2(x0, p0), _phi2(x1, p1)
+        a0, a1 = i00 * z0 + i01 * z1, i10 * z0 + i11 * z1  # modal coordinates of z(0) and of g
+        b0, b1 = i00 * g0 + i01 * g1, i10 * g0 + i11 * g1
+        m0 = e0 * a0 + h * p0 * b0
+        m1 = e1 * a1 + h * p1 * b1
+        n0 = p0 * a0 + h * q0 * b0
+        n1 = p1 * a1 + h * q1 * b1
+        return v00 * m0 + v01 * m1, v10 * m0 + v11 * m1, v00 * n0 + v01 * n1, v10 * n0 + v11 * n1
+
+
+# Below this |x| phi2 is taken from its series (error < x^4/720 < 2e-15); above, (phi1 - 1)/x loses at most
+# eps/|x| ~ 2e-13 to cancellation.
+PHI2_SERIES_BELOW = 1e-3
+
+
+def _phi2(x: complex, phi1: complex) -> complex:
+    """(expm1(x)/x - 1)/x = 1/2 + x/6 + x^2/24 + ..., given phi1(x) = expm1(x)/x."""
+    if abs(x) < PHI2_SERIES_BELOW:
+        return 0.5 + x * (1.0 / 6.0 + x * (1.0 / 24.0 + x / 120.0))
+    return (phi1 - 1.0) / x
 
 
 def _exp(x: complex) -> complex:

@@ -106,7 +106,8 @@ def run_direct(flat: dict, every: int = 20):
             ctl_rows.append((k * params.dt, *ro))
             emu_rows.append((k * params.dt, v.E, v.Q, prev_th, state.angle))
         state, _ = gyro.advance(state, Command(*applied))
-    names = ("t", "E", "Q", "Li", "theta", "dphi", "angle", "omega_c", "omega_s", "tau_c", "tau_s", "f_qs_fl")
+    names = ("t", "E", "Q", "Li", "theta", "dphi", "angle", "omega_c", "omega_s", "tau_c", "tau_s", "inv_tau",
+             "nco_offset_hz", "f_qs_fl")
     c = np.array(ctl_rows)
     e = np.array(emu_rows)
     return ({nm: c[:, i] for i, nm in enumerate(names)},

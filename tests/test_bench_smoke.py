@@ -151,9 +151,11 @@ def test_non_finite_is_still_refused_on_the_fast_path():
 
 
 def _numpy_step(prop, z, w, nu):
-    """The numpy expression Propagator.step used before step2 (modal branch)."""
+    """The numpy expression Propagator.step used before step2 (modal branch), with the forcer of (A3)."""
     lam, vec, inv = prop._modal
-    g = (0.5j / prop.params.omega) * np.asarray(w, complex)
+    w = np.asarray(w, complex)
+    om = prop.params.omega
+    g = (0.5j / om) * ((1 - nu / (2 * om)) * w + np.array(prop._p).reshape(2, 2) @ w)
     x = (lam + 1j * nu) * prop.h
     phi1 = np.expm1(x) / x
     return vec @ (np.exp(x) * (inv @ z) + prop.h * phi1 * (inv @ g))
@@ -187,7 +189,7 @@ def test_scalar_plant_step_on_the_expm_fallback():
     assert prop._scalars is None
     aug = np.zeros((3, 3), complex)
     aug[:2, :2] = plant.generator(p, p.tau_c / 2) + 0.7j * np.eye(2)
-    aug[:2, 2] = 0.5j / p.omega * np.array(w)
+    aug[:2, 2] = 0.5j / p.omega * ((1 - 0.7 / (2 * p.omega)) * np.array(w) + plant.forcing(p, p.tau_c / 2) @ w)
     ex = scipy.linalg.expm(aug * 1e-3)
     assert np.allclose(got, ex[:2, :2] @ np.array(z0) + ex[:2, 2], rtol=1e-13, atol=1e-16)
 

@@ -33,8 +33,8 @@ ELEC = ElectronicsParams(nco_nominal_hz=TABLE1.omega / TWO_PI)
 # 1. exact discretisation
 
 def test_cycle_map_is_exact_solution_of_eq3():
-    """x, y after every hold and the state after the cycle, from a random state under random held forces,
-    at a non-zero rate, against DOP853 integrating eq. 3 hold by hold (rtol 1e-12)."""
+    """x, y in the middle of every hold and the state after the cycle, from a random state under random held
+    forces, at a non-zero rate, against DOP853 integrating eq. 3 half-hold by half-hold (rtol 1e-12)."""
     n, rate = 16, math.radians(30.0)
     ts = H / n
     rng = np.random.default_rng(1)
@@ -47,10 +47,12 @@ def test_cycle_map_is_exact_solution_of_eq3():
     s, xs, ys = s0, [], []
     for j in range(n):
         f = np.array([0.0, 0.0, u[0, j], u[1, j]])
-        sol = solve_ivp(lambda t, q: a @ q + f, (0.0, ts), s, method="DOP853", rtol=1e-12, atol=1e-12)
-        s = sol.y[:, -1]
-        xs.append(s[0])
-        ys.append(s[1])
+        for half in range(2):
+            sol = solve_ivp(lambda t, q: a @ q + f, (0.0, ts / 2), s, method="DOP853", rtol=1e-12, atol=1e-12)
+            s = sol.y[:, -1]
+            if half == 0:
+                xs.append(s[0])
+                ys.append(s[1])
     scale_x = np.max(np.abs(xs))
     assert np.max(np.abs(out[:n] - xs)) < 1e-9 * scale_x
     assert np.max(np.abs(out[n:2 * n] - ys)) < 1e-9 * scale_x
@@ -89,7 +91,7 @@ def _open_loop(n: int, dac_calibrated: bool = True) -> tuple[float, float, float
     demodulated output (against (A1) at mid-cycle) from the averaged model; and the averaging tolerance."""
     cg = CarrierGyroEmulator(TABLE1, ELEC, H, n, RateProfile(RATE_FORCED))
     if not dac_calibrated:
-        cg.dac_gain = 1.0
+        cg.dac_calibrated = False
     z0 = state_from_slow(0.1, 0.01, 0.3, 0.0)
     st = cg.initial_state(0.1, 0.01, 0.3, 0.0)
     cmd = Command(W_FORCED[0].real, W_FORCED[0].imag, W_FORCED[1].real, W_FORCED[1].imag, NU_FORCED / TWO_PI)

@@ -120,6 +120,30 @@ def test_exact_step_matches_numerical_integration(rate_deg_s):
     assert np.linalg.norm(got - ref) < 1e-9 * np.linalg.norm(ref)
 
 
+@pytest.mark.parametrize("rate_deg_s", [0.0, 45.0])
+def test_cycle_mean_is_the_mean_of_the_trajectory(rate_deg_s):
+    """Propagator.step_mean2's mean of z over the cycle against the mean of 2000 sub-steps (midpoint rule,
+    error ~ (h/2000)^2 |M|^2 / 24), on the modal path and on the expm fallback."""
+    rate = math.radians(rate_deg_s)
+    h = 0.5e-3
+    z0 = plant.state_from_slow(0.1, 0.01, 0.4, 0.05)
+    w, nu = np.array([1500.0 - 800j, -300 + 6000j]), 2 * math.pi * 0.37
+    for p in (TABLE1, PlantParams(omega=1000.0, inv_tau=0.2, split=0.0, theta_omega=0.0, damping_split=0.4,
+                                  theta_tau=0.0, k=1.0)):
+        r = rate if p is TABLE1 else p.tau_c / 2  # the second: the defective generator (expm fallback)
+        full, sub = Propagator(p, h), Propagator(p, h / 2000)
+        end0, end1, m0, m1 = full.step_mean2(complex(z0[0]), complex(z0[1]), complex(w[0]), complex(w[1]), nu, r)
+        assert (full._scalars is None) == (p is not TABLE1)
+        z, acc = z0, np.zeros(2, complex)
+        for _ in range(2000):
+            z_next = sub.step(z, w, nu, r)
+            acc += 0.5 * (z + z_next) / 2000
+            z = z_next
+        assert np.allclose([end0, end1], z, rtol=1e-12, atol=1e-15)
+        assert np.max(np.abs(np.array([m0, m1]) - acc)) < 1e-10 * np.max(np.abs(acc))
+        assert np.max(np.abs(np.array([m0, m1]) - z)) > 1e4 * 1e-10 * np.max(np.abs(acc))  # the mean is not the end
+
+
 def test_derivative_is_the_generator():
     z = plant.state_from_slow(0.1, 0.02, -0.3, 0.2)
     w = np.array([10.0 + 20j, -5 + 1j])
