@@ -10,8 +10,10 @@ second-order model (M2) with the estimated mean damping: the imperfections and t
 cancelled in all three equations, the PI loops keep only the residuals, and theta' is zero but for the
 unknown -k Omega; the terms eq. 19 drops (q f_as sin dphi, a f_qc sin dphi) are cancelled too, and so are
 the second-order ones: the apparent rate r = (tau_c omega_s - tau_s omega_c) / (4 omega) (0.056 deg/h at
-Table 1, 0.17 deg/h at a 3 Hz split) and the forcer's split-dependent gain (W - i D) / (4 omega).  The
-frequency offset n does not enter E', Q' or theta' (i n z only turns the phase).  Cancelling the imperfections in Q' matters under rotation: the
+Table 1, 0.17 deg/h at a 3 Hz split) and the forcer's gain, split-dependent by (W - i D) / (4 omega) and
+detuning-dependent by -(nu + n) / (2 omega): the NCO command nu of the cycle and the estimated NCO offset n
+(which otherwise only turns the phase, i n z): at Q = 0.01 the compensation cancels 0.31 rad/s, and a
+10 mHz offset left out is 0.043 deg/h.  Cancelling the imperfections in Q' matters under rotation: the
 quadrature drive of the split turns with the pattern, at twice its rate, and the Table-1 quadrature loop
 (~1.4 1/s) cannot follow it on its own.
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from hrg_wire.scenario import (EMULATOR_SECTIONS, MAX_DURATION_S, RUN_SCHEMA, SHARED_SECTIONS, Key, ScenarioError,
-                               Schema, check_run, resolve)
+from hrg_wire.scenario import (EMULATOR_SECTIONS, ESTIMATE_KEYS, MAX_DURATION_S, RUN_SCHEMA, SHARED_SECTIONS, Key,
+                               ScenarioError, Schema, check_run, resolve)
 
 from .loops import COMPENSATIONS, ESTIMATORS, TABLE1_AMPLITUDE, TABLE1_PLL, TABLE1_QUADRATURE, ControllerParams
 from .model import ModelParams
@@ -103,8 +103,6 @@ CONTROLLER_SCHEMA: Schema = {
 }
 
 SCHEMA: Schema = {**CONTROLLER_SCHEMA, **RUN_SCHEMA}
-# the keys of an estimate, in the order of hrg_controller.model's est (n in Hz on the key)
-ESTIMATE_KEYS = ("omega_c", "omega_s", "tau_c", "tau_s", "damping_offset_per_s", "nco_offset_hz")
 FOREIGN = tuple(s for s in EMULATOR_SECTIONS if s not in SHARED_SECTIONS)
 
 

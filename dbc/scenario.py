@@ -24,6 +24,9 @@ EMULATOR_SECTIONS = ("plant", "electronics", "faults", "run")
 CONTROLLER_SECTIONS = ("controller",)
 SHARED_SECTIONS = ("run",)
 ALL_SECTIONS = tuple(dict.fromkeys(EMULATOR_SECTIONS + CONTROLLER_SECTIONS))
+# An estimate as scenario keys (controller.estimates.NAME): what hrg-run hands from an estimation run to the
+# runs that use it, in the order of hrg_controller.model's est (the NCO offset in Hz on the key)
+ESTIMATE_KEYS = ("omega_c", "omega_s", "tau_c", "tau_s", "damping_offset_per_s", "nco_offset_hz")
 
 
 class ScenarioError(Exception):

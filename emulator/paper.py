@@ -26,6 +26,7 @@ The estimates are handed from the observer runs to the drift runs as scenario ke
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -36,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from hrg_wire import scenario
+from hrg_wire.scenario import ESTIMATE_KEYS
 from hrg_wire.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, write_json
 
 from .config import plant_params, resolve_emulator
@@ -49,11 +51,12 @@ THETA0_DEG = tuple(range(0, 90, 10))
 CONVENTIONAL_THETA0_DEG = (0, 20, 40, 60, 80)
 DEG_H = math.degrees(1.0) * 3600.0  # (rad/s) -> (deg/h)
 ROTATION_PROFILE = [[0.0, 0.0], [10.0, 0.0], [20.0, 20.0], [35.0, 20.0], [45.0, -10.0], [60.0, -10.0]]  # [s, deg/s]
-PARAMS = ("omega_c", "omega_s", "tau_c", "tau_s")
+PARAMS = ESTIMATE_KEYS[:4]  # the imperfections of eq. 4
 
 
 def estimates_keys(est: dict[str, float]) -> dict[str, float]:
-    return {f"controller.estimates.{k}": float(est[k]) for k in PARAMS}
+    """An estimate (any of ESTIMATE_KEYS) as the scenario keys that hand it to a run."""
+    return {f"controller.estimates.{k}": float(est[k]) for k in ESTIMATE_KEYS if k in est}
 
 
 def plan_first(truth: dict[str, float], Q_cmd: float) -> dict[str, dict[str, Any]]:
@@ -140,8 +143,8 @@ def _run_all(args, base, truth, Q_cmd, out: Path) -> int:
     code = _execute(first, base, out, args, done, t0, total)
     if code != EXIT_OK:
         return code
-    paper_est = _estimates_at(out / "observer", STARTUP_S + OBSERVER_S)
-    improved_est = _estimates_at(out / "improved", STARTUP_S + OBSERVER_S)
+    paper_est = final_estimates(out / "observer")
+    improved_est = final_estimates(out / "improved")
     code = _execute(plan_second(paper_est, improved_est, Q_cmd), base, out, args, done, t0, total)
     if code != EXIT_OK:
         return code
@@ -193,9 +196,10 @@ def _at(tr: dict[str, np.ndarray], key: str, t: float) -> float:
     return float(tr[key][i])
 
 
-def _estimates_at(run_dir: Path, t: float) -> dict[str, float]:
-    tr = _trace(run_dir, "controller")
-    return {k: _at(tr, k, t) for k in PARAMS}
+def final_estimates(run_dir: Path) -> dict[str, float]:
+    """The controller's estimates at the end of a run (``controller.json``), as ESTIMATE_KEYS."""
+    est = json.loads((run_dir / "controller.json").read_text())["estimates"]
+    return {k: float(est[k]) for k in ESTIMATE_KEYS}
 
 
 def drift_deg_h(run_dir: Path) -> float:
@@ -223,7 +227,7 @@ def summarise(out: Path, truth: dict[str, float], done: dict[str, dict], wall: f
     e0 = np.linalg.norm(w_true - [_at(f6, "omega_c", STARTUP_S + 10.0), _at(f6, "omega_s", STARTUP_S + 10.0)])
     e1 = np.linalg.norm(w_true - [_at(f6, "omega_c", STARTUP_S + 50.0), _at(f6, "omega_s", STARTUP_S + 50.0)])
     f5 = _trace(out / "fig5", "controller")
-    imp = _estimates_at(out / "improved", t3)
+    imp = final_estimates(out / "improved")
     sweep_off = _sweep(out, "drift_off", THETA0_DEG)
     sweep_paper = _sweep(out, "drift_paper", THETA0_DEG)
     sweep_imp = _sweep(out, "drift_improved", THETA0_DEG)

@@ -23,9 +23,10 @@ G = observer.ObserverGains()
 
 
 def _F(z):
-    """Jacobian of (E', Q', theta', dphi') in p = (omega_c, omega_s, tau_c, tau_s), by the chain rule."""
-    cols = model.regressor_columns(z)
-    return np.array([model.slow_rates(z, c) for c in cols]).T  # (4 rows x 4 params)
+    """Jacobian of (E', Q', theta', dphi') in p = (omega_c, omega_s, tau_c, tau_s), by the chain rule, of the
+    first-order part of the model (M2): no forces, and inv_tau = 0 removes (i / 2 omega tau) T z."""
+    cols = model.columns(model.ModelParams(TABLE1_MODEL.omega, 0.0), z[0], z[1], 0j, 0j)[:, :4]
+    return np.array([model.slow_rates(z, (complex(cols[0, j]), complex(cols[1, j]))) for j in range(4)]).T
 
 
 @pytest.mark.parametrize("E,Q,theta", [(0.1, 0.01, 0.0), (0.1, 0.01, 0.7), (0.2, -0.05, -1.1)])
