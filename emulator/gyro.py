@@ -96,7 +96,8 @@ class GyroEmulator:
         return GyroState((z0, z1), s.cycle + 1, s.angle + rate * self.cycle_s, w, (m0, m1)), saturated
 
     def perturbed(self, s: GyroState, dE: float, dQ: float, dtheta: float, dphi: float) -> GyroState:
-        """The state with its slow variables stepped by dE, dQ, dtheta, dphi [rad] (fault ``perturb``)."""
+        """The state with its slow variables stepped by dE, dQ, dtheta, dphi [rad] (fault ``perturb``); the
+        step shows in the pickoff at once (as a state the resonator had over the last cycle)."""
         cx, sx, cy, sy = s.z[0].real, s.z[0].imag, s.z[1].real, s.z[1].imag
         v = conventions.slow_variables(cx, sx, cy, sy)
         th, dp = conventions.pattern_angle(v), conventions.phase_error(v)
@@ -105,7 +106,7 @@ class GyroEmulator:
         E = max(v.E + dE, 0.0)
         Q = max(min(v.Q + dQ, E), -E)
         z = sign * state_from_slow(E, Q, th + dtheta, dp + dphi)
-        return s._replace(z=(complex(z[0]), complex(z[1])))
+        return s._replace(z=(complex(z[0]), complex(z[1])), demod=None)
 
     def time(self, s: GyroState) -> float:
         return s.cycle * self.cycle_s

@@ -128,3 +128,62 @@ def test_startup_hand_over_happens_once_and_bumplessly_for_every_length(cycle_hz
         jumps = [float(np.max(np.abs(b - a))) for a, b in zip(cmds, cmds[1:])]
         # the steps of the start-up stage (its gains r x nominal) bound every step, the hand-over's included
         assert max(jumps) <= 1.5 * max(jumps[:2]), (startup_s, jumps)
+
+
+@pytest.mark.parametrize("cycle_hz", [500.0, 1000.0, 2000.0, 4000.0])
+def test_compensation_switch_on_happens_once_for_every_length(cycle_hz):
+    """Issue "Fidelity", item 1: the improved compensation's switch-on hands the PI integrators over to the
+    linearisation (so that the total command stays the same); a float time compared each cycle fired it on
+    two cycles for some start-up lengths (startup_s = 15, compensation_from_s = 5: theta -239 deg).  On every
+    start-up length of the grid and for several switch-on times, the integrators take that hand-over on
+    exactly one cycle, the first at or after the switch-on time."""
+    from hrg_controller.loops import TABLE1_MODEL, ControllerParams, ControllerState, step
+    from hrg_emulator.plant import PlantParams, state_from_slow
+    truth = PlantParams.from_table(7412, 1.0, 1e5, -0.02334, -5, 5, 0.3)
+    est = (truth.omega_c, truth.omega_s, truth.tau_c, truth.tau_s, 0.0, 0.0)
+    z = state_from_slow(0.1, 0.01, 0.02, 0.001)
+    sample = (z[0].real, z[0].imag, z[1].real, z[1].imag)
+    dt = 1.0 / cycle_hz
+    for startup_s in np.arange(0.05, 20.0, 0.2371):
+        for from_s in (0.0, 0.0137, 5.0):
+            p = ControllerParams(dt=dt, startup_s=float(startup_s), compensation="improved",
+                                 compensation_from_s=from_s, initial_estimates=est, model=TABLE1_MODEL)
+            first = p.startup_cycles + int(np.ceil(from_s * cycle_hz - 1e-9))  # the stage ends on a whole cycle
+            s = ControllerState(cycles=first - 3)
+            handed = []
+            for _ in range(7):
+                k = s.cycles
+                e_E = sum(x * x for x in sample) - p.E_cmd
+                i_E = s.i_E
+                s, _, _ = step(p, s, *sample, None)
+                if abs(s.i_E - (i_E + e_E * dt)) > 1e-12:  # the integrator took more than its error
+                    handed.append(k)
+            assert handed == [first], (startup_s, from_s, handed)
+
+
+@pytest.mark.parametrize("cycle_hz", [500.0, 1000.0, 2000.0, 4000.0])
+def test_estimator_window_and_hold_release_are_whole_cycles(cycle_hz):
+    """Issue "Fidelity", item 1: the estimator's window [a, b) covers the cycles [j, j + 1] with
+    a <= j dt - startup < b (startup = the start-up stage in whole cycles), each once; the theta-hold runs up
+    to the first cycle at or after its release time; on every start-up length of the grid."""
+    from hrg_controller.loops import ControllerParams, ControllerState, step
+    from hrg_emulator.plant import state_from_slow
+    z = state_from_slow(0.1, 0.01, 0.02, 0.001)
+    sample = (z[0].real, z[0].imag, z[1].real, z[1].imag)
+    dt = 1.0 / cycle_hz
+    a, b, until = 0.0137, 0.0419, 0.0231
+    for startup_s in np.arange(0.05, 20.0, 0.2371):
+        p = ControllerParams(dt=dt, startup_s=float(startup_s), estimator="improved", improved_window=(a, b),
+                             theta_hold_until_s=until)
+        sc = p.startup_cycles  # the start-up stage in whole cycles
+        assert abs(sc - startup_s * cycle_hz) <= 0.5 + 1e-9
+        want = sum(1 for j in range(sc, sc + int(b * cycle_hz) + 3) if a - 1e-12 <= (j - sc) * dt < b - 1e-12)
+        held = sum(1 for k in range(sc - 5, sc + int(b * cycle_hz) + 5) if k < sc + np.ceil(until * cycle_hz - 1e-9))
+        s = ControllerState(cycles=sc - 5)
+        holds = 0
+        for _ in range(int(b * cycle_hz) + 10):
+            i_theta = s.i_theta
+            s, _, _ = step(p, s, *sample, None)
+            holds += s.i_theta != i_theta
+        assert s.joint is not None and s.joint.samples == want, (startup_s, s.joint and s.joint.samples, want)
+        assert holds == held, (startup_s, holds, held)
