@@ -40,6 +40,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from hrg_wire import conventions
+from hrg_wire.scenario import schedule_cycle
 
 import numpy as np
 
@@ -93,7 +94,7 @@ class ControllerParams:
 
     def __post_init__(self):
         # the schedule's switching points in whole cycles (sample counts), decided once
-        start = round(self.startup_s / self.dt)
+        start = self.cycle_at(0.0)
         at = self.cycle_at
         object.__setattr__(self, "startup_cycles", start)
         object.__setattr__(self, "compensation_cycle", max(at(self.compensation_from_s), 0))
@@ -109,9 +110,7 @@ class ControllerParams:
 
     def cycle_at(self, t_s: float) -> float:
         """The first cycle (sample count) at or after ``t_s`` seconds after the start-up stage (+-inf kept)."""
-        if math.isinf(t_s):
-            return t_s
-        return round(self.startup_s / self.dt) + math.ceil(t_s / self.dt - 1e-9)
+        return schedule_cycle(self.startup_s, t_s, 1.0 / self.dt)
 
 
 class ControllerState(NamedTuple):

@@ -26,6 +26,7 @@ import can
 import numpy as np
 
 from hrg_wire import e2e
+from hrg_wire.conventions import wrapped
 from hrg_wire.contract import MODE_DONE, MODE_SAFE, Contract, FrameError
 from hrg_wire.port import Port, cycle_loop
 from hrg_wire.trace import Trace
@@ -173,9 +174,9 @@ class ControllerNode:
 
     def _telemetry(self, counter: int, r: Readout) -> can.Message:
         return self.contract.telemetry.encode({
-            "Counter": counter % self.tele_mod, "E": r.E, "Q": r.Q, "Theta": r.theta, "DeltaPhi": r.dphi,
-            "OmegaCHat": r.omega_c, "OmegaSHat": r.omega_s, "TauCHat": r.tau_c, "TauSHat": r.tau_s,
-            "AngleReadout": math.degrees(r.angle)})
+            "Counter": counter % self.tele_mod, "E": r.E, "Q": r.Q, "Theta": wrapped(r.theta, 2.0 * math.pi),
+            "DeltaPhi": r.dphi, "OmegaCHat": r.omega_c, "OmegaSHat": r.omega_s, "TauCHat": r.tau_c,
+            "TauSHat": r.tau_s, "AngleReadout": wrapped(math.degrees(r.angle), 360.0)})
 
     def traces(self) -> dict[str, np.ndarray]:
         return self.trace.arrays()

@@ -65,6 +65,13 @@ def track_angle(raw: float, previous: float) -> float:
     return previous + (raw - previous + 0.5 * math.pi) % math.pi - 0.5 * math.pi
 
 
+def wrapped(x: float, period: float) -> float:
+    """x modulo ``period``, in [-period/2, period/2): how telemetry carries the tracked angles (``Theta`` mod
+    2 pi [rad], ``AngleReadout`` mod 360 [deg]; docs/firmware.md, section 1).  A receiver unwraps with
+    :func:`track_angle`'s rule for the period: the branch nearest its last value."""
+    return x - period * math.floor(x / period + 0.5)
+
+
 def forces_xy(theta: float, f_as: float, f_qc: float, f_qs: float) -> tuple[float, float, float, float]:
     """(Fxc, Fxs, Fyc, Fys) from the pattern-frame forces rotated by the pattern angle theta [rad].
 

@@ -3,7 +3,9 @@
 A signal whose range is narrower than the values a run needs is clamped by the codec, silently (a forcer
 range of +-3.28 clamps nearly every command; a pickoff range of +-1.28e-7 blinds the controller); one
 whose step is too coarse quantises the loops away; cycle counters of different widths stall the
-lock-step handshake at the narrower one's wrap.  :func:`requirements` derives, from a resolved scenario
+lock-step handshake at the narrower one's wrap.  The angles of the telemetry are sent wrapped (``Theta``
+mod 2 pi, ``AngleReadout`` mod 360 deg): their signals must carry half a period, and a receiver can unwrap
+them only while the angle turns by less than half a period between two frames.  :func:`requirements` derives, from a resolved scenario
 (the emulator's keys, the controller's, or both merged; a missing key falls back to the other side's
 equivalent or its Table-1 default), what each signal must carry; :func:`check` refuses the first one that
 does not fit with one line naming the signal and the scenario key to change; ``hrg-run dbc-report``
@@ -34,6 +36,8 @@ NOISE_SIGMAS = 5.0
 MIN_STEPS = 1000.0
 # Table-1 values used where neither side's key is in the scenario (Pi & Bang 2013).
 TABLE1 = {"E": 0.1, "k": 0.3, "omega_hz": 7412.0, "q_factor": 1e5}
+# The wrapped telemetry angles: signal -> period [signal unit] (docs/firmware.md, section 1).
+WRAPPED = {"Theta": 2 * math.pi, "AngleReadout": 360.0}
 
 
 @dataclass(frozen=True)
@@ -45,6 +49,8 @@ class Need:
     keys: str            # the scenario keys that set it (the ones to change)
     why: str
     step: float | None = None  # coarsest acceptable scale (LSB)
+    capacity: float | None = None  # what it is compared with instead of the signal's range (a wrap's half period)
+    remedy: str = "widen the signal in the DBC"
 
 
 def _get(cfg: dict[str, Any], *names: str, default: float) -> float:
@@ -54,32 +60,16 @@ def _get(cfg: dict[str, Any], *names: str, default: float) -> float:
     return default
 
 
-def expected_travel_deg(cfg: dict[str, Any]) -> float:
-    """Largest input angle [deg] reached over the run: |Omega| x duration, or the largest |integral| of
-    the rate profile (piecewise linear, held beyond its ends) over [0, run.duration_s]."""
-    duration = _get(cfg, "run.duration_s", default=120.0)
+def largest_rate_deg_s(cfg: dict[str, Any]) -> float:
+    """The largest |input rate| [deg/s] of the run: plant.rate_deg_s, or the largest of the rate profile's
+    breakpoints (piecewise linear, held beyond its ends)."""
     pts = cfg.get("plant.rate_profile") or []
-    if not pts:
-        return abs(_get(cfg, "plant.rate_deg_s", default=0.0)) * duration
-    ts = sorted({0.0, duration, *(min(max(t, 0.0), duration) for t, _ in pts)})
-
-    def rate(t: float) -> float:
-        if t <= pts[0][0]:
-            return pts[0][1]
-        for (t0, r0), (t1, r1) in zip(pts, pts[1:]):
-            if t <= t1:
-                return r0 + (r1 - r0) * (t - t0) / (t1 - t0)
-        return pts[-1][1]
-
-    angle = peak = 0.0
-    for a, b in zip(ts, ts[1:]):  # the rate is linear on each piece: the trapezoid is exact
-        angle += 0.5 * (rate(a) + rate(b)) * (b - a)
-        peak = max(peak, abs(angle))
-    return peak
+    return max([abs(_get(cfg, "plant.rate_deg_s", default=0.0))] + [abs(r) for _, r in pts])
 
 
-def requirements(cfg: dict[str, Any]) -> list[Need]:
-    """What a run with resolved scenario ``cfg`` puts on each signal the scenario sizes."""
+def requirements(cfg: dict[str, Any], telemetry_s: float | None = None) -> list[Need]:
+    """What a run with resolved scenario ``cfg`` puts on each signal the scenario sizes (``telemetry_s``: the
+    telemetry's cycle [s], for the wrapped angles' turn between frames)."""
     E_cmd = _get(cfg, "controller.E_cmd", "plant.initial.E", default=TABLE1["E"])
     E_max = max(E_cmd, _get(cfg, "plant.initial.E", default=0.0))
     gain = _get(cfg, "electronics.pickoff_gain", default=1.0)
@@ -89,9 +79,7 @@ def requirements(cfg: dict[str, Any]) -> list[Need]:
     omega = 2 * math.pi * _get(cfg, "plant.omega_hz", "controller.model.omega_hz", default=TABLE1["omega_hz"])
     q_factor = _get(cfg, "plant.q_factor", "controller.model.q_factor", default=TABLE1["q_factor"])
     split_hz = _get(cfg, "plant.split_hz", default=0.0)
-    theta0 = max(abs(_get(cfg, "plant.initial.theta_deg", default=0.0)),
-                 abs(_get(cfg, "controller.theta_cmd_deg", default=0.0)))
-    travel = expected_travel_deg(cfg)
+    rate = largest_rate_deg_s(cfg)
 
     amp = gain * AMPLITUDE_MARGIN * math.sqrt(E_max) + NOISE_SIGMAS * noise
     needs = [Need(f"{PICKOFF}.{s}", amp, "plant.initial.E, controller.E_cmd, electronics.pickoff_gain",
@@ -99,8 +87,14 @@ def requirements(cfg: dict[str, Any]) -> list[Need]:
                   step=gain * math.sqrt(E_cmd) / MIN_STEPS) for s in ("Cx", "Sx", "Cy", "Sy")]
     if "electronics.force_limit" in cfg:
         hold = omega * omega * math.sqrt(E_cmd) / q_factor  # 2 omega a / tau: the force that holds the amplitude
-        needs += [Need(f"{FORCER}.{s}", float(cfg["electronics.force_limit"]), "electronics.force_limit",
-                       "the forcer saturation", step=hold / MIN_STEPS) for s in ("Fxc", "Fxs", "Fyc", "Fys")]
+        # the quadrature drive of the split, Q' = split sqrt(E^2-Q^2) at most, against the lever a/omega:
+        # omega split sqrt(E) (2.8e5 for a 3 Hz split at Table 1), with the amplitude hold, times the margin
+        drive = AMPLITUDE_MARGIN * (omega * 2 * math.pi * split_hz * math.sqrt(E_max) + hold)
+        limit = float(cfg["electronics.force_limit"])
+        needs += [Need(f"{FORCER}.{s}", max(limit, drive), "electronics.force_limit, plant.split_hz",
+                       "the forcer saturation" if limit >= drive else
+                       f"{AMPLITUDE_MARGIN:g} (omega split sqrt(E) + hold): the split's quadrature drive",
+                       step=hold / MIN_STEPS) for s in ("Fxc", "Fxs", "Fyc", "Fys")]
     if "electronics.nco_offset_hz" in cfg or "plant.split_hz" in cfg:
         needs.append(Need(f"{FORCER}.NcoFreqOffset", abs(_get(cfg, "electronics.nco_offset_hz", default=0.0))
                           + split_hz, "electronics.nco_offset_hz, plant.split_hz", "|NCO offset| + split [Hz]"))
@@ -110,13 +104,14 @@ def requirements(cfg: dict[str, Any]) -> list[Need]:
         Need(f"{TELEMETRY}.Q", AMPLITUDE_MARGIN ** 2 * E_max, "plant.initial.E, controller.E_cmd",
              f"|Q| <= {AMPLITUDE_MARGIN ** 2:g} E"),
         Need(f"{TELEMETRY}.DeltaPhi", math.pi / 2, "-", "delta phi is defined mod pi [rad]"),
-        Need(f"{TELEMETRY}.Theta", math.radians(theta0 + k_plant * travel),
-             "plant.rate_deg_s / plant.rate_profile, run.duration_s, plant.initial.theta_deg",
-             "|theta0| + k x input travel [rad]"),
-        Need(f"{TELEMETRY}.AngleReadout", (theta0 + k_plant * travel) / k_ctl,
-             "plant.rate_deg_s / plant.rate_profile, run.duration_s, plant.initial.theta_deg",
-             "(|theta0| + k x input travel) / k [deg]"),
     ]
+    turn = {"Theta": math.radians(k_plant * rate), "AngleReadout": k_plant * rate / k_ctl}  # per second
+    for name, period in WRAPPED.items():
+        needs.append(Need(f"{TELEMETRY}.{name}", period / 2, "-", f"the angle modulo {period:g}, in [-half, half)"))
+        if telemetry_s:
+            needs.append(Need(f"{TELEMETRY}.{name}", turn[name] * telemetry_s, "plant.rate_deg_s / plant.rate_profile",
+                              "its turn between two frames, unwrapped while below half the period",
+                              capacity=period / 2, remedy=f"send {TELEMETRY} more often (GenMsgCycleTimeUs)"))
     if "plant.split_hz" in cfg or any(k.startswith("controller.estimates.") for k in cfg):
         w = max(2 * math.pi * split_hz, abs(_get(cfg, "controller.estimates.omega_c", default=0.0)),
                 abs(_get(cfg, "controller.estimates.omega_s", default=0.0)))
@@ -157,16 +152,17 @@ def counter_problems(contract: Contract) -> list[str]:
 def report(contract: Contract, cfg: dict[str, Any]) -> list[dict[str, Any]]:
     """One row per need: signal, need, range, headroom (range / need), scale, coarsest step, ok."""
     rows = []
-    for n in requirements(cfg):
+    tele_us = contract.telemetry.cycle_us
+    for n in requirements(cfg, tele_us * 1e-6 if tele_us else None):
         sig = _signal(contract, n.signal)
-        lo, hi = _signal_range(sig)
+        lo, hi = _signal_range(sig) if n.capacity is None else (-n.capacity, n.capacity)
         carry = hi if lo >= 0 else min(-lo, hi)
         head = carry / n.need if n.need > 0 else math.inf
         step_ok = n.step is None or sig.is_float or sig.scale <= n.step
         rows.append({"signal": n.signal, "need": n.need, "range": [lo, hi],
                      "headroom": head if math.isfinite(head) else None,  # None: the run puts nothing on it
                      "scale": None if sig.is_float else sig.scale, "max_scale": n.step, "keys": n.keys,
-                     "why": n.why, "ok": head >= 1.0 and step_ok})
+                     "why": n.why, "remedy": n.remedy, "ok": head >= 1.0 and step_ok})
     return rows
 
 
@@ -182,7 +178,7 @@ def check(contract: Contract, cfg: dict[str, Any]) -> None:
         if row["headroom"] is not None and row["headroom"] < 1.0:
             raise ContractError(
                 f"{contract.source}: {row['signal']} carries [{lo:g}, {hi:g}] but the scenario needs up to "
-                f"{row['need']:.4g} ({row['why']}); widen the signal in the DBC or change {row['keys']}")
+                f"{row['need']:.4g} ({row['why']}); {row['remedy']} or change {row['keys']}")
         raise ContractError(
             f"{contract.source}: {row['signal']} has a step of {row['scale']:g}, the scenario needs at most "
             f"{row['max_scale']:.3g} ({MIN_STEPS:g} steps per operating value); refine the signal in the DBC "
@@ -190,12 +186,13 @@ def check(contract: Contract, cfg: dict[str, Any]) -> None:
 
 
 def format_report(rows: list[dict[str, Any]], counters: list[str]) -> str:
-    lines = [f"{'signal':30s} {'need':>10s}  {'range':24s} {'headroom':>9s}  step / coarsest allowed"]
+    lines = [f"{'signal':30s} {'need':>10s}  {'range':24s} {'headroom':>9s}  {'step / coarsest allowed':24s} need is"]
     for r in rows:
         lo, hi = r["range"]
         step = "" if r["max_scale"] is None or r["scale"] is None else f"{r['scale']:g} / {r['max_scale']:.3g}"
         flag = "" if r["ok"] else "  <-- NOT ENOUGH"
         head = "-" if r["headroom"] is None else f"{r['headroom']:.3g}x"
-        lines.append(f"{r['signal']:30s} {r['need']:10.4g}  {f'[{lo:.4g}, {hi:.4g}]':24s} {head:>9s}  {step}{flag}")
+        lines.append(f"{r['signal']:30s} {r['need']:10.4g}  {f'[{lo:.4g}, {hi:.4g}]':24s} {head:>9s}  {step:24s} "
+                     f"{r['why']}{flag}")
     lines += [f"counter: {c}  <-- NOT OK" for c in counters] or ["counters: Counter / CounterEcho of equal width"]
     return "\n".join(lines)

@@ -34,7 +34,10 @@ MAX_RATE_DEG_S = 1e4
 MAX_ENERGY = 100.0
 # An angle key (axis, pattern, phase): one half-turn either way; all of them are defined mod 180 deg.
 MAX_ANGLE_DEG = 180.0
-# Forcer saturation: 5000x the bundled 2e5; the DBC's forcer range narrows it.
+# Forcer saturation: by default 3.5x the split's quadrature drive omega split sqrt(E) = 2.8e5 of a 3 Hz
+# split at Table 1 (the largest of issue 13's goal; at 2e5 such a split loses its loops at theta ~ 40 deg),
+# at most 1000x that; the DBC's forcer range (+-1e12) narrows it.
+FORCE_LIMIT = 1e6
 MAX_FORCE_LIMIT = 1e9
 # Quantisation steps and noise: at most 1/3 of the Table-1 amplitude sqrt(0.1) = 0.32 (a coarser step
 # leaves the signal mostly zero; more noise is a pickoff made of noise).
@@ -89,8 +92,8 @@ ELECTRONICS_SCHEMA: Schema = {
                                          hi=MAX_PICKOFF_STEP, why="1/3 of the Table-1 amplitude"),
     "electronics.pickoff_lsb": Key("float", 0.0, "", "demodulator quantisation step (0: wire only)", lo=0.0,
                                    hi=MAX_PICKOFF_STEP, why="1/3 of the Table-1 amplitude"),
-    "electronics.force_limit": Key("float", 2.0e5, "displacement unit/s^2", "forcer saturation per amplitude", positive=True,
-                                   hi=MAX_FORCE_LIMIT, why="5000x the default; the DBC's forcer range narrows it"),
+    "electronics.force_limit": Key("float", FORCE_LIMIT, "displacement unit/s^2", "forcer saturation per amplitude", positive=True,
+                                   hi=MAX_FORCE_LIMIT, why="1000x the default; the DBC's forcer range narrows it"),
     "electronics.adc_rate_hz": Key("float", 128000.0, "Hz", "ADC and DAC sample rate of the carrier model, an "
                                    "integer multiple of run.cycle_hz", positive=True, hi=MAX_ADC_RATE_HZ,
                                    why="the fastest ADCs"),

@@ -23,7 +23,7 @@ class ElectronicsParams:
     pickoff_gain: float = 1.0   # demodulator gain [-]
     pickoff_noise_rms: float = 0.0  # white noise per demodulated signal [displacement unit]
     pickoff_lsb: float = 0.0    # demodulator quantisation step, 0 = none [displacement unit]
-    force_limit: float = 2.0e5  # forcer saturation per amplitude [displacement unit / s^2]
+    force_limit: float = 1.0e6  # forcer saturation per amplitude [displacement unit / s^2]
 
 
 def detuning(p: ElectronicsParams, omega: float, nco_offset_hz: float) -> float:

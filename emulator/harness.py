@@ -34,7 +34,7 @@ from hrg_wire.bus import (EMBEDDED_INTERFACE, BusError, add_bus_arguments, bus_c
 from hrg_wire.cli import (EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, EXIT_USAGE, OutputError, guarded,
                           raise_on_signals, write_json)
 from hrg_wire.contract import Contract, ContractError
-from hrg_wire.scenario import ScenarioError
+from hrg_wire.scenario import ScenarioError, schedule_cycle
 
 from .config import resolve_emulator
 
@@ -410,21 +410,23 @@ def _read_json(path: Path) -> dict[str, Any] | None:
         return None
 
 
-def within(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None) -> dict:
-    """Per trace sample, whether E, Q, Li (and theta, where it is held: ``theta_cmd_deg`` not None) are within
-    the convergence tolerances; by variable, and ``all``."""
+def within(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None,
+           hold_until_s: float = math.inf) -> dict:
+    """Per trace sample, whether E, Q, Li (and theta, where it is held: ``theta_cmd_deg`` not None, before
+    ``hold_until_s`` of simulated time) are within the convergence tolerances; by variable, and ``all``."""
     ok = {"E": np.abs(trace["E"] - E_cmd) <= E_REL_TOL * E_cmd, "Q": np.abs(trace["Q"] - Q_cmd) <= Q_ABS_TOL,
           "Li": np.abs(trace["Li"]) <= LI_ABS_TOL}
     if theta_cmd_deg is not None:
-        ok["theta"] = np.abs(np.degrees(trace["theta"]) - theta_cmd_deg) <= THETA_TOL_DEG
+        ok["theta"] = (np.abs(np.degrees(trace["theta"]) - theta_cmd_deg) <= THETA_TOL_DEG) | (trace["t"] >= hold_until_s)
     ok["all"] = np.logical_and.reduce(list(ok.values()))
     return ok
 
 
-def settling(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None) -> float | None:
-    """First time after which E, Q, Li and theta (where held) all stay within the convergence tolerances to
+def settling(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None,
+             hold_until_s: float = math.inf) -> float | None:
+    """First time after which E, Q, Li and theta (while held) all stay within the convergence tolerances to
     the end of the trace; None if they are not all within them at the end."""
-    ok = within(trace, E_cmd, Q_cmd, theta_cmd_deg)["all"]
+    ok = within(trace, E_cmd, Q_cmd, theta_cmd_deg, hold_until_s)["all"]
     if not len(ok) or not ok[-1]:
         return None
     bad = np.flatnonzero(~ok)
@@ -433,13 +435,14 @@ def settling(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd
 
 def lock_report(trace: dict[str, np.ndarray], cmd: dict[str, Any], emu: dict[str, Any], cfg: dict[str, Any]) -> dict:
     """The lock criterion of a run: over the last ``run.lock_window_s`` of the plant's trace, E, Q, Li (and
-    theta, where it is held to the end) within the convergence tolerances at every sample; in real time
+    theta, while it is held: before ``cmd["theta_hold_until_s"]``, default never released) within the
+    convergence tolerances at every sample; in real time
     also at most ``run.max_late_fraction`` of the cycles after the first answer without an answer by their
     tick (``missing``; a late answer's cycle is one of them)."""
     window = min(cfg["run.lock_window_s"], cfg["run.duration_s"])
     t = trace["t"]
     m = t >= (t[-1] - window) if len(t) else np.zeros(0, bool)
-    ok = within(trace, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"])
+    ok = within(trace, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"], cmd.get("theta_hold_until_s", math.inf))
     checks: dict[str, Any] = {name: bool(np.all(v[m])) and bool(np.any(m)) for name, v in ok.items() if name != "all"}
     reasons = [f"{name} out of tolerance in the last {window:g} s" for name, good in checks.items() if not good]
     if cfg["run.mode"] == "realtime":
@@ -472,17 +475,23 @@ def summarise(emu_cfg: dict[str, Any], results: dict[str, Any], bus_cfg: dict[st
     }
     if summary["trace_available"] and "controller.E_cmd" in ctl_cfg:
         tr = dict(np.load(out / "emulator_trace.npz"))
-        held = ctl_cfg.get("controller.theta_hold") and \
-            _as_float(ctl_cfg.get("controller.theta_hold_until_s", math.inf)) >= emu_cfg["run.duration_s"]
+        # the theta-hold's command counts while the hold is on: until the cycle the controller releases it
+        # (hrg_wire.scenario.schedule_cycle), in simulated time
+        hz = emu_cfg["run.cycle_hz"]
+        release = schedule_cycle(_as_float(ctl_cfg.get("controller.startup_s", 0.0)),
+                                 _as_float(ctl_cfg.get("controller.theta_hold_until_s", math.inf)), hz) / hz
+        held = bool(ctl_cfg.get("controller.theta_hold")) and release > 0.0
         cmd = {"E_cmd": ctl_cfg["controller.E_cmd"], "Q_cmd": ctl_cfg["controller.Q_cmd"],
-               "theta_cmd_deg": ctl_cfg["controller.theta_cmd_deg"] if held else None}
+               "theta_cmd_deg": ctl_cfg["controller.theta_cmd_deg"] if held else None,
+               "theta_hold_until_s": release if held else None}
         summary["commands"] = cmd
-        settle = settling(tr, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"])
+        hold_until = release if held else math.inf
+        settle = settling(tr, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"], hold_until)
         summary["settled_s"] = settle
         summary["converged"] = settle is not None
         summary["tolerances"] = {"E_rel": E_REL_TOL, "Q_abs": Q_ABS_TOL, "Li_abs": LI_ABS_TOL,
                                  "theta_deg": THETA_TOL_DEG}
-        summary["lock"] = lock_report(tr, cmd, emu, emu_cfg)
+        summary["lock"] = lock_report(tr, {**cmd, "theta_hold_until_s": hold_until}, emu, emu_cfg)
     else:
         summary["lock"] = {"locked": False, "reason": "no trace (a node failed before the end of the run)"}
     return summary

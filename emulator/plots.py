@@ -25,12 +25,15 @@ def plot_loops(trace_path: Path, summary: dict[str, Any], out: Path) -> None:
          tol.get("theta_deg", 0)),
         ("dphi", np.degrees(tr["dphi"]), "phase error δφ [deg]", None, 0),
     ]
+    hold_until = cmd.get("theta_hold_until_s")  # the theta command counts while the hold is on
     for ax, (name, y, label, target, band) in zip(axes, panels):
         ax.plot(t, y, lw=1.0, color="C0", label="plant (emulator truth)")
         if target is not None:
-            ax.axhline(target, color="k", ls="--", lw=0.8, label="command")
+            on = t < hold_until if name == "theta" and hold_until is not None else np.ones(len(t), bool)
+            ax.plot(np.where(on, t, np.nan), np.full(len(t), target), color="k", ls="--", lw=0.8, label="command")
             if band:
-                ax.axhspan(target - band, target + band, color="C2", alpha=0.15, label="tolerance")
+                ax.fill_between(t, target - band, target + band, where=on, color="C2", alpha=0.15,
+                                label="tolerance")
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
     if summary.get("settled_s") is not None:

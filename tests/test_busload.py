@@ -101,17 +101,20 @@ def test_report_hrg_dbc(db):
         t = frame_time_s(r["length"], NOMINAL, DATA)
         assert r["frame_us"] == pytest.approx(t * 1e6)
         assert r["load"] == pytest.approx(t / (r["cycle_us"] * 1e-6))
-    # hand values (E2E-protected layout: pickoff 24 B, forcer 32 B, status and telemetry 48 B):
-    # 89.6/500 + 105.6/500 + 137.6/100000 + 137.6/10000; 32 B: n = 17 + 5 + 256 = 278 -> floor(277/4) = 69
-    # stuff bits, 65 in the data phase; data = 5 + 256 + 65 + 4 + CRC21 + 7 = 358 -> 34 + 358/5 = 105.6 us
+    # hand values (E2E-protected layout: pickoff 24 B, forcer, status and telemetry 48 B):
+    # 89.6/500 + 137.6/500 + 137.6/100000 + 137.6/10000; 32 B: n = 17 + 5 + 256 = 278 -> floor(277/4) = 69
+    # stuff bits, 65 in the data phase; data = 5 + 256 + 65 + 4 + CRC21 + 7 = 358 -> 34 + 358/5 = 105.6 us;
+    # 48 B: n = 17 + 5 + 384 = 406 -> 101 stuff bits, 97 in the data phase; data = 5 + 384 + 97 + 4 + 21 + 7
+    # = 518 -> 34 + 518/5 = 137.6 us
     assert frame_bits(32) == (34, 358)
+    assert frame_bits(48) == (34, 518)
     assert rows["HRG_PICKOFF"]["load"] == pytest.approx(0.1792)
-    assert rows["HRG_FORCER"]["load"] == pytest.approx(0.2112)
-    assert rep["total_load"] == pytest.approx(0.405536)
+    assert rows["HRG_FORCER"]["load"] == pytest.approx(0.2752)
+    assert rep["total_load"] == pytest.approx(0.469536)
     assert rep["total_load"] == pytest.approx(sum(r["load"] for r in rep["messages"]))
     assert rep["total_load"] <= 0.50
     text = format_report(rep)
-    assert "HRG_FORCER" in text and "total" in text and "40.554" in text
+    assert "HRG_FORCER" in text and "total" in text and "46.954" in text
 
 
 def test_report_4khz_exceeds_half(db):
@@ -119,7 +122,7 @@ def test_report_4khz_exceeds_half(db):
     rows = {r["name"]: r for r in rep["messages"]}
     assert rows["HRG_PICKOFF"]["cycle_us"] == 250
     assert rows["HRG_STATUS"]["cycle_us"] == 100_000
-    assert rep["total_load"] == pytest.approx(0.3584 + 0.4224 + 0.001376 + 0.01376)
+    assert rep["total_load"] == pytest.approx(0.3584 + 0.5504 + 0.001376 + 0.01376)
     assert rep["total_load"] > 0.5
 
 

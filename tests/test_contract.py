@@ -57,7 +57,9 @@ def test_every_signal_round_trips_at_its_resolution(dbc):
             assert codec.check(msg) in ("ok", "ok_some_lost")  # protected with the next E2E counter
             decoded = codec.decode(msg)
             for sig in data_signals:
-                assert abs(decoded[sig.name] - values[sig.name]) <= sig.scale / 2 * (1 + 1e-9) + 1e-15, sig.name
+                # at its resolution, up to the double rounding of the physical value (the 64-bit forcer signals)
+                tol = sig.scale / 2 * (1 + 1e-9) + 1e-15 + 4 * float(np.spacing(abs(values[sig.name])))
+                assert abs(decoded[sig.name] - values[sig.name]) <= tol, sig.name
     assert c.total_saturated() == 0
 
 
@@ -76,18 +78,18 @@ def test_pickoff_frame_byte_for_byte(contract):
 
 def test_forcer_frame_byte_for_byte(contract):
     msg = contract.forcer.encode({"CounterEcho": 7, "Fxc": 1.0, "Fxs": -6860.1234, "Fyc": 0.00005,
-                                  "Fys": 214748.3647, "NcoFreqOffset": -0.4923})
-    body = struct.pack("<BH5i", contract.forcer.sender.counter - 1, 7, 10000, -68601234, 0, 2147483647, -492300)
-    body += bytes(32 - 2 - len(body))
+                                  "Fys": 2.8e5, "NcoFreqOffset": -0.4923})
+    body = struct.pack("<BH4qi", contract.forcer.sender.counter - 1, 7, 10000, -68601234, 0, 2_800_000_000, -49230)
+    body += bytes(48 - 2 - len(body))
     assert bytes(msg.data) == struct.pack("<H", binascii.crc_hqx(body + b"\x02\x0a", 0xFFFF)) + body
 
 
 def test_out_of_range_values_are_clamped_and_counted(contract):
     codec = contract.forcer
     before = codec.saturated
-    v = codec.decode(codec.encode({"CounterEcho": 1, "Fxc": 1e9, "Fxs": -1e9, "Fyc": 0.0, "Fys": 0.0,
+    v = codec.decode(codec.encode({"CounterEcho": 1, "Fxc": 1e13, "Fxs": -1e13, "Fyc": 0.0, "Fys": 0.0,
                                    "NcoFreqOffset": 0.0}))
-    assert v["Fxc"] == pytest.approx(214748.3647) and v["Fxs"] == pytest.approx(-214748.3648)
+    assert v["Fxc"] == pytest.approx(1e11) and v["Fxs"] == pytest.approx(-1e11)  # the declared range
     assert codec.saturated == before + 2
 
 

@@ -187,3 +187,30 @@ def test_estimator_window_and_hold_release_are_whole_cycles(cycle_hz):
             holds += s.i_theta != i_theta
         assert s.joint is not None and s.joint.samples == want, (startup_s, s.joint and s.joint.samples, want)
         assert holds == held, (startup_s, holds, held)
+
+
+@pytest.mark.parametrize("startup_s,until_s", [(30.0, 20.0), (30.0, 80.0), (0.0, 5.0)])
+def test_converged_and_lock_judge_theta_only_while_the_hold_is_on(tmp_path, startup_s, until_s):
+    """Issue "Fidelity", item 5: the theta-hold's command counts while the hold is on, i.e. until the cycle
+    the controller releases it (start-up stage + theta_hold_until_s, in whole cycles), not after it, and
+    to the end of the run when that comes later (80 s after a 30 s start-up in a 100 s run)."""
+    from hrg_emulator.harness import summarise
+    from hrg_emulator.config import resolve_emulator
+    from hrg_controller.config import resolve_controller
+    flat = {"run.duration_s": 100.0, "controller.startup_s": startup_s, "controller.theta_hold_until_s": until_s}
+    emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
+    t = np.arange(0.0, 100.0, 0.005)
+    # E, Q, Li at their commands; theta at its command, and 1 deg off after 60 s
+    release = startup_s + until_s
+    theta = np.where(t < 60.0, 0.0, np.radians(1.0))
+    np.savez(tmp_path / "emulator_trace.npz", t=t, E=np.full_like(t, 0.1), Q=np.full_like(t, 0.01),
+             Li=np.zeros_like(t), theta=theta, dphi=np.zeros_like(t))
+    results = {"emulator": {"cycles": 200000, "sim_s": 100.0, "wall_s": 10.0, "frames": {}},
+               "controller": {"config": ctl_cfg}}
+    s = summarise(emu_cfg, results, {}, 10.0, tmp_path)
+    assert s["commands"]["theta_hold_until_s"] == pytest.approx(release)
+    off_while_held = release > 60.0  # theta leaves its command while the hold is still on
+    assert s["converged"] is not off_while_held
+    assert s["lock"]["locked"] is not off_while_held
+    if not off_while_held:
+        assert s["settled_s"] == pytest.approx(0.0)

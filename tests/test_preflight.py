@@ -226,17 +226,49 @@ def test_dbc_report_headroom_of_the_bundled_dbc(tmp_path):
     assert proc.returncode == 0, proc.stderr
     import json
     rows = {r["signal"]: r for r in json.loads(proc.stdout)["headroom"]["signals"]}
-    assert rows["HRG_FORCER.Fxc"]["need"] == 2e5 and 1.0 < rows["HRG_FORCER.Fxc"]["headroom"] < 1.1
+    # the forcer's need: electronics.force_limit (1e6) over the 1 Hz split's drive; its range 1e11
+    assert rows["HRG_FORCER.Fxc"]["need"] == 1e6 and rows["HRG_FORCER.Fxc"]["headroom"] == pytest.approx(1e5)
     assert rows["HRG_PICKOFF.Cx"]["headroom"] > 4
     assert all(r["ok"] for r in rows.values())
 
 
-def test_angle_travel_beyond_the_readout_range(tmp_path):
-    # 20 deg/s for 120 s: 2400 deg of input, the bundled AngleReadout carries +-2147 deg (Theta: 720 deg, fits)
-    out = tmp_path / "out"
-    proc, _ = timed(HARNESS[0], ["loop", "--set", "plant.rate_deg_s=20", "--out", str(out)], tmp_path)
-    assert_input_error(proc, HARNESS[1], "AngleReadout", "plant.rate_deg_s", "run.duration_s")
-    assert not out.exists()
+def test_dbc_report_forcer_need_from_the_split(tmp_path):
+    """Issue 13, item 4: the forcer's need is the split's quadrature drive omega split sqrt(E) (x 1.5, with the
+    amplitude hold) where that exceeds the saturation: 4.27e5 for a 3 Hz split at Table 1 (the 32-bit layout's
+    +-2.1e5 clamped it and lost the loops); and the wrapped angles need half a period whatever the rotation."""
+    import json
+    proc, _ = timed(HARNESS[0], ["dbc-report", "--json", "--set", "plant.split_hz=3", "--set",
+                                 "electronics.force_limit=2e5", "--set", "plant.rate_deg_s=1000",
+                                 "--set", "run.duration_s=1000"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(proc.stdout)["headroom"]["signals"]
+    fxc = [r for r in rows if r["signal"] == "HRG_FORCER.Fxc"][0]
+    want = 1.5 * (2 * math.pi * 7412 * 2 * math.pi * 3 * math.sqrt(0.1) + (2 * math.pi * 7412) ** 2 * math.sqrt(0.1) / 1e5)
+    assert fxc["need"] == pytest.approx(want) and fxc["need"] > 2.147e5 and fxc["ok"]
+    theta = [r for r in rows if r["signal"] == "HRG_CTRL_TELEMETRY.Theta"]
+    assert [r["need"] for r in theta] == pytest.approx([math.pi, math.radians(0.3 * 1000) * 0.01])
+    assert all(r["ok"] for r in rows)
+
+
+def test_long_rotations_fit_the_wrapped_angles(tmp_path):
+    """20 deg/s for 120 s (2400 deg of input) saturated the old +-2147 deg AngleReadout; wrapped, it fits."""
+    from hrg_controller.config import resolve_controller
+    from hrg_emulator.config import resolve_emulator
+    from hrg_wire import headroom
+    from hrg_wire.contract import Contract
+    flat = {"plant.rate_deg_s": 20.0, "run.duration_s": 120.0}
+    headroom.check(Contract.load(), {**resolve_emulator(flat), **resolve_controller(flat)})
+
+
+def test_telemetry_too_slow_to_unwrap_the_angles_is_refused(tmp_path):
+    """A DBC whose telemetry comes every 2 s: at 100 deg/s the readout turns 200 deg between two frames,
+    more than the half period 180 deg a receiver can unwrap."""
+    text = BUNDLED_DBC.read_text().replace('BA_ "GenMsgCycleTimeUs" BO_ 768 10000;', 'BA_ "GenMsgCycleTimeUs" BO_ 768 2000000;')
+    dbc = tmp_path / "slow.dbc"
+    dbc.write_text(text)
+    proc, _ = timed(HARNESS[0], ["loop", "--dbc", str(dbc), "--set", "plant.rate_deg_s=100", "--out",
+                                 str(tmp_path / "out")], tmp_path)
+    assert_input_error(proc, HARNESS[1], "AngleReadout", "more often", "plant.rate_deg_s")
 
 
 # -- plausibility ranges --------------------------------------------------------------------------------
@@ -342,14 +374,17 @@ def test_paper_observer_gain_that_diverges_is_refused(tmp_path):
 
 @pytest.mark.parametrize("gains", [("K3", "K4"), ("K1", "K2")], ids=["omega-observer", "tau-observer"])
 def test_paper_observer_at_its_gain_bound_stays_finite(gains):
-    """The largest observer gains the check lets through (E_cmd K h = 1), from a cold start through the
-    omega (10-50 s) and into the tau (50-120 s) observer window: everything finite."""
+    """The largest observer gains the check lets through (E_cmd K h = 1), after the paper's start-up stage
+    (30 s at 10x the loop gains: Q at Q_cmd > 0, as eq. 14 asks; in a cold start Q is still -0.01 at 10 s and
+    the omega observer's error grows at |Q| K3 = 200 1/s whatever the discretisation), through the omega
+    (10-50 s) and into the tau (50-120 s) observer window: everything finite."""
     from conftest import run_direct
 
     from hrg_controller.config import MAX_OBSERVER_STEP
+    from hrg_emulator.paper import STARTUP_GAIN, STARTUP_S
     bound = MAX_OBSERVER_STEP / (0.1 / 2000.0)
-    flat = {"controller.estimator": "paper", "run.duration_s": 60.0,
-            **{f"controller.gains.{g}": bound for g in gains}}
+    flat = {"controller.estimator": "paper", "run.duration_s": STARTUP_S + 60.0, "controller.startup_s": STARTUP_S,
+            "controller.startup_gain": STARTUP_GAIN, **{f"controller.gains.{g}": bound for g in gains}}
     ctl, emu, _ = run_direct(flat, every=20)
     for tr in (ctl, emu):
         for sig, arr in tr.items():

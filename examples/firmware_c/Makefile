@@ -8,7 +8,8 @@
 # committed:
 #   $(BUILD)/hrg.{h,c}         cantools generate_c_source --use-round (ids, lengths, pack/unpack, scales)
 #   $(BUILD)/hrg_dbc_attrs.h   the DBC attributes cantools' C generator does not emit: E2EDataID,
-#                              E2EMaxDeltaCounter, the byte offset of the E2E header, GenMsgCycleTimeUs
+#                              E2EMaxDeltaCounter, the byte offset of the E2E header, GenMsgCycleTimeUs,
+#                              and each signal's declared [min|max] (the encoders saturate to it)
 # Needs: a C99 compiler (cc), make, and a python with cantools (python -m cantools).
 
 HERE := $(patsubst %/,%,$(dir $(abspath $(lastword $(MAKEFILE_LIST)))))
@@ -57,6 +58,10 @@ for m in db.messages:
             "#define %s_E2E_MAX_DELTA (%du)" % (n, a["E2EMaxDeltaCounter"]),
             "#define %s_E2E_OFFSET (%du)" % (n, crc.start // 8),
             "#define %s_CYCLE_TIME_US (%du)" % (n, a.get("GenMsgCycleTimeUs") or 1000 * (a.get("GenMsgCycleTime") or 0))]
+    for s in m.signals:
+        if s.minimum is not None and s.maximum is not None:
+            out += ["#define %s_%s_MIN (%r)" % (n, s.name.upper(), float(s.minimum)),
+                    "#define %s_%s_MAX (%r)" % (n, s.name.upper(), float(s.maximum))]
 out.append("#endif")
 open(sys.argv[2], "w").write("\n".join(out) + "\n")
 endef

@@ -100,28 +100,31 @@ static void count_e2e(e2e_counts *c, hrg_e2e_status st)
     }
 }
 
-/* Physical value -> raw with the generated encoder, saturated to the raw type's range (every 32-bit
- * signal of the contract spans its whole type), NaN -> 0; each saturation counted. */
-static int32_t enc_i32(double v, int32_t (*enc)(double), bool (*in_range)(double), unsigned long *clamps)
-{
-    if (in_range(v))
-        return enc(v);
-    (*clamps)++;
-    if (v != v)
-        return 0;
-    return v > 0.0 ? INT32_MAX : INT32_MIN;
-}
+/* Physical value -> raw with the generated encoder, saturated to the signal's declared [min|max]
+ * (hrg_dbc_attrs.h, from the DBC), NaN -> 0; each saturation counted. */
+#define ENC_SAT(type, name)                                                                                  \
+    static type enc_##name(double v, type (*enc)(double), bool (*in_range)(double), double lo, double hi,     \
+                           unsigned long *clamps)                                                           \
+    {                                                                                                        \
+        if (in_range(v))                                                                                     \
+            return enc(v);                                                                                   \
+        (*clamps)++;                                                                                         \
+        if (v != v)                                                                                          \
+            return enc(0.0);                                                                                 \
+        return enc(v > hi ? hi : lo);                                                                        \
+    }
+ENC_SAT(int32_t, i32)
+ENC_SAT(uint32_t, u32)
+ENC_SAT(int64_t, i64)
 
-static uint32_t enc_u32(double v, uint32_t (*enc)(double), bool (*in_range)(double), unsigned long *clamps)
-{
-    if (in_range(v))
-        return enc(v);
-    (*clamps)++;
-    return v > 0.0 ? UINT32_MAX : 0u;
-}
+#define ENC(kind, msg, sig, fn, v, cl) \
+    enc_##kind((v), fn##_encode, fn##_is_in_phys_range, HRG_ATTR_##msg##_##sig##_MIN, HRG_ATTR_##msg##_##sig##_MAX, (cl))
 
-#define ENC_I32(fn, v, cl) enc_i32((v), fn##_encode, fn##_is_in_phys_range, (cl))
-#define ENC_U32(fn, v, cl) enc_u32((v), fn##_encode, fn##_is_in_phys_range, (cl))
+/* x modulo period, in [-period/2, period/2): how the telemetry carries Theta and AngleReadout (docs/firmware.md) */
+static double wrapped(double x, double period)
+{
+    return x - period * floor(x / period + 0.5);
+}
 
 /* The HRG_FORCER payload for cycle `counter` (header zero), then E2E protected with *e2e_counter. */
 static void build_forcer(uint8_t *frame, uint16_t counter, const hrg_ctl_out *o, uint8_t *e2e_counter,
@@ -132,11 +135,11 @@ static void build_forcer(uint8_t *frame, uint16_t counter, const hrg_ctl_out *o,
     m.e2e_crc = 0;
     m.e2e_counter = 0;
     m.counter_echo = counter;
-    m.fxc = ENC_I32(hrg_hrg_forcer_fxc, o->fxc, clamps);
-    m.fxs = ENC_I32(hrg_hrg_forcer_fxs, o->fxs, clamps);
-    m.fyc = ENC_I32(hrg_hrg_forcer_fyc, o->fyc, clamps);
-    m.fys = ENC_I32(hrg_hrg_forcer_fys, o->fys, clamps);
-    m.nco_freq_offset = ENC_I32(hrg_hrg_forcer_nco_freq_offset, o->nco_hz, clamps);
+    m.fxc = ENC(i64, HRG_FORCER, FXC, hrg_hrg_forcer_fxc, o->fxc, clamps);
+    m.fxs = ENC(i64, HRG_FORCER, FXS, hrg_hrg_forcer_fxs, o->fxs, clamps);
+    m.fyc = ENC(i64, HRG_FORCER, FYC, hrg_hrg_forcer_fyc, o->fyc, clamps);
+    m.fys = ENC(i64, HRG_FORCER, FYS, hrg_hrg_forcer_fys, o->fys, clamps);
+    m.nco_freq_offset = ENC(i32, HRG_FORCER, NCOFREQOFFSET, hrg_hrg_forcer_nco_freq_offset, o->nco_hz, clamps);
     hrg_hrg_forcer_pack(frame, &m, FORC_LEN);   /* zeroes the padding bytes */
     hrg_e2e_p05_protect(frame, FORC_LEN, FORC_OFF, HRG_ATTR_HRG_FORCER_E2E_DATA_ID, e2e_counter);
 }
@@ -147,16 +150,16 @@ static void build_telemetry(uint8_t *frame, uint16_t counter, const hrg_ctl_read
     struct hrg_hrg_ctrl_telemetry_t m;
     hrg_hrg_ctrl_telemetry_init(&m);
     m.counter = counter;
-    m.e = ENC_U32(hrg_hrg_ctrl_telemetry_e, r->E, clamps);
-    m.q = ENC_I32(hrg_hrg_ctrl_telemetry_q, r->Q, clamps);
-    m.theta = ENC_I32(hrg_hrg_ctrl_telemetry_theta, r->theta, clamps);
-    m.delta_phi = ENC_I32(hrg_hrg_ctrl_telemetry_delta_phi, r->dphi, clamps);
+    m.e = ENC(u32, HRG_CTRL_TELEMETRY, E, hrg_hrg_ctrl_telemetry_e, r->E, clamps);
+    m.q = ENC(i32, HRG_CTRL_TELEMETRY, Q, hrg_hrg_ctrl_telemetry_q, r->Q, clamps);
+    m.theta = ENC(i32, HRG_CTRL_TELEMETRY, THETA, hrg_hrg_ctrl_telemetry_theta, wrapped(r->theta, 2.0 * HRG_PI), clamps);
+    m.delta_phi = ENC(i32, HRG_CTRL_TELEMETRY, DELTAPHI, hrg_hrg_ctrl_telemetry_delta_phi, r->dphi, clamps);
     m.omega_c_hat = 0;   /* no estimators in this firmware */
     m.omega_s_hat = 0;
     m.tau_c_hat = 0;
     m.tau_s_hat = 0;
-    m.angle_readout = ENC_I32(hrg_hrg_ctrl_telemetry_angle_readout, (-r->theta / angular_gain) * (180.0 / HRG_PI),
-                              clamps);
+    m.angle_readout = ENC(i32, HRG_CTRL_TELEMETRY, ANGLEREADOUT, hrg_hrg_ctrl_telemetry_angle_readout,
+                          wrapped((-r->theta / angular_gain) * (180.0 / HRG_PI), 360.0), clamps);
     hrg_hrg_ctrl_telemetry_pack(frame, &m, TELE_LEN);
     hrg_e2e_p05_protect(frame, TELE_LEN, TELE_OFF, HRG_ATTR_HRG_CTRL_TELEMETRY_E2E_DATA_ID, e2e_counter);
 }

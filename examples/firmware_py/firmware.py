@@ -59,7 +59,7 @@ class Codec:
             if s.byte_order != "little_endian":
                 raise ValueError(f"{msg.name}.{s.name}: only Intel signals supported")
             self.sigs[s.name] = (s.start, s.length, bool(s.is_signed), float(s.scale), float(s.offset),
-                                 s.choices)
+                                 s.choices, s.minimum, s.maximum)
         crc = self.sigs["E2eCrc"]
         cnt = self.sigs["E2eCounter"]
         if crc[0] % 8 or crc[1] != 16 or cnt[0] % 8 or cnt[1] != 8:
@@ -76,7 +76,7 @@ class Codec:
         raw = int.from_bytes(data, "little")
         out = {}
         for name in self.payload:
-            start, length, signed, scale, offset, _ = self.sigs[name]
+            start, length, signed, scale, offset = self.sigs[name][:5]
             v = (raw >> start) & ((1 << length) - 1)
             if signed and v >> (length - 1):
                 v -= 1 << length
@@ -84,10 +84,13 @@ class Codec:
         return out
 
     def pack(self, values: dict) -> bytearray:
-        """Payload with the E2E header zero; padding bytes zero; values saturated to the raw range."""
+        """Payload with the E2E header zero; padding bytes zero; values saturated to the signal's declared
+        [min|max], then to the raw range."""
         raw = 0
         for name, phys in values.items():
-            start, length, signed, scale, offset, _ = self.sigs[name]
+            start, length, signed, scale, offset, _, lo_phys, hi_phys = self.sigs[name]
+            if lo_phys is not None and hi_phys is not None:
+                phys = min(max(phys, lo_phys), hi_phys)
             v = int(round((phys - offset) / scale))
             if signed:
                 lo, hi = -(1 << (length - 1)), (1 << (length - 1)) - 1
@@ -246,6 +249,11 @@ class Loops:
 
 
 # --------------------------------------------------------------------------------------------
+def wrapped(x: float, period: float) -> float:
+    """x modulo period, in [-period/2, period/2)."""
+    return x - period * math.floor(x / period + 0.5)
+
+
 # Self test: the docs' E2E test vectors and the worked cycle
 # --------------------------------------------------------------------------------------------
 VECTORS = [
@@ -390,10 +398,10 @@ class Firmware:
         return True
 
     def telemetry(self, k, meas):
-        th = meas["theta"]
-        tv = {"Counter": k, "E": meas["E"], "Q": meas["Q"], "Theta": th, "DeltaPhi": meas["dphi"],
+        th = meas["theta"]  # tracked; sent modulo 2 pi, the readout modulo 360 deg (docs, section 1)
+        tv = {"Counter": k, "E": meas["E"], "Q": meas["Q"], "Theta": wrapped(th, 2 * math.pi), "DeltaPhi": meas["dphi"],
               "OmegaCHat": 0.0, "OmegaSHat": 0.0, "TauCHat": 0.0, "TauSHat": 0.0,   # no observer here
-              "AngleReadout": -math.degrees(th) / self.args.angular_gain}
+              "AngleReadout": wrapped(-math.degrees(th) / self.args.angular_gain, 360.0)}
         frame = self.tele.protect(self.tele.pack(tv), self.tele_ctr)
         self.tele_ctr = (self.tele_ctr + 1) & 0xFF
         self.send(self.msg(self.tele, bytes(frame)))
@@ -585,7 +593,7 @@ def main(argv=None) -> int:
     p.add_argument("--tau-Li", dest="tau_Li", type=float, default=1.7)
     p.add_argument("--cycle-hz", type=float, default=None,
                    help="control rate (default: from the DBC's GenMsgCycleTimeUs of HRG_PICKOFF, 2000 Hz)")
-    p.add_argument("--force-limit", type=float, default=2e5, help="clamp of each force (electronics.force_limit)")
+    p.add_argument("--force-limit", type=float, default=1e6, help="clamp of each force (electronics.force_limit)")
     p.add_argument("--angular-gain", type=float, default=0.3, help="k for AngleReadout = -theta/k")
     p.add_argument("--boost-gain", type=float, default=1.0,
                    help="start-up factor on K_E and K_Q (not part of Table 1; default 1 = off)")
