@@ -411,22 +411,26 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 
 def within(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None,
-           hold_until_s: float = math.inf) -> dict:
+           hold_until_s: float = math.inf, excited_s: tuple[float, float] = (0.0, 0.0)) -> dict:
     """Per trace sample, whether E, Q, Li (and theta, where it is held: ``theta_cmd_deg`` not None, before
-    ``hold_until_s`` of simulated time) are within the convergence tolerances; by variable, and ``all``."""
-    ok = {"E": np.abs(trace["E"] - E_cmd) <= E_REL_TOL * E_cmd, "Q": np.abs(trace["Q"] - Q_cmd) <= Q_ABS_TOL,
-          "Li": np.abs(trace["Li"]) <= LI_ABS_TOL}
+    ``hold_until_s`` of simulated time) are within the convergence tolerances; by variable, and ``all``.
+    In ``excited_s`` = [from, to) the controller moves its quadrature command on purpose (the improved
+    estimator's excitation): E, Q and theta are not judged there."""
+    t = trace["t"]
+    free = (t >= excited_s[0]) & (t < excited_s[1])
+    ok = {"E": (np.abs(trace["E"] - E_cmd) <= E_REL_TOL * E_cmd) | free,
+          "Q": (np.abs(trace["Q"] - Q_cmd) <= Q_ABS_TOL) | free, "Li": np.abs(trace["Li"]) <= LI_ABS_TOL}
     if theta_cmd_deg is not None:
-        ok["theta"] = (np.abs(np.degrees(trace["theta"]) - theta_cmd_deg) <= THETA_TOL_DEG) | (trace["t"] >= hold_until_s)
+        ok["theta"] = (np.abs(np.degrees(trace["theta"]) - theta_cmd_deg) <= THETA_TOL_DEG) | (t >= hold_until_s) | free
     ok["all"] = np.logical_and.reduce(list(ok.values()))
     return ok
 
 
 def settling(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None,
-             hold_until_s: float = math.inf) -> float | None:
+             hold_until_s: float = math.inf, excited_s: tuple[float, float] = (0.0, 0.0)) -> float | None:
     """First time after which E, Q, Li and theta (while held) all stay within the convergence tolerances to
-    the end of the trace; None if they are not all within them at the end."""
-    ok = within(trace, E_cmd, Q_cmd, theta_cmd_deg, hold_until_s)["all"]
+    the end of the trace (:func:`within`); None if they are not all within them at the end."""
+    ok = within(trace, E_cmd, Q_cmd, theta_cmd_deg, hold_until_s, excited_s)["all"]
     if not len(ok) or not ok[-1]:
         return None
     bad = np.flatnonzero(~ok)
@@ -442,7 +446,8 @@ def lock_report(trace: dict[str, np.ndarray], cmd: dict[str, Any], emu: dict[str
     window = min(cfg["run.lock_window_s"], cfg["run.duration_s"])
     t = trace["t"]
     m = t >= (t[-1] - window) if len(t) else np.zeros(0, bool)
-    ok = within(trace, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"], cmd.get("theta_hold_until_s", math.inf))
+    ok = within(trace, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"], cmd.get("theta_hold_until_s", math.inf),
+                tuple(cmd.get("excited_s") or (0.0, 0.0)))
     checks: dict[str, Any] = {name: bool(np.all(v[m])) and bool(np.any(m)) for name, v in ok.items() if name != "all"}
     reasons = [f"{name} out of tolerance in the last {window:g} s" for name, good in checks.items() if not good]
     if cfg["run.mode"] == "realtime":
@@ -481,12 +486,18 @@ def summarise(emu_cfg: dict[str, Any], results: dict[str, Any], bus_cfg: dict[st
         release = schedule_cycle(_as_float(ctl_cfg.get("controller.startup_s", 0.0)),
                                  _as_float(ctl_cfg.get("controller.theta_hold_until_s", math.inf)), hz) / hz
         held = bool(ctl_cfg.get("controller.theta_hold")) and release > 0.0
+        # the improved estimator's excitation moves Q (and with it E, theta) off their commands on purpose
+        excited = None
+        if ctl_cfg.get("controller.estimator") == "improved":
+            a, b = (_as_float(x) for x in ctl_cfg.get("controller.improved_window_s", (0.0, 0.0)))
+            excited = [schedule_cycle(_as_float(ctl_cfg.get("controller.startup_s", 0.0)), x, hz) / hz for x in (a, b)]
         cmd = {"E_cmd": ctl_cfg["controller.E_cmd"], "Q_cmd": ctl_cfg["controller.Q_cmd"],
                "theta_cmd_deg": ctl_cfg["controller.theta_cmd_deg"] if held else None,
-               "theta_hold_until_s": release if held else None}
+               "theta_hold_until_s": release if held else None, "excited_s": excited}
         summary["commands"] = cmd
         hold_until = release if held else math.inf
-        settle = settling(tr, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"], hold_until)
+        settle = settling(tr, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"], hold_until,
+                          tuple(excited or (0.0, 0.0)))
         summary["settled_s"] = settle
         summary["converged"] = settle is not None
         summary["tolerances"] = {"E_rel": E_REL_TOL, "Q_abs": Q_ABS_TOL, "Li_abs": LI_ABS_TOL,

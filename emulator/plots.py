@@ -26,10 +26,12 @@ def plot_loops(trace_path: Path, summary: dict[str, Any], out: Path) -> None:
         ("dphi", np.degrees(tr["dphi"]), "phase error δφ [deg]", None, 0),
     ]
     hold_until = cmd.get("theta_hold_until_s")  # the theta command counts while the hold is on
+    a, b = cmd.get("excited_s") or (0.0, 0.0)  # ... and none counts while the estimator's excitation runs
+    judged = (t < a) | (t >= b)
     for ax, (name, y, label, target, band) in zip(axes, panels):
         ax.plot(t, y, lw=1.0, color="C0", label="plant (emulator truth)")
         if target is not None:
-            on = t < hold_until if name == "theta" and hold_until is not None else np.ones(len(t), bool)
+            on = judged & (t < hold_until) if name == "theta" and hold_until is not None else judged
             ax.plot(np.where(on, t, np.nan), np.full(len(t), target), color="k", ls="--", lw=0.8, label="command")
             if band:
                 ax.fill_between(t, target - band, target + band, where=on, color="C2", alpha=0.15,

@@ -214,3 +214,31 @@ def test_converged_and_lock_judge_theta_only_while_the_hold_is_on(tmp_path, star
     assert s["lock"]["locked"] is not off_while_held
     if not off_while_held:
         assert s["settled_s"] == pytest.approx(0.0)
+
+
+def test_the_improved_estimators_excitation_is_not_judged(tmp_path):
+    """While the improved estimator moves the quadrature command (its excitation, 10-120 s after the start-up
+    stage by default) E, Q and theta leave their commands on purpose (measured 1.5 %, 3.6e-3 and 0.7 deg):
+    `converged` and `lock` judge them outside that window only (and Li everywhere)."""
+    from hrg_controller.config import resolve_controller
+    from hrg_emulator.config import resolve_emulator
+    from hrg_emulator.harness import summarise
+    flat = {"run.duration_s": 150.0, "controller.startup_s": 30.0, "controller.estimator": "improved"}
+    emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
+    t = np.arange(0.0, 150.0, 0.005)
+    excited = (t >= 40.0) & (t < 150.0)
+    np.savez(tmp_path / "emulator_trace.npz", t=t, E=np.where(excited, 0.1015, 0.1), Q=np.where(excited, 0.0136, 0.01),
+             Li=np.zeros_like(t), theta=np.where(excited, np.radians(0.7), 0.0), dphi=np.zeros_like(t))
+    results = {"emulator": {"cycles": 300000, "sim_s": 150.0, "wall_s": 10.0, "frames": {}},
+               "controller": {"config": ctl_cfg}}
+    s = summarise(emu_cfg, results, {}, 10.0, tmp_path)
+    assert s["commands"]["excited_s"] == pytest.approx([40.0, 150.0])
+    assert s["converged"] and s["lock"]["locked"], s["lock"]
+    # and outside the window they count: the same excursion after it is neither converged nor locked
+    flat["run.duration_s"] = 170.0
+    emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
+    t = np.arange(0.0, 170.0, 0.005)
+    np.savez(tmp_path / "emulator_trace.npz", t=t, E=np.where(t >= 40.0, 0.1015, 0.1), Q=np.full_like(t, 0.01),
+             Li=np.zeros_like(t), theta=np.zeros_like(t), dphi=np.zeros_like(t))
+    s = summarise(emu_cfg, {**results, "controller": {"config": ctl_cfg}}, {}, 10.0, tmp_path)
+    assert not s["converged"] and not s["lock"]["locked"]

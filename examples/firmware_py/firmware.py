@@ -262,8 +262,8 @@ VECTORS = [
      "6f90003412b640d912ffffffff00000000807be1ff000000",
      {"Counter": 0x1234, "Cx": 0.316227766, "Sx": -1e-9, "Cy": 0, "Sy": -0.002}),
     ("HRG_FORCER", 1,
-     "0000003412102700006e3ae9fb00000000a8610000f47cf8ff00000000000000",
-     "ebd4013412102700006e3ae9fb00000000a8610000f47cf8ff00000000000000",
+     "000000341210270000000000006e3ae9fbffffffff0000000000000000a861000000000000b23fffff00000000000000",
+     "9dcc01341210270000000000006e3ae9fbffffffff0000000000000000a861000000000000b23fffff00000000000000",
      {"CounterEcho": 0x1234, "Fxc": 1, "Fxs": -6860.1234, "Fyc": 0, "Fys": 2.5, "NcoFreqOffset": -0.4923}),
     ("HRG_STATUS", 255,
      "00000001040080a903000000000000000000000000000000000003000000000000000000000000000000000000000000",
@@ -295,7 +295,7 @@ def self_test(db, args) -> int:
         ok &= r
     # worked cycle of docs section 3, from the pickoff frame of step 1 as a firmware receives it
     fcod = Codec(db.get_message_by_name("HRG_FORCER"))
-    want_hex = "0e51000000df7fe5ff35f562fcb54a9600be2c7e140000000000000000000000"
+    want_hex = "a151000000df7fe5ffffffffff35f562fcffffffffb54a960000000000be2c7e14000000000000000000000000000000"
     loops = Loops(args)
     loops.boost = loops.boost_tau = 1.0
     forces, meas = loops.step(0.311326160, -0.001373239, 0.054895202, 0.007788025, 0.0005)

@@ -1,0 +1,230 @@
+"""The robustness table of issue 13 ("Fidelity for real gyros"): the improved estimator and compensation on
+gyros whose mean damping and frequency the controller does not know, on both plant models.
+
+    scripts/robustness                    # every row, both models, Q_cmd 0.01 and 0 (~25 min on 2 cores)
+    scripts/robustness --rows table1,q2e4 --models averaged --readme ''   # a part, no README update
+
+Per row (a plant: Q-factor, NCO offset, split, axes; the controller's model stays at Table 1, Q-factor 1e5),
+plant model and Q_cmd, the runs of ``hrg-run paper``'s improved mode:
+
+- estimation: the start-up stage (30 s at 10x the loop gains from a cold start at theta0 = 0), then the
+  joint estimator (hrg_controller.observer) over 10-120 s with its excitation of the quadrature command;
+  its final estimate of omega_c, omega_s, tau_c, tau_s, the mean damping 1/tau and the NCO offset against
+  the plant's truth;
+- drift: for theta0 = 0, 10, ..., 80 deg, the start-up stage at theta0, then 60 s with the theta-hold
+  released and the improved compensation on with that estimate: |theta(60 s) - theta(0)| / 60 s of the
+  plant [deg/h].
+
+Goal (issue 13): every imperfection within 1 % and the drift at most 0.01 deg/h.
+
+Each run is the two pure cores called in turn in one process (gyro core of ``plant.model``, then
+:func:`hrg_controller.loops.step`), the pickoff and forcer values passed through the contract's codecs
+exactly as the nodes put them on the wire (rounding and clamping to ``dbc/hrg.dbc``): the same numbers as
+a lock-step run of the two processes over the bus, ~10x faster.  ``--jobs`` runs the (row, model, Q_cmd)
+sets in parallel processes.  The table goes into README.md between the markers below.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hrg_controller.config import controller_params, resolve_controller
+from hrg_controller.loops import ControllerState, Output, step
+from hrg_emulator.cli import build_gyro
+from hrg_emulator.config import plant_params, resolve_emulator
+from hrg_emulator.gyro import Command
+from hrg_emulator.paper import STARTUP_GAIN, STARTUP_S, estimates_keys
+from hrg_wire import conventions
+from hrg_wire.cli import write_json
+from hrg_wire.contract import Contract
+from hrg_wire.scenario import ESTIMATE_KEYS
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+BEGIN, END = "<!-- robustness table: begin (scripts/robustness writes it) -->", "<!-- robustness table: end -->"
+
+ESTIMATION_S = 120.0          # the improved estimator's window ends here (controller.improved_window_s)
+DRIFT_S = 60.0                # as section 5.2 of the paper (hrg-run paper's drift runs)
+THETA0_DEG = tuple(range(0, 90, 10))
+Q_CMDS = (0.01, 0.0)
+MODELS = ("averaged", "carrier")
+DEG_H = math.degrees(1.0) * 3600.0  # (rad/s) -> (deg/h)
+GOAL_REL = 0.01               # issue 13: every imperfection within 1 %
+GOAL_DEG_H = 0.01             # ... and the compensated drift at most 0.01 deg/h
+
+# The rows: the plant's keys (the controller's model stays at Table 1: controller.model.q_factor = 1e5,
+# omega 7412 Hz), the issue's ranges at their ends, and all of them at once.
+ROWS: dict[str, tuple[str, dict[str, Any]]] = {
+    "table1": ("Table 1", {}),
+    "q2e4": ("Q-factor 2e4", {"plant.q_factor": 2e4}),
+    "q1e6": ("Q-factor 1e6", {"plant.q_factor": 1e6}),
+    "nco+10": ("NCO offset +10 mHz", {"electronics.nco_offset_hz": 0.01}),
+    "nco-10": ("NCO offset -10 mHz", {"electronics.nco_offset_hz": -0.01}),
+    "split0.1": ("split 0.1 Hz", {"plant.split_hz": 0.1}),
+    "split3": ("split 3 Hz", {"plant.split_hz": 3.0}),
+    "axes": ("θω 30°, θτ −40°", {"plant.theta_omega_deg": 30.0, "plant.theta_tau_deg": -40.0}),
+    "all": ("all at once: Q 2e4, +10 mHz, 3 Hz, θω 20°, θτ −35°",
+            {"plant.q_factor": 2e4, "electronics.nco_offset_hz": 0.01, "plant.split_hz": 3.0,
+             "plant.theta_omega_deg": 20.0, "plant.theta_tau_deg": -35.0}),
+}
+
+
+def estimation_keys(plant: dict[str, Any], model: str, Q_cmd: float, estimation_s: float = ESTIMATION_S
+                    ) -> dict[str, Any]:
+    return {**plant, "plant.model": model, "controller.Q_cmd": Q_cmd, "controller.startup_s": STARTUP_S,
+            "controller.startup_gain": STARTUP_GAIN, "controller.estimator": "improved",
+            "controller.improved_window_s": [10.0, estimation_s], "run.duration_s": STARTUP_S + estimation_s}
+
+
+def drift_keys(plant: dict[str, Any], model: str, Q_cmd: float, theta0: float, est: dict[str, float],
+               drift_s: float = DRIFT_S) -> dict[str, Any]:
+    return {**plant, "plant.model": model, "controller.Q_cmd": Q_cmd, "controller.startup_s": STARTUP_S,
+            "controller.startup_gain": STARTUP_GAIN, "plant.initial.theta_deg": float(theta0),
+            "controller.theta_cmd_deg": float(theta0), "controller.theta_hold_until_s": 0.0,
+            "controller.compensation": "improved", "run.duration_s": STARTUP_S + drift_s, **estimates_keys(est)}
+
+
+def direct(flat: dict[str, Any], theta_at_s: tuple[float, ...] = ()) -> dict[str, Any]:
+    """One closed loop, the two cores called in turn, the values through the contract's codecs as the nodes
+    send them.  Returns the controller's final estimates (ESTIMATE_KEYS), the plant's tracked pattern angle
+    [rad] at the cycles nearest ``theta_at_s``, and the forcer saturations and codec clamps."""
+    emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
+    gyro, state = build_gyro(emu_cfg)
+    params = controller_params(ctl_cfg)
+    contract = Contract.load()
+    pick, forc = contract.pickoff, contract.forcer
+    hz = emu_cfg["run.cycle_hz"]
+    n = int(round(emu_cfg["run.duration_s"] * hz))
+    at = {int(round(t * hz)): i for i, t in enumerate(theta_at_s)}
+    thetas = [math.nan] * len(theta_at_s)
+    cs, applied, saturated, theta = ControllerState(), None, 0, 0.0
+    for k in range(n + 1):
+        z = state.z
+        v = conventions.slow_variables(z[0].real, z[0].imag, z[1].real, z[1].imag)
+        theta = conventions.pattern_angle(v) if k == 0 else conventions.track_angle(conventions.pattern_angle(v), theta)
+        if k in at:
+            thetas[at[k]] = theta
+        if k == n:
+            break
+        cx, sx, cy, sy = gyro.sense(state)
+        p = pick.decode(pick.encode({"Counter": k % 65536, "Cx": cx, "Sx": sx, "Cy": cy, "Sy": sy}))
+        cs, out, ro = step(params, cs, p["Cx"], p["Sx"], p["Cy"], p["Sy"], applied)
+        f = forc.decode(forc.encode({"CounterEcho": k % 65536, "Fxc": out.fxc, "Fxs": out.fxs, "Fyc": out.fyc,
+                                     "Fys": out.fys, "NcoFreqOffset": out.nco_hz}))
+        applied = Output(f["Fxc"], f["Fxs"], f["Fyc"], f["Fys"], f["NcoFreqOffset"])
+        state, sat = gyro.advance(state, Command(*applied))
+        saturated += sat
+    d = ro.inv_tau - params.model.inv_tau
+    est = dict(zip(ESTIMATE_KEYS, (ro.omega_c, ro.omega_s, ro.tau_c, ro.tau_s, d, ro.nco_offset_hz)))
+    return {"estimates": est, "inv_tau": ro.inv_tau, "theta": thetas, "saturated_cycles": saturated,
+            "codec_clamps": contract.total_saturated()}
+
+
+def truth(plant: dict[str, Any]) -> dict[str, float]:
+    cfg = resolve_emulator(plant)
+    p = plant_params(cfg)
+    return {"omega_c": p.omega_c, "omega_s": p.omega_s, "tau_c": p.tau_c, "tau_s": p.tau_s, "inv_tau": p.inv_tau,
+            "nco_offset_hz": cfg["electronics.nco_offset_hz"]}
+
+
+def evaluate(row: str, model: str, Q_cmd: float, thetas: tuple[float, ...] = THETA0_DEG,
+             estimation_s: float = ESTIMATION_S, drift_s: float = DRIFT_S) -> dict[str, Any]:
+    """One (row, plant model, Q_cmd): the estimation run, its errors, and the drift runs over ``thetas``."""
+    t0 = time.perf_counter()
+    plant = ROWS[row][1]
+    tr = truth(plant)
+    run = direct(estimation_keys(plant, model, Q_cmd, estimation_s))
+    est = run["estimates"]
+    rel = {k: (est[k] - tr[k]) / abs(tr[k]) for k in ESTIMATE_KEYS[:4]}
+    drifts, sat = [], run["saturated_cycles"]
+    for th in thetas:
+        r = direct(drift_keys(plant, model, Q_cmd, th, est, drift_s), (STARTUP_S, STARTUP_S + drift_s))
+        drifts.append((r["theta"][1] - r["theta"][0]) / drift_s * DEG_H)
+        sat += r["saturated_cycles"]
+    worst = int(np.argmax(np.abs(drifts)))
+    return {"row": row, "model": model, "Q_cmd": Q_cmd, "truth": tr, "estimates": est,
+            "relative_error": rel, "max_relative_error": max(abs(x) for x in rel.values()),
+            "inv_tau_relative_error": (run["inv_tau"] - tr["inv_tau"]) / tr["inv_tau"],
+            "nco_offset_error_hz": est["nco_offset_hz"] - tr["nco_offset_hz"],
+            "theta0_deg": list(thetas), "drift_deg_per_h": drifts, "worst_drift_deg_per_h": abs(drifts[worst]),
+            "worst_theta0_deg": thetas[worst], "saturated_cycles": sat,
+            "within_goal": max(abs(x) for x in rel.values()) <= GOAL_REL and abs(drifts[worst]) <= GOAL_DEG_H,
+            "wall_s": time.perf_counter() - t0}
+
+
+def table_markdown(results: list[dict[str, Any]]) -> str:
+    lines = ["| row | plant model | Q_cmd | ωc | ωs | τc | τs | 1/τ | NCO offset | worst drift over θ0 = 0…80° | goal |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        e = r["relative_error"]
+        lines.append(
+            f"| {ROWS[r['row']][0]} | {r['model']} | {r['Q_cmd']:g} | "
+            + " | ".join(f"{100 * e[k]:+.4f} %" for k in ESTIMATE_KEYS[:4])
+            + f" | {100 * r['inv_tau_relative_error']:+.4f} % | {1e6 * r['nco_offset_error_hz']:+.2f} µHz | "
+            f"{r['worst_drift_deg_per_h']:.4f} °/h (θ0 = {r['worst_theta0_deg']}°) | "
+            f"{'yes' if r['within_goal'] else '**no**'} |")
+    return "\n".join(lines)
+
+
+def write_readme(path: Path, table: str) -> None:
+    """Put ``table`` between the markers of ``path`` (which must have them)."""
+    text = path.read_text()
+    pattern = re.compile(re.escape(BEGIN) + r".*?" + re.escape(END), re.S)
+    if not pattern.search(text):
+        raise SystemExit(f"scripts/robustness: error: {path} has no robustness table markers ({BEGIN})")
+    path.write_text(pattern.sub(lambda _: f"{BEGIN}\n{table}\n{END}", text))
+
+
+def _one(args: tuple[str, str, float]) -> dict[str, Any]:
+    return evaluate(*args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="scripts/robustness", description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", default=",".join(ROWS), help=f"rows, comma separated (default all: {','.join(ROWS)})")
+    ap.add_argument("--models", default=",".join(MODELS), help="plant models (default averaged,carrier)")
+    ap.add_argument("--q-cmd", default=",".join(f"{q:g}" for q in Q_CMDS), help="Q_cmd values (default 0.01,0)")
+    ap.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
+    ap.add_argument("--json", default=str(ROOT / "out" / "robustness.json"), help="results (default out/robustness.json)")
+    ap.add_argument("--readme", default=str(README), help="README to write the table into ('' for none)")
+    a = ap.parse_args(argv)
+    rows, models = a.rows.split(","), a.models.split(",")
+    bad = [r for r in rows if r not in ROWS] + [m for m in models if m not in MODELS]
+    try:
+        qs = [float(q) for q in a.q_cmd.split(",")]
+    except ValueError:
+        bad.append(a.q_cmd)
+    if bad or a.jobs < 1:
+        print(f"scripts/robustness: error: unknown {', '.join(bad) or f'--jobs {a.jobs}'}", file=sys.stderr)
+        return 2
+    todo = [(r, m, q) for r in rows for m in models for q in qs]
+    t0 = time.perf_counter()
+    results = []
+    with ProcessPoolExecutor(max_workers=a.jobs) as pool:
+        for res in pool.map(_one, todo):
+            results.append(res)
+            print(f"scripts/robustness: {ROWS[res['row']][0]:50s} {res['model']:8s} Q_cmd {res['Q_cmd']:<5g} "
+                  f"max error {100 * res['max_relative_error']:.4f} %, worst drift {res['worst_drift_deg_per_h']:.4f} "
+                  f"deg/h at {res['worst_theta0_deg']} deg ({res['wall_s']:.0f} s; {time.perf_counter() - t0:.0f} s)",
+                  file=sys.stderr, flush=True)
+    Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+    write_json(Path(a.json), {"results": results, "wall_s": time.perf_counter() - t0})
+    table = table_markdown(results)
+    print(table)
+    if a.readme:
+        write_readme(Path(a.readme), table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
