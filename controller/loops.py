@@ -39,10 +39,10 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numpy as np
+
 from hrg_wire import conventions
 from hrg_wire.scenario import schedule_cycle
-
-import numpy as np
 
 from . import compensation, observer
 from .model import ModelParams
