@@ -42,7 +42,7 @@ import pytest
 from hrg_wire import scenario
 from hrg_wire.bus import EMBEDDED_CHANNEL, EMBEDDED_INTERFACE, SAFE_HOP_LIMIT, free_udp_port
 
-from .harness import lock_report
+from .verdict import lock_report
 
 
 def pytest_addoption(parser) -> None:

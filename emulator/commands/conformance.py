@@ -36,19 +36,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import shlex
-import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import can
 
 from hrg_wire import conventions, scenario
-from hrg_wire.bus import EMBEDDED_INTERFACE, bus_config
-from hrg_wire.cli import EXIT_OK, EXIT_USAGE, OutputError, strict, write_json
+from hrg_wire.bus import EMBEDDED_INTERFACE, add_bus_arguments, bus_config
+from hrg_wire.cli import EXIT_OK, OutputError, strict, write_json
 from hrg_wire.contract import Contract
+
+from ..config import resolve_emulator
+from ..runner import add_firmware_argument, child_bus_args, emulator_command, firmware_command, run_with_firmware
 
 PROG = "hrg-run conformance"
 EXIT_NONCONFORMING = 5
@@ -80,9 +80,8 @@ def add_parser(sub) -> None:
                        description="Run the emulator against a firmware with one probe per clause of "
                        "docs/firmware.md and print a pass/fail table (and OUT/conformance.json). Exit code 0 "
                        f"if every clause passes, {EXIT_NONCONFORMING} if one fails.")
-    p.add_argument("--firmware", metavar="CMD", help="command that starts the firmware; the bus options "
-                   "(python-can's -i/-c/--bus-kwargs) are appended. Without it the firmware must already be "
-                   "on the bus, and the two clauses that need starting it are not run")
+    add_firmware_argument(p, "Without it the firmware must already be on the bus, and the two clauses that "
+                          "need starting it are not run")
     p.add_argument("--out", default="out/conformance", metavar="DIR", help="output folder")
     p.add_argument("--dbc", metavar="PATH", help="DBC contract (default: the bundled hrg.dbc)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -90,6 +89,8 @@ def add_parser(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of the table")
     p.add_argument("--skip-realtime", action="store_true", help="with --firmware: no real-time run (the "
                    "deadline clause and the emulator-first start are not checked)")
+    add_bus_arguments(p)
+    p.set_defaults(run=run_conformance)
 
 
 def _probe_faults(contract: Contract) -> list[dict[str, Any]]:
@@ -101,35 +102,27 @@ def _probe_faults(contract: Contract) -> list[dict[str, Any]]:
     return out
 
 
-def _emulator(folder: Path, sets: dict[str, Any], bus_args: list[str], dbc: str | None) -> list[str]:
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "scenario.toml").write_text(scenario.to_toml(sets))
-    cmd = [sys.executable, "-m", "hrg_emulator.cli", "--scenario", str(folder / "scenario.toml"), "--quiet",
-           "--results", str(folder / "emulator.json"), "--log", str(folder / "bus.blf"), *bus_args]
-    return cmd + (["--dbc", dbc] if dbc else [])
-
-
 def run_conformance(args: argparse.Namespace) -> int:
     contract = Contract.load(args.dbc)
     base = scenario.load(None, args.overrides)
-    from .config import resolve_emulator
     main_sets = {**base, "run.cycle_hz": CYCLE_HZ, "run.duration_s": RUN_S, "run.mode": "lockstep",
                  "faults.inject": _probe_faults(contract)}
     resolve_emulator(main_sets)
-    from .harness import child_bus_args
+    firmware = firmware_command(args)
     if (not args.firmware and bus_config(args).get("interface") == EMBEDDED_INTERFACE
             and "port" not in (getattr(args, "bus_kwargs", {}) or {})):
         raise OutputError("without --firmware give the bus the firmware listens on, e.g. --bus-kwargs port=N")
     bus_args, cfg = child_bus_args(args)   # with --firmware: a port of its own on udp_multicast (hop_limit=0)
-    firmware = shlex.split(args.firmware) if args.firmware else None
     out = Path(args.out)
     results: dict[str, dict[str, Any]] = {}
 
-    emu1 = _run(out / "lockstep", main_sets, bus_args, args.dbc, firmware, firmware_first=True)
+    emu1 = run_with_firmware(out / "lockstep", emulator_command(out / "lockstep", main_sets, bus_args, args.dbc),
+                             bus_args, firmware, firmware_first=True)
     results.update(check_lockstep(out / "lockstep", emu1, contract))
     if firmware and not args.skip_realtime:
         rt_sets = {**base, "run.cycle_hz": CYCLE_HZ, "run.duration_s": REALTIME_S, "run.mode": "realtime"}
-        emu2 = _run(out / "realtime", rt_sets, bus_args, args.dbc, firmware, firmware_first=False)
+        emu2 = run_with_firmware(out / "realtime", emulator_command(out / "realtime", rt_sets, bus_args, args.dbc),
+                                 bus_args, firmware, firmware_first=False)
         results["late_start"] = _verdict(emu1.get("error") is None and emu2.get("error") is None,
                                          f"firmware first: {emu1.get('error') or 'ran'}; emulator first: "
                                          f"{emu2.get('error') or 'ran'}")
@@ -156,39 +149,6 @@ def run_conformance(args: argparse.Namespace) -> int:
         print(f"{PROG}: {'PASS' if not failed else 'FAIL: ' + ', '.join(failed)}; {out / 'conformance.json'}",
               file=sys.stderr)
     return EXIT_OK if not failed else EXIT_NONCONFORMING
-
-
-def _run(folder: Path, sets: dict, bus_args: list[str], dbc: str | None, firmware: list[str] | None,
-         firmware_first: bool) -> dict[str, Any]:
-    emu_cmd = _emulator(folder, sets, bus_args, dbc)
-    check = subprocess.run([*emu_cmd, "--check"], capture_output=True, text=True)
-    if check.returncode != 0:
-        raise OutputError(check.stderr.strip().splitlines()[-1].split(": error: ", 1)[-1])
-    procs = []
-    try:
-        if firmware and firmware_first:
-            procs.append(subprocess.Popen([*firmware, *bus_args], stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.DEVNULL))
-            time.sleep(1.0)
-        emu = subprocess.Popen(emu_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        if firmware and not firmware_first:
-            time.sleep(1.0)
-            procs.append(subprocess.Popen([*firmware, *bus_args], stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.DEVNULL))
-        emu.communicate()
-        for p in procs:
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-    try:
-        return json.loads((folder / "emulator.json").read_text())
-    except (OSError, ValueError):
-        return {"error": "the emulator wrote no results", "frames": {}, "cycles": 0}
 
 
 def _verdict(ok: bool, detail: str) -> dict[str, Any]:
@@ -323,10 +283,3 @@ def format_table(results: dict[str, dict[str, Any]]) -> str:
     rows = [f"{'clause':16s} {'§':5s} {'result':8s} detail", "-" * 100]
     rows += [f"{c:16s} {r['section']:5s} {r['result']:8s} {r['detail']}" for c, r in results.items()]
     return "\n".join(rows)
-
-
-def main_args_check(args: argparse.Namespace) -> int | None:
-    if args.firmware is not None and not shlex.split(args.firmware):
-        print(f"{PROG}: error: --firmware: empty command", file=sys.stderr)
-        return EXIT_USAGE
-    return None

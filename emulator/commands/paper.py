@@ -1,6 +1,6 @@
 """``hrg-run paper``: every simulation of section 5 of Pi & Bang (2013), over the bus, and beyond.
 
-Each run is a two-process closed loop (:func:`.harness.run_pair`) on a bus of its own, logged.  Every run
+Each run is a two-process closed loop (:func:`hrg_emulator.runner.run_pair`) on a bus of its own, logged.  Every run
 starts with the start-up stage the paper leaves out of its figures: PI loops and theta-hold from a cold
 start at theta0 until settled (``STARTUP_S``); the figures' t = 0 is its end.  With Table-1 gains a cold
 start takes ~72 s at theta0 = 0 and does not acquire at all where the split's quadrature drive is large
@@ -38,8 +38,10 @@ import numpy as np
 from hrg_wire import scenario
 from hrg_wire.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, write_json
 
-from .config import plant_params, resolve_emulator
-from .harness import PROG, STOP, exclusive, run_pair, validate_runs
+from hrg_wire.bus import add_bus_arguments
+
+from ..config import plant_params, resolve_emulator
+from ..runner import PROG, STOP, exclusive, run_pair, validate_runs
 
 STARTUP_S = 30.0        # cold start to settled (E, Q within 1e-5 of their commands) at STARTUP_GAIN
 STARTUP_GAIN = 10.0
@@ -98,7 +100,7 @@ def drift_run(theta0: float, Q_cmd: float, comp: str, est: dict | None) -> dict[
     return run
 
 
-def build_parser(sub) -> None:
+def add_parser(sub) -> None:
     p = sub.add_parser("paper", help="reproduce section 5 of the paper (all runs over the bus)",
                        description="Run every simulation of section 5 of Pi & Bang (2013) with emulator and "
                        "controller as separate processes, and the improved estimator beside it.")
@@ -108,6 +110,8 @@ def build_parser(sub) -> None:
                    help="override a base scenario key (repeatable)")
     p.add_argument("--jobs", type=int, default=2, metavar="N", help="runs in parallel (default 2: one per core)")
     p.add_argument("--log", default="bus.blf", metavar="NAME", help="bus log file name per run (default bus.blf)")
+    add_bus_arguments(p)
+    p.set_defaults(run=run_paper)
 
 
 def run_paper(args: argparse.Namespace) -> int:
@@ -147,7 +151,7 @@ def _run_all(args, base, truth, Q_cmd, out: Path) -> int:
         return code
     summary = summarise(out, truth, done, time.perf_counter() - t0)
     write_json(out / "summary.json", summary)
-    from .plots import paper_figures
+    from ..plots import paper_figures
     paper_figures(out, summary)
     print(format_summary(summary, out), file=sys.stderr)
     return EXIT_OK

@@ -1,0 +1,362 @@
+"""The two-process runner of ``hrg-run``: the nodes as separate OS processes on one bus of their own.
+
+One closed-loop run (:func:`run_pair`): the validation pass before any process starts
+(:func:`validate_runs`), the output folder held for the run (:func:`exclusive`), the bus options handed to
+each node (:func:`child_bus_args`), the processes supervised (:func:`supervise`: a failed node's peer is
+stopped, an interrupt stops all), the results collected into ``OUT/summary.json`` (:mod:`.verdict`) and
+``OUT/loops.png``.  Also the start of a firmware given as a command beside the emulator
+(:func:`run_with_firmware`, for ``conformance``, ``latency`` and ``replay``).
+
+The runner reads the controller's results only as files; it imports nothing of ``hrg_controller``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import json
+import math
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from hrg_wire import headroom, preflight, scenario
+from hrg_wire.bus import EMBEDDED_INTERFACE, BusError, bus_config, check_bus_config, free_udp_port, probe_bus
+from hrg_wire.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, EXIT_USAGE, OutputError, write_json
+from hrg_wire.contract import Contract, ContractError
+from hrg_wire.scenario import ScenarioError
+
+from .config import resolve_emulator
+from .verdict import summarise
+
+PROG = "hrg-run"
+
+CHILD_GRACE_S = 5.0  # a node that outlives its peer's failure (or an interrupt) by this long is terminated
+LOCK_FILE = ".hrg-run.lock"  # in OUT: held while a run writes there, so no two runs share files
+
+# Set when hrg-run is interrupted (SIGINT, SIGTERM, SIGHUP): every supervised run stops its nodes.
+STOP = threading.Event()
+
+
+def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
+    """Command-line bus options for the two nodes, and the configuration they resolve to.
+
+    With the embedded default (or any udp_multicast without a port) the run gets a free port of its own,
+    so parallel runs never hear each other.
+    """
+    cfg = bus_config(ns)
+    effective = check_bus_config(cfg)  # what can.Bus would see: flags over config files and CAN_* variables
+    if effective.get("interface") == "virtual":
+        raise BusError("the virtual interface only connects buses inside one process; for two processes "
+                       "use udp_multicast (the default) or socketcan")
+    if effective.get("interface") != EMBEDDED_INTERFACE:
+        probe_bus(cfg)  # drivers, devices, permissions of a real interface: opened and closed once, here
+    kwargs = dict(getattr(ns, "bus_kwargs", {}) or {})
+    if effective.get("interface") == EMBEDDED_INTERFACE and "port" not in kwargs:
+        # however udp_multicast was named (flag, config file, CAN_* variables), a run gets a port of its own
+        # unless the command line gives one: parallel runs never hear each other
+        kwargs["port"] = cfg["port"] = free_udp_port()
+    if "hop_limit" in cfg:
+        kwargs["hop_limit"] = cfg["hop_limit"]
+    out: list[str] = []
+    if cfg.get("interface"):
+        out += ["--interface", str(cfg["interface"])]
+    if cfg.get("channel") is not None:
+        out += ["--channel", str(cfg["channel"])]
+    for key, flag in (("bitrate", "--bitrate"), ("data_bitrate", "--data-bitrate")):
+        if key in ns:
+            out += [flag, str(getattr(ns, key))]
+    if cfg.get("fd"):
+        out.append("--fd")
+    if kwargs:
+        out += ["--bus-kwargs", *(f"{k}={v}" for k, v in kwargs.items())]
+    return out, cfg
+
+
+def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: str | None = None,
+             log: str | None = None, quiet: bool = False, plot: bool = True) -> tuple[int, dict[str, Any] | None]:
+    """One closed-loop run: both nodes as processes on a bus of their own; results in ``out``.
+
+    Returns (exit code, summary); the summary is None when a node refused its input (exit code 2)."""
+    checked = validate_runs({"": flat}, bus_ns, dbc, out=out, log=log)
+    emu_cfg, bus_args, bus_cfg = checked.emulator[""], checked.bus_args, checked.bus_cfg
+    with exclusive(out):
+        return _run_pair(flat, emu_cfg, out, bus_args, bus_cfg, dbc, log, quiet, plot)
+
+
+def exclusive(out: Path):
+    """Hold ``OUT/.hrg-run.lock`` for the run: a second run on the same folder is refused (one line)."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def held():
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            fd = os.open(out / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise OutputError(f"--out {out}: {exc.strerror}") from None
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+                raise OutputError(f"--out {out}: another hrg-run (pid {other}) is writing there; give each run "
+                                  f"its own folder") from None
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            yield
+        finally:
+            os.close(fd)
+    return held()
+
+
+def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot):
+    scen_path = out / "scenario.toml"
+    scen_path.write_text(scenario.to_toml(flat))
+
+    common = ["--scenario", str(scen_path), *bus_args]
+    if dbc:
+        common += ["--dbc", dbc]
+    emu_cmd = [sys.executable, "-m", "hrg_emulator.cli", *common, "--results", str(out / "emulator.json"),
+               "--trace", str(out / "emulator_trace.npz")]
+    if quiet:
+        emu_cmd.append("--quiet")
+    if log:
+        emu_cmd += ["--log", str(log_path(out, log))]
+    ctl_cmd = [sys.executable, "-m", "hrg_controller.cli", *common, "--quiet",
+               "--results", str(out / "controller.json"), "--trace", str(out / "controller_trace.npz")]
+    for stale in ("emulator.json", "controller.json", "summary.json", "loops.png", "emulator_trace.npz",
+                  "controller_trace.npz"):
+        (out / stale).unlink(missing_ok=True)
+
+    if not quiet:
+        print(f"{PROG}: {emu_cfg['run.duration_s']:g} s at {emu_cfg['run.cycle_hz']:g} Hz, {emu_cfg['run.mode']}, "
+              f"bus {bus_cfg.get('interface')} {bus_cfg.get('channel', '')}"
+              f"{' port ' + str(bus_cfg['port']) if 'port' in bus_cfg else ''} -> {out}/", file=sys.stderr,
+              flush=True)
+    t0 = time.perf_counter()
+    codes = supervise({"controller": ctl_cmd, "emulator": emu_cmd})
+    wall = time.perf_counter() - t0
+
+    if not STOP.is_set() and any(code == EXIT_USAGE for code in codes.values()):
+        return EXIT_USAGE, None  # the node printed its one-line error
+    results = {name: _read_json(out / f"{name}.json") for name in ("emulator", "controller")}
+    summary = summarise(emu_cfg, results, bus_cfg, wall, out)
+    summary["exit_codes"] = codes
+    if STOP.is_set():
+        summary["interrupted"] = getattr(STOP, "reason", "interrupted")
+    write_json(out / "summary.json", summary)
+    if plot and summary.get("trace_available"):
+        from .plots import plot_loops
+        plot_loops(out / "emulator_trace.npz", summary, out / "loops.png")
+    if STOP.is_set():
+        print(f"{PROG}: interrupted ({summary['interrupted']}): nodes stopped, partial results in {out}/",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED, summary
+    failed = {n: c for n, c in codes.items() if c != EXIT_OK}
+    if failed:
+        print(f"{PROG}: error: " + ", ".join(f"{n} exited with {c}" for n, c in failed.items()), file=sys.stderr)
+        return EXIT_FAULT, summary
+    lock = summary.get("lock") or {}
+    if emu_cfg["run.require_lock"] and not lock.get("locked", False):
+        print(f"{PROG}: error: the loops did not hold lock: {lock.get('reason', 'no trace')}", file=sys.stderr)
+        return EXIT_UNLOCKED, summary
+    return EXIT_OK, summary
+
+
+def log_path(out: Path, log: str) -> Path:
+    """Where a run's bus log goes: a bare file name into the run's folder, a path as given."""
+    return Path(log) if os.sep in log else out / log
+
+
+class Checked:
+    """The result of :func:`validate_runs`: resolved configurations per run, the nodes' bus options."""
+
+    def __init__(self, emulator: dict[str, dict], controller: dict[str, dict], bus_args: list[str],
+                 bus_cfg: dict[str, Any]):
+        self.emulator, self.controller, self.bus_args, self.bus_cfg = emulator, controller, bus_args, bus_cfg
+
+
+def start_controller_check(runs: dict[str, dict[str, Any]]) -> subprocess.Popen:
+    """``hrg-controller --check-each`` on ``runs`` ({name: flat scenario}), started, not waited for."""
+    ctl = subprocess.Popen([sys.executable, "-m", "hrg_controller.cli", "--check-each"], stdin=subprocess.PIPE,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        ctl.stdin.write(json.dumps(runs))
+        ctl.stdin.close()
+    except OSError:  # it exited already: its stderr says why
+        pass
+    return ctl
+
+
+def finish_controller_check(ctl: subprocess.Popen) -> dict[str, dict[str, Any]]:
+    """The controller's resolved configurations per run, or its one error line as :class:`ScenarioError`."""
+    reply, err = ctl.stdout.read(), ctl.stderr.read()  # stderr has a line only when stdout is empty
+    ctl.wait()
+    if ctl.returncode != EXIT_OK:
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        last = lines[-1] if lines else f"exit code {ctl.returncode}"
+        raise ScenarioError(f"controller: {last.split(': error: ', 1)[-1]}")
+    try:
+        return json.loads(reply)
+    except ValueError:
+        raise ScenarioError("controller: hrg-controller --check-each gave no JSON") from None
+
+
+def validate_runs(runs: dict[str, dict[str, Any]], bus_ns: argparse.Namespace, dbc: str | None, out: Path,
+                  log: str | None = None, run_dirs: bool = False) -> Checked:
+    """The validation pass before any process starts, for one run (``{"": flat}``) or all of ``paper``'s.
+
+    Checks every run's scenario on both sides (the emulator's keys here; the controller's by
+    ``hrg-controller --check-each``, one subprocess for all runs, started first so that it runs while
+    this process checks the rest: the harness imports nothing of hrg_controller), the DBC and its headroom
+    for each run (:mod:`hrg_wire.headroom`, on both sides' values), the output folder, the bus log's format
+    and place, and the bus options (:func:`hrg_wire.bus.check_bus_config`).  Nothing is written.  Every
+    failure is one line (:class:`ScenarioError`, :class:`ContractError`, :class:`BusError`,
+    :class:`OutputError`), naming the run when there are several.  ``run_dirs``: each run writes into
+    ``out/NAME`` (paper), else into ``out``.
+    """
+    ctl = start_controller_check(runs)
+    try:
+        emu = scenario.resolve_each(resolve_emulator, runs)
+        contract = Contract.load(dbc)
+        preflight.check_output_dir(out, "--out")
+        if log:
+            first = next((n for n in runs if n), "")
+            preflight.check_log(log_path(out / first if run_dirs and first else out, log))
+        bus_args, bus_cfg = child_bus_args(bus_ns)
+        controller = finish_controller_check(ctl)
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+            ctl.wait()
+    for name in runs:
+        try:
+            headroom.check(contract, {**emu[name], **controller.get(name, {})})
+        except ContractError as exc:
+            raise ContractError(f"{exc} (run {name})" if name else str(exc)) from None
+    return Checked(emu, controller, bus_args, bus_cfg)
+
+
+def supervise(commands: dict[str, list[str]]) -> dict[str, int]:
+    """Start the processes, wait for all; when one fails, the others get CHILD_GRACE_S, then SIGTERM.
+
+    When hrg-run is interrupted (SIGINT, SIGTERM, SIGHUP: :data:`STOP`), every node gets SIGTERM (it
+    writes its results marked interrupted and exits) and, CHILD_GRACE_S later, SIGKILL: no orphans."""
+    procs = {name: subprocess.Popen(cmd) for name, cmd in commands.items()}
+    failed_at: float | None = None
+    stopped_at: float | None = None
+    while True:
+        try:
+            codes = [p.poll() for p in procs.values()]  # poll every process, every time
+            if all(c is not None for c in codes):
+                break
+            now = time.monotonic()
+            if STOP.is_set():
+                if stopped_at is None:
+                    stopped_at = now
+                    _signal_all(procs, signal.SIGTERM)
+                elif now - stopped_at > CHILD_GRACE_S:
+                    _signal_all(procs, signal.SIGKILL)
+            if failed_at is None and any(c not in (None, 0) for c in codes):
+                failed_at = now
+            if failed_at is not None and now - failed_at > CHILD_GRACE_S:
+                _signal_all(procs, signal.SIGTERM)
+                failed_at = math.inf
+            time.sleep(0.05)
+        except KeyboardInterrupt as exc:  # in the main thread: SIGINT, or SIGTERM/SIGHUP (raise_on_signals)
+            STOP.reason = str(exc) or "SIGINT"
+            STOP.set()
+    return {name: p.returncode for name, p in procs.items()}
+
+
+def _signal_all(procs: dict[str, subprocess.Popen], sig: int) -> None:
+    for p in procs.values():
+        if p.poll() is None:
+            try:
+                p.send_signal(sig)
+            except ProcessLookupError:
+                pass
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+
+# -- a firmware given as a command, beside the emulator (conformance, latency, replay) ---------------------
+def add_firmware_argument(p: argparse.ArgumentParser, without: str) -> None:
+    """``--firmware CMD``: the command that starts the firmware, the bus options appended; ``without`` says
+    what happens without it."""
+    p.add_argument("--firmware", metavar="CMD", help="command that starts the firmware; the bus options "
+                   f"(python-can's -i/-c/--bus-kwargs) are appended. {without}")
+
+
+def firmware_command(args: argparse.Namespace) -> list[str] | None:
+    """``--firmware`` split into words (None without it); an empty command is one error line (exit 2)."""
+    if args.firmware is None:
+        return None
+    words = shlex.split(args.firmware)
+    if not words:
+        raise OutputError("--firmware: empty command")
+    return words
+
+
+def emulator_command(folder: Path, sets: dict[str, Any], bus_args: list[str], dbc: str | None,
+                     log: bool = True, trace: bool = False) -> list[str]:
+    """``hrg-emulator`` on scenario ``sets`` (written to ``folder/scenario.toml``), results in
+    ``folder/emulator.json``, bus log ``folder/bus.blf`` (``log``), traces ``folder/emulator_trace.npz``
+    (``trace``)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "scenario.toml").write_text(scenario.to_toml(sets))
+    cmd = [sys.executable, "-m", "hrg_emulator.cli", "--scenario", str(folder / "scenario.toml"), "--quiet",
+           "--results", str(folder / "emulator.json"), *bus_args]
+    if log:
+        cmd += ["--log", str(folder / "bus.blf")]
+    if trace:
+        cmd += ["--trace", str(folder / "emulator_trace.npz")]
+    return cmd + (["--dbc", dbc] if dbc else [])
+
+
+def run_with_firmware(folder: Path, emu_cmd: list[str], bus_args: list[str], firmware: list[str] | None,
+                      firmware_first: bool) -> dict[str, Any]:
+    """Run the emulator (``emu_cmd``, checked first: its one error line is :class:`OutputError`) with the
+    firmware (``firmware`` + ``bus_args``; None: one already on the bus) started a second before it
+    (``firmware_first``) or after it; the emulator's results (an ``error`` if it wrote none)."""
+    check = subprocess.run([*emu_cmd, "--check"], capture_output=True, text=True)
+    if check.returncode != 0:
+        raise OutputError(check.stderr.strip().splitlines()[-1].split(": error: ", 1)[-1])
+    procs = []
+    try:
+        if firmware and firmware_first:
+            procs.append(subprocess.Popen([*firmware, *bus_args], stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.DEVNULL))
+            time.sleep(1.0)
+        emu = subprocess.Popen(emu_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        if firmware and not firmware_first:
+            time.sleep(1.0)
+            procs.append(subprocess.Popen([*firmware, *bus_args], stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.DEVNULL))
+        emu.communicate()
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    try:
+        return json.loads((folder / "emulator.json").read_text())
+    except (OSError, ValueError):
+        return {"error": "the emulator wrote no results", "frames": {}, "cycles": 0}

@@ -1,0 +1,101 @@
+"""The verdict on a closed-loop run: convergence, settling time and the lock criterion, from the plant's
+trace, and the run's ``summary.json``."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# Convergence criteria of the closed loop (issue "Closed loop over CAN"): E within 0.5 % of E_cmd,
+# Q within 5e-4 of Q_cmd, |Li| below 1e-4, theta held within 0.1 deg of its command.
+E_REL_TOL = 5e-3
+Q_ABS_TOL = 5e-4
+LI_ABS_TOL = 1e-4
+THETA_TOL_DEG = 0.1
+
+
+def within(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None) -> dict:
+    """Per trace sample, whether E, Q, Li (and theta, where it is held: ``theta_cmd_deg`` not None) are within
+    the convergence tolerances; by variable, and ``all``."""
+    ok = {"E": np.abs(trace["E"] - E_cmd) <= E_REL_TOL * E_cmd, "Q": np.abs(trace["Q"] - Q_cmd) <= Q_ABS_TOL,
+          "Li": np.abs(trace["Li"]) <= LI_ABS_TOL}
+    if theta_cmd_deg is not None:
+        ok["theta"] = np.abs(np.degrees(trace["theta"]) - theta_cmd_deg) <= THETA_TOL_DEG
+    ok["all"] = np.logical_and.reduce(list(ok.values()))
+    return ok
+
+
+def settling(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None) -> float | None:
+    """First time after which E, Q, Li and theta (where held) all stay within the convergence tolerances to
+    the end of the trace; None if they are not all within them at the end."""
+    ok = within(trace, E_cmd, Q_cmd, theta_cmd_deg)["all"]
+    if not len(ok) or not ok[-1]:
+        return None
+    bad = np.flatnonzero(~ok)
+    return float(trace["t"][bad[-1] + 1]) if len(bad) else float(trace["t"][0])
+
+
+def lock_report(trace: dict[str, np.ndarray], cmd: dict[str, Any], emu: dict[str, Any], cfg: dict[str, Any]) -> dict:
+    """The lock criterion of a run: over the last ``run.lock_window_s`` of the plant's trace, E, Q, Li (and
+    theta, where it is held to the end) within the convergence tolerances at every sample; in real time
+    also at most ``run.max_late_fraction`` of the cycles after the first answer without an answer by their
+    tick (``missing``; a late answer's cycle is one of them)."""
+    window = min(cfg["run.lock_window_s"], cfg["run.duration_s"])
+    t = trace["t"]
+    m = t >= (t[-1] - window) if len(t) else np.zeros(0, bool)
+    ok = within(trace, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"])
+    checks: dict[str, Any] = {name: bool(np.all(v[m])) and bool(np.any(m)) for name, v in ok.items() if name != "all"}
+    reasons = [f"{name} out of tolerance in the last {window:g} s" for name, good in checks.items() if not good]
+    if cfg["run.mode"] == "realtime":
+        f = emu.get("frames") or {}
+        answered = max((emu.get("cycles") or 0) - f.get("startup_unanswered", 0), 1)
+        share = f.get("missing", 0) / answered
+        checks["late_missing_fraction"] = share
+        if share > cfg["run.max_late_fraction"]:
+            reasons.append(f"{100 * share:.1f} % of the cycles without an answer by their tick (limit "
+                           f"{100 * cfg['run.max_late_fraction']:g} %)")
+    return {"locked": not reasons, "window_s": window, "checks": checks, "reason": "; ".join(reasons) or None}
+
+
+def summarise(emu_cfg: dict[str, Any], results: dict[str, Any], bus_cfg: dict[str, Any], wall: float,
+              out: Path) -> dict[str, Any]:
+    emu, ctl = results["emulator"] or {}, results["controller"] or {}
+    ctl_cfg = ctl.get("config", {})
+    summary: dict[str, Any] = {
+        "config": {"scenario": {**emu_cfg, **ctl_cfg}, "bus": {k: v for k, v in bus_cfg.items()
+                                                              if k != "can_filters"}},
+        "cycles": emu.get("cycles"),
+        "sim_s": emu.get("sim_s"),
+        "wall_s": wall,
+        "realtime_factor": (emu["sim_s"] / emu["wall_s"]) if emu.get("wall_s") else None,
+        "frames": {"emulator": emu.get("frames"), "controller": ctl.get("frames")},
+        "final": emu.get("final"),
+        "controller_final": ctl.get("final"),
+        "errors": {n: r.get("error") for n, r in (("emulator", emu), ("controller", ctl)) if r.get("error")},
+        "trace_available": (out / "emulator_trace.npz").exists(),
+    }
+    if summary["trace_available"] and "controller.E_cmd" in ctl_cfg:
+        tr = dict(np.load(out / "emulator_trace.npz"))
+        held = ctl_cfg.get("controller.theta_hold") and \
+            _as_float(ctl_cfg.get("controller.theta_hold_until_s", math.inf)) >= emu_cfg["run.duration_s"]
+        cmd = {"E_cmd": ctl_cfg["controller.E_cmd"], "Q_cmd": ctl_cfg["controller.Q_cmd"],
+               "theta_cmd_deg": ctl_cfg["controller.theta_cmd_deg"] if held else None}
+        summary["commands"] = cmd
+        settle = settling(tr, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"])
+        summary["settled_s"] = settle
+        summary["converged"] = settle is not None
+        summary["tolerances"] = {"E_rel": E_REL_TOL, "Q_abs": Q_ABS_TOL, "Li_abs": LI_ABS_TOL,
+                                 "theta_deg": THETA_TOL_DEG}
+        summary["lock"] = lock_report(tr, cmd, emu, emu_cfg)
+    else:
+        summary["lock"] = {"locked": False, "reason": "no trace (a node failed before the end of the run)"}
+    return summary
+
+
+def _as_float(v: Any) -> float:
+    """A number from a node's results (strict JSON writes inf as "inf")."""
+    return float(v) if isinstance(v, (int, float, str)) else math.nan
+
