@@ -44,6 +44,7 @@ from hrg_wire.trace import Trace
 from .faults import FaultPlan
 from .gyro import SAFE_COMMAND, Command, GyroEmulator, GyroState
 from .injector import Injector
+from .stopwatch import Stopwatch, receive_clock
 
 DONE_REPEATS = 3  # HRG_STATUS Mode DONE is sent this many times at the end, to survive a lost frame
 STATUS_SATURATION = 65535  # HRG_STATUS counters are 16-bit, saturating
@@ -105,6 +106,7 @@ class EmulatorNode:
                          logger)
         self.link = Injector(self.port, self.faults, contract.forcer)
         self.progress = progress
+        self.stopwatch = Stopwatch(self.cycles, receive_clock(bus))  # answer latency per cycle
         self.saturated_cycles = 0
         self.flags = 0             # HRG_STATUS FaultFlags, sticky
         self.error: str | None = None
@@ -140,9 +142,9 @@ class EmulatorNode:
                **self.port.rx}
         return out
 
-    def _receive(self, timeout: float) -> tuple[int, Command, bytes] | None | bool:
-        """One frame: (echoed counter, command, payload) for a forcer frame that passes the E2E check and is
-        new data, True for any other frame heard, None on timeout.  In real time it polls once the
+    def _receive(self, timeout: float) -> tuple[int, Command, bytes, float] | None | bool:
+        """One frame: (echoed counter, command, payload, time stamp) for a forcer frame that passes the E2E
+        check and is new data, True for any other frame heard, None on timeout.  In real time it polls once the
         controller has answered (:class:`hrg_wire.port.Port`)."""
         forcer = self.contract.forcer
         got = self.link.recv(self._k, timeout, self._answered_at is not None)
@@ -164,7 +166,7 @@ class EmulatorNode:
             return True
         # on the critical path: tuple.__new__ is Command(...) without its Python-level __new__
         return (int(v["CounterEcho"]), _new(Command, (v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"], v["NcoFreqOffset"])),
-                msg.data)
+                msg.data, msg.timestamp)
 
     def _answered(self, data: bytes) -> None:
         """A forcer frame was taken: the controller runs."""
@@ -215,6 +217,8 @@ class EmulatorNode:
         """The recorded traces, with the slow variables of the plant truth."""
         out = self.trace.arrays()
         out.update(slow_traces(out["Cx"], out["Sx"], out["Cy"], out["Sy"]))
+        if self._realtime:  # per cycle, not per trace sample: the answer latency [us] (NaN: unanswered)
+            out["latency_us"] = (self.stopwatch.latency_s() * 1e6).astype(np.float32)
         return out
 
     def _advance(self, cmd: Command) -> None:
@@ -234,6 +238,7 @@ class EmulatorNode:
         points (:mod:`.faults`)."""
         realtime = self._realtime
         faults = self.faults
+        stopwatch = self.stopwatch
         h = self.gyro.cycle_s
         t_wall0 = time.perf_counter()
         t_start = t_wall0 + 0.05   # realtime: tick 0
@@ -251,7 +256,9 @@ class EmulatorNode:
             if realtime:
                 applied = self._command_at_tick(k, t_start + k * h, cmd, silent)
             if not silent:
+                before = stopwatch.before_send()
                 self.link.send(k, "pickoff", frame)
+                stopwatch.on_sent(k, frame, before)
                 if faults:
                     self.link.send_extra(k)
             else:
@@ -294,8 +301,9 @@ class EmulatorNode:
         while True:
             got = self._receive(self.link.wait_limit(k, next_resend - time.monotonic()))
             if isinstance(got, tuple):
-                counter, cmd, data = got
+                counter, cmd, data, stamp = got
                 if counter == want:
+                    self.stopwatch.on_answer(k, stamp)
                     self._answered(data)
                     return cmd
                 self.counts.stale += 1
@@ -331,7 +339,8 @@ class EmulatorNode:
             got = self._receive(remaining)
             if not isinstance(got, tuple):
                 continue
-            counter, cmd, data = got
+            counter, cmd, data, stamp = got
+            self.stopwatch.on_answer(k - 1 - (k - 1 - counter) % self.echo_mod, stamp)
             self._answered(data)
             if k > 0 and counter == want and answer is None:
                 answer = cmd
@@ -375,6 +384,7 @@ class EmulatorNode:
             "fault_flags": self.flags,
             "rx_samples": self.port.rx_samples,
             "faults": self.faults.results(),
+            "latency": self.stopwatch.summary(self.gyro.cycle_s),
             "saturated_cycles": self.saturated_cycles,
             "codec_clamps": self.contract.total_saturated(),
             "final": {"E": v.E, "Q": v.Q, "Li": v.Li, "theta_deg": math.degrees(theta),

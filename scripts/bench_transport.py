@@ -1,20 +1,15 @@
-"""Bare transport round trip for scripts/bench: a CAN FD ping-pong between two processes.
+"""Bare transport round trip for scripts/bench: a CAN FD ping-pong between two processes
+(:mod:`hrg_wire.roundtrip`, which ``hrg-run latency`` measures with too).
 
     python scripts/bench_transport.py ping --bus fast|stock --port P [--count N] [--interface ...]
 
-The ping side starts the pong side as a child process on the same bus, then sends an ``ping_bytes``-byte
-frame (id 0x100, as HRG_PICKOFF) and waits for the ``pong_bytes``-byte answer (id 0x110, as HRG_FORCER),
-``count`` times; it prints one JSON line with the round-trip statistics.  Nothing but python-can: no
-codec, no plant, no controller -- the floor a lock-step cycle is compared with.
+Prints one JSON line with the round-trip statistics.  The ping side gives up with a one-line error and exit
+code 1 when the pong side dies (or never becomes ready), or when no answer has come for ``--give-up-s``
+seconds; a bus that cannot be opened is a one-line error and exit code 2.
 
-The ping side gives up with a one-line error and exit code 1 when the pong side dies (or never becomes
-ready), or when no answer has come for ``--give-up-s`` seconds; a bus that cannot be opened is a one-line
-error and exit code 2.  (It used to re-send for ever: for socketcan it started its child with
-``--port None``, which the child refused.)
-
-``--bus fast`` opens the bus the way the nodes do (:func:`hrg_wire.bus.open_bus_config`: for
-udp_multicast the fast path, see ``hrg_wire.bus.FastUdpMulticastBus``); ``--bus stock`` opens python-can's
-own bus (``can.Bus``), frames this side sent itself are skipped by id.  udp_multicast always gets
+``--bus fast`` opens the bus the way the nodes do (:func:`hrg_wire.bus.open_bus_config`: for udp_multicast
+the fast path, see ``hrg_wire.bus.FastUdpMulticastBus``); ``--bus stock`` opens python-can's own bus
+(``accelerate=False``), frames this side sent itself are skipped by id.  udp_multicast always gets
 ``hop_limit=0``.
 """
 
@@ -22,132 +17,32 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import statistics
-import subprocess
 import sys
-import threading
-import time
 
-import can
+from hrg_wire import roundtrip
 
-PING_ID, PONG_ID, STOP_ID = 0x100, 0x110, 0x1FF
-WARMUP = 200
 EXIT_FAILED, EXIT_USAGE = 1, 2
 
 
-class PingError(Exception):
-    """The ping-pong could not be done; the message is one line."""
-
-
-def open_bus(kind: str, interface: str, channel: str, port: int | None):
-    cfg = {"interface": interface, "channel": channel, "fd": True}
-    if interface == "udp_multicast":
-        cfg.update(port=port, hop_limit=0)
-    try:
-        if kind == "fast":
-            from hrg_wire.bus import open_bus_config
-            return open_bus_config(cfg)
-        return can.Bus(**cfg)
-    except Exception as exc:  # python-can raises many types (CanError, OSError, ValueError); hrg_wire BusError
-        text = str(exc).strip().splitlines()
-        raise PingError(f"cannot open the {interface} bus {channel}: {text[0] if text else type(exc).__name__}") \
-            from None
-
-
-def frame(arb_id: int, size: int) -> can.Message:
-    return can.Message(arbitration_id=arb_id, data=bytes(size), is_fd=True, bitrate_switch=True,
-                       is_extended_id=False)
-
-
-def pong(args) -> int:
-    reply = frame(PONG_ID, args.pong_bytes)
-    bus = open_bus(args.bus, args.interface, args.channel, args.port)
-    try:
-        print("ready", flush=True)
-        while True:
-            msg = bus.recv(10.0)
-            if msg is None or msg.arbitration_id == STOP_ID:
-                return 0
-            if msg.arbitration_id == PING_ID:
-                bus.send(reply)
-    finally:
-        bus.shutdown()
-
-
-def ping(args) -> int:
-    bus = open_bus(args.bus, args.interface, args.channel, args.port)
-    cmd = [sys.executable, __file__, "pong", "--bus", args.bus, "--interface", args.interface,
-           "--channel", args.channel, "--pong-bytes", str(args.pong_bytes)]
-    if args.port is not None:  # udp_multicast only: other interfaces have no port
-        cmd += ["--port", str(args.port)]
-    child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    err_lines: list[str] = []
-    drain = threading.Thread(target=lambda: err_lines.extend(child.stderr), daemon=True)
-    drain.start()
-
-    def child_failed(what: str) -> PingError:
-        child.wait(5)
-        drain.join(2)
-        lines = [ln.strip() for ln in err_lines if ln.strip()]
-        errors = [ln for ln in lines if re.match(r"^[\w.]*(Error|Exception)\b", ln) or ": error: " in ln]
-        last = (errors or lines)[-1:]
-        return PingError(f"{what}: pong side exited with code {child.returncode}"
-                         + (f" ({last[0]})" if last else ""))
-
-    try:
-        ready = _readline(child, args.give_up_s)
-        if ready is None:
-            raise PingError(f"pong side not ready within {args.give_up_s:g} s")
-        if ready != "ready":  # its stdout ended: it is exiting
-            raise child_failed("no pong side")
-        out = frame(PING_ID, args.ping_bytes)
-        rtts, lost = [], 0
-        for _ in range(args.count + WARMUP):
-            t0 = time.perf_counter()
-            bus.send(out)
-            answered_by = time.monotonic() + args.give_up_s
-            while True:
-                msg = bus.recv(0.05)
-                if msg is None:  # a lost datagram (or the child is slow to start): ask again, if it lives
-                    if child.poll() is not None:
-                        raise child_failed("pong side died")
-                    if time.monotonic() > answered_by:
-                        raise PingError(f"no answer for {args.give_up_s:g} s ({len(rtts)} round trips done)")
-                    lost += 1
-                    bus.send(out)
-                    continue
-                if msg.arbitration_id == PONG_ID:
-                    break
-            rtts.append(time.perf_counter() - t0)
-        bus.send(frame(STOP_ID, 0))
-        child.wait(10)
-    finally:
-        if child.poll() is None:
-            child.kill()
-            child.wait()
-        bus.shutdown()
-    rtts = sorted(rtts[WARMUP:])
-    us = [r * 1e6 for r in rtts]
-    print(json.dumps({"median_us": statistics.median(us), "p10_us": us[len(us) // 10],
-                      "p90_us": us[len(us) * 9 // 10], "mean_us": statistics.fmean(us), "count": len(us),
-                      "resent": lost, "ping_bytes": args.ping_bytes, "pong_bytes": args.pong_bytes,
-                      "interface": args.interface, "channel": args.channel}))
-    return 0
-
-
-def _readline(child: subprocess.Popen, timeout: float) -> str | None:
-    """The child's first stdout line (stripped; "" if its stdout ended), None if none came within ``timeout``."""
-    box: list[str] = []
-    t = threading.Thread(target=lambda: box.append(child.stdout.readline()), daemon=True)
-    t.start()
-    t.join(timeout)
-    return box[0].strip() if box else None
+def bus_options(args) -> tuple[dict, list[str]]:
+    """The ping side's bus configuration and the same bus as python-can CLI options for the pong side."""
+    cfg = {"interface": args.interface, "channel": args.channel, "fd": True}
+    kwargs = {}
+    if args.interface == "udp_multicast":
+        kwargs.update(port=args.port, hop_limit=0)
+    if args.bus == "stock":
+        kwargs["accelerate"] = False
+    cfg.update(kwargs)
+    cli = ["--interface", args.interface, "--channel", args.channel, "--fd"]
+    if kwargs:
+        cli += ["--bus-kwargs", *(f"{k}={v}" for k, v in kwargs.items())]
+    return cfg, cli
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("role", choices=("ping", "pong"))
+    p.add_argument("role", choices=("ping",))
     p.add_argument("--bus", choices=("fast", "stock"), default="fast")
     p.add_argument("--interface", default="udp_multicast")
     p.add_argument("--channel", default="239.74.163.2")
@@ -161,11 +56,18 @@ def main(argv=None) -> int:
     if args.interface == "udp_multicast" and args.port is None:
         from hrg_wire.bus import free_udp_port
         args.port = free_udp_port()
+    cfg, cli = bus_options(args)
     try:
-        return ping(args) if args.role == "ping" else pong(args)
-    except PingError as exc:
+        r = roundtrip.ping(cfg, cli, args.count, args.ping_bytes, args.pong_bytes, args.give_up_s)
+    except roundtrip.PingError as exc:
         print(f"bench_transport: error: {exc}", file=sys.stderr)
         return EXIT_USAGE if str(exc).startswith("cannot open") else EXIT_FAILED
+    us = sorted(x * 1e6 for x in r["rtt_s"])
+    print(json.dumps({"median_us": statistics.median(us), "p10_us": us[len(us) // 10],
+                      "p90_us": us[len(us) * 9 // 10], "mean_us": statistics.fmean(us), "count": len(us),
+                      "resent": r["resent"], "ping_bytes": args.ping_bytes, "pong_bytes": args.pong_bytes,
+                      "interface": args.interface, "channel": args.channel}))
+    return 0
 
 
 if __name__ == "__main__":
