@@ -174,3 +174,75 @@ def paper_figures(out: Path, s: dict[str, Any]) -> None:
     fig.tight_layout()
     fig.savefig(out / "rotation.png", dpi=110)
     plt.close(fig)
+
+
+def plot_latency(hists: dict[str, tuple[np.ndarray, np.ndarray, float]], report: dict[str, Any], out: Path) -> None:
+    """``hrg-run latency``: per rate, the histogram of the answer latency and of the bare round trip [us],
+    the cycle (the deadline) marked.  ``hists``: rate -> (latencies, round trips, cycle), all in us."""
+    fig, axes = plt.subplots(len(hists), 1, figsize=(10, 3.2 * len(hists)), squeeze=False)
+    for ax, (rate, (lat, rtt, cycle_us)) in zip(axes[:, 0], hists.items()):
+        both = np.concatenate([lat, rtt]) if len(lat) or len(rtt) else np.array([1.0, 10.0])
+        lo, hi = max(float(both.min()), 1.0), max(float(both.max()), cycle_us) * 1.2
+        bins = np.geomspace(lo, hi, 120)
+        if len(lat):
+            ax.hist(lat, bins=bins, color="C0", alpha=0.7, label=f"pickoff send -> forcer arrival ({len(lat)} cycles)")
+        if len(rtt):
+            ax.hist(rtt, bins=bins, color="C1", alpha=0.6, label=f"bare transport round trip ({len(rtt)})")
+        ax.axvline(cycle_us, color="C3", ls="--", lw=1.0, label=f"one cycle ({cycle_us:g} us): the deadline")
+        stats = report["rates"][rate]["latency"]
+        if stats.get("p50_us") is not None:
+            ax.set_title(f"{float(rate):g} Hz: p50 {stats['p50_us']:.0f}, p99 {stats['p99_us']:.0f}, p99.9 "
+                         f"{stats['p99.9_us']:.0f}, max {stats['max_us']:.0f} us; "
+                         f"{report['rates'][rate]['deadline_misses']} deadline misses", fontsize=10)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_ylabel("cycles")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    axes[-1, 0].set_xlabel("latency [us]")
+    clock = report["clock"] if isinstance(report["clock"], str) else "; ".join(report["clock"])
+    fig.suptitle(f"hrg-run latency: {report['firmware']}, bus {report['bus'].get('interface')}\nclock: {clock}",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def plot_budget(report: dict[str, Any], pll: dict[float, Any], out: Path) -> None:
+    """``hrg-run latency --budget``: the PLL's per-cycle decay |z| and settling time against the added
+    command delay, measured (markers) beside the theory (lines, :mod:`hrg_emulator.budget`)."""
+    from .budget import fast_pole, settling_cycles
+    scheds = sorted({r["schedule"] for r in report["sweeps"].values()}, reverse=False)
+    fig, axes = plt.subplots(2, len(scheds), figsize=(6.5 * len(scheds), 8), squeeze=False, sharex="col")
+    for j, sched in enumerate(scheds):
+        extra = 1 if sched == "realtime" else 0
+        top, bottom = axes[0, j], axes[1, j]
+        for i, res in enumerate(r for r in report["sweeps"].values() if r["schedule"] == sched):
+            hz, color = res["cycle_hz"], f"C{i}"
+            d = np.arange(0, max(row["d"] for row in res["delays"]) + 1)
+            rho = np.array([fast_pole(pll[hz], int(x) + extra) for x in d])
+            ms = d * 1e3 / hz
+            top.plot(ms, rho, "-", color=color, lw=1.0, label=f"{hz:g} Hz theory (B1)")
+            bottom.plot(ms, [settling_cycles(x) * 1e3 / hz for x in rho], "-", color=color, lw=1.0)
+            rows = [row for row in res["delays"] if row["measured_pole"] is not None]
+            top.plot([row["delay_ms"] for row in rows], [row["measured_pole"] for row in rows], "o", color=color,
+                     label=f"{hz:g} Hz measured (first unstable +{res['measured_first_unstable_d']}, theory "
+                           f"+{res['theory_first_unstable_d']} cycles)")
+            bottom.plot([row["delay_ms"] for row in rows], [row["measured_settling_ms"] for row in rows], "o",
+                        color=color)
+            lost = [row for row in res["delays"] if row["measured_pole"] is None and row["lost"]]
+            top.plot([row["delay_ms"] for row in lost], [1.0] * len(lost), "x", color=color, ms=9)
+        top.axhline(1.0, color="k", lw=0.8, ls="--")
+        top.set_ylim(0.0, 1.3)
+        top.set_ylabel("PLL per-cycle decay |z| (x: lock lost)")
+        top.set_title(f"{sched}: added delay d; applied {extra} + d cycles after its sample", fontsize=10)
+        top.legend(fontsize=7, loc="lower right")
+        bottom.set_yscale("log")
+        bottom.set_ylabel("settling to 2 % [ms]")
+        bottom.set_xlabel("added command delay [ms]")
+        for ax in (top, bottom):
+            ax.grid(True, alpha=0.3)
+    fig.suptitle(f"latency budget: {report['firmware']}, dphi stepped {report['step']['dphi_deg']:g} deg", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)

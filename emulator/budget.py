@@ -1,0 +1,141 @@
+"""Latency budget: how much command delay each loop of the reference controller tolerates, in theory and
+as measured.
+
+Theory.  Each loop of eq. 15 is, linearised at the operating point, a first-order plant driven by its PI
+law (:mod:`hrg_controller.pi`; integral a forward sum, so cycle k's command uses cycle k's error) whose
+command is applied D cycles after the sample it answers:
+
+    x_{k+1} = phi x_k + g h u_{k-D},   u_k = -K (x_k + c S_k),   S_k = S_{k-1} + h x_k,   c = 1/(2 tau_I)
+
+and its z-transform gives the characteristic polynomial
+
+    z^D (z - 1)(z - phi) + a (z - 1 + c h z) = 0,   a = g K h (the loop gain per cycle).     (B1)
+
+With c = 0 and phi = 1 it is z^(D+1) - z^D + a = 0, stable iff a < 2 sin(pi / (2 (2 D + 1))): D = 0
+needs a < 2, D = 1 a < 1 -- shared/docs/equations.md's "one cycle of transport delay is marginal at
+1 kHz" (a = 0.995, |z| = sqrt(a) = 0.998).  The loops (plant rates from :mod:`hrg_emulator.plant`'s
+averaged model, docs/firmware.md section 3, at E = E_cmd, Q = Q_cmd, dphi = 0, a = sqrt of the antinode
+energy):
+
+    PLL         dphi' = nu                                 g = 2 sqrt(E^2 - Q^2)   (Li = sqrt(E^2-Q^2) sin 2 dphi)
+    amplitude   E' = -(2/tau) E - (a/omega) f_as          g = a / omega, phi = exp(-2 h / tau)
+    quadrature  Q' = -(2/tau) Q + (a/omega) f_qc          the same
+    theta-hold  theta' = -a f_qs / (2 omega sqrt(E^2-Q^2))   g = a / (2 omega sqrt(E^2 - Q^2)), phi = 1
+
+D counts every cycle between the sample and its application: lock-step applies the answer to pickoff k over
+cycle k (D = d, the added delay), real time over cycle k + 1 (D = d + 1).  :func:`fast_pole` is the largest
+root of (B1) apart from the PI's slow integral mode near z = exp(-c h): its magnitude is the per-cycle decay
+of a disturbance, >= 1 once the loop has lost stability; :func:`critical_delay` is where it reaches 1, from
+the discrete Nyquist criterion (the phase margin of the delay-free loop at its crossover over the crossover
+frequency, in cycles) -- for the slow loops, whose limit is thousands of cycles, without rooting a
+polynomial of that degree.
+
+Measured: :func:`measured_pole` fits the decay (or growth) of the plant's dphi after a step of it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+SETTLE_FRACTION = 0.02   # settling: a disturbance down to 2 % of itself
+LINEAR_RAD = 0.2         # dphi beyond this is out of the linear range of sin 2 dphi (the fit stops there)
+FLOOR_FRACTION = 1e-3    # ... and below this fraction of the step it is the slow integral mode's tail
+
+
+@dataclass(frozen=True)
+class Loop:
+    name: str
+    a: float      # loop gain per cycle g K h
+    phi: float    # plant's own decay per cycle
+    ch: float     # PI integral per cycle, c h = h / (2 tau_I)
+
+
+def loops(cfg: dict[str, Any]) -> list[Loop]:
+    """The four loops of the reference controller at the run's operating point (``cfg``: both sides' keys)."""
+    h = 1.0 / cfg["run.cycle_hz"]
+    E, Q = cfg["controller.E_cmd"], cfg["controller.Q_cmd"]
+    omega = 2.0 * math.pi * cfg["plant.omega_hz"]
+    inv_tau = omega / (2.0 * cfg["plant.q_factor"])
+    root = math.sqrt(E * E - Q * Q)
+    amp = math.sqrt(0.5 * (E + root))   # antinode amplitude a: E = a^2 + q^2, Q = 2 a q
+    g = cfg["controller.gains.K_E"], cfg["controller.gains.tau_E"], cfg["controller.gains.K_Q"]
+    tau_Q, K_Li, tau_Li = cfg["controller.gains.tau_Q"], cfg["controller.gains.K_Li"], cfg["controller.gains.tau_Li"]
+    decay = math.exp(-2.0 * inv_tau * h)
+    out = [Loop("pll", 2.0 * root * K_Li * h, 1.0, h / (2.0 * tau_Li)),
+           Loop("amplitude", amp / omega * g[0] * h, decay, h / (2.0 * g[1])),
+           Loop("quadrature", amp / omega * g[2] * h, decay, h / (2.0 * tau_Q))]
+    if cfg.get("controller.theta_hold", True):
+        out.append(Loop("theta_hold", amp / (2.0 * omega * root) * g[2] * h, 1.0, h / (2.0 * tau_Q)))
+    return out
+
+
+def poles(loop: Loop, D: int) -> np.ndarray:
+    """The roots of (B1) for a delay of D cycles."""
+    lead = np.polymul([1.0, -1.0], [1.0, -loop.phi])                     # (z - 1)(z - phi)
+    poly = np.concatenate([lead, np.zeros(D)])                           # ... z^D
+    poly[-2:] += loop.a * np.array([1.0 + loop.ch, -1.0])                # + a ((1 + c h) z - 1)
+    return np.roots(poly)
+
+
+def fast_pole(loop: Loop, D: int) -> float:
+    """|z| of the loop's own mode: the largest root of (B1) once the PI's integral mode is set aside."""
+    r = poles(loop, D)
+    slow = int(np.argmin(np.abs(r - math.exp(-loop.ch))))
+    rest = np.delete(r, slow)
+    return float(np.max(np.abs(rest))) if rest.size else 0.0
+
+
+def settling_cycles(rho: float) -> float:
+    """Cycles for a disturbance to fall to :data:`SETTLE_FRACTION` at a per-cycle decay rho (inf: never)."""
+    return math.log(SETTLE_FRACTION) / math.log(rho) if 0.0 < rho < 1.0 else math.inf
+
+
+def critical_delay(loop: Loop) -> float:
+    """The delay [cycles] at which the loop loses stability: phase margin / crossover frequency of the
+    delay-free loop L(z) = a (z - 1 + c h z) / ((z - 1)(z - phi)) (discrete Nyquist criterion)."""
+    w = np.geomspace(1e-7, math.pi, 200001)                               # rad per cycle
+    z = np.exp(1j * w)
+    L = loop.a * (z - 1.0 + loop.ch * z) / ((z - 1.0) * (z - loop.phi))
+    i = int(np.argmax(np.abs(L) < 1.0))
+    if np.abs(L[i]) >= 1.0:
+        return math.inf if np.all(np.abs(L) < 1.0) else 0.0
+    margin = math.pi + float(np.angle(L[i]))
+    return max(margin, 0.0) / w[i]
+
+
+def first_unstable(loop: Loop, extra: int = 0, limit: int = 64) -> int:
+    """The smallest added delay d (D = d + ``extra``) at which :func:`fast_pole` reaches 1; for loops whose
+    limit is beyond ``limit`` cycles, the discrete Nyquist estimate rounded up."""
+    for d in range(limit + 1):
+        if fast_pole(loop, d + extra) >= 1.0:
+            return d
+    return max(math.ceil(critical_delay(loop)) - extra, 0)
+
+
+def measured_pole(dphi: np.ndarray, k0: int, D: int) -> float | None:
+    """The per-cycle decay (> 1: growth) of dphi [rad, one sample per cycle] after a step at cycle k0:
+    the slope of log rms over windows of one oscillation period at the stability limit, 2 (2 D + 1)
+    cycles, from the second window on, while dphi is within :data:`LINEAR_RAD` and above
+    :data:`FLOOR_FRACTION` of the first window; None with fewer than three such windows."""
+    x = np.asarray(dphi[k0:], float)
+    W = max(8, 2 * (2 * D + 1))
+    n = len(x) // W
+    if n < 4:
+        return None
+    rms = np.sqrt(np.mean(x[:n * W].reshape(n, W) ** 2, axis=1))
+    peak = np.max(np.abs(x[:n * W]).reshape(n, W), axis=1)
+    use = []
+    for j in range(1, n):
+        if peak[j] > LINEAR_RAD:
+            break
+        if rms[j] < FLOOR_FRACTION * rms[0]:
+            break
+        use.append(j)
+    if len(use) < 3:
+        return None
+    slope = np.polyfit(np.array(use, float), np.log(rms[use]), 1)[0]
+    return float(math.exp(slope / W))
