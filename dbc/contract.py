@@ -140,6 +140,11 @@ class Codec:
         takes it, so that the counter counts frames on the bus."""
         self.sender.counter = msg.data[self.e2e_offset_byte + 2]
 
+    def crc_ok(self, data: bytes | bytearray) -> bool:
+        """Whether the E2E CRC of a payload is right (no counter check, no state: a recorded frame)."""
+        o = self.e2e_offset_byte
+        return e2e.received_crc(data, o) == e2e.crc(data, o, self.data_id)
+
     def check(self, msg: can.Message) -> str:
         """The E2E status (:data:`hrg_wire.e2e.STATUSES`) of a received frame of the right length."""
         return self.receiver.check(msg.data)

@@ -73,3 +73,10 @@ def forces_xy(theta: float, f_as: float, f_qc: float, f_qs: float) -> tuple[floa
     """
     c, s = math.cos(theta), math.sin(theta)
     return (-s * f_qc, c * f_as - s * f_qs, c * f_qc, s * f_as + c * f_qs)
+
+
+def pattern_forces(theta: float, fxc: float, fxs: float, fyc: float, fys: float) -> tuple[float, float, float]:
+    """(f_as, f_qc, f_qs) of the forcer amplitudes at pattern angle theta [rad]: the inverse of
+    :func:`forces_xy` (f_qc is read from the node axis' cos(phi) amplitudes, Fyc cos th - Fxc sin th)."""
+    c, s = math.cos(theta), math.sin(theta)
+    return c * fxs + s * fys, -s * fxc + c * fyc, -s * fxs + c * fys

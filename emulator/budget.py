@@ -44,6 +44,7 @@ import numpy as np
 SETTLE_FRACTION = 0.02   # settling: a disturbance down to 2 % of itself
 LINEAR_RAD = 0.2         # dphi beyond this is out of the linear range of sin 2 dphi (the fit stops there)
 FLOOR_FRACTION = 1e-3    # ... and below this fraction of the step it is the slow integral mode's tail
+TREND_CYCLES = 50        # dphi's own slow drift before the step, fitted over this many cycles, is taken out
 
 
 @dataclass(frozen=True)
@@ -54,10 +55,12 @@ class Loop:
     ch: float     # PI integral per cycle, c h = h / (2 tau_I)
 
 
-def loops(cfg: dict[str, Any]) -> list[Loop]:
-    """The four loops of the reference controller at the run's operating point (``cfg``: both sides' keys)."""
+def loops(cfg: dict[str, Any], E: float | None = None, Q: float | None = None) -> list[Loop]:
+    """The four loops of the reference controller (``cfg``: both sides' keys) at E, Q (default: the
+    commands E_cmd, Q_cmd)."""
     h = 1.0 / cfg["run.cycle_hz"]
-    E, Q = cfg["controller.E_cmd"], cfg["controller.Q_cmd"]
+    E = cfg["controller.E_cmd"] if E is None else E
+    Q = cfg["controller.Q_cmd"] if Q is None else Q
     omega = 2.0 * math.pi * cfg["plant.omega_hz"]
     inv_tau = omega / (2.0 * cfg["plant.q_factor"])
     root = math.sqrt(E * E - Q * Q)
@@ -117,25 +120,30 @@ def first_unstable(loop: Loop, extra: int = 0, limit: int = 64) -> int:
 
 
 def measured_pole(dphi: np.ndarray, k0: int, D: int) -> float | None:
-    """The per-cycle decay (> 1: growth) of dphi [rad, one sample per cycle] after a step at cycle k0:
-    the slope of log rms over windows of one oscillation period at the stability limit, 2 (2 D + 1)
-    cycles, from the second window on, while dphi is within :data:`LINEAR_RAD` and above
-    :data:`FLOOR_FRACTION` of the first window; None with fewer than three such windows."""
-    x = np.asarray(dphi[k0:], float)
-    W = max(8, 2 * (2 * D + 1))
-    n = len(x) // W
-    if n < 4:
+    """The per-cycle decay (> 1: growth) of dphi [rad, one sample per cycle] after a step at cycle k0: the
+    largest root of the recursion x_{k+1} = sum_i alpha_i x_{k-i}, i = 0..D (B1 without its slow integral
+    mode), fitted by least squares to x, dphi's departure from its trend over the :data:`TREND_CYCLES`
+    before the step (a line), from the step on while x is within :data:`LINEAR_RAD` and above
+    :data:`FLOOR_FRACTION` of the step.  None where dphi was not at rest before the step (the loop was lost
+    already) or fewer than 2 (D + 1) samples qualify."""
+    n0 = min(TREND_CYCLES, k0)
+    if n0 < 2 or k0 >= len(dphi):
         return None
-    rms = np.sqrt(np.mean(x[:n * W].reshape(n, W) ** 2, axis=1))
-    peak = np.max(np.abs(x[:n * W]).reshape(n, W), axis=1)
-    use = []
-    for j in range(1, n):
-        if peak[j] > LINEAR_RAD:
-            break
-        if rms[j] < FLOOR_FRACTION * rms[0]:
-            break
-        use.append(j)
-    if len(use) < 3:
+    before = np.asarray(dphi[k0 - n0:k0], float)
+    trend = np.polyfit(np.arange(-n0, 0, dtype=float), before, 1)
+    rest = before - np.polyval(trend, np.arange(-n0, 0, dtype=float))
+    x = np.asarray(dphi[k0:], float) - np.polyval(trend, np.arange(len(dphi) - k0, dtype=float))
+    step = abs(x[0])
+    if np.ptp(rest) > FLOOR_FRACTION * step:
+        return None   # not at rest before the step: the loop was lost already
+    big = np.flatnonzero(np.abs(x) > LINEAR_RAD)
+    x = x[:big[0]] if big.size else x
+    above = np.flatnonzero(np.abs(x) > FLOOR_FRACTION * step)
+    x = x[:above[-1] + 1] if above.size else x[:1]
+    hist = np.concatenate([np.zeros(D), x])          # the detrended samples before the step are 0
+    rows = len(x) - 1
+    if rows < 2 * (D + 1):
         return None
-    slope = np.polyfit(np.array(use, float), np.log(rms[use]), 1)[0]
-    return float(math.exp(slope / W))
+    A = np.column_stack([hist[D - i:D - i + rows] for i in range(D + 1)])
+    alpha = np.linalg.lstsq(A, x[1:], rcond=None)[0]
+    return float(np.max(np.abs(np.roots(np.concatenate([[1.0], -alpha])))))

@@ -12,7 +12,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def plot_loops(trace_path: Path, summary: dict[str, Any], out: Path) -> None:
+def plot_loops(trace_path: Path, summary: dict[str, Any], out: Path, source: str = "plant (emulator truth)") -> None:
+    """E, Q, theta, delta-phi of ``trace_path`` (a trace .npz: t, E, Q, theta, dphi) against time."""
     tr = np.load(trace_path)
     t = tr["t"]
     cmd = summary.get("commands", {})
@@ -26,7 +27,7 @@ def plot_loops(trace_path: Path, summary: dict[str, Any], out: Path) -> None:
         ("dphi", np.degrees(tr["dphi"]), "phase error δφ [deg]", None, 0),
     ]
     for ax, (name, y, label, target, band) in zip(axes, panels):
-        ax.plot(t, y, lw=1.0, color="C0", label="plant (emulator truth)")
+        ax.plot(t, y, lw=1.0, color="C0", label=source)
         if target is not None:
             ax.axhline(target, color="k", ls="--", lw=0.8, label="command")
             if band:
@@ -226,15 +227,17 @@ def plot_budget(report: dict[str, Any], pll: dict[float, Any], out: Path) -> Non
             bottom.plot(ms, [settling_cycles(x) * 1e3 / hz for x in rho], "-", color=color, lw=1.0)
             rows = [row for row in res["delays"] if row["measured_pole"] is not None]
             top.plot([row["delay_ms"] for row in rows], [row["measured_pole"] for row in rows], "o", color=color,
-                     label=f"{hz:g} Hz measured (first unstable +{res['measured_first_unstable_d']}, theory "
-                           f"+{res['theory_first_unstable_d']} cycles)")
+                     mfc="none", label=f"{hz:g} Hz measured (lock lost from +{res['measured_first_unstable_d']}, "
+                                       f"theory +{res['theory_first_unstable_d']} cycles)")
+            top.plot([row["delay_ms"] for row in rows], [row["theory_pole_at_step"] for row in rows], "+",
+                     color=color, ms=8)
             bottom.plot([row["delay_ms"] for row in rows], [row["measured_settling_ms"] for row in rows], "o",
                         color=color)
-            lost = [row for row in res["delays"] if row["measured_pole"] is None and row["lost"]]
+            lost = [row for row in res["delays"] if row["lost"]]
             top.plot([row["delay_ms"] for row in lost], [1.0] * len(lost), "x", color=color, ms=9)
         top.axhline(1.0, color="k", lw=0.8, ls="--")
         top.set_ylim(0.0, 1.3)
-        top.set_ylabel("PLL per-cycle decay |z| (x: lock lost)")
+        top.set_ylabel("PLL per-cycle decay |z|")
         top.set_title(f"{sched}: added delay d; applied {extra} + d cycles after its sample", fontsize=10)
         top.legend(fontsize=7, loc="lower right")
         bottom.set_yscale("log")
@@ -242,7 +245,9 @@ def plot_budget(report: dict[str, Any], pll: dict[float, Any], out: Path) -> Non
         bottom.set_xlabel("added command delay [ms]")
         for ax in (top, bottom):
             ax.grid(True, alpha=0.3)
-    fig.suptitle(f"latency budget: {report['firmware']}, dphi stepped {report['step']['dphi_deg']:g} deg", fontsize=10)
+    fig.suptitle(f"latency budget: {report['firmware']}, dphi stepped {report['step']['dphi_deg']:g} deg at "
+                 f"{report['step']['at_s']:g} s. Lines: theory (B1) at E_cmd, Q_cmd; +: at the step's E, Q; "
+                 f"o: measured; x: lock lost", fontsize=9)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)

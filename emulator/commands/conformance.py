@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -194,7 +193,7 @@ def check_lockstep(folder: Path, emu: dict[str, Any], contract: Contract) -> dic
     for m in log:
         if not m.is_rx and m.arbitration_id == pick.frame_id and len(m.data) == pick.message.length:
             v = decode(m, pick)
-            if v is not None and _crc_ok(pick, m):
+            if v is not None and pick.crc_ok(m.data):
                 pickoffs.setdefault(int(v["Counter"]), []).append((m.timestamp, v))
 
     c = round(PROBES["resend"][0] * CYCLE_HZ)
@@ -244,17 +243,10 @@ def check_lockstep(folder: Path, emu: dict[str, Any], contract: Contract) -> dic
     return r
 
 
-def _crc_ok(codec, m) -> bool:
-    from hrg_wire import e2e
-    o = codec.e2e_offset_byte
-    return e2e.received_crc(m.data, o) == e2e.crc(m.data, o, codec.data_id)
-
-
 def _pattern_forces(v: dict, theta: float) -> dict[str, float]:
-    """f_as, f_qc, f_qs of a forcer frame's x/y amplitudes: the inverse of docs/firmware.md's rotation."""
-    c, s = math.cos(theta), math.sin(theta)
-    return {"f_as": c * v["Fxs"] + s * v["Fys"], "f_qc": -s * v["Fxc"] + c * v["Fyc"],
-            "f_qs": -s * v["Fxs"] + c * v["Fys"], "nco": v["NcoFreqOffset"]}
+    """f_as, f_qc, f_qs of a forcer frame's x/y amplitudes (:func:`hrg_wire.conventions.pattern_forces`)."""
+    f_as, f_qc, f_qs = conventions.pattern_forces(theta, v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"])
+    return {"f_as": f_as, "f_qc": f_qc, "f_qs": f_qs, "nco": v["NcoFreqOffset"]}
 
 
 def _response(k: int, answers, pickoffs, forcer) -> dict | None:

@@ -43,9 +43,10 @@ PROG = "hrg-run latency"
 RATES_HZ = "1000,2000,4000"
 DURATION_S = 20.0
 RTT_COUNT = 2000
-BUDGET_RUN_S = 0.5       # simulated seconds per budget run
-BUDGET_STEP_S = 0.1      # when dphi is stepped
+BUDGET_RUN_S = 2.6       # simulated seconds per budget run
+BUDGET_STEP_S = 2.0      # when dphi is stepped: after the start-up transient of a barely damped loop (1 kHz, one cycle of delay: |z| = 0.998) is down below 1 % of the step
 BUDGET_STEP_DEG = 1.0    # by this much (small: sin 2 dphi stays linear)
+BUDGET_TAIL_CYCLES = 50  # a step not down to half of itself in the run's last cycles: the loop lost it
 BUDGET_BEYOND = 2        # default sweep: up to the theory's first unstable delay + this many cycles
 SCHEDULES = ("lockstep", "realtime")
 
@@ -253,10 +254,11 @@ def _budget(args, base: dict, rates, schedules, delays, firmware, out: Path) -> 
             emu = run_with_firmware(folder, emulator_command(folder, sets, checked.bus_args, args.dbc, log=False,
                                                              trace=True),
                                     checked.bus_args, _firmware(folder, firmware, args.dbc), firmware_first=True)
-            row = _budget_row(folder, emu, pll[hz], sched, hz, d)
+            row = _budget_row(folder, emu, theory_cfg[hz], sched, hz, d)
             results.setdefault(f"{sched}_{hz:g}", {"schedule": sched, "cycle_hz": hz, "delays": []})["delays"].append(row)
             _progress(f"[{n}/{len(runs)}] {sched} {hz:g} Hz, +{d} cycles ({d * 1e3 / hz:g} ms): |z| measured "
-                      f"{_z(row['measured_pole'])}, theory {row['theory_pole']:.4f}"
+                      f"{_z(row['measured_pole'])}, theory {_z(row.get('theory_pole_at_step'))} at the step's E, Q "
+                      f"({row['theory_pole']:.4f} at E_cmd, Q_cmd)"
                       f"{', lost' if row['lost'] else ''} ({time.perf_counter() - t0:.0f} s elapsed)")
         for key, res in results.items():
             sched, hz = res["schedule"], res["cycle_hz"]
@@ -289,10 +291,14 @@ def _z(v) -> str:
     return "-" if v is None else f"{v:.4f}"
 
 
-def _budget_row(folder: Path, emu: dict, pll: budget.Loop, sched: str, hz: float, d: int) -> dict[str, Any]:
+def _budget_row(folder: Path, emu: dict, cfg: dict[str, Any], sched: str, hz: float, d: int) -> dict[str, Any]:
+    """One run of the sweep: the PLL's measured decay after the step, the theory's at the commanded operating
+    point and at the one the step met (the cold start moves E and Q within seconds), and whether the loop
+    lost lock: dphi out of the linear range at any time of the run, or the step not decayed by its end."""
     D = d + (1 if sched == "realtime" else 0)
-    row: dict[str, Any] = {"d": d, "D": D, "delay_ms": d * 1e3 / hz, "theory_pole": budget.fast_pole(pll, D),
-                           "theory_settling_ms": budget.settling_cycles(budget.fast_pole(pll, D)) * 1e3 / hz,
+    design = budget.fast_pole(budget.loops(cfg)[0], D)
+    row: dict[str, Any] = {"d": d, "D": D, "delay_ms": d * 1e3 / hz, "theory_pole": design,
+                           "theory_settling_ms": budget.settling_cycles(design) * 1e3 / hz,
                            "error": emu.get("error"), "measured_pole": None, "lost": True}
     try:
         tr = np.load(folder / "emulator_trace.npz")
@@ -300,9 +306,13 @@ def _budget_row(folder: Path, emu: dict, pll: budget.Loop, sched: str, hz: float
         return row
     k0 = round(BUDGET_STEP_S * hz)
     dphi = tr["dphi"]
+    at_step = budget.fast_pole(budget.loops(cfg, float(tr["E"][k0 - 1]), float(tr["Q"][k0 - 1]))[0], D)
     rho = budget.measured_pole(dphi, k0, D)
-    left = bool(np.max(np.abs(dphi[k0:])) > budget.LINEAR_RAD)
-    row.update(measured_pole=rho, left_linear_range=left, lost=left or (rho is not None and rho >= 1.0),
+    left = bool(np.max(np.abs(dphi)) > budget.LINEAR_RAD)
+    decayed = bool(np.max(np.abs(dphi[-BUDGET_TAIL_CYCLES:] - dphi[k0 - 1])) < 0.5 * math.radians(BUDGET_STEP_DEG))
+    row.update(measured_pole=rho, theory_pole_at_step=at_step, E_at_step=float(tr["E"][k0 - 1]),
+               Q_at_step=float(tr["Q"][k0 - 1]), max_dphi_deg=math.degrees(float(np.max(np.abs(dphi)))),
+               decayed=decayed, lost=left or not decayed or (rho is not None and rho >= 1.0),
                measured_settling_ms=budget.settling_cycles(rho) * 1e3 / hz if rho is not None else None,
                missing=(emu.get("frames") or {}).get("missing"))
     return row

@@ -1,0 +1,82 @@
+"""A recorded bus log read back as control cycles: any log python-can reads (the project's ``--log``
+files, ``candump -L`` output as ``.log``, ``python -m can.logger`` output: ``.blf``, ``.asc``, ``.csv``,
+``.trc``, ``.mf4``, ...), matched to the contract by id and length, direction not needed (a candump log
+has none).
+
+Pickoff frames are taken in log order: the cycle k of each is its ``Counter`` unwrapped (a step of
+1..32767 mod 65536 moves k on; a repeat, a lock-step re-send, is the same cycle; a step back is an old or
+replayed frame, skipped); the first frame with a right CRC is the cycle's sample.  A forcer frame answers
+the latest cycle whose ``Counter`` it echoes; the first one with a right CRC is the cycle's answer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+from .contract import Codec, Contract, FrameError
+from .preflight import OutputError
+
+
+@dataclass
+class Recording:
+    """A log's frames in log order and its cycles: cycle -> (frame, values) of the sample and the answer."""
+
+    frames: list[can.Message]
+    samples: dict[int, tuple[can.Message, dict[str, float]]] = field(default_factory=dict)
+    answers: dict[int, tuple[can.Message, dict[str, float]]] = field(default_factory=dict)
+    sample_of: dict[int, int] = field(default_factory=dict)   # index in frames of a pickoff -> its cycle
+
+
+def read_log(path: str | Path) -> list[can.Message]:
+    """Every frame of a log python-can reads; an unreadable log is one line (:class:`OutputError`)."""
+    try:
+        with can.LogReader(str(path)) as reader:
+            return list(reader)
+    except Exception as exc:  # noqa: BLE001 -- unknown suffix, missing file, cut or foreign content
+        text = str(exc).strip().splitlines()
+        raise OutputError(f"{path}: cannot read the log ({text[0] if text else type(exc).__name__})") from None
+
+
+def _is(msg: can.Message, codec: Codec) -> bool:
+    return (msg.arbitration_id == codec.frame_id and msg.is_extended_id == codec.message.is_extended_frame
+            and not msg.is_error_frame and not msg.is_remote_frame and len(msg.data) == codec.message.length)
+
+
+def _values(msg: can.Message, codec: Codec) -> dict[str, float] | None:
+    if not codec.crc_ok(msg.data):
+        return None
+    try:
+        return codec.decode(msg)
+    except FrameError:
+        return None
+
+
+def cycles(frames: list[can.Message], contract: Contract) -> Recording:
+    """The cycles of ``frames`` (see the module's doc)."""
+    pick, forcer = contract.pickoff, contract.forcer
+    mod, echo_mod = pick.modulo("Counter"), forcer.modulo("CounterEcho")
+    rec = Recording(frames)
+    k, last = -1, None
+    for i, msg in enumerate(frames):
+        if _is(msg, pick):
+            v = _values(msg, pick)
+            if v is None:
+                continue
+            c = int(v["Counter"])
+            step = c if last is None else (c - last) % mod   # the first frame's cycle: its Counter
+            if last is not None and step >= mod // 2:
+                continue
+            k, last = k + step + (last is None), c
+            rec.sample_of[i] = k
+            rec.samples.setdefault(k, (msg, v))
+        elif _is(msg, forcer) and k >= 0:
+            v = _values(msg, forcer)
+            if v is None:
+                continue
+            j = k - (k - int(v["CounterEcho"])) % echo_mod
+            if j >= 0:
+                rec.answers.setdefault(j, (msg, v))
+    return rec
