@@ -25,6 +25,7 @@ import numpy as np
 from . import headroom, preflight, scenario
 from .bus import BusError, add_bus_arguments, bus_config, check_bus_config, describe, open_bus_config
 from .contract import Contract, ContractError
+from .logwriters import open_writer
 from .preflight import OutputError
 from .scenario import ScenarioError
 
@@ -54,7 +55,7 @@ def open_logger(path: str | None) -> can.Listener | None:
     if not path:
         return None
     try:
-        return can.Logger(path)
+        return open_writer(path)
     except Exception as exc:  # unknown suffix (ValueError), bad directory (OSError), missing extra
         raise BusError(f"--log {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
 

@@ -225,7 +225,7 @@ def plot_budget(report: dict[str, Any], pll: dict[float, Any], out: Path) -> Non
             ms = d * 1e3 / hz
             top.plot(ms, rho, "-", color=color, lw=1.0, label=f"{hz:g} Hz theory (B1)")
             bottom.plot(ms, [settling_cycles(x) * 1e3 / hz for x in rho], "-", color=color, lw=1.0)
-            rows = [row for row in res["delays"] if row["measured_pole"] is not None]
+            rows = [row for row in res["delays"] if row["measured_pole"] is not None and row["valid"]]
             top.plot([row["delay_ms"] for row in rows], [row["measured_pole"] for row in rows], "o", color=color,
                      mfc="none", label=f"{hz:g} Hz measured (lock lost from +{res['measured_first_unstable_d']}, "
                                        f"theory +{res['theory_first_unstable_d']} cycles)")
@@ -233,8 +233,11 @@ def plot_budget(report: dict[str, Any], pll: dict[float, Any], out: Path) -> Non
                      color=color, ms=8)
             bottom.plot([row["delay_ms"] for row in rows], [row["measured_settling_ms"] for row in rows], "o",
                         color=color)
-            lost = [row for row in res["delays"] if row["lost"]]
+            lost = [row for row in res["delays"] if row["lost"] and row["valid"]]
             top.plot([row["delay_ms"] for row in lost], [1.0] * len(lost), "x", color=color, ms=9)
+            invalid = [row for row in res["delays"] if not row["valid"]]
+            top.plot([row["delay_ms"] for row in invalid], [0.05] * len(invalid), "s", color=color, mfc="none",
+                     ms=6, label=f"{hz:g} Hz: > 1 % deadline misses (not counted)" if invalid else None)
         top.axhline(1.0, color="k", lw=0.8, ls="--")
         top.set_ylim(0.0, 1.3)
         top.set_ylabel("PLL per-cycle decay |z|")

@@ -47,6 +47,7 @@ BUDGET_RUN_S = 2.6       # simulated seconds per budget run
 BUDGET_STEP_S = 2.0      # when dphi is stepped: after the start-up transient of a barely damped loop (1 kHz, one cycle of delay: |z| = 0.998) is down below 1 % of the step
 BUDGET_STEP_DEG = 1.0    # by this much (small: sin 2 dphi stays linear)
 BUDGET_TAIL_CYCLES = 50  # a step not down to half of itself in the run's last cycles: the loop lost it
+MAX_MISSING = 0.01        # real time: a run with more missed deadlines is no point of the sweep (lock criterion)
 BUDGET_BEYOND = 2        # default sweep: up to the theory's first unstable delay + this many cycles
 SCHEDULES = ("lockstep", "realtime")
 
@@ -259,15 +260,21 @@ def _budget(args, base: dict, rates, schedules, delays, firmware, out: Path) -> 
             _progress(f"[{n}/{len(runs)}] {sched} {hz:g} Hz, +{d} cycles ({d * 1e3 / hz:g} ms): |z| measured "
                       f"{_z(row['measured_pole'])}, theory {_z(row.get('theory_pole_at_step'))} at the step's E, Q "
                       f"({row['theory_pole']:.4f} at E_cmd, Q_cmd)"
-                      f"{', lost' if row['lost'] else ''} ({time.perf_counter() - t0:.0f} s elapsed)")
+                      f"{', lost' if row['lost'] else ''}"
+                      f"{'' if row['valid'] else _misses(row)}"
+                      f" ({time.perf_counter() - t0:.0f} s elapsed)")
         for key, res in results.items():
             sched, hz = res["schedule"], res["cycle_hz"]
             extra = 1 if sched == "realtime" else 0
             res["theory_first_unstable_d"] = budget.first_unstable(pll[hz], extra)
-            lost = [r["d"] for r in res["delays"] if r["lost"]]
+            # a real-time run whose answers missed their tick more often than the lock criterion allows had
+            # another delay than d + 1 cycles (a held command is a cycle older): not a point of the sweep
+            valid = [r for r in res["delays"] if r["valid"]]
+            res["invalid_runs"] = [r["d"] for r in res["delays"] if not r["valid"]]
+            lost = [r["d"] for r in valid if r["lost"]]
             res["measured_first_unstable_d"] = min(lost) if lost else None
-            res["agrees_within_one_cycle"] = (res["measured_first_unstable_d"] is not None
-                                              and abs(res["measured_first_unstable_d"] - res["theory_first_unstable_d"]) <= 1)
+            res["agrees_within_one_cycle"] = (None if not lost else
+                                              abs(res["measured_first_unstable_d"] - res["theory_first_unstable_d"]) <= 1)
         loops = {f"{hz:g}": [{"loop": lp.name, "gain_per_cycle": lp.a,
                               "critical_delay_cycles": budget.critical_delay(lp),
                               "critical_delay_ms": budget.critical_delay(lp) * 1e3 / hz,
@@ -278,13 +285,19 @@ def _budget(args, base: dict, rates, schedules, delays, firmware, out: Path) -> 
                   "bus": {k: v for k, v in checked.bus_cfg.items() if k != "can_filters"},
                   "step": {"dphi_deg": BUDGET_STEP_DEG, "at_s": BUDGET_STEP_S, "run_s": BUDGET_RUN_S},
                   "theory": loops, "sweeps": results,
-                  "agrees_within_one_cycle": all(r["agrees_within_one_cycle"] for r in results.values()),
+                  "max_missing_fraction": MAX_MISSING,
+                  "agrees_within_one_cycle": all(r["agrees_within_one_cycle"] is not False for r in results.values())
+                  and any(r["agrees_within_one_cycle"] for r in results.values()),
                   "wall_s": time.perf_counter() - t0}
         write_json(out / "budget.json", report)
         from ..plots import plot_budget
         plot_budget(report, {hz: pll[hz] for hz in rates}, out / "budget.png")
     print(format_budget(report, out), file=sys.stderr)
     return EXIT_OK
+
+
+def _misses(row: dict[str, Any]) -> str:
+    return f", {100 * row['missing_fraction']:.0f} % deadline misses (not counted)"
 
 
 def _z(v) -> str:
@@ -299,13 +312,16 @@ def _budget_row(folder: Path, emu: dict, cfg: dict[str, Any], sched: str, hz: fl
     design = budget.fast_pole(budget.loops(cfg)[0], D)
     row: dict[str, Any] = {"d": d, "D": D, "delay_ms": d * 1e3 / hz, "theory_pole": design,
                            "theory_settling_ms": budget.settling_cycles(design) * 1e3 / hz,
-                           "error": emu.get("error"), "measured_pole": None, "lost": True}
+                           "error": emu.get("error"), "measured_pole": None, "lost": True, "valid": True}
     try:
         tr = np.load(folder / "emulator_trace.npz")
     except OSError:
         return row
     k0 = round(BUDGET_STEP_S * hz)
     dphi = tr["dphi"]
+    f = emu.get("frames") or {}
+    answered = (emu.get("cycles") or 0) - f.get("startup_unanswered", 0)
+    share = f.get("missing", 0) / answered if sched == "realtime" and answered > 0 else None
     at_step = budget.fast_pole(budget.loops(cfg, float(tr["E"][k0 - 1]), float(tr["Q"][k0 - 1]))[0], D)
     rho = budget.measured_pole(dphi, k0, D)
     left = bool(np.max(np.abs(dphi)) > budget.LINEAR_RAD)
@@ -314,16 +330,18 @@ def _budget_row(folder: Path, emu: dict, cfg: dict[str, Any], sched: str, hz: fl
                Q_at_step=float(tr["Q"][k0 - 1]), max_dphi_deg=math.degrees(float(np.max(np.abs(dphi)))),
                decayed=decayed, lost=left or not decayed or (rho is not None and rho >= 1.0),
                measured_settling_ms=budget.settling_cycles(rho) * 1e3 / hz if rho is not None else None,
-               missing=(emu.get("frames") or {}).get("missing"))
+               missing_fraction=share, valid=share is None or share <= MAX_MISSING)
     return row
 
 
 def format_budget(r: dict[str, Any], out: Path) -> str:
     rows = [f"{PROG} --budget: {r['firmware']}; PLL first unstable added delay [cycles], measured vs theory:"]
     for res in r["sweeps"].values():
+        verdict = {True: "agree within one cycle", False: "DISAGREE", None: "no valid unstable run"}
         rows.append(f"  {res['schedule']:8s} {res['cycle_hz']:5g} Hz: measured {res['measured_first_unstable_d']}, "
-                    f"theory {res['theory_first_unstable_d']} -> "
-                    f"{'agree' if res['agrees_within_one_cycle'] else 'DISAGREE'} within one cycle")
+                    f"theory {res['theory_first_unstable_d']} -> {verdict[res['agrees_within_one_cycle']]}"
+                    + (f" (not counted, > {100 * MAX_MISSING:g} % deadline misses: d = {res['invalid_runs']})"
+                       if res["invalid_runs"] else ""))
     for hz, loops in r["theory"].items():
         rows.append(f"  theory at {hz} Hz, critical delay: " + ", ".join(
             f"{lp['loop']} {lp['critical_delay_cycles']:.1f} cycles ({lp['critical_delay_ms']:.3g} ms)" for lp in loops))
