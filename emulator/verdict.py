@@ -72,6 +72,7 @@ def summarise(emu_cfg: dict[str, Any], results: dict[str, Any], bus_cfg: dict[st
         "wall_s": wall,
         "realtime_factor": (emu["sim_s"] / emu["wall_s"]) if emu.get("wall_s") else None,
         "frames": {"emulator": emu.get("frames"), "controller": ctl.get("frames")},
+        "latency": emu.get("latency"),
         "final": emu.get("final"),
         "controller_final": ctl.get("final"),
         "errors": {n: r.get("error") for n, r in (("emulator", emu), ("controller", ctl)) if r.get("error")},
