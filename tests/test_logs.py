@@ -21,7 +21,8 @@ def test_log_marks_direction_and_is_monotonic(tmp_path, suffix):
     assert p.returncode == 0, p.stderr
     with can.LogReader(str(tmp_path / f"bus{suffix}")) as reader:
         frames = list(reader)
-    assert sum(m.arbitration_id == 0x100 for m in frames) >= 1000 and sum(m.arbitration_id == 0x110 for m in frames) >= 1000
+    ids = [m.arbitration_id for m in frames]
+    assert ids.count(0x100) >= 1000 and ids.count(0x110) >= 1000   # 0.5 s at 2 kHz: every cycle's frames
     stamps = [m.timestamp for m in frames]
     back = [(i, b - a) for i, (a, b) in enumerate(zip(stamps, stamps[1:])) if b < a]
     assert not back, f"{len(back)} steps back in {len(frames)} frames, first {back[:3]}"

@@ -44,7 +44,8 @@ RATES_HZ = "1000,2000,4000"
 DURATION_S = 20.0
 RTT_COUNT = 2000
 BUDGET_RUN_S = 2.6       # simulated seconds per budget run
-BUDGET_STEP_S = 2.0      # when dphi is stepped: after the start-up transient of a barely damped loop (1 kHz, one cycle of delay: |z| = 0.998) is down below 1 % of the step
+BUDGET_STEP_S = 2.0      # when dphi is stepped: once the start-up transient of a barely damped loop (1 kHz,
+                         # one cycle of delay: |z| = 0.998) is below 1 % of the step
 BUDGET_STEP_DEG = 1.0    # by this much (small: sin 2 dphi stays linear)
 BUDGET_TAIL_CYCLES = 50  # a step not down to half of itself in the run's last cycles: the loop lost it
 MAX_MISSING = 0.01        # real time: a run with more missed deadlines is no point of the sweep (lock criterion)
@@ -216,7 +217,8 @@ def format_latency(r: dict[str, Any], out: Path) -> str:
     for rate in r["rates"].values():
         lat, rtt = rate["latency"], rate["rtt"] or {}
         cells = [f"{lat.get(k) or math.nan:8.0f}" for k in ("p50_us", "p90_us", "p99_us", "p99.9_us", "max_us")]
-        rows.append(f"  {rate['cycle_hz']:5g}Hz {' '.join(cells)}  {rate['deadline_misses']:6d}/{rate['deadline_cycles']:<7d}  "
+        misses = f"{rate['deadline_misses']:6d}/{rate['deadline_cycles']:<7d}"
+        rows.append(f"  {rate['cycle_hz']:5g}Hz {' '.join(cells)}  {misses}  "
                     f"{rtt.get('p50_us') or math.nan:8.0f} {rtt.get('p99_us') or math.nan:8.0f}")
     rows.append(f"  {out / 'latency.json'}, {out / 'latency.png'}")
     return "\n".join(rows)
@@ -256,7 +258,8 @@ def _budget(args, base: dict, rates, schedules, delays, firmware, out: Path) -> 
                                                              trace=True),
                                     checked.bus_args, _firmware(folder, firmware, args.dbc), firmware_first=True)
             row = _budget_row(folder, emu, theory_cfg[hz], sched, hz, d)
-            results.setdefault(f"{sched}_{hz:g}", {"schedule": sched, "cycle_hz": hz, "delays": []})["delays"].append(row)
+            sweep = results.setdefault(f"{sched}_{hz:g}", {"schedule": sched, "cycle_hz": hz, "delays": []})
+            sweep["delays"].append(row)
             _progress(f"[{n}/{len(runs)}] {sched} {hz:g} Hz, +{d} cycles ({d * 1e3 / hz:g} ms): |z| measured "
                       f"{_z(row['measured_pole'])}, theory {_z(row.get('theory_pole_at_step'))} at the step's E, Q "
                       f"({row['theory_pole']:.4f} at E_cmd, Q_cmd)"
@@ -273,8 +276,8 @@ def _budget(args, base: dict, rates, schedules, delays, firmware, out: Path) -> 
             res["invalid_runs"] = [r["d"] for r in res["delays"] if not r["valid"]]
             lost = [r["d"] for r in valid if r["lost"]]
             res["measured_first_unstable_d"] = min(lost) if lost else None
-            res["agrees_within_one_cycle"] = (None if not lost else
-                                              abs(res["measured_first_unstable_d"] - res["theory_first_unstable_d"]) <= 1)
+            gap = None if not lost else abs(res["measured_first_unstable_d"] - res["theory_first_unstable_d"])
+            res["agrees_within_one_cycle"] = None if gap is None else gap <= 1
         loops = {f"{hz:g}": [{"loop": lp.name, "gain_per_cycle": lp.a,
                               "critical_delay_cycles": budget.critical_delay(lp),
                               "critical_delay_ms": budget.critical_delay(lp) * 1e3 / hz,
@@ -344,6 +347,7 @@ def format_budget(r: dict[str, Any], out: Path) -> str:
                        if res["invalid_runs"] else ""))
     for hz, loops in r["theory"].items():
         rows.append(f"  theory at {hz} Hz, critical delay: " + ", ".join(
-            f"{lp['loop']} {lp['critical_delay_cycles']:.1f} cycles ({lp['critical_delay_ms']:.3g} ms)" for lp in loops))
+            f"{lp['loop']} {lp['critical_delay_cycles']:.1f} cycles ({lp['critical_delay_ms']:.3g} ms)"
+            for lp in loops))
     rows.append(f"  {out / 'budget.json'}, {out / 'budget.png'}")
     return "\n".join(rows)
