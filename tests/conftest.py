@@ -13,6 +13,7 @@ import pytest
 
 from hrg_controller.config import controller_params, resolve_controller
 from hrg_controller.node import ControllerNode
+from hrg_emulator import direct
 from hrg_emulator.cli import build_gyro
 from hrg_emulator.config import resolve_emulator
 from hrg_emulator.node import EmulatorNode
@@ -74,40 +75,7 @@ def udp_port():
 
 
 def run_direct(flat: dict, every: int = 20):
-    """The same step functions without a bus: plant core and controller core called in turn (the in-process
-    fast path).  The controller sees the forcer command as the wire would carry it (DBC quantisation).
-
-    Returns (controller trace dict, emulator truth trace dict, final controller state)."""
-    from hrg_controller.loops import ControllerState, Output, step
-    from hrg_emulator.gyro import Command
-    from hrg_wire import conventions
-
-    emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
-    gyro, state = build_gyro(emu_cfg)
-    params = controller_params(ctl_cfg)
-    contract = Contract.load(DEFAULT_DBC)
-    fs = {n: contract.forcer.message.get_signal_by_name(n).scale for n in ("Fxc", "Fxs", "Fyc", "Fys", "NcoFreqOffset")}
-    ps = contract.pickoff.message.get_signal_by_name("Cx").scale
-    q = lambda v, s: round(v / s) * s  # noqa: E731
-    cs = ControllerState()
-    n = int(round(emu_cfg["run.duration_s"] * emu_cfg["run.cycle_hz"]))
-    ctl_rows, emu_rows = [], []
-    applied = None
-    prev_th = 0.0
-    for k in range(n):
-        sample = tuple(q(v, ps) for v in gyro.sense(state))
-        cs, out, ro = step(params, cs, *sample, applied)
-        applied = Output(q(out.fxc, fs["Fxc"]), q(out.fxs, fs["Fxs"]), q(out.fyc, fs["Fyc"]), q(out.fys, fs["Fys"]),
-                         q(out.nco_hz, fs["NcoFreqOffset"]))
-        if k % every == 0:
-            v = conventions.slow_variables(*(float(x) for x in (state.z[0].real, state.z[0].imag,
-                                                               state.z[1].real, state.z[1].imag)))
-            prev_th = conventions.track_angle(conventions.pattern_angle(v), prev_th)
-            ctl_rows.append((k * params.dt, *ro))
-            emu_rows.append((k * params.dt, v.E, v.Q, prev_th, state.angle))
-        state, _ = gyro.advance(state, Command(*applied))
-    names = ("t", "E", "Q", "Li", "theta", "dphi", "angle", "omega_c", "omega_s", "tau_c", "tau_s", "f_qs_fl")
-    c = np.array(ctl_rows)
-    e = np.array(emu_rows)
-    return ({nm: c[:, i] for i, nm in enumerate(names)},
-            {nm: e[:, i] for i, nm in enumerate(("t", "E", "Q", "theta", "input_angle"))}, cs)
+    """The in-process fast path (:mod:`hrg_emulator.direct`): (controller trace, emulator truth trace,
+    final controller state)."""
+    r = direct.run(flat, every)
+    return r.controller, r.emulator, r.state
