@@ -174,12 +174,13 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
-def _flatten(table: dict, prefix: str = "") -> dict[str, Any]:
+def flatten(table: dict, prefix: str = "") -> dict[str, Any]:
+    """A nested TOML table as ``{dotted.key: value}``."""
     flat: dict[str, Any] = {}
     for k, v in table.items():
         name = f"{prefix}{k}"
         if isinstance(v, dict):
-            flat.update(_flatten(v, name + "."))
+            flat.update(flatten(v, name + "."))
         else:
             flat[name] = v
     return flat
@@ -191,7 +192,7 @@ def load(path: str | Path | None, overrides: Iterable[str] = ()) -> dict[str, An
     if path is not None:
         try:
             with open(path, "rb") as f:
-                flat = _flatten(tomllib.load(f))
+                flat = flatten(tomllib.load(f))
         except FileNotFoundError:
             raise ScenarioError(f"{path}: no such scenario file") from None
         except tomllib.TOMLDecodeError as exc:

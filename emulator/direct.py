@@ -23,7 +23,7 @@ from .config import resolve_emulator
 from .gyro import Command
 
 CONTROLLER_COLUMNS = ("t",) + Readout._fields
-EMULATOR_COLUMNS = ("t", "E", "Q", "theta", "input_angle")
+EMULATOR_COLUMNS = ("t", "E", "Q", "Li", "theta", "dphi", "input_angle")
 
 
 class DirectRun(NamedTuple):
@@ -73,7 +73,7 @@ def run(flat: dict[str, Any], every: int = 20, dbc=DEFAULT_DBC, quantise: bool =
             v = conventions.slow_variables(z0.real, z0.imag, z1.real, z1.imag)
             prev_th = conventions.track_angle(conventions.pattern_angle(v), prev_th)
             ctl_rows.append((k * dt, *ro))
-            emu_rows.append((k * dt, v.E, v.Q, prev_th, state.angle))
+            emu_rows.append((k * dt, v.E, v.Q, v.Li, prev_th, conventions.phase_error(v), state.angle))
         state, _ = advance(state, Command(*applied))
     return DirectRun(_columns(ctl_rows, CONTROLLER_COLUMNS), _columns(emu_rows, EMULATOR_COLUMNS), cs, n)
 

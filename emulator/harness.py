@@ -80,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     conformance_parser(sub)
     add_bus_arguments(sub.choices["conformance"])
 
+    from .campaign.cli import add_parser as campaign_parser
+    campaign_parser(sub)
+
     rep = sub.add_parser("dbc-report", help="worst-case bus load of a DBC, and its headroom for a scenario",
                          description="Bits per frame with worst-case stuffing and the bus load at the DBC's "
                          "cycle times (GenMsgCycleTimeUs, else GenMsgCycleTime); then, per signal, what the "
@@ -106,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "paper":
         from .paper import run_paper
         return guarded(PROG, lambda: run_paper(args))
+    if args.command == "campaign":
+        from .campaign.cli import run as run_campaign
+        return guarded(PROG, lambda: run_campaign(args))
     if args.command == "conformance":
         from .conformance import main_args_check, run_conformance
         return main_args_check(args) or guarded(PROG, lambda: run_conformance(args))

@@ -1,0 +1,101 @@
+"""``hrg-run campaign SPEC --out DIR``: a Monte Carlo campaign of gyros (see :mod:`.spec` for the file)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from hrg_controller.config import resolve_controller
+from hrg_wire import headroom, preflight
+from hrg_wire.cli import EXIT_OK, EXIT_UNLOCKED, write_json
+from hrg_wire.contract import Contract, ContractError
+from hrg_wire.preflight import OutputError
+from hrg_wire.scenario import ScenarioError
+
+from ..config import resolve_emulator
+from ..harness import exclusive
+from . import report, runner
+from .spec import Spec, load, member
+
+PROG = "hrg-run campaign"
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("campaign", help="Monte Carlo campaign: many gyros drawn from distributions, in-process",
+                       description="Run every gyro of a campaign spec (TOML: base scenario, distributions, N, "
+                       "seed, figures of merit and fail limits) as a closed loop of the emulator's and the "
+                       "reference controller's cores called in turn (no bus: hrg_emulator.direct), in chunks "
+                       "that are stored as they finish; a rerun on the same --out does only the missing "
+                       "chunks.  Writes OUT/gyros.csv, OUT/summary.json, OUT/figures.png, OUT/scatter.png.  "
+                       "Exit 0, or 4 if any gyro failed a limit.")
+    p.add_argument("spec", metavar="SPEC", help="campaign spec (TOML; e.g. scenarios/campaign.toml)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (resumed if it holds this spec)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N",
+                   help="worker processes (default: the CPU count; 1: in this process)")
+    p.add_argument("--dask", metavar="ADDRESS", help="run the chunks on a Dask cluster: a scheduler address "
+                   "(tcp://host:8786), or 'local' for a LocalCluster of --jobs workers on 127.0.0.1")
+    p.add_argument("--restart", action="store_true", help="discard the finished chunks in --out")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+
+
+def validate(spec: Spec) -> None:
+    """Every gyro's scenario, both sides, and the DBC's headroom for it, before the first runs."""
+    contract = Contract.load(None)
+    for i in range(spec.gyros):
+        flat = member(spec, i)
+        try:
+            emu, ctl = resolve_emulator(flat), resolve_controller(flat)
+            headroom.check(contract, {**emu, **ctl})
+        except (ScenarioError, ContractError) as exc:
+            raise type(exc)(f"{exc} (gyro {i} of {spec.path})") from None
+        end = emu["run.duration_s"]
+        if spec.estimates_at_s is not None and spec.estimates_at_s > end:
+            raise ScenarioError(f"{spec.path}: figures.estimates_at_s = {spec.estimates_at_s:g} s is after the "
+                                f"run's end ({end:g} s, gyro {i})")
+        if spec.drift_window_s is not None and spec.drift_window_s[1] > end:
+            raise ScenarioError(f"{spec.path}: figures.drift_window_s ends after the run's end ({end:g} s, gyro {i})")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.jobs < 1:
+        raise OutputError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.dask is not None:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            raise OutputError("--dask: needs the distributed package (pip install 'hrg-hil[campaign]')") from None
+    spec = load(args.spec)
+    out = Path(args.out)
+    preflight.check_output_dir(out, "--out")
+    validate(spec)
+    with exclusive(out):
+        todo = runner.prepare(spec, out, args.restart)
+        done = spec.gyros - sum(len(spec.chunks()[k]) for k in todo)
+        if done and not args.quiet:
+            print(f"{PROG}: resuming {out}: {done} of {spec.gyros} gyros done", file=sys.stderr)
+        progress = runner.Progress(spec.gyros, done) if not args.quiet else None
+        t0 = time.perf_counter()
+        runner.execute(spec, todo, out, args.jobs, args.dask, progress.update if progress else (lambda rows: None))
+        wall = time.perf_counter() - t0
+        rows = runner.load_rows(spec, out)
+        report.write_table(spec, rows, out / report.TABLE)
+        executor = "dask " + args.dask if args.dask else ("in-process" if args.jobs == 1 else "processes")
+        s = report.summary(spec, rows, wall, args.jobs, executor)
+        s["resumed_gyros"] = done
+        write_json(out / report.SUMMARY, s)
+        report.plot(spec, rows, out)
+    _print(s, out)
+    return EXIT_UNLOCKED if s["failed"] else EXIT_OK
+
+
+def _print(s: dict, out: Path) -> None:
+    print(f"{s['gyros']} gyros, {s['failed']} failed ({s['errors']} raised), {s['wall_s']:.1f} s wall, "
+          f"{s['gyro_s_per_wall_s'] or 0:.0f} gyro-s per wall s ({s['executor']}, {s['workers']} workers)")
+    for name, f in s["figures"].items():
+        if f["n"]:
+            print(f"  {name:14s} median {f['median']:.4g}  p5 {f['p5']:.4g}  p95 {f['p95']:.4g}  "
+                  f"max {f['max']:.4g} [{f['unit']}]  ({f['n']} gyros)")
+    print(f"table: {out / report.TABLE}, summary: {out / report.SUMMARY}, plots: {out / report.HISTOGRAMS}")
