@@ -14,7 +14,7 @@ import pytest
 
 from hrg_controller.config import resolve_controller
 from hrg_emulator import direct
-from hrg_emulator.campaign import figures, runner, spec
+from hrg_emulator.campaign import figures, spec
 from hrg_emulator.config import resolve_emulator
 from hrg_emulator.harness import main
 from hrg_wire import scenario

@@ -63,10 +63,9 @@ def run(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise OutputError(f"--jobs must be >= 1, got {args.jobs}")
     if args.dask is not None:
-        try:
-            import distributed  # noqa: F401
-        except ImportError:
-            raise OutputError("--dask: needs the distributed package (pip install 'hrg-hil[campaign]')") from None
+        import importlib.util
+        if importlib.util.find_spec("distributed") is None:
+            raise OutputError("--dask: needs the distributed package (pip install 'hrg-hil[campaign]')")
     spec = load(args.spec)
     out = Path(args.out)
     preflight.check_output_dir(out, "--out")
