@@ -267,15 +267,24 @@ def test_controller_help_keys_lists_controller_keys(tmp_path):
 
 
 def test_shipped_scenarios_are_valid():
-    """Every file in scenarios/ passes both nodes' checks."""
+    """Every file in scenarios/ passes both nodes' checks; a campaign spec (a [campaign] table) passes the
+    campaign's, every gyro of it."""
     from pathlib import Path
 
     from hrg_controller.config import resolve_controller
+    from hrg_emulator.campaign import cli as campaign_cli
+    from hrg_emulator.campaign import spec as campaign_spec
     from hrg_emulator.config import resolve_emulator
     from hrg_wire import scenario as scen
     files = sorted((Path(__file__).resolve().parents[1] / "scenarios").glob("*.toml"))
     assert files
+    campaigns = 0
     for f in files:
         flat = scen.load(f)
+        if any(k.startswith("campaign.") for k in flat):
+            campaign_cli.validate(campaign_spec.load(f))
+            campaigns += 1
+            continue
         resolve_emulator(flat)
         resolve_controller(flat)
+    assert 0 < campaigns < len(files)
