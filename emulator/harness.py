@@ -4,6 +4,7 @@ Subcommands (:mod:`hrg_emulator.commands`, each with ``add_parser(subparsers)`` 
   loop         closed loop, emulator + controller as two processes on the chosen bus (:mod:`.runner`)
   paper        every simulation of section 5 of the paper, over the bus
   conformance  a firmware against the contract of docs/firmware.md, one probe per clause
+  campaign     Monte Carlo campaigns of the in-process core (:mod:`.campaign`)
   dbc-report   worst-case bus load of a DBC at its declared cycle times, and its headroom
   latency      loop latency of a firmware in real time at 1, 2, 4 kHz, and the latency budget
   decode       a bus log as physical signals per cycle (CSV) and the loops plot
@@ -17,10 +18,11 @@ import sys
 
 from hrg_wire.cli import guarded, raise_on_signals
 
+from .campaign import cli as campaign
 from .commands import conformance, dbc_report, decode, latency, loop, paper, replay
 from .runner import PROG
 
-SUBCOMMANDS = (loop, paper, conformance, dbc_report, latency, decode, replay)
+SUBCOMMANDS = (loop, paper, conformance, campaign, dbc_report, latency, decode, replay)
 
 
 def build_parser() -> argparse.ArgumentParser:

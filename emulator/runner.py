@@ -215,7 +215,7 @@ def validate_runs(runs: dict[str, dict[str, Any]], bus_ns: argparse.Namespace, d
 
     Checks every run's scenario on both sides (the emulator's keys here; the controller's by
     ``hrg-controller --check-each``, one subprocess for all runs, started first so that it runs while
-    this process checks the rest: the harness imports nothing of hrg_controller), the DBC and its headroom
+    this process checks the rest: the runner imports nothing of hrg_controller), the DBC and its headroom
     for each run (:mod:`hrg_wire.headroom`, on both sides' values), the output folder, the bus log's format
     and place, and the bus options (:func:`hrg_wire.bus.check_bus_config`).  Nothing is written.  Every
     failure is one line (:class:`ScenarioError`, :class:`ContractError`, :class:`BusError`,
