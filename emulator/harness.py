@@ -18,8 +18,7 @@ import sys
 
 from hrg_wire.cli import guarded, raise_on_signals
 
-from .campaign import cli as campaign
-from .commands import conformance, dbc_report, decode, latency, loop, paper, replay
+from .commands import campaign, conformance, dbc_report, decode, latency, loop, paper, replay
 from .runner import PROG
 
 SUBCOMMANDS = (loop, paper, conformance, campaign, dbc_report, latency, decode, replay)

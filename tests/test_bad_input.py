@@ -272,7 +272,7 @@ def test_shipped_scenarios_are_valid():
     from pathlib import Path
 
     from hrg_controller.config import resolve_controller
-    from hrg_emulator.campaign import cli as campaign_cli
+    from hrg_emulator.commands import campaign as campaign_cli
     from hrg_emulator.campaign import spec as campaign_spec
     from hrg_emulator.config import resolve_emulator
     from hrg_wire import scenario as scen

@@ -2,5 +2,5 @@
 reference controller's cores (:mod:`hrg_emulator.direct`), chunked, resumable, local or on Dask.
 
 :mod:`.spec` the campaign file, :mod:`.figures` a gyro's figures of merit, :mod:`.runner` chunks and
-executors, :mod:`.report` table, summary and plots, :mod:`.cli` ``hrg-run campaign``.
+executors, :mod:`.report` table, summary and plots; the command line is :mod:`hrg_emulator.commands.campaign`.
 """

@@ -1,4 +1,5 @@
-"""``hrg-run campaign SPEC --out DIR``: a Monte Carlo campaign of gyros (see :mod:`.spec` for the file)."""
+"""``hrg-run campaign SPEC --out DIR``: a Monte Carlo campaign of gyros (:mod:`hrg_emulator.campaign`; the spec
+file: :mod:`hrg_emulator.campaign.spec`)."""
 
 from __future__ import annotations
 
@@ -8,17 +9,16 @@ import sys
 import time
 from pathlib import Path
 
-from hrg_controller.config import resolve_controller
 from hrg_wire import headroom, preflight
 from hrg_wire.cli import EXIT_OK, EXIT_UNLOCKED, write_json
 from hrg_wire.contract import Contract, ContractError
 from hrg_wire.preflight import OutputError
 from hrg_wire.scenario import ScenarioError
 
+from ..campaign import report
+from ..campaign.spec import Spec, load, member
 from ..config import resolve_emulator
 from ..runner import exclusive
-from . import report, runner
-from .spec import Spec, load, member
 
 PROG = "hrg-run campaign"
 
@@ -44,6 +44,7 @@ def add_parser(sub) -> None:
 
 def validate(spec: Spec) -> None:
     """Every gyro's scenario, both sides, and the DBC's headroom for it, before the first runs."""
+    from hrg_controller.config import resolve_controller  # in-process: the campaign holds both sides
     contract = Contract.load(None)
     for i in range(spec.gyros):
         flat = member(spec, i)
@@ -67,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
         import importlib.util
         if importlib.util.find_spec("distributed") is None:
             raise OutputError("--dask: needs the distributed package (pip install 'hrg-hil[campaign]')")
+    from ..campaign import runner  # the direct core: the reference controller in this process
     spec = load(args.spec)
     out = Path(args.out)
     preflight.check_output_dir(out, "--out")
