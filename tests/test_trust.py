@@ -328,7 +328,7 @@ def test_forged_status_frames_do_not_end_the_run(clean):
                 bus.send(can.Message(arbitration_id=STATUS.frame_id, data=spoil_crc(STATUS, data), is_fd=True,
                                      bitrate_switch=True, is_extended_id=False))
                 sent["n"] += 1
-            time.sleep(0.002)
+            time.sleep(0.0002)  # 200 frames over >= 20 ms of the ~200 ms run: all while the controller runs
 
     emu, ctl, tr = got = run_inprocess(RUN, third=forger)
     assert_same_run(got, clean)

@@ -1,0 +1,233 @@
+"""Where the emulator's command for each cycle comes from: the two schedules, which differ only in the clock.
+
+- :class:`Lockstep` (simulated time): after pickoff k is sent, wait for the forcer frame echoing k,
+  re-sending pickoff k after ``run.resend_timeout_ms`` of silence (the controller answers a repeated
+  counter with its cached command, without stepping), so a run is deterministic and survives frame loss.
+- :class:`Realtime` (wall clock): pickoff k goes out at tick k = t0 + k h; the command applied over cycle k
+  is the answer to pickoff k-1 that arrived before tick k (one cycle of transport delay, as on real
+  hardware).  Answers after their deadline are counted late, cycles without one missing (the previous
+  command is held) -- from the controller's first answer on; the ticks before it, while the controller
+  process starts, are counted apart (``startup_unanswered``), so that missing and late describe the
+  steady state.
+
+Both take forcer frames from one :class:`Inbox`: a frame is taken only if it passes the E2E check
+(AUTOSAR E2E profile 5, :mod:`hrg_wire.e2e`), is new data and echoes the cycle awaited; a command that
+fails is never applied.  A controller silent for ``run.startup_timeout_s`` before its first answer, or for
+``run.silence_timeout_s`` after it, raises :class:`PeerSilent`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from hrg_wire import e2e
+from hrg_wire.contract import FAULT_E2E, FAULT_LATE, Contract, FrameError
+
+from .gyro import Command
+from .injector import Injector
+from .stopwatch import Stopwatch
+
+_new = tuple.__new__
+
+
+class PeerSilent(Exception):
+    """The controller stopped answering."""
+
+
+@dataclass
+class FrameCounts:
+    resent: int = 0              # lock-step: pickoff frames re-sent after silence
+    resent_startup: int = 0      # the same for pickoff 0, while the controller starts
+    stale: int = 0               # E2E-valid forcer frames for another cycle than the one awaited
+    late: int = 0                # realtime: answers after their deadline
+    missing: int = 0             # realtime: cycles without a valid answer (after the first one)
+    telemetry: int = 0
+    startup_unanswered: int = 0  # realtime: ticks before the controller's first answer
+
+
+class Inbox:
+    """The forcer frames as the electronics take them, and what the controller's answers tell of it."""
+
+    def __init__(self, contract: Contract, link: Injector, stopwatch: Stopwatch, cfg: dict[str, Any]):
+        self.forcer = contract.forcer
+        self.link = link
+        self.stopwatch = stopwatch
+        self.echo_mod = contract.forcer.modulo("CounterEcho")
+        self.resend_timeout = cfg["run.resend_timeout_ms"] * 1e-3
+        self.silence_timeout = cfg["run.silence_timeout_s"]
+        self.startup_timeout = cfg["run.startup_timeout_s"]
+        self.counts = FrameCounts()
+        self.flags = 0                         # HRG_STATUS FaultFlags raised here (E2E, late), sticky
+        self.k = 0                             # the cycle being run (fault windows of received frames)
+        self.started_at = time.monotonic()     # start of the run (start-up timeout; reset by the node)
+        self.answered_at: float | None = None  # when the controller last answered validly
+
+    def receive(self, timeout: float, poll: bool) -> tuple[int, Command, bytes, float] | None | bool:
+        """One frame: (echoed counter, command, payload, time stamp) for a forcer frame that passes the E2E
+        check and is new data, True for any other frame heard, None on timeout.  ``poll``: ask the bus
+        without sleeping (:class:`hrg_wire.port.Port`)."""
+        forcer = self.forcer
+        got = self.link.recv(self.k, timeout, poll)
+        if got is None:
+            return None
+        codec, msg = got
+        status = codec.check(msg)
+        if codec is not forcer:
+            self.counts.telemetry += 1
+            return True
+        if not codec.receiver.fresh(msg.data, status):
+            if status in (e2e.ERROR, e2e.WRONG_SEQUENCE):
+                self.flags |= FAULT_E2E
+            return True
+        try:
+            v = codec.decode(msg)
+        except FrameError:
+            self.link.port._reject("undecodable", msg, "forcer payload does not decode")
+            return True
+        # on the critical path: tuple.__new__ is Command(...) without its Python-level __new__
+        return (int(v["CounterEcho"]), _new(Command, (v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"], v["NcoFreqOffset"])),
+                msg.data, msg.timestamp)
+
+    def take(self, data: bytes) -> None:
+        """A forcer frame was taken: the controller runs."""
+        self.forcer.receiver.take(data)
+        self.answered_at = time.monotonic()
+
+    def silent_cycle(self) -> None:
+        """A cycle with the electronics off the bus (fault ``silence``): the controller is not to blame."""
+        if self.answered_at is not None:
+            self.answered_at = time.monotonic()
+
+
+class Lockstep:
+    """Simulated time: the command for cycle k is the answer echoing pickoff k, however long it takes."""
+
+    realtime = False
+
+    def __init__(self, inbox: Inbox, port, cycle_s: float):
+        self.inbox = inbox
+        self.port = port
+        self.cycle_s = cycle_s
+        self._wall_next = 0.0  # silence: when the next silent cycle ends
+
+    def before_send(self, k: int, held: Command, silent: bool) -> None:
+        pass
+
+    def after_send(self, k: int, frame: can.Message, held: Command, silent: bool) -> Command:
+        if silent:
+            self._silent_cycle()
+            return held
+        return self._exchange(k, frame)
+
+    def finish(self, held: Command) -> None:
+        pass
+
+    def _silent_cycle(self) -> None:
+        """Electronics off the bus: the cycle takes its real duration (firmware timeouts)."""
+        now = time.perf_counter()
+        self._wall_next = max(self._wall_next, now) + self.cycle_s
+        time.sleep(max(self._wall_next - now, 0.0))
+        self.inbox.silent_cycle()
+
+    def _exchange(self, k: int, frame: can.Message) -> Command:
+        """The forcer command that echoes pickoff k (sent already as ``frame``), re-sending on silence (the
+        re-sent frame is the cycle's frame as encoded, without the faults of its first send)."""
+        inbox = self.inbox
+        want = k % inbox.echo_mod
+        limit = inbox.startup_timeout if inbox.answered_at is None else inbox.silence_timeout
+        waiting_since = time.monotonic()
+        next_resend = waiting_since + inbox.resend_timeout
+        while True:
+            got = inbox.receive(inbox.link.wait_limit(k, next_resend - time.monotonic()), False)
+            if isinstance(got, tuple):
+                counter, cmd, data, stamp = got
+                if counter == want:
+                    inbox.stopwatch.on_answer(k, stamp)
+                    inbox.take(data)
+                    return cmd
+                inbox.counts.stale += 1
+            now = time.monotonic()
+            if now < next_resend:
+                continue
+            if now - waiting_since > limit:
+                raise PeerSilent(f"controller silent for {now - waiting_since:.1f} s at cycle {k} (no valid "
+                                 f"forcer frame echoing it)")
+            self.port.send(frame)
+            if inbox.answered_at is None:
+                inbox.counts.resent_startup += 1
+            else:
+                inbox.counts.resent += 1
+            next_resend = now + inbox.resend_timeout
+
+
+class Realtime:
+    """Wall clock: tick k = t0 + k h; the command for cycle k is the answer to pickoff k-1 by tick k."""
+
+    realtime = True
+
+    def __init__(self, inbox: Inbox, cycles: int, cycle_s: float, t_start: float):
+        self.inbox = inbox
+        self.cycles = cycles
+        self.cycle_s = cycle_s
+        self.t_start = t_start  # perf_counter of tick 0
+        self._applied: Command | None = None
+
+    def before_send(self, k: int, held: Command, silent: bool) -> None:
+        self._applied = self._command_at_tick(k, self.t_start + k * self.cycle_s, held, silent)
+
+    def after_send(self, k: int, frame: can.Message, held: Command, silent: bool) -> Command:
+        return self._applied
+
+    def finish(self, held: Command) -> None:
+        """The run lasts its simulated time: up to tick N, where the last state is."""
+        self._command_at_tick(self.cycles, self.t_start + self.cycles * self.cycle_s, held, False)
+
+    def _command_at_tick(self, k: int, tick: float, held: Command, silent: bool) -> Command:
+        """Receive until wall time ``tick`` (tick k); the command for cycle k is the answer to pickoff k-1
+        received by then, else ``held``.
+
+        Any other answer (to an older pickoff, or a repeat) is late.  A tick without an answer is missing
+        once the controller has answered at all; before its first answer (its process still starting) it
+        is counted apart, as startup_unanswered, so that missing and late measure the steady state.  Ticks
+        in a silence fault (the electronics off the bus) are neither."""
+        inbox = self.inbox
+        counts = inbox.counts
+        want = (k - 1) % inbox.echo_mod
+        answer = None
+        while True:
+            remaining = inbox.link.wait_limit(k, tick - time.perf_counter())
+            if remaining <= 0.0:
+                if tick - time.perf_counter() <= 0.0:
+                    break
+                continue
+            got = inbox.receive(remaining, inbox.answered_at is not None)
+            if not isinstance(got, tuple):
+                continue
+            counter, cmd, data, stamp = got
+            inbox.stopwatch.on_answer(k - 1 - (k - 1 - counter) % inbox.echo_mod, stamp)
+            inbox.take(data)
+            if k > 0 and counter == want and answer is None:
+                answer = cmd
+            else:
+                counts.late += 1
+                inbox.flags |= FAULT_LATE
+        if k == 0 or k == self.cycles or silent:
+            if silent:
+                inbox.silent_cycle()
+        elif answer is not None:
+            held = answer
+        elif inbox.answered_at is not None:
+            counts.missing += 1
+            inbox.forcer.receiver.no_new_data()
+            inbox.flags |= FAULT_LATE
+        else:
+            counts.startup_unanswered += 1
+        heard, limit = ((inbox.started_at, inbox.startup_timeout) if inbox.answered_at is None else
+                        (inbox.answered_at, inbox.silence_timeout))
+        if time.monotonic() - heard > limit:
+            raise PeerSilent(f"controller silent for {time.monotonic() - heard:.1f} s at cycle {k}")
+        return held
