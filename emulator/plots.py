@@ -12,7 +12,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def plot_loops(trace_path: Path, summary: dict[str, Any], out: Path) -> None:
+def plot_loops(trace_path: Path, summary: dict[str, Any], out: Path, source: str = "plant (emulator truth)") -> None:
+    """E, Q, theta, delta-phi of ``trace_path`` (a trace .npz: t, E, Q, theta, dphi) against time."""
     tr = np.load(trace_path)
     t = tr["t"]
     cmd = summary.get("commands", {})
@@ -29,7 +30,7 @@ def plot_loops(trace_path: Path, summary: dict[str, Any], out: Path) -> None:
     a, b = cmd.get("excited_s") or (0.0, 0.0)  # ... and none counts while the estimator's excitation runs
     judged = (t < a) | (t >= b)
     for ax, (name, y, label, target, band) in zip(axes, panels):
-        ax.plot(t, y, lw=1.0, color="C0", label="plant (emulator truth)")
+        ax.plot(t, y, lw=1.0, color="C0", label=source)
         if target is not None:
             on = judged & (t < hold_until) if name == "theta" and hold_until is not None else judged
             ax.plot(np.where(on, t, np.nan), np.full(len(t), target), color="k", ls="--", lw=0.8, label="command")
@@ -178,4 +179,83 @@ def paper_figures(out: Path, s: dict[str, Any]) -> None:
     fig.suptitle("Angle readout under rotation (improved compensation, Q_cmd = 0)")
     fig.tight_layout()
     fig.savefig(out / "rotation.png", dpi=110)
+    plt.close(fig)
+
+
+def plot_latency(hists: dict[str, tuple[np.ndarray, np.ndarray, float]], report: dict[str, Any], out: Path) -> None:
+    """``hrg-run latency``: per rate, the histogram of the answer latency and of the bare round trip [us],
+    the cycle (the deadline) marked.  ``hists``: rate -> (latencies, round trips, cycle), all in us."""
+    fig, axes = plt.subplots(len(hists), 1, figsize=(10, 3.2 * len(hists)), squeeze=False)
+    for ax, (rate, (lat, rtt, cycle_us)) in zip(axes[:, 0], hists.items()):
+        both = np.concatenate([lat, rtt]) if len(lat) or len(rtt) else np.array([1.0, 10.0])
+        lo, hi = max(float(both.min()), 1.0), max(float(both.max()), cycle_us) * 1.2
+        bins = np.geomspace(lo, hi, 120)
+        if len(lat):
+            ax.hist(lat, bins=bins, color="C0", alpha=0.7, label=f"pickoff send -> forcer arrival ({len(lat)} cycles)")
+        if len(rtt):
+            ax.hist(rtt, bins=bins, color="C1", alpha=0.6, label=f"bare transport round trip ({len(rtt)})")
+        ax.axvline(cycle_us, color="C3", ls="--", lw=1.0, label=f"one cycle ({cycle_us:g} us): the deadline")
+        stats = report["rates"][rate]["latency"]
+        if stats.get("p50_us") is not None:
+            ax.set_title(f"{float(rate):g} Hz: p50 {stats['p50_us']:.0f}, p99 {stats['p99_us']:.0f}, p99.9 "
+                         f"{stats['p99.9_us']:.0f}, max {stats['max_us']:.0f} us; "
+                         f"{report['rates'][rate]['deadline_misses']} deadline misses", fontsize=10)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_ylabel("cycles")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    axes[-1, 0].set_xlabel("latency [us]")
+    clock = report["clock"] if isinstance(report["clock"], str) else "; ".join(report["clock"])
+    fig.suptitle(f"hrg-run latency: {report['firmware']}, bus {report['bus'].get('interface')}\nclock: {clock}",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def plot_budget(report: dict[str, Any], pll: dict[float, Any], out: Path) -> None:
+    """``hrg-run latency --budget``: the PLL's per-cycle decay |z| and settling time against the added
+    command delay, measured (markers) beside the theory (lines, :mod:`hrg_emulator.budget`)."""
+    from .budget import fast_pole, settling_cycles
+    scheds = sorted({r["schedule"] for r in report["sweeps"].values()}, reverse=False)
+    fig, axes = plt.subplots(2, len(scheds), figsize=(6.5 * len(scheds), 8), squeeze=False, sharex="col")
+    for j, sched in enumerate(scheds):
+        extra = 1 if sched == "realtime" else 0
+        top, bottom = axes[0, j], axes[1, j]
+        for i, res in enumerate(r for r in report["sweeps"].values() if r["schedule"] == sched):
+            hz, color = res["cycle_hz"], f"C{i}"
+            d = np.arange(0, max(row["d"] for row in res["delays"]) + 1)
+            rho = np.array([fast_pole(pll[hz], int(x) + extra) for x in d])
+            ms = d * 1e3 / hz
+            top.plot(ms, rho, "-", color=color, lw=1.0, label=f"{hz:g} Hz theory (B1)")
+            bottom.plot(ms, [settling_cycles(x) * 1e3 / hz for x in rho], "-", color=color, lw=1.0)
+            rows = [row for row in res["delays"] if row["measured_pole"] is not None and row["valid"]]
+            top.plot([row["delay_ms"] for row in rows], [row["measured_pole"] for row in rows], "o", color=color,
+                     mfc="none", label=f"{hz:g} Hz measured (lock lost from +{res['measured_first_unstable_d']}, "
+                                       f"theory +{res['theory_first_unstable_d']} cycles)")
+            top.plot([row["delay_ms"] for row in rows], [row["theory_pole_at_step"] for row in rows], "+",
+                     color=color, ms=8)
+            bottom.plot([row["delay_ms"] for row in rows], [row["measured_settling_ms"] for row in rows], "o",
+                        color=color)
+            lost = [row for row in res["delays"] if row["lost"] and row["valid"]]
+            top.plot([row["delay_ms"] for row in lost], [1.0] * len(lost), "x", color=color, ms=9)
+            invalid = [row for row in res["delays"] if not row["valid"]]
+            top.plot([row["delay_ms"] for row in invalid], [0.05] * len(invalid), "s", color=color, mfc="none",
+                     ms=6, label=f"{hz:g} Hz: > 1 % deadline misses (not counted)" if invalid else None)
+        top.axhline(1.0, color="k", lw=0.8, ls="--")
+        top.set_ylim(0.0, 1.3)
+        top.set_ylabel("PLL per-cycle decay |z|")
+        top.set_title(f"{sched}: added delay d; applied {extra} + d cycles after its sample", fontsize=10)
+        top.legend(fontsize=7, loc="lower right")
+        bottom.set_yscale("log")
+        bottom.set_ylabel("settling to 2 % [ms]")
+        bottom.set_xlabel("added command delay [ms]")
+        for ax in (top, bottom):
+            ax.grid(True, alpha=0.3)
+    fig.suptitle(f"latency budget: {report['firmware']}, dphi stepped {report['step']['dphi_deg']:g} deg at "
+                 f"{report['step']['at_s']:g} s. Lines: theory (B1) at E_cmd, Q_cmd; +: at the step's E, Q; "
+                 f"o: measured; x: lock lost", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
     plt.close(fig)

@@ -194,7 +194,7 @@ def test_converged_and_lock_judge_theta_only_while_the_hold_is_on(tmp_path, star
     """Issue "Fidelity", item 5: the theta-hold's command counts while the hold is on, i.e. until the cycle
     the controller releases it (start-up stage + theta_hold_until_s, in whole cycles), not after it, and
     to the end of the run when that comes later (80 s after a 30 s start-up in a 100 s run)."""
-    from hrg_emulator.harness import summarise
+    from hrg_emulator.verdict import summarise
     from hrg_emulator.config import resolve_emulator
     from hrg_controller.config import resolve_controller
     flat = {"run.duration_s": 100.0, "controller.startup_s": startup_s, "controller.theta_hold_until_s": until_s}
@@ -222,7 +222,7 @@ def test_the_improved_estimators_excitation_is_not_judged(tmp_path):
     `converged` and `lock` judge them outside that window only (and Li everywhere)."""
     from hrg_controller.config import resolve_controller
     from hrg_emulator.config import resolve_emulator
-    from hrg_emulator.harness import summarise
+    from hrg_emulator.verdict import summarise
     flat = {"run.duration_s": 150.0, "controller.startup_s": 30.0, "controller.estimator": "improved"}
     emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
     t = np.arange(0.0, 150.0, 0.005)

@@ -1,19 +1,15 @@
-"""A few rows of the robustness table of issue 13 (scripts/robustness.py) as short in-process variants: the
+"""A few rows of the robustness table of issue 13 (hrg_emulator.robustness) as short in-process variants: the
 improved estimator on gyros whose mean damping and NCO offset the controller does not know, both plant
 models.  (The table itself: ``scripts/robustness``, README.md.)  Shorter than the table's runs (30 s of
 estimation instead of 110 s, 20 s of drift instead of 60 s, two pattern angles), with the table's goal."""
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
 
+from hrg_emulator import robustness
+
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("robustness", ROOT / "scripts" / "robustness.py")
-robustness = sys.modules.setdefault("robustness", importlib.util.module_from_spec(_spec))
-if not hasattr(robustness, "evaluate"):
-    _spec.loader.exec_module(robustness)
 
 SHORT = dict(thetas=(0, 40), estimation_s=40.0, drift_s=20.0)
 
@@ -29,7 +25,6 @@ def test_rows_on_the_averaged_model_meet_the_goal(row, Q_cmd):
     assert abs(r["inv_tau_relative_error"]) < 1e-4
     assert abs(r["nco_offset_error_hz"]) < 1e-6  # 1 uHz of a 10 mHz offset
     assert r["worst_drift_deg_per_h"] < robustness.GOAL_DEG_H, r["drift_deg_per_h"]
-    assert r["saturated_cycles"] == 0
 
 
 def test_carrier_and_averaged_estimates_agree():

@@ -17,17 +17,16 @@ plant model and Q_cmd, the runs of ``hrg-run paper``'s improved mode:
 
 Goal (issue 13): every imperfection within 1 % and the drift at most 0.01 deg/h.
 
-Each run is the two pure cores called in turn in one process (gyro core of ``plant.model``, then
-:func:`hrg_controller.loops.step`), the pickoff and forcer values passed through the contract's codecs
-exactly as the nodes put them on the wire (rounding and clamping to ``dbc/hrg.dbc``): the same numbers as
-a lock-step run of the two processes over the bus, ~10x faster.  ``--jobs`` runs the (row, model, Q_cmd)
-sets in parallel processes.  The table goes into README.md between the markers below.
+Each run is the in-process fast path (:mod:`.direct`: the gyro core of ``plant.model`` and the reference
+controller's core called in turn, the values at the DBC's resolution): the same numbers as a lock-step run
+of the two processes over the bus, ~10x faster.  ``--jobs`` runs the (row, model, Q_cmd) sets in parallel
+processes.  The table goes into README.md between the markers below.  Like :mod:`.direct` a harness-level
+tool (it holds both sides), never part of either node.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import re
 import sys
@@ -39,18 +38,14 @@ from typing import Any
 import numpy as np
 
 from hrg_controller.config import controller_params, resolve_controller
-from hrg_controller.loops import ControllerState, Output, step
-from hrg_emulator.cli import build_gyro
-from hrg_emulator.config import plant_params, resolve_emulator
-from hrg_emulator.gyro import Command
-from hrg_emulator.paper import STARTUP_GAIN, STARTUP_S, estimates_keys
-from hrg_wire import conventions
 from hrg_wire.cli import write_json
-from hrg_wire.contract import Contract
 from hrg_wire.scenario import ESTIMATE_KEYS
 
-ROOT = Path(__file__).resolve().parents[1]
-README = ROOT / "README.md"
+from . import direct
+from .commands.paper import STARTUP_GAIN, STARTUP_S, estimates_keys
+from .config import plant_params, resolve_emulator
+
+README = Path(__file__).resolve().parents[1] / "README.md"  # the checkout's (scripts/robustness runs in one)
 BEGIN, END = "<!-- robustness table: begin (scripts/robustness writes it) -->", "<!-- robustness table: end -->"
 
 ESTIMATION_S = 120.0          # the improved estimator's window ends here (controller.improved_window_s)
@@ -61,6 +56,7 @@ MODELS = ("averaged", "carrier")
 DEG_H = math.degrees(1.0) * 3600.0  # (rad/s) -> (deg/h)
 GOAL_REL = 0.01               # issue 13: every imperfection within 1 %
 GOAL_DEG_H = 0.01             # ... and the compensated drift at most 0.01 deg/h
+TRACE_EVERY = 10              # cycles between trace samples of a run (200 Hz at 2 kHz, as hrg-run's trace)
 
 # The rows: the plant's keys (the controller's model stays at Table 1: controller.model.q_factor = 1e5,
 # omega 7412 Hz), the issue's ranges at their ends, and all of them at once.
@@ -94,40 +90,20 @@ def drift_keys(plant: dict[str, Any], model: str, Q_cmd: float, theta0: float, e
             "controller.compensation": "improved", "run.duration_s": STARTUP_S + drift_s, **estimates_keys(est)}
 
 
-def direct(flat: dict[str, Any], theta_at_s: tuple[float, ...] = ()) -> dict[str, Any]:
-    """One closed loop, the two cores called in turn, the values through the contract's codecs as the nodes
-    send them.  Returns the controller's final estimates (ESTIMATE_KEYS), the plant's tracked pattern angle
-    [rad] at the cycles nearest ``theta_at_s``, and the forcer saturations and codec clamps."""
-    emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
-    gyro, state = build_gyro(emu_cfg)
-    params = controller_params(ctl_cfg)
-    contract = Contract.load()
-    pick, forc = contract.pickoff, contract.forcer
-    hz = emu_cfg["run.cycle_hz"]
-    n = int(round(emu_cfg["run.duration_s"] * hz))
-    at = {int(round(t * hz)): i for i, t in enumerate(theta_at_s)}
-    thetas = [math.nan] * len(theta_at_s)
-    cs, applied, saturated, theta = ControllerState(), None, 0, 0.0
-    for k in range(n + 1):
-        z = state.z
-        v = conventions.slow_variables(z[0].real, z[0].imag, z[1].real, z[1].imag)
-        theta = conventions.pattern_angle(v) if k == 0 else conventions.track_angle(conventions.pattern_angle(v), theta)
-        if k in at:
-            thetas[at[k]] = theta
-        if k == n:
-            break
-        cx, sx, cy, sy = gyro.sense(state)
-        p = pick.decode(pick.encode({"Counter": k % 65536, "Cx": cx, "Sx": sx, "Cy": cy, "Sy": sy}))
-        cs, out, ro = step(params, cs, p["Cx"], p["Sx"], p["Cy"], p["Sy"], applied)
-        f = forc.decode(forc.encode({"CounterEcho": k % 65536, "Fxc": out.fxc, "Fxs": out.fxs, "Fyc": out.fyc,
-                                     "Fys": out.fys, "NcoFreqOffset": out.nco_hz}))
-        applied = Output(f["Fxc"], f["Fxs"], f["Fyc"], f["Fys"], f["NcoFreqOffset"])
-        state, sat = gyro.advance(state, Command(*applied))
-        saturated += sat
-    d = ro.inv_tau - params.model.inv_tau
-    est = dict(zip(ESTIMATE_KEYS, (ro.omega_c, ro.omega_s, ro.tau_c, ro.tau_s, d, ro.nco_offset_hz)))
-    return {"estimates": est, "inv_tau": ro.inv_tau, "theta": thetas, "saturated_cycles": saturated,
-            "codec_clamps": contract.total_saturated()}
+def closed_loop(flat: dict[str, Any], drift_s: tuple[float, float] | None = None) -> dict[str, Any]:
+    """One in-process run (:func:`.direct.run`): the controller's final estimate (ESTIMATE_KEYS) and 1/tau,
+    and with ``drift_s`` = (from, to) the plant's pattern-angle rate between the trace samples nearest them
+    [deg/h]."""
+    r = direct.run(flat, every=TRACE_EVERY)
+    e = r.emulator
+    wc, ws, tc, ts, d, n = r.state.p_hat
+    model = controller_params(resolve_controller(flat)).model
+    out: dict[str, Any] = {"estimates": dict(zip(ESTIMATE_KEYS, (wc, ws, tc, ts, d, n / (2 * math.pi)))),
+                           "inv_tau": model.inv_tau + d}
+    if drift_s is not None:
+        i0, i1 = (int(np.argmin(np.abs(e["t"] - t))) for t in drift_s)
+        out["drift_deg_per_h"] = float((e["theta"][i1] - e["theta"][i0]) / (e["t"][i1] - e["t"][i0])) * DEG_H
+    return out
 
 
 def truth(plant: dict[str, Any]) -> dict[str, float]:
@@ -143,21 +119,18 @@ def evaluate(row: str, model: str, Q_cmd: float, thetas: tuple[float, ...] = THE
     t0 = time.perf_counter()
     plant = ROWS[row][1]
     tr = truth(plant)
-    run = direct(estimation_keys(plant, model, Q_cmd, estimation_s))
+    run = closed_loop(estimation_keys(plant, model, Q_cmd, estimation_s))
     est = run["estimates"]
     rel = {k: (est[k] - tr[k]) / abs(tr[k]) for k in ESTIMATE_KEYS[:4]}
-    drifts, sat = [], run["saturated_cycles"]
-    for th in thetas:
-        r = direct(drift_keys(plant, model, Q_cmd, th, est, drift_s), (STARTUP_S, STARTUP_S + drift_s))
-        drifts.append((r["theta"][1] - r["theta"][0]) / drift_s * DEG_H)
-        sat += r["saturated_cycles"]
+    drifts = [closed_loop(drift_keys(plant, model, Q_cmd, th, est, drift_s),
+                          (STARTUP_S, STARTUP_S + drift_s))["drift_deg_per_h"] for th in thetas]
     worst = int(np.argmax(np.abs(drifts)))
     return {"row": row, "model": model, "Q_cmd": Q_cmd, "truth": tr, "estimates": est,
             "relative_error": rel, "max_relative_error": max(abs(x) for x in rel.values()),
             "inv_tau_relative_error": (run["inv_tau"] - tr["inv_tau"]) / tr["inv_tau"],
             "nco_offset_error_hz": est["nco_offset_hz"] - tr["nco_offset_hz"],
             "theta0_deg": list(thetas), "drift_deg_per_h": drifts, "worst_drift_deg_per_h": abs(drifts[worst]),
-            "worst_theta0_deg": thetas[worst], "saturated_cycles": sat,
+            "worst_theta0_deg": thetas[worst],
             "within_goal": max(abs(x) for x in rel.values()) <= GOAL_REL and abs(drifts[worst]) <= GOAL_DEG_H,
             "wall_s": time.perf_counter() - t0}
 
@@ -195,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", default=",".join(MODELS), help="plant models (default averaged,carrier)")
     ap.add_argument("--q-cmd", default=",".join(f"{q:g}" for q in Q_CMDS), help="Q_cmd values (default 0.01,0)")
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
-    ap.add_argument("--json", default=str(ROOT / "out" / "robustness.json"), help="results (default out/robustness.json)")
+    ap.add_argument("--json", default="out/robustness.json", help="results (default out/robustness.json)")
     ap.add_argument("--readme", default=str(README), help="README to write the table into ('' for none)")
     a = ap.parse_args(argv)
     rows, models = a.rows.split(","), a.models.split(",")
