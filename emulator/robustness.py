@@ -1,7 +1,7 @@
 """The robustness table of issue 13 ("Fidelity for real gyros"): the improved estimator and compensation on
 gyros whose mean damping and frequency the controller does not know, on both plant models.
 
-    scripts/robustness                    # every row, both models, Q_cmd 0.01 and 0 (~25 min on 2 cores)
+    scripts/robustness                    # every row, both models, Q_cmd 0.01 and 0 (~30 min on 2 cores)
     scripts/robustness --rows table1,q2e4 --models averaged --readme ''   # a part, no README update
 
 Per row (a plant: Q-factor, NCO offset, split, axes; the controller's model stays at Table 1, Q-factor 1e5),
@@ -12,8 +12,8 @@ plant model and Q_cmd, the runs of ``hrg-run paper``'s improved mode:
   its final estimate of omega_c, omega_s, tau_c, tau_s, the mean damping 1/tau and the NCO offset against
   the plant's truth;
 - drift: for theta0 = 0, 10, ..., 80 deg, the start-up stage at theta0, then 60 s with the theta-hold
-  released and the improved compensation on with that estimate: |theta(60 s) - theta(0)| / 60 s of the
-  plant [deg/h].
+  released and the improved compensation on with that estimate: the plant's theta rate over those 60 s (a
+  line fitted to its trace) [deg/h].
 
 Goal (issue 13): every imperfection within 1 % and the drift at most 0.01 deg/h.
 
@@ -92,8 +92,10 @@ def drift_keys(plant: dict[str, Any], model: str, Q_cmd: float, theta0: float, e
 
 def closed_loop(flat: dict[str, Any], drift_s: tuple[float, float] | None = None) -> dict[str, Any]:
     """One in-process run (:func:`.direct.run`): the controller's final estimate (ESTIMATE_KEYS) and 1/tau,
-    and with ``drift_s`` = (from, to) the plant's pattern-angle rate between the trace samples nearest them
-    [deg/h]."""
+    and with ``drift_s`` = (from, to) the plant's pattern-angle rate over that window [deg/h]: the
+    least-squares slope of its trace (200 Hz).  (Not the end points' difference, as ``hrg-run paper``
+    takes: the carrier model's truth is the osculating amplitudes at the cycle boundary, whose 2 phi ripple
+    moves theta by ~2e-7 rad from one sample to the next, 0.0007 deg/h over 60 s.)"""
     r = direct.run(flat, every=TRACE_EVERY)
     e = r.emulator
     wc, ws, tc, ts, d, n = r.state.p_hat
@@ -101,8 +103,8 @@ def closed_loop(flat: dict[str, Any], drift_s: tuple[float, float] | None = None
     out: dict[str, Any] = {"estimates": dict(zip(ESTIMATE_KEYS, (wc, ws, tc, ts, d, n / (2 * math.pi)))),
                            "inv_tau": model.inv_tau + d}
     if drift_s is not None:
-        i0, i1 = (int(np.argmin(np.abs(e["t"] - t))) for t in drift_s)
-        out["drift_deg_per_h"] = float((e["theta"][i1] - e["theta"][i0]) / (e["t"][i1] - e["t"][i0])) * DEG_H
+        m = (e["t"] >= drift_s[0]) & (e["t"] <= drift_s[1])
+        out["drift_deg_per_h"] = float(np.polyfit(e["t"][m], e["theta"][m], 1)[0]) * DEG_H
     return out
 
 
