@@ -1,0 +1,88 @@
+"""The frame on the wire: one datagram per CAN frame, a fixed 16-byte header, then the data bytes.
+
+====== ==== ==========================================================================================
+offset size field
+====== ==== ==========================================================================================
+0      1    format, :data:`FORMAT` (``0x4C``, "L": version 1 of this layout)
+1      1    flags: bit 0 extended (29-bit) id, 1 remote frame, 2 error frame, 3 CAN FD, 4 bit-rate switch
+            (BRS), 5 error state indicator (ESI), 7 the sender's own copy (``receive_own_messages``)
+2      1    DLC as python-can counts it: the number of data bytes (0..64); a remote frame's requested length
+3      1    reserved, 0
+4      4    arbitration id, unsigned, big-endian (network order: what a classic BPF ``ld [4]`` reads)
+8      8    time stamp, IEEE 754 float64, big-endian: the sender's ``time.time()`` when it sent the frame
+16     n    data, n = 0..64 bytes (the datagram's length gives n)
+====== ==== ==========================================================================================
+
+Membership datagrams (to a member's control socket, never to its data socket) are two bytes,
+:data:`FORMAT` and :data:`HELLO` or :data:`BYE`, followed by the sender's member name: a hint that the
+membership changed, nothing more (the receiver reads the members from the kernel, :mod:`.members`).
+"""
+
+from __future__ import annotations
+
+import struct
+
+import can
+
+FORMAT = 0x4C
+HEADER = struct.Struct("!BBBxId")
+HEADER_SIZE = HEADER.size  # 16
+MAX_DATA = 64
+MAX_DATAGRAM = HEADER_SIZE + MAX_DATA
+ID_OFFSET = 4  # of the arbitration id (kernel filters load it here)
+FLAGS_OFFSET = 1
+
+EXTENDED, REMOTE, ERROR, FD, BRS, ESI, OWN = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20, 0x80
+STANDARD_ID_MAX, EXTENDED_ID_MAX = 0x7FF, 0x1FFFFFFF  # 11-bit and 29-bit identifiers
+CLASSIC_MAX_DATA = 8
+
+HELLO, BYE = 1, 2
+# What an overrun member gets when it has room again, as SocketCAN reports a receive overflow
+# (<linux/can/error.h>: CAN_ERR_CRTL in the id, CAN_ERR_CRTL_RX_OVERFLOW in data[1]).
+CAN_ERR_CRTL, CAN_ERR_CRTL_RX_OVERFLOW = 0x004, 0x01
+RX_OVERFLOW = can.Message(is_error_frame=True, arbitration_id=CAN_ERR_CRTL, is_extended_id=False, dlc=8,
+                          data=bytes((0, CAN_ERR_CRTL_RX_OVERFLOW, 0, 0, 0, 0, 0, 0)))
+
+
+def flags_of(msg: can.Message) -> int:
+    return ((EXTENDED if msg.is_extended_id else 0) | (REMOTE if msg.is_remote_frame else 0)
+            | (ERROR if msg.is_error_frame else 0) | (FD if msg.is_fd else 0)
+            | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0))
+
+
+def pack(msg: can.Message, timestamp: float) -> bytes:
+    """The datagram of ``msg`` stamped ``timestamp``; ValueError for a frame no CAN bus can carry."""
+    data = msg.data
+    n = len(data) if data is not None else 0
+    limit = EXTENDED_ID_MAX if msg.is_extended_id else STANDARD_ID_MAX
+    if not 0 <= msg.arbitration_id <= limit:
+        raise ValueError(f"arbitration id 0x{msg.arbitration_id:X} does not fit a "
+                         f"{'29' if msg.is_extended_id else '11'}-bit identifier")
+    if n > (MAX_DATA if msg.is_fd else CLASSIC_MAX_DATA) or not 0 <= msg.dlc <= MAX_DATA:
+        raise ValueError(f"{'a CAN FD' if msg.is_fd else 'a classic CAN'} frame carries at most "
+                         f"{MAX_DATA if msg.is_fd else CLASSIC_MAX_DATA} data bytes, got {n} (dlc {msg.dlc})")
+    head = HEADER.pack(FORMAT, flags_of(msg), msg.dlc, msg.arbitration_id, timestamp)
+    return head + bytes(data) if n else head
+
+
+def unpack(datagram: bytes, channel: str) -> can.Message:
+    """The message of a datagram (``is_rx`` unless it is the receiver's own copy); CanOperationError if
+    the datagram is not a frame of this format."""
+    if len(datagram) < HEADER_SIZE or len(datagram) > MAX_DATAGRAM or datagram[0] != FORMAT:
+        raise can.CanOperationError(f"not a localbus frame ({len(datagram)} bytes, "
+                                    f"first byte {datagram[:1].hex() or 'none'})")
+    _, flags, dlc, arbitration_id, timestamp = HEADER.unpack_from(datagram)
+    return can.Message(timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=bool(flags & EXTENDED),
+                       is_remote_frame=bool(flags & REMOTE), is_error_frame=bool(flags & ERROR), channel=channel,
+                       dlc=dlc, data=datagram[HEADER_SIZE:], is_fd=bool(flags & FD),
+                       bitrate_switch=bool(flags & BRS), error_state_indicator=bool(flags & ESI),
+                       is_rx=not (flags & OWN), check=False)
+
+
+def own_copy(datagram: bytes) -> bytes:
+    """The same frame marked as the sender's own copy (received with ``is_rx = False``)."""
+    return datagram[:FLAGS_OFFSET] + bytes((datagram[FLAGS_OFFSET] | OWN,)) + datagram[FLAGS_OFFSET + 1:]
+
+
+def membership(kind: int, member: str) -> bytes:
+    return bytes((FORMAT, kind)) + member.encode("ascii")

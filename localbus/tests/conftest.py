@@ -1,0 +1,49 @@
+"""Fixtures: buses on a channel of their own, for the interface under test and python-can's ``virtual``."""
+
+from __future__ import annotations
+
+import itertools
+import os
+
+import can
+import pytest
+
+_channels = itertools.count()
+
+
+def fresh_channel(tag: str = "t") -> str:
+    return f"{tag}-{os.getpid()}-{next(_channels)}"
+
+
+class Buses:
+    """Opens buses of one interface on one channel of the test's own; all are shut down after the test."""
+
+    def __init__(self, interface: str):
+        self.interface = interface
+        self.channel = fresh_channel(interface)
+        self.opened: list[can.BusABC] = []
+
+    def __call__(self, **kwargs) -> can.BusABC:
+        bus = can.Bus(interface=self.interface, channel=kwargs.pop("channel", self.channel), **kwargs)
+        self.opened.append(bus)
+        return bus
+
+    def close(self) -> None:
+        for bus in self.opened:
+            bus.shutdown()
+
+
+@pytest.fixture(params=["virtual", "localbus"])
+def buses(request):
+    """The conformance fixture: the same test against python-can's ``virtual`` (the reference) and
+    ``localbus``."""
+    b = Buses(request.param)
+    yield b
+    b.close()
+
+
+@pytest.fixture
+def localbuses():
+    b = Buses("localbus")
+    yield b
+    b.close()
