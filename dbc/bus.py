@@ -1,53 +1,31 @@
-"""Opening the bus, the python-can way, with the project's safe embedded default.
+"""Opening the bus, the python-can way, with the project's embedded default.
 
 Bus options come from python-can's own ``can.cli.add_bus_arguments`` (``-i/--interface``, ``-c/--channel``,
 ``--bus-kwargs``...), then from python-can's configuration files and ``CAN_*`` environment variables, as
 ``can.Bus`` reads them.  Only when none of those names an interface is the embedded default used:
-``udp_multicast`` on the IPv4 group below with ``hop_limit=0``, so no frame leaves the machine and no root
-or kernel module is needed.  Whatever names ``udp_multicast``, a missing hop limit is set to 0, never left
-at python-can's default of 1 (which sends every frame onto the network).
-
-A ``udp_multicast`` bus opened here is python-can's own ``UdpMulticastBus`` (same sockets, same msgpack
-datagrams: wire-compatible with any other python-can process on the group) with a faster send/receive
-path, :class:`FastUdpMulticastBus` (see there): the node's own frames are dropped in the kernel instead of
-being looped back to it, and a receive first polls the socket for ``spin_us`` microseconds (bus keyword
-``spin_us``, default :data:`DEFAULT_SPIN_US`; 0 blocks at once, as python-can does) before it sleeps.
-``--bus-kwargs accelerate=False`` opens the plain python-can bus.
+``localbus`` (the python-can plugin of ``localbus/``, package ``can_localbus``: a serverless, lossless bus
+between the processes of this host, no network) on channel :data:`EMBEDDED_CHANNEL`; ``hrg-run`` gives
+each run a channel of its own (:func:`run_channel`).  Whatever names ``udp_multicast``, a missing hop
+limit is set to 0, never left at python-can's default of 1 (which sends every frame onto the network).
 """
 
 from __future__ import annotations
 
 import argparse
-import ctypes
 import os
 import random
-import select
+import secrets
 import socket
-import struct
 import sys
-import time
-from typing import Any, Optional
+from typing import Any
 
 import can
 import can.cli
-from can.interfaces.udp_multicast import UdpMulticastBus
-from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
-EMBEDDED_INTERFACE = "udp_multicast"
-EMBEDDED_CHANNEL = UdpMulticastBus.DEFAULT_GROUP_IPv4
-SAFE_HOP_LIMIT = 0  # datagrams stay on this host
-# Receive polling before sleeping [us].  In lock-step the peer answers within ~20-100 us; sleeping in
-# select() and being woken costs more than that on a VM (idle exit, IPI, cold caches: measured, see
-# BENCHMARKS.md), so a receive polls this long first.  Bounded, and yields the CPU to any runnable task.
-DEFAULT_SPIN_US = 300.0
-# Polling only pays while this process has a CPU to itself.  Every CONTENTION_CHECK_S the bus reads how long
-# the process was runnable but not running (/proc/thread-self/schedstat); above CONTENTION_HIGH of the wall
-# time it stops polling (other tasks want the CPU: a second loop, a test run), below CONTENTION_LOW it
-# polls again.
-CONTENTION_CHECK_S = 0.02
-CONTENTION_HIGH, CONTENTION_LOW = 0.15, 0.05
-# Our keyword arguments, taken out before python-can sees the configuration.
-FAST_KWARGS = ("spin_us", "accelerate")
+EMBEDDED_INTERFACE = "localbus"
+EMBEDDED_CHANNEL = "hrg"  # nodes started by hand without options meet here; hrg-run: run_channel()
+UDP_MULTICAST = "udp_multicast"
+SAFE_HOP_LIMIT = 0  # udp_multicast: datagrams stay on this host
 
 
 class BusError(Exception):
@@ -56,8 +34,7 @@ class BusError(Exception):
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """python-can's bus options (same flags as ``python -m can.logger`` and ``cantools monitor``)."""
-    can.cli.add_bus_arguments(parser, group_title="bus (python-can options; default: embedded "
-                                                  "udp_multicast, hop_limit=0)")
+    can.cli.add_bus_arguments(parser, group_title="bus (python-can options; default: embedded localbus)")
 
 
 def bus_config(namespace: argparse.Namespace) -> dict[str, Any]:
@@ -73,7 +50,7 @@ def bus_config(namespace: argparse.Namespace) -> dict[str, Any]:
         cfg.update(interface=EMBEDDED_INTERFACE, channel=EMBEDDED_CHANNEL)
     cfg.update(explicit)
     interface = cfg.get("interface") or file_config.get("interface")
-    if interface == EMBEDDED_INTERFACE and "hop_limit" not in cfg and "hop_limit" not in file_config:
+    if interface == UDP_MULTICAST and "hop_limit" not in cfg and "hop_limit" not in file_config:
         cfg["hop_limit"] = SAFE_HOP_LIMIT
     return cfg
 
@@ -92,231 +69,16 @@ def configured() -> dict[str, Any]:
 
 
 def open_bus_config(cfg: dict[str, Any]) -> can.BusABC:
-    """``can.Bus(**cfg)``; a ``udp_multicast`` bus gets the fast path (:func:`accelerate`) unless
-    ``accelerate=False``."""
-    cfg = dict(cfg)
-    fast = {k: cfg.pop(k) for k in FAST_KWARGS if k in cfg}
+    """``can.Bus(**cfg)``; any failure is one :class:`BusError` line."""
     try:
-        bus = can.Bus(**cfg)
+        return can.Bus(**cfg)
     except Exception as exc:  # python-can raises many types (CanError, OSError, ImportError, ValueError)
         raise BusError(f"cannot open bus {describe(cfg)}: {_one_line(exc)}") from None
-    if fast.get("accelerate", True) not in (False, 0, "false", "False", "0"):
-        try:
-            spin = float(fast.get("spin_us", DEFAULT_SPIN_US))
-        except (TypeError, ValueError):
-            bus.shutdown()
-            raise BusError(f"bus keyword spin_us: expected microseconds, got {fast['spin_us']!r}") from None
-        accelerate(bus, spin)
-    return bus
 
 
-def accelerate(bus: can.BusABC, spin_us: float = DEFAULT_SPIN_US) -> can.BusABC:
-    """Give a python-can ``UdpMulticastBus`` the fast path of :class:`FastUdpMulticastBus`, in place
-    (other buses are returned unchanged)."""
-    if type(bus) is UdpMulticastBus and hasattr(getattr(bus, "_multicast", None), "_socket"):
-        bus.__class__ = FastUdpMulticastBus
-        bus._setup_fast(spin_us)
-    return bus
-
-
-# Classic BPF (SO_ATTACH_FILTER) dropping the datagrams this node sent itself: UDP source port == the
-# node's send socket's port and destination port == the bus port.  A UDP socket filter sees the UDP
-# header at offset 0; checking both ports makes a wrong offset harmless (nothing would match).
-_SO_ATTACH_FILTER = 26
-_BPF_LD_H_ABS, _BPF_JEQ_K, _BPF_RET_K = 0x28, 0x15, 0x06
-
-
-def _echo_filter(own_port: int, bus_port: int) -> tuple[bytes, Any]:
-    prog = [(_BPF_LD_H_ABS, 0, 0, 0), (_BPF_JEQ_K, 0, 3, own_port),
-            (_BPF_LD_H_ABS, 0, 0, 2), (_BPF_JEQ_K, 0, 1, bus_port),
-            (_BPF_RET_K, 0, 0, 0),            # our own frame: drop
-            (_BPF_RET_K, 0, 0, 0xFFFFFFFF)]   # anything else: keep whole
-    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *ins) for ins in prog))
-    return struct.pack("HL", len(prog), ctypes.addressof(code)), code
-
-
-class FastUdpMulticastBus(UdpMulticastBus):
-    """python-can's ``UdpMulticastBus`` with a faster path (same group, port, datagram format).
-
-    - **No echoes.**  IP multicast loops every datagram back to all group members on the host, the sender
-      included, so a stock node receives (wakes up for, unpacks, drops) each of its own frames.  Here frames
-      are sent from a second socket bound to an ephemeral port, and a kernel socket filter on the receive
-      socket drops datagrams from that port: the node never sees its own frames.  (Linux only; elsewhere,
-      or if the filter cannot be attached, frames are sent as python-can does and the echoes are dropped by
-      :class:`hrg_wire.port.Port` as before.)
-    - **Poll, then sleep.**  :meth:`recv` first tries the socket without blocking for up to ``spin_us``
-      (yielding the CPU between tries), and only then sleeps in ``select`` for the rest of the timeout.
-      Polling is suspended while the process waits for a CPU more than :data:`CONTENTION_HIGH` of the
-      time (Linux schedstat), so parallel runs and other jobs on the host are not starved.
-    - **No per-frame overhead** of ``BusABC.recv`` (filter loop, debug logging) when no filters are set.
-    """
-
-    def _setup_fast(self, spin_us: float) -> None:
-        mc = self._multicast
-        self._rx = mc._socket
-        self._tx = self._rx
-        self._dest = mc._send_destination
-        self._spin_max = self._spin_s = max(float(spin_us), 0.0) * 1e-6
-        self.spin_suspended = 0  # contention checks that suspended polling
-        self._stat = None
-        if self._spin_max > 0.0:
-            for path in ("/proc/thread-self/schedstat", "/proc/self/schedstat"):
-                try:
-                    self._stat = open(path, "rb", buffering=0)
-                    self._stat_last = (time.perf_counter(), self._runqueue_wait_s())
-                    break
-                except (OSError, ValueError, IndexError):
-                    self._stat = None
-            self._stat_next = time.perf_counter() + CONTENTION_CHECK_S
-        self._max_buffer = mc.max_buffer
-        self._anc_size = mc.received_ancillary_buffer_size if mc.timestamp_nanosecond else 0
-        self._tx_timeout: Optional[float] = None
-        self._filter_code = None
-        self.echo_filtered = False
-        if not sys.platform.startswith("linux"):
-            return
-        tx = socket.socket(self._rx.family, socket.SOCK_DGRAM)
-        try:
-            hops = struct.pack("@I", mc.hop_limit)
-            if self._rx.family == socket.AF_INET:
-                tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, hops)
-                tx.bind(("", 0))
-            else:
-                tx.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, hops)
-                tx.bind(("::", 0))
-            prog, self._filter_code = _echo_filter(tx.getsockname()[1], mc.port)
-            self._rx.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, prog)
-        except OSError:
-            tx.close()
-            return
-        self._tx = tx
-        self.echo_filtered = True
-
-    def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
-        if not msg.is_fd or self._can_protocol is can.CanProtocol.CAN_FD:
-            data = pack_message(msg)
-            if timeout != self._tx_timeout:
-                self._tx_timeout = timeout
-                self._tx.settimeout(timeout)
-            try:
-                if self._tx.sendto(data, self._dest) < len(data):
-                    raise can.CanTimeoutError()
-            except TimeoutError:
-                raise can.CanTimeoutError() from None
-            except OSError as error:
-                raise can.CanOperationError("failed to send via socket") from error
-            return
-        super().send(msg, timeout)  # raises: FD frame on a bus without FD
-
-    def recv(self, timeout: Optional[float] = None) -> Optional[can.Message]:
-        if self._filters is not None or self._can_protocol is not can.CanProtocol.CAN_FD:
-            return super().recv(timeout)
-        msg, _ = self._recv_internal(timeout)
-        return msg
-
-    def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[can.Message], bool]:
-        got = self._read(timeout)
-        if got is None:
-            return None, False
-        data, timestamp = got
-        try:
-            msg = unpack_message(data, replace={"timestamp": timestamp}, check=True)
-        except Exception as exception:
-            raise can.CanOperationError("could not unpack received message") from exception
-        if self._can_protocol is not can.CanProtocol.CAN_FD and msg.is_fd:
-            return None, False
-        return msg, False
-
-    def _read(self, timeout: Optional[float]) -> Optional[tuple[bytes, float]]:
-        """One datagram and its receive time, or None after ``timeout`` seconds (None: no limit)."""
-        sock = self._rx
-        try:
-            return self._take(sock.recvmsg(self._max_buffer, self._anc_size, socket.MSG_DONTWAIT))
-        except BlockingIOError:
-            pass
-        except OSError as exc:
-            raise can.CanOperationError(f"Failed to read IP/UDP socket: {exc}") from exc
-        if self._stat is not None and time.perf_counter() >= self._stat_next:
-            self._check_contention()
-        spin = self._spin_s if timeout is None else min(self._spin_s, timeout)
-        if spin > 0.0:
-            now = time.perf_counter
-            end = now() + spin
-            recvmsg, flags, yield_ = sock.recvmsg, socket.MSG_DONTWAIT, os.sched_yield
-            while now() < end:
-                yield_()
-                try:
-                    return self._take(recvmsg(self._max_buffer, self._anc_size, flags))
-                except BlockingIOError:
-                    continue
-                except OSError as exc:
-                    raise can.CanOperationError(f"Failed to read IP/UDP socket: {exc}") from exc
-            if timeout is not None:
-                timeout = max(timeout - spin, 0.0)
-        end = None if timeout is None else time.monotonic() + timeout
-        while True:
-            try:
-                ready, _, _ = select.select([sock], [], [], timeout)
-            except OSError as exc:
-                raise can.CanOperationError(f"Failed to wait for IP/UDP socket: {exc}") from exc
-            if not ready:
-                return None
-            try:
-                return self._take(sock.recvmsg(self._max_buffer, self._anc_size, socket.MSG_DONTWAIT))
-            except BlockingIOError:  # readable, then not (a datagram dropped on checksum): wait on
-                if end is not None:
-                    timeout = end - time.monotonic()
-                    if timeout <= 0.0:
-                        return None
-            except OSError as exc:
-                raise can.CanOperationError(f"Failed to read IP/UDP socket: {exc}") from exc
-
-    def _runqueue_wait_s(self) -> float:
-        self._stat.seek(0)
-        return int(self._stat.read().split()[1]) * 1e-9
-
-    def _check_contention(self) -> None:
-        try:
-            now, wait = time.perf_counter(), self._runqueue_wait_s()
-        except (OSError, ValueError, IndexError):
-            self._stat = None
-            return
-        t0, w0 = self._stat_last
-        self._stat_last = (now, wait)
-        self._stat_next = now + CONTENTION_CHECK_S
-        share = (wait - w0) / (now - t0) if now > t0 else 0.0
-        if share > CONTENTION_HIGH and self._spin_s:
-            self._spin_s = 0.0
-            self.spin_suspended += 1
-        elif share < CONTENTION_LOW:
-            self._spin_s = self._spin_max
-
-    def _take(self, got: tuple[bytes, list, int, Any]) -> tuple[bytes, float]:
-        data, ancillary, _, _ = got
-        if self._anc_size:
-            if len(ancillary) != 1:
-                raise can.CanOperationError("Only requested a single extra field but got a different amount")
-            level, kind, cmsg = ancillary[0]
-            if level != socket.SOL_SOCKET or kind != _SO_TIMESTAMPNS:
-                raise can.CanOperationError("received control message type that was not requested")
-            seconds, nanoseconds = _TIMESPEC.unpack(cmsg)
-            return data, seconds + nanoseconds * 1.0e-9
-        return data, time.time()
-
-    def shutdown(self) -> None:
-        super().shutdown()
-        if getattr(self, "_stat", None) is not None:
-            self._stat.close()
-            self._stat = None
-        if getattr(self, "_tx", None) is not None and self._tx is not self._rx:
-            try:
-                self._tx.close()
-            except OSError:
-                pass
-
-
-_SO_TIMESTAMPNS = 35
-_TIMESPEC = struct.Struct("@ll")
+def run_channel() -> str:
+    """A localbus channel of its own for one run: no other run (or anyone's hand-started nodes) is on it."""
+    return f"hrg-{os.getpid()}-{secrets.token_hex(4)}"
 
 
 def describe(cfg: dict[str, Any]) -> str:
@@ -353,8 +115,9 @@ COMMON_BUS_KEYS = ("interface", "channel", "bitrate", "fd", "data_bitrate", "tim
 # (can.util._create_bus_config: 0 < port < 65535) refuses 0 and 65535; the IPv4 TTL / IPv6 hop limit is
 # one byte.
 BUS_KWARG_RANGES: dict[str, tuple[int, int]] = {"port": (1, 65534), "hop_limit": (0, 255)}
-# spin_us (ours): poll at most this long before sleeping; beyond 1 s it is a busy loop, not a poll.
-SPIN_US_MAX = 1e6
+# Keywords in seconds: localbus's send_timeout (how long a send waits for a member whose queue is full;
+# inf: for ever).
+SECONDS_KWARGS = ("send_timeout",)
 
 
 def effective_bus_config(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -456,8 +219,6 @@ def accepted_bus_keys(interface: str) -> dict[str, Any]:
     for name, p in list(params.items())[1:]:  # skip self
         if p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL):
             keys[name] = p
-    if interface == EMBEDDED_INTERFACE:
-        keys.update({k: None for k in FAST_KWARGS})
     return keys
 
 
@@ -510,7 +271,8 @@ def check_bus_config(cfg: dict[str, Any]) -> dict[str, Any]:
     The interface must be python-can's and importable; every key must be one that interface accepts
     (:func:`accepted_bus_keys`: its ``__init__`` parameters, the keys its ``**kwargs`` reads, python-can's
     common keys); values of the types its signature states, in :data:`BUS_KWARG_RANGES`; the channel
-    present (a SocketCAN network interface in ``/sys/class/net``, a multicast group for udp_multicast).
+    valid (a SocketCAN network interface in ``/sys/class/net``, a multicast group for udp_multicast, a
+    channel name for localbus).
     """
     eff = effective_bus_config(cfg)
     interface = eff.get("interface")
@@ -526,10 +288,6 @@ def check_bus_config(cfg: dict[str, Any]) -> dict[str, Any]:
         kind = _expected_type(known[key])
         if key in BUS_KWARG_RANGES:
             kind = int
-        elif key == "spin_us":
-            kind = float
-        elif key == "accelerate":
-            kind = bool
         if kind is None or value is None or (key == "channel"):
             continue
         eff[key] = value = _coerce(key, value, kind)
@@ -537,8 +295,8 @@ def check_bus_config(cfg: dict[str, Any]) -> dict[str, Any]:
             lo, hi = BUS_KWARG_RANGES[key]
             if not lo <= value <= hi:
                 raise BusError(f"bus keyword {key}: must be within {lo}..{hi}, got {value}")
-        if key == "spin_us" and not (0.0 <= value <= SPIN_US_MAX):
-            raise BusError(f"bus keyword spin_us: must be within 0..{SPIN_US_MAX:g} us, got {value!r}")
+        if key in SECONDS_KWARGS and not value >= 0.0:
+            raise BusError(f"bus keyword {key}: must be seconds >= 0 (inf: for ever), got {value!r}")
     _check_channel(interface, eff.get("channel"))
     return eff
 
@@ -554,6 +312,12 @@ def _check_channel(interface: str, channel: Any) -> None:
             raise BusError(f"-c/--channel {channel}: no such CAN network interface on this host "
                            f"(/sys/class/net/{channel}; CAN interfaces here: {', '.join(present) or 'none'})")
     elif interface == EMBEDDED_INTERFACE and channel is not None:
+        from can_localbus import check_channel
+        try:
+            check_channel(channel)
+        except ValueError as exc:
+            raise BusError(f"-c/--channel {channel}: {exc}") from None
+    elif interface == UDP_MULTICAST and channel is not None:
         import ipaddress
         try:
             ok = ipaddress.ip_address(str(channel)).is_multicast
@@ -561,4 +325,4 @@ def _check_channel(interface: str, channel: Any) -> None:
             ok = False
         if not ok:
             raise BusError(f"-c/--channel {channel}: udp_multicast needs an IPv4 or IPv6 multicast group "
-                           f"address, e.g. {EMBEDDED_CHANNEL}")
+                           f"address, e.g. 239.74.163.2")

@@ -16,10 +16,9 @@ by kind (:data:`RX_KINDS`) and ignored -- never raised:
 
 What a returned frame says is then for the node to judge (E2E check, counters: :mod:`hrg_wire.contract`).
 
-Echoes: python-can's stock ``udp_multicast`` (this project always opens it with hop_limit=0) delivers every
-frame to its sender too (IP multicast loop-back is what lets the other process on this host hear it); the
-bus :mod:`hrg_wire.bus` opens drops a node's own frames in the kernel, and SocketCAN and ``virtual`` do not
-loop them back by default.
+Echoes: python-can's ``udp_multicast`` (this project always opens it with hop_limit=0) delivers every
+frame to its sender too (IP multicast loop-back is what lets the other process on this host hear it);
+``localbus`` (the default), SocketCAN and ``virtual`` do not loop them back unless ``receive_own_messages``.
 
 In real time, while its peer runs, a node polls for the next frame instead of sleeping
 (``recv(poll=True)``): the next frame is due within a cycle, and a sleeping process is woken late.  In
@@ -186,9 +185,7 @@ def _stamp(msg: can.Message) -> float:
 def _loops_back(bus: can.BusABC) -> bool:
     """Whether the bus delivers this node's own frames back to it."""
     from can.interfaces.udp_multicast import UdpMulticastBus
-    if isinstance(bus, UdpMulticastBus):
-        return not getattr(bus, "echo_filtered", False)  # hrg_wire.bus drops them in the kernel
-    return bool(getattr(bus, "receive_own_messages", False))
+    return isinstance(bus, UdpMulticastBus) or bool(getattr(bus, "receive_own_messages", False))
 
 
 def _cause(exc: BaseException) -> str:

@@ -46,7 +46,7 @@ from typing import Any
 import can
 
 from hrg_wire import conventions, scenario
-from hrg_wire.bus import EMBEDDED_INTERFACE, bus_config
+from hrg_wire.bus import EMBEDDED_INTERFACE, UDP_MULTICAST, bus_config
 from hrg_wire.cli import EXIT_OK, EXIT_USAGE, OutputError, strict, write_json
 from hrg_wire.contract import Contract
 
@@ -117,10 +117,12 @@ def run_conformance(args: argparse.Namespace) -> int:
                  "faults.inject": _probe_faults(contract)}
     resolve_emulator(main_sets)
     from .harness import child_bus_args
-    if (not args.firmware and bus_config(args).get("interface") == EMBEDDED_INTERFACE
-            and "port" not in (getattr(args, "bus_kwargs", {}) or {})):
-        raise OutputError("without --firmware give the bus the firmware listens on, e.g. --bus-kwargs port=N")
-    bus_args, cfg = child_bus_args(args)   # with --firmware: a port of its own on udp_multicast (hop_limit=0)
+    interface = bus_config(args).get("interface")
+    if not args.firmware and ((interface == EMBEDDED_INTERFACE and "channel" not in args) or (
+            interface == UDP_MULTICAST and "port" not in (getattr(args, "bus_kwargs", {}) or {}))):
+        raise OutputError("without --firmware give the bus the firmware listens on, e.g. -c CHANNEL (localbus) "
+                          "or --bus-kwargs port=N (udp_multicast)")
+    bus_args, cfg = child_bus_args(args)   # with --firmware: a channel of its own on localbus
     firmware = shlex.split(args.firmware) if args.firmware else None
     out = Path(args.out)
     results: dict[str, dict[str, Any]] = {}

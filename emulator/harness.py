@@ -2,8 +2,8 @@
 one bus, waits for them, and collects their results into ``OUT/summary.json`` and ``OUT/loops.png``.
 
 Subcommands
-  loop        closed loop, emulator + controller, on the chosen bus (default: embedded udp_multicast,
-              hop_limit=0, on a port of its own)
+  loop        closed loop, emulator + controller, on the chosen bus (default: embedded localbus, on a
+              channel of its own)
   paper       every simulation of section 5 of the paper, over the bus (:mod:`.paper`)
   conformance a firmware against the contract of docs/firmware.md, one probe per clause (:mod:`.conformance`)
   dbc-report  worst-case bus load of a DBC at its declared cycle times
@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 
 from hrg_wire import busload, headroom, preflight, quantisation, scenario
-from hrg_wire.bus import (EMBEDDED_INTERFACE, BusError, add_bus_arguments, bus_config, check_bus_config,
-                          free_udp_port, probe_bus)
+from hrg_wire.bus import (EMBEDDED_INTERFACE, UDP_MULTICAST, BusError, add_bus_arguments, bus_config,
+                          check_bus_config, free_udp_port, probe_bus, run_channel)
 from hrg_wire.cli import (EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, EXIT_USAGE, OutputError, guarded,
                           raise_on_signals, write_json)
 from hrg_wire.contract import Contract, ContractError
@@ -157,20 +157,23 @@ def dbc_report(args: argparse.Namespace) -> int:
 def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
     """Command-line bus options for the two nodes, and the configuration they resolve to.
 
-    With the embedded default (or any udp_multicast without a port) the run gets a free port of its own,
-    so parallel runs never hear each other.
+    With the embedded default (or any localbus without -c/--channel) the run gets a channel of its own,
+    with udp_multicast without a port a free port of its own, so parallel runs never hear each other.
     """
     cfg = bus_config(ns)
     effective = check_bus_config(cfg)  # what can.Bus would see: flags over config files and CAN_* variables
-    if effective.get("interface") == "virtual":
+    interface = effective.get("interface")
+    if interface == "virtual":
         raise BusError("the virtual interface only connects buses inside one process; for two processes "
-                       "use udp_multicast (the default) or socketcan")
-    if effective.get("interface") != EMBEDDED_INTERFACE:
+                       "use localbus (the default), udp_multicast or socketcan")
+    if interface not in (EMBEDDED_INTERFACE, UDP_MULTICAST):
         probe_bus(cfg)  # drivers, devices, permissions of a real interface: opened and closed once, here
     kwargs = dict(getattr(ns, "bus_kwargs", {}) or {})
-    if effective.get("interface") == EMBEDDED_INTERFACE and "port" not in kwargs:
-        # however udp_multicast was named (flag, config file, CAN_* variables), a run gets a port of its own
-        # unless the command line gives one: parallel runs never hear each other
+    # however the bus was named (flag, config file, CAN_* variables), a run gets a channel / port of its own
+    # unless the command line gives one: parallel runs never hear each other
+    if interface == EMBEDDED_INTERFACE and "channel" not in ns:
+        cfg["channel"] = run_channel()
+    if interface == UDP_MULTICAST and "port" not in kwargs:
         kwargs["port"] = cfg["port"] = free_udp_port()
     if "hop_limit" in cfg:
         kwargs["hop_limit"] = cfg["hop_limit"]

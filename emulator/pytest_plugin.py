@@ -2,9 +2,8 @@
 emulated gyro electronics, in your own test suite.
 
 Installed with hrg-hil, it gives every pytest run the fixture :func:`hrg_rig`, a factory: each call starts
-``hrg-emulator`` as its own process with a scenario, on a bus of its own (by default python-can's
-``udp_multicast`` with ``hop_limit=0`` on a free port, so tests run in parallel without hearing each
-other), logging every frame to ``bus.blf``, and returns a :class:`Rig` that hands your test the bus options
+``hrg-emulator`` as its own process with a scenario, on a bus of its own (by default the embedded
+``localbus`` on a channel of its own, so tests run in parallel without hearing each other), logging every frame to ``bus.blf``, and returns a :class:`Rig` that hands your test the bus options
 to start the firmware with and, when the run is over, the emulator's results::
 
     def test_my_firmware_locks(hrg_rig):
@@ -40,7 +39,7 @@ import numpy as np
 import pytest
 
 from hrg_wire import scenario
-from hrg_wire.bus import EMBEDDED_CHANNEL, EMBEDDED_INTERFACE, SAFE_HOP_LIMIT, free_udp_port
+from hrg_wire.bus import EMBEDDED_INTERFACE, SAFE_HOP_LIMIT, UDP_MULTICAST, free_udp_port, run_channel
 
 from .harness import lock_report
 
@@ -48,7 +47,7 @@ from .harness import lock_report
 def pytest_addoption(parser) -> None:
     group = parser.getgroup("hrg_hil", "hrg-hil: the emulated HRG electronics (fixture hrg_rig)")
     group.addoption("--hrg-interface", default=None, help="python-can interface for hrg_rig (default: "
-                    "udp_multicast, hop_limit=0, a free port per rig)")
+                    "localbus, a channel of its own per rig)")
     group.addoption("--hrg-channel", default=None, help="python-can channel for hrg_rig")
     group.addoption("--hrg-bus-kwargs", nargs="*", default=[], metavar="KEY=VALUE",
                     help="further python-can bus keyword arguments for hrg_rig")
@@ -169,7 +168,7 @@ def _session_bus(config) -> dict[str, Any] | None:
         if not sep:
             raise pytest.UsageError(f"--hrg-bus-kwargs {item!r}: expected key=value")
         bus[key] = value
-    if interface == EMBEDDED_INTERFACE:
+    if interface == UDP_MULTICAST:
         bus.setdefault("hop_limit", SAFE_HOP_LIMIT)
     return bus
 
@@ -185,9 +184,10 @@ def hrg_rig(request, tmp_path):
     def make(sets: dict[str, Any] | None = None, bus: dict[str, Any] | None = None, dbc: str | None = None) -> Rig:
         bus = bus or _session_bus(request.config)
         if bus is None:
-            bus = {"interface": EMBEDDED_INTERFACE, "channel": EMBEDDED_CHANNEL, "port": free_udp_port(),
-                   "hop_limit": SAFE_HOP_LIMIT, "fd": True}
-        elif bus.get("interface") == EMBEDDED_INTERFACE and "port" not in bus:
+            bus = {"interface": EMBEDDED_INTERFACE, "fd": True}
+        if bus.get("interface") == EMBEDDED_INTERFACE and "channel" not in bus:
+            bus = {**bus, "channel": run_channel()}
+        elif bus.get("interface") == UDP_MULTICAST and "port" not in bus:
             bus = {**bus, "port": free_udp_port()}
         rig = Rig(dict(sets or {}), tmp_path / f"rig{len(rigs)}", bus, dbc)
         rigs.append(rig)

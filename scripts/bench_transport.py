@@ -1,6 +1,7 @@
 """Bare transport round trip for scripts/bench: a CAN FD ping-pong between two processes.
 
-    python scripts/bench_transport.py ping --bus fast|stock --port P [--count N] [--interface ...]
+    python scripts/bench_transport.py ping [--interface localbus|udp_multicast|socketcan] [--channel C]
+                                          [--port P] [--count N]
 
 The ping side starts the pong side as a child process on the same bus, then sends an ``ping_bytes``-byte
 frame (id 0x100, as HRG_PICKOFF) and waits for the ``pong_bytes``-byte answer (id 0x110, as HRG_FORCER),
@@ -12,16 +13,16 @@ ready), or when no answer has come for ``--give-up-s`` seconds; a bus that canno
 error and exit code 2.  (It used to re-send for ever: for socketcan it started its child with
 ``--port None``, which the child refused.)
 
-``--bus fast`` opens the bus the way the nodes do (:func:`hrg_wire.bus.open_bus_config`: for
-udp_multicast the fast path, see ``hrg_wire.bus.FastUdpMulticastBus``); ``--bus stock`` opens python-can's
-own bus (``can.Bus``), frames this side sent itself are skipped by id.  udp_multicast always gets
-``hop_limit=0``.
+Both sides open the bus the way the nodes do (:func:`hrg_wire.bus.open_bus_config`, i.e. ``can.Bus``);
+frames a side sent itself (udp_multicast loops them back) are skipped by id.  localbus gets a channel of
+its own per run unless ``--channel`` names one; udp_multicast a free port, and always ``hop_limit=0``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import statistics
 import subprocess
@@ -40,19 +41,15 @@ class PingError(Exception):
     """The ping-pong could not be done; the message is one line."""
 
 
-def open_bus(kind: str, interface: str, channel: str, port: int | None):
+def open_bus(interface: str, channel: str, port: int | None):
+    from hrg_wire.bus import BusError, open_bus_config
     cfg = {"interface": interface, "channel": channel, "fd": True}
     if interface == "udp_multicast":
         cfg.update(port=port, hop_limit=0)
     try:
-        if kind == "fast":
-            from hrg_wire.bus import open_bus_config
-            return open_bus_config(cfg)
-        return can.Bus(**cfg)
-    except Exception as exc:  # python-can raises many types (CanError, OSError, ValueError); hrg_wire BusError
-        text = str(exc).strip().splitlines()
-        raise PingError(f"cannot open the {interface} bus {channel}: {text[0] if text else type(exc).__name__}") \
-            from None
+        return open_bus_config(cfg)
+    except BusError as exc:
+        raise PingError(str(exc)) from None
 
 
 def frame(arb_id: int, size: int) -> can.Message:
@@ -62,7 +59,7 @@ def frame(arb_id: int, size: int) -> can.Message:
 
 def pong(args) -> int:
     reply = frame(PONG_ID, args.pong_bytes)
-    bus = open_bus(args.bus, args.interface, args.channel, args.port)
+    bus = open_bus(args.interface, args.channel, args.port)
     try:
         print("ready", flush=True)
         while True:
@@ -76,8 +73,8 @@ def pong(args) -> int:
 
 
 def ping(args) -> int:
-    bus = open_bus(args.bus, args.interface, args.channel, args.port)
-    cmd = [sys.executable, __file__, "pong", "--bus", args.bus, "--interface", args.interface,
+    bus = open_bus(args.interface, args.channel, args.port)
+    cmd = [sys.executable, __file__, "pong", "--interface", args.interface,
            "--channel", args.channel, "--pong-bytes", str(args.pong_bytes)]
     if args.port is not None:  # udp_multicast only: other interfaces have no port
         cmd += ["--port", str(args.port)]
@@ -148,9 +145,9 @@ def _readline(child: subprocess.Popen, timeout: float) -> str | None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("role", choices=("ping", "pong"))
-    p.add_argument("--bus", choices=("fast", "stock"), default="fast")
-    p.add_argument("--interface", default="udp_multicast")
-    p.add_argument("--channel", default="239.74.163.2")
+    p.add_argument("--interface", default="localbus", help="default: localbus")
+    p.add_argument("--channel", default=None, help="default: localbus a channel of its own, udp_multicast "
+                   "239.74.163.2")
     p.add_argument("--port", type=int, default=None)
     p.add_argument("--count", type=int, default=20000)
     p.add_argument("--ping-bytes", type=int, default=20)
@@ -158,6 +155,9 @@ def main(argv=None) -> int:
     p.add_argument("--give-up-s", type=float, default=30.0, help="ping side: give up after this long without "
                    "an answer or without the pong side ready (default 30)")
     args = p.parse_args(argv)
+    if args.channel is None:
+        args.channel = {"localbus": f"bench-transport-{os.getpid()}",
+                        "udp_multicast": "239.74.163.2"}.get(args.interface)
     if args.interface == "udp_multicast" and args.port is None:
         from hrg_wire.bus import free_udp_port
         args.port = free_udp_port()

@@ -3,8 +3,7 @@
 Every case runs the program in a subprocess (``python -m hrg_emulator.cli`` = ``hrg-emulator``,
 ``python -m hrg_controller.cli`` = ``hrg-controller``, ``python -m hrg_emulator.harness`` = ``hrg-run``).
 All of these errors are meant to be caught before any bus opens; to be safe anyway, every command that
-could open a udp_multicast bus gets ``--bus-kwargs port=<random> hop_limit=0`` (nothing leaves the host)
-and a 60 s timeout.
+could open a bus gets a localbus channel of its own (``-c <random>``) and a 60 s timeout.
 """
 
 from __future__ import annotations
@@ -32,9 +31,8 @@ EXIT_USAGE = 2
 
 @pytest.fixture
 def bus_kwargs() -> list[str]:
-    """A private udp_multicast port that never leaves the host, in case anything does open a bus."""
-    port = random.SystemRandom().randint(20000, 60000)
-    return ["--bus-kwargs", f"port={port}", "hop_limit=0"]
+    """A localbus channel of its own, in case anything does open a bus."""
+    return ["--channel", f"bad-input-{random.SystemRandom().getrandbits(32):08x}"]
 
 
 def _env() -> dict[str, str]:

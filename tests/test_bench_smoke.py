@@ -3,8 +3,7 @@
 - codec: the struct layout of :class:`hrg_wire.contract.Codec` against the cantools path, for every signal of
   every message of both DBCs and of layouts the project's DBC does not use (big endian, float, scale/offset,
   fallback for unaligned signals): same bytes, same clamp counts, same errors, same decoded values and types;
-- plant: :meth:`Propagator.step2` against the numpy expression it replaced, and the expm fallback;
-- bus: the fast udp_multicast path talks to a stock python-can bus, and drops its own frames in the kernel.
+- plant: :meth:`Propagator.step2` against the numpy expression it replaced, and the expm fallback.
 """
 
 import json
@@ -192,37 +191,6 @@ def test_scalar_plant_step_on_the_expm_fallback():
     assert np.allclose(got, ex[:2, :2] @ np.array(z0) + ex[:2, 2], rtol=1e-13, atol=1e-16)
 
 
-def test_fast_udp_bus_talks_to_stock_python_can_and_drops_its_own_frames():
-    from hrg_wire.bus import FastUdpMulticastBus, free_udp_port, open_bus_config
-    port = free_udp_port()
-    cfg = dict(interface="udp_multicast", channel="239.74.163.2", port=port, hop_limit=0, fd=True)
-    fast = open_bus_config(cfg)
-    stock = can.Bus(**cfg)  # hop_limit=0 given
-    try:
-        assert isinstance(fast, FastUdpMulticastBus)
-        frame = can.Message(arbitration_id=0x100, data=bytes(range(20)), is_fd=True, bitrate_switch=True,
-                            is_extended_id=False)
-        fast.send(frame)
-        got = stock.recv(2.0)
-        assert got is not None and got.arbitration_id == 0x100 and bytes(got.data) == bytes(range(20))
-        assert got.is_fd and got.bitrate_switch
-        stock.send(can.Message(arbitration_id=0x110, data=bytes(24), is_fd=True, is_extended_id=False))
-        got = fast.recv(2.0)
-        assert got is not None and got.arbitration_id == 0x110 and len(got.data) == 24
-        assert got.timestamp > 1e9  # the kernel's receive time, as python-can stamps it
-        if fast.echo_filtered:
-            assert fast.recv(0.05) is None  # its own frame never came back
-        assert fast.recv(0.01) is None  # timeouts still time out
-    finally:
-        fast.shutdown()
-        stock.shutdown()
-    plain = open_bus_config({**cfg, "accelerate": False})
-    try:
-        assert type(plain) is not FastUdpMulticastBus
-    finally:
-        plain.shutdown()
-
-
 @pytest.mark.skipif(not (ROOT / "scripts" / "bench").exists(), reason="scripts/bench not present")
 def test_bench_quick_writes_json_lines_and_markdown(tmp_path):
     md = tmp_path / "BENCHMARKS.md"
@@ -231,8 +199,9 @@ def test_bench_quick_writes_json_lines_and_markdown(tmp_path):
     assert p.returncode == 0, p.stderr
     lines = [json.loads(ln) for ln in p.stdout.splitlines() if ln.strip()]
     names = {ln["bench"] for ln in lines}
-    assert {"machine", "codec", "plant_step", "controller_step", "lockstep_udp_multicast", "transport_rtt",
-            "inprocess_virtual", "direct_calls", "socketcan"} <= names, names
+    assert {"machine", "codec", "plant_step", "controller_step", "lockstep", "lockstep_parallel", "transport_rtt",
+            "default_loop", "inprocess_virtual", "direct_calls", "socketcan"} <= names, names
+    assert {ln["interface"] for ln in lines if ln["bench"] == "transport_rtt"} == {"localbus", "udp_multicast"}
     models = {(ln["bench"], ln.get("model")) for ln in lines}
     assert {("plant_step", "carrier"), ("direct_calls", "carrier")} <= models, models
     text = md.read_text()

@@ -40,9 +40,9 @@ def test_a_broken_controller_fails_the_clause_it_breaks(tmp_path, brk, clause):
     assert res[clause] == "FAIL", res
 
 
-def test_without_a_firmware_the_bus_port_is_required(tmp_path):
+def test_without_a_firmware_the_bus_channel_is_required(tmp_path):
     p = subprocess.run([*HARNESS, "--out", str(tmp_path / "c")], capture_output=True, text=True, timeout=60)
-    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "port" in p.stderr
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "-c CHANNEL" in p.stderr
 
 
 def test_the_firmware_from_the_docs_alone_locks(hrg_rig):

@@ -63,8 +63,9 @@ def test_lost_frames_are_recovered_and_the_run_is_unchanged():
         assert np.array_equal(tr[key], ref_tr[key])
 
 
-def test_closed_loop_converges_two_processes_over_udp_multicast(tmp_path):
-    """The README's main job: hrg-run starts emulator and controller as separate processes."""
+def test_closed_loop_converges_two_processes_over_the_embedded_localbus(tmp_path):
+    """The README's main job: hrg-run starts emulator and controller as separate processes, on a localbus
+    channel of the run's own."""
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(out),
                            "--set", f"run.duration_s={RUN_S}", "--log", "bus.blf"],
@@ -72,7 +73,8 @@ def test_closed_loop_converges_two_processes_over_udp_multicast(tmp_path):
     assert proc.returncode == 0, proc.stderr
     s = json.loads((out / "summary.json").read_text())
     assert s["converged"] and s["settled_s"] < SETTLED_BY_S, s.get("settled_s")
-    assert s["config"]["bus"]["interface"] == "udp_multicast" and s["config"]["bus"]["hop_limit"] == 0
+    assert s["config"]["bus"]["interface"] == "localbus" and s["config"]["bus"]["channel"].startswith("hrg-")
+    assert f"bus localbus {s['config']['bus']['channel']}" in proc.stderr  # printed: an outsider can attach
     assert s["cycles"] == int(RUN_S * 2000)
     f = s["final"]
     assert abs(f["E"] - 0.1) < E_REL * 0.1 and abs(f["Q"] - 0.01) < Q_ABS and abs(f["Li"]) < LI_ABS
@@ -89,7 +91,7 @@ def test_closed_loop_converges_two_processes_over_udp_multicast(tmp_path):
 
 
 def test_realtime_mode_keeps_the_loop(tmp_path):
-    """Real time over udp_multicast: wall clock equals simulated time, loop stays locked."""
+    """Real time over the embedded localbus: wall clock equals simulated time, loop stays locked."""
     out = tmp_path / "rt"
     proc = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(out),
                            "--set", "run.duration_s=4", "--set", "run.mode=realtime",
@@ -128,3 +130,27 @@ def test_startup_hand_over_happens_once_and_bumplessly_for_every_length(cycle_hz
         jumps = [float(np.max(np.abs(b - a))) for a, b in zip(cmds, cmds[1:])]
         # the steps of the start-up stage (its gains r x nominal) bound every step, the hand-over's included
         assert max(jumps) <= 1.5 * max(jumps[:2]), (startup_s, jumps)
+
+
+def _unshare_works() -> bool:
+    import shutil
+    if shutil.which("unshare") is None:
+        return False
+    return subprocess.run(["unshare", "-rn", "true"], capture_output=True).returncode == 0
+
+
+@pytest.mark.skipif(not _unshare_works(), reason="no unprivileged network namespaces here (unshare -rn)")
+def test_the_default_loop_runs_in_a_network_namespace_without_interfaces(tmp_path):
+    """The embedded bus needs no network at all: inside ``unshare -rn`` (a new network namespace, not even
+    a loopback interface up) the default two-process loop runs (udp_multicast cannot open a socket there)."""
+    out = tmp_path / "ns"
+    cmd = ["unshare", "-rn", sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(out),
+           "--set", "run.duration_s=2", "--set", "run.require_lock=false"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["cycles"] == 4000 and s["config"]["bus"]["interface"] == "localbus"
+    udp = subprocess.run(["unshare", "-rn", sys.executable, "-m", "hrg_emulator.harness", "loop", "-i",
+                          "udp_multicast", "--out", str(tmp_path / "udp"), "--set", "run.duration_s=1"],
+                         capture_output=True, text=True, timeout=300)
+    assert udp.returncode != 0  # the old default: no network, no bus

@@ -86,8 +86,10 @@ def test_node_results_is_a_folder(tmp_path, bus_kwargs):
     (["--set", "controller.E_cmd=0"], ["controller.E_cmd"]),
     (["--log", "bus.xyz"], ["--log", "bus.xyz"]),
     (["--set", "plant.omega_hz=1e-300"], ["plant.omega_hz"]),
-    (["--bus-kwargs", "port=abc"], ["port", "abc"]),
-], ids=["Q_cmd-abc", "unknown-controller-key", "E_cmd-zero", "log-format", "omega-tiny", "port-abc"])
+    (["-i", "udp_multicast", "--bus-kwargs", "port=abc"], ["port", "abc"]),
+    (["-c", "no/slash"], ["no/slash", "channel"]),
+], ids=["Q_cmd-abc", "unknown-controller-key", "E_cmd-zero", "log-format", "omega-tiny", "port-abc",
+        "localbus-channel"])
 def test_paper_refuses_before_any_run(args, names, tmp_path):
     out = tmp_path / "paper"
     proc, _ = timed(HARNESS[0], ["paper", "--out", str(out), *args], tmp_path)
@@ -96,18 +98,31 @@ def test_paper_refuses_before_any_run(args, names, tmp_path):
 
 
 # -- bus options ----------------------------------------------------------------------------------------
+UDP = ["-i", "udp_multicast"]
+
+
 @pytest.mark.parametrize("args, names", [
-    (["--bus-kwargs", "port=abc"], ["port", "abc"]),
-    (["--bus-kwargs", "port=-5"], ["port", "-5", "1..65534"]),
-    (["--bus-kwargs", "port=70000"], ["port", "70000", "1..65534"]),
-    (["--bus-kwargs", "hop_limit=abc"], ["hop_limit", "abc"]),
-    (["--bus-kwargs", "hop_limit=300"], ["hop_limit", "300", "0..255"]),
-    (["--bus-kwargs", "bogus=1"], ["bogus", "known:", "port", "hop_limit"]),
+    ([*UDP, "--bus-kwargs", "port=abc"], ["port", "abc"]),
+    ([*UDP, "--bus-kwargs", "port=-5"], ["port", "-5", "1..65534"]),
+    ([*UDP, "--bus-kwargs", "port=70000"], ["port", "70000", "1..65534"]),
+    ([*UDP, "--bus-kwargs", "hop_limit=abc"], ["hop_limit", "abc"]),
+    ([*UDP, "--bus-kwargs", "hop_limit=300"], ["hop_limit", "300", "0..255"]),
+    ([*UDP, "--bus-kwargs", "bogus=1"], ["bogus", "known:", "port", "hop_limit"]),
+    ([*UDP, "-c", "10.0.0.1"], ["10.0.0.1", "multicast"]),
     (["-i", "socketcan", "-c", "nosuchcan0"], ["nosuchcan0", "CAN network interface"]),
     (["-i", "socketcan", "-c", "vcan0"], ["vcan0", "CAN network interface"]),
-    (["-c", "10.0.0.1"], ["10.0.0.1", "multicast"]),
+    # the embedded localbus: a udp_multicast key is unknown there, the known ones are listed
+    (["--bus-kwargs", "port=47000"], ["port", "localbus", "known:", "send_timeout", "receive_own_messages"]),
+    (["--bus-kwargs", "send_timeout=abc"], ["send_timeout", "abc"]),
+    (["--bus-kwargs", "send_timeout=-1"], ["send_timeout", "-1", ">= 0"]),
+    (["--bus-kwargs", "receive_own_messages=maybe"], ["receive_own_messages", "maybe"]),
+    (["-c", "has space"], ["has space", "channel", "64 characters"]),
+    (["-c", "a/b"], ["a/b", "channel"]),
+    (["-c", "x" * 65], ["x" * 65, "channel"]),
 ], ids=["port-abc", "port-negative", "port-70000", "hop-limit-abc", "hop-limit-300", "unknown-key",
-        "socketcan-missing", "socketcan-vcan0-absent", "udp-not-multicast"])
+        "udp-not-multicast", "socketcan-missing", "socketcan-vcan0-absent", "localbus-udp-key",
+        "localbus-send-timeout-abc", "localbus-send-timeout-negative", "localbus-bool", "localbus-channel-space",
+        "localbus-channel-slash", "localbus-channel-long"])
 def test_loop_bad_bus_option(args, names, tmp_path):
     if "vcan0" in args and Path("/sys/class/net/vcan0").exists():
         pytest.skip("this host has a vcan0")
@@ -132,8 +147,10 @@ def test_loop_hardware_interface_without_driver(tmp_path):
 @pytest.mark.parametrize("program", [EMULATOR, CONTROLLER], ids=["emulator", "controller"])
 def test_node_bad_bus_option(program, tmp_path):
     module, prog = program
-    proc, _ = timed(module, ["--bus-kwargs", "port=70000"], tmp_path)
+    proc, _ = timed(module, ["-i", "udp_multicast", "--bus-kwargs", "port=70000"], tmp_path)
     assert_input_error(proc, prog, "port", "70000")
+    proc, _ = timed(module, ["-c", "bad channel"], tmp_path)
+    assert_input_error(proc, prog, "bad channel", "channel")
 
 
 def test_loop_log_is_a_folder(tmp_path):

@@ -26,12 +26,14 @@ import pytest
 from can.interfaces.udp_multicast.utils import pack_message
 
 from hrg_wire import e2e
-from hrg_wire.bus import EMBEDDED_CHANNEL, free_udp_port
+from hrg_wire.bus import free_udp_port
 from hrg_wire.contract import DEFAULT_DBC, MODE_DONE, MODE_SAFE, STATUS_COUNTERS, Contract
 from hrg_wire.port import RX_KINDS
 from hrg_wire.scenario import _toml_value as toml_value
 
 from conftest import run_inprocess
+
+UDP_GROUP = "239.74.163.2"  # python-can's UdpMulticastBus.DEFAULT_GROUP_IPv4
 
 HARNESS = [sys.executable, "-m", "hrg_emulator.harness"]
 RUN = {"run.duration_s": 1.0}
@@ -191,7 +193,8 @@ def test_random_frames_at_3000_per_s_change_nothing_and_are_all_counted(clean):
 # -- 1. one malformed datagram crashed both nodes ----------------------------------------------------------
 def _udp_run(tmp_path: Path, name: str, port: int, sets: dict, env=None):
     out = tmp_path / name
-    cmd = [*HARNESS, "loop", "--out", str(out), "--bus-kwargs", f"port={port}", "--set", "run.require_lock=false"]
+    cmd = [*HARNESS, "loop", "--out", str(out), "-i", "udp_multicast", "--bus-kwargs", f"port={port}",
+           "--set", "run.require_lock=false"]
     for k, v in sets.items():
         cmd += ["--set", f"{k}={toml_value(v)}"]
     return out, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -209,7 +212,7 @@ def _send_datagrams(port: int, datagrams: list[bytes], until: threading.Event, e
     next_t = time.perf_counter()
     try:
         while not until.is_set() and (count is None or n < count):
-            s.sendto(datagrams[n % len(datagrams)], (EMBEDDED_CHANNEL, port))
+            s.sendto(datagrams[n % len(datagrams)], (UDP_GROUP, port))
             n += 1
             next_t += every_s
             time.sleep(max(next_t - time.perf_counter(), 0.0))
@@ -220,7 +223,7 @@ def _send_datagrams(port: int, datagrams: list[bytes], until: threading.Event, e
 
 def _wait_for_forcer(port: int, timeout: float = 60.0) -> None:
     """Return once a forcer frame is on the run's bus: both nodes run."""
-    bus = can.Bus(interface="udp_multicast", channel=EMBEDDED_CHANNEL, port=port, hop_limit=0, fd=True)
+    bus = can.Bus(interface="udp_multicast", channel=UDP_GROUP, port=port, hop_limit=0, fd=True)
     try:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -475,7 +478,7 @@ def test_signals_stop_the_nodes_and_write_an_interrupted_summary(tmp_path, sig):
     assert emu["interrupted"]
 
 
-# -- 7. two runs shared one --out; CAN_INTERFACE=udp_multicast chose no private port -----------------------
+# -- 7. two runs shared one --out; CAN_INTERFACE=udp_multicast chose no private port (nor localbus a channel) -----------------------
 def test_a_second_run_on_the_same_out_is_refused(tmp_path):
     out = tmp_path / "run"
     first = _start_long_run(out)
@@ -494,23 +497,29 @@ def test_a_second_run_on_the_same_out_is_refused(tmp_path):
     assert s["config"]["scenario"]["run.duration_s"] == 600  # the first run's, untouched
 
 
-def test_udp_multicast_named_by_environment_gets_a_private_port(tmp_path):
+@pytest.mark.parametrize("env, key, shared", [
+    ({"CAN_INTERFACE": "udp_multicast"}, "port", 43113),           # python-can's default port
+    ({"CAN_INTERFACE": "localbus", "CAN_CHANNEL": "shared"}, "channel", "shared"),
+], ids=["udp_multicast", "localbus"])
+def test_a_bus_named_by_environment_gets_a_private_channel(tmp_path, env, key, shared):
     runs = []
     for name in ("a", "b"):
         out = tmp_path / name
         runs.append((out, subprocess.Popen([*HARNESS, "loop", "--out", str(out), "--set", "run.duration_s=1",
                                             "--set", "run.require_lock=false"], stderr=subprocess.PIPE, text=True,
-                                           env={**os.environ, "CAN_INTERFACE": "udp_multicast"})))
-    ports = []
+                                           env={**os.environ, **env})))
+    got = []
     for out, p in runs:
         _, err = p.communicate(timeout=300)
         assert p.returncode == 0, err
         s = json.loads((out / "summary.json").read_text())
-        assert s["config"]["bus"]["hop_limit"] == 0
-        ports.append(s["config"]["bus"]["port"])
+        assert s["config"]["bus"]["interface"] == env["CAN_INTERFACE"]
+        if key == "port":
+            assert s["config"]["bus"]["hop_limit"] == 0
+        got.append(s["config"]["bus"][key])
         emu = json.loads((out / "emulator.json").read_text())
-        assert emu["bus"]["port"] == s["config"]["bus"]["port"]  # the node records the bus it used
-    assert ports[0] != ports[1] and 43113 not in ports  # python-can's default port: shared by all runs
+        assert emu["bus"][key] == s["config"]["bus"][key]  # the node records the bus it used
+    assert got[0] != got[1] and shared not in got  # what the environment names is shared by all runs
 
 
 # -- 8. a run that lost lock exited 0 --------------------------------------------------------------------

@@ -1,0 +1,143 @@
+"""What only localbus does (python-can's ``virtual`` has no counterpart): kernel filters, ``fileno``,
+``BusState``, ``fd=False``, overruns, membership, refusals."""
+
+from __future__ import annotations
+
+import logging
+import selectors
+import socket
+
+import can
+import pytest
+
+from can_localbus import members, wire
+
+
+def msg(arb_id: int = 0x10, data: bytes = b"\x00", **kw) -> can.Message:
+    return can.Message(arbitration_id=arb_id, is_extended_id=False, data=data, **kw)
+
+
+def queue_depth() -> int:
+    """Datagrams the kernel queues for a socket that does not read: net.unix.max_dgram_qlen + 1."""
+    with open("/proc/sys/net/unix/max_dgram_qlen") as f:
+        return int(f.read()) + 1
+
+
+def test_filters_run_in_the_kernel(localbuses):
+    """Frames the filter refuses never take a queue slot: far more of them than the queue holds pass
+    without any wait (send_timeout=0 would count an overrun at once), then the one wanted arrives."""
+    tx = localbuses(send_timeout=0)
+    rx = localbuses(can_filters=[{"can_id": 0x42, "can_mask": 0x7FF, "extended": False}])
+    assert rx.kernel_filtered
+    for _ in range(10 * queue_depth()):
+        tx.send(msg(0x43))
+    tx.send(msg(0x42))
+    assert tx.undelivered == 0
+    assert rx.recv(1.0).arbitration_id == 0x42 and rx.recv(0.01) is None
+
+
+def test_fileno_works_with_selectors(localbuses):
+    tx, rx = localbuses(), localbuses()
+    with selectors.DefaultSelector() as sel:
+        sel.register(rx.fileno(), selectors.EVENT_READ)
+        assert sel.select(0) == []
+        tx.send(msg())
+        assert len(sel.select(1.0)) == 1
+        assert rx.recv(0) is not None
+
+
+def test_bus_state(localbuses):
+    tx, rx = localbuses(), localbuses(state=can.BusState.PASSIVE)
+    assert tx.state is can.BusState.ACTIVE and rx.state is can.BusState.PASSIVE
+    with pytest.raises(can.CanOperationError, match="PASSIVE"):
+        rx.send(msg())
+    tx.send(msg())
+    assert rx.recv(1.0) is not None  # listen only
+    rx.state = can.BusState.ACTIVE
+    rx.send(msg(0x11))
+    assert tx.recv(1.0).arbitration_id == 0x11
+    with pytest.raises(ValueError):
+        rx.state = can.BusState.ERROR
+
+
+def test_fd_false_is_classic_can(localbuses):
+    classic, fd = localbuses(fd=False), localbuses()
+    assert classic.protocol is can.CanProtocol.CAN_20 and fd.protocol is can.CanProtocol.CAN_FD
+    with pytest.raises(can.CanOperationError, match="FD"):
+        classic.send(msg(is_fd=True))
+    fd.send(msg(0x1, is_fd=True))
+    fd.send(msg(0x2))
+    assert classic.recv(1.0).arbitration_id == 0x2  # the FD frame is not received by a classic member
+
+
+@pytest.mark.parametrize("bad", [msg(0x800), can.Message(arbitration_id=0x20000000, is_extended_id=True),
+                                 msg(data=bytes(9)), msg(data=bytes(65), is_fd=True)],
+                         ids=["standard-id-12-bits", "extended-id-30-bits", "classic-9-bytes", "fd-65-bytes"])
+def test_frames_no_can_bus_carries_are_refused(localbuses, bad):
+    with pytest.raises(can.CanOperationError, match="localbus"):
+        localbuses().send(bad)
+
+
+@pytest.mark.parametrize("channel", ["", "a b", "x/y", "@x", ".hidden", "a" * 65, None, 1.5])
+def test_bad_channel_names_are_refused(channel):
+    with pytest.raises(ValueError, match="channel"):
+        can.Bus(interface="localbus", channel=channel) if channel is not None else members.check_channel(None)
+
+
+@pytest.mark.parametrize("timeout", [-1, "soon"])
+def test_bad_send_timeout_is_refused(timeout):
+    with pytest.raises(ValueError, match="send_timeout"):
+        can.Bus(interface="localbus", channel="ok", send_timeout=timeout)
+
+
+def test_a_member_that_does_not_read_is_overrun_counted_and_told(localbuses, caplog):
+    """Back-pressure until send_timeout; then the frame is counted as undelivered (the other members have
+    it), later frames to that member too without waiting; when it reads again it first gets SocketCAN's
+    receive-overflow error frame."""
+    tx, reader, sleeper = localbuses(send_timeout=0.05), localbuses(), localbuses()
+    depth, extra = queue_depth(), 5
+    with caplog.at_level(logging.WARNING, logger="can.localbus"):
+        for k in range(depth + extra):
+            tx.send(msg(data=bytes((k,))))
+            assert reader.recv(1.0).data[0] == k  # the member that reads misses nothing
+    assert tx.undelivered == extra
+    assert "has not read" in caplog.text
+    got = [sleeper.recv(1.0) for _ in range(depth)]
+    assert [m.data[0] for m in got] == list(range(depth))
+    tx.send(msg(data=b"\xff"))
+    overflow = sleeper.recv(1.0)
+    assert overflow.is_error_frame and overflow.arbitration_id == wire.CAN_ERR_CRTL
+    assert overflow.data[1] == wire.CAN_ERR_CRTL_RX_OVERFLOW
+    assert sleeper.recv(1.0).data == b"\xff"
+    assert f"{extra} frames were not delivered" in caplog.text
+
+
+def test_peers_follow_joins_and_clean_leaves(localbuses):
+    a, b = localbuses(), localbuses()
+    assert a.peers == [] and b.peers == [a.member]  # a learns of b at its next send
+    a.send(msg())
+    assert a.peers == [b.member]
+    c = localbuses()
+    b.shutdown()
+    a.send(msg())
+    assert sorted(a.peers) == sorted([c.member])
+
+
+def test_a_foreign_datagram_is_an_error_of_that_receive_only(localbuses):
+    tx, rx = localbuses(), localbuses()
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+        s.sendto(b"not a frame", members.data_address(localbuses.channel, rx.member))
+    with pytest.raises(can.CanOperationError, match="not a localbus frame"):
+        rx.recv(1.0)
+    tx.send(msg(0x7))
+    assert rx.recv(1.0).arbitration_id == 0x7
+
+
+def test_wire_format_is_the_documented_struct():
+    m = can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, is_fd=True, bitrate_switch=True,
+                    data=b"\x01\x02\x03")
+    d = wire.pack(m, 1.5)
+    assert d == bytes((0x4C, 0x01 | 0x08 | 0x10, 3, 0)) + (0x1ABCDE).to_bytes(4, "big") + \
+        bytes.fromhex("3ff8000000000000") + b"\x01\x02\x03"
+    back = wire.unpack(d, "c")
+    assert back.timestamp == 1.5 and back.arbitration_id == 0x1ABCDE and bytes(back.data) == b"\x01\x02\x03"
