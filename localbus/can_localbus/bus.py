@@ -12,13 +12,14 @@ that member are counted at once (no more waiting), and when it has room again it
 (``CAN_ERR_CRTL_RX_OVERFLOW``, as SocketCAN reports an overflow) and a warning says how many it missed.
 Never a silent loss.
 
-Membership: a member binds its sockets first, then reads the members from the kernel and sends each a
-hint (``HELLO``) to its control socket.  Before every send a member checks its control socket (one
+Membership: a member binds its sockets first, then reads the members from the kernel and sends every bus
+on the channel a hint (``HELLO``) to its control socket.  Before every send a member checks its control socket (one
 ``poll``, no wait); when a hint is there it reads the members from the kernel again.  So a frame sent
 after a member's constructor returned reaches it, also when two members join at once (each binds before
 it reads: the later one sees the earlier, or both see each other).  A member that shuts down closes its
 data socket, then sends ``BYE`` hints; one that dies (``kill -9``) is gone with its process: a send to it
-fails with ``ECONNREFUSED`` and drops it.
+fails with ``ECONNREFUSED`` and drops it.  A send-only bus (``receive=False``) binds no data socket: it is
+no member anyone sends to, and it learns of members by the same hints.
 """
 
 from __future__ import annotations
@@ -55,6 +56,8 @@ class LocalBus(BusABC):
     :param channel: the bus: any name of :data:`can_localbus.members.CHANNEL_RULE`; every bus opened with
         it, in any process of this host (and network namespace), is on the same bus.
     :param receive_own_messages: also receive the frames this bus sends (``is_rx = False``).
+    :param receive: ``False`` for a bus that only sends (``can.player``, a frame injector): it is no member
+        the others send to, so it never fills up (and :meth:`recv` never returns a frame).
     :param fd: CAN FD (default); with ``False`` sending an FD frame raises and FD frames are not received.
     :param send_timeout: how long [s] :meth:`send` waits for a member whose receive queue is full when
         called with ``timeout=None`` before that member is overrun (``inf``: for ever, pure back-pressure).
@@ -65,13 +68,16 @@ class LocalBus(BusABC):
     """
 
     def __init__(self, channel: str = DEFAULT_CHANNEL, receive_own_messages: bool = False, fd: bool = True,
-                 send_timeout: float = SEND_TIMEOUT_S, state: BusState = BusState.ACTIVE,
+                 send_timeout: float = SEND_TIMEOUT_S, receive: bool = True, state: BusState = BusState.ACTIVE,
                  can_filters: Optional[CanFilters] = None, **kwargs: Any) -> None:
         if not sys.platform.startswith("linux"):
             raise can.CanInterfaceNotImplementedError("localbus needs Linux (abstract AF_UNIX sockets)")
         self.channel = members.check_channel(channel)
         self.send_timeout = _seconds("send_timeout", send_timeout)
         self.receive_own_messages = bool(receive_own_messages)
+        self.receive = bool(receive)
+        if self.receive_own_messages and not self.receive:
+            raise ValueError("localbus: receive_own_messages needs receive=True")
         self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
         self._fd = bool(fd)
         self._state = BusState.ACTIVE
@@ -107,16 +113,19 @@ class LocalBus(BusABC):
             raise OSError("no free member name")
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self._sock.settimeout(None)  # blocking: waits happen in the kernel (select, SO_SNDTIMEO)
-        self._sock.bind(members.data_address(self.channel, self.member))
         self._own = members.data_address(self.channel, self.member)
+        if self.receive:
+            self._sock.bind(self._own)
         self._rlist = [self._sock]
         poller = select.poll()
         poller.register(self._ctl, select.POLLIN)
         self._hinted = poller.poll
         self._read_members()
-        hello = wire.membership(wire.HELLO, self.member)
-        for member, _ in self._peers:
-            self._hint(hello, member)
+        if self.receive:  # every bus on the channel (a send-only one too) must now send to this one
+            hello = wire.membership(wire.HELLO, self.member)
+            for member in members.controls(self.channel):
+                if member != self.member:
+                    self._hint(hello, member)
 
     def _read_members(self) -> None:
         """The other members, as the kernel lists them now."""
@@ -281,12 +290,17 @@ class LocalBus(BusABC):
         if self._is_shutdown:
             return
         super().shutdown()
-        peers = self._peers
         if self._sock is not None:
             self._sock.close()
-        bye = wire.membership(wire.BYE, self.member)
-        for member, _ in peers:
-            self._hint(bye, member)
+        if self.receive:
+            bye = wire.membership(wire.BYE, self.member)
+            try:
+                others = members.controls(self.channel)
+            except OSError:  # no /proc now: they find out at their next send (ECONNREFUSED)
+                others = []
+            for member in others:
+                if member != self.member:
+                    self._hint(bye, member)
         self._close_sockets()
 
     def _close_sockets(self) -> None:

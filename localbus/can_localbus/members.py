@@ -3,7 +3,8 @@
 Every member of channel ``C`` has two datagram sockets bound to abstract names (no file, per network
 namespace, gone when the process closes them or dies):
 
-- ``\\0can_localbus/C/M``: its data socket (frames, :mod:`.wire`), the one :meth:`LocalBus.fileno` gives;
+- ``\\0can_localbus/C/M``: its data socket (frames, :mod:`.wire`), the one :meth:`LocalBus.fileno` gives
+  (not bound by a send-only bus, ``receive=False``: nobody sends to it);
 - ``\\0can_localbus.ctl/C/M``: its control socket (hints that the membership changed).
 
 ``M`` is unique per bus instance (process id and random bits).  The members of a channel are the data
@@ -60,18 +61,26 @@ def _bound_names() -> list[str]:
     for line in lines:
         fields = line.split()
         # Num RefCount Protocol Flags Type St Inode Path
-        if len(fields) >= 8 and fields[4] == _SOCK_DGRAM_HEX and fields[7].startswith("@" + PREFIX + "/"):
+        if len(fields) >= 8 and fields[4] == _SOCK_DGRAM_HEX and fields[7].startswith("@" + PREFIX):
             names.append(fields[7][1:])
     return names
 
 
 def members(channel: str) -> list[str]:
     """The members of ``channel`` now (their ``M``), as the kernel lists their data sockets."""
-    head = f"{PREFIX}/{channel}/"
+    return _under(f"{PREFIX}/{channel}/")
+
+
+def controls(channel: str) -> list[str]:
+    """Every bus on ``channel`` now (their ``M``), send-only ones included: the control sockets."""
+    return _under(f"{CONTROL_PREFIX}/{channel}/")
+
+
+def _under(head: str) -> list[str]:
     return [name[len(head):] for name in _bound_names() if name.startswith(head) and "/" not in name[len(head):]]
 
 
 def channels() -> list[str]:
     """Every channel with at least one member in this network namespace."""
-    found = {name.split("/")[1] for name in _bound_names() if name.count("/") == 2}
+    found = {name.split("/")[1] for name in _bound_names() if name.startswith(PREFIX + "/") and name.count("/") == 2}
     return sorted(found)

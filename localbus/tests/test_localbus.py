@@ -12,6 +12,8 @@ import pytest
 
 from can_localbus import members, wire
 
+from localbus_fixtures import localbuses  # noqa: F401 (fixture)
+
 
 def msg(arb_id: int = 0x10, data: bytes = b"\x00", **kw) -> can.Message:
     return can.Message(arbitration_id=arb_id, is_extended_id=False, data=data, **kw)
@@ -141,3 +143,22 @@ def test_wire_format_is_the_documented_struct():
         bytes.fromhex("3ff8000000000000") + b"\x01\x02\x03"
     back = wire.unpack(d, "c")
     assert back.timestamp == 1.5 and back.arbitration_id == 0x1ABCDE and bytes(back.data) == b"\x01\x02\x03"
+
+
+def test_a_send_only_bus_is_no_member_and_never_fills(localbuses):
+    """receive=False (python -m can.player -i localbus --bus-kwargs receive=False): the others do not send
+    to it, so it never needs to read; it still learns of members that join after it."""
+    player = localbuses(receive=False, send_timeout=0)
+    rx = localbuses()
+    assert members.members(localbuses.channel) == [rx.member]
+    for k in range(5 * queue_depth()):
+        rx.send(msg(data=bytes((k % 256,))))  # nobody to wait for
+        player.send(msg(0x20, data=bytes((k % 256,))))
+        assert rx.recv(1.0).arbitration_id == 0x20
+    assert rx.undelivered == player.undelivered == 0
+    assert player.recv(0.01) is None
+    late = localbuses()
+    player.send(msg(0x21))
+    assert late.recv(1.0).arbitration_id == 0x21
+    with pytest.raises(ValueError, match="receive_own_messages"):
+        can.Bus(interface="localbus", channel=localbuses.channel, receive=False, receive_own_messages=True)

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -16,6 +15,7 @@ import can
 import pytest
 
 from can_localbus import members
+from localbus_fixtures import localbuses  # noqa: F401 (fixture)
 from member import DATA_ID, GO_ID, seq_frame
 
 MEMBER = Path(__file__).with_name("member.py")
@@ -46,10 +46,9 @@ def procs():
 
 def test_many_members_each_hear_every_other_in_order(localbuses, procs):
     n, count = 8, 500
-    go = localbuses()
+    go = localbuses(receive=False)  # sends only: no member the chorus must send to
     procs += [start("chorus", localbuses.channel, i, n, count) for i in range(n)]
     go.send(can.Message(arbitration_id=GO_ID, is_extended_id=False))
-    go.shutdown()  # a member that does not read would be overrun
     for i, p in enumerate(procs):
         r = report(p)
         assert r["in_order_complete"], r
@@ -101,12 +100,11 @@ def test_a_member_joining_late_gets_every_frame_sent_after_it_joined(localbuses,
 
 def test_a_burst_of_100000_frames_none_lost(localbuses, procs):
     count = 100_000
-    go = localbuses()
+    go = localbuses(receive=False)
     listener = start("listen", localbuses.channel, count)
     sender = start("burst", localbuses.channel, count)
     procs += [listener, sender]
     go.send(can.Message(arbitration_id=GO_ID, is_extended_id=False))
-    go.shutdown()
     assert report(sender) == {"sent": count, "undelivered": 0}
     assert report(listener) == {"first": 0, "n": count, "consecutive": True}
 

@@ -1,4 +1,8 @@
-"""Fixtures: buses on a channel of their own, for the interface under test and python-can's ``virtual``."""
+"""Fixtures: buses on a channel of their own, for the interface under test and python-can's ``virtual``.
+
+Imported by the test modules (``from localbus_fixtures import ...``), not a conftest.py: these tests run
+alone (``pytest localbus/tests``) and beside another project's tests, whose conftest.py they must not
+shadow."""
 
 from __future__ import annotations
 

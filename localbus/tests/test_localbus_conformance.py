@@ -10,6 +10,8 @@ import time
 import can
 import pytest
 
+from localbus_fixtures import buses  # noqa: F401 (fixture)
+
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
 

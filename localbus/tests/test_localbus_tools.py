@@ -13,6 +13,8 @@ import pytest
 
 from can_localbus import members
 
+from localbus_fixtures import localbuses  # noqa: F401 (fixture)
+
 cantools = pytest.importorskip("cantools")
 
 DBC = '''VERSION ""
@@ -42,8 +44,10 @@ def test_can_logger_records_and_cantools_decodes(localbuses, tmp_path):
     dbc.write_text(DBC)
     db = cantools.database.load_file(dbc)
     log = tmp_path / "bus.log"
+    # SIGINT ends can.logger cleanly; a test run started in the background inherits it ignored: restore it
     logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "localbus", "-c", localbuses.channel,
-                               "-f", str(log)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               "-f", str(log)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         wait_for_members(localbuses.channel, 1)
         tx = localbuses()
