@@ -10,7 +10,7 @@ by kind (:data:`RX_KINDS`) and ignored -- never raised:
 - ``wrong_format``: a contract id as a classic CAN frame where the DBC says CAN FD (or the reverse);
 - ``wrong_length``: a contract id with a data length other than the DBC's;
 - ``foreign_own_id``: a frame on an id this node sends, that this node did not send (another node
-  transmitting on it).  On a bus that loops a node's frames back to it (python-can's stock udp_multicast,
+  transmitting on it).  On a bus that loops a node's frames back to it (python-can's udp_multicast,
   or ``receive_own_messages``), frames byte for byte one of the node's last :data:`ECHO_MEMORY` frames on
   that id are taken for its own echoes (``echo``, see below) -- there, a replay of one of them is too.
 

@@ -139,7 +139,11 @@ class Rig:
             except subprocess.TimeoutExpired:
                 self.stop()
                 raise
-            raw = json.loads((self.folder / "emulator.json").read_text())
+            results = self.folder / "emulator.json"
+            if not results.exists():
+                raise RuntimeError(f"hrg-emulator exited with {self._proc.returncode} and wrote no results: "
+                                   f"{err.strip()[-2000:]}")
+            raw = json.loads(results.read_text())
             trace_file = self.folder / "emulator_trace.npz"
             trace = dict(np.load(trace_file)) if trace_file.exists() else {}
             self._results = Results(raw, trace, self.folder / "bus.blf", self._proc.returncode, err)

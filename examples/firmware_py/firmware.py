@@ -30,7 +30,7 @@ import cantools
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_DBC = os.path.normpath(os.path.join(HERE, "..", "..", "dbc", "hrg.dbc"))
-DEFAULT_GROUP = "239.74.163.2"
+DEFAULT_INTERFACE, DEFAULT_CHANNEL = "localbus", "hrg"  # docs/firmware.md, section 7: the embedded bus
 
 # E2E check statuses (AUTOSAR E2E_P05Check)
 ERROR, REPEATED, OK, OKSOMELOST, WRONGSEQUENCE = "error", "repeated", "ok", "ok_some_lost", "wrong_sequence"
@@ -545,16 +545,16 @@ def drop_own_frames_in_kernel(bus, own_ids) -> bool:
 
 
 def open_bus(ns):
-    """python-can bus from the CLI; else config file / CAN_* env; else the embedded udp_multicast default."""
+    """python-can bus from the CLI; else config file / CAN_* env; else the embedded localbus default."""
     if "interface" not in ns:
         try:
             cfg = can.util.load_config()
         except Exception:
             cfg = {}
         if not cfg.get("interface"):
-            ns.interface = "udp_multicast"
+            ns.interface = DEFAULT_INTERFACE
             if "channel" not in ns:
-                ns.channel = DEFAULT_GROUP
+                ns.channel = DEFAULT_CHANNEL
     kwargs = dict(getattr(ns, "bus_kwargs", {}) or {})
     iface = getattr(ns, "interface", None) or can.util.load_config().get("interface")
     if iface == "udp_multicast" and "hop_limit" not in kwargs:

@@ -246,6 +246,16 @@ class LocalBus(BusABC):
                      self.channel, member, self._overrun.pop(member))
         return True
 
+    def recv(self, timeout: Optional[float] = None) -> Optional[can.Message]:
+        """python-can's :meth:`BusABC.recv`; without filters on a CAN FD bus straight from the socket (no
+        filter loop, no per-frame debug logging: a lock-step round trip is a few microseconds)."""
+        if self._filters is not None or not self._fd:
+            return super().recv(timeout)
+        while True:
+            msg, _ = self._recv_internal(timeout)
+            if msg is not None or timeout is not None:
+                return msg
+
     def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[can.Message], bool]:
         if self._is_shutdown:
             raise can.CanOperationError("localbus: the bus is shut down")
@@ -295,12 +305,11 @@ class LocalBus(BusABC):
         if self.receive:
             bye = wire.membership(wire.BYE, self.member)
             try:
-                others = members.controls(self.channel)
-            except OSError:  # no /proc now: they find out at their next send (ECONNREFUSED)
-                others = []
-            for member in others:
-                if member != self.member:
-                    self._hint(bye, member)
+                for member in members.controls(self.channel):
+                    if member != self.member:
+                        self._hint(bye, member)
+            except Exception:  # noqa: BLE001 -- no /proc, or the interpreter exiting (__del__): the others
+                pass           # find out at their next send (ECONNREFUSED); shutdown never raises
         self._close_sockets()
 
     def _close_sockets(self) -> None:

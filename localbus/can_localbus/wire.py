@@ -27,6 +27,7 @@ import can
 FORMAT = 0x4C
 HEADER = struct.Struct("!BBBxId")
 HEADER_SIZE = HEADER.size  # 16
+_pack, _unpack_from = HEADER.pack, HEADER.unpack_from
 MAX_DATA = 64
 MAX_DATAGRAM = HEADER_SIZE + MAX_DATA
 ID_OFFSET = 4  # of the arbitration id (kernel filters load it here)
@@ -44,39 +45,38 @@ RX_OVERFLOW = can.Message(is_error_frame=True, arbitration_id=CAN_ERR_CRTL, is_e
                           data=bytes((0, CAN_ERR_CRTL_RX_OVERFLOW, 0, 0, 0, 0, 0, 0)))
 
 
-def flags_of(msg: can.Message) -> int:
-    return ((EXTENDED if msg.is_extended_id else 0) | (REMOTE if msg.is_remote_frame else 0)
-            | (ERROR if msg.is_error_frame else 0) | (FD if msg.is_fd else 0)
-            | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0))
-
-
 def pack(msg: can.Message, timestamp: float) -> bytes:
     """The datagram of ``msg`` stamped ``timestamp``; ValueError for a frame no CAN bus can carry."""
-    data = msg.data
+    data, ext, fd, arbitration_id, dlc = msg.data, msg.is_extended_id, msg.is_fd, msg.arbitration_id, msg.dlc
     n = len(data) if data is not None else 0
-    limit = EXTENDED_ID_MAX if msg.is_extended_id else STANDARD_ID_MAX
-    if not 0 <= msg.arbitration_id <= limit:
-        raise ValueError(f"arbitration id 0x{msg.arbitration_id:X} does not fit a "
-                         f"{'29' if msg.is_extended_id else '11'}-bit identifier")
-    if n > (MAX_DATA if msg.is_fd else CLASSIC_MAX_DATA) or not 0 <= msg.dlc <= MAX_DATA:
-        raise ValueError(f"{'a CAN FD' if msg.is_fd else 'a classic CAN'} frame carries at most "
-                         f"{MAX_DATA if msg.is_fd else CLASSIC_MAX_DATA} data bytes, got {n} (dlc {msg.dlc})")
-    head = HEADER.pack(FORMAT, flags_of(msg), msg.dlc, msg.arbitration_id, timestamp)
-    return head + bytes(data) if n else head
+    if not 0 <= arbitration_id <= (EXTENDED_ID_MAX if ext else STANDARD_ID_MAX):
+        raise ValueError(f"arbitration id 0x{arbitration_id:X} does not fit a {'29' if ext else '11'}-bit identifier")
+    if n > (MAX_DATA if fd else CLASSIC_MAX_DATA) or not 0 <= dlc <= MAX_DATA:
+        raise ValueError(f"{'a CAN FD' if fd else 'a classic CAN'} frame carries at most "
+                         f"{MAX_DATA if fd else CLASSIC_MAX_DATA} data bytes, got {n} (dlc {dlc})")
+    flags = ((EXTENDED if ext else 0) | (REMOTE if msg.is_remote_frame else 0) | (ERROR if msg.is_error_frame else 0)
+             | (FD if fd else 0) | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0))
+    head = _pack(FORMAT, flags, dlc, arbitration_id, timestamp)
+    return head + data if n else head
+
+
+# flags byte -> (is_extended_id, is_remote_frame, is_error_frame, is_fd, bitrate_switch, error_state_indicator,
+# is_rx), decoded once
+_DECODED = tuple((bool(f & EXTENDED), bool(f & REMOTE), bool(f & ERROR), bool(f & FD), bool(f & BRS), bool(f & ESI),
+                  not f & OWN) for f in range(256))
 
 
 def unpack(datagram: bytes, channel: str) -> can.Message:
     """The message of a datagram (``is_rx`` unless it is the receiver's own copy); CanOperationError if
     the datagram is not a frame of this format."""
-    if len(datagram) < HEADER_SIZE or len(datagram) > MAX_DATAGRAM or datagram[0] != FORMAT:
+    if not HEADER_SIZE <= len(datagram) <= MAX_DATAGRAM or datagram[0] != FORMAT:
         raise can.CanOperationError(f"not a localbus frame ({len(datagram)} bytes, "
                                     f"first byte {datagram[:1].hex() or 'none'})")
-    _, flags, dlc, arbitration_id, timestamp = HEADER.unpack_from(datagram)
-    return can.Message(timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=bool(flags & EXTENDED),
-                       is_remote_frame=bool(flags & REMOTE), is_error_frame=bool(flags & ERROR), channel=channel,
-                       dlc=dlc, data=datagram[HEADER_SIZE:], is_fd=bool(flags & FD),
-                       bitrate_switch=bool(flags & BRS), error_state_indicator=bool(flags & ESI),
-                       is_rx=not (flags & OWN), check=False)
+    _, flags, dlc, arbitration_id, timestamp = _unpack_from(datagram)
+    ext, remote, error, fd, brs, esi, rx = _DECODED[flags]
+    return can.Message(timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=ext, is_remote_frame=remote,
+                       is_error_frame=error, channel=channel, dlc=dlc, data=datagram[HEADER_SIZE:], is_fd=fd,
+                       bitrate_switch=brs, error_state_indicator=esi, is_rx=rx)
 
 
 def own_copy(datagram: bytes) -> bytes:
