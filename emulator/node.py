@@ -145,7 +145,7 @@ class EmulatorNode:
         new data, True for any other frame heard, None on timeout.  In real time it polls once the
         controller has answered (:class:`hrg_wire.port.Port`)."""
         forcer = self.contract.forcer
-        got = self.link.recv(self._k, timeout, self._answered_at is not None)
+        got = self.link.recv(self._k, timeout, self._realtime and self._answered_at is not None)
         if got is None:
             return None
         codec, msg = got

@@ -5,6 +5,7 @@ import os
 import threading
 
 import can
+import pytest
 
 from hrg_emulator.cli import build_gyro
 from hrg_emulator.config import resolve_emulator
@@ -65,23 +66,24 @@ def test_ticks_before_the_first_answer_are_start_up_not_misses():
     assert f["missing"] < 100, f
 
 
-def test_polling_receive_waits_out_its_timeout():
-    """Port.recv(poll=True) receives in short slices: a frame arriving 100 slices later is still received
-    (the slices do not end the wait); with no frame it returns None."""
-    from hrg_wire.port import POLL_SLICE_S, Port
+@pytest.mark.parametrize("interface", ["virtual", "localbus"])
+def test_polling_receive_waits_out_its_timeout(interface):
+    """Port.recv(poll=True) asks the bus again and again without waiting: a frame arriving 20 ms later is
+    still received (the tries do not end the wait); with no frame it returns None after its timeout."""
+    from hrg_wire.port import Port
     contract = Contract.load()
     channel = f"hrg-rt-test-{os.getpid()}-{next(_channels)}"
-    a, b = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
+    a, b = can.Bus(interface=interface, channel=channel), can.Bus(interface=interface, channel=channel)
     try:
         port = Port(a, contract, (contract.pickoff,), (contract.forcer,))
         frame = contract.forcer.encode({"CounterEcho": 1, "Fxc": 0.0, "Fxs": 0.0, "Fyc": 0.0, "Fys": 0.0,
                                         "NcoFreqOffset": 0.0})
-        timer = threading.Timer(100 * POLL_SLICE_S, b.send, (frame,))
+        timer = threading.Timer(0.02, b.send, (frame,))
         timer.start()
         got = port.recv(10.0, poll=True)
         timer.join()
         assert got is not None and got[0] is contract.forcer
-        assert port.recv(20 * POLL_SLICE_S, poll=True) is None
+        assert port.recv(0.004, poll=True) is None
     finally:
         a.shutdown()
         b.shutdown()

@@ -259,12 +259,11 @@ class LocalBus(BusABC):
     def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[can.Message], bool]:
         if self._is_shutdown:
             raise can.CanOperationError("localbus: the bus is shut down")
-        sock = self._sock
         try:
-            if timeout is None or timeout > 0.0:
-                if not select.select(self._rlist, (), (), timeout)[0]:
-                    return None, False
-            datagram = sock.recv(wire.MAX_DATAGRAM + 1, _DONTWAIT)
+            # select's timeout is a high-resolution timer (SO_RCVTIMEO would round up to the kernel's tick)
+            if (timeout is None or timeout > 0.0) and not select.select(self._rlist, (), (), timeout)[0]:
+                return None, False
+            datagram = self._sock.recv(wire.MAX_DATAGRAM + 1, _DONTWAIT)
         except BlockingIOError:  # nothing (timeout 0), or another thread took it
             return None, False
         except (OSError, ValueError) as exc:
