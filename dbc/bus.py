@@ -5,13 +5,16 @@ Bus options come from python-can's own ``can.cli.add_bus_arguments`` (``-i/--int
 ``can.Bus`` reads them.  Only when none of those names an interface is the embedded default used:
 ``localbus`` (the python-can plugin of ``localbus/``, package ``can_localbus``: a serverless, lossless bus
 between the processes of this host, no network) on channel :data:`EMBEDDED_CHANNEL`; ``hrg-run`` gives
-each run a channel of its own (:func:`run_channel`).  Whatever names ``udp_multicast``, a missing hop
-limit is set to 0, never left at python-can's default of 1 (which sends every frame onto the network).
+each run a channel of its own (:func:`run_channel`).  The nodes' defaults (:func:`node_defaults`): a
+localbus polls :data:`NODE_POLL_US` before it sleeps (``poll_us``: the peer answers within microseconds);
+whatever names ``udp_multicast``, a missing hop limit is set to 0, never left at python-can's default of 1
+(which sends every frame onto the network).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import random
 import secrets
@@ -21,11 +24,18 @@ from typing import Any
 
 import can
 import can.cli
+from can_localbus import check_channel
+from can_localbus.bus import POLL_US_MAX
 
 EMBEDDED_INTERFACE = "localbus"
 EMBEDDED_CHANNEL = "hrg"  # nodes started by hand without options meet here; hrg-run: run_channel()
 UDP_MULTICAST = "udp_multicast"
 SAFE_HOP_LIMIT = 0  # udp_multicast: datagrams stay on this host
+# localbus: how long a node's receive polls before it sleeps [us].  In lock-step the peer answers within
+# ~20-60 us; on the reference VM a sleeping process whose idle CPU halted is woken ~45 us late per frame
+# (localbus round trip, quiet host: ~90 us sleeping at once, see can_localbus.polling and BENCHMARKS.md).
+# Bounded, paused under CPU contention, and it yields the CPU to any runnable task.
+NODE_POLL_US = 300.0
 
 
 class BusError(Exception):
@@ -49,9 +59,18 @@ def bus_config(namespace: argparse.Namespace) -> dict[str, Any]:
     if "interface" not in explicit and not file_config.get("interface"):
         cfg.update(interface=EMBEDDED_INTERFACE, channel=EMBEDDED_CHANNEL)
     cfg.update(explicit)
+    return node_defaults(cfg, file_config)
+
+
+def node_defaults(cfg: dict[str, Any], file_config: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``cfg`` with the nodes' defaults for its interface where neither it nor python-can's configuration
+    (``file_config``, default: read it) gives them: udp_multicast ``hop_limit=0``, localbus ``poll_us``."""
+    file_config = configured() if file_config is None else file_config
+    cfg = dict(cfg)
     interface = cfg.get("interface") or file_config.get("interface")
-    if interface == UDP_MULTICAST and "hop_limit" not in cfg and "hop_limit" not in file_config:
-        cfg["hop_limit"] = SAFE_HOP_LIMIT
+    for name, key, value in ((UDP_MULTICAST, "hop_limit", SAFE_HOP_LIMIT), (EMBEDDED_INTERFACE, "poll_us", NODE_POLL_US)):
+        if interface == name and key not in cfg and key not in file_config:
+            cfg[key] = value
     return cfg
 
 
@@ -115,9 +134,10 @@ COMMON_BUS_KEYS = ("interface", "channel", "bitrate", "fd", "data_bitrate", "tim
 # (can.util._create_bus_config: 0 < port < 65535) refuses 0 and 65535; the IPv4 TTL / IPv6 hop limit is
 # one byte.
 BUS_KWARG_RANGES: dict[str, tuple[int, int]] = {"port": (1, 65534), "hop_limit": (0, 255)}
-# Keywords in seconds: localbus's send_timeout (how long a send waits for a member whose queue is full;
-# inf: for ever).
-SECONDS_KWARGS = ("send_timeout",)
+# Number keywords of localbus and their ranges (the plugin's own, can_localbus.bus): send_timeout, how long a
+# send waits for a member whose queue is full [s] (inf: for ever); poll_us, how long a receive polls [us].
+FLOAT_KWARG_RANGES: dict[str, tuple[float, float, str]] = {"send_timeout": (0.0, math.inf, "seconds"),
+                                                          "poll_us": (0.0, POLL_US_MAX, "microseconds")}
 
 
 def effective_bus_config(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -295,8 +315,11 @@ def check_bus_config(cfg: dict[str, Any]) -> dict[str, Any]:
             lo, hi = BUS_KWARG_RANGES[key]
             if not lo <= value <= hi:
                 raise BusError(f"bus keyword {key}: must be within {lo}..{hi}, got {value}")
-        if key in SECONDS_KWARGS and not value >= 0.0:
-            raise BusError(f"bus keyword {key}: must be seconds >= 0 (inf: for ever), got {value!r}")
+        if key in FLOAT_KWARG_RANGES:
+            lo, hi, unit = FLOAT_KWARG_RANGES[key]
+            if not lo <= value <= hi:
+                span = f">= {lo:g} (inf: for ever)" if math.isinf(hi) else f"within {lo:g}..{hi:g}"
+                raise BusError(f"bus keyword {key}: must be {unit} {span}, got {value!r}")
     _check_channel(interface, eff.get("channel"))
     return eff
 
@@ -312,7 +335,6 @@ def _check_channel(interface: str, channel: Any) -> None:
             raise BusError(f"-c/--channel {channel}: no such CAN network interface on this host "
                            f"(/sys/class/net/{channel}; CAN interfaces here: {', '.join(present) or 'none'})")
     elif interface == EMBEDDED_INTERFACE and channel is not None:
-        from can_localbus import check_channel
         try:
             check_channel(channel)
         except ValueError as exc:

@@ -21,10 +21,9 @@ frame to its sender too (IP multicast loop-back is what lets the other process o
 ``localbus`` (the default), SocketCAN and ``virtual`` do not loop them back unless ``receive_own_messages``.
 
 In real time, while its peer runs, a node polls for the next frame instead of sleeping
-(``recv(poll=True)``: the bus asked without waiting, the CPU yielded between tries): the next frame is due
-within a cycle, and a sleeping process is woken late.  In lock-step the next frame is due within a round
-trip, and the node sleeps in the bus until it comes: being woken costs a few microseconds, polling would
-take the CPUs from the peer and from parallel runs.
+(``recv(poll=True)``): the next frame is due within a cycle, and a sleeping process is woken late.  In
+lock-step the next frame is due within a round trip, which the bus's own polling covers (localbus's
+``poll_us``, :mod:`hrg_wire.bus`).
 
 Logging: every frame sent (marked ``is_rx = False``, stamped at the send) and every frame received from
 the bus (stamped by the bus: the kernel, where it can) goes to the optional ``can.Listener`` (a
@@ -42,7 +41,6 @@ import copy
 import ctypes
 import gc
 import math
-import os
 import sys
 import time
 from collections import deque
@@ -60,6 +58,13 @@ LOG_HORIZON_S = 0.2    # frames are held this long before they are logged, to be
 LOG_BATCH = 256        # ... and handed to the logger in batches of about this many
 
 
+# Longest single bus receive while polling (Port.recv poll=True): below the bus's polling time (localbus's
+# poll_us, hrg_wire.bus.NODE_POLL_US, 300 us), so that the bus polls through it.  Why poll at all: a process
+# sleeping between frames is woken late, sometimes by milliseconds, on the reference VM.  Real time,
+# steady-state ticks missed, 4 alternating pairs of 10 s runs (udp_multicast, polling as localbus does now):
+# 1 kHz 1.3-21 % sleeping between frames, 0.6-0.9 % polling; 2 kHz 3.3-35 % -> 1.1-1.6 %; 4 kHz (300 us of
+# polling already span the 250 us cycle) 2.5-3.7 % -> 1.4-3.6 %.
+POLL_SLICE_S = 200e-6
 
 
 class Port:
@@ -97,25 +102,22 @@ class Port:
         """The next usable frame (see the module's doc) within ``timeout`` seconds, with its codec; None on
         timeout.  Anything else received meanwhile is counted in :attr:`rx` and skipped.
 
-        ``poll``: the peer is running, a frame is due within a cycle: ask the bus without waiting, again and
-        again up to the timeout, yielding the CPU between tries (to the peer, if it shares this CPU), instead
-        of sleeping in the bus.  Why: a process sleeping between frames is woken late, sometimes by
-        milliseconds, on the reference VM (real time, steady-state ticks missed, 4 alternating pairs of
-        10 s runs: 1 kHz 1.3-21 % sleeping between frames, 0.6-0.9 % polling; 2 kHz 3.3-35 % -> 1.1-1.6 %;
-        measured with the bus polling, before localbus)."""
+        ``poll``: the peer is running, a frame is due within a cycle: keep the bus polling up to the
+        timeout instead of sleeping, by receiving in slices of :data:`POLL_SLICE_S`, each of which the bus
+        polls through before it would sleep (localbus ``poll_us``; where the bus does not poll, or has
+        suspended polling under CPU contention, a slice is a short sleep)."""
         deadline = time.monotonic() + max(timeout, 0.0)
         while True:
             left = max(deadline - time.monotonic(), 0.0)
             try:
-                msg = self.bus.recv(timeout=0.0 if poll else left)
+                msg = self.bus.recv(timeout=POLL_SLICE_S if poll and left > POLL_SLICE_S else left)
             except Exception as exc:  # noqa: BLE001 -- whatever a bus raises on a bad reception, never ours
                 self._reject("undecodable", None, f"{type(exc).__name__}: {_cause(exc)}")
                 if time.monotonic() >= deadline:
                     return None
                 continue
             if msg is None:
-                if poll and left > 0.0:
-                    os.sched_yield()
+                if poll and left > POLL_SLICE_S:
                     continue
                 return None
             # received by this node (python-can's socketcan marks every frame a local socket sent, on vcan all

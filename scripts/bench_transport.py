@@ -13,9 +13,10 @@ ready), or when no answer has come for ``--give-up-s`` seconds; a bus that canno
 error and exit code 2.  (It used to re-send for ever: for socketcan it started its child with
 ``--port None``, which the child refused.)
 
-Both sides open the bus the way the nodes do (:func:`hrg_wire.bus.open_bus_config`, i.e. ``can.Bus``);
-frames a side sent itself (udp_multicast loops them back) are skipped by id.  localbus gets a channel of
-its own per run unless ``--channel`` names one; udp_multicast a free port, and always ``hop_limit=0``.
+Both sides open the bus the way the nodes do (``can.Bus`` with the nodes' defaults,
+:func:`hrg_wire.bus.node_defaults`: localbus ``poll_us``, udp_multicast ``hop_limit=0``); frames a side
+sent itself (udp_multicast loops them back) are skipped by id.  localbus gets a channel of its own per run
+unless ``--channel`` names one; udp_multicast a free port.
 """
 
 from __future__ import annotations
@@ -42,12 +43,12 @@ class PingError(Exception):
 
 
 def open_bus(interface: str, channel: str, port: int | None):
-    from hrg_wire.bus import BusError, open_bus_config
+    from hrg_wire.bus import BusError, node_defaults, open_bus_config
     cfg = {"interface": interface, "channel": channel, "fd": True}
     if interface == "udp_multicast":
-        cfg.update(port=port, hop_limit=0)
+        cfg["port"] = port
     try:
-        return open_bus_config(cfg)
+        return open_bus_config(node_defaults(cfg))
     except BusError as exc:
         raise PingError(str(exc)) from None
 

@@ -232,7 +232,7 @@ def test_c_firmware_ends_on_done_with_clean_counts(guest):
 
 
 def test_c_firmware_equals_the_reference_controller(guest):
-    """The same start-up schedule with the reference controller (Python, host, udp_multicast with hop_limit=0): the plant ends
+    """The same start-up schedule with the reference controller (Python, host, the default localbus): the plant ends
     in exactly the same state (every digit of E, Q, Li, theta, dphi), and the same frames flowed."""
     ref = json.loads((guest.ref / "emulator.json").read_text())
     emu = guest.json("emu.json")

@@ -174,7 +174,7 @@ def test_observer_scenario_needs_persistent_excitation():
 
 def test_improved_estimates_over_the_bus_two_processes(tmp_path):
     """The improved estimation stage as hrg-run paper runs it: emulator and controller as two processes
-    over udp_multicast (hrg-run sets hop_limit=0), the estimates read from the controller's results."""
+    over the embedded localbus, the estimates read from the controller's results."""
     import json
     import subprocess
     import sys

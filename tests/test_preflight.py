@@ -116,12 +116,14 @@ UDP = ["-i", "udp_multicast"]
     (["--bus-kwargs", "send_timeout=abc"], ["send_timeout", "abc"]),
     (["--bus-kwargs", "send_timeout=-1"], ["send_timeout", "-1", ">= 0"]),
     (["--bus-kwargs", "receive_own_messages=maybe"], ["receive_own_messages", "maybe"]),
+    (["--bus-kwargs", "poll_us=5000000"], ["poll_us", "5000000", "within 0..1e+06"]),
     (["-c", "has space"], ["has space", "channel", "64 characters"]),
     (["-c", "a/b"], ["a/b", "channel"]),
     (["-c", "x" * 65], ["x" * 65, "channel"]),
 ], ids=["port-abc", "port-negative", "port-70000", "hop-limit-abc", "hop-limit-300", "unknown-key",
         "udp-not-multicast", "socketcan-missing", "socketcan-vcan0-absent", "localbus-udp-key",
-        "localbus-send-timeout-abc", "localbus-send-timeout-negative", "localbus-bool", "localbus-channel-space",
+        "localbus-send-timeout-abc", "localbus-send-timeout-negative", "localbus-bool", "localbus-poll-us",
+        "localbus-channel-space",
         "localbus-channel-slash", "localbus-channel-long"])
 def test_loop_bad_bus_option(args, names, tmp_path):
     if "vcan0" in args and Path("/sys/class/net/vcan0").exists():

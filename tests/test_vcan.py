@@ -156,7 +156,7 @@ def guest(tmp_path_factory) -> Guest:
     vcan_vm_or_skip()
     work = tmp_path_factory.mktemp("vcan")
     pins = numeric_pins()
-    # the reference: the same lock-step run on the host over the default bus (udp_multicast, hop_limit=0)
+    # the reference: the same lock-step run on the host over the default bus (localbus)
     ref = work / "ref"
     p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", *loop_args(str(ref), [])], cwd=work,
                        capture_output=True, text=True, timeout=300, env={**os.environ, **pins})
@@ -192,7 +192,7 @@ def frames(text: str) -> list[dict]:
 # -- the tests ---------------------------------------------------------------------------------------------
 def test_closed_loop_on_vcan0_equals_host_run(guest):
     """hrg-run loop -i socketcan -c vcan0: both nodes as processes on a real kernel CAN bus end in exactly
-    the state of the same lock-step run on the host over udp_multicast (to the last digit)."""
+    the state of the same lock-step run on the host over the default localbus (to the last digit)."""
     assert guest.rc("loop") == 0, guest.err("loop")
     s, ref = guest.json("loop/summary.json"), json.loads((guest.ref / "summary.json").read_text())
     assert s["config"]["bus"]["interface"] == "socketcan" and s["config"]["bus"]["channel"] == "vcan0"
@@ -295,7 +295,7 @@ def test_bench_socketcan_round_trip(guest):
 
 def test_bench_ping_gives_up_when_its_child_dies():
     """The ping side used to re-send for ever when its pong child died (socketcan: ``--port None``).  Now:
-    one error line and exit 1, within seconds.  Runs anywhere: udp_multicast, a child that cannot start."""
+    one error line and exit 1, within seconds.  Runs anywhere: localbus, a child that cannot start."""
     p = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench_transport.py"), "ping", "--count", "10",
                         "--pong-bytes", "-1", "--give-up-s", "20"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 1

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import select
 import socket
 import struct
@@ -38,12 +39,14 @@ from can import BusABC, BusState, CanProtocol
 from can.typechecking import AutoDetectedConfig, CanFilters
 
 from . import kfilter, members, wire
+from .polling import Polling
 
 DEFAULT_CHANNEL = "default"
 # How long a send waits for a member whose queue is full before it gives up on that member and raises
 # [s]: far longer than any reader's normal pause (a scheduling delay, a log file flushed), short enough
 # that a stopped reader (a logger suspended with Ctrl-Z) is reported instead of stalling the bus for ever.
 SEND_TIMEOUT_S = 1.0
+POLL_US_MAX = 1e6  # poll_us: beyond a second it is a busy loop, not a poll before sleeping
 _TIMEVAL = struct.Struct("@ll")
 _DONTWAIT = socket.MSG_DONTWAIT
 OWN_COPY = "(own copy)"  # the member name of this bus's own copies (receive_own_messages)
@@ -59,6 +62,9 @@ class LocalBus(BusABC):
     :param receive: ``False`` for a bus that only sends (``can.player``, a frame injector): it is no member
         the others send to, so it never fills up (and :meth:`recv` never returns a frame).
     :param fd: CAN FD (default); with ``False`` sending an FD frame raises and FD frames are not received.
+    :param poll_us: how long a receive polls for a frame before it sleeps [µs] (default 0: sleep at once),
+        paused while the process waits for a CPU (:mod:`can_localbus.polling`): for a peer that answers
+        within microseconds, on a virtual machine whose idle CPU wakes slowly.
     :param send_timeout: how long [s] :meth:`send` waits for a member whose receive queue is full when
         called with ``timeout=None`` before that member is overrun (``inf``: for ever, pure back-pressure).
     :param state: :attr:`BusState.ACTIVE`, or :attr:`BusState.PASSIVE` (listen only: sending raises).
@@ -68,12 +74,14 @@ class LocalBus(BusABC):
     """
 
     def __init__(self, channel: str = DEFAULT_CHANNEL, receive_own_messages: bool = False, fd: bool = True,
-                 send_timeout: float = SEND_TIMEOUT_S, receive: bool = True, state: BusState = BusState.ACTIVE,
+                 send_timeout: float = SEND_TIMEOUT_S, receive: bool = True, poll_us: float = 0.0,
+                 state: BusState = BusState.ACTIVE,
                  can_filters: Optional[CanFilters] = None, **kwargs: Any) -> None:
         if not sys.platform.startswith("linux"):
             raise can.CanInterfaceNotImplementedError("localbus needs Linux (abstract AF_UNIX sockets)")
         self.channel = members.check_channel(channel)
-        self.send_timeout = _seconds("send_timeout", send_timeout)
+        self.send_timeout = _number("send_timeout", send_timeout, "seconds", math.inf)
+        poll_us = _number("poll_us", poll_us, "microseconds", POLL_US_MAX)
         self.receive_own_messages = bool(receive_own_messages)
         self.receive = bool(receive)
         if self.receive_own_messages and not self.receive:
@@ -81,6 +89,8 @@ class LocalBus(BusABC):
         self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
         self._fd = bool(fd)
         self._state = BusState.ACTIVE
+        self.state = state
+        self._polling = Polling(poll_us) if poll_us > 0 else None
         self.undelivered = 0
         self._ctl = self._sock = None
         self._peers: tuple[tuple[str, bytes], ...] = ()
@@ -93,7 +103,6 @@ class LocalBus(BusABC):
         except OSError as exc:
             self._close_sockets()
             raise can.CanInitializationError(f"localbus channel {self.channel}: {exc}") from exc
-        self.state = state
         self.channel_info = f"localbus channel {self.channel} (member {self.member})"
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
@@ -117,6 +126,9 @@ class LocalBus(BusABC):
         if self.receive:
             self._sock.bind(self._own)
         self._rlist = [self._sock]
+        data_ready = select.poll()
+        data_ready.register(self._sock, select.POLLIN)
+        self._ready = data_ready.poll  # (0): is a datagram there? one system call, no exception
         poller = select.poll()
         poller.register(self._ctl, select.POLLIN)
         self._hinted = poller.poll
@@ -205,7 +217,7 @@ class LocalBus(BusABC):
         """Send ``datagram`` to the members whose queue was full, each waited for (in the kernel, until it
         reads) within ``timeout`` seconds from now in all; those still full then are overrun.  Returns the
         members found gone."""
-        deadline = time.monotonic() + _seconds("timeout", timeout)
+        deadline = time.monotonic() + _number("timeout", timeout, "seconds", math.inf)
         gone: list[str] = []
         sock = self._sock
         for member, address in full:
@@ -260,8 +272,7 @@ class LocalBus(BusABC):
         if self._is_shutdown:
             raise can.CanOperationError("localbus: the bus is shut down")
         try:
-            # select's timeout is a high-resolution timer (SO_RCVTIMEO would round up to the kernel's tick)
-            if (timeout is None or timeout > 0.0) and not select.select(self._rlist, (), (), timeout)[0]:
+            if not self._ready(0) and (timeout == 0 or not self._wait(timeout)):
                 return None, False
             datagram = self._sock.recv(wire.MAX_DATAGRAM + 1, _DONTWAIT)
         except BlockingIOError:  # nothing (timeout 0), or another thread took it
@@ -272,6 +283,26 @@ class LocalBus(BusABC):
         if msg.is_fd and not self._fd:
             return None, False
         return msg, False
+
+    def _wait(self, timeout: Optional[float]) -> bool:
+        """Wait up to ``timeout`` seconds (None: no limit) for a datagram; whether one is there.  First poll
+        for it (:mod:`.polling`, ``poll_us``), yielding the CPU between tries, then sleep in ``select``
+        (a high-resolution timer: ``SO_RCVTIMEO`` would round up to the kernel's tick)."""
+        spin = self._polling.now_s() if self._polling is not None else 0.0
+        if timeout is not None:
+            spin = min(spin, timeout)
+        if spin > 0.0:
+            now, ready, yield_ = time.perf_counter, self._ready, os.sched_yield
+            end = now() + spin
+            while now() < end:
+                yield_()
+                if ready(0):
+                    return True
+            if timeout is not None:
+                timeout -= spin
+                if timeout <= 0.0:
+                    return False
+        return bool(select.select(self._rlist, (), (), timeout)[0])
 
     def _apply_filters(self, filters: Optional[CanFilters]) -> None:
         self.kernel_filtered = kfilter.attach(self._sock, filters)
@@ -315,6 +346,8 @@ class LocalBus(BusABC):
         for sock in (self._sock, self._ctl):
             if sock is not None:
                 sock.close()
+        if self._polling is not None:
+            self._polling.close()
 
     @staticmethod
     def _detect_available_configs() -> list[AutoDetectedConfig]:
@@ -325,11 +358,13 @@ class LocalBus(BusABC):
             return []
 
 
-def _seconds(name: str, value: Any) -> float:
+def _number(name: str, value: Any, unit: str, high: float) -> float:
+    """``value`` as a float within 0..``high``; ValueError naming ``name`` and the range otherwise."""
     try:
-        seconds = float(value)
+        x = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"localbus: {name} must be a number of seconds >= 0 (or inf), got {value!r}") from None
-    if not seconds >= 0.0:
-        raise ValueError(f"localbus: {name} must be a number of seconds >= 0 (or inf), got {value!r}")
-    return seconds
+        x = math.nan
+    if not 0.0 <= x <= high or isinstance(value, bool):
+        span = ">= 0 (inf: for ever)" if math.isinf(high) else f"within 0..{high:g}"
+        raise ValueError(f"localbus: {name} must be {unit} {span}, got {value!r}")
+    return x

@@ -20,15 +20,17 @@ def fresh_channel(tag: str = "t") -> str:
 
 
 class Buses:
-    """Opens buses of one interface on one channel of the test's own; all are shut down after the test."""
+    """Opens buses of one interface on one channel of the test's own, with ``options`` unless a call gives
+    its own; all are shut down after the test."""
 
-    def __init__(self, interface: str):
-        self.interface = interface
+    def __init__(self, interface: str, **options):
+        self.interface, self.options = interface, options
         self.channel = fresh_channel(interface)
         self.opened: list[can.BusABC] = []
 
     def __call__(self, **kwargs) -> can.BusABC:
-        bus = can.Bus(interface=self.interface, channel=kwargs.pop("channel", self.channel), **kwargs)
+        bus = can.Bus(interface=self.interface, channel=kwargs.pop("channel", self.channel),
+                      **{**self.options, **kwargs})
         self.opened.append(bus)
         return bus
 
@@ -37,11 +39,12 @@ class Buses:
             bus.shutdown()
 
 
-@pytest.fixture(params=["virtual", "localbus"])
+@pytest.fixture(params=["virtual", "localbus", "localbus-polling"])
 def buses(request):
-    """The conformance fixture: the same test against python-can's ``virtual`` (the reference) and
-    ``localbus``."""
-    b = Buses(request.param)
+    """The conformance fixture: the same test against python-can's ``virtual`` (the reference), ``localbus``
+    and ``localbus`` with ``poll_us`` (receives poll before they sleep)."""
+    interface, _, polling = request.param.partition("-")
+    b = Buses(interface, **({"poll_us": 300} if polling else {}))
     yield b
     b.close()
 

@@ -86,10 +86,29 @@ def test_bad_channel_names_are_refused(channel):
         can.Bus(interface="localbus", channel=channel) if channel is not None else members.check_channel(None)
 
 
-@pytest.mark.parametrize("timeout", [-1, "soon"])
-def test_bad_send_timeout_is_refused(timeout):
-    with pytest.raises(ValueError, match="send_timeout"):
-        can.Bus(interface="localbus", channel="ok", send_timeout=timeout)
+@pytest.mark.parametrize("key, value", [("send_timeout", -1), ("send_timeout", "soon"), ("poll_us", -1),
+                                        ("poll_us", 2e6), ("poll_us", float("inf")), ("poll_us", True)])
+def test_bad_numbers_are_refused(key, value):
+    with pytest.raises(ValueError, match=key):
+        can.Bus(interface="localbus", channel="ok", **{key: value})
+
+
+def test_polling_pauses_while_the_thread_waits_for_a_cpu():
+    """can_localbus.polling: above HIGH of the wall time spent runnable but not running it stops polling,
+    below LOW it polls again (the run-queue wait read from schedstat, here given)."""
+    from can_localbus import polling
+    p = polling.Polling(300)
+    assert p.now_s() == 300e-6
+    waited = [0.0]
+    p._waited_s = lambda: waited[0]
+    t = polling.time.perf_counter()
+    p._last, waited[0] = (t - 0.1, 0.0), 0.05     # waited half the time: contended
+    p._check()
+    assert p.poll_s == 0.0 and p.paused == 1
+    p._last, waited[0] = (polling.time.perf_counter() - 0.1, 0.05), 0.051  # 1 %: a CPU of its own again
+    p._check()
+    assert p.poll_s == 300e-6
+    p.close()
 
 
 def test_a_member_that_does_not_read_is_overrun_counted_and_told(localbuses, caplog):
