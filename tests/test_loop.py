@@ -74,6 +74,7 @@ def test_closed_loop_converges_two_processes_over_the_embedded_localbus(tmp_path
     s = json.loads((out / "summary.json").read_text())
     assert s["converged"] and s["settled_s"] < SETTLED_BY_S, s.get("settled_s")
     assert s["config"]["bus"]["interface"] == "localbus" and s["config"]["bus"]["channel"].startswith("hrg-")
+    assert s["config"]["bus"]["poll_us"] == 300  # the nodes' default (hrg_wire.bus.NODE_POLL_US)
     assert f"bus localbus {s['config']['bus']['channel']}" in proc.stderr  # printed: an outsider can attach
     assert s["cycles"] == int(RUN_S * 2000)
     f = s["final"]

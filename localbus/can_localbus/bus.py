@@ -13,8 +13,8 @@ that member are counted at once (no more waiting), and when it has room again it
 Never a silent loss.
 
 Membership: a member binds its sockets first, then reads the members from the kernel and sends every bus
-on the channel a hint (``HELLO``) to its control socket.  Before every send a member checks its control socket (one
-``poll``, no wait); when a hint is there it reads the members from the kernel again.  So a frame sent
+on the channel a hint (``HELLO``) to its control socket.  Before every send a member checks its control
+socket (one ``poll``, no wait); when a hint is there it reads the members from the kernel again.  So a frame sent
 after a member's constructor returned reaches it, also when two members join at once (each binds before
 it reads: the later one sees the earlier, or both see each other).  A member that shuts down closes its
 data socket, then sends ``BYE`` hints; one that dies (``kill -9``) is gone with its process: a send to it
@@ -42,9 +42,9 @@ from . import kfilter, members, wire
 from .polling import Polling
 
 DEFAULT_CHANNEL = "default"
-# How long a send waits for a member whose queue is full before it gives up on that member and raises
-# [s]: far longer than any reader's normal pause (a scheduling delay, a log file flushed), short enough
-# that a stopped reader (a logger suspended with Ctrl-Z) is reported instead of stalling the bus for ever.
+# How long a send waits for a member whose queue is full before that member is overrun [s]: far longer than
+# any reader's normal pause (a scheduling delay, a log file flushed), short enough that a stopped reader (a
+# logger suspended with Ctrl-Z) is reported instead of stalling the bus for ever.
 SEND_TIMEOUT_S = 1.0
 POLL_US_MAX = 1e6  # poll_us: beyond a second it is a busy loop, not a poll before sleeping
 _TIMEVAL = struct.Struct("@ll")
