@@ -10,21 +10,20 @@ by kind (:data:`RX_KINDS`) and ignored -- never raised:
 - ``wrong_format``: a contract id as a classic CAN frame where the DBC says CAN FD (or the reverse);
 - ``wrong_length``: a contract id with a data length other than the DBC's;
 - ``foreign_own_id``: a frame on an id this node sends, that this node did not send (another node
-  transmitting on it).  On a bus that loops a node's frames back to it (python-can's stock udp_multicast,
+  transmitting on it).  On a bus that loops a node's frames back to it (python-can's udp_multicast,
   or ``receive_own_messages``), frames byte for byte one of the node's last :data:`ECHO_MEMORY` frames on
   that id are taken for its own echoes (``echo``, see below) -- there, a replay of one of them is too.
 
 What a returned frame says is then for the node to judge (E2E check, counters: :mod:`hrg_wire.contract`).
 
-Echoes: python-can's stock ``udp_multicast`` (this project always opens it with hop_limit=0) delivers every
-frame to its sender too (IP multicast loop-back is what lets the other process on this host hear it); the
-bus :mod:`hrg_wire.bus` opens drops a node's own frames in the kernel, and SocketCAN and ``virtual`` do not
-loop them back by default.
+Echoes: python-can's ``udp_multicast`` (this project always opens it with hop_limit=0) delivers every
+frame to its sender too (IP multicast loop-back is what lets the other process on this host hear it);
+``localbus`` (the default), SocketCAN and ``virtual`` do not loop them back unless ``receive_own_messages``.
 
 In real time, while its peer runs, a node polls for the next frame instead of sleeping
 (``recv(poll=True)``): the next frame is due within a cycle, and a sleeping process is woken late.  In
-lock-step the next frame is due within a round trip, which the bus's own polling covers (and polling on
-would take the CPUs from parallel runs).
+lock-step the next frame is due within a round trip, which the bus's own polling covers (localbus's
+``poll_us``, :mod:`hrg_wire.bus`).
 
 Logging: every frame sent (marked ``is_rx = False``, stamped at the send) and every frame received from
 the bus (stamped by the bus: the kernel, where it can) goes to the optional ``can.Listener`` (a
@@ -59,12 +58,12 @@ LOG_HORIZON_S = 0.2    # frames are held this long before they are logged, to be
 LOG_BATCH = 256        # ... and handed to the logger in batches of about this many
 
 
-# Longest single bus receive while polling (Port.recv poll=True): below the bus's default polling time
-# (hrg_wire.bus.DEFAULT_SPIN_US, 300 us), so that the bus polls through it.  Why poll at all: a process
+# Longest single bus receive while polling (Port.recv poll=True): below the bus's polling time (localbus's
+# poll_us, hrg_wire.bus.NODE_POLL_US, 300 us), so that the bus polls through it.  Why poll at all: a process
 # sleeping between frames is woken late, sometimes by milliseconds, on the reference VM.  Real time,
-# steady-state ticks missed, 4 alternating pairs of 10 s runs: 1 kHz 1.3-21 % sleeping between frames,
-# 0.6-0.9 % polling; 2 kHz 3.3-35 % -> 1.1-1.6 %; 4 kHz (the bus's 300 us of polling already span the
-# 250 us cycle) 2.5-3.7 % -> 1.4-3.6 %.
+# steady-state ticks missed, 4 alternating pairs of 10 s runs (udp_multicast, polling as localbus does now):
+# 1 kHz 1.3-21 % sleeping between frames, 0.6-0.9 % polling; 2 kHz 3.3-35 % -> 1.1-1.6 %; 4 kHz (300 us of
+# polling already span the 250 us cycle) 2.5-3.7 % -> 1.4-3.6 %.
 POLL_SLICE_S = 200e-6
 
 
@@ -105,8 +104,8 @@ class Port:
 
         ``poll``: the peer is running, a frame is due within a cycle: keep the bus polling up to the
         timeout instead of sleeping, by receiving in slices of :data:`POLL_SLICE_S`, each of which the bus
-        polls through before it would sleep (:mod:`hrg_wire.bus`, ``spin_us``; where the bus does not
-        poll, or has suspended polling under CPU contention, a slice is a short sleep)."""
+        polls through before it would sleep (localbus ``poll_us``; where the bus does not poll, or has
+        suspended polling under CPU contention, a slice is a short sleep)."""
         deadline = time.monotonic() + max(timeout, 0.0)
         while True:
             left = max(deadline - time.monotonic(), 0.0)
@@ -186,9 +185,7 @@ def _stamp(msg: can.Message) -> float:
 def _loops_back(bus: can.BusABC) -> bool:
     """Whether the bus delivers this node's own frames back to it."""
     from can.interfaces.udp_multicast import UdpMulticastBus
-    if isinstance(bus, UdpMulticastBus):
-        return not getattr(bus, "echo_filtered", False)  # hrg_wire.bus drops them in the kernel
-    return bool(getattr(bus, "receive_own_messages", False))
+    return isinstance(bus, UdpMulticastBus) or bool(getattr(bus, "receive_own_messages", False))
 
 
 def _cause(exc: BaseException) -> str:

@@ -24,7 +24,7 @@ from typing import Any
 import can
 import numpy as np
 
-from .bus import BusError, add_bus_arguments, bus_config, open_bus_config
+from .bus import BusError, add_bus_arguments, bus_config, node_defaults, open_bus_config
 
 PING_ID, PONG_ID, STOP_ID = 0x100, 0x110, 0x1FF
 WARMUP = 200
@@ -37,9 +37,9 @@ class PingError(Exception):
 
 
 def open_bus(cfg: dict[str, Any]) -> can.BusABC:
-    """The bus of ``cfg``, as the nodes open it (:func:`hrg_wire.bus.open_bus_config`)."""
+    """The bus of ``cfg``, as the nodes open it (with :func:`hrg_wire.bus.node_defaults`)."""
     try:
-        return open_bus_config(cfg)
+        return open_bus_config(node_defaults(cfg))
     except BusError as exc:
         text = str(exc).split(": ", 1)[-1]
         raise PingError(f"cannot open the {cfg.get('interface')} bus {cfg.get('channel')}: {text}") from None

@@ -27,7 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from hrg_wire import headroom, preflight, scenario
-from hrg_wire.bus import EMBEDDED_INTERFACE, BusError, bus_config, check_bus_config, free_udp_port, probe_bus
+from hrg_wire.bus import (EMBEDDED_INTERFACE, UDP_MULTICAST, BusError, bus_config, check_bus_config, free_udp_port,
+                          probe_bus, run_channel)
 from hrg_wire.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, EXIT_USAGE, OutputError, write_json
 from hrg_wire.contract import Contract, ContractError
 from hrg_wire.scenario import ScenarioError
@@ -47,20 +48,23 @@ STOP = threading.Event()
 def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
     """Command-line bus options for the two nodes, and the configuration they resolve to.
 
-    With the embedded default (or any udp_multicast without a port) the run gets a free port of its own,
-    so parallel runs never hear each other.
+    With the embedded default (or any localbus without -c/--channel) the run gets a channel of its own,
+    with udp_multicast without a port a free port of its own, so parallel runs never hear each other.
     """
     cfg = bus_config(ns)
     effective = check_bus_config(cfg)  # what can.Bus would see: flags over config files and CAN_* variables
-    if effective.get("interface") == "virtual":
+    interface = effective.get("interface")
+    if interface == "virtual":
         raise BusError("the virtual interface only connects buses inside one process; for two processes "
-                       "use udp_multicast (the default) or socketcan")
-    if effective.get("interface") != EMBEDDED_INTERFACE:
+                       "use localbus (the default), udp_multicast or socketcan")
+    if interface not in (EMBEDDED_INTERFACE, UDP_MULTICAST):
         probe_bus(cfg)  # drivers, devices, permissions of a real interface: opened and closed once, here
     kwargs = dict(getattr(ns, "bus_kwargs", {}) or {})
-    if effective.get("interface") == EMBEDDED_INTERFACE and "port" not in kwargs:
-        # however udp_multicast was named (flag, config file, CAN_* variables), a run gets a port of its own
-        # unless the command line gives one: parallel runs never hear each other
+    # however the bus was named (flag, config file, CAN_* variables), a run gets a channel / port of its own
+    # unless the command line gives one: parallel runs never hear each other
+    if interface == EMBEDDED_INTERFACE and "channel" not in ns:
+        cfg["channel"] = run_channel()
+    if interface == UDP_MULTICAST and "port" not in kwargs:
         kwargs["port"] = cfg["port"] = free_udp_port()
     if "hop_limit" in cfg:
         kwargs["hop_limit"] = cfg["hop_limit"]
