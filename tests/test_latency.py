@@ -72,7 +72,7 @@ def test_latency_report_of_a_short_real_time_run(tmp_path):
     assert 0 < lat["p50_us"] <= lat["p90_us"] <= lat["p99_us"] <= lat["p99.9_us"] <= lat["max_us"]
     assert 0 < rtt["p50_us"] <= rtt["p99_us"] and rtt["count"] == 300
     assert rate["runs"][0]["latency"]["answered"] > 0.9 * 4000
-    assert r["clock"].startswith("kernel receive time stamp")   # udp_multicast stamps in the kernel
+    assert r["clock"].startswith("time.perf_counter()")   # localbus (the default): one monotonic clock
     assert rate["deadline_cycles"] > 0 and 0 <= rate["deadline_misses"] <= rate["deadline_cycles"]
     assert (tmp_path / "latency.png").stat().st_size > 0
     assert "p99.9" in p.stderr and "[1/1] 2000 Hz" in p.stderr
