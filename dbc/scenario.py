@@ -198,19 +198,24 @@ def flatten(table: dict, prefix: str = "") -> dict[str, Any]:
     return flat
 
 
+def read_toml(path: str | Path, what: str = "scenario file") -> dict[str, Any]:
+    """A TOML file's tables; a missing, unreadable or malformed file is one :class:`ScenarioError` line."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: no such {what}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ScenarioError(f"{path}: {exc.strerror}") from None
+
+
 def load(path: str | Path | None, overrides: Iterable[str] = ()) -> dict[str, Any]:
     """The raw scenario as a flat ``{dotted.key: value}`` dict (file, then overrides), unchecked."""
     flat: dict[str, Any] = {}
     if path is not None:
-        try:
-            with open(path, "rb") as f:
-                flat = flatten(tomllib.load(f))
-        except FileNotFoundError:
-            raise ScenarioError(f"{path}: no such scenario file") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-        except OSError as exc:
-            raise ScenarioError(f"{path}: {exc.strerror}") from None
+        flat = flatten(read_toml(path))
     for text in overrides:
         key, value = parse_override(text)
         flat[key] = value

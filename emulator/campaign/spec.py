@@ -42,11 +42,6 @@ import numpy as np
 from hrg_wire import scenario
 from hrg_wire.scenario import ScenarioError
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
-
 DISTRIBUTIONS = {
     "uniform": "[low, high]",
     "loguniform": "[low, high], 0 < low",
@@ -90,15 +85,7 @@ class Spec:
 
 def load(path: str | Path) -> Spec:
     path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such campaign spec") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise ScenarioError(f"{path}: {exc.strerror}") from None
+    raw = scenario.read_toml(path, "campaign spec")
     unknown = set(raw) - {"campaign", "set", "vary", "figures", "fail"}
     if unknown:
         raise ScenarioError(f"{path}: unknown table {sorted(unknown)[0]!r} (tables: campaign, set, vary, "
