@@ -19,6 +19,7 @@ import os
 import random
 import secrets
 import socket
+import string
 import sys
 from typing import Any
 
@@ -96,8 +97,12 @@ def open_bus_config(cfg: dict[str, Any]) -> can.BusABC:
 
 
 def run_channel() -> str:
-    """A localbus channel of its own for one run: no other run (or anyone's hand-started nodes) is on it."""
-    return f"hrg-{os.getpid()}-{secrets.token_hex(4)}"
+    """A localbus channel of its own for one run: no other run (or anyone's hand-started nodes) is on it.
+
+    It ends in letters: python-can's log writers (ASC, BLF, TRC, MF4) number a frame's channel by the
+    digits its name ends in (``can.util.channel2int``: "can0" -> 0), and the BLF writer fails on a number
+    above 65535."""
+    return f"hrg-{os.getpid()}-{''.join(secrets.choice(string.ascii_lowercase) for _ in range(8))}"
 
 
 def describe(cfg: dict[str, Any]) -> str:

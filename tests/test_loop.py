@@ -155,3 +155,13 @@ def test_the_default_loop_runs_in_a_network_namespace_without_interfaces(tmp_pat
                           "udp_multicast", "--out", str(tmp_path / "udp"), "--set", "run.duration_s=1"],
                          capture_output=True, text=True, timeout=300)
     assert udp.returncode != 0  # the old default: no network, no bus
+
+
+def test_run_channels_are_numbered_by_no_log_writer():
+    """A run's localbus channel ends in letters: python-can's BLF writer numbers a frame's channel by the
+    digits its name ends in and failed on a number above 65535 (a run's log lost, ~1 run in 15)."""
+    import can.util
+
+    from hrg_wire.bus import run_channel
+    names = {run_channel() for _ in range(2000)}
+    assert len(names) == 2000 and all(can.util.channel2int(n) is None for n in names)
