@@ -23,10 +23,11 @@ def within(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_d
            hold_until_s: float = math.inf, excited_s: tuple[float, float] = (0.0, 0.0)) -> dict:
     """Per trace sample, whether E, Q, Li (and theta, where it is held: ``theta_cmd_deg`` not None, before
     ``hold_until_s`` of simulated time) are within the convergence tolerances; by variable, and ``all``.
-    In ``excited_s`` = [from, to) the controller moves its quadrature command on purpose (the improved
-    estimator's excitation): E, Q and theta are not judged there."""
+    In ``excited_s`` = [from, to] the controller moves its quadrature command on purpose (the improved
+    estimator's excitation): E, Q and theta are not judged there (nor at ``to``: the sample at the window's
+    end still carries the excitation, the loops settle after it)."""
     t = trace["t"]
-    free = (t >= excited_s[0]) & (t < excited_s[1])
+    free = (t >= excited_s[0]) & (t <= excited_s[1])
     ok = {"E": (np.abs(trace["E"] - E_cmd) <= E_REL_TOL * E_cmd) | free,
           "Q": (np.abs(trace["Q"] - Q_cmd) <= Q_ABS_TOL) | free, "Li": np.abs(trace["Li"]) <= LI_ABS_TOL}
     if theta_cmd_deg is not None:
