@@ -54,6 +54,8 @@ def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
     cfg = bus_config(ns)
     effective = check_bus_config(cfg)  # what can.Bus would see: flags over config files and CAN_* variables
     interface = effective.get("interface")
+    if interface and "interface" not in cfg:  # named by python-can's configuration or CAN_INTERFACE: say it
+        cfg["interface"] = interface
     if interface == "virtual":
         raise BusError("the virtual interface only connects buses inside one process; for two processes "
                        "use localbus (the default), udp_multicast or socketcan")
