@@ -193,7 +193,7 @@ def test_random_frames_at_3000_per_s_change_nothing_and_are_all_counted(clean):
 # -- 1. one malformed datagram crashed both nodes ----------------------------------------------------------
 def _udp_run(tmp_path: Path, name: str, port: int, sets: dict, env=None):
     out = tmp_path / name
-    cmd = [*HARNESS, "loop", "--out", str(out), "-i", "udp_multicast", "--bus-kwargs", f"port={port}",
+    cmd = [*HARNESS, "loop", "--out", str(out), "-i", "udp_multicast", "-c", UDP_GROUP, "--bus-kwargs", f"port={port}",
            "--set", "run.require_lock=false"]
     for k, v in sets.items():
         cmd += ["--set", f"{k}={toml_value(v)}"]
