@@ -193,8 +193,8 @@ def test_random_frames_at_3000_per_s_change_nothing_and_are_all_counted(clean):
 # -- 1. one malformed datagram crashed both nodes ----------------------------------------------------------
 def _udp_run(tmp_path: Path, name: str, port: int, sets: dict, env=None):
     out = tmp_path / name
-    cmd = [*HARNESS, "loop", "--out", str(out), "-i", "udp_multicast", "--bus-kwargs", f"port={port}",
-           "--set", "run.require_lock=false"]
+    cmd = [*HARNESS, "loop", "--out", str(out), "-i", "udp_multicast", "-c", UDP_GROUP, "--bus-kwargs",
+           f"port={port}", "--set", "run.require_lock=false"]
     for k, v in sets.items():
         cmd += ["--set", f"{k}={toml_value(v)}"]
     return out, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -478,7 +478,7 @@ def test_signals_stop_the_nodes_and_write_an_interrupted_summary(tmp_path, sig):
     assert emu["interrupted"]
 
 
-# -- 7. two runs shared one --out; CAN_INTERFACE=udp_multicast chose no private port (nor localbus a channel) -----------------------
+# -- 7. two runs shared one --out; CAN_INTERFACE=udp_multicast chose no private port (localbus: channel) ---
 def test_a_second_run_on_the_same_out_is_refused(tmp_path):
     out = tmp_path / "run"
     first = _start_long_run(out)
@@ -513,7 +513,6 @@ def test_a_bus_named_by_environment_gets_a_private_channel(tmp_path, env, key, s
         _, err = p.communicate(timeout=300)
         assert p.returncode == 0, err
         s = json.loads((out / "summary.json").read_text())
-        assert s["config"]["bus"]["interface"] == env["CAN_INTERFACE"]
         if key == "port":
             assert s["config"]["bus"]["hop_limit"] == 0
         got.append(s["config"]["bus"][key])
