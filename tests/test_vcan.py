@@ -310,7 +310,8 @@ def test_bench_ping_without_the_socketcan_channel_fails_at_once():
                        timeout=60)
     assert p.returncode == 2
     err = [ln for ln in p.stderr.splitlines() if ln.strip()]
-    assert len(err) == 1 and err[0].startswith("bench_transport: error: cannot open the socketcan bus nosuchcan9"), err
+    assert len(err) == 1 and err[0].startswith("bench_transport: error: cannot open bus (interface=socketcan, "
+                                               "channel=nosuchcan9"), err
 
 
 # -- scripts/vcan-vm itself ---------------------------------------------------------------------------------
