@@ -7,7 +7,8 @@ gyros whose mean damping and frequency the controller does not know, on both pla
 Per row (a plant: Q-factor, NCO offset, split, axes; the controller's model stays at Table 1, Q-factor 1e5),
 plant model and Q_cmd, the runs of ``hrg-run paper``'s improved mode:
 
-- estimation: the start-up stage (30 s at 10x the loop gains from a cold start at theta0 = 0), then the
+- estimation: the start-up stage (30 s at 10x the loop gains, x the split in Hz above 1 Hz: :func:`startup_gain`,
+  from a cold start at theta0 = 0), then the
   joint estimator (hrg_controller.observer) over 10-120 s with its excitation of the quadrature command;
   its final estimate of omega_c, omega_s, tau_c, tau_s, the mean damping 1/tau and the NCO offset against
   the plant's truth;
@@ -75,17 +76,25 @@ ROWS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 
+def startup_gain(plant: dict[str, Any]) -> float:
+    """The start-up stage's gain: ``hrg-run paper``'s 10x for Table 1's 1 Hz split, times the split in Hz above
+    it.  The quadrature loop must outrun the split's quadrature drive, Q' ~ split sqrt(E^2 - Q^2): at 3 Hz,
+    theta0 = 50 deg and Q_cmd = 0, 10x lets |Q| reach E within 0.18 s of the cold start and the loops are
+    lost (2017 deg/h); 30x holds them (drift 8e-7 deg/h with the true parameters)."""
+    return STARTUP_GAIN * max(1.0, float(plant.get("plant.split_hz", 1.0)))
+
+
 def estimation_keys(plant: dict[str, Any], model: str, Q_cmd: float, estimation_s: float = ESTIMATION_S
                     ) -> dict[str, Any]:
     return {**plant, "plant.model": model, "controller.Q_cmd": Q_cmd, "controller.startup_s": STARTUP_S,
-            "controller.startup_gain": STARTUP_GAIN, "controller.estimator": "improved",
+            "controller.startup_gain": startup_gain(plant), "controller.estimator": "improved",
             "controller.improved_window_s": [10.0, estimation_s], "run.duration_s": STARTUP_S + estimation_s}
 
 
 def drift_keys(plant: dict[str, Any], model: str, Q_cmd: float, theta0: float, est: dict[str, float],
                drift_s: float = DRIFT_S) -> dict[str, Any]:
     return {**plant, "plant.model": model, "controller.Q_cmd": Q_cmd, "controller.startup_s": STARTUP_S,
-            "controller.startup_gain": STARTUP_GAIN, "plant.initial.theta_deg": float(theta0),
+            "controller.startup_gain": startup_gain(plant), "plant.initial.theta_deg": float(theta0),
             "controller.theta_cmd_deg": float(theta0), "controller.theta_hold_until_s": 0.0,
             "controller.compensation": "improved", "run.duration_s": STARTUP_S + drift_s, **estimates_keys(est)}
 
