@@ -1,0 +1,30 @@
+"""What the benchmarks measure against: the goals of issues 4 and 11, the cycle rate, and the controller
+configurations the cores and in-process paths are measured with."""
+
+from __future__ import annotations
+
+CYCLE_HZ = 2000.0  # the default control rate (lock-step rows: one cycle = one 2 kHz control cycle)
+H = 1.0 / CYCLE_HZ
+
+GOALS = {
+    "rtt_us": 15.0,             # issue 11: bare round trip of the embedded bus <= 15 us (median)
+    "lockstep_ratio": 1.5,      # lock-step per-cycle <= 1.5 x bare RTT (issues 4 and 11)
+    "default_realtime": 15.0,   # issue 11: the default 120 s loop >= 15x real time, start-up included
+    "paper_realtime": 3.0,      # paper scenario >= 3x real time, two processes
+    "inprocess_realtime": 50.0,  # in-process fast path >= 50x real time
+    "carrier_realtime": 10.0,   # carrier model >= 10x real time
+}
+
+PAPER_OBSERVER = {"controller.estimator": "paper", "run.duration_s": 120.0}
+CONTROLLER_CONFIGS = {
+    "pi": ({}, "Table-1 PI loops + theta-hold (estimator off, compensation off)"),
+    "paper_observers": ({"controller.estimator": "paper", "controller.omega_observer_s": [0.0, 1e9],
+                         "controller.tau_observer_s": [0.0, 1e9]},
+                        "PI + both paper observers on (eq. 6-14)"),
+    "paper_observers_compensation": ({"controller.estimator": "paper", "controller.omega_observer_s": [0.0, 1e9],
+                                      "controller.tau_observer_s": [0.0, 1e9], "controller.compensation": "paper"},
+                                     "PI + paper observers + eq. 19 compensation"),
+    "improved": ({"controller.estimator": "improved", "controller.improved_window_s": [0.0, 1e9],
+                  "controller.compensation": "improved"},
+                 "PI + joint least-squares estimator + exact compensation"),
+}
