@@ -77,6 +77,8 @@ class Port:
         self.logger = logger
         self.sent = 0
         self.received = 0
+        self.send_timeout: float | None = None  # None: the bus's own (block); see send()
+        self.tx_dropped = 0
         self.echo = 0
         self.rx = dict.fromkeys(RX_KINDS, 0)
         self.rx_samples: list[dict] = []  # the first rejected receptions, described
@@ -87,9 +89,20 @@ class Port:
             _flush_before_stop(logger, self)
 
     def send(self, msg: can.Message) -> None:
+        """Send, log and remember ``msg``.  With :attr:`send_timeout` set (a real-time node whose clock runs)
+        the bus is given that long (python-can's ``send(msg, timeout)``; localbus: how long it waits for a
+        full member before that member is overrun) and a frame it refuses (``can.CanError``: a full
+        transmit queue) is dropped and counted in :attr:`tx_dropped`, never waited for."""
         msg.timestamp = time.time()
         msg.is_rx = False
-        self.bus.send(msg)
+        if self.send_timeout is None:
+            self.bus.send(msg)
+        else:
+            try:
+                self.bus.send(msg, self.send_timeout)
+            except can.CanError:
+                self.tx_dropped += 1
+                return
         self.sent += 1
         if self._recent is not None:
             self._recent.append((msg.arbitration_id, bytes(msg.data)))
@@ -175,7 +188,8 @@ class Port:
             self.logger.on_message_received(msg)
 
     def counts(self) -> dict[str, int]:
-        return {"sent": self.sent, "received": self.received, "echo": self.echo, **self.rx}
+        return {"sent": self.sent, "tx_dropped": self.tx_dropped, "received": self.received, "echo": self.echo,
+                **self.rx}
 
 
 def _stamp(msg: can.Message) -> float:

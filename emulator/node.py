@@ -183,7 +183,7 @@ class EmulatorNode:
         h = self.gyro.cycle_s
         t_wall0 = time.perf_counter()
         self.inbox.started_at = time.monotonic()
-        clock = (Realtime(self.inbox, self.cycles, h, t_wall0 + 0.05) if self._realtime
+        clock = (Realtime(self.inbox, self.port, self.cycles, h) if self._realtime
                  else Lockstep(self.inbox, self.port, h))
         cmd = SAFE_COMMAND   # the command applied over the last cycle
         frame = self._pickoff_frame(0)

@@ -3,12 +3,16 @@
 - :class:`Lockstep` (simulated time): after pickoff k is sent, wait for the forcer frame echoing k,
   re-sending pickoff k after ``run.resend_timeout_ms`` of silence (the controller answers a repeated
   counter with its cached command, without stepping), so a run is deterministic and survives frame loss.
-- :class:`Realtime` (wall clock): pickoff k goes out at tick k = t0 + k h; the command applied over cycle k
-  is the answer to pickoff k-1 that arrived before tick k (one cycle of transport delay, as on real
-  hardware).  Answers after their deadline are counted late, cycles without one missing (the previous
-  command is held) -- from the controller's first answer on; the ticks before it, while the controller
-  process starts, are counted apart (``startup_unanswered``), so that missing and late describe the
-  steady state.
+- :class:`Realtime` (wall clock): the run starts as lock-step does, pickoff 0 re-sent until its first valid
+  answer (the start handshake: whenever the firmware's process is ready, the plant is at its initial state
+  and the real-time run lasts its full duration); that answer is tick 0.  From then on pickoff k goes out at
+  tick k = t0 + k h; the command applied over cycle k is the answer to pickoff k-1 that arrived before tick
+  k (one cycle of transport delay, as on real hardware).  Answers after their deadline are counted late,
+  cycles without one missing (the previous command is held).  The electronics never wait for the bus while
+  the clock runs: frames go out with ``send`` timeout 0, and one the bus cannot take at once is dropped
+  and counted (:attr:`hrg_wire.port.Port.tx_dropped`), as a CAN controller's full transmit queue drops it.
+  Only if cycle 0 is silent (the ``silence`` fault) is there no handshake: the clock starts at once, and
+  the ticks before the controller's first answer are counted apart (``startup_unanswered``).
 
 Both take forcer frames from one :class:`Inbox`: a frame is taken only if it passes the E2E check
 (AUTOSAR E2E profile 5, :mod:`hrg_wire.e2e`), is new data and echoes the cycle awaited; a command that
@@ -18,6 +22,7 @@ fails is never applied.  A controller silent for ``run.startup_timeout_s`` befor
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -46,7 +51,7 @@ class FrameCounts:
     late: int = 0                # realtime: answers after their deadline
     missing: int = 0             # realtime: cycles without a valid answer (after the first one)
     telemetry: int = 0
-    startup_unanswered: int = 0  # realtime: ticks before the controller's first answer
+    startup_unanswered: int = 0  # realtime: ticks before the controller's first answer (cycle 0 silent)
 
 
 class Inbox:
@@ -134,70 +139,93 @@ class Lockstep:
         self.inbox.silent_cycle()
 
     def _exchange(self, k: int, frame: can.Message) -> Command:
-        """The forcer command that echoes pickoff k (sent already as ``frame``), re-sending on silence (the
-        re-sent frame is the cycle's frame as encoded, without the faults of its first send)."""
-        inbox = self.inbox
-        want = k % inbox.echo_mod
-        limit = inbox.startup_timeout if inbox.answered_at is None else inbox.silence_timeout
-        waiting_since = time.monotonic()
-        next_resend = waiting_since + inbox.resend_timeout
-        while True:
-            got = inbox.receive(inbox.link.wait_limit(k, next_resend - time.monotonic()), False)
-            if isinstance(got, tuple):
-                counter, cmd, data, stamp = got
-                if counter == want:
-                    inbox.stopwatch.on_answer(k, stamp)
-                    inbox.take(data)
-                    return cmd
-                inbox.counts.stale += 1
-            now = time.monotonic()
-            if now < next_resend:
-                continue
-            if now - waiting_since > limit:
-                raise PeerSilent(f"controller silent for {now - waiting_since:.1f} s at cycle {k} (no valid "
-                                 f"forcer frame echoing it)")
-            self.port.send(frame)
-            if inbox.answered_at is None:
-                inbox.counts.resent_startup += 1
-            else:
-                inbox.counts.resent += 1
-            next_resend = now + inbox.resend_timeout
+        cmd, stamp = exchange(self.inbox, self.port, k, frame)
+        self.inbox.stopwatch.on_answer(k, stamp)
+        return cmd
+
+
+def exchange(inbox: Inbox, port, k: int, frame: can.Message) -> tuple[Command, float]:
+    """The forcer command that echoes pickoff k (sent already as ``frame``) and its frame's time stamp,
+    re-sending on silence (the re-sent frame is the cycle's frame as encoded, without the faults of its first
+    send): lock-step's every cycle, real time's start handshake."""
+    want = k % inbox.echo_mod
+    limit = inbox.startup_timeout if inbox.answered_at is None else inbox.silence_timeout
+    waiting_since = time.monotonic()
+    next_resend = waiting_since + inbox.resend_timeout
+    while True:
+        got = inbox.receive(inbox.link.wait_limit(k, next_resend - time.monotonic()), False)
+        if isinstance(got, tuple):
+            counter, cmd, data, stamp = got
+            if counter == want:
+                inbox.take(data)
+                return cmd, stamp
+            inbox.counts.stale += 1
+        now = time.monotonic()
+        if now < next_resend:
+            continue
+        if now - waiting_since > limit:
+            raise PeerSilent(f"controller silent for {now - waiting_since:.1f} s at cycle {k} (no valid "
+                             f"forcer frame echoing it)")
+        port.send(frame)
+        if inbox.answered_at is None:
+            inbox.counts.resent_startup += 1
+        else:
+            inbox.counts.resent += 1
+        next_resend = now + inbox.resend_timeout
 
 
 class Realtime:
-    """Wall clock: tick k = t0 + k h; the command for cycle k is the answer to pickoff k-1 by tick k."""
+    """Wall clock: tick k = t0 + k h; the command for cycle k is the answer to pickoff k-1 by tick k; t0 is
+    the arrival of the first answer to pickoff 0 (the start handshake)."""
 
     realtime = True
 
-    def __init__(self, inbox: Inbox, cycles: int, cycle_s: float, t_start: float):
+    def __init__(self, inbox: Inbox, port, cycles: int, cycle_s: float):
         self.inbox = inbox
+        self.port = port
         self.cycles = cycles
         self.cycle_s = cycle_s
-        self.t_start = t_start  # perf_counter of tick 0
+        self.t_start = math.nan          # perf_counter of tick 0, set by cycle 0
         self._applied: Command | None = None
+        self._pending: Command | None = None  # the handshake's answer, applied from tick 1
 
     def before_send(self, k: int, held: Command, silent: bool) -> None:
-        self._applied = self._command_at_tick(k, self.t_start + k * self.cycle_s, held, silent)
+        self._applied = held if k == 0 else self._command_at_tick(k, self.t_start + k * self.cycle_s, held,
+                                                                    silent)
 
     def after_send(self, k: int, frame: can.Message, held: Command, silent: bool) -> Command:
+        if k == 0:
+            self._start(frame, silent)
         return self._applied
 
     def finish(self, held: Command) -> None:
-        """The run lasts its simulated time: up to tick N, where the last state is."""
+        """The run lasts its simulated time: up to tick N, where the last state is.  The end of the run's
+        frames (HRG_STATUS DONE) wait for the bus again."""
         self._command_at_tick(self.cycles, self.t_start + self.cycles * self.cycle_s, held, False)
+        self.port.send_timeout = None
+
+    def _start(self, frame: can.Message, silent: bool) -> None:
+        """Tick 0: the first valid answer to pickoff 0 (re-sent until it comes; not timed: its latency is
+        the firmware's start), or now if the electronics are off the bus at cycle 0."""
+        if silent:
+            self.inbox.silent_cycle()
+        else:
+            self._pending, _ = exchange(self.inbox, self.port, 0, frame)
+        self.t_start = time.perf_counter()
+        self.port.send_timeout = 0.0
 
     def _command_at_tick(self, k: int, tick: float, held: Command, silent: bool) -> Command:
         """Receive until wall time ``tick`` (tick k); the command for cycle k is the answer to pickoff k-1
         received by then, else ``held``.
 
         Any other answer (to an older pickoff, or a repeat) is late.  A tick without an answer is missing
-        once the controller has answered at all; before its first answer (its process still starting) it
-        is counted apart, as startup_unanswered, so that missing and late measure the steady state.  Ticks
-        in a silence fault (the electronics off the bus) are neither."""
+        once the controller has answered at all; before its first answer (only where cycle 0 was silent:
+        no handshake) it is counted apart, as startup_unanswered, so that missing and late measure the
+        steady state.  Ticks in a silence fault (the electronics off the bus) are neither."""
         inbox = self.inbox
         counts = inbox.counts
         want = (k - 1) % inbox.echo_mod
-        answer = None
+        answer, self._pending = self._pending, None
         while True:
             remaining = inbox.link.wait_limit(k, tick - time.perf_counter())
             if remaining <= 0.0:

@@ -249,4 +249,4 @@ def test_port_logs_received_frames_after_answering_and_on_stop(tmp_path):
     assert [m.is_rx for m in logged] == [False, True, True, False]
     assert all(b.timestamp >= a.timestamp for a, b in zip(logged, logged[1:]))
     from hrg_wire.port import RX_KINDS
-    assert port.counts() == {"sent": 2, "received": 2, "echo": 0, **dict.fromkeys(RX_KINDS, 0)}
+    assert port.counts() == {"sent": 2, "tx_dropped": 0, "received": 2, "echo": 0, **dict.fromkeys(RX_KINDS, 0)}

@@ -71,7 +71,11 @@ def test_latency_report_of_a_short_real_time_run(tmp_path):
     lat, rtt = rate["latency"], rate["rtt"]
     assert 0 < lat["p50_us"] <= lat["p90_us"] <= lat["p99_us"] <= lat["p99.9_us"] <= lat["max_us"]
     assert 0 < rtt["p50_us"] <= rtt["p99_us"] and rtt["count"] == 300
-    assert rate["runs"][0]["latency"]["answered"] > 0.9 * 4000
+    run = rate["runs"][0]
+    # the start handshake: the clock starts at the controller's first answer, however slow its start, so
+    # every one of the 4000 ticks counts (none is start-up); cycle 0, the handshake itself, is not timed
+    assert run["deadline"]["startup_unanswered"] == 0 and run["deadline"]["answered_cycles"] == 4000
+    assert run["latency"]["sent"] == 4000 and 0 < run["latency"]["answered"] <= 3999
     assert r["clock"].startswith("time.perf_counter()")   # localbus (the default): one monotonic clock
     assert rate["deadline_cycles"] > 0 and 0 <= rate["deadline_misses"] <= rate["deadline_cycles"]
     assert (tmp_path / "latency.png").stat().st_size > 0

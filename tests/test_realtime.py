@@ -1,4 +1,4 @@
-"""Real-time schedule of the emulator node: what it counts as start-up, missing and late."""
+"""Real-time schedule of the emulator node: the start handshake, what it counts as start-up, missing and late."""
 
 import itertools
 import os
@@ -46,24 +46,41 @@ def run_with_scripted_controller(flat: dict, answer) -> dict:
         ctl_bus.shutdown()
 
 
-def test_ticks_before_the_first_answer_are_start_up_not_misses():
-    """The controller answers from pickoff 100 on (before: its process starting), never pickoffs 150 and
-    151, pickoff 200 twice and, with pickoff 250, pickoff 240 once more.  Ticks 1..100 have no answer to
-    apply: start-up.  After the first answer, ticks 151 and 152 are missing and the repeat and the old
-    answer are late."""
+def test_the_clock_starts_at_the_first_answer_then_counts_misses_and_late_answers():
+    """The controller ignores the first 5 copies of pickoff 0 (its process still starting): the electronics
+    re-send it until the 6th is answered, and only then start the clock, so no tick goes unanswered for the
+    start.  Then it never answers pickoffs 150 and 151, answers pickoff 200 twice and, with pickoff 250,
+    pickoff 240 once more: ticks 151 and 152 are missing, the repeat and the old answer late."""
+    copies_of_0 = itertools.count()
+
     def answer(k):
-        if k < 100 or k in (150, 151):
+        if k == 0:
+            return [] if next(copies_of_0) < 5 else [0]
+        if k in (150, 151):
             return []
         return {200: [200, 200], 250: [250, 240]}.get(k, [k])
 
-    r = run_with_scripted_controller({"run.mode": "realtime", "run.cycle_hz": 200.0, "run.duration_s": 2.0},
-                                     answer)
+    r = run_with_scripted_controller({"run.mode": "realtime", "run.cycle_hz": 200.0, "run.duration_s": 2.0,
+                                      "run.resend_timeout_ms": 10.0}, answer)
     f = r["frames"]
     assert r["error"] is None and r["cycles"] == 400
-    assert f["startup_unanswered"] >= 100
+    assert f["resent_startup"] >= 5 and f["startup_unanswered"] == 0
     assert f["missing"] >= 2 and f["late"] >= 2
-    # the start-up ticks are not among the misses (the scripted controller answers within its 5 ms cycle)
-    assert f["missing"] < 100, f
+    # the scripted controller answers within its 5 ms cycle: a handful of misses on a loaded host, not tens
+    assert f["missing"] < 40, f
+    assert r["latency"]["answered"] <= r["latency"]["sent"] - 1  # cycle 0, the handshake, is not timed
+
+
+def test_without_a_handshake_the_ticks_before_the_first_answer_are_start_up():
+    """Cycle 0 silent (the electronics off the bus from the start, 0.1 s): no handshake, the clock starts at
+    once; the ticks before the controller's first answer are counted apart, not as misses."""
+    r = run_with_scripted_controller({"run.mode": "realtime", "run.cycle_hz": 200.0, "run.duration_s": 1.0,
+                                      "faults.inject": [{"fault": "silence", "from_s": 0.0, "to_s": 0.1}]},
+                                     lambda k: [k])
+    f = r["frames"]
+    assert r["error"] is None and r["cycles"] == 200
+    assert f["resent_startup"] == 0 and 1 <= f["startup_unanswered"] < 40
+    assert f["missing"] < 40, f
 
 
 @pytest.mark.parametrize("interface", ["virtual", "localbus"])
