@@ -197,24 +197,26 @@ def markdown(a, elapsed_s: float) -> str:
     rt = rows("realtime")
     if rt:
         L += [f"## Real time ({rt[0].get('duration_s', 0):g} s per rate, two processes, localbus)", "",
-              "Counts from `frames.emulator` of the summary.  Start-up: ticks before the controller's first "
-              "answer (its process still starting; the two processes start together), counted apart.  From "
-              "that answer on (steady state): missing = ticks without the answer to the previous pickoff "
-              "(the command held), as a share of the steady-state ticks; late = answers after their tick.", "",
+              "Counts from `frames.emulator` of the summary.  The run starts with a handshake (pickoff 0 re-sent "
+              "until the controller's first answer, which is tick 0), so start-up ticks (unanswered ticks "
+              "before that answer) are 0 unless cycle 0 went silent.  From that answer on (steady state): "
+              "missing = ticks without the answer to the previous pickoff (the command held), as a share of "
+              "the steady-state ticks; late = answers after their tick; sends dropped = frames the bus could "
+              "not take at once while the clock ran (`frames.tx_dropped`).", "",
               "Latency: per cycle, the pickoff frame's send to the forcer frame's arrival at the emulator "
               "(`hrg_emulator.stopwatch`; kernel receive time stamps on udp_multicast and SocketCAN, one monotonic clock on localbus), over the whole run.", "",
-              "| cycle rate | cycles | start-up ticks | steady-state ticks | missing | late | latency p50 / p99 / "
-              "p99.9 / max [µs] | final Li | load |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "| cycle rate | cycles | start-up ticks | steady-state ticks | missing | late | sends dropped | "
+              "latency p50 / p99 / p99.9 / max [µs] | final Li | load |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
         for r in rt:
             if r.get("cycles"):
                 frac = r.get("missing_fraction")
                 L.append(f"| {r['cycle_hz']} Hz{_busy(r)} | {r['cycles']} | {r.get('startup_unanswered')} | "
                          f"{r.get('steady_ticks')} | {r['missing']} ({_f(None if frac is None else 100 * frac, '{:.3f}')} %) | "
-                         f"{r['late']} | {' / '.join(_f((r.get('latency') or {}).get(k), '{:.0f}') for k in LATENCY_KEYS)} | "
+                         f"{r['late']} | {_f(r.get('tx_dropped'), '{}')} | {' / '.join(_f((r.get('latency') or {}).get(k), '{:.0f}') for k in LATENCY_KEYS)} | "
                          f"{_f(r['final_Li'], '{:.1e}')} | {_load(r)} |")
             else:
-                L.append(f"| {r['cycle_hz']} Hz | error | | | | | | | {_load(r)} |")
+                L.append(f"| {r['cycle_hz']} Hz | error | | | | | | | | {_load(r)} |")
         L.append("")
 
     L += ["## Where the time goes", ""]

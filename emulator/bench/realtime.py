@@ -22,6 +22,6 @@ def bench_realtime(a) -> None:
         emit("realtime", cycle_hz=hz, duration_s=a.realtime_s, cycles=cycles, startup_unanswered=startup,
              steady_ticks=steady, missing=fe["missing"], late=fe["late"],
              missing_fraction=fe["missing"] / steady if steady else None,
-             controller_missing=fc.get("missing"), realtime_factor=s["realtime_factor"], exit=r["exit"],
+             tx_dropped=fe.get("tx_dropped"), controller_missing=fc.get("missing"), realtime_factor=s["realtime_factor"], exit=r["exit"],
              final_Li=(s.get("final") or {}).get("Li"),
              latency={k: v for k, v in (s.get("latency") or {}).items() if k.endswith("_us") or k == "clock"})
