@@ -14,9 +14,11 @@ from pathlib import Path
 from .record import note
 
 
-def loop(overrides: dict, bus_args: list[str] = (), timeout: float = 1800, prefix: list[str] = ()) -> dict | None:
+def loop(overrides: dict, bus_args: list[str] = (), timeout: float = 1800, prefix: list[str] = (),
+         errors: list[str] | None = None) -> dict | None:
     """One hrg-run loop (``prefix``: a command it runs under, e.g. unshare); the summary and the emulator's
-    own results (lock is reported, not required: a benchmark's short runs end before the loops settle)."""
+    own results (lock is reported, not required: a benchmark's short runs end before the loops settle).
+    None if it failed, its last error lines appended to ``errors``."""
     out = Path(tempfile.mkdtemp(prefix="hrg-bench-"))
     try:
         cmd = [*prefix, sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(out), *bus_args]
@@ -29,7 +31,10 @@ def loop(overrides: dict, bus_args: list[str] = (), timeout: float = 1800, prefi
             s = json.loads((out / "summary.json").read_text())
             e = json.loads((out / "emulator.json").read_text())
         except (OSError, ValueError):
-            note(f"loop failed (exit {p.returncode}): {p.stderr.strip().splitlines()[-1:]}")
+            lines = [ln for ln in p.stderr.strip().splitlines() if ": error: " in ln] or p.stderr.strip().splitlines()[-1:]
+            note(f"loop failed (exit {p.returncode}): {lines}")
+            if errors is not None:
+                errors.append(f"exit {p.returncode}: " + "; ".join(lines))
             return None
         return {"summary": s, "emulator": e, "exit": p.returncode, "process_wall_s": wall}
     finally:
@@ -47,6 +52,7 @@ def frames_lost(s: dict) -> int | None:
 
 
 def figures(r: dict) -> dict:
+    """A loop's figures: cycles, wall times, per cycle [us], real-time factors, frames lost, re-sends."""
     s, e = r["summary"], r["emulator"]
     cycles = s["cycles"] or 0
     return {"cycles": cycles, "sim_s": s["sim_s"], "harness_wall_s": s["wall_s"], "emulator_wall_s": e["wall_s"],

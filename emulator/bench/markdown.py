@@ -99,7 +99,11 @@ def markdown(a, elapsed_s: float) -> str:
         else:
             goal(text, str(r.get("reason") or r.get("status")), r, "not measured")
     pp = rows("paper_observer")
-    if pp and pp[0].get("realtime_factor"):
+    if pp and pp[0].get("status") == "error":
+        r = pp[0]
+        goal(f"paper observer scenario (120 s, 2 kHz) ≥ {GOALS['paper_realtime']:g}x real time, two processes",
+             f"the run failed: {r.get('error')}", r, "not measured")
+    elif pp and pp[0].get("realtime_factor"):
         r = pp[0]
         goal(f"paper observer scenario (120 s, 2 kHz) ≥ {GOALS['paper_realtime']:g}x real time, two processes",
              f"{_f(r['harness_wall_s'])} s wall for {r['scenario']['run.duration_s']:g} s = "

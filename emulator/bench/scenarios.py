@@ -21,11 +21,11 @@ def bench_default(a) -> None:
                        or subprocess.run([*prefix, "true"], capture_output=True).returncode != 0):
             emit("default_loop", where=label, status="skipped", reason="no unprivileged network namespaces here")
             continue
-        walls = []
+        walls, errors = [], []
         for _ in range(a.repeat_default):
-            r = loop({"run.duration_s": a.default_s}, prefix=prefix)
+            r = loop({"run.duration_s": a.default_s}, prefix=prefix, errors=errors)
             if r is None:
-                emit("default_loop", where=label, status="error")
+                emit("default_loop", where=label, status="error", error=errors[-1] if errors else None)
                 break
             walls.append((r["summary"]["wall_s"], {**figures(r), "locked": r["summary"]["lock"]["locked"]},
                           r["exit"]))
@@ -43,9 +43,10 @@ def bench_default(a) -> None:
 
 def bench_paper(a) -> None:
     flat = dict(PAPER_OBSERVER, **{"run.duration_s": a.paper_s})
-    r = loop(flat)
+    errors: list[str] = []
+    r = loop(flat, errors=errors)
     if r is None:
-        emit("paper_observer", status="error")
+        emit("paper_observer", scenario=flat, status="error", error=errors[-1] if errors else None)
         return
     f = figures(r)
     emit("paper_observer", scenario=flat, per_cycle_us=f["per_cycle_us"], realtime_factor=f["realtime_factor"],
