@@ -14,9 +14,14 @@ def bench_lockstep(a) -> None:
     """Lock-step loops and bare RTTs, interleaved: RTT(localbus), RTT(udp_multicast), loop (localbus), ...
     repeated; then one udp_multicast loop and the variants."""
     rtts: dict[str, list[dict]] = {"localbus": [], "udp_multicast": []}
+    floors: dict[bool, list[dict]] = {True: [], False: []}  # raw AF_UNIX datagrams, polling / sleeping
     loops, paired = [], []  # paired: each localbus loop / the localbus round trip measured just before it
     for _ in range(a.repeat_loop):
         local = None
+        for poll in floors:
+            r = transport.floor_rtt(a.rtt_count, poll)
+            if r:
+                floors[poll].append(r)
         for interface in rtts:
             r = transport.rtt(a.rtt_count, interface)
             if r:
@@ -34,8 +39,22 @@ def bench_lockstep(a) -> None:
                  median_us=med([x["median_us"] for x in runs]), p10_us=med([x["p10_us"] for x in runs]),
                  p90_us=med([x["p90_us"] for x in runs]), p99_us=med([x["p99_us"] for x in runs]),
                  runs=[round(x["median_us"], 1) for x in runs], count=a.rtt_count, repeats=len(runs),
+                 switches_per_rtt=_switches(runs),
                  what=what[interface], goal_us=GOALS["rtt_us"],
                  meets_goal=med([x["median_us"] for x in runs]) <= GOALS["rtt_us"] if interface == "localbus" else None)
+    for poll, runs in floors.items():
+        if runs:
+            emit("transport_floor", poll=poll, ping_bytes=20, pong_bytes=24,
+                 median_us=med([x["median_us"] for x in runs]), p10_us=med([x["p10_us"] for x in runs]),
+                 p90_us=med([x["p90_us"] for x in runs]), p99_us=med([x["p99_us"] for x in runs]),
+                 runs=[round(x["median_us"], 1) for x in runs], count=a.rtt_count, repeats=len(runs),
+                 switches_per_rtt=_switches(runs),
+                 what="raw AF_UNIX datagrams between two Python processes, no python-can: "
+                      + ("each side polls (sched_yield between tries)" if poll else "each side sleeps in recv"))
+    emit("transport_parts", interface="localbus", **transport.parts(a.rtt_count // 10, a.repeat_micro),
+         what="per call, one process, warm, nobody waiting: localbus send / recv of a 20-byte frame, its "
+              "datagram's pack / unpack (the latter builds the Message), a python-can Message alone, raw "
+              "AF_UNIX send + recv")
     rtt_of = {k: med([x["median_us"] for x in v]) if v else None for k, v in rtts.items()}
 
     def lockstep_row(f: dict, interface: str, config: str, what_: str, repeats: int = 1, runs=None, **extra) -> None:
@@ -62,6 +81,11 @@ def bench_lockstep(a) -> None:
         r = loop({"run.duration_s": a.lockstep_s, **sets}, args)
         if r:
             lockstep_row(figures(r), interface, config, what_)
+
+
+def _switches(runs: list[dict]) -> dict:
+    """Medians over ``runs`` of both processes' context switches per round trip (voluntary: slept)."""
+    return {k: med([x[f"{k}_switches_per_rtt"] for x in runs]) for k in ("voluntary", "involuntary")}
 
 
 def bench_parallel(a) -> None:

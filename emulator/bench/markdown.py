@@ -3,7 +3,7 @@ then every path's table, and where the time goes."""
 
 from __future__ import annotations
 
-from .goals import GOALS
+from .goals import CYCLE_HZ, GOALS
 from .record import BUSY_SHARE, rows
 
 LATENCY_KEYS = ("p50_us", "p99_us", "p99.9_us", "max_us")
@@ -22,6 +22,12 @@ def _busy(r: dict) -> str:
 def _load(r: dict) -> str:
     """The 1-minute load average a row was measured at (rows of runs before it was recorded: "–")."""
     return _f(r.get("loadavg_1min"), "{:.2f}")
+
+
+def _sw(r: dict) -> str:
+    """A round trip row's context switches per round trip, slept / preempted."""
+    sw = r.get("switches_per_rtt") or {}
+    return f"{_f(sw.get('voluntary'), '{:.2f}')} / {_f(sw.get('involuntary'), '{:.2f}')}"
 
 
 def _met(ok) -> str:
@@ -158,11 +164,21 @@ def markdown(a, elapsed_s: float) -> str:
                  f"{_f(r['rtt_us'])} | {_f(r['ratio_to_rtt'], '{:.2f}')} | {_load(r)} |")
     L.append("")
     L += ["Bare transport round trip (20-byte frame out, 24-byte frame back, two processes):", "",
-          "| bus | median [µs] | p10 | p90 | p99 | runs (medians) | load |", "|---|---|---|---|---|---|---|"]
+          "| bus | median [µs] | p10 | p90 | p99 | runs (medians) | context switches per round trip, slept / preempted "
+          "| load |", "|---|---|---|---|---|---|---|---|"]
     for r in rows("transport_rtt"):
         L.append(f"| {r['interface']}: {r['what']}{_busy(r)} | {_f(r['median_us'])} | {_f(r['p10_us'])} | "
-                 f"{_f(r['p90_us'])} | {_f(r.get('p99_us'))} | {r['runs']} | {_load(r)} |")
+                 f"{_f(r['p90_us'])} | {_f(r.get('p99_us'))} | {r['runs']} | {_sw(r)} | {_load(r)} |")
+    for r in rows("transport_floor"):
+        L.append(f"| floor: {r['what']}{_busy(r)} | {_f(r['median_us'])} | {_f(r['p10_us'])} | {_f(r['p90_us'])} | "
+                 f"{_f(r['p99_us'])} | {r['runs']} | {_sw(r)} | {_load(r)} |")
     L.append("")
+    for r in rows("transport_parts"):
+        L += [f"Per call, in one process, warm, nobody waiting (no wake-up in these){_busy(r)}, load {_load(r)}: "
+              f"localbus `send` {r['localbus_send_us']:.2f} µs, `recv` {r['localbus_recv_us']:.2f} µs; of them the "
+              f"datagram's `wire.pack` {r['wire_pack_us']:.2f} µs and `wire.unpack` {r['wire_unpack_us']:.2f} µs "
+              f"(a python-can Message alone {r['message_us']:.2f} µs); raw AF_UNIX send + recv of the same datagram "
+              f"{r['raw_send_recv_us']:.2f} µs.", ""]
 
     L += ["## In one process", "", "| path | per cycle [µs] | x real time | load |", "|---|---|---|---|"]
     for r in rows("direct_calls"):
@@ -223,6 +239,7 @@ def markdown(a, elapsed_s: float) -> str:
                 L.append(f"| {r['cycle_hz']} Hz | error | | | | | | | | {_load(r)} |")
         L.append("")
 
+    L += gaps(m)
     L += ["## Where the time goes", ""]
     if ls and ls[0].get("rtt_us"):
         r = ls[0]
@@ -314,3 +331,75 @@ def markdown(a, elapsed_s: float) -> str:
                  "python-can's udp_multicast (rows above) is as python-can ships it.")
     L.append("")
     return "\n".join(L) + "\n"
+
+
+def gaps(m: dict) -> list[str]:
+    """Issue 11's goals not met: where the microseconds go, from this run's rows, and what would close it."""
+    L = ["## Where issue 11's microseconds go", ""]
+    tr, fl = rows("transport_rtt", interface="localbus"), {r["poll"]: r for r in rows("transport_floor")}
+    pa, cp = rows("transport_parts"), rows("cycle_profile")
+    if tr and fl.get(True) and pa:
+        r, f, x = tr[0], fl[True], pa[0]
+        lib = 2 * (x["localbus_send_us"] + x["localbus_recv_us"])
+        raw = 2 * x["raw_send_recv_us"]
+        rest = r["median_us"] - f["median_us"] - (lib - raw)
+        sleeping = f" ({fl[False]['median_us']:.1f} µs sleeping in recv)" if fl.get(False) else ""
+        L.append(f"**Round trip** ({'met' if r['meets_goal'] else 'not met'}: {r['median_us']:.1f} µs against "
+                 f"{GOALS['rtt_us']:g}).  The same round trip over raw AF_UNIX datagrams between two Python "
+                 f"processes, polling as localbus does, takes {f['median_us']:.1f} µs{sleeping}: that is the floor "
+                 f"on this host (four syscalls, the peer noticing the datagram).  Per round trip localbus and "
+                 f"python-can run two sends and two receives, {lib:.1f} µs of Python measured warm in one process "
+                 f"against {raw:.1f} µs for the raw syscalls: {lib - raw:.1f} µs over the floor (the datagram's "
+                 f"pack, its unpack into a python-can Message, the member and poll checks).  Floor + that = "
+                 f"{f['median_us'] + lib - raw:.1f} µs; the remaining {rest:.1f} µs are not attributed to code (the "
+                 "polling loop's sched_yield and readiness checks between tries, cache and scheduling effects of two "
+                 "processes).  What would close it: at most "
+                 f"{max(GOALS['rtt_us'] - f['median_us'], 0) / 4:.1f} µs of work per send and per receive, i.e. a "
+                 "receive that builds the Message without python-can's per-field `__init__`, no per-frame "
+                 "membership check on send, and a poll that tries `recv` itself (no separate readiness call); "
+                 "in Python the floor leaves little room, a compiled fast path would have it.")
+        L.append("")
+    ls = rows("lockstep", interface="localbus", config="pi")
+    if ls and ls[0].get("rtt_us") and cp and cp[0].get("consistent"):
+        r, c = ls[0], cp[0]
+        med_ = {k[:-3]: v["p50"] for k, v in c.items() if k.endswith("_us") and isinstance(v, dict)}
+        budget = (GOALS["lockstep_ratio"] - 1.0) * r["rtt_us"]
+        replies = med_["controller_reply"] + med_["emulator_reply"]
+        emu = rows("plant_step", what="GyroEmulator.sense + advance (electronics + plant)")
+        ctl = rows("controller_step", config="pi")
+        cores = (emu[0]["per_cycle_us"] + ctl[0]["per_cycle_us"]) if emu and ctl else None
+        cpu = c.get("per_cycle") or {}
+        cpu_text = "; ".join(f"{n} {v['user_cpu_us'] + v['system_cpu_us']:.1f} µs CPU per cycle, "
+                             f"{v['voluntary_switches']:.2f} sleeps and {v['involuntary_switches']:.2f} preemptions"
+                             for n, v in cpu.items())
+        L.append(f"**Lock-step ratio** ({'met' if r['meets_goal'] else 'not met'}: {r['ratio_to_rtt']:.2f}x).  "
+                 f"≤ {GOALS['lockstep_ratio']}x a round trip of {r['rtt_us']:.1f} µs leaves {budget:.1f} µs per cycle "
+                 f"for both nodes' replies together; their medians are {replies:.1f} µs (controller "
+                 f"{med_['controller_reply']:.1f}, emulator {med_['emulator_reply']:.1f}), the two hops "
+                 f"{med_['hop_emulator_to_controller'] + med_['hop_controller_to_emulator']:.1f} µs, the cycle "
+                 f"{med_['cycle']:.1f} µs median and {c['mean_cycle_us']:.1f} µs mean (instrumented run)."
+                 + (f"  The cores alone, warm, take {cores:.1f} µs (plant + electronics, PI step: Cores below), "
+                    f"{'more' if cores > budget else 'less'} than the whole budget." if cores is not None else "")
+                 + (f"  Counters: {cpu_text}." if cpu_text else "")
+                 + "  The cProfile tables below name the rest (codec, E2E, Port, python-can Message, localbus "
+                 "send and receive).  What would close it: the replies within the budget, i.e. compiled cores "
+                 "(numba or C) and a node path that builds no python-can Message per frame; the ratio is "
+                 "hardest on the fastest bus (against python-can's udp_multicast round trip the same cycle "
+                 "is a smaller multiple).")
+        L.append("")
+    dl = [x for x in rows("default_loop", where="host") if x.get("harness_wall_s")]
+    if dl and dl[0].get("per_cycle_us"):
+        r = dl[0]
+        cycles = round(r["sim_s"] * CYCLE_HZ)
+        startup = r["harness_wall_s"] - cycles * r["per_cycle_us"] * 1e-6
+        allowed = r["sim_s"] / GOALS["default_realtime"]
+        per = (allowed - startup) / cycles * 1e6
+        L.append(f"**Default loop** ({'met' if r['meets_goal'] else 'not met'}: {r['harness_realtime_factor']:.2f}x).  "
+                 f"{r['harness_wall_s']:.1f} s wall = start-up and shut-down {startup:.1f} s (two Python processes "
+                 f"importing numpy, scipy, python-can, cantools; the DBC; results, traces, plot) + {cycles} cycles "
+                 f"x {r['per_cycle_us']:.1f} µs.  {GOALS['default_realtime']:g}x is {allowed:.1f} s: "
+                 + (f"with this start-up, {per:.1f} µs per cycle -- the lock-step cycle above is the gap; the "
+                    f"start-up alone is {100 * startup / allowed:.0f} % of the budget." if per > 0 else
+                    "the start-up alone is more."))
+        L.append("")
+    return L
