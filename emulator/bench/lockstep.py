@@ -35,20 +35,12 @@ def bench_lockstep(a) -> None:
     what = {"localbus": "the embedded bus (can_localbus)", "udp_multicast": "python-can's UdpMulticastBus as is"}
     for interface, runs in rtts.items():
         if runs:
-            emit("transport_rtt", interface=interface, ping_bytes=20, pong_bytes=24,
-                 median_us=med([x["median_us"] for x in runs]), p10_us=med([x["p10_us"] for x in runs]),
-                 p90_us=med([x["p90_us"] for x in runs]), p99_us=med([x["p99_us"] for x in runs]),
-                 runs=[round(x["median_us"], 1) for x in runs], count=a.rtt_count, repeats=len(runs),
-                 switches_per_rtt=_switches(runs),
-                 what=what[interface], goal_us=GOALS["rtt_us"],
+            emit("transport_rtt", interface=interface, **_rtt_stats(runs, a.rtt_count), what=what[interface],
+                 goal_us=GOALS["rtt_us"],
                  meets_goal=med([x["median_us"] for x in runs]) <= GOALS["rtt_us"] if interface == "localbus" else None)
     for poll, runs in floors.items():
         if runs:
-            emit("transport_floor", poll=poll, ping_bytes=20, pong_bytes=24,
-                 median_us=med([x["median_us"] for x in runs]), p10_us=med([x["p10_us"] for x in runs]),
-                 p90_us=med([x["p90_us"] for x in runs]), p99_us=med([x["p99_us"] for x in runs]),
-                 runs=[round(x["median_us"], 1) for x in runs], count=a.rtt_count, repeats=len(runs),
-                 switches_per_rtt=_switches(runs),
+            emit("transport_floor", poll=poll, **_rtt_stats(runs, a.rtt_count),
                  what="raw AF_UNIX datagrams between two Python processes, no python-can: "
                       + ("each side polls (sched_yield between tries)" if poll else "each side sleeps in recv"))
     emit("transport_parts", interface="localbus", **transport.parts(a.rtt_count // 10, a.repeat_micro),
@@ -83,9 +75,14 @@ def bench_lockstep(a) -> None:
             lockstep_row(figures(r), interface, config, what_)
 
 
-def _switches(runs: list[dict]) -> dict:
-    """Medians over ``runs`` of both processes' context switches per round trip (voluntary: slept)."""
-    return {k: med([x[f"{k}_switches_per_rtt"] for x in runs]) for k in ("voluntary", "involuntary")}
+def _rtt_stats(runs: list[dict], count: int) -> dict:
+    """Medians over ``runs`` (the JSON lines of :mod:`.transport`) of their percentiles and of both processes'
+    context switches per round trip (voluntary: a side slept; involuntary: it was preempted)."""
+    return {"ping_bytes": 20, "pong_bytes": 24,
+            **{k: med([x[k] for x in runs]) for k in ("median_us", "p10_us", "p90_us", "p99_us")},
+            "runs": [round(x["median_us"], 1) for x in runs], "count": count, "repeats": len(runs),
+            "switches_per_rtt": {k: med([x[f"{k}_switches_per_rtt"] for x in runs])
+                                 for k in ("voluntary", "involuntary")}}
 
 
 def bench_parallel(a) -> None:

@@ -166,12 +166,9 @@ def markdown(a, elapsed_s: float) -> str:
     L += ["Bare transport round trip (20-byte frame out, 24-byte frame back, two processes):", "",
           "| bus | median [µs] | p10 | p90 | p99 | runs (medians) | context switches per round trip, slept / preempted "
           "| load |", "|---|---|---|---|---|---|---|---|"]
-    for r in rows("transport_rtt"):
-        L.append(f"| {r['interface']}: {r['what']}{_busy(r)} | {_f(r['median_us'])} | {_f(r['p10_us'])} | "
+    for r in rows("transport_rtt") + rows("transport_floor"):
+        L.append(f"| {r.get('interface', 'floor')}: {r['what']}{_busy(r)} | {_f(r['median_us'])} | {_f(r['p10_us'])} | "
                  f"{_f(r['p90_us'])} | {_f(r.get('p99_us'))} | {r['runs']} | {_sw(r)} | {_load(r)} |")
-    for r in rows("transport_floor"):
-        L.append(f"| floor: {r['what']}{_busy(r)} | {_f(r['median_us'])} | {_f(r['p10_us'])} | {_f(r['p90_us'])} | "
-                 f"{_f(r['p99_us'])} | {r['runs']} | {_sw(r)} | {_load(r)} |")
     L.append("")
     for r in rows("transport_parts"):
         L += [f"Per call, in one process, warm, nobody waiting (no wake-up in these){_busy(r)}, load {_load(r)}: "
