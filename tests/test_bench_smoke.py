@@ -202,7 +202,8 @@ def test_bench_quick_writes_json_lines_and_markdown(tmp_path):
     lines = [json.loads(ln) for ln in p.stdout.splitlines() if ln.strip()]
     names = {ln["bench"] for ln in lines}
     assert {"machine", "codec", "plant_step", "controller_step", "lockstep", "lockstep_parallel", "transport_rtt",
-            "default_loop", "inprocess_virtual", "direct_calls", "socketcan", "cycle_profile", "cycle_cprofile"} <= names, names
+            "default_loop", "inprocess_virtual", "direct_calls", "socketcan", "cycle_profile", "cycle_cprofile",
+            "transport_floor", "transport_parts", "latency"} <= names, names
     assert {ln["interface"] for ln in lines if ln["bench"] == "transport_rtt"} == {"localbus", "udp_multicast"}
     # every measured row says the load it was measured at; the cycle's parts, counters and cProfile are there
     assert all(isinstance(ln["loadavg_1min"], float) for ln in lines if ln["bench"] != "machine")

@@ -14,6 +14,7 @@ One module per measured path or concern:
 - :mod:`.cycle`      where a lock-step cycle goes: time stamps of every send and receive, the nodes' CPU
                      time and context switches per cycle, cProfile of each node
 - :mod:`.realtime`   deadline misses and answer latency in real time at 1, 2, 4 kHz
+- :mod:`.latency`    ``hrg-run latency`` of the reference controller (1, 2, 4 kHz, repeated runs)
 - :mod:`.markdown`   BENCHMARKS.md from the rows
 - :mod:`.steps`      the measurements in order, their sizes (default, ``--long``, ``--smoke``), a whole run
 

@@ -236,6 +236,7 @@ def markdown(a, elapsed_s: float) -> str:
                 L.append(f"| {r['cycle_hz']} Hz | error | | | | | | | | {_load(r)} |")
         L.append("")
 
+    L += latency()
     L += gaps(m)
     L += ["## Where the time goes", ""]
     if ls and ls[0].get("rtt_us"):
@@ -399,4 +400,33 @@ def gaps(m: dict) -> list[str]:
                     f"start-up alone is {100 * startup / allowed:.0f} % of the budget." if per > 0 else
                     "the start-up alone is more."))
         L.append("")
+    return L
+
+
+def latency() -> list[str]:
+    """The ``hrg-run latency`` rows, and the latency budget measured apart (``hrg-run latency --budget``)."""
+    lat = [r for r in rows("latency") if r.get("cycle_hz")]
+    L = []
+    if lat:
+        r0 = lat[0]
+        L += [f"## Loop latency (`hrg-run latency --repeat {r0['repeats']}`, bus {r0['bus']})", "",
+              f"The reference controller in real time, {r0['duration_s']:g} s per rate, {r0['repeats']} runs per "
+              f"rate interleaved; percentiles: the median over the runs; deadline misses and the bare round trip "
+              f"(measured before each run, same bus) pooled.  Clock: {r0['clock']}.", "",
+              "| cycle rate | latency p50 | p90 | p99 | p99.9 | max [µs] | deadline misses | runs' p50 [µs] | "
+              "bare round trip p50 / p99 [µs] | load |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in lat:
+            q = r["median_of_runs"]
+            share = 100 * r["deadline_misses"] / r["deadline_cycles"] if r["deadline_cycles"] else None
+            L.append(f"| {r['cycle_hz']:g} Hz{_busy(r)} | "
+                     + " | ".join(_f(q.get(k), "{:.0f}") for k in ("p50_us", "p90_us", "p99_us", "p99.9_us", "max_us"))
+                     + f" | {r['deadline_misses']} of {r['deadline_cycles']} ({_f(share, '{:.2f}')} %) | "
+                     f"{[round(x) for x in r['runs_p50_us'] if x is not None]} | {_f(r['rtt'].get('p50_us'), '{:.0f}')} / "
+                     f"{_f(r['rtt'].get('p99_us'), '{:.0f}')} | {_load(r)} |")
+        L.append("")
+    L += ["Latency budget (`hrg-run latency --budget`, lock-step, deterministic; measured apart on 2026-12-14, "
+          "udp_multicast, not re-measured by scripts/bench): the PLL loses lock from an added command delay of "
+          "2 cycles at 1 kHz, 3 at 2 kHz, 7 at 4 kHz (theory: 2, 3, 6); real time at 1 kHz from 1 (theory 1; "
+          "from a sweep at load ~1.5, 0.7-0.9 % misses).  Real time at 2 and 4 kHz: every run of three sweeps "
+          "had more than 1 % deadline misses on the shared host, so no point counted.", ""]
     return L

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from . import cores, inprocess, lockstep, realtime, record, scenarios
+from .latency import bench_latency
 from .cycle import bench_cycle
 from .machine import ROOT, machine
 from .markdown import markdown
@@ -18,7 +19,7 @@ STEPS = (("codec", cores.bench_codec), ("plant", cores.bench_plant), ("controlle
          ("direct", inprocess.bench_direct), ("nodes", inprocess.bench_nodes),
          ("inprocess", inprocess.bench_inprocess), ("lockstep", lockstep.bench_lockstep), ("cycle", bench_cycle),
          ("parallel", lockstep.bench_parallel), ("default", scenarios.bench_default),
-         ("paper", scenarios.bench_paper), ("realtime", realtime.bench_realtime),
+         ("paper", scenarios.bench_paper), ("realtime", realtime.bench_realtime), ("latency", bench_latency),
          ("socketcan", lockstep.bench_socketcan))
 NAMES = tuple(name for name, _ in STEPS)
 DEFAULT_MARKDOWN = ROOT / "BENCHMARKS.md"
@@ -34,12 +35,14 @@ def sizes(a) -> None:
     a.repeat_micro, a.n_codec, a.n_plant, a.n_controller = 7, 20000, 20000, 4000
     a.repeat_loop, a.direct_s, a.inprocess_s, a.rtt_count = 5, 10.0, 5.0, 20000
     a.lockstep_s, a.paper_s, a.realtime_s, a.default_s, a.repeat_default = 20.0, 120.0, 60.0, 120.0, 5
+    a.latency_s = 20.0
     if a.long:
         a.repeat_loop, a.lockstep_s = 7, 30.0
     if a.smoke:
         a.repeat_micro, a.n_codec, a.n_plant, a.n_controller = 2, 500, 500, 200
         a.repeat_loop, a.direct_s, a.inprocess_s, a.rtt_count = 1, 0.2, 0.2, 300
         a.lockstep_s, a.paper_s, a.realtime_s, a.default_s, a.repeat_default = 0.5, 0.5, 0.5, 0.5, 1
+        a.latency_s = 0.5
 
 
 def measure(a) -> int:
