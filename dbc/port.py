@@ -11,8 +11,9 @@ by kind (:data:`RX_KINDS`) and ignored -- never raised:
 - ``wrong_length``: a contract id with a data length other than the DBC's;
 - ``foreign_own_id``: a frame on an id this node sends, that this node did not send (another node
   transmitting on it).  On a bus that loops a node's frames back to it (python-can's udp_multicast,
-  or ``receive_own_messages``), frames byte for byte one of the node's last :data:`ECHO_MEMORY` frames on
-  that id are taken for its own echoes (``echo``, see below) -- there, a replay of one of them is too.
+  or ``receive_own_messages``), a frame byte for byte one of the node's last :data:`ECHO_MEMORY` frames
+  sent on that id whose echo has not come back yet is taken for that echo (``echo``, see below): each frame
+  sent is taken back once, so a replay of it after its echo is foreign.
 
 What a returned frame says is then for the node to judge (E2E check, counters: :mod:`hrg_wire.contract`).
 
@@ -52,7 +53,10 @@ from .contract import Codec, Contract
 
 RX_KINDS = ("undecodable", "error_frame", "remote_frame", "unknown_id", "wrong_format", "wrong_length",
             "foreign_own_id")
-ECHO_MEMORY = 64       # frames sent remembered to tell the node's own echoes from foreign frames on its ids
+# Frames sent remembered to tell the node's own echoes from foreign frames on its ids: 2 s of a 2 kHz node's
+# frames, so that a node that falls behind in reading (a loaded host) still knows its echoes (at 64, a real-time
+# udp_multicast run at load 3.8 counted 138 of its own echoes as foreign).
+ECHO_MEMORY = 4096
 RX_SAMPLES = 20        # rejected receptions described in the results, the first ones of a run
 LOG_HORIZON_S = 0.2    # frames are held this long before they are logged, to be logged in time order
 LOG_BATCH = 256        # ... and handed to the logger in batches of about this many
@@ -83,7 +87,7 @@ class Port:
         self.rx = dict.fromkeys(RX_KINDS, 0)
         self.rx_samples: list[dict] = []  # the first rejected receptions, described
         # (id, payload) of frames sent, where the bus loops them back (echo detection); else None
-        self._recent = deque(maxlen=ECHO_MEMORY) if _loops_back(bus) else None
+        self._echoes = Echoes(ECHO_MEMORY) if _loops_back(bus) else None
         self._unlogged: list[can.Message] = []  # sent and received, not yet handed to the logger
         if logger is not None:
             _flush_before_stop(logger, self)
@@ -104,8 +108,8 @@ class Port:
                 self.tx_dropped += 1
                 return
         self.sent += 1
-        if self._recent is not None:
-            self._recent.append((msg.arbitration_id, bytes(msg.data)))
+        if self._echoes is not None:
+            self._echoes.add((msg.arbitration_id, bytes(msg.data)))
         if self.logger is not None:
             self._unlogged.append(copy.copy(msg))  # the node may send the same object again (re-send)
             if len(self._unlogged) >= LOG_BATCH:
@@ -144,8 +148,8 @@ class Port:
                     if self.logger is not None:
                         self._unlogged.append(msg)
                     return codec, msg
-            if self._recent is not None and key in self.own and not msg.is_error_frame \
-                    and (key[0], bytes(msg.data)) in self._recent:
+            if self._echoes is not None and key in self.own and not msg.is_error_frame \
+                    and self._echoes.take((key[0], bytes(msg.data))):
                 self.echo += 1
                 continue
             self.received += 1
@@ -190,6 +194,35 @@ class Port:
     def counts(self) -> dict[str, int]:
         return {"sent": self.sent, "tx_dropped": self.tx_dropped, "received": self.received, "echo": self.echo,
                 **self.rx}
+
+
+class Echoes:
+    """The last ``size`` frames sent, (id, payload), whose echo has not come back yet (a multiset)."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self._order: deque[tuple[int, bytes]] = deque()
+        self._pending: dict[tuple[int, bytes], int] = {}
+
+    def add(self, key: tuple[int, bytes]) -> None:
+        if len(self._order) == self.size:
+            self._forget(self._order.popleft())
+        self._order.append(key)
+        self._pending[key] = self._pending.get(key, 0) + 1
+
+    def take(self, key: tuple[int, bytes]) -> bool:
+        """Whether ``key`` is the echo of a frame sent (then it is taken: each frame comes back once)."""
+        if key not in self._pending:
+            return False
+        self._forget(key)
+        return True
+
+    def _forget(self, key: tuple[int, bytes]) -> None:
+        n = self._pending.get(key, 0)
+        if n > 1:
+            self._pending[key] = n - 1
+        elif n:
+            del self._pending[key]
 
 
 def _stamp(msg: can.Message) -> float:

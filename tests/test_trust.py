@@ -561,3 +561,29 @@ def test_results_are_strict_json(tmp_path):
         assert data
     s = json.loads((out / "summary.json").read_text())
     assert s["config"]["scenario"]["controller.theta_hold_until_s"] == "inf"
+
+
+def test_own_echoes_are_known_after_a_backlog_and_taken_back_once():
+    """On a bus that loops a node's frames back to it (here python-can's virtual bus with
+    receive_own_messages, as udp_multicast always does): 300 frames sent before the node reads any (a node
+    behind on a loaded host) are all its own echoes, the same frame sent twice comes back twice, and a third
+    node replaying one of them after its echo is foreign."""
+    from hrg_wire.port import Port
+    c = Contract.load()
+    channel = f"trust-echo-{os.getpid()}"
+    a = can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
+    b = can.Bus(interface="virtual", channel=channel)
+    try:
+        port = Port(a, c, (c.pickoff,), (c.forcer,))
+        frames = [c.pickoff.encode({"Counter": k, "Cx": 0.1, "Sx": 0.0, "Cy": 0.0, "Sy": 0.0}) for k in range(300)]
+        for m in frames:
+            port.send(m)
+        port.send(frames[-1])                 # a lock-step re-send: byte for byte the last frame
+        assert port.recv(0.2) is None         # every frame read back is an echo, none usable
+        assert port.counts()["echo"] == 301 and port.counts()["foreign_own_id"] == 0
+        b.send(frames[-1])                    # a replay of a frame whose echoes came back
+        assert port.recv(0.2) is None
+        assert port.counts()["echo"] == 301 and port.counts()["foreign_own_id"] == 1
+    finally:
+        a.shutdown()
+        b.shutdown()
