@@ -88,8 +88,8 @@ CONTROLLER_SCHEMA: Schema = {
                                           "quadrature loop's time constants are 1.1 s and 2.3 s)", **_TAU),
     "controller.compensation": Key("str", "off", "", "drift compensation (eq. 19, or exact)",
                                    choices=COMPENSATIONS),
-    "controller.allow_no_excitation": Key("bool", False, "", "run the omega observer with Q_cmd <= 0 "
-                                          "(violates eq. 14; the paper's Fig. 6)"),
+    "controller.allow_no_excitation": Key("bool", False, "", "run the omega observer with Q_cmd <= 0, and "
+                                          "while the measured Q <= 0 (violates eq. 14; the paper's Fig. 6)"),
     "controller.compensation_from_s": Key("float", 0.0, "s", "compensation on from this time"),
     "controller.estimates.omega_c": Key("float", 0.0, "rad/s", "initial estimate of omega_c", **_EST),
     "controller.estimates.omega_s": Key("float", 0.0, "rad/s", "initial estimate of omega_s", **_EST),
@@ -151,6 +151,7 @@ def controller_params(cfg: dict[str, Any]) -> ControllerParams:
         estimator=cfg["controller.estimator"],
         observer_gains=ObserverGains(*(cfg[f"controller.gains.K{i}"] for i in (1, 2, 3, 4))),
         omega_window=cfg["controller.omega_observer_s"], tau_window=cfg["controller.tau_observer_s"],
+        allow_no_excitation=cfg["controller.allow_no_excitation"],
         improved_window=cfg["controller.improved_window_s"],
         forgetting_s=cfg["controller.forgetting_s"], excitation_Q=cfg["controller.excitation_Q"],
         excitation_period_s=cfg["controller.excitation_period_s"], compensation=cfg["controller.compensation"],

@@ -82,6 +82,7 @@ class ControllerParams:
     estimator: str = "off"
     observer_gains: ObserverGains = ObserverGains()
     omega_window: tuple[float, float] = (10.0, 50.0)
+    allow_no_excitation: bool = False  # paper: run the omega observer while Q <= 0 too (violates eq. 14)
     tau_window: tuple[float, float] = (50.0, 120.0)
     improved_window: tuple[float, float] = (10.0, 120.0)
     forgetting_s: float = 20.0
@@ -191,8 +192,13 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
             nu_a, nu_b = TWO_PI * before.nco_hz, TWO_PI * last.nco_hz
             if p.estimator == "paper":
                 w = (0.5 * (w_a[0] + w_b[0]), 0.5 * (w_a[1] + w_b[1]))
+                # eq. 14: the omega observer's error dynamics e' = -Q diag(K3, K4) e (eq. 13) converge only
+                # while Q > 0: it holds its estimate otherwise (a cold start's transient has Q < 0 for seconds:
+                # run on, the error grew as exp(K3 |Q| t) to NaN 3 s after the window opened), unless asked
+                # to run without excitation (Fig. 6)
+                omega_on = _within(k - 1, p.omega_cycles) and (p.allow_no_excitation or s.prev.Q + cur.Q > 0.0)
                 p_hat = observer.paper_step(p.model, p.observer_gains, p_hat, s.prev, cur, w, 0.5 * (nu_a + nu_b),
-                                            dt, _within(k - 1, p.omega_cycles), _within(k - 1, p.tau_cycles))
+                                            dt, omega_on, _within(k - 1, p.tau_cycles))
             elif p.estimator == "improved" and _within(k - 1, p.improved_cycles):
                 joint = observer.joint_step(p.model, joint or LeastSquares.empty(), np.array(s.prev.z),
                                             np.array(cur.z), np.array(w_a), np.array(w_b), nu_a, nu_b, dt,

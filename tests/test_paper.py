@@ -191,3 +191,14 @@ def test_improved_estimates_over_the_bus_two_processes(tmp_path):
     truth = dict(omega_c=TRUTH.omega_c, omega_s=TRUTH.omega_s, tau_c=TRUTH.tau_c, tau_s=TRUTH.tau_s)
     for k in truth:
         assert abs(est[k] - truth[k]) < 0.01 * abs(truth[k]), (k, est[k], truth[k])
+
+
+def test_omega_observer_holds_while_the_cold_start_leaves_q_negative():
+    """Default cold start with the paper's observers: when the omega window opens (10 s) the quadrature loop
+    still has Q < 0 (-0.009), where eq. 13's error dynamics diverge (they reached NaN at 12.7 s); the
+    observer holds its estimate until Q > 0 (eq. 14), then moves, and every estimate stays finite."""
+    c, e, _ = run_direct({"controller.estimator": "paper", "run.duration_s": 20.0})
+    assert all(np.isfinite(c[k]).all() for k in ("omega_c", "omega_s", "tau_c", "tau_s"))
+    negative = (c["t"] >= 10.0) & (e["Q"] < -1e-3)
+    assert negative.sum() > 10 and (c["omega_c"][negative] == 0.0).all()
+    assert abs(c["omega_c"][-1]) > 0.0
