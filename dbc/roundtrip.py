@@ -40,9 +40,8 @@ def open_bus(cfg: dict[str, Any]) -> can.BusABC:
     """The bus of ``cfg``, as the nodes open it (with :func:`hrg_wire.bus.node_defaults`)."""
     try:
         return open_bus_config(node_defaults(cfg))
-    except BusError as exc:
-        text = str(exc).split(": ", 1)[-1]
-        raise PingError(f"cannot open the {cfg.get('interface')} bus {cfg.get('channel')}: {text}") from None
+    except BusError as exc:  # hrg_wire.bus's one line, which names the bus as the nodes say it
+        raise PingError(str(exc)) from None
 
 
 def frame(arb_id: int, size: int) -> can.Message:
