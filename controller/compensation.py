@@ -33,12 +33,12 @@ from .model import ModelParams
 MIN_LEVERAGE = 0.05  # |cos dphi| (paper), or each direct lever relative to its dphi = 0 value (improved)
 
 
-def fl_paper(m: ModelParams, E: float, Q: float, theta: float, dphi: float, p) -> float | None:
-    """eq. 19; None where a cos(dphi) is too small to divide by."""
+def fl_paper(m: ModelParams, E: float, Q: float, theta: float, dphi: float, p) -> float:
+    """eq. 19; NaN where a cos(dphi) is too small to divide by (a float either way: numba compiles it)."""
     a = 0.5 * (math.sqrt(max(E + Q, 0.0)) + math.sqrt(max(E - Q, 0.0)))
     lever = a * math.cos(dphi)
     if not abs(lever) > MIN_LEVERAGE * a or a <= 0.0:
-        return None
+        return math.nan
     wc, ws, tc, ts = p[0], p[1], p[2], p[3]
     s2, c2 = math.sin(2 * theta), math.cos(2 * theta)
     return m.omega / lever * (E * (tc * s2 - ts * c2) + Q * (wc * c2 + ws * s2))
@@ -61,8 +61,9 @@ def linearising_forces(m: ModelParams, z, E: float, Q: float, theta: float, est,
         return e, q, th
 
     r0 = rates(0.0, 0.0, 0.0)
-    cols = [rates(1.0, 0.0, 0.0), rates(0.0, 1.0, 0.0), rates(0.0, 0.0, 1.0)]
-    J = [[cols[j][i] - r0[i] for j in range(3)] for i in range(3)]
+    c0, c1, c2 = rates(1.0, 0.0, 0.0), rates(0.0, 1.0, 0.0), rates(0.0, 0.0, 1.0)
+    J = ((c0[0] - r0[0], c1[0] - r0[0], c2[0] - r0[0]), (c0[1] - r0[1], c1[1] - r0[1], c2[1] - r0[1]),
+         (c0[2] - r0[2], c1[2] - r0[2], c2[2] - r0[2]))
     root = math.sqrt(max(E * E - Q * Q, 0.0))
     a = 0.5 * (math.sqrt(max(E + Q, 0.0)) + math.sqrt(max(E - Q, 0.0)))
     if root <= 0.0 or a <= 0.0:
@@ -72,22 +73,22 @@ def linearising_forces(m: ModelParams, z, E: float, Q: float, theta: float, est,
     if not (abs(J[2][2]) > MIN_LEVERAGE * nominal_theta and abs(J[0][0]) > MIN_LEVERAGE * nominal_eq
             and abs(J[1][1]) > MIN_LEVERAGE * nominal_eq):
         return None
-    rhs = [J[0][0] * f_as_pi - r0[0], J[1][1] * f_qc_pi - r0[1], -r0[2]]
+    rhs = (J[0][0] * f_as_pi - r0[0], J[1][1] * f_qc_pi - r0[1], -r0[2])
     return _solve3(J, rhs)
 
 
-def _solve3(A: list[list[float]], b: list[float]) -> tuple[float, float, float] | None:
-    """Cramer's rule for a 3x3 system (None if singular)."""
-    def det(M):
-        return (M[0][0] * (M[1][1] * M[2][2] - M[1][2] * M[2][1]) - M[0][1] * (M[1][0] * M[2][2] - M[1][2] * M[2][0])
-                + M[0][2] * (M[1][0] * M[2][1] - M[1][1] * M[2][0]))
-    d = det(A)
+def _det3(M) -> float:
+    return (M[0][0] * (M[1][1] * M[2][2] - M[1][2] * M[2][1]) - M[0][1] * (M[1][0] * M[2][2] - M[1][2] * M[2][0])
+            + M[0][2] * (M[1][0] * M[2][1] - M[1][1] * M[2][0]))
+
+
+def _solve3(A, b) -> tuple[float, float, float] | None:
+    """Cramer's rule for a 3x3 system A x = b (rows of A and b as tuples; None if singular)."""
+    d = _det3(A)
     if d == 0.0 or not math.isfinite(d):
         return None
-    out = []
-    for j in range(3):
-        M = [row[:] for row in A]
-        for i in range(3):
-            M[i][j] = b[i]
-        out.append(det(M) / d)
-    return out[0], out[1], out[2]
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A
+    b0, b1, b2 = b
+    return (_det3(((b0, a01, a02), (b1, a11, a12), (b2, a21, a22))) / d,
+            _det3(((a00, b0, a02), (a10, b1, a12), (a20, b2, a22))) / d,
+            _det3(((a00, a01, b0), (a10, a11, b1), (a20, a21, b2))) / d)

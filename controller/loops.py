@@ -36,7 +36,6 @@ a whole cycle ahead of the sample, in the middle of the cycle its command acts o
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -64,8 +63,7 @@ COMPENSATIONS = ("off", "paper", "improved")
 JOINT_SOLVE_EVERY = 50  # cycles between solves of the joint estimator's normal equations
 
 
-@dataclass(frozen=True)
-class ControllerParams:
+class _Fields(NamedTuple):
     dt: float                      # control cycle [s]
     E_cmd: float = 0.1             # energy command
     Q_cmd: float = 0.01            # quadrature command
@@ -91,41 +89,47 @@ class ControllerParams:
     compensation_from_s: float = 0.0
     # (omega_c, omega_s, tau_c, tau_s, d, n): [rad/s], [1/s], mean damping offset [1/s], NCO offset [rad/s]
     initial_estimates: tuple[float, ...] = (0.0,) * 6
+    # the schedule's switching points in whole cycles (sample counts), decided by ControllerParams
+    startup_cycles: int = 0
+    compensation_cycle: float = 0.0
+    hold_until_cycle: float = INF
+    omega_cycles: tuple[float, float] = (0.0, 0.0)
+    tau_cycles: tuple[float, float] = (0.0, 0.0)
+    improved_cycles: tuple[float, float] = (0.0, 0.0)
 
-    def __post_init__(self):
-        # the schedule's switching points in whole cycles (sample counts), decided once
-        start = self.cycle_at(0.0)
-        at = self.cycle_at
-        object.__setattr__(self, "startup_cycles", start)
-        object.__setattr__(self, "compensation_cycle", max(at(self.compensation_from_s), 0))
-        object.__setattr__(self, "hold_until_cycle", at(self.theta_hold_until_s))
-        # an estimator window [a, b): the cycles [j, j + 1] with a <= j dt - startup_s < b
-        for name in ("omega_window", "tau_window", "improved_window"):
-            a, b = getattr(self, name)
-            object.__setattr__(self, name.replace("window", "cycles"), (at(a), at(b)))
-        if self.estimator not in ESTIMATORS:
-            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
-        if self.compensation not in COMPENSATIONS:
-            raise ValueError(f"compensation must be one of {COMPENSATIONS}, got {self.compensation!r}")
+
+class ControllerParams(_Fields):
+    """The controller's parameters (keywords up to ``initial_estimates``) and the schedule's switching
+    points in whole cycles, decided once here.  A NamedTuple of numbers, strings and tuples of the same
+    types for every scenario: :func:`step` runs unchanged as plain Python (the node) and compiled by numba
+    (the campaign kernel, ``hrg_emulator.vector``)."""
+
+    __slots__ = ()
+
+    def __new__(cls, *args, **kwargs):
+        p = _Fields.__new__(cls, *args, **kwargs)
+        if p.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {p.estimator!r}")
+        if p.compensation not in COMPENSATIONS:
+            raise ValueError(f"compensation must be one of {COMPENSATIONS}, got {p.compensation!r}")
+        at = p.cycle_at
+
+        def cycles(window):  # an estimator window [a, b): the cycles [j, j + 1] with a <= j dt - startup_s < b
+            return float(at(window[0])), float(at(window[1]))
+
+        def floats(xs):
+            return tuple(float(x) for x in xs)
+
+        return p._replace(
+            omega_window=floats(p.omega_window), tau_window=floats(p.tau_window),
+            improved_window=floats(p.improved_window), initial_estimates=floats(p.initial_estimates),
+            startup_cycles=int(at(0.0)), compensation_cycle=float(max(at(p.compensation_from_s), 0)),
+            hold_until_cycle=float(at(p.theta_hold_until_s)), omega_cycles=cycles(p.omega_window),
+            tau_cycles=cycles(p.tau_window), improved_cycles=cycles(p.improved_window))
 
     def cycle_at(self, t_s: float) -> float:
         """The first cycle (sample count) at or after ``t_s`` seconds after the start-up stage (+-inf kept)."""
         return schedule_cycle(self.startup_s, t_s, 1.0 / self.dt)
-
-
-class ControllerState(NamedTuple):
-    i_E: float = 0.0       # integrals of the PI loops
-    i_Q: float = 0.0
-    i_Li: float = 0.0
-    i_theta: float = 0.0
-    theta: float = 0.0     # tracked pattern angle [rad]
-    cycles: int = 0        # samples processed
-    p_hat: tuple[float, ...] | None = None  # (omega_c, omega_s, tau_c, tau_s, d, n) estimate (:mod:`.model`)
-    joint: LeastSquares | None = None                        # improved estimator's normal equations
-    prev: Sample | None = None                               # last sample (estimators, improved compensation)
-    last_out: "Output | None" = None                         # last command (unquantised)
-    fl_withheld: int = 0   # cycles where the compensation could not be computed
-    before: "Output | None" = None  # the command applied over the cycle before the last one (estimators)
 
 
 class Output(NamedTuple):
@@ -154,19 +158,45 @@ class Readout(NamedTuple):
     f_qs_fl: float  # drift compensation force (0 when off or withheld)
 
 
+NO_OUTPUT = Output(0.0, 0.0, 0.0, 0.0, 0.0)
+NO_SAMPLE = Sample((0j, 0j), 0.0, 0.0, 0.0)
+
+
+class ControllerState(NamedTuple):
+    """The state between cycles (:func:`initial_state`: a cold start).  No field is ever None -- what is not
+    there yet has its ``has_*`` flag False -- so its types stay the same from cycle to cycle (the campaign
+    kernel compiles :func:`step` for them)."""
+
+    i_E: float = 0.0       # integrals of the PI loops
+    i_Q: float = 0.0
+    i_Li: float = 0.0
+    i_theta: float = 0.0
+    theta: float = 0.0     # tracked pattern angle [rad]
+    cycles: int = 0        # samples processed
+    p_hat: tuple[float, ...] = (0.0,) * 6  # (omega_c, omega_s, tau_c, tau_s, d, n) estimate (:mod:`.model`)
+    joint: LeastSquares = LeastSquares.empty()  # improved estimator's normal equations
+    prev: Sample = NO_SAMPLE      # last sample (estimators, improved compensation), if has_prev
+    last_out: Output = NO_OUTPUT  # last command (unquantised), if has_last
+    fl_withheld: int = 0   # cycles where the compensation could not be computed
+    before: Output = NO_OUTPUT    # the command applied over the cycle before the last one, if has_before
+    has_prev: bool = False
+    has_last: bool = False
+    has_before: bool = False
+
+
+def initial_state(p: ControllerParams) -> ControllerState:
+    """A cold start: integrators at 0, the estimate at ``p.initial_estimates``."""
+    return ControllerState(p_hat=p.initial_estimates)
+
+
 def _within(j: int, window: tuple[float, float]) -> bool:
     return window[0] <= j < window[1]
-
-
-# The hot path builds its NamedTuples with tuple.__new__ (what their generated __new__ does, without the
-# Python-level call): ~0.1-0.3 us less per tuple, three tuples a cycle.
-_new = tuple.__new__
 
 
 def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: float, sy: float,
          applied: Output | None = None) -> tuple[ControllerState, Output, Readout]:
     """One control cycle on one pickoff sample; ``applied`` is the command of the last cycle as the
-    electronics received it (default: as computed)."""
+    electronics received it (None: as computed)."""
     v = conventions.slow_variables(cx, sx, cy, sy)
     E, Q, Li = v.E, v.Q, v.Li
     raw = conventions.pattern_angle(v)
@@ -174,18 +204,17 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
     dphi = conventions.phase_error(v)
     dt = p.dt
     k = s.cycles                             # this sample's cycle; the estimators look at cycle [k - 1, k]
-    p_hat = s.p_hat if s.p_hat is not None else tuple(p.initial_estimates)
+    p_hat = s.p_hat
     joint = s.joint
-    # the sample in the estimators' form: kept only for the estimators and the improved compensation
-    cur = Sample((complex(cx, sx), complex(cy, sy)), E, Q, theta) \
-        if p.estimator != "off" or p.compensation == "improved" else None
+    cur = Sample((complex(cx, sx), complex(cy, sy)), E, Q, theta)  # the sample in the estimators' form
 
     # -- estimation over the last cycle [k - 1, k] ----------------------------------------------------
-    last = applied if applied is not None else s.last_out
+    has_last = applied is not None or s.has_last
+    last = s.last_out if applied is None else applied
     if p.estimator != "off":
         # the cycle from sample k - 1 to sample k: half under the command before the last, half under the last
         before = s.before
-        if s.prev is not None and last is not None and before is not None and k > p.startup_cycles:
+        if s.has_prev and has_last and s.has_before and k > p.startup_cycles:
             w_a = (complex(before.fxc, before.fxs), complex(before.fyc, before.fys))
             w_b = (complex(last.fxc, last.fxs), complex(last.fyc, last.fys))
             nu_a, nu_b = TWO_PI * before.nco_hz, TWO_PI * last.nco_hz
@@ -194,13 +223,13 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
                 p_hat = observer.paper_step(p.model, p.observer_gains, p_hat, s.prev, cur, w, 0.5 * (nu_a + nu_b),
                                             dt, _within(k - 1, p.omega_cycles), _within(k - 1, p.tau_cycles))
             elif p.estimator == "improved" and _within(k - 1, p.improved_cycles):
-                joint = observer.joint_step(p.model, joint or LeastSquares.empty(), np.array(s.prev.z),
-                                            np.array(cur.z), np.array(w_a), np.array(w_b), nu_a, nu_b, dt,
-                                            math.exp(-dt / p.forgetting_s))
+                joint = observer.joint_step(p.model, joint, np.array(s.prev.z), np.array(cur.z), np.array(w_a),
+                                            np.array(w_b), nu_a, nu_b, dt, math.exp(-dt / p.forgetting_s))
                 if joint.samples % JOINT_SOLVE_EVERY == 0 or k == p.improved_cycles[1]:
                     est, _ = observer.joint_solve(p.model, joint)
                     if np.all(np.isfinite(est)):
-                        p_hat = tuple(float(x) for x in est)
+                        p_hat = (float(est[0]), float(est[1]), float(est[2]), float(est[3]), float(est[4]),
+                                 float(est[5]))
 
     # -- loops: the PI law of eq. 15, inlined ------------------------------------------------------------
     amp, quad = p.amplitude, p.quadrature
@@ -238,7 +267,7 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
     if p.compensation != "off" and s.cycles >= p.compensation_cycle:
         if p.compensation == "paper":
             fl = compensation.fl_paper(p.model, E, Q, theta, dphi, p_hat)
-            if fl is None:
+            if math.isnan(fl):
                 withheld += 1
             else:
                 f_fl = fl
@@ -249,17 +278,18 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
             # command of this cycle (:mod:`.model`)
             nu_cmd = TWO_PI * nco_hz
             z = cur.z
-            if s.prev is not None:
+            if s.has_prev:
                 z = (2.0 * z[0] - s.prev.z[0], 2.0 * z[1] - s.prev.z[1])
             if s.cycles == p.compensation_cycle:
                 # switching on: the PI integrators carry what the linearisation now provides; hand it over
                 # bumplessly (the same total command this cycle)
                 ff = compensation.linearising_forces(p.model, z, E, Q, theta, p_hat, nu_cmd, 0.0, 0.0)
                 if ff is not None:
-                    i_E -= 2.0 * tau_E * ff[0] / K_E
-                    i_Q += 2.0 * tau_Q * ff[1] / K_Q
-                    f_as -= ff[0]
-                    f_qc -= ff[1]
+                    ff_as, ff_qc, _ = ff
+                    i_E -= 2.0 * tau_E * ff_as / K_E
+                    i_Q += 2.0 * tau_Q * ff_qc / K_Q
+                    f_as -= ff_as
+                    f_qc -= ff_qc
             lin = compensation.linearising_forces(p.model, z, E, Q, theta, p_hat, nu_cmd, f_as, f_qc)
             if lin is None:
                 withheld += 1
@@ -268,10 +298,10 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
                 f_qs += f_fl
 
     fxc, fxs, fyc, fys = conventions.forces_xy(theta, f_as, f_qc, f_qs)
-    out = _new(Output, (fxc, fxs, fyc, fys, nco_hz))
-    state = _new(ControllerState, (i_E, i_Q, i_Li, i_theta, theta, s.cycles + 1, p_hat, joint, cur, out, withheld,
-                                   last))
+    out = Output(fxc, fxs, fyc, fys, nco_hz)
+    state = ControllerState(i_E, i_Q, i_Li, i_theta, theta, s.cycles + 1, p_hat, joint, cur, out, withheld, last,
+                            True, True, has_last)
     wc, ws, tc, ts, d, n = p_hat
-    readout = _new(Readout, (E, Q, Li, theta, dphi, -theta / p.angular_gain, wc, ws, tc, ts, p.model.inv_tau + d,
-                             n / TWO_PI, f_fl))
+    readout = Readout(E, Q, Li, theta, dphi, -theta / p.angular_gain, wc, ws, tc, ts, p.model.inv_tau + d,
+                      n / TWO_PI, f_fl)
     return state, out, readout

@@ -46,7 +46,7 @@ any common shape (a batch of gyros), with no branching on their values.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -55,8 +55,7 @@ N_COLUMNS = 9   # the coefficients (M3): the six (n as n + c), and the products 
 EST_NAMES = ("omega_c", "omega_s", "tau_c", "tau_s", "d", "n")
 
 
-@dataclass(frozen=True)
-class ModelParams:
+class ModelParams(NamedTuple):
     omega: float     # mean resonance frequency [rad/s] (nominal, known to the controller)
     inv_tau: float   # mean damping 1/tau [1/s] (nominal)
 
@@ -81,16 +80,16 @@ def known(m: ModelParams, zx, zy, wx, wy, nu) -> tuple:
     return a * zx + g * wx, a * zy + g * wy
 
 
-def _columns(m: ModelParams, zx, zy, wx, wy) -> tuple[list, list]:
-    """The nine columns of (M3), x and y rows as lists (see :func:`columns`)."""
+def column_lists(m: ModelParams, zx, zy, wx, wy) -> tuple[tuple, tuple]:
+    """The nine columns of (M3), the x and y rows as tuples (:func:`columns` stacks them)."""
     o = m.omega
     f = 1.0 / (8.0 * o * o)
     k = 0.5j * m.inv_tau / o - 0.5
     e = 0.5j / o
-    cx = [0.5j * zx + 1j * f * wx, 0.5j * zy + 1j * f * wy, k * zx + f * wx, k * zy + f * wy,
-          -zx + 2.0 * f * wx, 1j * zx - 2j * f * wx, zy, e * zx, e * zy]
-    cy = [-0.5j * zy - 1j * f * wy, 0.5j * zx + 1j * f * wx, -k * zy - f * wy, k * zx + f * wx,
-          -zy + 2.0 * f * wy, 1j * zy - 2j * f * wy, -zx, -e * zy, e * zx]
+    cx = (0.5j * zx + 1j * f * wx, 0.5j * zy + 1j * f * wy, k * zx + f * wx, k * zy + f * wy,
+          -zx + 2.0 * f * wx, 1j * zx - 2j * f * wx, zy, e * zx, e * zy)
+    cy = (-0.5j * zy - 1j * f * wy, 0.5j * zx + 1j * f * wx, -k * zy - f * wy, k * zx + f * wx,
+          -zy + 2.0 * f * wy, 1j * zy - 2j * f * wy, -zx, -e * zy, e * zx)
     return cx, cy
 
 
@@ -100,14 +99,14 @@ def columns(m: ModelParams, zx, zy, wx, wy) -> np.ndarray:
     T = tau_c Wc + tau_s Ws):  omega_j: (i/2) W_j z + i W_j w / (8 omega^2);  tau_j: -(1/2) W_j z
     + (i inv_tau / 2 omega) W_j z + W_j w / (8 omega^2);  d: -z + w / (4 omega^2);  n + c: i z
     - i w / (4 omega^2);  r: J z;  d tau_j: (i / 2 omega) W_j z."""
-    cx, cy = _columns(m, zx, zy, wx, wy)
+    cx, cy = column_lists(m, zx, zy, wx, wy)
     return np.stack((np.stack(np.broadcast_arrays(*cx), -1), np.stack(np.broadcast_arrays(*cy), -1)), -2)
 
 
 def rate(m: ModelParams, zx, zy, wx, wy, nu, est) -> tuple:
     """z' of (M2) for the estimate est = (omega_c, omega_s, tau_c, tau_s, d, n)."""
     kx, ky = known(m, zx, zy, wx, wy, nu)
-    cx, cy = _columns(m, zx, zy, wx, wy)
+    cx, cy = column_lists(m, zx, zy, wx, wy)
     for th, a, b in zip(coefficients(m, est), cx, cy):
         kx = kx + th * a
         ky = ky + th * b

@@ -31,7 +31,7 @@ from hrg_wire.contract import MODE_DONE, MODE_SAFE, Contract, FrameError
 from hrg_wire.port import Port, cycle_loop
 from hrg_wire.trace import Trace
 
-from .loops import ControllerParams, ControllerState, Output, Readout, step
+from .loops import ControllerParams, Output, Readout, initial_state, step
 
 
 @dataclass
@@ -52,7 +52,7 @@ class ControllerNode:
                  logger: can.Listener | None = None):
         self.contract = contract
         self.params = params
-        self.state = ControllerState()
+        self.state = initial_state(params)
         self.silence_timeout = cfg["run.silence_timeout_s"]
         self.startup_timeout = cfg["run.startup_timeout_s"]
         self.realtime = cfg["run.mode"] == "realtime"

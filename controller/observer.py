@@ -63,8 +63,9 @@ estimator's tau_c is 8145 % off at Q-factor 2e4 against the model's 1e5, issue 1
 terms (the frequency pull, the apparent rate r, the forcer's (W - iD)/(4 omega)) no longer bias tau_s by
 0.5 % and tau_c by 0.13 % (the carrier model).  It assumes a gyro at rest during estimation.
 
-Every function of the improved estimator is elementwise numpy: z, w of shape (..., 2), normal equations of
-shape (..., 9, 9): a batch of gyros steps as one.
+Every function here works on one gyro (z, w complex of shape (2,), normal equations (9, 9)) in the subset
+of Python and numpy that numba compiles: the node runs them as plain Python, the campaign kernel
+(``hrg_emulator.vector``) compiled.
 """
 
 from __future__ import annotations
@@ -145,14 +146,16 @@ def paper_step(m: ModelParams, g: ObserverGains, p_hat: tuple[float, ...], prev:
     if omega_on:
         a1, b1 = phi_omega(g, cur.E, cur.Q, cur.theta)
         a0, b0 = phi_omega(g, prev.E, prev.Q, prev.theta)
-        d0, d1 = (_dot(row, f) for row in Phi_omega(g, Em, Qm, thm))
+        r0, r1 = Phi_omega(g, Em, Qm, thm)
+        d0, d1 = _dot(r0, f), _dot(r1, f)
         wc, ws = wc + (a1 - a0) - h * d0, ws + (b1 - b0) - h * d1
     if tau_on:
         a1, b1 = phi_tau(g, cur.E, cur.Q, cur.theta)
         a0, b0 = phi_tau(g, prev.E, prev.Q, prev.theta)
-        d0, d1 = (_dot(row, f) for row in Phi_tau(g, Em, Qm, thm))
+        r0, r1 = Phi_tau(g, Em, Qm, thm)
+        d0, d1 = _dot(r0, f), _dot(r1, f)
         tc, ts = tc + (a1 - a0) - h * d0, ts + (b1 - b0) - h * d1
-    return (wc, ws, tc, ts, *p_hat[4:])
+    return (wc, ws, tc, ts, p_hat[4], p_hat[5])
 
 
 def _dot(a, b) -> float:
@@ -164,52 +167,70 @@ MAX_CONDITION = 1e12   # of A_66: beyond it the estimate is not defined by the d
 
 
 class LeastSquares(NamedTuple):
-    """Exponentially weighted normal equations A theta = b of (E1): A (..., 9, 9), b (..., 9)."""
+    """Exponentially weighted normal equations A theta = b of (E1): A (9, 9), b (9,)."""
 
     A: np.ndarray
     b: np.ndarray
     samples: int = 0
 
     @classmethod
-    def empty(cls, shape: tuple[int, ...] = ()) -> "LeastSquares":
-        return cls(np.zeros((*shape, model.N_COLUMNS, model.N_COLUMNS)), np.zeros((*shape, model.N_COLUMNS)), 0)
+    def empty(cls) -> "LeastSquares":
+        return cls(np.zeros((model.N_COLUMNS, model.N_COLUMNS)), np.zeros(model.N_COLUMNS), 0)
 
 
-def regression(m: ModelParams, z0: np.ndarray, z1: np.ndarray, w_a: np.ndarray, w_b: np.ndarray, nu_a, nu_b,
-               h: float) -> tuple[np.ndarray, np.ndarray]:
-    """(X, y) of (E1) from pickoff z0 to the next, z1 (complex, (..., 2)), the commands w_a then w_b ((..., 2))
-    with NCO commands nu_a, nu_b [rad/s]: X real (..., 4, 9), y real (..., 4) (rows: real x, real y,
-    imaginary x, imaginary y)."""
-    zm = 0.5 * (z0 + z1)
-    w = 0.5 * (w_a + w_b)
-    zx, zy, wx, wy = zm[..., 0], zm[..., 1], w[..., 0], w[..., 1]
+def regression(m: ModelParams, z0: np.ndarray, z1: np.ndarray, w_a: np.ndarray, w_b: np.ndarray, nu_a: float,
+               nu_b: float, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """(X, y) of (E1) from pickoff z0 to the next, z1 (complex, (2,)), the commands w_a then w_b ((2,)) with
+    NCO commands nu_a, nu_b [rad/s]: X real (4, 9), y real (4,) (rows: real x, real y, imaginary x,
+    imaginary y)."""
+    zx, zy = components(0.5 * (z0 + z1))
+    wx, wy = components(0.5 * (w_a + w_b))
     kx, ky = model.known(m, zx, zy, wx, wy, 0.5 * (nu_a + nu_b))
-    step = (w_b - w_a) / (4.0 * m.omega * m.omega * h)
-    yc = np.stack(((z1[..., 0] - z0[..., 0]) / h - kx - step[..., 0], (z1[..., 1] - z0[..., 1]) / h - ky - step[..., 1]),
-                  -1)
-    xc = model.columns(m, zx, zy, wx, wy)
-    return np.concatenate((xc.real, xc.imag), -2), np.concatenate((yc.real, yc.imag), -1)
+    dx, dy = components((z1 - z0) / h)
+    sx, sy = components((w_b - w_a) / (4.0 * m.omega * m.omega * h))
+    yx, yy = item(dx - kx - sx), item(dy - ky - sy)
+    cx, cy = model.column_lists(m, zx, zy, wx, wy)
+    X = np.empty((4, model.N_COLUMNS))
+    for j in range(model.N_COLUMNS):
+        a, b = item(cx[j]), item(cy[j])
+        X[0, j], X[1, j], X[2, j], X[3, j] = a.real, b.real, a.imag, b.imag
+    return X, np.array([yx.real, yy.real, yx.imag, yy.imag])
+
+
+def components(z: np.ndarray):
+    """The two components of a complex (2,) array as one-element arrays, and :func:`item` their value: the
+    regression computes with numpy's elementwise loops, which round complex products otherwise than its
+    scalar arithmetic, as it always has (the node's estimates stay what they were, bit for bit); compiled
+    (``hrg_emulator.vector``) both are replaced by plain scalars."""
+    return z[0:1], z[1:2]
+
+
+def item(x):
+    """The value of a one-element array (:func:`components`)."""
+    return x[0]
 
 
 def joint_step(m: ModelParams, ls: LeastSquares, z0: np.ndarray, z1: np.ndarray, w_a: np.ndarray, w_b: np.ndarray,
-               nu_a, nu_b, h: float, forget: float) -> LeastSquares:
+               nu_a: float, nu_b: float, h: float, forget: float) -> LeastSquares:
     """Accumulate one interval's equations (E1) (:func:`regression`) with forgetting factor ``forget``."""
     X, y = regression(m, z0, z1, w_a, w_b, nu_a, nu_b, h)
-    Xt = np.swapaxes(X, -1, -2)
-    return LeastSquares(forget * ls.A + Xt @ X, forget * ls.b + (Xt @ y[..., None])[..., 0], ls.samples + 1)
+    Xt = X.T
+    return LeastSquares(forget * ls.A + Xt @ X, forget * ls.b + (Xt @ y[:, None])[:, 0], ls.samples + 1)
 
 
-def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, np.ndarray]:
-    """The estimate est = (omega_c, omega_s, tau_c, tau_s, d, n) of (E2), (..., 6), and the condition
-    number of A_66; NaN where the data do not define it (condition above MAX_CONDITION)."""
-    A6, Ap, b6 = ls.A[..., :6, :6], ls.A[..., :6, 6:], ls.b[..., :6]
+def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, float]:
+    """The estimate est = (omega_c, omega_s, tau_c, tau_s, d, n) of (E2), shape (6,), and the condition
+    number of A_66; NaN where the data do not define it (condition above MAX_CONDITION, or none yet)."""
+    A6, Ap = ls.A[:6, :6], ls.A[:6, 6:]
+    b6 = ls.b[:6]
     cond = np.linalg.cond(A6)
-    try:
-        theta_p = np.zeros(b6.shape[:-1] + (model.N_COLUMNS - model.N_EST,))
-        for _ in range(SOLVE_ITERATIONS):
-            t6 = np.linalg.solve(A6, (b6 - (Ap @ theta_p[..., None])[..., 0])[..., None])[..., 0]
-            est = np.concatenate((t6[..., :5], (t6[..., 5] - model.pull(m, np.moveaxis(t6, -1, 0)))[..., None]), -1)
-            theta_p = np.stack(model.coefficients(m, np.moveaxis(est, -1, 0))[6:], -1)
-    except np.linalg.LinAlgError:  # exactly singular (no data yet)
-        return np.full(b6.shape, np.nan), cond
-    return np.where((cond < MAX_CONDITION)[..., None], est, np.nan), cond
+    if not cond < MAX_CONDITION:
+        return np.full(model.N_EST, np.nan), cond
+    theta_p = np.zeros(model.N_COLUMNS - model.N_EST)
+    est = np.empty(model.N_EST)
+    for _ in range(SOLVE_ITERATIONS):
+        t6 = np.linalg.solve(A6, (b6 - (Ap @ theta_p[:, None])[:, 0])[:, None])[:, 0]
+        est = t6.copy()
+        est[5] = t6[5] - model.pull(m, t6)
+        theta_p = np.array(model.coefficients(m, est)[6:])
+    return est, cond

@@ -36,12 +36,12 @@ class SlowVariables(NamedTuple):
 def slow_variables(cx: float, sx: float, cy: float, sy: float) -> SlowVariables:
     """E, Q, R, S, Lr, Li of the demodulated signals."""
     return SlowVariables(
-        E=cx * cx + sx * sx + cy * cy + sy * sy,
-        Q=2.0 * (cx * sy - cy * sx),
-        R=cx * cx + sx * sx - cy * cy - sy * sy,
-        S=2.0 * (cx * cy + sx * sy),
-        Lr=cx * cx + cy * cy - sx * sx - sy * sy,
-        Li=2.0 * (cx * sx + cy * sy),
+        cx * cx + sx * sx + cy * cy + sy * sy,   # E
+        2.0 * (cx * sy - cy * sx),               # Q
+        cx * cx + sx * sx - cy * cy - sy * sy,   # R
+        2.0 * (cx * cy + sx * sy),               # S
+        cx * cx + cy * cy - sx * sx - sy * sy,   # Lr
+        2.0 * (cx * sx + cy * sy),               # Li
     )
 
 

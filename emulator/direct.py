@@ -14,7 +14,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from hrg_controller.config import controller_params, resolve_controller
-from hrg_controller.loops import ControllerState, Output, Readout, step
+from hrg_controller.loops import ControllerState, Output, Readout, initial_state, step
 from hrg_wire import conventions
 from hrg_wire.contract import DEFAULT_DBC, Contract
 
@@ -41,6 +41,11 @@ def wire_steps(contract: Contract) -> tuple[float, tuple[float, ...]]:
     return pick, forcer
 
 
+def on_wire(x: float, scale: float) -> float:
+    """``x`` at the resolution ``scale`` of its DBC signal (round half to even, as the codec)."""
+    return round(x / scale) * scale
+
+
 def run(flat: dict[str, Any], every: int = 20, dbc=DEFAULT_DBC, quantise: bool = True) -> DirectRun:
     """A closed loop of scenario ``flat`` (dotted keys), traced every ``every`` cycles (cycle 0 included).
 
@@ -50,7 +55,7 @@ def run(flat: dict[str, Any], every: int = 20, dbc=DEFAULT_DBC, quantise: bool =
     gyro, state = build_gyro(emu_cfg)
     params = controller_params(ctl_cfg)
     ps, (q0, q1, q2, q3, q4) = wire_steps(Contract.load(dbc))
-    cs = ControllerState()
+    cs = initial_state(params)
     n = int(round(emu_cfg["run.duration_s"] * emu_cfg["run.cycle_hz"]))
     ctl_rows: list[tuple] = []
     emu_rows: list[tuple] = []
@@ -60,12 +65,11 @@ def run(flat: dict[str, Any], every: int = 20, dbc=DEFAULT_DBC, quantise: bool =
     for k in range(n):
         cx, sx, cy, sy = sense(state)
         if quantise:
-            cx, sx, cy, sy = round(cx / ps) * ps, round(sx / ps) * ps, round(cy / ps) * ps, round(sy / ps) * ps
+            cx, sx, cy, sy = on_wire(cx, ps), on_wire(sx, ps), on_wire(cy, ps), on_wire(sy, ps)
         cs, out, ro = step(params, cs, cx, sx, cy, sy, applied)
         if quantise:
             fxc, fxs, fyc, fys, nco = out
-            applied = Output(round(fxc / q0) * q0, round(fxs / q1) * q1, round(fyc / q2) * q2,
-                             round(fys / q3) * q3, round(nco / q4) * q4)
+            applied = Output(on_wire(fxc, q0), on_wire(fxs, q1), on_wire(fyc, q2), on_wire(fys, q3), on_wire(nco, q4))
         else:
             applied = out
         if k % every == 0:

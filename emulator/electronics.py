@@ -10,15 +10,14 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 TWO_PI = 2.0 * math.pi
 
 
-@dataclass(frozen=True)
-class ElectronicsParams:
+class ElectronicsParams(NamedTuple):
     nco_nominal_hz: float       # nominal reference frequency [Hz]
     pickoff_gain: float = 1.0   # demodulator gain [-]
     pickoff_noise_rms: float = 0.0  # white noise per demodulated signal [displacement unit]
@@ -31,22 +30,29 @@ def detuning(p: ElectronicsParams, omega: float, nco_offset_hz: float) -> float:
     return TWO_PI * (p.nco_nominal_hz + nco_offset_hz) - omega
 
 
-def pickoff(p: ElectronicsParams, z, rng: np.random.Generator | None) -> tuple[float, ...]:
-    """Measured (Cx, Sx, Cy, Sy) of plant state z = (z0, z1) (complex; a tuple or an array).
+NO_NOISE = (0.0, 0.0, 0.0, 0.0)
 
-    Python floats throughout (numpy only for the noise draw): the same arithmetic as element-wise numpy,
-    without its per-call overhead.
-    """
-    z0, z1 = z[0], z[1]
+
+def pickoff(p: ElectronicsParams, z, rng: np.random.Generator | None) -> tuple[float, ...]:
+    """Measured (Cx, Sx, Cy, Sy) of plant state z = (z0, z1) (complex; a tuple or an array), the noise drawn
+    from ``rng`` (4 normal draws a call, when the noise is on)."""
+    noise = rng.normal(0.0, p.pickoff_noise_rms, 4).tolist() if p.pickoff_noise_rms > 0.0 and rng is not None \
+        else NO_NOISE
+    return measured(p, z[0], z[1], noise)
+
+
+def measured(p: ElectronicsParams, z0: complex, z1: complex, noise) -> tuple[float, float, float, float]:
+    """:func:`pickoff` with its noise given (4 values, added when the noise is on).  Python floats: the same
+    arithmetic as element-wise numpy without its per-call overhead, and compiled by numba as it stands (the
+    campaign kernel, :mod:`.vector`)."""
     g = p.pickoff_gain
-    v = [z0.real * g, z0.imag * g, z1.real * g, z1.imag * g]
-    if p.pickoff_noise_rms > 0.0 and rng is not None:
-        n = rng.normal(0.0, p.pickoff_noise_rms, 4).tolist()
-        v = [v[0] + n[0], v[1] + n[1], v[2] + n[2], v[3] + n[3]]
+    v0, v1, v2, v3 = z0.real * g, z0.imag * g, z1.real * g, z1.imag * g
+    if p.pickoff_noise_rms > 0.0:
+        v0, v1, v2, v3 = v0 + noise[0], v1 + noise[1], v2 + noise[2], v3 + noise[3]
     if p.pickoff_lsb > 0.0:
         lsb = p.pickoff_lsb
-        v = [_rint(x / lsb) * lsb for x in v]
-    return float(v[0]), float(v[1]), float(v[2]), float(v[3])
+        v0, v1, v2, v3 = _rint(v0 / lsb) * lsb, _rint(v1 / lsb) * lsb, _rint(v2 / lsb) * lsb, _rint(v3 / lsb) * lsb
+    return float(v0), float(v1), float(v2), float(v3)
 
 
 def _rint(x: float) -> float:
@@ -61,6 +67,7 @@ def forcer(p: ElectronicsParams, fxc: float, fxs: float, fyc: float, fys: float
     nlim = -lim
     if nlim <= fxc <= lim and nlim <= fxs <= lim and nlim <= fyc <= lim and nlim <= fys <= lim:
         return (fxc + 1j * fxs, fyc + 1j * fys), False  # nothing to clamp (NaN takes the path below)
-    vals = [min(max(f, -lim), lim) for f in (fxc, fxs, fyc, fys)]
-    saturated = vals != [fxc, fxs, fyc, fys]
-    return (vals[0] + 1j * vals[1], vals[2] + 1j * vals[3]), saturated
+    c0, c1, c2, c3 = min(max(fxc, nlim), lim), min(max(fxs, nlim), lim), min(max(fyc, nlim), lim), \
+        min(max(fys, nlim), lim)
+    saturated = c0 != fxc or c1 != fxs or c2 != fyc or c3 != fys
+    return (c0 + 1j * c1, c2 + 1j * c3), saturated

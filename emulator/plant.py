@@ -243,47 +243,82 @@ class Propagator:
         demodulator averaging over the cycle delivers (:mod:`.gyro`)."""
         if rate != self._rate:
             self._prepare(rate)
-        p00, p01, p10, p11 = self._p
-        c = self._c * (1.0 - nu * self._half_inv_omega)
-        cp = self._c
-        g0 = c * w0 + cp * (p00 * w0 + p01 * w1)
-        g1 = c * w1 + cp * (p10 * w0 + p11 * w1)
+        if self._scalars is None:
+            return self._step_expm(z0, z1, w0, w1, nu)
+        return step_modal(self._scalars, self._p, self._c, self._half_inv_omega, self.h, z0, z1, w0, w1, nu)
+
+    def _step_expm(self, z0: complex, z1: complex, w0: complex, w1: complex, nu: float
+                   ) -> tuple[complex, complex, complex, complex]:
+        """:meth:`step_mean2` where M0 + N is (nearly) defective: [[M h, g h, 0], [0, 0, 0]] and its phi1
+        through the block exponential [[X, I], [0, 0]]."""
+        g0, g1 = forced(self._p, self._c, self._half_inv_omega, w0, w1, nu)
         h = self.h
-        sc = self._scalars
-        if sc is None:
-            # [[M h, g h, 0], [0, 0, 0]] and its phi1 through the block exponential [[X, I], [0, 0]]
-            aug = np.zeros((6, 6), complex)
-            aug[:2, :2] = (self._m0 + 1j * nu * np.eye(2)) * h
-            aug[:2, 2] = (g0 * h, g1 * h)
-            aug[:3, 3:] = np.eye(3)
-            ex = scipy.linalg.expm(aug)
-            y0 = np.array([z0, z1, 1.0])
-            out, mean = ex[:3, :3] @ y0, ex[:3, 3:] @ y0
-            return complex(out[0]), complex(out[1]), complex(mean[0]), complex(mean[1])
-        l0, l1, v00, v01, v10, v11, i00, i01, i10, i11 = sc
-        inu = 1j * nu
-        x0 = (l0 + inu) * h
-        x1 = (l1 + inu) * h
-        try:
-            # exp(x) and expm1(x)/x of each modal exponent: _exp and _phi1_scalar inlined (same operations)
-            re, im = x0.real, x0.imag
-            r, co, si, a = math.exp(re), math.cos(im), math.sin(im), math.sin(im / 2)
-            e0 = complex(r * co, r * si)
-            p0 = complex(math.expm1(re) * co - 2 * a * a, r * si) / x0 if abs(x0) > 1e-300 else 1 + 0j
-            re, im = x1.real, x1.imag
-            r, co, si, a = math.exp(re), math.cos(im), math.sin(im), math.sin(im / 2)
-            e1 = complex(r * co, r * si)
-            p1 = complex(math.expm1(re) * co - 2 * a * a, r * si) / x1 if abs(x1) > 1e-300 else 1 + 0j
-        except (OverflowError, ValueError):  # non-finite or huge exponents
-            e0, e1, p0, p1 = _exp(x0), _exp(x1), _phi1_scalar(x0), _phi1_scalar(x1)
-        q0, q1 = _phi2(x0, p0), _phi2(x1, p1)
-        a0, a1 = i00 * z0 + i01 * z1, i10 * z0 + i11 * z1  # modal coordinates of z(0) and of g
-        b0, b1 = i00 * g0 + i01 * g1, i10 * g0 + i11 * g1
-        m0 = e0 * a0 + h * p0 * b0
-        m1 = e1 * a1 + h * p1 * b1
-        n0 = p0 * a0 + h * q0 * b0
-        n1 = p1 * a1 + h * q1 * b1
-        return v00 * m0 + v01 * m1, v10 * m0 + v11 * m1, v00 * n0 + v01 * n1, v10 * n0 + v11 * n1
+        aug = np.zeros((6, 6), complex)
+        aug[:2, :2] = (self._m0 + 1j * nu * np.eye(2)) * h
+        aug[:2, 2] = (g0 * h, g1 * h)
+        aug[:3, 3:] = np.eye(3)
+        ex = scipy.linalg.expm(aug)
+        y0 = np.array([z0, z1, 1.0])
+        out, mean = ex[:3, :3] @ y0, ex[:3, 3:] @ y0
+        return complex(out[0]), complex(out[1]), complex(mean[0]), complex(mean[1])
+
+    def modal(self, rate: float) -> tuple[tuple[complex, ...], tuple[complex, ...], complex, float] | None:
+        """The arguments of :func:`step_modal` at input rate ``rate`` [rad/s] but the state, command and
+        detuning: (modal scalars, P, c, 1 / (2 omega)); None where M0 + N is (nearly) defective."""
+        self._prepare(rate)
+        return None if self._scalars is None else (self._scalars, self._p, self._c, self._half_inv_omega)
+
+
+def forced(pv: tuple[complex, ...], c0: complex, half_inv_omega: float, w0: complex, w1: complex, nu: float
+           ) -> tuple[complex, complex]:
+    """g = G w of (A3): G = c0 [(1 - nu / 2 omega) I + P], c0 = i / (2 omega), P = ``pv`` row-major."""
+    p00, p01, p10, p11 = pv
+    c = c0 * (1.0 - nu * half_inv_omega)
+    return c * w0 + c0 * (p00 * w0 + p01 * w1), c * w1 + c0 * (p10 * w0 + p11 * w1)
+
+
+def step_modal(sc: tuple[complex, ...], pv: tuple[complex, ...], c0: complex, half_inv_omega: float, h: float,
+               z0: complex, z1: complex, w0: complex, w1: complex, nu: float
+               ) -> tuple[complex, complex, complex, complex]:
+    """:meth:`Propagator.step_mean2` through the eigendecomposition M0 + N = V diag(lam) V^-1: ``sc`` =
+    (lam0, lam1, V row-major, V^-1 row-major) (module docstring, "Exact step").  Python complex scalars
+    (the node) or compiled by numba (the campaign kernel, :mod:`.vector`), the same operations."""
+    g0, g1 = forced(pv, c0, half_inv_omega, w0, w1, nu)
+    l0, l1, v00, v01, v10, v11, i00, i01, i10, i11 = sc
+    inu = 1j * nu
+    x0 = (l0 + inu) * h
+    x1 = (l1 + inu) * h
+    e0, p0, e1, p1 = modal_exponentials(x0, x1)
+    q0, q1 = _phi2(x0, p0), _phi2(x1, p1)
+    a0, a1 = i00 * z0 + i01 * z1, i10 * z0 + i11 * z1  # modal coordinates of z(0) and of g
+    b0, b1 = i00 * g0 + i01 * g1, i10 * g0 + i11 * g1
+    m0 = e0 * a0 + h * p0 * b0
+    m1 = e1 * a1 + h * p1 * b1
+    n0 = p0 * a0 + h * q0 * b0
+    n1 = p1 * a1 + h * q1 * b1
+    return v00 * m0 + v01 * m1, v10 * m0 + v11 * m1, v00 * n0 + v01 * n1, v10 * n0 + v11 * n1
+
+
+def modal_exponentials(x0: complex, x1: complex) -> tuple[complex, complex, complex, complex]:
+    """exp(x) and expm1(x)/x of both modal exponents: (e0, p0, e1, p1); numpy's IEEE results where Python's
+    math raises (non-finite or huge exponents; compiled, math does not raise and gives the same)."""
+    try:
+        return modal_exponentials_math(x0, x1)
+    except (OverflowError, ValueError):
+        return _exp(x0), _phi1_scalar(x0), _exp(x1), _phi1_scalar(x1)
+
+
+def modal_exponentials_math(x0: complex, x1: complex) -> tuple[complex, complex, complex, complex]:
+    """:func:`modal_exponentials` in Python's math: _exp and _phi1_scalar inlined (the same operations)."""
+    re, im = x0.real, x0.imag
+    r, co, si, a = math.exp(re), math.cos(im), math.sin(im), math.sin(im / 2)
+    e0 = complex(r * co, r * si)
+    p0 = complex(math.expm1(re) * co - 2 * a * a, r * si) / x0 if abs(x0) > 1e-300 else 1 + 0j
+    re, im = x1.real, x1.imag
+    r, co, si, a = math.exp(re), math.cos(im), math.sin(im), math.sin(im / 2)
+    e1 = complex(r * co, r * si)
+    p1 = complex(math.expm1(re) * co - 2 * a * a, r * si) / x1 if abs(x1) > 1e-300 else 1 + 0j
+    return e0, p0, e1, p1
 
 
 # Below this |x| phi2 is taken from its series (error < x^4/720 < 2e-15); above, (phi1 - 1)/x loses at most

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from hrg_controller.config import resolve_controller
-from hrg_emulator import direct
+from hrg_emulator import direct, vector
 from hrg_emulator.campaign import figures, spec
 from hrg_emulator.config import resolve_emulator
 from hrg_emulator.harness import main
@@ -92,14 +92,15 @@ def test_a_campaign_runs_stores_chunks_and_equals_its_members(tmp_path, capsys):
     assert s["gyros"] == 5 and s["failed"] == 5 and s["errors"] == 0 and s["sim_s"] == 5.0
     assert (out / "figures.png").stat().st_size > 10_000 and (out / "scatter.png").stat().st_size > 10_000
     assert "5/5 gyros" in err
-    # gyro 3's row is its own direct run's figures, to the digit
+    # gyro 3's row is its own scalar direct run's figures, to 1e-9 (the compiled kernel rounds otherwise only in
+    # the estimator's solves)
     sp = spec.load(p)
     flat = spec.member(sp, 3)
     emu, ctl = resolve_emulator(flat), resolve_controller(flat)
     r = direct.run(flat, every=int(emu["run.cycle_hz"] / emu["run.trace_hz"]))
     f = figures.figures(r, emu, ctl, 0.9, (0.5, 1.0))
     for name, v in f.items():
-        assert (rows[3][name] == "") if v is None else float(rows[3][name]) == v, name
+        assert (rows[3][name] == "") if v is None else float(rows[3][name]) == pytest.approx(v, rel=1e-9), name
     assert f["omega_err_pct"] is not None and f["drift_deg_h"] is not None
     assert float(rows[3]["plant.split_hz"]) == spec.draw(sp, 3)["plant.split_hz"]
 
@@ -148,6 +149,8 @@ def test_processes_and_a_dask_local_cluster_give_the_in_process_table(tmp_path, 
     ({"estimates_at_s = 0.9": "estimates_at_s = 5.0"}, "after the run's end"),
     ({"drift_window_s = [0.5, 1.0]": "drift_window_s = [1.0, 0.5]"}, "0 <= start < end"),
     ({"[fail]": "[fail]\nsettle_s = 3"}, "unknown figure fail.settle_s"),
+    ({"[set]": "[set]\nplant.rate_profile = [[0.0, 0.0], [1.0, 10.0]]"}, "campaigns run a constant input rate"),
+    ({"[set]": '[set]\nplant.model = "carrier"'}, "campaigns run the averaged model"),
     ({"[set]": "[sett]"}, "unknown table 'sett'"),
     ({"gyros = 5": "gyros = 5\n]"}, "not valid TOML"),
 ])
@@ -158,7 +161,7 @@ def test_a_bad_spec_is_one_line_and_exit_2_before_any_gyro_runs(tmp_path, capsys
     assert err.startswith("hrg-run: error: ") and not (tmp_path / "out" / "chunks").exists()
 
 
-def test_bad_options_are_one_line(tmp_path, capsys):
+def test_bad_options_are_one_line(tmp_path, capsys, monkeypatch):
     p = write_spec(tmp_path)
     assert run_cli([tmp_path / "nope.toml", "--out", tmp_path / "o"], capsys)[2].count("no such campaign spec") == 1
     code, _, err = run_cli([p, "--out", tmp_path / "o", "--jobs", "0"], capsys)
@@ -168,11 +171,15 @@ def test_bad_options_are_one_line(tmp_path, capsys):
     assert code == 2 and "not a folder" in err
     code, _, err = run_cli([p, "--out", tmp_path / "o", "--dask", "tcp://127.0.0.1:9"], capsys)
     assert code == 2 and "cannot reach the scheduler" in err and err.count("\n") == 1
+    with monkeypatch.context() as m:
+        m.setitem(sys.modules, "numba", None)  # what an installation without numba finds
+        code, _, err = run_cli([p, "--out", tmp_path / "o"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "campaigns need numba" in err
 
 
 def test_a_member_equals_the_two_process_bus_run_of_the_same_gyro(tmp_path):
     """The campaign's core is the nodes' core: gyro 2 run by hrg-run loop (two processes, DBC frames over the
-    embedded bus) and by the campaign's direct calls give the same plant trace to 1e-9."""
+    embedded bus) and by the campaign's kernel give the same plant trace to 1e-9."""
     sp = spec.load(write_spec(tmp_path))
     flat = {**spec.member(sp, 2), "run.require_lock": False}
     scen = tmp_path / "gyro2.toml"
@@ -183,7 +190,7 @@ def test_a_member_equals_the_two_process_bus_run_of_the_same_gyro(tmp_path):
     assert proc.returncode == 0, proc.stderr
     bus = dict(np.load(out / "emulator_trace.npz"))
     emu = resolve_emulator(flat)
-    r = direct.run(flat, every=int(emu["run.cycle_hz"] / emu["run.trace_hz"]))
+    r = vector.run(flat, every=int(emu["run.cycle_hz"] / emu["run.trace_hz"]))
     n = len(r.emulator["t"])
     assert len(bus["t"]) >= n > 50
     for key in ("E", "Q", "Li", "theta", "dphi"):

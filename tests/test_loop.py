@@ -140,7 +140,7 @@ def test_compensation_switch_on_happens_once_for_every_length(cycle_hz):
     two cycles for some start-up lengths (startup_s = 15, compensation_from_s = 5: theta -239 deg).  On every
     start-up length of the grid and for several switch-on times, the integrators take that hand-over on
     exactly one cycle, the first at or after the switch-on time."""
-    from hrg_controller.loops import TABLE1_MODEL, ControllerParams, ControllerState, step
+    from hrg_controller.loops import TABLE1_MODEL, ControllerParams, initial_state, step
     from hrg_emulator.plant import PlantParams, state_from_slow
     truth = PlantParams.from_table(7412, 1.0, 1e5, -0.02334, -5, 5, 0.3)
     est = (truth.omega_c, truth.omega_s, truth.tau_c, truth.tau_s, 0.0, 0.0)
@@ -152,7 +152,7 @@ def test_compensation_switch_on_happens_once_for_every_length(cycle_hz):
             p = ControllerParams(dt=dt, startup_s=float(startup_s), compensation="improved",
                                  compensation_from_s=from_s, initial_estimates=est, model=TABLE1_MODEL)
             first = p.startup_cycles + int(np.ceil(from_s * cycle_hz - 1e-9))  # the stage ends on a whole cycle
-            s = ControllerState(cycles=first - 3)
+            s = initial_state(p)._replace(cycles=first - 3)
             handed = []
             for _ in range(7):
                 k = s.cycles
@@ -188,7 +188,7 @@ def test_estimator_window_and_hold_release_are_whole_cycles(cycle_hz):
             i_theta = s.i_theta
             s, _, _ = step(p, s, *sample, None)
             holds += s.i_theta != i_theta
-        assert s.joint is not None and s.joint.samples == want, (startup_s, s.joint and s.joint.samples, want)
+        assert s.joint.samples == want, (startup_s, s.joint.samples, want)
         assert holds == held, (startup_s, holds, held)
 
 

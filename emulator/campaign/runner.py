@@ -23,7 +23,7 @@ from hrg_controller.config import resolve_controller
 from hrg_wire.cli import write_json
 from hrg_wire.preflight import OutputError
 
-from .. import direct
+from .. import vector
 from ..config import resolve_emulator
 from . import figures as fom
 from .spec import Spec, draw, member
@@ -42,7 +42,7 @@ def run_chunk(spec: Spec, indices: range) -> list[dict[str, Any]]:
         try:
             emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
             every = max(1, int(round(emu_cfg["run.cycle_hz"] / emu_cfg["run.trace_hz"])))
-            r = direct.run(flat, every=every)
+            r = vector.run(flat, every=every)
             fig = fom.figures(r, emu_cfg, ctl_cfg, spec.estimates_at_s, spec.drift_window_s)
             row.update(fig)
             row["sim_s"] = r.cycles / emu_cfg["run.cycle_hz"]

@@ -27,7 +27,7 @@ def add_parser(sub) -> None:
     p = sub.add_parser("campaign", help="Monte Carlo campaign: many gyros drawn from distributions, in-process",
                        description="Run every gyro of a campaign spec (TOML: base scenario, distributions, N, "
                        "seed, figures of merit and fail limits) as a closed loop of the emulator's and the "
-                       "reference controller's cores called in turn (no bus: hrg_emulator.direct), in chunks "
+                       "reference controller's cores compiled together by numba (no bus: hrg_emulator.vector), in chunks "
                        "that are stored as they finish; a rerun on the same --out does only the missing "
                        "chunks.  Writes OUT/gyros.csv, OUT/summary.json, OUT/figures.png, OUT/scatter.png.  "
                        "Exit 0, or 4 if any gyro failed a limit.")
@@ -45,12 +45,15 @@ def add_parser(sub) -> None:
 def validate(spec: Spec) -> None:
     """Every gyro's scenario, both sides, and the DBC's headroom for it, before the first runs."""
     from hrg_controller.config import resolve_controller  # in-process: the campaign holds both sides
+
+    from ..vector import check
     contract = Contract.load(None)
     for i in range(spec.gyros):
         flat = member(spec, i)
         try:
             emu, ctl = resolve_emulator(flat), resolve_controller(flat)
             headroom.check(contract, {**emu, **ctl})
+            check(emu)
         except (ScenarioError, ContractError) as exc:
             raise type(exc)(f"{exc} (gyro {i} of {spec.path})") from None
         end = emu["run.duration_s"]
@@ -64,11 +67,13 @@ def validate(spec: Spec) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise OutputError(f"--jobs must be >= 1, got {args.jobs}")
+    import importlib.util
+    if importlib.util.find_spec("numba") is None:
+        raise OutputError("campaigns need numba, which compiles the gyro cores (pip install 'hrg-hil[campaign]')")
     if args.dask is not None:
-        import importlib.util
         if importlib.util.find_spec("distributed") is None:
             raise OutputError("--dask: needs the distributed package (pip install 'hrg-hil[campaign]')")
-    from ..campaign import runner  # the direct core: the reference controller in this process
+    from ..campaign import runner  # the campaign kernel: the reference controller in this process
     spec = load(args.spec)
     out = Path(args.out)
     preflight.check_output_dir(out, "--out")

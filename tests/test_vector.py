@@ -1,0 +1,56 @@
+"""The campaign kernel (hrg_emulator.vector): the nodes' step functions compiled by numba give what they give
+as plain Python (hrg_emulator.direct), gyro by gyro, on every estimator and compensation mode."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hrg_emulator import direct, vector
+from hrg_wire import scenario
+
+GYROS = [  # short runs that go through every mode's switching points, each a different plant
+    {"controller.startup_s": 0.3, "controller.startup_gain": 10.0, "controller.estimator": "improved",
+     "controller.improved_window_s": [0.1, 1.0], "controller.theta_hold_until_s": 1.0,
+     "controller.compensation": "improved", "controller.compensation_from_s": 1.0, "run.duration_s": 2.0,
+     "plant.split_hz": 1.7, "plant.theta_omega_deg": 20.0, "plant.q_factor": 6e4, "electronics.nco_offset_hz": 0.004,
+     "electronics.pickoff_noise_rms": 1e-6, "electronics.pickoff_lsb": 1e-7},
+    {"controller.estimator": "paper", "controller.omega_observer_s": [0.1, 0.6], "controller.tau_observer_s": [0.6, 1.0],
+     "controller.compensation": "paper", "controller.compensation_from_s": 1.0, "run.duration_s": 1.5,
+     "plant.split_hz": 0.6, "plant.damping_split_per_s": 0.03, "plant.rate_deg_s": 5.0},
+    {"run.duration_s": 1.0, "plant.initial.theta_deg": 30.0, "plant.initial.E": 0.08, "electronics.pickoff_gain": 1.01},
+]
+
+
+ESTIMATES = ("omega_c", "omega_s", "tau_c", "tau_s", "inv_tau", "nco_offset_hz")
+ANGLES = ("theta", "dphi", "angle", "input_angle")  # [rad]
+
+
+@pytest.mark.parametrize("extra", GYROS, ids=["improved", "paper", "pi"])
+def test_the_kernel_equals_the_scalar_cores(extra):
+    """Traces and final state to 1e-9: E, Q, Li relative to the energy, angles in rad, the rest relative to
+    their own size.  Where they differ at all, it is the estimator's LAPACK solves (numba's LAPACK rounds
+    otherwise than numpy's): the estimates while it runs, on early, ill-conditioned normal equations, differ
+    more (~1e-7) and are compared once it has stopped."""
+    want, got = direct.run(extra, every=10), vector.run(extra, every=10)  # Table 1 but for ``extra``
+    assert got.cycles == want.cycles and len(got.emulator["t"]) == len(want.emulator["t"])
+    energy = float(np.max(want.emulator["E"]))
+    for side in ("emulator", "controller"):
+        for key, a in getattr(want, side).items():
+            b = getattr(got, side)[key]
+            if key in ESTIMATES:
+                a, b = a[-1:], b[-1:]
+            scale = energy if key in ("E", "Q", "Li") else 1.0 if key in ANGLES else float(np.max(np.abs(a)))
+            assert np.max(np.abs(a - b)) <= 1e-9 * scale, (side, key, float(np.max(np.abs(a - b))), scale)
+    s, t = want.state, got.state
+    for name in ("i_E", "i_Q", "i_Li", "i_theta", "theta", "p_hat"):
+        assert np.allclose(getattr(t, name), getattr(s, name), rtol=1e-9, atol=1e-15), name
+    assert (t.cycles, t.fl_withheld, t.joint.samples) == (s.cycles, s.fl_withheld, s.joint.samples)
+    assert np.max(np.abs(t.joint.A - s.joint.A)) <= 1e-9 * np.max(np.abs(s.joint.A))
+
+
+def test_unsupported_scenarios_are_refused():
+    with pytest.raises(scenario.ScenarioError, match="constant input rate"):
+        vector.run({"plant.rate_profile": [[0.0, 0.0], [1.0, 10.0]], "run.duration_s": 0.01})
+    with pytest.raises(scenario.ScenarioError, match="averaged model"):
+        vector.run({"plant.model": "carrier", "run.duration_s": 0.01})
