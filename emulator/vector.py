@@ -22,11 +22,13 @@ gyro runs the same samples.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import inspect
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -77,6 +79,23 @@ def _components(z):
 @overload(observer.item, strict=False)
 def _item(x):
     return lambda x: x
+
+
+@overload(observer.accumulate, strict=False)
+def _accumulate(A, b, X, y, forget):
+    def impl(A, b, X, y, forget):
+        rows, cols = X.shape
+        A2, b2 = forget * A, forget * b
+        for i in range(cols):
+            for r in range(rows):
+                b2[i] += X[r, i] * y[r]
+            for j in range(cols):
+                s = 0.0
+                for r in range(rows):
+                    s += X[r, i] * X[r, j]
+                A2[i, j] += s
+        return A2, b2
+    return impl
 
 
 def _cache_dir() -> str:
@@ -170,15 +189,24 @@ def run(flat: dict[str, Any], every: int = 20, dbc=DEFAULT_DBC, quantise: bool =
     if modal is None:
         raise ValueError("the plant's M0 + N is (nearly) defective at this input rate (a lock-in): the kernel "
                          "runs only its modal step")
-    ps, q = direct.wire_steps(Contract.load(dbc))
-    wire = (ps, *q) if quantise else (0.0,) * 6
+    wire = _wire(dbc) if quantise else (0.0,) * 6
     n = int(round(emu_cfg["run.duration_s"] * emu_cfg["run.cycle_hz"]))
     elec = gyro.elec
     noise = gyro.rng.normal(0.0, elec.pickoff_noise_rms, (n, 4)) if gyro.rng is not None else np.zeros((1, 4))
-    ctl, emu, cs = _kernel(p, loops.initial_state(p), elec, gyro.plant.omega, gyro.step_gain, modal, rate,
-                           gyro.cycle_s, n, every, wire, noise, state.z[0], state.z[1])
+    with warnings.catch_warnings():
+        # compiling: joint_solve's products of slices of the normal equations are copied first, every 50 cycles
+        warnings.simplefilter("ignore", numba.NumbaPerformanceWarning)
+        ctl, emu, cs = _kernel(p, loops.initial_state(p), elec, gyro.plant.omega, gyro.step_gain, modal, rate,
+                               gyro.cycle_s, n, every, wire, noise, state.z[0], state.z[1])
     return DirectRun({nm: ctl[:, i] for i, nm in enumerate(CONTROLLER_COLUMNS)},
                      {nm: emu[:, i] for i, nm in enumerate(EMULATOR_COLUMNS)}, cs, n)
+
+
+@functools.lru_cache(maxsize=8)
+def _wire(dbc) -> tuple[float, ...]:
+    """The DBC's resolutions (:func:`.direct.wire_steps`), read once per DBC and process."""
+    ps, q = direct.wire_steps(Contract.load(dbc))
+    return (ps, *q)
 
 
 def compile_s() -> float:
