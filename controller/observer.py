@@ -214,17 +214,8 @@ def joint_step(m: ModelParams, ls: LeastSquares, z0: np.ndarray, z1: np.ndarray,
                nu_a: float, nu_b: float, h: float, forget: float) -> LeastSquares:
     """Accumulate one interval's equations (E1) (:func:`regression`) with forgetting factor ``forget``."""
     X, y = regression(m, z0, z1, w_a, w_b, nu_a, nu_b, h)
-    A, b = accumulate(ls.A, ls.b, X, y, forget)
-    return LeastSquares(A, b, ls.samples + 1)
-
-
-def accumulate(A: np.ndarray, b: np.ndarray, X: np.ndarray, y: np.ndarray, forget: float
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """(forget A + X^T X, forget b + X^T y): numpy's products here; compiled (``hrg_emulator.vector``), the
-    same sums as loops over the 4 x 9 entries, where a BLAS call and its temporaries would cost more than
-    the arithmetic."""
     Xt = X.T
-    return forget * A + Xt @ X, forget * b + (Xt @ y[:, None])[:, 0]
+    return LeastSquares(forget * ls.A + Xt @ X, forget * ls.b + (Xt @ y[:, None])[:, 0], ls.samples + 1)
 
 
 def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, float]:

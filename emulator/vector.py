@@ -81,23 +81,6 @@ def _item(x):
     return lambda x: x
 
 
-@overload(observer.accumulate, strict=False)
-def _accumulate(A, b, X, y, forget):
-    def impl(A, b, X, y, forget):
-        rows, cols = X.shape
-        A2, b2 = forget * A, forget * b
-        for i in range(cols):
-            for r in range(rows):
-                b2[i] += X[r, i] * y[r]
-            for j in range(cols):
-                s = 0.0
-                for r in range(rows):
-                    s += X[r, i] * X[r, j]
-                A2[i, j] += s
-        return A2, b2
-    return impl
-
-
 def _cache_dir() -> str:
     """Where the compiled kernel is kept between processes (pool and Dask workers load it instead of compiling
     it again, ~25 s each): numba's cache folder (NUMBA_CACHE_DIR, else ~/.cache/hrg-hil/numba), in a
