@@ -3,8 +3,9 @@
 Each cycle: the pickoff sample (:meth:`GyroEmulator.sense`) quantised as the DBC carries it, one controller
 cycle (:func:`hrg_controller.loops.step`), the command quantised as the DBC carries it and held over the
 cycle (:meth:`GyroEmulator.advance`) -- the same step functions and the same wire resolution as the two bus
-nodes in lock-step, without the transport.  It serves the tests, the benchmarks and Monte Carlo campaigns;
-it is a harness-level tool (it holds both sides), never part of either node.
+nodes in lock-step, without the transport.  It serves the tests and the benchmarks, and is what the campaign
+kernel (:mod:`.vector`, the same functions compiled) is checked against; it is a harness-level tool (it
+holds both sides), never part of either node.
 """
 
 from __future__ import annotations

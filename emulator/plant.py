@@ -88,7 +88,7 @@ input rate Omega) both terms are V diag(.) V^-1 with exp((lam + i nu) h) and h p
 phi1(x) = expm1(x)/x.  Where M0 + N is (nearly) defective -- V ill-conditioned, e.g. at a lock-in rate --
 the step falls back to scipy.linalg.expm of the augmented matrix [[M, g], [0, 0]] h.
 
-The modal step runs on Python complex scalars (:meth:`Propagator.step2`): for 2x2 blocks numpy's
+The modal step runs on Python complex scalars (:func:`step_modal`): for 2x2 blocks numpy's
 per-call overhead (array creation, ufunc dispatch, matmul) is ~4x the arithmetic.  exp and expm1 of a
 complex argument use numpy's own formulas (npy_cexp, nc_expm1) and the products are taken in the order of
 the numpy expression, so the two agree to rounding (~1e-15 relative per step; numpy's SIMD complex

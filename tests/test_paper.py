@@ -151,7 +151,8 @@ def test_angle_readout_follows_the_input_angle(improved_estimates, model):
 
 
 def test_compensation_guards_its_division():
-    assert math.isnan(compensation.fl_paper(TABLE1_MODEL, 0.1, 0.01, 0.0, math.radians(89.9), (6.0, -1.0, -0.02, -0.004)))
+    assert math.isnan(compensation.fl_paper(TABLE1_MODEL, 0.1, 0.01, 0.0, math.radians(89.9),
+                                            (6.0, -1.0, -0.02, -0.004)))
     assert math.isnan(compensation.fl_paper(TABLE1_MODEL, 0.0, 0.0, 0.0, 0.0, (6.0, -1.0, -0.02, -0.004)))
 
 

@@ -27,9 +27,9 @@ def add_parser(sub) -> None:
     p = sub.add_parser("campaign", help="Monte Carlo campaign: many gyros drawn from distributions, in-process",
                        description="Run every gyro of a campaign spec (TOML: base scenario, distributions, N, "
                        "seed, figures of merit and fail limits) as a closed loop of the emulator's and the "
-                       "reference controller's cores compiled together by numba (no bus: hrg_emulator.vector), in chunks "
-                       "that are stored as they finish; a rerun on the same --out does only the missing "
-                       "chunks.  Writes OUT/gyros.csv, OUT/summary.json, OUT/figures.png, OUT/scatter.png.  "
+                       "reference controller's cores compiled together by numba (no bus: hrg_emulator.vector), "
+                       "in chunks that are stored as they finish; a rerun on the same --out does only the "
+                       "missing chunks.  Writes OUT/gyros.csv, OUT/summary.json, OUT/figures.png, OUT/scatter.png.  "
                        "Exit 0, or 4 if any gyro failed a limit.")
     p.add_argument("spec", metavar="SPEC", help="campaign spec (TOML; e.g. scenarios/campaign.toml)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (resumed if it holds this spec)")
