@@ -60,6 +60,8 @@ INF = math.inf
 TWO_PI = 2.0 * math.pi
 ESTIMATORS = ("off", "paper", "improved")
 COMPENSATIONS = ("off", "paper", "improved")
+OFF, PAPER, IMPROVED = 0, 1, 2  # the modes' codes (their index in ESTIMATORS, COMPENSATIONS), which step compares
+# (a string comparison took ~20 ns a cycle each, compiled: a fifth of the PI cycle)
 JOINT_SOLVE_EVERY = 50  # cycles between solves of the joint estimator's normal equations
 
 
@@ -97,11 +99,13 @@ class _Fields(NamedTuple):
     omega_cycles: tuple[float, float] = (0.0, 0.0)
     tau_cycles: tuple[float, float] = (0.0, 0.0)
     improved_cycles: tuple[float, float] = (0.0, 0.0)
+    estimator_mode: int = OFF      # ESTIMATORS.index(estimator), decided by ControllerParams
+    compensation_mode: int = OFF   # COMPENSATIONS.index(compensation)
 
 
 class ControllerParams(_Fields):
     """The controller's parameters (keywords up to ``initial_estimates``) and the schedule's switching
-    points in whole cycles, decided once here.  A NamedTuple of numbers, strings and tuples of the same
+    points in whole cycles and the modes' codes, decided once here.  A NamedTuple of numbers, strings and tuples of the same
     types for every scenario: :func:`step` runs unchanged as plain Python (the node) and compiled by numba
     (the campaign kernel, ``hrg_emulator.vector``)."""
 
@@ -126,7 +130,8 @@ class ControllerParams(_Fields):
             improved_window=floats(p.improved_window), initial_estimates=floats(p.initial_estimates),
             startup_cycles=int(at(0.0)), compensation_cycle=float(max(at(p.compensation_from_s), 0)),
             hold_until_cycle=float(at(p.theta_hold_until_s)), omega_cycles=cycles(p.omega_window),
-            tau_cycles=cycles(p.tau_window), improved_cycles=cycles(p.improved_window))
+            tau_cycles=cycles(p.tau_window), improved_cycles=cycles(p.improved_window),
+            estimator_mode=ESTIMATORS.index(p.estimator), compensation_mode=COMPENSATIONS.index(p.compensation))
 
     def cycle_at(self, t_s: float) -> float:
         """The first cycle (sample count) at or after ``t_s`` seconds after the start-up stage (+-inf kept)."""
@@ -212,14 +217,14 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
     # -- estimation over the last cycle [k - 1, k] ----------------------------------------------------
     has_last = applied is not None or s.has_last
     last = s.last_out if applied is None else applied
-    if p.estimator != "off":
+    if p.estimator_mode != OFF:
         # the cycle from sample k - 1 to sample k: half under the command before the last, half under the last
         before = s.before
         if s.has_prev and has_last and s.has_before and k > p.startup_cycles:
             w_a = (complex(before.fxc, before.fxs), complex(before.fyc, before.fys))
             w_b = (complex(last.fxc, last.fxs), complex(last.fyc, last.fys))
             nu_a, nu_b = TWO_PI * before.nco_hz, TWO_PI * last.nco_hz
-            if p.estimator == "paper":
+            if p.estimator_mode == PAPER:
                 w = (0.5 * (w_a[0] + w_b[0]), 0.5 * (w_a[1] + w_b[1]))
                 # eq. 14: the omega observer's error dynamics e' = -Q diag(K3, K4) e (eq. 13) converge only
                 # while Q > 0: it holds its estimate otherwise (a cold start's transient has Q < 0 for seconds:
@@ -228,9 +233,9 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
                 omega_on = _within(k - 1, p.omega_cycles) and (p.allow_no_excitation or s.prev.Q + cur.Q > 0.0)
                 p_hat = observer.paper_step(p.model, p.observer_gains, p_hat, s.prev, cur, w, 0.5 * (nu_a + nu_b),
                                             dt, omega_on, _within(k - 1, p.tau_cycles))
-            elif p.estimator == "improved" and _within(k - 1, p.improved_cycles):
-                joint = observer.joint_step(p.model, joint, np.array(s.prev.z), np.array(cur.z), np.array(w_a),
-                                            np.array(w_b), nu_a, nu_b, dt, math.exp(-dt / p.forgetting_s))
+            elif p.estimator_mode == IMPROVED and _within(k - 1, p.improved_cycles):
+                joint = observer.joint_step(p.model, joint, s.prev.z, cur.z, w_a, w_b, nu_a, nu_b, dt,
+                                            math.exp(-dt / p.forgetting_s))
                 if joint.samples % JOINT_SOLVE_EVERY == 0 or k == p.improved_cycles[1]:
                     est, _ = observer.joint_solve(p.model, joint)
                     if np.all(np.isfinite(est)):
@@ -242,7 +247,7 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
     K_E, tau_E, K_Q, tau_Q = amp.K, amp.tau, quad.K, quad.tau
     i_E, i_Q, i_theta = s.i_E, s.i_Q, s.i_theta
     Q_cmd = p.Q_cmd
-    if p.estimator == "improved" and _within(k, p.improved_cycles):
+    if p.estimator_mode == IMPROVED and _within(k, p.improved_cycles):
         # the estimator's excitation (:mod:`.observer`): a slow sine on the quadrature command
         Q_cmd += p.excitation_Q * math.sin(TWO_PI * (k - p.improved_cycles[0]) * dt / p.excitation_period_s)
     e_E, e_Q, e_th = E - p.E_cmd, Q - Q_cmd, theta - p.theta_cmd
@@ -270,8 +275,8 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
     nco_hz = -(pll.K * (e_Li + i_Li / (2.0 * pll.tau))) / TWO_PI
 
     f_fl, withheld = 0.0, s.fl_withheld
-    if p.compensation != "off" and s.cycles >= p.compensation_cycle:
-        if p.compensation == "paper":
+    if p.compensation_mode != OFF and s.cycles >= p.compensation_cycle:
+        if p.compensation_mode == PAPER:
             fl = compensation.fl_paper(p.model, E, Q, theta, dphi, p_hat)
             if math.isnan(fl):
                 withheld += 1

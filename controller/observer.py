@@ -63,7 +63,7 @@ estimator's tau_c is 8145 % off at Q-factor 2e4 against the model's 1e5, issue 1
 terms (the frequency pull, the apparent rate r, the forcer's (W - iD)/(4 omega)) no longer bias tau_s by
 0.5 % and tau_c by 0.13 % (the carrier model).  It assumes a gyro at rest during estimation.
 
-Every function here works on one gyro (z, w complex of shape (2,), normal equations (9, 9)) in the subset
+Every function here works on one gyro (z, w pairs of complex, normal equations (9, 9)) in the subset
 of Python and numpy that numba compiles: the node runs them as plain Python, the campaign kernel
 (``hrg_emulator.vector``) compiled.
 """
@@ -178,59 +178,90 @@ class LeastSquares(NamedTuple):
         return cls(np.zeros((model.N_COLUMNS, model.N_COLUMNS)), np.zeros(model.N_COLUMNS), 0)
 
 
-def regression(m: ModelParams, z0: np.ndarray, z1: np.ndarray, w_a: np.ndarray, w_b: np.ndarray, nu_a: float,
-               nu_b: float, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """(X, y) of (E1) from pickoff z0 to the next, z1 (complex, (2,)), the commands w_a then w_b ((2,)) with
-    NCO commands nu_a, nu_b [rad/s]: X real (4, 9), y real (4,) (rows: real x, real y, imaginary x,
-    imaginary y)."""
-    zx, zy = components(0.5 * (z0 + z1))
-    wx, wy = components(0.5 * (w_a + w_b))
+def regression(m: ModelParams, z0, z1, w_a, w_b, nu_a: float, nu_b: float, h: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(X, y) of (E1) from pickoff z0 to the next, z1 (pairs of complex: x and y axes), the commands w_a then
+    w_b (pairs) with NCO commands nu_a, nu_b [rad/s]: X real (4, 9), y real (4,) (rows: real x, real y,
+    imaginary x, imaginary y)."""
+    zx, zy = 0.5 * (z0[0] + z1[0]), 0.5 * (z0[1] + z1[1])
+    wx, wy = 0.5 * (w_a[0] + w_b[0]), 0.5 * (w_a[1] + w_b[1])
     kx, ky = model.known(m, zx, zy, wx, wy, 0.5 * (nu_a + nu_b))
-    dx, dy = components((z1 - z0) / h)
-    sx, sy = components((w_b - w_a) / (4.0 * m.omega * m.omega * h))
-    yx, yy = item(dx - kx - sx), item(dy - ky - sy)
+    step = 4.0 * m.omega * m.omega * h
+    yx = (z1[0] - z0[0]) / h - kx - (w_b[0] - w_a[0]) / step
+    yy = (z1[1] - z0[1]) / h - ky - (w_b[1] - w_a[1]) / step
     cx, cy = model.column_lists(m, zx, zy, wx, wy)
     X = np.empty((4, model.N_COLUMNS))
     for j in range(model.N_COLUMNS):
-        a, b = item(cx[j]), item(cy[j])
+        a, b = cx[j], cy[j]
         X[0, j], X[1, j], X[2, j], X[3, j] = a.real, b.real, a.imag, b.imag
     return X, np.array([yx.real, yy.real, yx.imag, yy.imag])
 
 
-def components(z: np.ndarray):
-    """The two components of a complex (2,) array as one-element arrays, and :func:`item` their value: the
-    regression computes with numpy's elementwise loops, which round complex products otherwise than its
-    scalar arithmetic, as it always has (the node's estimates stay what they were, bit for bit); compiled
-    (``hrg_emulator.vector``) both are replaced by plain scalars."""
-    return z[0:1], z[1:2]
+def accumulate(A: np.ndarray, b: np.ndarray, X: np.ndarray, y: np.ndarray, forget: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """New normal equations (forget A + X^T X, forget b + X^T y) for the four rows of X, as new arrays, the
+    sums over the rows in their order.  Compiled (``hrg_emulator.vector``) the same operations in the same
+    order are written as loops (numba's matrix product calls BLAS, whose set-up for a 4 x 9 block took ~500 ns
+    a cycle, two thirds of the estimator's; its array expressions ~300 ns): bit for bit the same result."""
+    x0, x1, x2, x3 = X[0], X[1], X[2], X[3]
+    return (forget * A + (x0[:, None] * x0 + x1[:, None] * x1 + x2[:, None] * x2 + x3[:, None] * x3),
+            forget * b + (x0 * y[0] + x1 * y[1] + x2 * y[2] + x3 * y[3]))
 
 
-def item(x):
-    """The value of a one-element array (:func:`components`)."""
-    return x[0]
-
-
-def joint_step(m: ModelParams, ls: LeastSquares, z0: np.ndarray, z1: np.ndarray, w_a: np.ndarray, w_b: np.ndarray,
-               nu_a: float, nu_b: float, h: float, forget: float) -> LeastSquares:
+def joint_step(m: ModelParams, ls: LeastSquares, z0, z1, w_a, w_b, nu_a: float, nu_b: float, h: float,
+               forget: float) -> LeastSquares:
     """Accumulate one interval's equations (E1) (:func:`regression`) with forgetting factor ``forget``."""
     X, y = regression(m, z0, z1, w_a, w_b, nu_a, nu_b, h)
-    Xt = X.T
-    return LeastSquares(forget * ls.A + Xt @ X, forget * ls.b + (Xt @ y[:, None])[:, 0], ls.samples + 1)
+    A, b = accumulate(ls.A, ls.b, X, y, forget)
+    return LeastSquares(A, b, ls.samples + 1)
 
 
 def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, float]:
     """The estimate est = (omega_c, omega_s, tau_c, tau_s, d, n) of (E2), shape (6,), and the condition
     number of A_66; NaN where the data do not define it (condition above MAX_CONDITION, or none yet)."""
-    A6, Ap = ls.A[:6, :6], ls.A[:6, 6:]
-    b6 = ls.b[:6]
-    cond = np.linalg.cond(A6)
+    A6, Ap = ls.A[:6, :6].copy(), ls.A[:6, 6:].copy()
+    b6 = ls.b[:6].copy()
+    cond = condition(A6)
     if not cond < MAX_CONDITION:
         return np.full(model.N_EST, np.nan), cond
     theta_p = np.zeros(model.N_COLUMNS - model.N_EST)
     est = np.empty(model.N_EST)
     for _ in range(SOLVE_ITERATIONS):
-        t6 = np.linalg.solve(A6, (b6 - (Ap @ theta_p[:, None])[:, 0])[:, None])[:, 0]
+        t6 = solve(A6, b6 - Ap @ theta_p)
         est = t6.copy()
         est[5] = t6[5] - model.pull(m, t6)
         theta_p = np.array(model.coefficients(m, est)[6:])
     return est, cond
+
+
+def condition(A: np.ndarray) -> float:
+    """The 2-norm condition number of the symmetric matrix A (normal equations): the ratio of its largest to
+    its smallest eigenvalue in magnitude, inf if singular (what np.linalg.cond gives from the SVD, at half
+    its cost)."""
+    lam = np.abs(np.linalg.eigvalsh(A))
+    lo, hi = lam.min(), lam.max()
+    return hi / lo if lo > 0.0 else math.inf
+
+
+def solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with A x = b: Gaussian elimination with partial pivoting (LAPACK's getrf/getrs), written out so that
+    compiled (``hrg_emulator.vector``: the same operations as loops; numba's solve calls LAPACK through
+    copies, ~1.5 us for a 6 x 6 system) it gives the node's result bit for bit."""
+    n = A.shape[0]
+    M, x = A.copy(), b.copy()
+    for c in range(n):
+        piv = c + int(np.argmax(np.abs(M[c:, c])))
+        if piv != c:
+            row = M[c].copy()
+            M[c] = M[piv]
+            M[piv] = row
+            x[c], x[piv] = x[piv], x[c]
+        f = M[c + 1:, c] / M[c, c]
+        M[c + 1:, c + 1:] -= f[:, None] * M[c, c + 1:]
+        x[c + 1:] -= f * x[c]
+    for c in range(n - 1, -1, -1):
+        acc = x[c]
+        for j in range(c + 1, n):
+            acc -= M[c, j] * x[j]
+        x[c] = acc / M[c, c]
+    return x

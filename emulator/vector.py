@@ -7,9 +7,13 @@ the exact plant step (:func:`.plant.step_modal`) -- with the very same functions
 the nodes (which never import numba), and registered here with numba (``register_jitable``), which compiles
 them together into one kernel per process.  So there is one source of truth for the physics and the
 controller; what is specific to this module is the loop, its state in local variables, and the trace.
+Three functions are spelled otherwise compiled (below, "Where the compiled function differs"): the
+estimator's normal-equation update and its 6 x 6 solve as loops doing the node's numpy operations in the
+node's order (so the kernel's estimates are the node's bit for bit, tests/test_vector.py), and the modal
+exponentials without Python's exceptions.
 
 Numba was chosen over numpy arrays of shape (N,) through the same functions: the cycle has ~1000
-floating-point operations in ~150 small steps (2x2 complex blocks, a 4x9 regression, a 3x3 solve), where
+floating-point operations in ~150 small steps (2x2 complex blocks, a 4x9 regression, 3x3 and 6x6 solves), where
 numpy's per-call overhead (~1 us a call) needs N ~ 10^4 per chunk to amortise and still loses to compiled
 scalar code, and it would have forced every scalar core into array form, slowing the nodes.
 
@@ -28,7 +32,6 @@ import inspect
 import os
 import sys
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +59,7 @@ CORES = (
     model.pull, model.coefficients, model.known, model.column_lists, model.rate, model.slow_rates,
     observer._root, observer.phi_omega, observer.phi_tau, observer.Phi_omega, observer.Phi_tau, observer._dot,
     observer.slow_model, observer.paper_step, observer.regression, observer.joint_step, observer.joint_solve,
+    observer.condition,
     compensation.fl_paper, compensation.linearising_forces, compensation._solve3, compensation._det3,
     electronics.measured, electronics._rint, electronics.forcer, electronics.detuning,
     plant.forced, plant.step_modal, plant._phi2, plant.modal_exponentials_math,
@@ -71,14 +75,47 @@ def _modal_exponentials(x0, x1):
     return plant.modal_exponentials_math  # compiled, math gives the IEEE results instead of raising
 
 
-@overload(observer.components, strict=False)
-def _components(z):
-    return lambda z: (z[0], z[1])
+@overload(observer.accumulate, strict=False)
+def _accumulate(A, b, X, y, forget):
+    def impl(A, b, X, y, forget):  # observer.accumulate's operations, as loops
+        n = A.shape[0]
+        A1, b1 = np.empty((n, n)), np.empty(n)
+        x0, x1, x2, x3 = X[0], X[1], X[2], X[3]
+        for i in range(n):
+            a0, a1, a2, a3 = x0[i], x1[i], x2[i], x3[i]
+            for j in range(n):
+                A1[i, j] = forget * A[i, j] + (a0 * x0[j] + a1 * x1[j] + a2 * x2[j] + a3 * x3[j])
+            b1[i] = forget * b[i] + (a0 * y[0] + a1 * y[1] + a2 * y[2] + a3 * y[3])
+        return A1, b1
+    return impl
 
 
-@overload(observer.item, strict=False)
-def _item(x):
-    return lambda x: x
+@overload(observer.solve, strict=False)
+def _solve(A, b):
+    def impl(A, b):  # observer.solve's operations, as loops
+        n = A.shape[0]
+        M, x = A.copy(), b.copy()
+        for c in range(n):
+            piv = c
+            for r in range(c + 1, n):
+                if abs(M[r, c]) > abs(M[piv, c]):
+                    piv = r
+            if piv != c:
+                for j in range(n):
+                    M[c, j], M[piv, j] = M[piv, j], M[c, j]
+                x[c], x[piv] = x[piv], x[c]
+            for r in range(c + 1, n):
+                f = M[r, c] / M[c, c]
+                for j in range(c + 1, n):
+                    M[r, j] -= f * M[c, j]
+                x[r] -= f * x[c]
+        for c in range(n - 1, -1, -1):
+            acc = x[c]
+            for j in range(c + 1, n):
+                acc -= M[c, j] * x[j]
+            x[c] = acc / M[c, c]
+        return x
+    return impl
 
 
 def _cache_dir() -> str:
@@ -176,11 +213,8 @@ def run(flat: dict[str, Any], every: int = 20, dbc=DEFAULT_DBC, quantise: bool =
     n = int(round(emu_cfg["run.duration_s"] * emu_cfg["run.cycle_hz"]))
     elec = gyro.elec
     noise = gyro.rng.normal(0.0, elec.pickoff_noise_rms, (n, 4)) if gyro.rng is not None else np.zeros((1, 4))
-    with warnings.catch_warnings():
-        # compiling: joint_solve's products of slices of the normal equations are copied first, every 50 cycles
-        warnings.simplefilter("ignore", numba.NumbaPerformanceWarning)
-        ctl, emu, cs = _kernel(p, loops.initial_state(p), elec, gyro.plant.omega, gyro.step_gain, modal, rate,
-                               gyro.cycle_s, n, every, wire, noise, state.z[0], state.z[1])
+    ctl, emu, cs = _kernel(p, loops.initial_state(p), elec, gyro.plant.omega, gyro.step_gain, modal, rate,
+                           gyro.cycle_s, n, every, wire, noise, state.z[0], state.z[1])
     return DirectRun({nm: ctl[:, i] for i, nm in enumerate(CONTROLLER_COLUMNS)},
                      {nm: emu[:, i] for i, nm in enumerate(EMULATOR_COLUMNS)}, cs, n)
 

@@ -3,9 +3,11 @@ as plain Python (hrg_emulator.direct), gyro by gyro, on every estimator and comp
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pytest
 
+from hrg_controller import observer
 from hrg_emulator import direct, vector
 from hrg_wire import scenario
 
@@ -23,24 +25,20 @@ GYROS = [  # short runs that go through every mode's switching points, each a di
 ]
 
 
-ESTIMATES = ("omega_c", "omega_s", "tau_c", "tau_s", "inv_tau", "nco_offset_hz")
 ANGLES = ("theta", "dphi", "angle", "input_angle")  # [rad]
 
 
 @pytest.mark.parametrize("extra", GYROS, ids=["improved", "paper", "pi"])
 def test_the_kernel_equals_the_scalar_cores(extra):
-    """Traces and final state to 1e-9: E, Q, Li relative to the energy, angles in rad, the rest relative to
-    their own size.  Where they differ at all, it is the estimator's LAPACK solves (numba's LAPACK rounds
-    otherwise than numpy's): the estimates while it runs, on early, ill-conditioned normal equations, differ
-    more (~1e-7) and are compared once it has stopped."""
+    """Traces (the estimates too, on early, ill-conditioned normal equations) and final state to 1e-9: E, Q,
+    Li relative to the energy, angles in rad, the rest relative to their own size.  (On the reference host
+    they are equal bit for bit: the kernel's solves are the node's elimination, not LAPACK's.)"""
     want, got = direct.run(extra, every=10), vector.run(extra, every=10)  # Table 1 but for ``extra``
     assert got.cycles == want.cycles and len(got.emulator["t"]) == len(want.emulator["t"])
     energy = float(np.max(want.emulator["E"]))
     for side in ("emulator", "controller"):
         for key, a in getattr(want, side).items():
             b = getattr(got, side)[key]
-            if key in ESTIMATES:
-                a, b = a[-1:], b[-1:]
             scale = energy if key in ("E", "Q", "Li") else 1.0 if key in ANGLES else float(np.max(np.abs(a)))
             assert np.max(np.abs(a - b)) <= 1e-9 * scale, (side, key, float(np.max(np.abs(a - b))), scale)
     s, t = want.state, got.state
@@ -48,6 +46,27 @@ def test_the_kernel_equals_the_scalar_cores(extra):
         assert np.allclose(getattr(t, name), getattr(s, name), rtol=1e-9, atol=1e-15), name
     assert (t.cycles, t.fl_withheld, t.joint.samples) == (s.cycles, s.fl_withheld, s.joint.samples)
     assert np.max(np.abs(t.joint.A - s.joint.A)) <= 1e-9 * np.max(np.abs(s.joint.A))
+
+
+@numba.njit
+def _compiled(A, b, X, y, forget):
+    return observer.accumulate(A, b, X, y, forget), observer.solve(A[:6, :6].copy(), b[:6].copy())
+
+
+def test_the_kernels_loops_are_the_estimators_numpy_bit_for_bit():
+    """accumulate and solve, which the kernel spells as loops (hrg_emulator.vector), give the node's numpy
+    results exactly, on normal equations as ill-conditioned as the estimator meets (rows of 1e-6 .. 1e3)."""
+    rng = np.random.default_rng(14)
+    for _ in range(50):
+        X = rng.normal(size=(4, 9)) * np.logspace(-6, 3, 9)
+        A = sum(np.outer(r, r) for r in rng.normal(size=(30, 9)) * np.logspace(-6, 3, 9))
+        b, y, forget = rng.normal(size=9), rng.normal(size=4), float(rng.uniform(0.9, 1.0))
+        (A1, b1), x = _compiled(A, b, X, y, forget)
+        A0, b0 = observer.accumulate(A, b, X, y, forget)
+        assert np.array_equal(A1, A0) and np.array_equal(b1, b0)
+        x0 = observer.solve(A[:6, :6], b[:6])
+        assert np.array_equal(x, x0)
+        assert np.allclose(x0, np.linalg.solve(A[:6, :6], b[:6]), rtol=1e-6, atol=0)
 
 
 def test_unsupported_scenarios_are_refused():

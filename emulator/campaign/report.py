@@ -16,6 +16,7 @@ SUMMARY = "summary.json"
 HISTOGRAMS = "figures.png"
 SCATTER = "scatter.png"
 MAX_LISTED_FAILURES = 100
+LOG_HISTOGRAM_RANGE = 100.0  # a positive figure spanning more than this ratio (with its limit) is binned in log
 
 
 def columns(spec: Spec) -> list[str]:
@@ -91,10 +92,18 @@ def plot(spec: Spec, rows: list[dict[str, Any]], out: Path) -> list[Path]:
                        color=["#4477aa", "#cc3311"])
                 ax.set_ylabel("gyros")
                 continue
-            ax.hist(x, bins=min(50, max(5, int(math.sqrt(len(x))))), color="#4477aa")
-            if name in spec.fail:
-                for limit in ((spec.fail[name],) if x.min() >= 0 else (-spec.fail[name], spec.fail[name])):
-                    ax.axvline(limit, color="#cc3311", ls="--", lw=1)
+            nbins = min(50, max(5, int(math.sqrt(len(x)))))
+            limits = () if name not in spec.fail else (
+                (spec.fail[name],) if x.min() >= 0 else (-spec.fail[name], spec.fail[name]))
+            hi = max([x.max(), *limits])
+            if x.min() > 0 and hi / x.min() > LOG_HISTOGRAM_RANGE:
+                # positive values decades below their limit (estimation errors): log bins, or the bars vanish
+                ax.hist(x, bins=np.geomspace(x.min(), x.max() * (1 + 1e-9), nbins), color="#4477aa")
+                ax.set_xscale("log")
+            else:
+                ax.hist(x, bins=nbins, color="#4477aa")
+            for limit in limits:
+                ax.axvline(limit, color="#cc3311", ls="--", lw=1)
             ax.set_xlabel(f"{name} [{FIGURES[name][0]}]")
             ax.set_ylabel("gyros")
         for ax in list(axes.flat)[len(names):]:
