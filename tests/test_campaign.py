@@ -195,3 +195,13 @@ def test_a_member_equals_the_two_process_bus_run_of_the_same_gyro(tmp_path):
     assert len(bus["t"]) >= n > 50
     for key in ("E", "Q", "Li", "theta", "dphi"):
         assert np.max(np.abs(bus[key][:n] - r.emulator[key])) <= 1e-9, key
+
+
+def test_histograms_of_errors_far_below_their_limit_are_binned_in_log():
+    from hrg_emulator.campaign.report import histogram_bins
+    errors = np.geomspace(1e-7, 1e-5, 100)          # estimate errors [%], the limit 1 %
+    bins, log = histogram_bins(errors, (1.0,))
+    assert log and bins[0] == 1e-7 and bins[-1] >= 1e-5 and np.allclose(np.diff(np.log(bins)), np.log(bins[1] / bins[0]))
+    assert np.histogram(errors, bins)[0].sum() == 100  # every value in a bin
+    assert histogram_bins(np.linspace(153.0, 156.0, 100), ()) == (10, False)       # settling times
+    assert histogram_bins(np.linspace(-3e-4, 3e-4, 100), (-0.01, 0.01)) == (10, False)  # signed drifts

@@ -4,6 +4,8 @@
   cache in another (what every pool or Dask worker does), wall seconds;
 - ``per_core``: the first ``--gyros`` gyros of the spec run in this process, one core, the kernel already
   compiled: gyro-seconds simulated per wall second (setup, figures and all), and the kernel's own share;
+- ``cycle``: the kernel's cost per control cycle for each controller mode on throughout (Table 1, 10 s gyros,
+  median of 5 runs): where the per-core figure's microseconds go;
 - ``executors``: the same gyros as a campaign (chunks, stored and resumable) on ``--jobs`` local processes
   and on a Dask LocalCluster of ``--jobs`` workers, wall seconds with the pool's or cluster's start-up, and
   their ratio (the issue's goal: Dask within 1.3x of local processes).
@@ -83,6 +85,44 @@ def per_core(spec, gyros: int) -> dict[str, Any]:
             "errors": sum(r["error"] is not None for r in rows)}
 
 
+# The controller modes of the ``cycle`` rows, each on from the first cycle (scenario keys over Table 1).
+CYCLE_MODES = {
+    "pi": {},
+    "estimator": {"controller.estimator": "improved", "controller.improved_window_s": [0.0, 1e9]},
+    "compensation": {"controller.compensation": "improved"},
+    "estimator_compensation": {"controller.estimator": "improved", "controller.improved_window_s": [0.0, 1e9],
+                               "controller.compensation": "improved"},
+    "paper": {"controller.estimator": "paper", "controller.omega_observer_s": [0.0, 5.0],
+              "controller.tau_observer_s": [5.0, 1e9], "controller.compensation": "paper"},
+}
+CYCLE_LABELS = {"pi": "PI loops only", "estimator": "improved estimator on throughout",
+                "compensation": "improved compensation on throughout",
+                "estimator_compensation": "improved estimator and compensation on throughout",
+                "paper": "the paper's observers and compensation on throughout"}
+CYCLE_GYRO_S = 10.0
+CYCLE_REPEATS = 5
+
+
+def cycle_costs() -> list[dict[str, Any]]:
+    """The kernel's wall time per control cycle [us] for each of CYCLE_MODES (compiled beforehand)."""
+    import numpy as np
+
+    from .. import vector
+    vector.compile_s()
+    out = []
+    for mode, keys in CYCLE_MODES.items():
+        flat = {**keys, "run.duration_s": CYCLE_GYRO_S}
+        vector.run(flat)
+        times, cycles = [], 0
+        for _ in range(CYCLE_REPEATS):
+            t0 = time.perf_counter()
+            cycles = vector.run(flat).cycles
+            times.append(time.perf_counter() - t0)
+        out.append(emit({"what": "cycle", "mode": mode, "gyro_s": CYCLE_GYRO_S, "repeats": CYCLE_REPEATS,
+                         "us_per_cycle": float(np.median(times)) / cycles * 1e6}))
+    return out
+
+
 def executors(spec, gyros: int, jobs: int) -> list[dict[str, Any]]:
     from .runner import execute, load_rows, prepare
     out = []
@@ -111,13 +151,14 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--gyros and --per-core-gyros in [1, {spec.gyros}], --jobs >= 1")
     sub = dataclasses.replace(spec, gyros=a.gyros)
     m, c, core = emit(machine()), emit(compile_times()), emit(per_core(spec, a.per_core_gyros))
+    cycles = cycle_costs()
     pool, dask = executors(sub, a.gyros, a.jobs)
     ratio = emit({"what": "executor_ratio", "dask_over_processes": dask["wall_s"] / pool["wall_s"]})
-    print(markdown(Path(a.spec).name, m, c, core, pool, dask, ratio), file=sys.stderr)
+    print(markdown(Path(a.spec).name, m, c, core, cycles, pool, dask, ratio), file=sys.stderr)
     return 0
 
 
-def markdown(spec: str, m, c, core, pool, dask, ratio) -> str:
+def markdown(spec: str, m, c, core, cycles, pool, dask, ratio) -> str:
     """The BENCHMARKS.md rows of one run."""
     la = lambda r: ", ".join(f"{x:.2f}" for x in r["load_average"])  # noqa: E731
     return "\n".join([
@@ -130,6 +171,8 @@ def markdown(spec: str, m, c, core, pool, dask, ratio) -> str:
         f"| one core, {core['gyros']} gyros of {spec} ({core['sim_s']:.0f} gyro-s) | "
         f"**{core['gyro_s_per_wall_s']:.0f} gyro-s per wall s** (kernel alone {core['kernel_gyro_s_per_wall_s']:.0f}) "
         f"| {la(core)} |",
+        *[f"| kernel cycle, {CYCLE_LABELS[r['mode']]} (Table 1, {r['gyro_s']:.0f} s gyros) | "
+          f"{r['us_per_cycle']:.2f} us | {la(r)} |" for r in cycles],
         f"| {pool['gyros']} gyros, {pool['workers']} local processes | {pool['wall_s']:.1f} s wall, "
         f"{pool['gyro_s_per_wall_s_per_worker']:.0f} gyro-s per wall s per worker | {la(pool)} |",
         f"| {dask['gyros']} gyros, Dask LocalCluster of {dask['workers']} workers | {dask['wall_s']:.1f} s wall, "

@@ -71,6 +71,17 @@ def summary(spec: Spec, rows: list[dict[str, Any]], wall_s: float, workers: int,
     }
 
 
+def histogram_bins(x: np.ndarray, limits: tuple[float, ...]) -> tuple[np.ndarray | int, bool]:
+    """Bins for a histogram of ``x`` drawn with its ``limits``, and whether its axis is logarithmic: positive
+    values spanning more than LOG_HISTOGRAM_RANGE with their limits (estimation errors decades below theirs)
+    get log-spaced bins, or their bars are too thin to see."""
+    n = min(50, max(5, int(math.sqrt(len(x)))))
+    lo, hi = float(x.min()), max([float(x.max()), *limits])
+    if lo > 0 and hi / lo > LOG_HISTOGRAM_RANGE:
+        return np.geomspace(lo, float(x.max()) * (1 + 1e-9), n + 1), True
+    return n, False
+
+
 def plot(spec: Spec, rows: list[dict[str, Any]], out: Path) -> list[Path]:
     """Histograms of every figure with values (limits dashed), and every figure against every varied key
     (failed gyros in red)."""
@@ -92,16 +103,12 @@ def plot(spec: Spec, rows: list[dict[str, Any]], out: Path) -> list[Path]:
                        color=["#4477aa", "#cc3311"])
                 ax.set_ylabel("gyros")
                 continue
-            nbins = min(50, max(5, int(math.sqrt(len(x)))))
             limits = () if name not in spec.fail else (
                 (spec.fail[name],) if x.min() >= 0 else (-spec.fail[name], spec.fail[name]))
-            hi = max([x.max(), *limits])
-            if x.min() > 0 and hi / x.min() > LOG_HISTOGRAM_RANGE:
-                # positive values decades below their limit (estimation errors): log bins, or the bars vanish
-                ax.hist(x, bins=np.geomspace(x.min(), x.max() * (1 + 1e-9), nbins), color="#4477aa")
+            bins, log = histogram_bins(x, limits)
+            ax.hist(x, bins=bins, color="#4477aa")
+            if log:
                 ax.set_xscale("log")
-            else:
-                ax.hist(x, bins=nbins, color="#4477aa")
             for limit in limits:
                 ax.axvline(limit, color="#cc3311", ls="--", lw=1)
             ax.set_xlabel(f"{name} [{FIGURES[name][0]}]")
