@@ -24,8 +24,10 @@ compensation on from ``compensation_from_s``.  Every switching point is decided 
 (:class:`ControllerParams`): the first cycle at or after its time; a float time compared cycle by cycle can
 meet a threshold on two successive cycles.
 
-Pure: :func:`step` takes the parameters, the state, one pickoff sample and the command that was applied
-over the last cycle (as it went on the wire), and returns the new state, the command and the readout.
+Pure: :func:`step` takes the parameters, the state, one pickoff sample, the command that was applied
+over the last cycle (as it went on the wire) and the samples missed since the last one (a pickoff Counter
+jump: the schedule counts them, the estimators skip that interval), and returns the new state, the command
+and the readout.
 
 Timing (docs/firmware.md, section 3): the pickoff of cycle k is the demodulated mean over cycle k - 1, so
 two successive samples span the second half of cycle k - 2 and the first half of cycle k - 1: the
@@ -200,16 +202,21 @@ def _within(j: int, window: tuple[float, float]) -> bool:
 
 
 def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: float, sy: float,
-         applied: Output | None = None) -> tuple[ControllerState, Output, Readout]:
+         applied: Output | None = None, gap: int = 0) -> tuple[ControllerState, Output, Readout]:
     """One control cycle on one pickoff sample; ``applied`` is the command of the last cycle as the
-    electronics received it (None: as computed)."""
+    electronics received it (None: as computed); ``gap`` the samples missed since the last one (a jump of
+    the pickoff's Counter, minus one), over which the electronics held that command: the schedule counts
+    them (its switching points stay on the electronics' cycles), the PI integrals take this sample's error
+    over them, and the estimators leave out the interval, which no longer spans one cycle."""
     v = conventions.slow_variables(cx, sx, cy, sy)
     E, Q, Li = v.E, v.Q, v.Li
     raw = conventions.pattern_angle(v)
     theta = raw if s.cycles == 0 else conventions.track_angle(raw, s.theta)
     dphi = conventions.phase_error(v)
     dt = p.dt
-    k = s.cycles                             # this sample's cycle; the estimators look at cycle [k - 1, k]
+    k = s.cycles + gap                       # this sample's cycle; the estimators look at cycle [k - 1, k]
+    first = s.cycles                         # the first cycle since the last sample (k if none was missed)
+    h = dt * (1 + gap)                       # the time since the last sample
     p_hat = s.p_hat
     joint = s.joint
     cur = Sample((complex(cx, sx), complex(cy, sy)), E, Q, theta)  # the sample in the estimators' form
@@ -220,7 +227,8 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
     if p.estimator_mode != OFF:
         # the cycle from sample k - 1 to sample k: half under the command before the last, half under the last
         before = s.before
-        if s.has_prev and has_last and s.has_before and k > p.startup_cycles:
+        solve = False  # the joint estimator's normal equations every JOINT_SOLVE_EVERY samples ...
+        if s.has_prev and has_last and s.has_before and k > p.startup_cycles and gap == 0:
             w_a = (complex(before.fxc, before.fxs), complex(before.fyc, before.fys))
             w_b = (complex(last.fxc, last.fxs), complex(last.fyc, last.fys))
             nu_a, nu_b = TWO_PI * before.nco_hz, TWO_PI * last.nco_hz
@@ -236,11 +244,12 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
             elif p.estimator_mode == IMPROVED and _within(k - 1, p.improved_cycles):
                 joint = observer.joint_step(p.model, joint, s.prev.z, cur.z, w_a, w_b, nu_a, nu_b, dt,
                                             math.exp(-dt / p.forgetting_s))
-                if joint.samples % JOINT_SOLVE_EVERY == 0 or k == p.improved_cycles[1]:
-                    est, _ = observer.joint_solve(p.model, joint)
-                    if np.all(np.isfinite(est)):
-                        p_hat = (float(est[0]), float(est[1]), float(est[2]), float(est[3]), float(est[4]),
-                                 float(est[5]))
+                solve = joint.samples % JOINT_SOLVE_EVERY == 0
+        # ... and once more as the window closes (in this sample's span of cycles, after a gap too)
+        if p.estimator_mode == IMPROVED and (solve or first <= p.improved_cycles[1] <= k):
+            est, _ = observer.joint_solve(p.model, joint)
+            if np.all(np.isfinite(est)):
+                p_hat = (float(est[0]), float(est[1]), float(est[2]), float(est[3]), float(est[4]), float(est[5]))
 
     # -- loops: the PI law of eq. 15, inlined ------------------------------------------------------------
     amp, quad = p.amplitude, p.quadrature
@@ -253,29 +262,29 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
     e_E, e_Q, e_th = E - p.E_cmd, Q - Q_cmd, theta - p.theta_cmd
     if p.startup_gain != 1.0:
         r = p.startup_gain
-        if s.cycles < p.startup_cycles:
+        if k < p.startup_cycles:
             K_E, K_Q = K_E * r, K_Q * r
-        elif s.cycles == p.startup_cycles and s.cycles > 0:
+        elif first <= p.startup_cycles and k > 0:
             # end of the start-up stage: bumpless transfer to the nominal gains (same command this cycle)
             i_E = r * i_E + 2.0 * tau_E * e_E * (r - 1.0)
             i_Q = r * i_Q + 2.0 * tau_Q * e_Q * (r - 1.0)
             i_theta = r * i_theta + 2.0 * tau_Q * e_th * (r - 1.0)
-    i_E = i_E + e_E * dt
+    i_E = i_E + e_E * h
     f_as = K_E * (e_E + i_E / (2.0 * tau_E))
-    i_Q = i_Q + e_Q * dt
+    i_Q = i_Q + e_Q * h
     f_qc = -(K_Q * (e_Q + i_Q / (2.0 * tau_Q)))
     if p.theta_hold and k < p.hold_until_cycle:
-        i_theta = i_theta + e_th * dt
+        i_theta = i_theta + e_th * h
         f_qs = K_Q * (e_th + i_theta / (2.0 * tau_Q))
     else:
         f_qs = 0.0
     pll = p.pll
     e_Li = Li - LI_CMD
-    i_Li = s.i_Li + e_Li * dt
+    i_Li = s.i_Li + e_Li * h
     nco_hz = -(pll.K * (e_Li + i_Li / (2.0 * pll.tau))) / TWO_PI
 
     f_fl, withheld = 0.0, s.fl_withheld
-    if p.compensation_mode != OFF and s.cycles >= p.compensation_cycle:
+    if p.compensation_mode != OFF and k >= p.compensation_cycle:
         if p.compensation_mode == PAPER:
             fl = compensation.fl_paper(p.model, E, Q, theta, dphi, p_hat)
             if math.isnan(fl):
@@ -289,9 +298,11 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
             # command of this cycle (:mod:`.model`)
             nu_cmd = TWO_PI * nco_hz
             z = cur.z
-            if s.has_prev:
+            if s.has_prev and gap == 0:
                 z = (2.0 * z[0] - s.prev.z[0], 2.0 * z[1] - s.prev.z[1])
-            if s.cycles == p.compensation_cycle:
+            elif s.has_prev:  # the last sample 1 + gap cycles ago
+                z = (z[0] + (z[0] - s.prev.z[0]) / (1 + gap), z[1] + (z[1] - s.prev.z[1]) / (1 + gap))
+            if first <= p.compensation_cycle:
                 # switching on: the PI integrators carry what the linearisation now provides; hand it over
                 # bumplessly (the same total command this cycle)
                 ff = compensation.linearising_forces(p.model, z, E, Q, theta, p_hat, nu_cmd, 0.0, 0.0)
@@ -310,7 +321,7 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
 
     fxc, fxs, fyc, fys = conventions.forces_xy(theta, f_as, f_qc, f_qs)
     out = Output(fxc, fxs, fyc, fys, nco_hz)
-    state = ControllerState(i_E, i_Q, i_Li, i_theta, theta, s.cycles + 1, p_hat, joint, cur, out, withheld, last,
+    state = ControllerState(i_E, i_Q, i_Li, i_theta, theta, k + 1, p_hat, joint, cur, out, withheld, last,
                             True, True, has_last)
     wc, ws, tc, ts, d, n = p_hat
     readout = Readout(E, Q, Li, theta, dphi, -theta / p.angular_gain, wc, ws, tc, ts, p.model.inv_tau + d,

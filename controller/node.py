@@ -143,6 +143,7 @@ class ControllerNode:
             self.port._reject("undecodable", msg, "pickoff payload does not decode")
             return False
         counter = int(v["Counter"])
+        gap = 0
         if self.last_counter is not None:
             ahead = (counter - self.last_counter) % self.counter_mod
             if counter == self.last_counter and self.cached is not None:
@@ -152,11 +153,13 @@ class ControllerNode:
             if ahead >= self.counter_mod // 2:
                 self.counts.stale += 1   # behind the last sample: an old or replayed frame
                 return False
-            self.counts.missing += ahead - 1
+            gap = ahead - 1
+            self.counts.missing += gap
         codec.receiver.take(msg.data)
         self.last_pickoff = bytes(msg.data)
         self.last_counter = counter
-        self.state, out, readout = step(self.params, self.state, v["Cx"], v["Sx"], v["Cy"], v["Sy"], self.applied)
+        self.state, out, readout = step(self.params, self.state, v["Cx"], v["Sx"], v["Cy"], v["Sy"], self.applied,
+                                        gap)
         self.readout = readout
         self.cached = self.contract.forcer.encode({
             "CounterEcho": counter % self.echo_mod, "Fxc": out.fxc, "Fxs": out.fxs, "Fyc": out.fyc,
@@ -165,10 +168,10 @@ class ControllerNode:
         # the command as the electronics will apply it: what the wire carries, not our float
         f = self.contract.forcer.decode(self.cached)
         self.applied = Output(f["Fxc"], f["Fxs"], f["Fyc"], f["Fys"], f["NcoFreqOffset"])
-        n = self.state.cycles - 1
-        if n % self.trace.every == 0:
+        n = self.state.cycles - 1  # this sample's cycle; a multiple of a period in [n - gap, n] is due now
+        if n // self.trace.every != (n - gap - 1) // self.trace.every:
             self.trace.record(n * self.params.dt, *readout, *out)
-        if self.telemetry_every and n % self.telemetry_every == 0:
+        if self.telemetry_every and n // self.telemetry_every != (n - gap - 1) // self.telemetry_every:
             self.port.send(self._telemetry(counter, readout))
         return True
 

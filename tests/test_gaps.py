@@ -1,0 +1,78 @@
+"""The reference controller over lost pickoffs: in real time a pickoff that does not arrive is a jump of
+its Counter (docs/firmware.md, section 4), and the controller steps on with ``gap`` = the samples missed:
+its schedule stays on the electronics' cycles, and its estimators leave out the interval that spans more
+than one cycle (taken as one, 2 % lost samples biased tau by a third of a percent)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hrg_controller.config import controller_params, resolve_controller
+from hrg_controller.loops import Output, initial_state, step
+from hrg_emulator.campaign.figures import truth
+from hrg_emulator.cli import build_gyro
+from hrg_emulator.config import resolve_emulator
+from hrg_emulator.direct import on_wire, wire_steps
+from hrg_emulator.gyro import Command
+from hrg_wire.contract import DEFAULT_DBC, Contract
+
+ESTIMATING = {"controller.estimator": "improved", "controller.improved_window_s": [2.0, 20.0],
+              "run.duration_s": 21.0}
+LOST = 0.02  # share of the pickoffs lost (drawn per cycle)
+
+
+def closed_loop(flat, lost: float, gaps: bool, seed: int = 1):
+    """The gyro core and the controller core in one process, the wire's resolution both ways; a lost pickoff
+    is not stepped on (the plant runs on under the last command), and the next sample carries the gap
+    (or not: ``gaps`` False).  Returns the controller's final state, the cycles run, the truth."""
+    emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
+    gyro, state = build_gyro(emu_cfg)
+    p = controller_params(ctl_cfg)
+    ps, q = wire_steps(Contract.load(DEFAULT_DBC))
+    cs, applied, gap = initial_state(p), None, 0
+    n = int(round(emu_cfg["run.duration_s"] * emu_cfg["run.cycle_hz"]))
+    rng = np.random.default_rng(seed)
+    for k in range(n):
+        cx, sx, cy, sy = (on_wire(x, ps) for x in gyro.sense(state))
+        if k > 0 and rng.random() < lost:
+            gap += 1
+        else:
+            cs, out, _ = step(p, cs, cx, sx, cy, sy, applied, gap if gaps else 0)
+            applied, gap = Output(*(on_wire(x, r) for x, r in zip(out, q))), 0
+        state, _ = gyro.advance(state, Command(*applied))
+    return cs, n, truth(emu_cfg)
+
+
+def errors_pct(cs, tr) -> tuple[float, float]:
+    est = cs.p_hat
+    return (100 * math.hypot(est[0] - tr["omega_c"], est[1] - tr["omega_s"]) / math.hypot(tr["omega_c"], tr["omega_s"]),
+            100 * math.hypot(est[2] - tr["tau_c"], est[3] - tr["tau_s"]) / math.hypot(tr["tau_c"], tr["tau_s"]))
+
+
+def test_lost_pickoffs_leave_the_schedule_on_time_and_the_estimates_unbiased():
+    cs, n, tr = closed_loop(ESTIMATING, LOST, gaps=True)
+    assert cs.cycles == n                                   # the samples' count is the electronics' cycles
+    omega_pct, tau_pct = errors_pct(cs, tr)
+    assert omega_pct < 1e-5 and tau_pct < 1e-3, (omega_pct, tau_pct)   # measured 1.3e-7 %, 7e-5 %
+    # the same losses taken as consecutive samples: the test's scenario is sensitive to them
+    cs0, _, _ = closed_loop(ESTIMATING, LOST, gaps=False)
+    assert cs0.cycles < 0.99 * n and errors_pct(cs0, tr)[1] > 0.05
+
+
+def test_a_gap_over_the_end_of_the_start_up_still_hands_over_bumplessly():
+    """The start-up stage's end (10x gains -> Table 1) falls inside a gap: the first sample after it is
+    handed over as the sample at the end itself would be: the same command with either gains, but for this
+    cycle's integral step (its weight differs by the gain ratio: K e h (r - 1) / (2 tau), 6e-4 of e here)."""
+    after = controller_params(resolve_controller({"controller.startup_s": 1.0, "controller.startup_gain": 10.0}))
+    still = controller_params(resolve_controller({"controller.startup_s": 2.0, "controller.startup_gain": 10.0}))
+    end = after.startup_cycles
+    s = initial_state(after)._replace(cycles=end - 2, i_E=3e-3, i_Q=-2e-3, i_theta=1e-3, i_Li=1e-4, theta=0.01,
+                                      has_prev=True, has_last=True, has_before=True)
+    sample = (0.31, 0.01, 0.02, 0.015)  # E ~ 0.1, off the commands: every loop's error is not 0
+    handed, out, _ = step(after, s, *sample, None, 3)          # cycles end - 2 .. end + 1: the end inside
+    _, out_still, _ = step(still, s, *sample, None, 3)          # the same, still in the start-up (10x gains)
+    assert still.startup_cycles > end + 1
+    assert handed.cycles == end + 2
+    assert np.allclose(out, out_still, rtol=2e-3, atol=0), (out, out_still)
