@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from hrg_wire.cli import node_main
+from hrg_node.cli import node_main
 
 from .config import SCHEMA, controller_params, resolve_controller
 from .node import ControllerNode

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from hrg_wire.scenario import (EMULATOR_SECTIONS, ESTIMATE_KEYS, MAX_DURATION_S, RUN_SCHEMA, SHARED_SECTIONS, Key,
+from hrg_node.scenario import (EMULATOR_SECTIONS, ESTIMATE_KEYS, MAX_DURATION_S, RUN_SCHEMA, SHARED_SECTIONS, Key,
                                ScenarioError, Schema, check_run, resolve)
 
 from .loops import COMPENSATIONS, ESTIMATORS, TABLE1_AMPLITUDE, TABLE1_PLL, TABLE1_QUADRATURE, ControllerParams

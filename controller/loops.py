@@ -40,8 +40,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from hrg_node.scenario import schedule_cycle
 from hrg_wire import conventions
-from hrg_wire.scenario import schedule_cycle
 
 from . import compensation, observer
 from .model import ModelParams

@@ -25,11 +25,11 @@ from typing import Any
 import can
 import numpy as np
 
+from hrg_node.trace import Trace
 from hrg_wire import e2e
 from hrg_wire.conventions import wrapped
 from hrg_wire.contract import MODE_DONE, MODE_SAFE, Contract, FrameError
 from hrg_wire.port import Port, cycle_loop
-from hrg_wire.trace import Trace
 
 from .loops import ControllerParams, Output, Readout, initial_state, step
 

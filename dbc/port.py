@@ -24,7 +24,7 @@ frame to its sender too (IP multicast loop-back is what lets the other process o
 In real time, while its peer runs, a node polls for the next frame instead of sleeping
 (``recv(poll=True)``): the next frame is due within a cycle, and a sleeping process is woken late.  In
 lock-step the next frame is due within a round trip, which the bus's own polling covers (localbus's
-``poll_us``, :mod:`hrg_wire.bus`).
+``poll_us``, :mod:`hrg_node.bus`).
 
 Logging: every frame sent (marked ``is_rx = False``, stamped at the send) and every frame received from
 the bus (stamped by the bus: the kernel, where it can) goes to the optional ``can.Listener`` (a
@@ -63,7 +63,7 @@ LOG_BATCH = 256        # ... and handed to the logger in batches of about this m
 
 
 # Longest single bus receive while polling (Port.recv poll=True): below the bus's polling time (localbus's
-# poll_us, hrg_wire.bus.NODE_POLL_US, 300 us), so that the bus polls through it.  Why poll at all: a process
+# poll_us, hrg_node.bus.NODE_POLL_US, 300 us), so that the bus polls through it.  Why poll at all: a process
 # sleeping between frames is woken late, sometimes by milliseconds, on the reference VM.  Real time,
 # steady-state ticks missed, 4 alternating pairs of 10 s runs (udp_multicast, polling as localbus does now):
 # 1 kHz 1.3-21 % sleeping between frames, 0.6-0.9 % polling; 2 kHz 3.3-35 % -> 1.1-1.6 %; 4 kHz (300 us of

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import sys
 
-from hrg_wire.cli import node_main
+from hrg_node.cli import node_main
 
 from .carrier import CarrierGyroEmulator, CarrierState
 from .config import SCHEMA, electronics_params, plant_params, rate_profile, resolve_emulator, samples_per_cycle

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
-from hrg_wire.scenario import (CONTROLLER_SECTIONS, MAX_DURATION_S, RUN_SCHEMA, Key, ScenarioError, Schema,
+from hrg_node.scenario import (CONTROLLER_SECTIONS, MAX_DURATION_S, RUN_SCHEMA, Key, ScenarioError, Schema,
                                check_run, resolve)
 
 from . import faults

@@ -57,7 +57,7 @@ from typing import Any
 import can
 import numpy as np
 
-from hrg_wire.scenario import ScenarioError
+from hrg_node.scenario import ScenarioError
 
 FRAME_FAULTS = ("drop", "delay", "reorder", "duplicate", "corrupt", "freeze_counter")
 SIGNAL_FAULTS = ("stuck", "gain_step", "noise_burst")

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hrg_wire.cli import guarded, raise_on_signals
+from hrg_node.cli import guarded, raise_on_signals
 
 from .commands import campaign, conformance, dbc_report, decode, latency, loop, paper, replay
 from .runner import PROG

@@ -25,11 +25,11 @@ from typing import Any, Callable
 import can
 import numpy as np
 
+from hrg_node.trace import Trace
 from hrg_wire import conventions, e2e
 from hrg_wire.contract import (FAULT_BAD_FRAME, FAULT_INJECTING, FAULT_PEER_SILENT, FAULT_SATURATED, MODE_DONE,
                                MODE_RUN, MODE_SAFE, MODE_STARTUP, STATUS_COUNTERS, Contract, ContractError)
 from hrg_wire.port import Port, cycle_loop
-from hrg_wire.trace import Trace
 
 from .faults import FaultPlan
 from .gyro import SAFE_COMMAND, Command, GyroEmulator, GyroState

@@ -38,8 +38,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hrg_wire import scenario
-from hrg_wire.bus import EMBEDDED_INTERFACE, SAFE_HOP_LIMIT, UDP_MULTICAST, free_udp_port, run_channel
+from hrg_node import scenario
+from hrg_node.bus import EMBEDDED_INTERFACE, SAFE_HOP_LIMIT, UDP_MULTICAST, free_udp_port, run_channel
 
 from .verdict import lock_report
 

@@ -39,8 +39,8 @@ from typing import Any
 import numpy as np
 
 from hrg_controller.config import controller_params, resolve_controller
-from hrg_wire.cli import write_json
-from hrg_wire.scenario import ESTIMATE_KEYS
+from hrg_node.cli import write_json
+from hrg_node.scenario import ESTIMATE_KEYS
 
 from . import direct
 from .commands.paper import STARTUP_GAIN, STARTUP_S, estimates_keys

@@ -26,12 +26,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hrg_wire import headroom, preflight, scenario
-from hrg_wire.bus import (EMBEDDED_INTERFACE, UDP_MULTICAST, BusError, bus_config, check_bus_config, free_udp_port,
+from hrg_node import preflight, scenario
+from hrg_node.bus import (EMBEDDED_INTERFACE, UDP_MULTICAST, BusError, bus_config, check_bus_config, free_udp_port,
                           probe_bus, run_channel)
-from hrg_wire.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, EXIT_USAGE, OutputError, write_json
+from hrg_node.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, EXIT_USAGE, OutputError, write_json
+from hrg_node.scenario import ScenarioError
+from hrg_wire import headroom
 from hrg_wire.contract import Contract, ContractError
-from hrg_wire.scenario import ScenarioError
 
 from .config import resolve_emulator
 from .verdict import summarise
@@ -223,7 +224,7 @@ def validate_runs(runs: dict[str, dict[str, Any]], bus_ns: argparse.Namespace, d
     ``hrg-controller --check-each``, one subprocess for all runs, started first so that it runs while
     this process checks the rest: the runner imports nothing of hrg_controller), the DBC and its headroom
     for each run (:mod:`hrg_wire.headroom`, on both sides' values), the output folder, the bus log's format
-    and place, and the bus options (:func:`hrg_wire.bus.check_bus_config`).  Nothing is written.  Every
+    and place, and the bus options (:func:`hrg_node.bus.check_bus_config`).  Nothing is written.  Every
     failure is one line (:class:`ScenarioError`, :class:`ContractError`, :class:`BusError`,
     :class:`OutputError`), naming the run when there are several.  ``run_dirs``: each run writes into
     ``out/NAME`` (paper), else into ``out``.

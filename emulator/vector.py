@@ -39,9 +39,9 @@ from numba.extending import overload, register_jitable
 from hrg_controller import compensation, loops, model, observer
 from hrg_controller.config import controller_params, resolve_controller
 from hrg_controller.loops import Output, Readout
+from hrg_node.scenario import ScenarioError
 from hrg_wire import conventions
 from hrg_wire.contract import DEFAULT_DBC, Contract
-from hrg_wire.scenario import ScenarioError
 
 from . import direct, electronics, plant
 from .cli import build_gyro

@@ -70,7 +70,7 @@ def tail_within_tolerance(trace: dict, t_from: float, E_cmd=0.1, Q_cmd=0.01):
 
 @pytest.fixture
 def udp_port():
-    from hrg_wire.bus import free_udp_port
+    from hrg_node.bus import free_udp_port
     return free_udp_port()
 
 

@@ -273,7 +273,7 @@ def test_shipped_scenarios_are_valid():
     from hrg_emulator.commands import campaign as campaign_cli
     from hrg_emulator.campaign import spec as campaign_spec
     from hrg_emulator.config import resolve_emulator
-    from hrg_wire import scenario as scen
+    from hrg_node import scenario as scen
     files = sorted((Path(__file__).resolve().parents[1] / "scenarios").glob("*.toml"))
     assert files
     campaigns = 0

@@ -17,7 +17,7 @@ from hrg_emulator import direct, vector
 from hrg_emulator.campaign import figures, spec
 from hrg_emulator.config import resolve_emulator
 from hrg_emulator.harness import main
-from hrg_wire import scenario
+from hrg_node import scenario
 
 SPEC = """
 [campaign]

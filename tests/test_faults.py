@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hrg_emulator.config import resolve_emulator
-from hrg_wire.scenario import ScenarioError
+from hrg_node.scenario import ScenarioError
 
 from conftest import run_inprocess
 

@@ -74,7 +74,7 @@ def test_closed_loop_converges_two_processes_over_the_embedded_localbus(tmp_path
     s = json.loads((out / "summary.json").read_text())
     assert s["converged"] and s["settled_s"] < SETTLED_BY_S, s.get("settled_s")
     assert s["config"]["bus"]["interface"] == "localbus" and s["config"]["bus"]["channel"].startswith("hrg-")
-    assert s["config"]["bus"]["poll_us"] == 300  # the nodes' default (hrg_wire.bus.NODE_POLL_US)
+    assert s["config"]["bus"]["poll_us"] == 300  # the nodes' default (hrg_node.bus.NODE_POLL_US)
     assert f"bus localbus {s['config']['bus']['channel']}" in proc.stderr  # printed: an outsider can attach
     assert s["cycles"] == int(RUN_S * 2000)
     f = s["final"]
@@ -276,6 +276,6 @@ def test_run_channels_are_numbered_by_no_log_writer():
     digits its name ends in and failed on a number above 65535 (a run's log lost, ~1 run in 15)."""
     import can.util
 
-    from hrg_wire.bus import run_channel
+    from hrg_node.bus import run_channel
     names = {run_channel() for _ in range(2000)}
     assert len(names) == 2000 and all(can.util.channel2int(n) is None for n in names)

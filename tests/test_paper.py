@@ -10,7 +10,7 @@ from hrg_controller import compensation, model, observer
 from hrg_controller.loops import TABLE1_MODEL
 from hrg_emulator.plant import PlantParams
 from hrg_emulator.plant import state_from_slow
-from hrg_wire.scenario import ScenarioError
+from hrg_node.scenario import ScenarioError
 
 from conftest import run_direct
 

@@ -360,7 +360,7 @@ def test_bounds_keep_everything_finite():
     from hrg_emulator.config import resolve_emulator
     from hrg_wire import headroom
     from hrg_wire.contract import Contract, ContractError
-    from hrg_wire.scenario import ScenarioError
+    from hrg_node.scenario import ScenarioError
     contract = Contract.load()
     tried = 0
     for name, key in _physical_keys().items():

@@ -25,11 +25,11 @@ import numpy as np
 import pytest
 from can.interfaces.udp_multicast.utils import pack_message
 
+from hrg_node.bus import free_udp_port
+from hrg_node.scenario import _toml_value as toml_value
 from hrg_wire import e2e
-from hrg_wire.bus import free_udp_port
 from hrg_wire.contract import DEFAULT_DBC, MODE_DONE, MODE_SAFE, STATUS_COUNTERS, Contract
 from hrg_wire.port import RX_KINDS
-from hrg_wire.scenario import _toml_value as toml_value
 
 from conftest import run_inprocess
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from hrg_emulator import direct, vector
-from hrg_wire import scenario
+from hrg_node import scenario
 
 GYROS = [  # short runs that go through every mode's switching points, each a different plant
     {"controller.startup_s": 0.3, "controller.startup_gain": 10.0, "controller.estimator": "improved",

@@ -7,7 +7,7 @@ One module per measured path or concern:
 - :mod:`.machine`    the machine's facts (CPU, versions, git revision, load average)
 - :mod:`.cores`      the pure cores in isolation: codec, plant step, controller step
 - :mod:`.inprocess`  both cores in one process: direct calls, both bus nodes without transport, virtual bus
-- :mod:`.transport`  the bare round trip of a bus between two processes (:mod:`hrg_wire.roundtrip`)
+- :mod:`.transport`  the bare round trip of a bus between two processes (:mod:`hrg_emulator.bench.roundtrip`)
 - :mod:`.loops`      one ``hrg-run loop`` as a user runs it, and the figures of its summary
 - :mod:`.lockstep`   lock-step loops against their bus's round trip, two loops at once, SocketCAN
 - :mod:`.scenarios`  the default 120 s loop (on the host and in ``unshare -rn``), the paper observer scenario

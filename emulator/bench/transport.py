@@ -1,4 +1,4 @@
-"""Bare transport round trip between two processes: a CAN FD ping-pong (:mod:`hrg_wire.roundtrip`, which
+"""Bare transport round trip between two processes: a CAN FD ping-pong (:mod:`hrg_emulator.bench.roundtrip`, which
 ``hrg-run latency`` measures with too), nothing but python-can -- no codec, no plant, no controller: the
 floor a lock-step cycle is compared with.
 
@@ -12,7 +12,7 @@ code 1 when the pong side dies (or never becomes ready), or when no answer has c
 seconds; a bus that cannot be opened is a one-line error and exit code 2.
 
 Both sides open the bus the way the nodes do (``can.Bus`` with the nodes' defaults,
-:func:`hrg_wire.bus.node_defaults`: localbus ``poll_us``, udp_multicast ``hop_limit=0``); frames a side
+:func:`hrg_node.bus.node_defaults`: localbus ``poll_us``, udp_multicast ``hop_limit=0``); frames a side
 sent itself (udp_multicast loops them back) are skipped by id.  localbus gets a channel of its own per run
 unless ``--channel`` names one; udp_multicast a free port.  ``floor`` is the same round trip over raw
 AF_UNIX datagrams without python-can (:func:`floor`).  :func:`rtt` runs it as a process of its own, for
@@ -31,8 +31,7 @@ import subprocess
 import sys
 import time
 
-from hrg_wire import roundtrip
-
+from . import roundtrip
 from .record import note
 
 EXIT_FAILED, EXIT_USAGE = 1, 2
@@ -110,7 +109,7 @@ def parts(count: int, repeat: int) -> dict[str, float]:
     python-can Message), and the same send + receive of raw AF_UNIX datagrams (the syscalls alone)."""
     import can
     from can_localbus import wire
-    from hrg_wire.bus import node_defaults, open_bus_config, run_channel
+    from hrg_node.bus import node_defaults, open_bus_config, run_channel
     from .cores import timed
     cfg = node_defaults({"interface": "localbus", "channel": run_channel(), "fd": True})
     tx, rx = open_bus_config(cfg), open_bus_config(cfg)
@@ -175,10 +174,10 @@ def main(argv=None, prog: str = "bench_transport") -> int:
                           "ping_bytes": args.ping_bytes, "pong_bytes": args.pong_bytes}))
         return 0
     if args.channel is None:
-        from hrg_wire.bus import run_channel
+        from hrg_node.bus import run_channel
         args.channel = {"localbus": run_channel(), "udp_multicast": "239.74.163.2"}.get(args.interface)
     if args.interface == "udp_multicast" and args.port is None:
-        from hrg_wire.bus import free_udp_port
+        from hrg_node.bus import free_udp_port
         args.port = free_udp_port()
     cfg, cli = bus_options(args)
     try:

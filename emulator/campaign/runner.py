@@ -20,8 +20,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from hrg_controller.config import resolve_controller
-from hrg_wire.cli import write_json
-from hrg_wire.preflight import OutputError
+from hrg_node.cli import write_json
+from hrg_node.preflight import OutputError
 
 from .. import vector
 from ..config import resolve_emulator

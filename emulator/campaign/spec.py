@@ -39,8 +39,8 @@ from typing import Any
 
 import numpy as np
 
-from hrg_wire import scenario
-from hrg_wire.scenario import ScenarioError
+from hrg_node import scenario
+from hrg_node.scenario import ScenarioError
 
 DISTRIBUTIONS = {
     "uniform": "[low, high]",

@@ -9,11 +9,12 @@ import sys
 import time
 from pathlib import Path
 
-from hrg_wire import headroom, preflight
-from hrg_wire.cli import EXIT_OK, EXIT_UNLOCKED, write_json
+from hrg_node import preflight
+from hrg_node.cli import EXIT_OK, EXIT_UNLOCKED, write_json
+from hrg_node.preflight import OutputError
+from hrg_node.scenario import ScenarioError
+from hrg_wire import headroom
 from hrg_wire.contract import Contract, ContractError
-from hrg_wire.preflight import OutputError
-from hrg_wire.scenario import ScenarioError
 
 from ..campaign import report
 from ..campaign.spec import Spec, load, member

@@ -41,9 +41,10 @@ from typing import Any
 
 import can
 
-from hrg_wire import conventions, scenario
-from hrg_wire.bus import EMBEDDED_INTERFACE, UDP_MULTICAST, add_bus_arguments, bus_config
-from hrg_wire.cli import EXIT_OK, OutputError, strict, write_json
+from hrg_node import scenario
+from hrg_node.bus import EMBEDDED_INTERFACE, UDP_MULTICAST, add_bus_arguments, bus_config
+from hrg_node.cli import EXIT_OK, OutputError, strict, write_json
+from hrg_wire import conventions
 from hrg_wire.contract import Contract
 
 from ..config import resolve_emulator

@@ -7,8 +7,9 @@ import argparse
 import json
 import sys
 
-from hrg_wire import busload, headroom, quantisation, scenario
-from hrg_wire.cli import EXIT_OK, EXIT_USAGE
+from hrg_node import scenario
+from hrg_node.cli import EXIT_OK, EXIT_USAGE
+from hrg_wire import busload, headroom, quantisation
 from hrg_wire.contract import Contract
 
 from ..config import resolve_emulator

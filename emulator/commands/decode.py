@@ -1,6 +1,6 @@
 """``hrg-run decode LOG``: a bus log as the physical signals of each control cycle, and the loops plot.
 
-Any log python-can reads (:mod:`hrg_wire.recording`: the project's ``--log`` files, ``candump -L`` output,
+Any log python-can reads (:mod:`hrg_node.recording`: the project's ``--log`` files, ``candump -L`` output,
 ``python -m can.logger`` output), decoded with the DBC: per cycle the pickoff sample (Cx, Sx, Cy, Sy and
 E, Q, Li, theta -- tracked -- and delta-phi, as :mod:`hrg_wire.conventions` and docs/firmware.md section 3
 define them) and the firmware's answer to it (Fxc, Fxs, Fyc, Fys, NcoFreqOffset, and the pattern-frame
@@ -25,10 +25,11 @@ from typing import Any
 
 import numpy as np
 
-from hrg_wire import conventions, preflight
-from hrg_wire.cli import EXIT_OK, OutputError
+from hrg_node import preflight
+from hrg_node.cli import EXIT_OK, OutputError
+from hrg_node.recording import cycles, read_log
+from hrg_wire import conventions
 from hrg_wire.contract import Contract
-from hrg_wire.recording import cycles, read_log
 
 PROG = "hrg-run decode"
 COLUMNS = (("cycle", ""), ("t_s", "s"), ("log_time_s", "s"), ("Cx", ""), ("Sx", ""), ("Cy", ""), ("Sy", ""),

@@ -3,7 +3,7 @@
 Latency (default).  For each rate (1, 2, 4 kHz) a real-time run of the emulator against the firmware -- the
 reference controller unless ``--firmware`` gives one (started as :func:`hrg_emulator.runner.run_with_firmware`
 starts it for ``conformance``) -- on the bus the options name (python-can's, as every subcommand's), and
-before it, on the same bus, the bare transport round trip (:mod:`hrg_wire.roundtrip`).  Per cycle the
+before it, on the same bus, the bare transport round trip (:mod:`hrg_emulator.bench.roundtrip`).  Per cycle the
 emulator measures the time from the pickoff frame's send to the matching forcer frame's arrival
 (:mod:`hrg_emulator.stopwatch`: kernel time stamps where the bus gives them, else one monotonic clock; the
 report names which); the report has its distribution (p50, p90, p99, p99.9, max), the deadline misses (the
@@ -30,11 +30,12 @@ from typing import Any
 
 import numpy as np
 
-from hrg_wire import roundtrip, scenario
-from hrg_wire.bus import add_bus_arguments
-from hrg_wire.cli import EXIT_FAULT, EXIT_OK, EXIT_USAGE, write_json
+from hrg_node import scenario
+from hrg_node.bus import add_bus_arguments
+from hrg_node.cli import EXIT_FAULT, EXIT_OK, EXIT_USAGE, write_json
 
 from .. import budget
+from ..bench import roundtrip
 from ..runner import (add_firmware_argument, emulator_command, exclusive, firmware_command, run_with_firmware,
                       validate_runs)
 from ..stopwatch import distribution_us

@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hrg_wire import scenario
-from hrg_wire.bus import add_bus_arguments
+from hrg_node import scenario
+from hrg_node.bus import add_bus_arguments
 
 from ..runner import PROG, run_pair
 

@@ -36,11 +36,11 @@ from typing import Any
 
 import numpy as np
 
-from hrg_wire import scenario
-from hrg_wire.scenario import ESTIMATE_KEYS
-from hrg_wire.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, write_json
+from hrg_node import scenario
+from hrg_node.scenario import ESTIMATE_KEYS
+from hrg_node.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, write_json
 
-from hrg_wire.bus import add_bus_arguments
+from hrg_node.bus import add_bus_arguments
 
 from ..config import plant_params, resolve_emulator
 from ..runner import PROG, STOP, exclusive, run_pair, validate_runs

@@ -1,6 +1,6 @@
 """``hrg-run replay LOG --firmware CMD``: a regression test between two firmware versions.
 
-The electronics' frames of a recorded run (:mod:`hrg_wire.recording`: pickoff and status frames, byte for
+The electronics' frames of a recorded run (:mod:`hrg_node.recording`: pickoff and status frames, byte for
 byte, in the log's order -- a lock-step run's re-sends included) are fed to a firmware started with the bus
 options appended, in lock-step: after each pickoff frame the replay waits for the forcer frame echoing it
 (up to ``--wait-ms``; the first frame up to ``run.startup_timeout_s``, while the firmware starts).  Its
@@ -22,11 +22,11 @@ from typing import Any
 
 import can
 
-from hrg_wire import preflight
-from hrg_wire.bus import add_bus_arguments, open_bus_config
-from hrg_wire.cli import EXIT_OK, OutputError, strict, write_json
+from hrg_node import preflight
+from hrg_node.bus import add_bus_arguments, open_bus_config
+from hrg_node.cli import EXIT_OK, OutputError, strict, write_json
+from hrg_node.recording import cycles, read_log
 from hrg_wire.contract import E2E_SIGNALS, Contract
-from hrg_wire.recording import cycles, read_log
 
 from ..runner import add_firmware_argument, child_bus_args, firmware_command
 

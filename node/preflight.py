@@ -2,7 +2,7 @@
 
 Every check here leaves nothing behind in the user's tree: writability is tried with a temporary entry
 that is removed at once, and a log format is tried by opening python-can's writer in a private temporary
-folder.  Errors are :class:`hrg_wire.bus.BusError` (log) or :class:`OutputError` (paths), one line each,
+folder.  Errors are :class:`hrg_node.bus.BusError` (log) or :class:`OutputError` (paths), one line each,
 naming the option.
 """
 

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import can
 
-from .contract import Codec, Contract, FrameError
+from hrg_wire.contract import Codec, Contract, FrameError
+
 from .preflight import OutputError
 
 

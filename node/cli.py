@@ -22,9 +22,11 @@ from typing import Any, Callable, Protocol
 import can
 import numpy as np
 
-from . import headroom, preflight, scenario
+from hrg_wire import headroom
+from hrg_wire.contract import Contract, ContractError
+
+from . import preflight, scenario
 from .bus import BusError, add_bus_arguments, bus_config, check_bus_config, describe, open_bus_config
-from .contract import Contract, ContractError
 from .logwriters import open_writer
 from .preflight import OutputError
 from .scenario import ScenarioError
@@ -62,7 +64,7 @@ def open_logger(path: str | None) -> can.Listener | None:
 
 def check_logger(path: str | None) -> None:
     """Raise :class:`BusError` unless python-can can write a log of this name there (nothing is left
-    behind; :func:`hrg_wire.preflight.check_log`)."""
+    behind; :func:`hrg_node.preflight.check_log`)."""
     preflight.check_log(path)
 
 

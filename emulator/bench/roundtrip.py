@@ -2,7 +2,7 @@
 no plant, no controller: the floor a control cycle is compared with (``scripts/bench``, ``hrg-run latency``).
 
 The ping side (:func:`ping`, this process) starts the pong side as a child process on the same bus
-(``python -m hrg_wire.roundtrip pong`` with python-can's bus options), sends a ``ping_bytes``-byte frame
+(``python -m hrg_emulator.bench.roundtrip pong`` with python-can's bus options), sends a ``ping_bytes``-byte frame
 (id 0x100, as HRG_PICKOFF) and waits for the ``pong_bytes``-byte answer (id 0x110, as HRG_FORCER), ``count``
 times after :data:`WARMUP` round trips; frames of other ids (a stock udp_multicast bus's echoes of this
 side's own frames) are skipped.  A lost frame is asked for again every :data:`RESEND_S`.
@@ -24,7 +24,7 @@ from typing import Any
 import can
 import numpy as np
 
-from .bus import BusError, add_bus_arguments, bus_config, node_defaults, open_bus_config
+from hrg_node.bus import BusError, add_bus_arguments, bus_config, node_defaults, open_bus_config
 
 PING_ID, PONG_ID, STOP_ID = 0x100, 0x110, 0x1FF
 WARMUP = 200
@@ -37,10 +37,10 @@ class PingError(Exception):
 
 
 def open_bus(cfg: dict[str, Any]) -> can.BusABC:
-    """The bus of ``cfg``, as the nodes open it (with :func:`hrg_wire.bus.node_defaults`)."""
+    """The bus of ``cfg``, as the nodes open it (with :func:`hrg_node.bus.node_defaults`)."""
     try:
         return open_bus_config(node_defaults(cfg))
-    except BusError as exc:  # hrg_wire.bus's one line, which names the bus as the nodes say it
+    except BusError as exc:  # hrg_node.bus's one line, which names the bus as the nodes say it
         raise PingError(str(exc)) from None
 
 
@@ -66,7 +66,8 @@ def ping(cfg: dict[str, Any], pong_bus_args: list[str], count: int, ping_bytes: 
     """Round trips on the bus of ``cfg`` against a pong side started with ``pong_bus_args`` (python-can's
     CLI options for the same bus): ``rtt_s`` (each, after the warm-up), ``resent`` (frames asked for again)."""
     bus = open_bus(cfg)
-    cmd = [sys.executable, "-m", "hrg_wire.roundtrip", "pong", "--pong-bytes", str(pong_bytes), *pong_bus_args]
+    cmd = [sys.executable, "-m", "hrg_emulator.bench.roundtrip", "pong", "--pong-bytes", str(pong_bytes),
+           *pong_bus_args]
     child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     err_lines: list[str] = []
     drain = threading.Thread(target=lambda: err_lines.extend(child.stderr), daemon=True)
@@ -134,8 +135,8 @@ def _readline(child: subprocess.Popen, timeout: float) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The pong side: ``python -m hrg_wire.roundtrip pong [--pong-bytes N] [python-can bus options]``."""
-    p = argparse.ArgumentParser(prog="hrg_wire.roundtrip", description="the pong side of a round-trip "
+    """The pong side: ``python -m hrg_emulator.bench.roundtrip pong [--pong-bytes N] [python-can bus options]``."""
+    p = argparse.ArgumentParser(prog="hrg_emulator.bench.roundtrip", description="the pong side of a round-trip "
                                 "measurement (started by the ping side)")
     p.add_argument("role", choices=("pong",))
     p.add_argument("--pong-bytes", type=int, default=24)
@@ -144,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         bus = open_bus(bus_config(args))
     except PingError as exc:
-        print(f"hrg_wire.roundtrip: error: {exc}", file=sys.stderr)
+        print(f"hrg_emulator.bench.roundtrip: error: {exc}", file=sys.stderr)
         return 2
     try:
         return pong(bus, args.pong_bytes)
