@@ -44,7 +44,7 @@ def loop(overrides: dict, bus_args: list[str] = (), timeout: float = 1800, prefi
 def frames_lost(s: dict) -> int | None:
     """Frames one node sent that the other never received, from the nodes' counts: the controller stops at
     the first of the emulator's DONE_REPEATS closing status frames, so the others are not counted."""
-    from hrg_emulator.node import DONE_REPEATS
+    from hrg_emulator.status import DONE_REPEATS
     e, c = s["frames"]["emulator"], s["frames"]["controller"]
     if not e or not c:
         return None
