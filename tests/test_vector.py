@@ -9,7 +9,7 @@ import pytest
 
 from hrg_controller import observer
 from hrg_emulator import direct, vector
-from hrg_wire import scenario
+from hrg_node import scenario
 
 GYROS = [  # short runs that go through every mode's switching points, each a different plant
     {"controller.startup_s": 0.3, "controller.startup_gain": 10.0, "controller.estimator": "improved",
