@@ -319,12 +319,22 @@ def test_replayed_and_extreme_pickoffs_are_never_used(clean):
 
 
 # -- 3. a random HRG_STATUS (SAFE, DONE) from a third node ended the controller ---------------------------
+def genuine_done(bus) -> bool:
+    """Whether the frames waiting on ``bus`` hold a genuine (CRC right) DONE status frame."""
+    o = STATUS.e2e_offset_byte
+    while (msg := bus.recv(timeout=0)) is not None:
+        if (msg.arbitration_id == STATUS.frame_id and len(msg.data) == STATUS.message.length
+                and msg.data[3] & 0x0F == MODE_DONE and e2e.received_crc(msg.data, o) == e2e.crc(msg.data, o, STATUS.data_id)):
+            return True
+    return False
+
+
 def test_forged_status_frames_do_not_end_the_run(clean):
     sent = {"n": 0}
 
     def forger(bus, stop):
         rng = np.random.default_rng(3)
-        while not stop.is_set() and sent["n"] < 200:
+        while not stop.is_set() and sent["n"] < 200 and not genuine_done(bus):
             for mode in (MODE_SAFE, MODE_DONE):
                 data = bytearray(rng.bytes(STATUS.message.length))
                 data[3] = mode   # Mode in the low nibble of byte 3, as hrg.dbc lays it out
@@ -335,7 +345,9 @@ def test_forged_status_frames_do_not_end_the_run(clean):
 
     emu, ctl, tr = got = run_inprocess(RUN, third=forger)
     assert_same_run(got, clean)
-    assert ctl["frames"]["e2e"]["HRG_STATUS"]["error"] == sent["n"] > 50
+    # every forged frame the controller read was rejected; the two of the forger's last round may arrive after
+    # the genuine DONE it ended on (the forger stops when it sees that DONE)
+    assert sent["n"] - 2 <= ctl["frames"]["e2e"]["HRG_STATUS"]["error"] <= sent["n"] and sent["n"] > 50
     assert ctl["cycles"] == clean[1]["cycles"]   # it served every cycle, and ended on the genuine DONE
 
 
