@@ -245,8 +245,15 @@ def condition(A: np.ndarray) -> float:
 
 def solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """x with A x = b: Gaussian elimination with partial pivoting (LAPACK's getrf/getrs), written out so that
-    compiled (``hrg_emulator.vector``: the same operations as loops; numba's solve calls LAPACK through
-    copies, ~1.5 us for a 6 x 6 system) it gives the node's result bit for bit."""
+    compiled (``hrg_emulator.vector``) it gives the node's result bit for bit."""
+    M, x = eliminate(A, b)
+    return back_substitute(M, x)
+
+
+def eliminate(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The forward elimination of :func:`solve` with partial pivoting, on copies: (upper triangle, rhs).
+    Compiled (``hrg_emulator.vector``) the same operations are written as loops (numba's solve calls LAPACK
+    through copies, ~1.5 us for a 6 x 6 system; its array expressions ~1 us)."""
     n = A.shape[0]
     M, x = A.copy(), b.copy()
     for c in range(n):
@@ -259,6 +266,12 @@ def solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
         f = M[c + 1:, c] / M[c, c]
         M[c + 1:, c + 1:] -= f[:, None] * M[c, c + 1:]
         x[c + 1:] -= f * x[c]
+    return M, x
+
+
+def back_substitute(M: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """x of the upper-triangular system M x = rhs (``x`` holds rhs on entry; overwritten)."""
+    n = M.shape[0]
     for c in range(n - 1, -1, -1):
         acc = x[c]
         for j in range(c + 1, n):

@@ -8,8 +8,8 @@ the nodes (which never import numba), and registered here with numba (``register
 them together into one kernel per process.  So there is one source of truth for the physics and the
 controller; what is specific to this module is the loop, its state in local variables, and the trace.
 Three functions are spelled otherwise compiled (below, "Where the compiled function differs"): the
-estimator's normal-equation update and its 6 x 6 solve as loops doing the node's numpy operations in the
-node's order (so the kernel's estimates are the node's bit for bit, tests/test_vector.py), and the modal
+estimator's normal-equation update and its 6 x 6 elimination as loops doing the node's numpy operations in
+the node's order (so the kernel's estimates are the node's bit for bit, tests/test_vector.py), and the modal
 exponentials without Python's exceptions.
 
 Numba was chosen over numpy arrays of shape (N,) through the same functions: the cycle has ~1000
@@ -59,7 +59,7 @@ CORES = (
     model.pull, model.coefficients, model.known, model.column_lists, model.rate, model.slow_rates,
     observer._root, observer.phi_omega, observer.phi_tau, observer.Phi_omega, observer.Phi_tau, observer._dot,
     observer.slow_model, observer.paper_step, observer.regression, observer.joint_step, observer.joint_solve,
-    observer.condition,
+    observer.condition, observer.solve, observer.back_substitute,
     compensation.fl_paper, compensation.linearising_forces, compensation._solve3, compensation._det3,
     electronics.measured, electronics._rint, electronics.forcer, electronics.detuning,
     plant.forced, plant.step_modal, plant._phi2, plant.modal_exponentials_math,
@@ -90,9 +90,9 @@ def _accumulate(A, b, X, y, forget):
     return impl
 
 
-@overload(observer.solve, strict=False)
-def _solve(A, b):
-    def impl(A, b):  # observer.solve's operations, as loops
+@overload(observer.eliminate, strict=False)
+def _eliminate(A, b):
+    def impl(A, b):  # observer.eliminate's operations, as loops
         n = A.shape[0]
         M, x = A.copy(), b.copy()
         for c in range(n):
@@ -109,12 +109,7 @@ def _solve(A, b):
                 for j in range(c + 1, n):
                     M[r, j] -= f * M[c, j]
                 x[r] -= f * x[c]
-        for c in range(n - 1, -1, -1):
-            acc = x[c]
-            for j in range(c + 1, n):
-                acc -= M[c, j] * x[j]
-            x[c] = acc / M[c, c]
-        return x
+        return M, x
     return impl
 
 
