@@ -40,14 +40,15 @@ STATUS_COUNTERS: tuple[tuple[str, str], ...] = (
     ("e2e_error", "E2eErrors"), ("e2e_repeated", "E2eRepeated"), ("e2e_wrong_sequence", "E2eWrongSequence"),
     ("e2e_ok_some_lost", "E2eOkSomeLost"), ("unknown_id", "UnknownIdFrames"), ("undecodable", "UndecodableFrames"),
     ("wrong_format", "WrongFormatFrames"), ("wrong_length", "WrongLengthFrames"), ("error_frame", "ErrorFrames"),
-    ("remote_frame", "RemoteFrames"), ("foreign_own_id", "ForeignOwnIdFrames"),
+    ("remote_frame", "RemoteFrames"), ("foreign_own_id", "ForeignOwnIdFrames"), ("replayed", "ReplayedFrames"),
 )
 
 # The signals each message must carry: the contract's vocabulary.
 REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
     PICKOFF: (*E2E_SIGNALS, "Counter", "Cx", "Sx", "Cy", "Sy"),
     FORCER: (*E2E_SIGNALS, "CounterEcho", "Fxc", "Fxs", "Fyc", "Fys", "NcoFreqOffset"),
-    STATUS: (*E2E_SIGNALS, "Mode", "FaultFlags", "Cycle", *(sig for _, sig in STATUS_COUNTERS)),
+    STATUS: (*E2E_SIGNALS, "Mode", "FaultFlags", "Cycle", *(sig for _, sig in STATUS_COUNTERS), "RunNonce",
+             "ContractVersion"),
     TELEMETRY: (*E2E_SIGNALS, "Counter", "E", "Q", "Theta", "DeltaPhi", "OmegaCHat", "OmegaSHat", "TauCHat",
                 "TauSHat", "AngleReadout"),
 }
@@ -55,9 +56,10 @@ REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
 # HRG_STATUS Mode values (VAL_ table of the DBC) and FaultFlags bits (sticky over a run).
 MODE_STARTUP, MODE_RUN, MODE_SAFE, MODE_DONE = 0, 1, 2, 3
 (FAULT_PEER_SILENT, FAULT_SATURATED, FAULT_BAD_FRAME, FAULT_LATE, FAULT_E2E,
- FAULT_INJECTING) = 1, 2, 4, 8, 16, 32
+ FAULT_INJECTING, FAULT_REPLAYED) = 1, 2, 4, 8, 16, 32, 64
 
-COUNTER_MODULO = 1 << 16  # the cycle counters' width in hrg.dbc; a DBC may choose another (see Codec)
+# docs/firmware.md's contract version, sent in HRG_STATUS ContractVersion; a firmware checks it.
+CONTRACT_VERSION = 2
 
 
 class ContractError(Exception):
@@ -130,9 +132,19 @@ class Codec:
             self.sender.protect(data)
         return can.Message(data=data, timestamp=timestamp, **self._can_kwargs)
 
+    def bind(self, nonce: int | None) -> None:
+        """Bind this message's frames, sent and received, to the run ``nonce`` (None: plain profile 5)."""
+        self.sender.nonce = self.receiver.nonce = nonce
+
     def reprotect(self, msg: can.Message, counter: int) -> can.Message:
         """A copy of ``msg`` protected again with E2E counter ``counter`` (fault injection)."""
-        data = e2e.protect(bytearray(msg.data), self.e2e_offset_byte, self.data_id, counter)
+        data = e2e.protect(bytearray(msg.data), self.e2e_offset_byte, self.data_id, counter, self.sender.nonce)
+        return can.Message(data=data, timestamp=msg.timestamp, **self._can_kwargs)
+
+    def renew(self, msg: can.Message) -> can.Message:
+        """``msg`` as a new frame: a copy protected with the next E2E counter (a re-send: every frame sent
+        carries the next counter, docs/firmware.md section 2)."""
+        data = self.sender.protect(bytearray(msg.data))
         return can.Message(data=data, timestamp=msg.timestamp, **self._can_kwargs)
 
     def release(self, msg: can.Message) -> None:
@@ -140,10 +152,11 @@ class Codec:
         takes it, so that the counter counts frames on the bus."""
         self.sender.counter = msg.data[self.e2e_offset_byte + 2]
 
-    def crc_ok(self, data: bytes | bytearray) -> bool:
-        """Whether the E2E CRC of a payload is right (no counter check, no state: a recorded frame)."""
+    def crc_ok(self, data: bytes | bytearray, nonce: int | None = None) -> bool:
+        """Whether the E2E CRC of a payload is right for the run ``nonce`` (no counter check, no state: a
+        recorded frame)."""
         o = self.e2e_offset_byte
-        return e2e.received_crc(data, o) == e2e.crc(data, o, self.data_id)
+        return e2e.received_crc(data, o) == e2e.crc(data, o, self.data_id, nonce)
 
     def check(self, msg: can.Message) -> str:
         """The E2E status (:data:`hrg_wire.e2e.STATUSES`) of a received frame of the right length."""
@@ -369,6 +382,7 @@ class Contract:
                        for c in (self.pickoff, self.forcer, self.status, self.telemetry)}
         if len(self.codecs) != 4:
             raise ContractError(f"{source}: the contract's messages need distinct frame ids")
+        self.run_nonce: int | None = None  # bind_run
         if len({c.data_id for c in self.codecs.values()}) != 4:
             raise ContractError(f"{source}: the contract's messages need distinct {E2E_DATA_ID_ATTR}s (a frame of one "
                                 f"message must fail the E2E check of another)")
@@ -385,6 +399,12 @@ class Contract:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ContractError(f"{path}: not a valid DBC: {first}") from None
         return cls(db, str(path))
+
+    def bind_run(self, nonce: int) -> None:
+        """Bind every message but HRG_STATUS (which announces the nonce) to the run ``nonce``."""
+        self.run_nonce = nonce
+        for c in (self.pickoff, self.forcer, self.telemetry):
+            c.bind(nonce)
 
     def total_saturated(self) -> int:
         return sum(c.saturated for c in self.codecs.values())

@@ -12,6 +12,10 @@ CAN (FD) frame of fixed length with a 3-byte header at a byte-aligned bit ``offs
   included), then the 16-bit Data ID as two implicit bytes, low byte first, high byte second.  The Data
   ID is never sent: a frame of another message (another Data ID) fails the check (masquerade).
   ``binascii.crc_hqx(data, crc)`` is exactly this CRC, continued from ``crc``.
+- **Run-bound** (this contract's extension, docs/firmware.md section 2): where a run nonce is given, the CRC
+  continues after the Data ID over the nonce's four bytes, least significant first, so that a frame of
+  another run (another nonce: an old log replayed, a second emulator) fails the check.  With no nonce it is
+  plain profile 5.
 
 The receiver's check (``E2E_P05Check``) classifies each received frame against the counter of the last
 frame whose CRC was right (initially 0xFF, so that a first counter of 0 is OK):
@@ -61,17 +65,25 @@ AUTOSAR_STATUS_CODE = {OK: 0x00, NO_NEW_DATA: 0x01, ERROR: 0x07, REPEATED: 0x08,
                        WRONG_SEQUENCE: 0x40}
 
 
-def crc(data: bytes | bytearray, offset_byte: int, data_id: int) -> int:
-    """The profile-5 CRC of a frame whose header starts at byte ``offset_byte`` (E2E_P05ComputeCRC)."""
+def implicit_bytes(data_id: int, nonce: int | None = None) -> bytes:
+    """The bytes the CRC covers after the frame's own: the Data ID (low byte first), then the run nonce's four
+    bytes (least significant first) where there is one."""
+    tail = bytes((data_id & 0xFF, (data_id >> 8) & 0xFF))
+    return tail if nonce is None else tail + (nonce & 0xFFFFFFFF).to_bytes(4, "little")
+
+
+def crc(data: bytes | bytearray, offset_byte: int, data_id: int, nonce: int | None = None) -> int:
+    """The profile-5 CRC of a frame whose header starts at byte ``offset_byte`` (E2E_P05ComputeCRC), bound to
+    the run ``nonce`` if one is given."""
     value = crc_hqx(data[:offset_byte], CRC_START) if offset_byte else CRC_START
     value = crc_hqx(data[offset_byte + 2:], value)
-    return crc_hqx(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), value)
+    return crc_hqx(implicit_bytes(data_id, nonce), value)
 
 
-def protect(data: bytearray, offset_byte: int, data_id: int, counter: int) -> bytearray:
+def protect(data: bytearray, offset_byte: int, data_id: int, counter: int, nonce: int | None = None) -> bytearray:
     """Write ``counter`` and then the CRC into the header of ``data`` (in place; returned)."""
     data[offset_byte + 2] = counter & 0xFF
-    value = crc(data, offset_byte, data_id)
+    value = crc(data, offset_byte, data_id, nonce)
     data[offset_byte] = value & 0xFF
     data[offset_byte + 1] = value >> 8
     return data
@@ -82,17 +94,19 @@ def received_crc(data: bytes | bytearray, offset_byte: int) -> int:
 
 
 class Sender:
-    """E2E_P05Protect's state: the next counter to send."""
+    """E2E_P05Protect's state: the next counter to send, and the run nonce the frames are bound to (None:
+    plain profile 5)."""
 
-    __slots__ = ("offset_byte", "data_id", "counter")
+    __slots__ = ("offset_byte", "data_id", "counter", "nonce")
 
-    def __init__(self, offset_byte: int, data_id: int):
+    def __init__(self, offset_byte: int, data_id: int, nonce: int | None = None):
         self.offset_byte = offset_byte
         self.data_id = data_id
         self.counter = 0
+        self.nonce = nonce
 
     def protect(self, data: bytearray) -> bytearray:
-        protect(data, self.offset_byte, self.data_id, self.counter)
+        protect(data, self.offset_byte, self.data_id, self.counter, self.nonce)
         self.counter = (self.counter + 1) % COUNTER_MODULO
         return data
 
@@ -100,12 +114,13 @@ class Sender:
 class Receiver:
     """E2E_P05Check's state and the count of each status it returned."""
 
-    __slots__ = ("offset_byte", "data_id", "max_delta", "counter", "taken", "counts")
+    __slots__ = ("offset_byte", "data_id", "max_delta", "nonce", "counter", "taken", "counts")
 
-    def __init__(self, offset_byte: int, data_id: int, max_delta_counter: int):
+    def __init__(self, offset_byte: int, data_id: int, max_delta_counter: int, nonce: int | None = None):
         self.offset_byte = offset_byte
         self.data_id = data_id
         self.max_delta = max_delta_counter
+        self.nonce = nonce
         self.counter = INITIAL_RX_COUNTER
         self.taken: int | None = None   # counter of the last frame taken as new data
         self.counts = dict.fromkeys(STATUSES, 0)
@@ -113,7 +128,7 @@ class Receiver:
     def check(self, data: bytes | bytearray) -> str:
         """The status of one received frame (the caller has checked its length)."""
         o = self.offset_byte
-        if received_crc(data, o) != crc(data, o, self.data_id):
+        if received_crc(data, o) != crc(data, o, self.data_id, self.nonce):
             status = ERROR
         else:
             received = data[o + 2]
