@@ -11,18 +11,26 @@ uint16_t hrg_crc16_ccitt(const uint8_t *data, size_t n, uint16_t crc)
     return crc;
 }
 
-uint16_t hrg_e2e_p05_crc(const uint8_t *frame, size_t length, size_t offset, uint16_t data_id)
+uint16_t hrg_e2e_p05_crc(const uint8_t *frame, size_t length, size_t offset, uint16_t data_id,
+                         const uint32_t *nonce)
 {
     const uint8_t id[2] = {(uint8_t)(data_id & 0xFFu), (uint8_t)(data_id >> 8)};
     uint16_t crc = hrg_crc16_ccitt(frame, offset, 0xFFFFu);
     crc = hrg_crc16_ccitt(frame + offset + 2, length - offset - 2, crc);
-    return hrg_crc16_ccitt(id, 2, crc);
+    crc = hrg_crc16_ccitt(id, 2, crc);
+    if (nonce != NULL) {
+        const uint8_t run[4] = {(uint8_t)(*nonce & 0xFFu), (uint8_t)((*nonce >> 8) & 0xFFu),
+                                (uint8_t)((*nonce >> 16) & 0xFFu), (uint8_t)(*nonce >> 24)};
+        crc = hrg_crc16_ccitt(run, 4, crc);
+    }
+    return crc;
 }
 
-void hrg_e2e_p05_protect(uint8_t *frame, size_t length, size_t offset, uint16_t data_id, uint8_t *counter)
+void hrg_e2e_p05_protect(uint8_t *frame, size_t length, size_t offset, uint16_t data_id, const uint32_t *nonce,
+                         uint8_t *counter)
 {
     frame[offset + 2] = *counter;
-    uint16_t crc = hrg_e2e_p05_crc(frame, length, offset, data_id);
+    uint16_t crc = hrg_e2e_p05_crc(frame, length, offset, data_id, nonce);
     frame[offset] = (uint8_t)(crc & 0xFFu);
     frame[offset + 1] = (uint8_t)(crc >> 8);
     *counter = (uint8_t)(*counter + 1u);
@@ -37,10 +45,10 @@ void hrg_e2e_p05_rx_init(hrg_e2e_rx *rx, uint8_t max_delta)
 }
 
 hrg_e2e_status hrg_e2e_p05_check(hrg_e2e_rx *rx, const uint8_t *frame, size_t length, size_t offset,
-                                 uint16_t data_id)
+                                 uint16_t data_id, const uint32_t *nonce)
 {
     uint16_t got = (uint16_t)(frame[offset] | (frame[offset + 1] << 8));
-    if (got != hrg_e2e_p05_crc(frame, length, offset, data_id))
+    if (got != hrg_e2e_p05_crc(frame, length, offset, data_id, nonce))
         return HRG_E2E_ERROR;
     uint8_t received = frame[offset + 2];
     uint8_t delta = (uint8_t)(received - rx->counter);
