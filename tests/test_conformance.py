@@ -2,6 +2,7 @@
 given; a deliberately broken one (tests/data/broken_firmware.py) fails the clause it breaks."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -62,4 +63,10 @@ def test_the_firmware_from_the_docs_alone_locks(hrg_rig):
 def test_the_firmware_from_the_docs_alone_checks_the_documented_vectors():
     p = subprocess.run([*DOCS_ONLY.split(), "--self-test"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stdout + p.stderr
-    assert p.stdout.count(": ok") == 4 and "FAIL" not in p.stdout
+    assert "FAIL" not in p.stdout
+    for name in ("HRG_PICKOFF", "HRG_FORCER", "HRG_STATUS", "HRG_CTRL_TELEMETRY"):
+        assert re.search(rf"^E2E vector {name} +counter +\d+: ok$", p.stdout, re.M), name
+    for check in ("the worked cycle: the pickoff frame of step 1 answered with the forcer frame of step 6",
+                  "a re-sent pickoff (Counter = L", "an old pickoff replayed (Counter < L) is not used",
+                  "a status frame of another run is not used"):
+        assert re.search(rf"^{re.escape(check)}.*: ok$", p.stdout, re.M), check

@@ -1,5 +1,7 @@
 #!/usr/bin/env python3
-"""Stand-alone HRG controller firmware for the hrg-hil emulator, written from docs/firmware.md alone.
+"""Stand-alone HRG controller firmware for the hrg-hil emulator, written from docs/firmware.md (contract
+version 2) alone: E2E profile 5 run-bound by the nonce of HRG_STATUS, pickoff frames judged by their Counter
+against the last one taken (a re-send answered from the cache, replayed and out-of-window frames not used).
 
 Loops (eq. 15 of Pi & Bang 2013 as docs/firmware.md section 3 states them):
     f_as = +K_E [(E - E_cmd)     + I_E  / (2 tau_E)]    amplitude
@@ -31,6 +33,8 @@ import cantools
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_DBC = os.path.normpath(os.path.join(HERE, "..", "..", "dbc", "hrg.dbc"))
 DEFAULT_INTERFACE, DEFAULT_CHANNEL = "localbus", "hrg"  # docs/firmware.md, section 7: the embedded bus
+
+CONTRACT_VERSION = 2  # the version of docs/firmware.md this firmware implements (HRG_STATUS ContractVersion)
 
 # E2E check statuses (AUTOSAR E2E_P05Check)
 ERROR, REPEATED, OK, OKSOMELOST, WRONGSEQUENCE = "error", "repeated", "ok", "ok_some_lost", "wrong_sequence"
@@ -100,15 +104,18 @@ class Codec:
             raw |= (v & ((1 << length) - 1)) << start
         return bytearray(raw.to_bytes(self.length, "little"))
 
-    # --- E2E profile 5 ---
-    def crc(self, frame) -> int:
+    # --- E2E profile 5, run-bound (docs section 2) ---
+    def crc(self, frame, nonce=None) -> int:
+        """The profile-5 CRC, continued over the run nonce's 4 bytes (LE) when one is given (every message but
+        HRG_STATUS, which is plain profile 5)."""
         o = self.crc_off
-        return binascii.crc_hqx(bytes(frame[:o]) + bytes(frame[o + 2:]) + self.id_bytes, 0xFFFF)
+        tail = self.id_bytes if nonce is None else self.id_bytes + nonce.to_bytes(4, "little")
+        return binascii.crc_hqx(bytes(frame[:o]) + bytes(frame[o + 2:]) + tail, 0xFFFF)
 
-    def protect(self, frame: bytearray, counter: int) -> bytearray:
+    def protect(self, frame: bytearray, counter: int, nonce=None) -> bytearray:
         """E2E_P05Protect: header zero on entry; write counter, then CRC (little endian)."""
         frame[self.cnt_off] = counter & 0xFF
-        c = self.crc(frame)
+        c = self.crc(frame, nonce)
         frame[self.crc_off] = c & 0xFF
         frame[self.crc_off + 1] = c >> 8
         return frame
@@ -116,22 +123,24 @@ class Codec:
     def counter_of(self, frame) -> int:
         return frame[self.cnt_off]
 
-    def crc_ok(self, frame) -> bool:
+    def crc_ok(self, frame, nonce=None) -> bool:
         o = self.crc_off
-        return (frame[o] | (frame[o + 1] << 8)) == self.crc(frame)
+        return (frame[o] | (frame[o + 1] << 8)) == self.crc(frame, nonce)
 
 
 class E2EChecker:
-    """E2E_P05Check plus the contract's rule for taking a frame as new data (docs section 2)."""
+    """E2E_P05Check plus the contract's rule for taking a frame as new data (docs section 2); ``nonce``: the run
+    nonce the frames are bound to (None: plain profile 5)."""
 
-    def __init__(self, codec: Codec):
+    def __init__(self, codec: Codec, nonce=None):
         self.codec = codec
+        self.nonce = nonce
         self.stored = 0xFF          # counter of the last frame whose CRC was right
         self.taken = None           # E2E counter of the frame taken last
         self.counts = {ERROR: 0, REPEATED: 0, OK: 0, OKSOMELOST: 0, WRONGSEQUENCE: 0}
 
     def check(self, frame) -> str:
-        if not self.codec.crc_ok(frame):
+        if not self.codec.crc_ok(frame, self.nonce):
             st = ERROR
         else:
             c = self.codec.counter_of(frame)
@@ -254,59 +263,120 @@ def wrapped(x: float, period: float) -> float:
     return x - period * math.floor(x / period + 0.5)
 
 
-# Self test: the docs' E2E test vectors and the worked cycle
+# Self test: the docs' E2E test vectors, the worked cycle, and the taking rules of section 4
 # --------------------------------------------------------------------------------------------
-VECTORS = [
+DOCS_NONCE = 0x1A2B3C4D   # the run nonce of the docs' test vectors and worked cycle
+VECTORS = [   # message, E2E counter, payload with header zero, protected frame, signal values (docs section 2)
     ("HRG_PICKOFF", 0,
-     "0000003412b640d912ffffffff00000000807be1ff000000",
-     "6f90003412b640d912ffffffff00000000807be1ff000000",
+     "00000034120000b640d912ffffffff00000000807be1ff00",
+     "bb910034120000b640d912ffffffff00000000807be1ff00",
      {"Counter": 0x1234, "Cx": 0.316227766, "Sx": -1e-9, "Cy": 0, "Sy": -0.002}),
     ("HRG_FORCER", 1,
-     "000000341210270000000000006e3ae9fbffffffff0000000000000000a861000000000000b23fffff00000000000000",
-     "9dcc01341210270000000000006e3ae9fbffffffff0000000000000000a861000000000000b23fffff00000000000000",
+     "0000003412000010270000000000006e3ae9fbffffffff0000000000000000a861000000000000b23fffff0000000000",
+     "63fc013412000010270000000000006e3ae9fbffffffff0000000000000000a861000000000000b23fffff0000000000",
      {"CounterEcho": 0x1234, "Fxc": 1, "Fxs": -6860.1234, "Fyc": 0, "Fys": 2.5, "NcoFreqOffset": -0.4923}),
     ("HRG_STATUS", 255,
-     "00000001040080a903000000000000000000000000000000000003000000000000000000000000000000000000000000",
-     "b11aff01040080a903000000000000000000000000000000000003000000000000000000000000000000000000000000",
-     None),
+     "00000001040080a903000000000000000000000000000000000003000000000000000000000000004d3c2b1a02000000",
+     "3043ff01040080a903000000000000000000000000000000000003000000000000000000000000004d3c2b1a02000000",
+     {"Mode": 1, "FaultFlags": 4, "Cycle": 240000, "UnknownIdFrames": 3, "RunNonce": DOCS_NONCE,
+      "ContractVersion": 2}),
     ("HRG_CTRL_TELEMETRY", 17,
-     "000000341200e1f505809698000000000000000000342cb003788459ffd846a1fef827c2ff0000000000000000000000",
-     "c49d11341200e1f505809698000000000000000000342cb003788459ffd846a1fef827c2ff0000000000000000000000",
-     None),
+     "0000003412000000e1f505809698000000000000000000342cb003788459ffd846a1fef827c2ff000000000000000000",
+     "ef53113412000000e1f505809698000000000000000000342cb003788459ffd846a1fef827c2ff000000000000000000",
+     {"Counter": 0x1234, "E": 0.1, "Q": 0.01, "OmegaCHat": 6.18773, "OmegaSHat": -1.09106, "TauCHat": -0.022985,
+      "TauSHat": -0.004053}),
 ]
+# docs section 3, "One cycle worked through": the pickoff frame of step 1, the forcer frame of step 6
+WORKED_PICKOFF = "50780000000000d0758e12c90bebff62a24503f9d5760000"
+WORKED_FORCER = "33e00000000000df7fe5ffffffffff35f562fcffffffffb54a960000000000be2c7e1400000000000000000000000000"
+
+
+class _ListBus:
+    """A bus that only records the frames sent on one id (the self-test drives the node by hand)."""
+
+    def __init__(self, frame_id):
+        self.frame_id, self.sent = frame_id, []
+
+    def send(self, msg):
+        if msg.arbitration_id == self.frame_id:
+            self.sent.append(bytes(msg.data))
 
 
 def self_test(db, args) -> int:
-    ok = True
-    assert binascii.crc_hqx(b"123456789", 0xFFFF) == 0x29B1
+    results = []
+
+    def check(what, good):
+        print(f"{what}: {'ok' if good else 'FAIL'}")
+        results.append(bool(good))
+
+    check("CRC-16/CCITT-FALSE of '123456789' is 0x29B1", binascii.crc_hqx(b"123456789", 0xFFFF) == 0x29B1)
     for name, counter, plain, prot, values in VECTORS:
         cod = Codec(db.get_message_by_name(name))
+        nonce = None if name == "HRG_STATUS" else DOCS_NONCE   # HRG_STATUS: plain profile 5
         plain_b, prot_b = bytes.fromhex(plain), bytes.fromhex(prot)
-        got = bytes(cod.protect(bytearray(plain_b), counter))
-        r = got == prot_b
-        if values is not None:   # our packer from the signal values must give the same payload
-            r2 = bytes(cod.pack(values)) == plain_b
-            r3 = bytes(db.get_message_by_name(name).encode({"E2eCrc": 0, "E2eCounter": 0, **values})) == plain_b
-            r = r and r2 and r3
-        chk = E2EChecker(cod)
+        r = bytes(cod.protect(bytearray(plain_b), counter, nonce)) == prot_b
+        r = r and bytes(cod.pack(values)) == plain_b   # our packer from the signal values gives the payload
+        msg = db.get_message_by_name(name)
+        r = r and bytes(msg.encode({**dict.fromkeys(msg.signal_tree, 0), **values})) == plain_b
+        chk = E2EChecker(cod, nonce)
         chk.stored = (counter - 1) & 0xFF
-        r = r and chk.check(prot_b) == OK and E2EChecker(cod).check(plain_b) == ERROR
-        print(f"E2E vector {name:20s} counter {counter:3d}: {'ok' if r else 'FAIL'}")
-        ok &= r
-    # worked cycle of docs section 3, from the pickoff frame of step 1 as a firmware receives it
-    fcod = Codec(db.get_message_by_name("HRG_FORCER"))
-    want_hex = "a151000000df7fe5ffffffffff35f562fcffffffffb54a960000000000be2c7e14000000000000000000000000000000"
-    loops = Loops(args)
-    loops.boost = loops.boost_tau = 1.0
-    forces, meas = loops.step(0.311326160, -0.001373239, 0.054895202, 0.007788025, 0.0005)
-    frame = bytes(fcod.protect(fcod.pack({"CounterEcho": 0, **forces}), 0))
-    r = frame.hex() == want_hex
-    print(f"worked cycle from the pickoff frame: E={meas['E']:.10f} Q={meas['Q']:.10f} "
-          f"theta={math.degrees(meas['theta']):.6f} deg f_qc={meas['f_qc']:.4f} f_qs={meas['f_qs']:.3f}\n"
-          f"    forces {', '.join(f'{k}={v:.5f}' for k, v in forces.items())}\n"
-          f"    frame {frame.hex()} {'ok' if r else 'FAIL'}")
-    ok &= r
-    return 0 if ok else 1
+        r = r and chk.check(prot_b) == OK and E2EChecker(cod, nonce).check(plain_b) == ERROR
+        if nonce is not None:   # bound to the run: another run's receiver, or a plain one, refuses it
+            r = r and E2EChecker(cod, nonce ^ 1).check(prot_b) == ERROR and E2EChecker(cod).check(prot_b) == ERROR
+        check(f"E2E vector {name:20s} counter {counter:3d}", r)
+
+    # the node itself, frame by frame, from the worked cycle on (docs sections 2-4)
+    args.quiet = True
+    fw = Firmware(_ListBus(db.get_message_by_name("HRG_FORCER").frame_id), db, args)
+    fw.loops.boost = fw.loops.boost_tau = 1.0
+    pick, stat = fw.pick, fw.stat
+    sent = fw.bus.sent    # the forcer frames it sent
+
+    def status(counter, mode=0, cycle=0, nonce=DOCS_NONCE, version=CONTRACT_VERSION):
+        return bytes(stat.protect(stat.pack({"Mode": mode, "Cycle": cycle, "RunNonce": nonce,
+                                             "ContractVersion": version}), counter))
+
+    def pickoff(counter, k, nonce=DOCS_NONCE):
+        return bytes(pick.protect(pick.pack({"Counter": k, "Cx": 0.3113, "Sx": 0.0, "Cy": 0.0549, "Sy": 0.0078}),
+                                  counter, nonce))
+
+    worked = bytes.fromhex(WORKED_PICKOFF)
+    check("a pickoff before any status frame (no run nonce) is not used",
+          not fw.on_pickoff(worked) and not sent and fw.n["pickoff_before_nonce"] == 1)
+    check("a status frame of contract version 1 is not taken",
+          not fw.on_status(status(0, version=1)) and fw.nonce is None and fw.n["wrong_version"] == 1)
+    check("the first status frame taken gives the run nonce", fw.on_status(status(1)) and fw.nonce == DOCS_NONCE)
+    check("the worked cycle: the pickoff frame of step 1 answered with the forcer frame of step 6",
+          fw.on_pickoff(worked) and [f.hex() for f in sent] == [WORKED_FORCER])
+    meas = fw.last_meas
+    print(f"    E={meas['E']:.10f} Q={meas['Q']:.10f} theta={math.degrees(meas['theta']):.6f} deg "
+          f"f_qc={meas['f_qc']:.4f} f_qs={meas['f_qs']:.3f}")
+    resent = bytes(pick.protect(bytearray(bytes(3) + worked[3:]), 1, DOCS_NONCE))   # the next E2E counter
+    t = fw.loops.t
+    check("a re-sent pickoff (Counter = L, the next E2E counter) gets the same command, the next E2E counter, "
+          "no control step",
+          fw.on_pickoff(resent) and len(sent) == 2 and sent[1][3:] == sent[0][3:] and sent[1][2] == 1
+          and fw.forc.crc_ok(sent[1], DOCS_NONCE) and fw.loops.t == t and fw.n["resent_answers"] == 1)
+    check("the next cycle (Counter L + 1) is stepped and answered, CounterEcho 1",
+          fw.on_pickoff(pickoff(2, 1)) and len(sent) == 3 and fw.forc.decode(sent[2])["CounterEcho"] == 1
+          and sent[2][2] == 2 and fw.loops.t > t)
+    check("an old pickoff replayed (Counter < L) is not used",
+          not fw.on_pickoff(pickoff(3, 0)) and len(sent) == 3 and fw.n["replayed"] == 1)
+    check(f"a pickoff further ahead than W = {fw.window} cycles is not used",
+          not fw.on_pickoff(pickoff(4, 1 + fw.window + 1)) and len(sent) == 3 and fw.n["out_of_window"] == 1)
+    check("a pickoff of another run fails its CRC",
+          not fw.on_pickoff(pickoff(5, 2, DOCS_NONCE ^ 0x100)) and fw.n["pickoff_e2e_bad"] == 1)
+    check(f"a pickoff W cycles ahead is taken ({fw.window - 1} lost cycles counted)",
+          fw.on_pickoff(pickoff(6, 1 + fw.window)) and len(sent) == 4 and fw.n["lost_cycles"] == fw.window - 1)
+    check("a status frame of another run is not used, nor does its DONE end the run",
+          not fw.on_status(status(2, mode=3, cycle=9, nonce=DOCS_NONCE + 1)) and fw.end_reason is None
+          and fw.n["foreign_run"] == 1)
+    check("a DONE whose Cycle is behind L does not end the run",
+          not fw.on_status(status(3, mode=3, cycle=fw.last_counter - 1)) and fw.end_reason is None
+          and fw.n["status_replayed"] == 1)
+    check("a DONE taken ends the run",
+          fw.on_status(status(4, mode=3, cycle=fw.last_counter + 1)) and fw.end_reason == "DONE")
+    return 0 if all(results) else 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -329,15 +399,19 @@ class Firmware:
         self.dt = 1.0 / args.cycle_hz if args.cycle_hz else (cyc_us * 1e-6 if cyc_us else 0.0005)
         tele_us = self.tele.cycle_time_us or 10000
         self.tele_every = max(1, int(round(tele_us * 1e-6 / self.dt)))
+        # W: the furthest a pickoff's Counter may be ahead of L (docs section 4, "Taking a pickoff")
+        self.window = int(round(args.silence_timeout_s / self.dt))
         self.loops = Loops(args)
+        self.nonce = None               # the run nonce, from the first status frame taken
         self.forcer_ctr = 0
         self.tele_ctr = 0
-        self.last_pick_bytes = None     # raw bytes of the pickoff frame taken last
-        self.last_answer = None         # the can.Message answering it
-        self.last_counter = None
+        self.last_command = None        # the forcer payload (header zero) answering pickoff L
+        self.last_counter = None        # L: Counter of the pickoff taken last
         self.tele_acc = 0
-        self.n = {"pickoff_taken": 0, "pickoff_not_taken": 0, "resent_answers": 0, "forcer_sent": 0,
-                  "telemetry_sent": 0, "status_taken": 0, "status_not_taken": 0, "lost_cycles": 0,
+        self.n = {"pickoff_taken": 0, "pickoff_not_taken": 0, "pickoff_before_nonce": 0, "resent_answers": 0,
+                  "replayed": 0, "out_of_window": 0, "forcer_sent": 0, "telemetry_sent": 0,
+                  "status_taken": 0, "status_not_taken": 0, "foreign_run": 0, "status_replayed": 0,
+                  "wrong_version": 0, "lost_cycles": 0,
                   "own_echo": 0, "unknown_id": 0, "wrong_format": 0, "wrong_length": 0,
                   "error_frame": 0, "remote_frame": 0, "undecodable": 0, "send_errors": 0,
                   "status_e2e_bad": 0, "pickoff_e2e_bad": 0}
@@ -359,37 +433,52 @@ class Firmware:
                            is_fd=True, bitrate_switch=True, data=data, dlc=codec.length)
 
     # --- pickoff ---
+    def answer(self, payload):
+        """Send the forcer payload (header zero) with the next E2E counter: every frame sent, a re-send
+        included, carries the next counter (docs section 2)."""
+        frame = self.forc.protect(bytearray(payload), self.forcer_ctr, self.nonce)
+        self.forcer_ctr = (self.forcer_ctr + 1) & 0xFF
+        self.send(self.msg(self.forc, bytes(frame)))
+        self.n["forcer_sent"] += 1
+
     def on_pickoff(self, data) -> bool:
+        """Judge one pickoff frame (docs sections 2 and 4); True if it was taken or answered."""
+        if self.nonce is None:           # no run nonce yet: its CRC cannot be checked
+            self.n["pickoff_before_nonce"] += 1
+            return False
         chk = self.pick_chk
         st = chk.check(data)
         if st == ERROR:
             self.n["pickoff_e2e_bad"] += 1
             return False
-        if self.last_answer is not None and data == self.last_pick_bytes:
-            # the same frame again (lock-step re-send): its first answer was lost -> same bytes again
-            self.send(self.last_answer)
-            self.n["resent_answers"] += 1
-            return True
         if not chk.takes(data, st):
             self.n["pickoff_not_taken"] += 1
             return False
-        chk.take(data)
         v = self.pick.decode(data)
         k = int(v["Counter"])
-        jump = 1 if self.last_counter is None else (k - self.last_counter) & 0xFFFF
+        L = self.last_counter
+        if L is not None and k == L:
+            # the electronics re-sent pickoff L (its answer was lost or late): the same command, no step
+            chk.take(data)
+            self.answer(self.last_command)
+            self.n["resent_answers"] += 1
+            return True
+        if L is not None and k < L:
+            self.n["replayed"] += 1           # an old frame replayed
+            return False
+        if L is not None and k - L > self.window:
+            self.n["out_of_window"] += 1      # further ahead than any silence we would have survived
+            return False
+        chk.take(data)
+        jump = 1 if L is None else k - L
         if jump > 1:
             self.n["lost_cycles"] += jump - 1
         self.last_counter = k
-        steps = min(max(jump, 1), 20)     # integrate over the cycles that passed (capped)
+        steps = min(jump, 20)     # integrate over the cycles that passed (capped)
         forces, meas = self.loops.step(v["Cx"], v["Sx"], v["Cy"], v["Sy"], self.dt * steps)
-        frame = self.forc.pack({"CounterEcho": k, **forces})
-        self.forc.protect(frame, self.forcer_ctr)
-        self.forcer_ctr = (self.forcer_ctr + 1) & 0xFF
-        answer = self.msg(self.forc, bytes(frame))
-        self.send(answer)                               # reply first, bookkeeping after
-        self.last_answer, self.last_pick_bytes = answer, bytes(data)
+        self.last_command = self.forc.pack({"CounterEcho": k, **forces})
+        self.answer(self.last_command)                 # reply first, bookkeeping after
         self.n["pickoff_taken"] += 1
-        self.n["forcer_sent"] += 1
         self.last_meas = meas
         self.tele_acc += steps
         if self.tele_acc >= self.tele_every:
@@ -402,25 +491,42 @@ class Firmware:
         tv = {"Counter": k, "E": meas["E"], "Q": meas["Q"], "Theta": wrapped(th, 2 * math.pi), "DeltaPhi": meas["dphi"],
               "OmegaCHat": 0.0, "OmegaSHat": 0.0, "TauCHat": 0.0, "TauSHat": 0.0,   # no observer here
               "AngleReadout": wrapped(-math.degrees(th) / self.args.angular_gain, 360.0)}
-        frame = self.tele.protect(self.tele.pack(tv), self.tele_ctr)
+        frame = self.tele.protect(self.tele.pack(tv), self.tele_ctr, self.nonce)
         self.tele_ctr = (self.tele_ctr + 1) & 0xFF
         self.send(self.msg(self.tele, bytes(frame)))
         self.n["telemetry_sent"] += 1
 
     # --- status ---
-    def on_status(self, data):
+    def on_status(self, data) -> bool:
+        """Judge one status frame (plain profile 5; docs sections 2 and 4); True if it was taken."""
         chk = self.stat_chk
         st = chk.check(data)
         if not chk.takes(data, st):      # ERROR never ends a run, nor a replayed / out-of-sequence frame
             self.n["status_e2e_bad" if st == ERROR else "status_not_taken"] += 1
-            return
+            return False
+        v = self.stat.decode(data)
+        if int(v["ContractVersion"]) != CONTRACT_VERSION:
+            self.n["wrong_version"] += 1
+            if self.n["wrong_version"] == 1 and not self.args.quiet:
+                print(f"firmware: the electronics speak contract version {int(v['ContractVersion'])}, "
+                      f"this firmware {CONTRACT_VERSION}: ignored", file=sys.stderr)
+            return False
+        nonce = int(v["RunNonce"])
+        if self.nonce is None:           # the first status frame taken: adopt its run's nonce
+            self.nonce = self.pick_chk.nonce = nonce
+        elif nonce != self.nonce:
+            self.n["foreign_run"] += 1   # a status frame of another run
+            return False
+        mode = int(v["Mode"])
+        if mode in self.end_modes and self.last_counter is not None and int(v["Cycle"]) < self.last_counter:
+            self.n["status_replayed"] += 1   # an old DONE / SAFE: behind the last pickoff taken
+            return False
         chk.take(data)
         self.n["status_taken"] += 1
-        v = self.stat.decode(data)
         self.last_status = v
-        mode = int(v["Mode"])
         if mode in self.end_modes:
             self.end_reason = self.mode_names.get(mode, str(mode))
+        return True
 
     # --- main loop ---
     def run(self) -> int:
@@ -474,7 +580,7 @@ class Firmware:
                     continue
                 t_in = perf()
                 w = wall() - m.timestamp if m.timestamp else None   # kernel rx stamp -> we run
-                if self.on_pickoff(data) or self.pick.crc_ok(data):
+                if self.on_pickoff(data):
                     t_last_valid = time.monotonic()
                     if w is not None and len(proc) < 400000:
                         wake.append(w * 1e6)
@@ -483,13 +589,15 @@ class Firmware:
                 if len(data) != stat_len:
                     self.n["wrong_length"] += 1
                     continue
-                self.on_status(data)
+                if self.on_status(data):
+                    t_last_valid = time.monotonic()
         return {"DONE": 0}.get(self.end_reason, 3)
 
     def results(self, code):
         m = self.last_meas or {}
         return {
-            "end": self.end_reason, "exit_code": code, "dt_s": self.dt,
+            "end": self.end_reason, "exit_code": code, "dt_s": self.dt, "run_nonce": self.nonce,
+            "window_cycles": self.window,
             "kernel_filter": getattr(self, "kernel_filter", False),
             "frames": self.n,
             "e2e": {"HRG_PICKOFF": self.pick_chk.counts, "HRG_STATUS": self.stat_chk.counts},
