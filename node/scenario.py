@@ -118,6 +118,8 @@ Schema = dict  # dotted key -> Key
 MAX_DURATION_S = 1e5
 # Trace memory bound: run.duration_s x run.trace_hz samples per signal (2e7 = the longest run at 200 Hz).
 MAX_TRACE_SAMPLES = 2e7
+# The pickoff's Counter is 32 bits (hrg.dbc): a run has fewer cycles, so no frame's cycle counter wraps.
+MAX_CYCLES = 2**32
 # The control cycle: 10 Hz (slower and Table 1's loops, ~1.4 1/s and the PLL's ~1000 1/s, are not
 # sampled) to 100 kHz (above it no CAN FD bus carries two frames per cycle).
 CYCLE_HZ_RANGE = (10.0, 100_000.0)
@@ -145,6 +147,9 @@ RUN_SCHEMA: Schema = {
     "run.max_late_fraction": Key("float", 0.01, "", "hrg-run, real time: at most this share of cycles late or "
                                  "missing for lock", lo=0.0, hi=1.0, why="a share"),
     "run.require_lock": Key("bool", True, "", "hrg-run exits with 4 when the loops did not hold lock"),
+    "run.nonce": Key("int", 0, "", "the run nonce the electronics announce in HRG_STATUS and bind every other "
+                     "frame's E2E CRC to (docs/firmware.md, section 2); 0: drawn at random for each run",
+                     lo=0, hi=2**32 - 1, why="32 bits (HRG_STATUS RunNonce)"),
     "run.startup_timeout_s": Key("float", 30.0, "s", "time the peer gets to start and answer first (an "
                                  "interpreter and its imports take ~1 s; a loaded CI host more)", positive=True,
                                  hi=MAX_TIMEOUT_S, why="an hour: longer is a hung start"),
@@ -165,6 +170,11 @@ def check_run(cfg: dict[str, Any]) -> None:
     if cfg["run.trace_hz"] > cfg["run.cycle_hz"]:
         raise ScenarioError(f"run.trace_hz: at most one sample per cycle, run.cycle_hz = {cfg['run.cycle_hz']:g} "
                             f"Hz, got {cfg['run.trace_hz']:g} Hz")
+    cycles = cfg["run.duration_s"] * cfg["run.cycle_hz"]
+    if cycles >= MAX_CYCLES:
+        raise ScenarioError(f"run.duration_s: {cfg['run.duration_s']:g} s at run.cycle_hz = {cfg['run.cycle_hz']:g} Hz "
+                            f"is {cycles:.3g} cycles; the 32-bit cycle counter (docs/firmware.md, section 4) allows "
+                            f"fewer than {MAX_CYCLES:.4g}")
     samples = cfg["run.duration_s"] * cfg["run.trace_hz"]
     if samples > MAX_TRACE_SAMPLES:
         raise ScenarioError(f"run.duration_s: {cfg['run.duration_s']:g} s at run.trace_hz = {cfg['run.trace_hz']:g} "
