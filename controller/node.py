@@ -1,15 +1,18 @@
 """Bus adapter of the reference controller: the HRG_CONTROLLER node.
 
-Every HRG_PICKOFF and HRG_STATUS frame is checked end to end (AUTOSAR E2E profile 5, :mod:`hrg_wire.e2e`);
-a frame whose CRC fails, or whose E2E counter is not new, is never used as data (counted by its E2E
-status).  For each new pickoff sample whose ``Counter`` is ahead of the last one it runs one control cycle
-(:func:`.loops.step`) and answers with HRG_FORCER echoing the counter.  The same frame again (same
-``Counter``, same E2E counter) is the emulator re-sending after a lost frame: it is answered with the
-cached command, without stepping, which keeps lock-step runs deterministic.  A counter jump (real-time
-frame loss) is counted as missing cycles; a counter behind the last one (an old or replayed frame) is
-stale and ignored.  HRG_CTRL_TELEMETRY goes out at its DBC cycle time.  An E2E-valid HRG_STATUS with Mode
-DONE ends the run, Mode SAFE ends it with an error; anything else the bus yields is classified and counted
-by :class:`hrg_wire.port.Port`; an emulator silent for ``run.silence_timeout_s`` (``run.startup_timeout_s``
+The run nonce comes from HRG_STATUS (any frame whose CRC is right, the latest one until the first pickoff is
+taken, then fixed; docs/firmware.md section 2); until then no other frame can be checked and none is used
+(``no_nonce``).  Every HRG_PICKOFF and HRG_STATUS frame is checked end to end (AUTOSAR E2E profile 5, the
+pickoff's bound to the nonce, :mod:`hrg_wire.e2e`); a frame whose CRC fails, or whose E2E counter is not new,
+is never used as data (counted by its E2E status).  A new pickoff is judged by its 32-bit ``Counter`` against
+the last one taken, L (docs/firmware.md, section 4): ahead by 1..W (W = ``run.silence_timeout_s`` x
+``run.cycle_hz``), one control cycle (:func:`.loops.step`) and an HRG_FORCER echoing it, the cycles skipped
+counted ``missing``; equal, the emulator re-sent it after a lost or late answer: the cached command again,
+with the next E2E counter, without stepping (lock-step runs stay deterministic); behind, ``replayed``;
+further ahead, ``out_of_window``; neither is used.  HRG_CTRL_TELEMETRY goes out at its DBC cycle time.  An
+E2E-valid HRG_STATUS of this run (its nonce, its ``Cycle`` not behind L) with Mode DONE ends the run, Mode
+SAFE ends it with an error; anything else the bus yields is classified and counted by
+:class:`hrg_wire.port.Port`; an emulator silent for ``run.silence_timeout_s`` (``run.startup_timeout_s``
 before its first frame) ends the run with an error.
 
 This module reads only the DBC contract (``hrg_wire``); it imports nothing of the emulator.
@@ -26,9 +29,8 @@ import can
 import numpy as np
 
 from hrg_node.trace import Trace
-from hrg_wire import e2e
 from hrg_wire.conventions import wrapped
-from hrg_wire.contract import MODE_DONE, MODE_SAFE, Contract, FrameError
+from hrg_wire.contract import CONTRACT_VERSION, MODE_DONE, MODE_SAFE, Contract, FrameError
 from hrg_wire.port import Port, cycle_loop
 
 from .loops import ControllerParams, Output, Readout, initial_state, step
@@ -36,10 +38,13 @@ from .loops import ControllerParams, Output, Readout, initial_state, step
 
 @dataclass
 class FrameCounts:
-    resent: int = 0     # pickoff frames answered again from the cache (the emulator re-sent them)
-    missing: int = 0    # pickoff counters skipped (real-time frame loss)
-    stale: int = 0      # E2E-valid pickoff frames with a counter not ahead of the last one
-    status: int = 0     # E2E-valid status frames
+    resent: int = 0         # pickoff frames answered again from the cache (the emulator re-sent them)
+    missing: int = 0        # pickoff counters skipped (real-time frame loss)
+    replayed: int = 0       # E2E-valid pickoff frames behind the last one taken, status frames behind it
+    out_of_window: int = 0  # E2E-valid pickoff frames further ahead than any silence survived
+    foreign_run: int = 0    # CRC-valid status frames of another run (another RunNonce)
+    no_nonce: int = 0       # pickoff frames before any status frame gave the run nonce
+    status: int = 0         # E2E-valid status frames taken
 
 
 TRACE_NAMES = ("t", "E", "Q", "Li", "theta", "dphi", "angle", "omega_c", "omega_s", "tau_c", "tau_s", "inv_tau",
@@ -61,13 +66,15 @@ class ControllerNode:
         tele_us = contract.telemetry.cycle_us
         self.telemetry_every = max(1, int(round(tele_us * 1e-6 / params.dt))) if tele_us else 0
         self.counter_mod = contract.pickoff.modulo("Counter")
+        # the largest Counter step a genuine pickoff makes: the electronics off the bus (or frames lost) for
+        # longer than our own silence timeout would have ended the run
+        self.window = max(1, math.ceil(self.silence_timeout * cfg["run.cycle_hz"]))
         self.echo_mod = contract.forcer.modulo("CounterEcho")
         self.tele_mod = contract.telemetry.modulo("Counter")
         self.port = Port(bus, contract, (contract.forcer, contract.telemetry), (contract.pickoff, contract.status),
                          logger)
         self.last_counter: int | None = None
-        self.last_pickoff: bytes | None = None  # the pickoff frame last taken, as received
-        self.cached: can.Message | None = None
+        self.cached: can.Message | None = None  # the answer to the pickoff last taken
         self.readout: Readout | None = None
         self.applied: Output | None = None
         self.electronics_status: dict[str, float] = {}
@@ -94,18 +101,34 @@ class ControllerNode:
                 self.error = f"electronics silent for {time.monotonic() - heard:.1f} s"
                 return
             codec, msg = got
+            if codec is self.contract.status:
+                self._learn_nonce(msg)
+            elif self.contract.run_nonce is None:
+                self.counts.no_nonce += 1
+                continue
             status = codec.check(msg)
             if not codec.receiver.fresh(msg.data, status):
-                if status != e2e.ERROR and codec is self.contract.pickoff and self._on_repeat(msg):
-                    heard = time.monotonic()
                 continue
             if codec is self.contract.pickoff:
                 if self._on_pickoff(msg):
                     heard, limit = time.monotonic(), self.silence_timeout
             else:
-                heard = time.monotonic()
                 if self._on_status(msg):
                     return
+                heard = time.monotonic()
+
+    def _learn_nonce(self, msg: can.Message) -> None:
+        """The run nonce of a status frame whose CRC is right (E2E-new or not), followed until the first
+        pickoff is taken (docs/firmware.md, section 2)."""
+        status = self.contract.status
+        if self.last_counter is not None or not status.crc_ok(msg.data):
+            return
+        try:
+            v = status.decode(msg)
+        except FrameError:
+            return
+        if int(v["ContractVersion"]) == CONTRACT_VERSION and int(v["RunNonce"]) != self.contract.run_nonce:
+            self.contract.bind_run(int(v["RunNonce"]))
 
     def _on_status(self, msg: can.Message) -> bool:
         """An E2E-valid status frame; True when the run is over."""
@@ -113,6 +136,16 @@ class ControllerNode:
             v = self.contract.status.decode(msg)
         except FrameError:
             self.port._reject("undecodable", msg, "status payload does not decode")
+            return False
+        if int(v["ContractVersion"]) != CONTRACT_VERSION:
+            self.error = (f"the electronics speak contract version {int(v['ContractVersion'])}, this controller "
+                          f"{CONTRACT_VERSION} (docs/firmware.md)")
+            return True
+        if int(v["RunNonce"]) != self.contract.run_nonce:
+            self.counts.foreign_run += 1
+            return False
+        if self.last_counter is not None and int(v["Cycle"]) < self.last_counter:
+            self.counts.replayed += 1   # an old status frame of this run
             return False
         self.contract.status.receiver.take(msg.data)
         self.counts.status += 1
@@ -122,20 +155,11 @@ class ControllerNode:
             return True
         return v["Mode"] == MODE_DONE
 
-    def _on_repeat(self, msg: can.Message) -> bool:
-        """A pickoff frame (CRC right) not taken as new data: if it is byte for byte the one last taken, the
-        electronics re-sent it (lock-step, after a lost or late answer): answered with the cached command,
-        without a control step (docs/firmware.md, section 4).  Whether it was."""
-        if self.cached is None or bytes(msg.data) != self.last_pickoff:
-            return False
-        self.counts.resent += 1
-        self.port.send(self.cached)
-        return True
-
     def _on_pickoff(self, msg: can.Message) -> bool:
-        """An E2E-fresh pickoff frame: decode, step, encode, send; only then what the reply does not need
-        (the command as the wire carries it, for the next step; trace; telemetry), while the emulator steps
-        the plant.  False if the frame was not used (its counter is not ahead of the last one)."""
+        """An E2E-fresh pickoff frame, judged by its Counter (module doc): decode, step, encode, send; only then
+        what the reply does not need (the command as the wire carries it, for the next step; trace;
+        telemetry), while the emulator steps the plant.  A re-send is answered from the cache.  False if the
+        frame was not used."""
         codec = self.contract.pickoff
         try:
             v = codec.decode(msg)
@@ -146,17 +170,21 @@ class ControllerNode:
         gap = 0
         if self.last_counter is not None:
             ahead = (counter - self.last_counter) % self.counter_mod
-            if counter == self.last_counter and self.cached is not None:
-                # the same cycle in a frame with a new E2E counter: not a re-send of the frame answered
-                self.counts.stale += 1
-                return False
+            if ahead == 0:
+                # the electronics re-sent the pickoff answered (lock-step, a lost or late answer)
+                codec.receiver.take(msg.data)
+                self.counts.resent += 1
+                self.port.send(self.contract.forcer.renew(self.cached))
+                return True
             if ahead >= self.counter_mod // 2:
-                self.counts.stale += 1   # behind the last sample: an old or replayed frame
+                self.counts.replayed += 1   # behind the last sample: an old frame replayed
+                return False
+            if ahead > self.window:
+                self.counts.out_of_window += 1
                 return False
             gap = ahead - 1
             self.counts.missing += gap
         codec.receiver.take(msg.data)
-        self.last_pickoff = bytes(msg.data)
         self.last_counter = counter
         self.state, out, readout = step(self.params, self.state, v["Cx"], v["Sx"], v["Cy"], v["Sy"], self.applied,
                                         gap)
@@ -188,6 +216,7 @@ class ControllerNode:
         r = self.readout
         return {
             "node": "controller",
+            "run_nonce": self.contract.run_nonce,
             "cycles": self.state.cycles,
             "sim_s": self.state.cycles * self.params.dt,
             "wall_s": self.wall_s,

@@ -1,6 +1,6 @@
 """The emulator node's control cycles: the plant stepped under the schedule's clock (:mod:`.schedule`).
 
-Cycle k sends HRG_PICKOFF k (Counter = k mod 2^16), does the periodic work of cycle k (trace, HRG_STATUS,
+Cycle k sends HRG_PICKOFF k (Counter = k; cycle 0 after the run's first HRG_STATUS), does the periodic work of cycle k (trace, HRG_STATUS,
 progress) while the controller computes, steps the plant over the cycle with the command for cycle k and
 senses and encodes pickoff k+1 at once.  Only the clock says where the command comes from: lockstep waits
 for the forcer frame echoing k after the send (so only the reply's work -- plant step, sense, encode -- lies
@@ -99,6 +99,8 @@ class CycleLoop:
                     self.status.raise_flag(FAULT_INJECTING)
             clock.before_send(k, cmd, silent)
             if not silent:
+                if k == 0:
+                    self.status.first()   # the run nonce before the first frame bound to it
                 before = stopwatch.before_send()
                 self.link.send(k, "pickoff", frame)
                 stopwatch.on_sent(k, frame, before)

@@ -1,7 +1,8 @@
 """Bus adapter of the emulator: the HRG_ELECTRONICS node.
 
-Each control cycle k it sends HRG_PICKOFF (Counter = k mod 2^16) with the demodulated signals and takes
-the HRG_FORCER frame that echoes k.  The two schedules differ only in the clock (:mod:`.schedule`):
+Each control cycle k it sends HRG_PICKOFF (Counter = k) with the demodulated signals and takes
+the HRG_FORCER frame that echoes k.  Every frame but HRG_STATUS is bound to the run nonce, drawn at start
+(``run.nonce`` fixes it) and announced in HRG_STATUS (docs/firmware.md, section 2).  The two schedules differ only in the clock (:mod:`.schedule`):
 lockstep (simulated time, re-sending on silence: deterministic, survives frame loss) and realtime (wall
 clock, one cycle of transport delay as on real hardware, late and missing answers counted).
 
@@ -22,6 +23,7 @@ clock), :class:`.status.StatusReport` (HRG_STATUS: Mode, FaultFlags, counters), 
 from __future__ import annotations
 
 import math
+import secrets
 import sys
 import time
 from typing import Any, Callable
@@ -49,6 +51,7 @@ class EmulatorNode:
                  progress: Callable[[str], None] | None = None):
         self.contract = contract
         self.gyro = gyro
+        contract.bind_run(cfg["run.nonce"] or run_nonce())
         cycles = int(round(cfg["run.duration_s"] * cfg["run.cycle_hz"]))
         self.mode = cfg["run.mode"]
         self.faults = FaultPlan(cfg["faults.inject"], gyro.cycle_s,
@@ -61,6 +64,7 @@ class EmulatorNode:
         self.stopwatch = Stopwatch(cycles, receive_clock(bus))  # answer latency per cycle
         self.inbox = Inbox(contract, link, self.stopwatch, cfg)
         self.status = StatusReport(contract, self.port, link, self.inbox, cfg)
+        self.inbox.announce = self.status.announce
         self.loop = CycleLoop(gyro=gyro, state=state, contract=contract, cycles=cycles,
                               realtime=self.mode == "realtime", faults=self.faults, port=self.port, link=link,
                               inbox=self.inbox, stopwatch=self.stopwatch, status=self.status, trace=self.trace,
@@ -99,6 +103,7 @@ class EmulatorNode:
         return {
             "node": "emulator",
             "mode": self.mode,
+            "run_nonce": self.contract.run_nonce,
             "cycles": state.cycle,
             "sim_s": self.gyro.time(state),
             "wall_s": self.wall_s,
@@ -116,6 +121,11 @@ class EmulatorNode:
                       "dphi_deg": math.degrees(conventions.phase_error(v))},
             "error": self.error,
         }
+
+
+def run_nonce() -> int:
+    """A run nonce drawn at random: 1 .. 2**32 - 1 (0 is ``run.nonce``'s "draw one")."""
+    return 1 + secrets.randbelow(2**32 - 1)
 
 
 def stderr_progress(text: str) -> None:

@@ -1,8 +1,10 @@
 """Where the emulator's command for each cycle comes from: the two schedules, which differ only in the clock.
 
 - :class:`Lockstep` (simulated time): after pickoff k is sent, wait for the forcer frame echoing k,
-  re-sending pickoff k after ``run.resend_timeout_ms`` of silence (the controller answers a repeated
-  counter with its cached command, without stepping), so a run is deterministic and survives frame loss.
+  re-sending pickoff k after ``run.resend_timeout_ms`` of silence (an HRG_STATUS frame first, then the same
+  pickoff as a new frame: the next E2E counter; the controller answers a repeated ``Counter`` with its cached
+  command, without stepping), so a run is deterministic, survives frame loss and a restarted firmware
+  takes up the stream (docs/firmware.md, section 4).
 - :class:`Realtime` (wall clock): the run starts as lock-step does, pickoff 0 re-sent until its first valid
   answer (the start handshake: whenever the firmware's process is ready, the plant is at its initial state
   and the real-time run lasts its full duration); that answer is tick 0.  From then on pickoff k goes out at
@@ -15,8 +17,10 @@
   the ticks before the controller's first answer are counted apart (``startup_unanswered``).
 
 Both take forcer frames from one :class:`Inbox`: a frame is taken only if it passes the E2E check
-(AUTOSAR E2E profile 5, :mod:`hrg_wire.e2e`), is new data and echoes the cycle awaited; a command that
-fails is never applied.  A controller silent for ``run.startup_timeout_s`` before its first answer, or for
+(AUTOSAR E2E profile 5 bound to the run nonce, :mod:`hrg_wire.e2e`), is new data and echoes the cycle
+awaited; a command that fails is never applied.  An E2E-valid answer for a cycle neither awaited nor the
+one before (lock-step), or not yet sent or older than the replay window (real time), is counted
+``replayed`` and raises FaultFlags bit 6.  A controller silent for ``run.startup_timeout_s`` before its first answer, or for
 ``run.silence_timeout_s`` after it, raises :class:`PeerSilent`.
 """
 
@@ -30,7 +34,7 @@ from typing import Any
 import can
 
 from hrg_wire import e2e
-from hrg_wire.contract import FAULT_E2E, FAULT_LATE, Contract, FrameError
+from hrg_wire.contract import FAULT_E2E, FAULT_LATE, FAULT_REPLAYED, Contract, FrameError
 
 from .gyro import Command
 from .injector import Injector
@@ -47,7 +51,8 @@ class PeerSilent(Exception):
 class FrameCounts:
     resent: int = 0              # lock-step: pickoff frames re-sent after silence
     resent_startup: int = 0      # the same for pickoff 0, while the controller starts
-    stale: int = 0               # E2E-valid forcer frames for another cycle than the one awaited
+    stale: int = 0               # E2E-valid forcer frames answering the cycle before the one awaited
+    replayed: int = 0            # E2E-valid forcer frames for any other cycle (old frames replayed)
     late: int = 0                # realtime: answers after their deadline
     missing: int = 0             # realtime: cycles without a valid answer (after the first one)
     telemetry: int = 0
@@ -59,12 +64,16 @@ class Inbox:
 
     def __init__(self, contract: Contract, link: Injector, stopwatch: Stopwatch, cfg: dict[str, Any]):
         self.forcer = contract.forcer
+        self.pickoff = contract.pickoff
         self.link = link
         self.stopwatch = stopwatch
         self.echo_mod = contract.forcer.modulo("CounterEcho")
         self.resend_timeout = cfg["run.resend_timeout_ms"] * 1e-3
         self.silence_timeout = cfg["run.silence_timeout_s"]
         self.startup_timeout = cfg["run.startup_timeout_s"]
+        # real time: an answer older than this many cycles cannot be the firmware's (it would have timed out)
+        self.replay_window = max(1, math.ceil(self.silence_timeout * cfg["run.cycle_hz"]))
+        self.announce = lambda: None           # sends HRG_STATUS before a re-send (set by the node)
         self.counts = FrameCounts()
         self.flags = 0                         # HRG_STATUS FaultFlags raised here (E2E, late), sticky
         self.k = 0                             # the cycle being run (fault windows of received frames)
@@ -96,6 +105,10 @@ class Inbox:
         # on the critical path: tuple.__new__ is Command(...) without its Python-level __new__
         return (int(v["CounterEcho"]), _new(Command, (v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"], v["NcoFreqOffset"])),
                 msg.data, msg.timestamp)
+
+    def replayed(self) -> None:
+        self.counts.replayed += 1
+        self.flags |= FAULT_REPLAYED
 
     def take(self, data: bytes) -> None:
         """A forcer frame was taken: the controller runs."""
@@ -146,9 +159,10 @@ class Lockstep:
 
 def exchange(inbox: Inbox, port, k: int, frame: can.Message) -> tuple[Command, float]:
     """The forcer command that echoes pickoff k (sent already as ``frame``) and its frame's time stamp,
-    re-sending on silence (the re-sent frame is the cycle's frame as encoded, without the faults of its first
-    send): lock-step's every cycle, real time's start handshake."""
+    re-sending on silence (an HRG_STATUS frame, then the cycle's frame as encoded, without the faults of its
+    first send, as a new frame: the next E2E counter): lock-step's every cycle, real time's start handshake."""
     want = k % inbox.echo_mod
+    before = (k - 1) % inbox.echo_mod
     limit = inbox.startup_timeout if inbox.answered_at is None else inbox.silence_timeout
     waiting_since = time.monotonic()
     next_resend = waiting_since + inbox.resend_timeout
@@ -159,14 +173,18 @@ def exchange(inbox: Inbox, port, k: int, frame: can.Message) -> tuple[Command, f
             if counter == want:
                 inbox.take(data)
                 return cmd, stamp
-            inbox.counts.stale += 1
+            if counter == before:
+                inbox.counts.stale += 1   # a second answer to the cycle before (a re-sent pickoff)
+            else:
+                inbox.replayed()
         now = time.monotonic()
         if now < next_resend:
             continue
         if now - waiting_since > limit:
             raise PeerSilent(f"controller silent for {now - waiting_since:.1f} s at cycle {k} (no valid "
                              f"forcer frame echoing it)")
-        port.send(frame)
+        inbox.announce()
+        port.send(inbox.pickoff.renew(frame))
         if inbox.answered_at is None:
             inbox.counts.resent_startup += 1
         else:
@@ -236,7 +254,11 @@ class Realtime:
             if not isinstance(got, tuple):
                 continue
             counter, cmd, data, stamp = got
-            inbox.stopwatch.on_answer(k - 1 - (k - 1 - counter) % inbox.echo_mod, stamp)
+            behind = (k - 1 - counter) % inbox.echo_mod   # pickoffs 0 .. k-1 have been sent
+            if behind > inbox.replay_window or behind > k - 1:
+                inbox.replayed()   # a cycle not sent yet, or older than any answer the firmware still gives
+                continue
+            inbox.stopwatch.on_answer(k - 1 - behind, stamp)
             inbox.take(data)
             if k > 0 and counter == want and answer is None:
                 answer = cmd

@@ -1,8 +1,10 @@
 """HRG_STATUS of the emulator node: its Mode, sticky FaultFlags and counters (docs/firmware.md, sections 4-6).
 
-Sent every ``GenMsgCycleTimeUs`` of HRG_STATUS (100 ms if the DBC has none) while the run goes on: Mode
-STARTUP until the controller's first valid answer, RUN after it; at the end Mode DONE (or SAFE, the
-controller silent) :data:`DONE_REPEATS` times, each a new frame with the next E2E counter.
+Sent before the first pickoff, every ``GenMsgCycleTimeUs`` of HRG_STATUS (100 ms if the DBC has none) while
+the run goes on, and before each re-sent pickoff (:meth:`StatusReport.announce`: a firmware that (re)joins
+learns the run nonce at once): Mode STARTUP until the controller's first valid answer, RUN after it; at the
+end Mode DONE (or SAFE, the controller silent) :data:`DONE_REPEATS` times, each a new frame with the next E2E
+counter.  Every status frame carries the run nonce (``RunNonce``) and the contract version.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from typing import Any
 import can
 
 from hrg_wire import e2e
-from hrg_wire.contract import FAULT_BAD_FRAME, MODE_RUN, MODE_STARTUP, STATUS_COUNTERS, Contract
+from hrg_wire.contract import CONTRACT_VERSION, FAULT_BAD_FRAME, MODE_RUN, MODE_STARTUP, STATUS_COUNTERS, Contract
 from hrg_wire.port import Port
 
 from .injector import Injector
@@ -48,13 +50,15 @@ class StatusReport:
         c = self.inbox.counts
         e2e_counts = [self.contract.forcer.receiver.counts, self.contract.telemetry.receiver.counts]
         return {"resent": c.resent + c.resent_startup, "late": c.late, "missing": c.missing, "stale": c.stale,
+                "replayed": c.replayed,
                 **{f"e2e_{s}": sum(x[s] for x in e2e_counts)
                    for s in (e2e.ERROR, e2e.REPEATED, e2e.WRONG_SEQUENCE, e2e.OK_SOME_LOST)},
                 **self.port.rx}
 
     def frame(self, mode: int, cycle: int) -> can.Message:
         """HRG_STATUS with ``mode`` at plant cycle ``cycle`` (the next E2E counter)."""
-        values: dict[str, float] = {"Mode": mode, "FaultFlags": self.flags, "Cycle": cycle}
+        values: dict[str, float] = {"Mode": mode, "FaultFlags": self.flags, "Cycle": cycle,
+                                    "RunNonce": self.contract.run_nonce, "ContractVersion": CONTRACT_VERSION}
         totals = self.counts()
         for name, signal in STATUS_COUNTERS:
             values[signal] = min(totals[name], STATUS_SATURATION)
@@ -62,13 +66,23 @@ class StatusReport:
 
     def on_cycle(self, k: int, cycle: int) -> None:
         """Cycle k's HRG_STATUS, if one is due (through the fault injector): STARTUP or RUN, a rejected
-        reception since the start raising FAULT_BAD_FRAME."""
-        if k % self.every:
-            return
+        reception since the start raising FAULT_BAD_FRAME.  Cycle 0's went out before its pickoff
+        (:meth:`first`)."""
+        if k % self.every == 0 and k:
+            self.link.send(k, "status", self._current(cycle))
+
+    def first(self) -> None:
+        """The run's first frame, before pickoff 0 (through the fault injector): STARTUP, the run nonce."""
+        self.link.send(0, "status", self._current(0))
+
+    def announce(self) -> None:
+        """The current status straight to the bus, before a re-sent pickoff."""
+        self.port.send(self._current(self.inbox.k))
+
+    def _current(self, cycle: int) -> can.Message:
         if self.port.rejected():
             self._flags |= FAULT_BAD_FRAME
-        self.link.send(k, "status", self.frame(MODE_RUN if self.inbox.answered_at is not None else MODE_STARTUP,
-                                               cycle))
+        return self.frame(MODE_RUN if self.inbox.answered_at is not None else MODE_STARTUP, cycle)
 
     def close(self, mode: int, cycle: int) -> None:
         """The closing frames (DONE or SAFE), :data:`DONE_REPEATS` of them, straight to the bus: one the bus
