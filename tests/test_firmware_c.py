@@ -42,6 +42,9 @@ from pathlib import Path
 import pytest
 from vcan_support import Guest, numeric_pins, vcan_vm, vcan_vm_or_skip
 
+from hrg_wire import e2e
+from hrg_wire.contract import CONTRACT_VERSION, Contract
+
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "dbc" / "hrg.dbc"
 FIRMWARE_DIR = ROOT / "examples" / "firmware_c"
@@ -102,37 +105,128 @@ def firmware(tmp_path_factory) -> Path:
     return exe
 
 
-# -- offline: the worked cycle of docs/firmware.md ---------------------------------------------------------
-def _worked_cycle() -> tuple[bytes, list[float], bytes]:
-    """The pickoff frame and its (Cx, Sx, Cy, Sy) of step 1, the forcer frame of step 6 of "One cycle worked
-    through" (docs/firmware.md, section 3)."""
+# -- offline (--stdio): the worked cycle of docs/firmware.md, the taking rules ------------------------------
+def _worked_cycle() -> tuple[int, bytes, bytes]:
+    """The run nonce, the pickoff frame of step 1 and the forcer frame of step 6 of "One cycle worked through"
+    (docs/firmware.md, section 3)."""
     text = DOCS.read_text()
     sec = text[text.index("### One cycle worked through"):]
-    step1 = re.search(r"1\. Pickoff frame `([0-9a-f]+)`:(.*?)\n2\.", sec, re.S)
-    vals = [float(re.search(rf"`{n}` = ([−-]?[0-9]+\.[0-9]+)", step1.group(2)).group(1).replace("−", "-"))
-            for n in ("Cx", "Sx", "Cy", "Sy")]
+    nonce = int(re.search(r"run\.nonce=(\d+)", sec).group(1))
+    step1 = re.search(r"1\. Pickoff frame `([0-9a-f]+)`:", sec)
     frame = bytes.fromhex(re.search(r"6\. Forcer frame \(E2E counter 0\): `([0-9a-f]+)`", sec).group(1))
-    return bytes.fromhex(step1.group(1)), vals, frame
+    return nonce, bytes.fromhex(step1.group(1)), frame
 
 
-def _cycle0(exe: Path, *args: str) -> bytes:
-    p = subprocess.run([str(exe), *args], capture_output=True, text=True, timeout=30)
-    assert p.returncode == 0, p.stderr
-    return bytes.fromhex(p.stdout.split()[0])
+class Electronics:
+    """The electronics' side of a stream of frames, built with hrg_wire (the Python reference): status frames
+    (plain profile 5, announcing a run nonce) and pickoff frames bound to it, each with the next E2E counter."""
+
+    def __init__(self, nonce: int):
+        self.contract = Contract.load(DBC)
+        self.contract.bind_run(nonce)
+        self.nonce = nonce
+        self.lines: list[str] = []
+
+    def status(self, mode: int = 0, cycle: int = 0, nonce: int | None = None) -> None:
+        c = self.contract.status
+        values = {s.name: 0 for s in c.message.signals if s.name not in ("E2eCrc", "E2eCounter")}
+        values.update(Mode=mode, Cycle=cycle, RunNonce=self.nonce if nonce is None else nonce,
+                      ContractVersion=CONTRACT_VERSION)
+        self.frame(c.encode(values).data, c.frame_id)
+
+    def pickoff(self, counter: int, nonce: int | None = None) -> None:
+        c = self.contract.pickoff
+        c.sender.nonce = self.nonce if nonce is None else nonce
+        self.frame(c.encode({"Counter": counter, "Cx": 0.3113, "Sx": 0.0, "Cy": 0.0549, "Sy": 0.0078}).data,
+                   c.frame_id)
+        c.sender.nonce = self.nonce
+
+    def frame(self, data: bytes, frame_id: int) -> None:
+        self.lines.append(f"{frame_id:03X}##1{bytes(data).hex()}")
 
 
-def test_worked_cycle_gives_the_docs_forcer_frame(firmware):
-    """docs/firmware.md, "One cycle worked through": the pickoff frame of step 1, E2E-checked, unpacked with
-    the generated code and run through the control law as the first frame of a run, gives the forcer frame
-    of step 6 byte for byte; so do its signal values."""
-    pick, vals, want = _worked_cycle()
-    assert _cycle0(firmware, "--cycle0-frame", pick.hex()) == want
-    assert _cycle0(firmware, "--cycle0", *(repr(v) for v in vals)) == want
-    # a corrupted pickoff frame is not taken
+def run_stdio(exe: Path, lines: list[str], tmp_path: Path, *args: str) -> tuple[subprocess.CompletedProcess, dict]:
+    """The firmware on ``--stdio`` fed ``lines`` (then the end of input): its run and its results."""
+    results = tmp_path / "fw.json"
+    p = subprocess.run([str(exe), "--stdio", "--results", str(results), *args], input="".join(f"{x}\n" for x in lines),
+                       capture_output=True, text=True, timeout=30)
+    return p, json.loads(results.read_text())
+
+
+def sent(p: subprocess.CompletedProcess, frame_id: int) -> list[bytes]:
+    """The frames the firmware wrote on ``frame_id`` (CAN FD with BRS: ``ID##1HEX``)."""
+    out = []
+    for line in p.stdout.splitlines():
+        ident, _, rest = line.partition("##")
+        assert rest[:1] == "1", line
+        if int(ident, 16) == frame_id:
+            out.append(bytes.fromhex(rest[1:]))
+    return out
+
+
+def test_worked_cycle_gives_the_docs_forcer_frame(firmware, tmp_path):
+    """docs/firmware.md, "One cycle worked through": a status frame announcing the run nonce, then the pickoff
+    frame of step 1 (run-bound E2E check, unpacked with the generated code, the control law) as the first
+    frame of a run: the forcer frame of step 6, byte for byte.  A corrupted pickoff frame is not taken; nor is
+    the docs' pickoff before any status frame, or after one of another run."""
+    nonce, pick, want = _worked_cycle()
+    el = Electronics(nonce)
+    el.status()
+    el.frame(pick, el.contract.pickoff.frame_id)
+    p, res = run_stdio(firmware, el.lines, tmp_path)
+    assert p.returncode == 3 and res["end"] == "eof", p.stderr   # the end of the input
+    assert sent(p, el.contract.forcer.frame_id) == [want]
+    assert res["run_nonce"] == nonce and res["frames"]["pickoff_taken"] == 1
     bad = bytearray(pick)
     bad[5] ^= 1
-    p = subprocess.run([str(firmware), "--cycle0-frame", bad.hex()], capture_output=True, text=True, timeout=30)
-    assert p.returncode == 1 and "not taken" in p.stderr
+    for lines, count in ((el.lines[:1] + [f"100##1{bad.hex()}"], ("e2e", "HRG_PICKOFF", "error")),
+                         (el.lines[1:], ("before_nonce",))):
+        p, res = run_stdio(firmware, lines, tmp_path)
+        assert sent(p, el.contract.forcer.frame_id) == [] and res["frames"]["pickoff_taken"] == 0
+        v = res["frames"]
+        for k in count:
+            v = v[k]
+        assert v == 1, (count, res["frames"])
+    other = Electronics(nonce ^ 0x00010000)
+    other.status()
+    p, res = run_stdio(firmware, other.lines + el.lines[1:], tmp_path)
+    assert sent(p, el.contract.forcer.frame_id) == [] and res["frames"]["e2e"]["HRG_PICKOFF"]["error"] == 1
+
+
+def test_the_taking_rules_of_section_4(firmware, tmp_path):
+    """docs/firmware.md section 4, "Taking a pickoff", "End", and section 2's run nonce, on a stream built with
+    hrg_wire: every answer E2E-valid for the run (its own counter +1 per frame sent, a re-send included); a
+    re-sent pickoff answered with the same command; a replayed one, one further ahead than W, one of another
+    run not answered; a status frame of another run and one behind L not ending the run; the DONE ending it."""
+    nonce = 0x5EED0002
+    el = Electronics(nonce)
+    el.status(nonce=0x0BADBAD0)   # a status of a run before: the nonce followed until the first pickoff
+    el.status()
+    el.pickoff(0)
+    el.status(mode=1)             # the status before a re-send
+    el.pickoff(0)                 # the re-send: Counter = L, the next E2E counter
+    el.pickoff(1)
+    el.pickoff(0)                 # an old frame replayed (E2E-new): C < L
+    el.pickoff(1 + 10000 + 1)     # further ahead than W = 5 s x 2000 Hz
+    el.pickoff(2, nonce=nonce + 1)   # a frame of another run: CRC wrong
+    el.pickoff(1 + 10000)         # W ahead: taken, 9999 lost cycles
+    el.status(mode=3, cycle=20000, nonce=0x0BADBAD0)   # another run's DONE
+    el.status(mode=3, cycle=3)    # a DONE behind L
+    el.lines.append(el.lines[-1])  # ... and a copy of it (E2E-new against the status taken last: behind L too)
+    el.status(mode=3, cycle=10002)
+    el.pickoff(10002)             # after the DONE taken: never read
+    p, res = run_stdio(firmware, el.lines, tmp_path, "--no-telemetry")
+    assert p.returncode == 0 and res["end"] == "done", p.stderr
+    answers = sent(p, el.contract.forcer.frame_id)
+    rx = e2e.Receiver(0, el.contract.forcer.data_id, 3, nonce)
+    assert [rx.check(a) for a in answers] == [e2e.OK] * 4
+    values = [el.contract.forcer.message.decode(a) for a in answers]
+    assert [v["CounterEcho"] for v in values] == [0, 0, 1, 10001]
+    assert answers[1][3:] == answers[0][3:]   # the re-send: the same command, byte for byte after the header
+    f = res["frames"]
+    assert (f["pickoff_taken"], f["forcer_sent"], f["resent"], f["replayed"], f["out_of_window"]) == (3, 4, 1, 1, 1)
+    assert (f["lost_cycles"], f["foreign_run"], f["status_replayed"], f["e2e"]["HRG_PICKOFF"]["error"]) == (9999, 1, 2, 1)
+    assert res["run_nonce"] == nonce and res["window_cycles"] == 10000
 
 
 def test_usage_errors_exit_2(firmware):
@@ -141,6 +235,45 @@ def test_usage_errors_exit_2(firmware):
     assert p.returncode == 2 and p.stderr.startswith("usage:")
     p = subprocess.run([str(firmware), "nosuchcan9"], capture_output=True, text=True, timeout=30)
     assert p.returncode == 2 and p.stderr.strip() == "hrg_firmware: error: no CAN interface nosuchcan9: No such device"
+
+
+# -- against the emulator on localbus, through can_bridge.py ------------------------------------------------
+def test_c_firmware_over_localbus_equals_the_reference_controller(firmware, hrg_rig, tmp_path):
+    """``hrg_firmware --stdio`` put on localbus by examples/firmware_c/can_bridge.py, against hrg-emulator
+    (lock-step, a run nonce of its own): it stops on DONE (exit 0) with clean counts, the emulator saw no E2E
+    error, the plant is locked, and it ends in exactly the state the reference controller gives with the same
+    start-up schedule (every digit of E, Q, Li, theta, dphi: re-sends, answered from the cache, change
+    nothing)."""
+    keys = {"run.duration_s": SIM_S, "run.cycle_hz": CYCLE_HZ, "run.trace_hz": TRACE_HZ}
+    ref = tmp_path / "ref"
+    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop",
+                        *(a for k, v in keys.items() for a in ("--set", f"{k}={v}")),
+                        "--set", f"controller.startup_gain={STARTUP_GAIN}", "--set", f"controller.startup_s={STARTUP_S}",
+                        "--set", "run.require_lock=false", "--out", str(ref)], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rig = hrg_rig(keys)
+    fw_json = tmp_path / "fw.json"
+    cmd = " ".join(shlex.quote(a) for a in [str(firmware), "--stdio", *firmware_args(), "--results", str(fw_json), "-q"])
+    bridge = subprocess.Popen([sys.executable, str(FIRMWARE_DIR / "can_bridge.py"), cmd, *rig.cli_args()],
+                              stderr=subprocess.PIPE, text=True)
+    res = rig.wait(timeout=600)
+    _, err = bridge.communicate(timeout=60)
+    assert bridge.returncode == 0, err
+    assert res.error is None and res.raw["cycles"] == round(SIM_S * CYCLE_HZ)
+    f = res.frames
+    assert f["e2e"]["HRG_FORCER"]["error"] == f["e2e"]["HRG_FORCER"]["wrong_sequence"] == 0
+    assert f["e2e"]["HRG_CTRL_TELEMETRY"]["error"] == 0 and f["telemetry"] > 0
+    for k in ("replayed", "unknown_id", "wrong_format", "wrong_length", "foreign_own_id", "undecodable"):
+        assert f[k] == 0, (k, f)
+    fw = json.loads(fw_json.read_text())
+    assert fw["end"] == "done" and fw["run_nonce"] == res.raw["run_nonce"]
+    fr = fw["frames"]
+    assert fr["pickoff_taken"] == res.raw["cycles"] and fr["forcer_sent"] == fr["pickoff_taken"] + fr["resent"]
+    assert fr["resent"] <= f["resent"]   # re-sends answered from the cache (start-up ones before it joined: not)
+    assert fr["replayed"] == fr["out_of_window"] == fr["foreign_run"] == fr["e2e"]["HRG_PICKOFF"]["error"] == 0
+    fin = res.final
+    assert fin["E"] == pytest.approx(0.1, rel=5e-3) and abs(fin["Q"] - 0.01) < 5e-4 and abs(fin["Li"]) < 1e-4
+    assert fin == json.loads((ref / "emulator.json").read_text())["final"]
 
 
 # -- on vcan0 ----------------------------------------------------------------------------------------------
@@ -221,11 +354,12 @@ def test_c_firmware_locks_the_emulator_on_vcan0(guest):
 def test_c_firmware_ends_on_done_with_clean_counts(guest):
     """The firmware stopped on the E2E-valid DONE (exit 0), answered every pickoff once, saw no E2E errors."""
     assert guest.rc("fw") == 0, guest.err("fw")
-    fw = guest.json("fw.json")
+    fw, emu = guest.json("fw.json"), guest.json("emu.json")
     assert fw["end"] == "done" and fw["cycles"] == round(SIM_S * CYCLE_HZ)
     fr = fw["frames"]
     assert fr["pickoff_taken"] == fr["forcer_sent"] == fw["cycles"]
-    assert fr["resent"] == fr["stale"] == fr["lost_cycles"] == fr["send_errors"] == fr["clamps"] == 0
+    assert fr["resent"] == fr["replayed"] == fr["out_of_window"] == fr["lost_cycles"] == fr["send_errors"] == 0
+    assert fr["clamps"] == fr["foreign_run"] == 0 and fw["run_nonce"] == emu["run_nonce"]
     assert fr["e2e"]["HRG_PICKOFF"]["error"] == fr["e2e"]["HRG_STATUS"]["error"] == 0
     # the firmware's last sample is the plant's state at the start of the last cycle: locked too
     assert abs(fw["final"]["Q"] - 0.01) < 5e-4 and abs(fw["final"]["Li"]) < 1e-4
