@@ -1,5 +1,9 @@
-"""The C firmware (examples/firmware_c) against the emulator on a REAL SocketCAN vcan0: built with the
-system ``cc`` from the DBC (cantools generate_c_source at build time), raw CAN_RAW sockets, lock-step.
+"""The C firmware (examples/firmware_c), built with the system ``cc`` from the DBC (cantools generate_c_source
+at build time): offline on ``--stdio`` (the worked cycle of docs/firmware.md, the taking rules of contract
+version 2 on streams of frames built with hrg_wire), against the emulator on localbus through
+examples/firmware_c/can_bridge.py, and on a REAL SocketCAN vcan0 (raw CAN_RAW sockets, lock-step).
+
+The rest of this docstring is about vcan0.
 
 Where the vcan0 comes from: as in ``tests/test_vcan.py`` (``scripts/vcan_vm.py``): the host's own if its
 kernel has vcan, else a small Linux VM under qemu (TCG) that mounts the host's ``/`` read-only over 9p;

@@ -345,7 +345,10 @@ def self_test(db, args) -> int:
           not fw.on_pickoff(worked) and not sent and fw.n["pickoff_before_nonce"] == 1)
     check("a status frame of contract version 1 is not taken",
           not fw.on_status(status(0, version=1)) and fw.nonce is None and fw.n["wrong_version"] == 1)
-    check("the first status frame taken gives the run nonce", fw.on_status(status(1)) and fw.nonce == DOCS_NONCE)
+    check("a CRC-valid status frame gives the run nonce, E2E-new or not (WRONGSEQUENCE: not taken)",
+          not fw.on_status(status(9, nonce=DOCS_NONCE + 7)) and fw.nonce == DOCS_NONCE + 7)
+    check("until the first pickoff the nonce of the latest status frame is followed",
+          fw.on_status(status(10)) and fw.nonce == DOCS_NONCE)
     check("the worked cycle: the pickoff frame of step 1 answered with the forcer frame of step 6",
           fw.on_pickoff(worked) and [f.hex() for f in sent] == [WORKED_FORCER])
     meas = fw.last_meas
@@ -369,13 +372,13 @@ def self_test(db, args) -> int:
     check(f"a pickoff W cycles ahead is taken ({fw.window - 1} lost cycles counted)",
           fw.on_pickoff(pickoff(6, 1 + fw.window)) and len(sent) == 4 and fw.n["lost_cycles"] == fw.window - 1)
     check("a status frame of another run is not used, nor does its DONE end the run",
-          not fw.on_status(status(2, mode=3, cycle=9, nonce=DOCS_NONCE + 1)) and fw.end_reason is None
-          and fw.n["foreign_run"] == 1)
+          not fw.on_status(status(11, mode=3, cycle=fw.last_counter + 1, nonce=DOCS_NONCE + 1))
+          and fw.end_reason is None and fw.n["foreign_run"] == 1 and fw.nonce == DOCS_NONCE)
     check("a DONE whose Cycle is behind L does not end the run",
-          not fw.on_status(status(3, mode=3, cycle=fw.last_counter - 1)) and fw.end_reason is None
+          not fw.on_status(status(12, mode=3, cycle=fw.last_counter - 1)) and fw.end_reason is None
           and fw.n["status_replayed"] == 1)
     check("a DONE taken ends the run",
-          fw.on_status(status(4, mode=3, cycle=fw.last_counter + 1)) and fw.end_reason == "DONE")
+          fw.on_status(status(13, mode=3, cycle=fw.last_counter + 1)) and fw.end_reason == "DONE")
     return 0 if all(results) else 1
 
 
@@ -396,13 +399,14 @@ class Firmware:
         self.mode_names = {int(k): str(v) for k, v in modes.items()}
         self.end_modes = {k for k, v in self.mode_names.items() if v in ("DONE", "SAFE")}
         cyc_us = self.pick.cycle_time_us
-        self.dt = 1.0 / args.cycle_hz if args.cycle_hz else (cyc_us * 1e-6 if cyc_us else 0.0005)
+        cycle_hz = args.cycle_hz or (1e6 / cyc_us if cyc_us else 2000.0)
+        self.dt = 1.0 / cycle_hz
         tele_us = self.tele.cycle_time_us or 10000
         self.tele_every = max(1, int(round(tele_us * 1e-6 / self.dt)))
         # W: the furthest a pickoff's Counter may be ahead of L (docs section 4, "Taking a pickoff")
-        self.window = int(round(args.silence_timeout_s / self.dt))
+        self.window = max(1, math.ceil(args.silence_timeout_s * cycle_hz))
         self.loops = Loops(args)
-        self.nonce = None               # the run nonce, from the first status frame taken
+        self.nonce = None               # the run nonce: of the latest status frame until the first pickoff
         self.forcer_ctr = 0
         self.tele_ctr = 0
         self.last_command = None        # the forcer payload (header zero) answering pickoff L
@@ -501,8 +505,8 @@ class Firmware:
         """Judge one status frame (plain profile 5; docs sections 2 and 4); True if it was taken."""
         chk = self.stat_chk
         st = chk.check(data)
-        if not chk.takes(data, st):      # ERROR never ends a run, nor a replayed / out-of-sequence frame
-            self.n["status_e2e_bad" if st == ERROR else "status_not_taken"] += 1
+        if st == ERROR:                  # never ends a run, never gives a nonce
+            self.n["status_e2e_bad"] += 1
             return False
         v = self.stat.decode(data)
         if int(v["ContractVersion"]) != CONTRACT_VERSION:
@@ -512,18 +516,21 @@ class Firmware:
                       f"this firmware {CONTRACT_VERSION}: ignored", file=sys.stderr)
             return False
         nonce = int(v["RunNonce"])
-        if self.nonce is None:           # the first status frame taken: adopt its run's nonce
+        if self.last_counter is None:    # until the first pickoff is taken: the nonce of the latest status
             self.nonce = self.pick_chk.nonce = nonce
         elif nonce != self.nonce:
             self.n["foreign_run"] += 1   # a status frame of another run
             return False
-        mode = int(v["Mode"])
-        if mode in self.end_modes and self.last_counter is not None and int(v["Cycle"]) < self.last_counter:
-            self.n["status_replayed"] += 1   # an old DONE / SAFE: behind the last pickoff taken
+        if not chk.takes(data, st):      # a replayed / out-of-sequence frame
+            self.n["status_not_taken"] += 1
+            return False
+        if self.last_counter is not None and int(v["Cycle"]) < self.last_counter:
+            self.n["status_replayed"] += 1   # an old status frame: behind the last pickoff taken
             return False
         chk.take(data)
         self.n["status_taken"] += 1
         self.last_status = v
+        mode = int(v["Mode"])
         if mode in self.end_modes:
             self.end_reason = self.mode_names.get(mode, str(mode))
         return True
