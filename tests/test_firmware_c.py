@@ -280,6 +280,39 @@ def test_c_firmware_over_localbus_equals_the_reference_controller(firmware, hrg_
     assert fin == json.loads((ref / "emulator.json").read_text())["final"]
 
 
+def test_c_firmware_restarted_in_the_middle_of_a_run_rejoins(firmware, hrg_rig, tmp_path):
+    """docs/firmware.md section 4, "Rejoining": the bridged firmware stopped (SIGTERM) in the middle of a
+    lock-step run and a new one started: the new one learns the nonce from the status frame before a re-send,
+    takes a re-sent pickoff, its first answer (E2E counter 0) is WRONGSEQUENCE for the electronics (one, no
+    error), the answer to their next re-send comes from its cache, and the run completes every cycle, on DONE."""
+    rig = hrg_rig({"run.duration_s": 20.0, "run.cycle_hz": CYCLE_HZ})
+
+    def start(name: str) -> subprocess.Popen:
+        cmd = " ".join(shlex.quote(a) for a in [str(firmware), "--stdio", "-q", "--results", str(tmp_path / name)])
+        return subprocess.Popen([sys.executable, str(FIRMWARE_DIR / "can_bridge.py"), cmd, *rig.cli_args()],
+                                stderr=subprocess.PIPE, text=True)
+
+    first = start("fw1.json")
+    try:
+        first.wait(timeout=1.5)
+    except subprocess.TimeoutExpired:
+        first.terminate()
+    _, err = first.communicate(timeout=30)
+    assert first.returncode == 128 + 15, err   # stopped in the middle of the run (not at its end)
+    second = start("fw2.json")
+    res = rig.wait(timeout=600)
+    _, err = second.communicate(timeout=60)
+    assert second.returncode == 0, err
+    assert res.error is None and res.raw["cycles"] == round(20.0 * CYCLE_HZ)
+    forcer = res.frames["e2e"]["HRG_FORCER"]
+    assert forcer["wrong_sequence"] == 1 and forcer["error"] == 0 and res.frames["replayed"] == 0
+    fw1, fw2 = (json.loads((tmp_path / n).read_text()) for n in ("fw1.json", "fw2.json"))
+    assert fw1["end"] == "signal" and fw2["end"] == "done" and fw1["run_nonce"] == fw2["run_nonce"]
+    assert fw2["frames"]["resent"] >= 1
+    # the cycles were taken by one or the other; the one in flight at the stop by both or by the second
+    assert fw1["frames"]["pickoff_taken"] + fw2["frames"]["pickoff_taken"] - res.raw["cycles"] in (0, 1)
+
+
 # -- on vcan0 ----------------------------------------------------------------------------------------------
 def guest_script(exe: str) -> str:
     q = shlex.quote

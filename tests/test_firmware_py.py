@@ -1,0 +1,47 @@
+"""examples/firmware_py (a firmware written from docs/firmware.md alone) on contract version 2, against the
+emulator over localbus: a firmware restarted in the middle of a run rejoins it (docs section 4,
+"Rejoining").  Its self-test and its lock are in tests/test_conformance.py."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+FIRMWARE = [sys.executable, str(ROOT / "examples" / "firmware_py" / "firmware.py"), "--quiet"]
+CYCLE_HZ = 2000
+SIM_S = 20.0
+
+
+def test_firmware_restarted_in_the_middle_of_a_run_rejoins(hrg_rig, tmp_path):
+    """Stopped (SIGTERM) in the middle of a lock-step run, a new process started: it learns the nonce from the
+    status frame before a re-send and takes a re-sent pickoff; its first answer (E2E counter 0) is
+    WRONGSEQUENCE for the electronics (exactly one, no CRC error), the next re-send is answered from its
+    cache, and the run completes every cycle, ending on DONE (exit 0)."""
+    rig = hrg_rig({"run.duration_s": SIM_S, "run.cycle_hz": CYCLE_HZ})
+
+    def start(name: str) -> subprocess.Popen:
+        return subprocess.Popen([*FIRMWARE, "--results", str(tmp_path / name), *rig.cli_args()],
+                                stderr=subprocess.PIPE, text=True)
+
+    first = start("fw1.json")
+    try:
+        first.wait(timeout=2.5)
+    except subprocess.TimeoutExpired:
+        first.terminate()
+    _, err = first.communicate(timeout=30)
+    assert first.returncode == 130, err   # interrupted in the middle of the run (not at its end)
+    second = start("fw2.json")
+    res = rig.wait(timeout=600)
+    _, err = second.communicate(timeout=60)
+    assert second.returncode == 0, err
+    assert res.error is None and res.raw["cycles"] == round(SIM_S * CYCLE_HZ)
+    forcer = res.frames["e2e"]["HRG_FORCER"]
+    assert forcer["wrong_sequence"] == 1 and forcer["error"] == 0 and res.frames["replayed"] == 0
+    fw1, fw2 = (json.loads((tmp_path / n).read_text()) for n in ("fw1.json", "fw2.json"))
+    assert fw1["end"] == "interrupted" and fw2["end"] == "DONE" and fw1["run_nonce"] == fw2["run_nonce"]
+    assert fw2["frames"]["resent_answers"] >= 1 and fw2["frames"]["replayed"] == fw2["frames"]["foreign_run"] == 0
+    # the cycles were taken by one or the other; the one in flight at the stop by both or by the second
+    assert fw1["frames"]["pickoff_taken"] + fw2["frames"]["pickoff_taken"] - res.raw["cycles"] in (0, 1)
