@@ -44,6 +44,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from rejoin_support import stop_after_answer
 from vcan_support import Guest, numeric_pins, vcan_vm, vcan_vm_or_skip
 
 from hrg_wire import e2e
@@ -285,7 +286,7 @@ def test_c_firmware_restarted_in_the_middle_of_a_run_rejoins(firmware, hrg_rig, 
     lock-step run and a new one started: the new one learns the nonce from the status frame before a re-send,
     takes a re-sent pickoff, its first answer (E2E counter 0) is WRONGSEQUENCE for the electronics (one, no
     error), the answer to their next re-send comes from its cache, and the run completes every cycle, on DONE."""
-    rig = hrg_rig({"run.duration_s": 20.0, "run.cycle_hz": CYCLE_HZ})
+    rig = hrg_rig({"run.duration_s": 10.0, "run.cycle_hz": CYCLE_HZ})
 
     def start(name: str) -> subprocess.Popen:
         cmd = " ".join(shlex.quote(a) for a in [str(firmware), "--stdio", "-q", "--results", str(tmp_path / name)])
@@ -293,17 +294,14 @@ def test_c_firmware_restarted_in_the_middle_of_a_run_rejoins(firmware, hrg_rig, 
                                 stderr=subprocess.PIPE, text=True)
 
     first = start("fw1.json")
-    try:
-        first.wait(timeout=1.5)
-    except subprocess.TimeoutExpired:
-        first.terminate()
+    stop_after_answer(rig, first, 2000)   # 1 s simulated of the 10
     _, err = first.communicate(timeout=30)
     assert first.returncode == 128 + 15, err   # stopped in the middle of the run (not at its end)
     second = start("fw2.json")
     res = rig.wait(timeout=600)
     _, err = second.communicate(timeout=60)
     assert second.returncode == 0, err
-    assert res.error is None and res.raw["cycles"] == round(20.0 * CYCLE_HZ)
+    assert res.error is None and res.raw["cycles"] == round(10.0 * CYCLE_HZ)
     forcer = res.frames["e2e"]["HRG_FORCER"]
     assert forcer["wrong_sequence"] == 1 and forcer["error"] == 0 and res.frames["replayed"] == 0
     fw1, fw2 = (json.loads((tmp_path / n).read_text()) for n in ("fw1.json", "fw2.json"))

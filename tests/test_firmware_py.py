@@ -9,10 +9,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+from rejoin_support import stop_after_answer
+
 ROOT = Path(__file__).resolve().parents[1]
 FIRMWARE = [sys.executable, str(ROOT / "examples" / "firmware_py" / "firmware.py"), "--quiet"]
 CYCLE_HZ = 2000
-SIM_S = 20.0
+SIM_S = 10.0
 
 
 def test_firmware_restarted_in_the_middle_of_a_run_rejoins(hrg_rig, tmp_path):
@@ -27,10 +29,7 @@ def test_firmware_restarted_in_the_middle_of_a_run_rejoins(hrg_rig, tmp_path):
                                 stderr=subprocess.PIPE, text=True)
 
     first = start("fw1.json")
-    try:
-        first.wait(timeout=2.5)
-    except subprocess.TimeoutExpired:
-        first.terminate()
+    stop_after_answer(rig, first, 2000)   # 1 s simulated of the 10
     _, err = first.communicate(timeout=30)
     assert first.returncode == 130, err   # interrupted in the middle of the run (not at its end)
     second = start("fw2.json")

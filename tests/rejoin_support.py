@@ -1,0 +1,30 @@
+"""What the rejoin tests of the example firmwares share (tests/test_firmware_c.py, tests/test_firmware_py.py):
+stopping a firmware in the middle of a run, once the run is well under way."""
+
+from __future__ import annotations
+
+import subprocess
+import time
+
+import can
+
+from hrg_wire.contract import Contract
+
+
+def stop_after_answer(rig, firmware: subprocess.Popen, counter_echo: int, timeout_s: float = 120.0) -> None:
+    """Listen on the rig's bus until a forcer frame answers pickoff ``counter_echo``, then SIGTERM
+    ``firmware`` (so that it is stopped in the middle of the run, however slow the host is)."""
+    forcer = Contract.load().forcer
+    bus = can.Bus(**rig.bus_config)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            msg = bus.recv(1.0)
+            if (msg is not None and msg.arbitration_id == forcer.frame_id
+                    and forcer.message.decode(msg.data)["CounterEcho"] >= counter_echo):
+                break
+        else:
+            raise AssertionError(f"no answer to pickoff {counter_echo} within {timeout_s} s")
+    finally:
+        bus.shutdown()
+    firmware.terminate()
