@@ -28,3 +28,11 @@ def stop_after_answer(rig, firmware: subprocess.Popen, counter_echo: int, timeou
     finally:
         bus.shutdown()
     firmware.terminate()
+
+
+def rejoin_status(sent_before: int, max_delta: int = 3) -> str:
+    """The E2E status the electronics give a restarted firmware's first forcer frame (E2E counter 0) after
+    ``sent_before`` frames of the stopped one (the last with counter sent_before - 1): WRONGSEQUENCE unless
+    0 happens to be 0 .. max_delta ahead of it (4 in 256 runs)."""
+    delta = (0 - (sent_before - 1)) % 256
+    return "repeated" if delta == 0 else "wrong_sequence" if delta > max_delta else "ok"

@@ -44,7 +44,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from rejoin_support import stop_after_answer
+from rejoin_support import rejoin_status, stop_after_answer
 from vcan_support import Guest, numeric_pins, vcan_vm, vcan_vm_or_skip
 
 from hrg_wire import e2e
@@ -284,8 +284,9 @@ def test_c_firmware_over_localbus_equals_the_reference_controller(firmware, hrg_
 def test_c_firmware_restarted_in_the_middle_of_a_run_rejoins(firmware, hrg_rig, tmp_path):
     """docs/firmware.md section 4, "Rejoining": the bridged firmware stopped (SIGTERM) in the middle of a
     lock-step run and a new one started: the new one learns the nonce from the status frame before a re-send,
-    takes a re-sent pickoff, its first answer (E2E counter 0) is WRONGSEQUENCE for the electronics (one, no
-    error), the answer to their next re-send comes from its cache, and the run completes every cycle, on DONE."""
+    takes a re-sent pickoff, its first answer (E2E counter 0) is WRONGSEQUENCE for the electronics (unless 0
+    happens to follow the stopped one's last counter: rejoin_status), the answer to their next re-send comes
+    from its cache, no CRC error, and the run completes every cycle, on DONE."""
     rig = hrg_rig({"run.duration_s": 10.0, "run.cycle_hz": CYCLE_HZ})
 
     def start(name: str) -> subprocess.Popen:
@@ -302,11 +303,13 @@ def test_c_firmware_restarted_in_the_middle_of_a_run_rejoins(firmware, hrg_rig, 
     _, err = second.communicate(timeout=60)
     assert second.returncode == 0, err
     assert res.error is None and res.raw["cycles"] == round(10.0 * CYCLE_HZ)
-    forcer = res.frames["e2e"]["HRG_FORCER"]
-    assert forcer["wrong_sequence"] == 1 and forcer["error"] == 0 and res.frames["replayed"] == 0
     fw1, fw2 = (json.loads((tmp_path / n).read_text()) for n in ("fw1.json", "fw2.json"))
+    forcer = res.frames["e2e"]["HRG_FORCER"]
+    first_answer = rejoin_status(fw1["frames"]["forcer_sent"])
+    assert forcer["wrong_sequence"] == (first_answer == "wrong_sequence"), (first_answer, forcer)
+    assert forcer["repeated"] == (first_answer == "repeated") and forcer["error"] == 0 and res.frames["replayed"] == 0
     assert fw1["end"] == "signal" and fw2["end"] == "done" and fw1["run_nonce"] == fw2["run_nonce"]
-    assert fw2["frames"]["resent"] >= 1
+    assert fw2["frames"]["resent"] >= 1 or first_answer == "ok"   # its answer refused: the re-send answered
     # the cycles were taken by one or the other; the one in flight at the stop by both or by the second
     assert fw1["frames"]["pickoff_taken"] + fw2["frames"]["pickoff_taken"] - res.raw["cycles"] in (0, 1)
 
