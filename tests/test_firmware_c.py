@@ -240,6 +240,19 @@ def test_usage_errors_exit_2(firmware):
     assert p.returncode == 2 and p.stderr.startswith("usage:")
     p = subprocess.run([str(firmware), "nosuchcan9"], capture_output=True, text=True, timeout=30)
     assert p.returncode == 2 and p.stderr.strip() == "hrg_firmware: error: no CAN interface nosuchcan9: No such device"
+    p = subprocess.run([str(firmware), "vcan0", "--stdio"], capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2 and p.stderr.startswith("usage:")   # an interface or --stdio, not both
+
+
+def test_bridge_bad_input_exits_2_with_one_line(tmp_path):
+    """can_bridge.py: a firmware that cannot be started, or an empty command line: one error line, exit 2."""
+    bridge = [sys.executable, str(FIRMWARE_DIR / "can_bridge.py")]
+    p = subprocess.run([*bridge, str(tmp_path / "nofirmware"), "-i", "localbus", "-c", "bridge-bad", "--fd"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2
+    assert p.stderr.splitlines() == [f"can_bridge: error: cannot start {tmp_path / 'nofirmware'}: No such file or directory"]
+    p = subprocess.run([*bridge, " "], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and p.stderr.splitlines() == ["can_bridge: error: the firmware's command line is empty"]
 
 
 # -- against the emulator on localbus, through can_bridge.py ------------------------------------------------

@@ -75,8 +75,14 @@ def pump_bus_to_firmware(bus: can.BusABC, child: subprocess.Popen, stop: threadi
             return
 
 
+class Parser(argparse.ArgumentParser):
+    def error(self, message):
+        """Bad input: one line, exit 2."""
+        self.exit(2, f"{PROG}: error: {message}\n")
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p = Parser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("firmware", help="the firmware's command line (one argument)")
     can.cli.add_bus_arguments(p)
     args = p.parse_args(argv)
