@@ -102,7 +102,8 @@ class ControllerNode:
                 return
             codec, msg = got
             if codec is self.contract.status:
-                self._learn_nonce(msg)
+                if not self._of_this_run(msg):
+                    continue
             elif self.contract.run_nonce is None:
                 self.counts.no_nonce += 1
                 continue
@@ -117,18 +118,26 @@ class ControllerNode:
                     return
                 heard = time.monotonic()
 
-    def _learn_nonce(self, msg: can.Message) -> None:
-        """The run nonce of a status frame whose CRC is right (E2E-new or not), followed until the first
-        pickoff is taken (docs/firmware.md, section 2)."""
+    def _of_this_run(self, msg: can.Message) -> bool:
+        """Whether a status frame may go on to the E2E check: the run nonce of one whose CRC is right (E2E-new
+        or not) is followed until the first pickoff is taken, and fixed from then on; a frame of another run
+        is counted (``foreign_run``) and touches nothing, not even the E2E check's counter (docs/firmware.md,
+        section 2)."""
         status = self.contract.status
-        if self.last_counter is not None or not status.crc_ok(msg.data):
-            return
+        if not status.crc_ok(msg.data):
+            return True   # the E2E check counts it (ERROR)
         try:
             v = status.decode(msg)
         except FrameError:
-            return
-        if int(v["ContractVersion"]) == CONTRACT_VERSION and int(v["RunNonce"]) != self.contract.run_nonce:
-            self.contract.bind_run(int(v["RunNonce"]))
+            return True
+        nonce = int(v["RunNonce"])
+        if nonce == self.contract.run_nonce or int(v["ContractVersion"]) != CONTRACT_VERSION:
+            return True
+        if self.last_counter is None:
+            self.contract.bind_run(nonce)
+            return True
+        self.counts.foreign_run += 1
+        return False
 
     def _on_status(self, msg: can.Message) -> bool:
         """An E2E-valid status frame; True when the run is over."""
@@ -141,9 +150,6 @@ class ControllerNode:
             self.error = (f"the electronics speak contract version {int(v['ContractVersion'])}, this controller "
                           f"{CONTRACT_VERSION} (docs/firmware.md)")
             return True
-        if int(v["RunNonce"]) != self.contract.run_nonce:
-            self.counts.foreign_run += 1
-            return False
         if self.last_counter is not None and int(v["Cycle"]) < self.last_counter:
             self.counts.replayed += 1   # an old status frame of this run
             return False

@@ -3,10 +3,12 @@ files, ``candump -L`` output as ``.log``, ``python -m can.logger`` output: ``.bl
 ``.trc``, ``.mf4``, ...), matched to the contract by id and length, direction not needed (a candump log
 has none).
 
-Pickoff frames are taken in log order: the cycle k of each is its ``Counter`` unwrapped (a step of
-1..32767 mod 65536 moves k on; a repeat, a lock-step re-send, is the same cycle; a step back is an old or
-replayed frame, skipped); the first frame with a right CRC is the cycle's sample.  A forcer frame answers
-the latest cycle whose ``Counter`` it echoes; the first one with a right CRC is the cycle's answer.
+The run nonce of each frame's CRC (docs/firmware.md, section 2) is that of the HRG_STATUS frames before it
+(CRC right), so a log of several runs reads each with its own.  Pickoff frames are taken in log order: the
+cycle k of each is its ``Counter`` unwrapped (a step ahead, by less than half the counter's range, moves k on;
+a repeat, a lock-step re-send, is the same cycle; a step back is an old or replayed frame, skipped); the
+first frame with a right CRC is the cycle's sample.  A forcer frame answers the latest cycle whose
+``Counter`` it echoes; the first one with a right CRC is the cycle's answer.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ class Recording:
     samples: dict[int, tuple[can.Message, dict[str, float]]] = field(default_factory=dict)
     answers: dict[int, tuple[can.Message, dict[str, float]]] = field(default_factory=dict)
     sample_of: dict[int, int] = field(default_factory=dict)   # index in frames of a pickoff -> its cycle
+    nonce: int | None = None   # the run nonce of the first run in the log (None: no status frame)
 
 
 def read_log(path: str | Path) -> list[can.Message]:
@@ -46,8 +49,8 @@ def _is(msg: can.Message, codec: Codec) -> bool:
             and not msg.is_error_frame and not msg.is_remote_frame and len(msg.data) == codec.message.length)
 
 
-def _values(msg: can.Message, codec: Codec) -> dict[str, float] | None:
-    if not codec.crc_ok(msg.data):
+def _values(msg: can.Message, codec: Codec, nonce: int | None = None) -> dict[str, float] | None:
+    if not codec.crc_ok(msg.data, nonce):
         return None
     try:
         return codec.decode(msg)
@@ -57,13 +60,19 @@ def _values(msg: can.Message, codec: Codec) -> dict[str, float] | None:
 
 def cycles(frames: list[can.Message], contract: Contract) -> Recording:
     """The cycles of ``frames`` (see the module's doc)."""
-    pick, forcer = contract.pickoff, contract.forcer
+    pick, forcer, status = contract.pickoff, contract.forcer, contract.status
     mod, echo_mod = pick.modulo("Counter"), forcer.modulo("CounterEcho")
     rec = Recording(frames)
-    k, last = -1, None
+    k, last, nonce = -1, None, None
     for i, msg in enumerate(frames):
-        if _is(msg, pick):
-            v = _values(msg, pick)
+        if _is(msg, status):
+            v = _values(msg, status)
+            if v is not None:
+                nonce = int(v["RunNonce"])
+                if rec.nonce is None:
+                    rec.nonce = nonce
+        elif _is(msg, pick):
+            v = _values(msg, pick, nonce)
             if v is None:
                 continue
             c = int(v["Counter"])
@@ -74,7 +83,7 @@ def cycles(frames: list[can.Message], contract: Contract) -> Recording:
             rec.sample_of[i] = k
             rec.samples.setdefault(k, (msg, v))
         elif _is(msg, forcer) and k >= 0:
-            v = _values(msg, forcer)
+            v = _values(msg, forcer, nonce)
             if v is None:
                 continue
             j = k - (k - int(v["CounterEcho"])) % echo_mod

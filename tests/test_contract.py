@@ -8,7 +8,8 @@ import cantools
 import numpy as np
 import pytest
 
-from hrg_wire.contract import DEFAULT_DBC, E2E_SIGNALS, REQUIRED_SIGNALS, Contract, ContractError, FrameError
+from hrg_wire.contract import (DEFAULT_DBC, E2E_SIGNALS, REQUIRED_SIGNALS, STATUS_COUNTERS, Contract, ContractError,
+                               FrameError)
 
 from conftest import RESHUFFLED_DBC
 
@@ -63,25 +64,54 @@ def test_every_signal_round_trips_at_its_resolution(dbc):
     assert c.total_saturated() == 0
 
 
+NONCE = 0x1A2B3C4D
+
+
 def test_pickoff_frame_byte_for_byte(contract):
-    msg = contract.pickoff.encode({"Counter": 0x1234, "Cx": 0.316227766, "Sx": -1e-9, "Cy": 0.0,
+    contract.bind_run(NONCE)
+    msg = contract.pickoff.encode({"Counter": 0x89ABCDEF, "Cx": 0.316227766, "Sx": -1e-9, "Cy": 0.0,
                                    "Sy": -2.0})
     raw = (316227766, -1, 0, -2_000_000_000)
     e2e_counter = contract.pickoff.sender.counter - 1
-    body = struct.pack("<BH4i", e2e_counter, 0x1234, *raw) + b"\x00\x00\x00"
-    # E2E profile 5: CRC-16/CCITT-FALSE over the bytes after it, then Data ID 0x0A01 low, high; little endian
-    crc = binascii.crc_hqx(body + b"\x01\x0a", 0xFFFF)
+    body = struct.pack("<BI4i", e2e_counter, 0x89ABCDEF, *raw) + b"\x00"
+    # E2E profile 5, run-bound: CRC-16/CCITT-FALSE over the bytes after it, then Data ID 0x0A01 low, high, then
+    # the run nonce, least significant byte first; the CRC little endian
+    crc = binascii.crc_hqx(body + b"\x01\x0a" + NONCE.to_bytes(4, "little"), 0xFFFF)
     assert bytes(msg.data) == struct.pack("<H", crc) + body
     assert msg.arbitration_id == 0x100 and msg.is_fd and msg.bitrate_switch and not msg.is_extended_id
     assert len(msg.data) == 24
 
 
 def test_forcer_frame_byte_for_byte(contract):
-    msg = contract.forcer.encode({"CounterEcho": 7, "Fxc": 1.0, "Fxs": -6860.1234, "Fyc": 0.00005,
+    contract.bind_run(NONCE)
+    msg = contract.forcer.encode({"CounterEcho": 70000, "Fxc": 1.0, "Fxs": -6860.1234, "Fyc": 0.00005,
                                   "Fys": 2.8e5, "NcoFreqOffset": -0.4923})
-    body = struct.pack("<BH4qi", contract.forcer.sender.counter - 1, 7, 10000, -68601234, 0, 2_800_000_000, -49230)
+    body = struct.pack("<BI4qi", contract.forcer.sender.counter - 1, 70000, 10000, -68601234, 0, 2_800_000_000,
+                       -49230)
     body += bytes(48 - 2 - len(body))
-    assert bytes(msg.data) == struct.pack("<H", binascii.crc_hqx(body + b"\x02\x0a", 0xFFFF)) + body
+    crc = binascii.crc_hqx(body + b"\x02\x0a" + NONCE.to_bytes(4, "little"), 0xFFFF)
+    assert bytes(msg.data) == struct.pack("<H", crc) + body
+
+
+def test_status_frame_is_plain_profile_5_and_carries_the_nonce(contract):
+    contract.bind_run(NONCE)
+    values = {"Mode": 1, "FaultFlags": 0, "Cycle": 5, "RunNonce": NONCE, "ContractVersion": 2,
+              **{sig: 0 for _, sig in STATUS_COUNTERS}}
+    msg = contract.status.encode(values)
+    data = bytes(msg.data)
+    assert binascii.crc_hqx(data[2:] + b"\x03\x0a", 0xFFFF) == int.from_bytes(data[:2], "little")
+    assert data[40:44] == NONCE.to_bytes(4, "little") and data[44] == 2
+
+
+def test_a_frame_of_another_run_fails_the_check(contract):
+    contract.bind_run(NONCE)
+    msg = contract.forcer.encode({"CounterEcho": 1, "Fxc": 1.0, "Fxs": 0.0, "Fyc": 0.0, "Fys": 0.0,
+                                  "NcoFreqOffset": 0.0})
+    assert contract.forcer.crc_ok(msg.data, NONCE)
+    assert not contract.forcer.crc_ok(msg.data, NONCE ^ 1) and not contract.forcer.crc_ok(msg.data)
+    other = Contract.load()
+    other.bind_run(NONCE + 1)
+    assert other.forcer.check(msg) == "error"
 
 
 def test_out_of_range_values_are_clamped_and_counted(contract):

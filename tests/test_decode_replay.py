@@ -68,7 +68,8 @@ def test_a_candump_log_of_the_same_frames_decodes_to_the_same_signals(run, tmp_p
     # python-can marks each line " T" / " R"; candump -L writes no direction: take it off, as candump has it
     lines = [ln.rsplit(" ", 1)[0] for ln in log.read_text().splitlines()]
     log.write_text("\n".join(lines) + "\n")
-    assert " 100##" in lines[0] and lines[0].startswith("(")   # candump -L's CAN FD form
+    # candump -L's CAN FD form; a run's first frame is HRG_STATUS (the run nonce), then pickoff 0
+    assert " 200##" in lines[0] and " 100##" in lines[1] and lines[0].startswith("(")
     a, b = decode(run / "bus.blf", tmp_path / "blf"), decode(log, tmp_path / "candump")
     for name in ("cycle", "Cx", "Sx", "Cy", "Sy", "E", "Q", "theta", "dphi", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz",
                  "f_as", "f_qc", "f_qs"):

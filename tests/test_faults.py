@@ -41,19 +41,23 @@ def test_corrupt_pickoff_fails_the_controllers_crc_check_and_costs_one_resend(cl
 def test_freeze_counter_gives_repeated_frames_the_controller_does_not_take(clean):
     emu, ctl, tr = faulty({"fault": "freeze_counter", "frame": "pickoff", "at_cycles": [100, 101, 102]})
     e = ctl["frames"]["e2e"]["HRG_PICKOFF"]
-    # the first frozen frame repeats the counter of the frame before it; the next ones, after the clean
-    # re-sent copy was taken, are behind it: none is taken
-    assert e["repeated"] + e["wrong_sequence"] == 3 and e["repeated"] >= 1 and emu["frames"]["resent"] >= 3
+    # the first frozen frame repeats the counter of the frame before it (REPEATED); the next ones, after the
+    # clean re-sent frame (the next E2E counter) was taken, are behind it (WRONGSEQUENCE): none is taken, each
+    # cycle goes on with its re-send, which the check may call WRONGSEQUENCE too (its stored counter was
+    # rewound by the frozen frame) while it is ahead of the frame taken last (docs/firmware.md, section 2)
+    assert e["repeated"] == 1 and e["wrong_sequence"] >= 2 and emu["frames"]["resent"] == 3
+    assert ctl["cycles"] == clean[1]["cycles"] and ctl["frames"]["resent"] == 0
     assert emu["final"] == clean[0]["final"]
 
 
-def test_duplicate_pickoff_is_answered_from_the_cache(clean):
+def test_duplicate_pickoff_is_taken_once_and_answered_once(clean):
     emu, ctl, tr = faulty({"fault": "duplicate", "frame": "pickoff", "from_s": 0.1, "to_s": 0.11})
     n = round(0.01 * 2000)
     assert emu["faults"]["inject"][0]["count"] == n
-    assert ctl["frames"]["resent"] >= n and ctl["frames"]["e2e"]["HRG_PICKOFF"]["repeated"] >= n
-    # the second answer is the same frame again: REPEATED at the electronics, never applied twice
-    assert emu["frames"]["e2e"]["HRG_FORCER"]["repeated"] >= n
+    # the copy is the same frame again (the same E2E counter): REPEATED, no new data, not answered (a re-send
+    # of the electronics is a new frame, docs/firmware.md section 4)
+    assert ctl["frames"]["e2e"]["HRG_PICKOFF"]["repeated"] == n and ctl["frames"]["resent"] == 0
+    assert emu["frames"]["e2e"]["HRG_FORCER"]["repeated"] == 0 and emu["frames"]["stale"] == 0
     assert emu["final"] == clean[0]["final"]
 
 
@@ -65,7 +69,7 @@ def test_delayed_or_reordered_pickoff_arrives_old_and_is_refused(clean, fault):
     e = ctl["frames"]["e2e"]["HRG_PICKOFF"]
     # the late copy comes after newer frames: an old counter (WRONGSEQUENCE, or REPEATED right after the
     # re-sent copy of itself), or an old cycle counter
-    assert e["wrong_sequence"] + e["repeated"] + ctl["frames"]["stale"] >= 1
+    assert e["wrong_sequence"] + e["repeated"] + ctl["frames"]["replayed"] >= 1
     assert emu["final"] == clean[0]["final"]
 
 

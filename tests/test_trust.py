@@ -28,7 +28,7 @@ from can.interfaces.udp_multicast.utils import pack_message
 from hrg_node.bus import free_udp_port
 from hrg_node.scenario import _toml_value as toml_value
 from hrg_wire import e2e
-from hrg_wire.contract import DEFAULT_DBC, MODE_DONE, MODE_SAFE, STATUS_COUNTERS, Contract
+from hrg_wire.contract import DEFAULT_DBC, FAULT_REPLAYED, MODE_DONE, MODE_SAFE, STATUS_COUNTERS, Contract
 from hrg_wire.port import RX_KINDS
 
 from conftest import run_inprocess
@@ -65,13 +65,26 @@ def pickoff_counter(msg: can.Message) -> int | None:
     return int(PICKOFF.decode(msg)["Counter"])
 
 
-def pickoffs_with_last_forcer(bus, stop, until_cycle: int):
+def run_nonce(msg: can.Message) -> int | None:
+    """The RunNonce of a genuine status frame seen on the bus (any node may read it: it is no secret, it binds
+    frames to the run), else None."""
+    if msg.arbitration_id != STATUS.frame_id or msg.is_extended_id or not STATUS.crc_ok(msg.data):
+        return None
+    return int(STATUS.decode(msg)["RunNonce"])
+
+
+def pickoffs_with_last_forcer(bus, stop, until_cycle: int, seen: dict | None = None):
     """For a third node: (k, the last genuine forcer frame seen) for each pickoff frame k seen, until cycle
-    ``until_cycle`` or ``stop``."""
+    ``until_cycle`` or ``stop``; ``seen["nonce"]``: the run nonce of the status frames seen."""
     last = None
+    seen = {} if seen is None else seen
     while not stop.is_set():
         msg = bus.recv(timeout=0.05)
         if msg is None:
+            continue
+        nonce = run_nonce(msg)
+        if nonce is not None:
+            seen["nonce"] = nonce
             continue
         if msg.arbitration_id == FORCER.frame_id and not msg.is_extended_id:
             last = msg
@@ -299,7 +312,7 @@ class Replayer:
             if len(history) > self.lag:
                 bus.send(history[-1 - self.lag])  # the frame of lag cycles ago, byte for byte
                 self.replayed += 1
-            extreme = forge.encode({"Counter": (k + 1) % 65536, "Cx": 2.1, "Sx": -2.1, "Cy": 2.1, "Sy": -2.1})
+            extreme = forge.encode({"Counter": k + 1, "Cx": 2.1, "Sx": -2.1, "Cy": 2.1, "Sy": -2.1})
             bus.send(can.Message(arbitration_id=extreme.arbitration_id, data=spoil_crc(forge, bytearray(extreme.data)),
                                  is_extended_id=False, is_fd=True, bitrate_switch=True))
             self.forged += 1
@@ -313,8 +326,8 @@ def test_replayed_and_extreme_pickoffs_are_never_used(clean):
     e = ctl["frames"]["e2e"]["HRG_PICKOFF"]
     assert e["error"] == rep.forged                   # the extreme ones: CRC spoiled
     # the replays: old E2E counters (WRONGSEQUENCE), or, two replays in a row, a counter that looks new to the
-    # E2E check but an old cycle counter (stale)
-    assert e["wrong_sequence"] + ctl["frames"]["stale"] >= rep.replayed
+    # E2E check but an old cycle counter (replayed)
+    assert e["wrong_sequence"] + ctl["frames"]["replayed"] >= rep.replayed
     assert emu["frames"]["foreign_own_id"] == rep.replayed + rep.forged  # the emulator saw its ids used
 
 
@@ -363,18 +376,20 @@ class ForcerForger:
 
     def __call__(self, bus, stop):
         codec = Contract.load(DEFAULT_DBC).forcer
-        for k, last in pickoffs_with_last_forcer(bus, stop, self.until):
+        seen = {}
+        for k, last in pickoffs_with_last_forcer(bus, stop, self.until, seen):
+            codec.bind(seen["nonce"])   # the forger knows the run: it read the nonce off a status frame
             v = codec.decode(last)
             data = bytearray(last.data)
             fxc = codec.message.get_signal_by_name("Fxc").start // 8
             echo = codec.message.get_signal_by_name("CounterEcho").start // 8
-            data[echo:echo + 2] = (k % 65536).to_bytes(2, "little")
+            data[echo:echo + 4] = k.to_bytes(4, "little")
             data[fxc + 1] ^= 0x04
             bus.send(can.Message(arbitration_id=FORCER.frame_id, data=spoil_crc(codec, bytearray(data)), is_fd=True,
                                  bitrate_switch=True, is_extended_id=False))
             bus.send(can.Message(arbitration_id=FORCER.frame_id, is_fd=True, bitrate_switch=True, is_extended_id=False,
                                  data=e2e.protect(bytearray(data), codec.e2e_offset_byte, codec.data_id,
-                                                  v["E2eCounter"])))
+                                                  v["E2eCounter"], seen["nonce"])))
             self.sent["crc"] += 1
             self.sent["counter"] += 1
 
@@ -419,31 +434,134 @@ def test_extended_id_foreign_own_id_and_stale_frames_are_told_apart(clean):
     assert ctl["frames"]["unknown_id"] == sent["ext"]   # the controller does not take a 29-bit id either
 
 
-def test_stale_frames_reach_hrg_status(clean):
-    """E2E-valid forcer frames (next counter, right CRC) echoing another cycle: stale, in HRG_STATUS."""
+def test_replayed_frames_reach_hrg_status(clean):
+    """E2E-valid forcer frames (next counter, right CRC, the run's nonce) echoing another cycle: replayed, in
+    HRG_STATUS, FaultFlags bit 6."""
     sent = {"n": 0}
 
     def third(bus, stop):
         codec = Contract.load(DEFAULT_DBC).forcer
-        for k, last in pickoffs_with_last_forcer(bus, stop, 1600):
+        seen = {}
+        for k, last in pickoffs_with_last_forcer(bus, stop, 1600, seen):
             data = bytearray(last.data)
             echo = codec.message.get_signal_by_name("CounterEcho").start // 8
             # a cycle the run never reaches (a valid frame echoing the awaited cycle would be a forgery E2E
             # cannot tell from the genuine one: hrg_wire.e2e)
-            data[echo:echo + 2] = ((k + 30000) % 65536).to_bytes(2, "little")
+            data[echo:echo + 4] = (k + 30000).to_bytes(4, "little")
             counter = (codec.decode(last)["E2eCounter"] + 1) % 256
             bus.send(can.Message(arbitration_id=FORCER.frame_id, is_fd=True, bitrate_switch=True, is_extended_id=False,
-                                 data=e2e.protect(data, codec.e2e_offset_byte, codec.data_id, counter)))
+                                 data=e2e.protect(data, codec.e2e_offset_byte, codec.data_id, counter, seen["nonce"])))
             sent["n"] += 1
 
     emu, ctl, _ = got = run_inprocess(RUN, third=third)
     assert_same_run(got, clean)
-    # each went through the E2E check: taken as fresh and then stale, or (when it came after the genuine frame
-    # of its cycle: the counter of the frame taken last) not fresh
+    # each went through the E2E check: taken as fresh and then replayed, or (when it came after the genuine
+    # frame of its cycle: the counter of the frame taken last) not fresh
     assert sum(emu["frames"]["e2e"]["HRG_FORCER"].values()) == ctl["cycles"] + ctl["frames"]["resent"] + sent["n"]
-    assert sent["n"] > 500 and emu["frames"]["stale"] > 100
-    assert emu["status_counters"]["stale"] == emu["frames"]["stale"]
-    assert ctl["electronics_status"]["StaleFrames"] == emu["frames"]["stale"]
+    assert sent["n"] > 500 and emu["frames"]["replayed"] > 100 and emu["frames"]["stale"] == 0
+    assert emu["status_counters"]["replayed"] == emu["frames"]["replayed"]
+    assert ctl["electronics_status"]["ReplayedFrames"] == emu["frames"]["replayed"]
+    assert emu["fault_flags"] & FAULT_REPLAYED and ctl["electronics_status"]["FaultFlags"] & FAULT_REPLAYED
+
+
+# -- freshness that outlives a counter (contract version 2) ----------------------------------------------
+LONG = {"run.duration_s": 33.0, "run.nonce": 0x1A2B3C4D}   # 66000 cycles at 2 kHz: past 65536
+
+
+@pytest.fixture(scope="module")
+def clean_long():
+    return run_inprocess(LONG)
+
+
+class LateReplayer:
+    """A third node that records the genuine frames of ``frame`` ("pickoff": two in a row; "forcer": one) at
+    cycle ``at`` and replays them byte for byte when the pickoff of cycle ``at + lag`` goes by (a forcer frame:
+    when the answer to the cycle before goes by, so that it comes before the genuine answer)."""
+
+    def __init__(self, frame: str, at: int, lag: int):
+        self.frame, self.at, self.lag = frame, at, lag
+        self.replayed = 0
+
+    def __call__(self, bus, stop):
+        kept: list[can.Message] = []
+        codec = PICKOFF if self.frame == "pickoff" else FORCER
+        want = 2 if self.frame == "pickoff" else 1
+        while not stop.is_set():
+            msg = bus.recv(timeout=0.05)
+            if msg is None:
+                continue
+            echo = None
+            if msg.arbitration_id == FORCER.frame_id and not msg.is_extended_id:
+                echo = int(FORCER.decode(msg)["CounterEcho"])
+            if len(kept) < want and msg.arbitration_id == codec.frame_id and not msg.is_extended_id:
+                if int(codec.decode(msg)["Counter"] if codec is PICKOFF else echo) >= self.at:
+                    kept.append(msg)
+                continue
+            if (pickoff_counter(msg) if codec is PICKOFF else echo) == self.at + self.lag - (codec is FORCER):
+                for m in kept:
+                    bus.send(m)
+                    self.replayed += 1
+                return
+
+
+@pytest.mark.parametrize("frame,lag", [("pickoff", 33_000), ("forcer", 65_536)])
+def test_genuine_frames_replayed_a_counter_wrap_later_are_never_used(clean_long, frame, lag):
+    """Two pickoffs 33 000 cycles later (the 16-bit Counter of version 1 took them as a jump ahead) and a
+    forcer frame 65 536 cycles later (version 1's CounterEcho and E2E counter both wrapped: applied)."""
+    rep = LateReplayer(frame, 100, lag)
+    emu, ctl, tr = got = run_inprocess(LONG, third=rep)
+    assert rep.replayed == (2 if frame == "pickoff" else 1)
+    assert_same_run(got, clean_long)
+    if frame == "pickoff":
+        # the first is WRONGSEQUENCE to the E2E check, the second in sequence with it, but behind the Counter
+        assert ctl["frames"]["replayed"] == 1 and ctl["frames"]["e2e"]["HRG_PICKOFF"]["wrong_sequence"] >= 1
+    else:
+        # before the genuine answer (as a rule), E2E says OK (its counter wrapped with the run's) and its
+        # CounterEcho is 65 536 cycles behind: replayed, and the genuine answer after it repeats its E2E counter
+        # (REPEATED to the check, new to the frame taken: taken); after the genuine answer (a thread switch may
+        # let it through first) the replay is the REPEATED one: either way one more REPEATED than the clean run
+        repeated = (emu["frames"]["e2e"]["HRG_FORCER"]["repeated"]
+                    - clean_long[0]["frames"]["e2e"]["HRG_FORCER"]["repeated"])
+        assert repeated == 1 and emu["frames"]["replayed"] in (0, 1)
+        assert bool(emu["fault_flags"] & FAULT_REPLAYED) == (emu["frames"]["replayed"] == 1)
+
+
+def test_an_old_runs_done_frames_do_not_end_a_run(clean):
+    """The three DONE frames of an earlier run (another run nonce), replayed in the middle of this one."""
+    done: list[can.Message] = []
+
+    def recorder(bus, stop):
+        while not stop.is_set():
+            msg = bus.recv(timeout=0.05)
+            if msg is not None and run_nonce(msg) is not None and STATUS.decode(msg)["Mode"] == MODE_DONE:
+                done.append(msg)
+
+    run_inprocess({**RUN, "run.duration_s": 0.2}, third=recorder)
+    assert len(done) == 3
+
+    def replayer(bus, stop):
+        while not stop.is_set():
+            msg = bus.recv(timeout=0.05)
+            if msg is not None and pickoff_counter(msg) == 1000:
+                for m in done:
+                    bus.send(m)
+                return
+
+    emu, ctl, tr = got = run_inprocess(RUN, third=replayer)
+    assert_same_run(got, clean)
+    assert ctl["frames"]["foreign_run"] == 3 and ctl["cycles"] == clean[1]["cycles"]
+    assert ctl["electronics_status"]["Mode"] == MODE_DONE and ctl["electronics_status"]["RunNonce"] == emu["run_nonce"]
+
+
+def test_a_counter_frozen_for_a_second_is_survived():
+    """faults.inject freeze_counter on the pickoff for 1 s (version 1 deadlocked past 255 cycles: the clean
+    re-send carried the frozen counter); each frozen cycle goes on with its re-send, a new frame."""
+    base = {"run.duration_s": 2.5, "run.resend_timeout_ms": 1.0}
+    ref = run_inprocess(base)
+    emu, ctl, tr = got = run_inprocess({**base, "faults.inject": [
+        {"fault": "freeze_counter", "frame": "pickoff", "from_s": 1.0, "to_s": 2.0}]})
+    assert_same_run(got, ref)
+    assert emu["frames"]["resent"] >= 2000 and ctl["frames"]["e2e"]["HRG_PICKOFF"]["repeated"] >= 1
 
 
 # -- 6. SIGTERM or SIGHUP to hrg-run left the nodes running ----------------------------------------------

@@ -13,12 +13,11 @@ frames             every HRG_FORCER frame is CAN FD, 11-bit id, the DBC's length
 echo               every pickoff answered, ``CounterEcho`` = ``Counter`` (the run completes,        4
                    no stale frame)
 e2e_protect        every forcer frame passes the E2E check: CRC right, counter +1 per new frame     2
-resend             a re-sent pickoff is answered with the identical forcer frame                    4
+resend             a re-sent pickoff is answered with the same command (echo, signals; a new frame)  4
 e2e_crc            a pickoff with a corrupted CRC is not answered                                   2
 e2e_counter        a pickoff repeating the last E2E counter with new data is not answered           2
 foreign            unknown ids, random bytes on the pickoff id, wrong lengths: every cycle still    1, 6
                    answered
-wrap               ``Counter`` 65535 -> 0 answered across the wrap                                  4
 sign_amplitude     E stepped up: f_as grows (E' ~ -(a/w) f_as)                                      3
 sign_quadrature    Q stepped up: f_qc falls (Q' ~ (a/w) f_qc)                                       3
 sign_angle         theta stepped up: f_qs grows (theta-hold; n/a without one)                       3
@@ -53,7 +52,7 @@ from ..runner import add_firmware_argument, child_bus_args, emulator_command, fi
 PROG = "hrg-run conformance"
 EXIT_NONCONFORMING = 5
 CYCLE_HZ = 2000.0
-RUN_S = 34.0                  # > 65536 cycles at 2 kHz: the counter wraps at 32.768 s
+RUN_S = 18.0                  # the probes' last window ends at 17.5 s
 REALTIME_S = 6.0
 PROBES = {                    # [s] -> the probe's fault table (at one cycle each, or a window)
     "sign_amplitude": (4.0, {"fault": "perturb", "dE": 0.005}),
@@ -71,7 +70,7 @@ FOREIGN = [  # (from_s, to_s, babble table)
 ]
 FOREIGN_RESENT_LIMIT = 0.01   # share of the babble windows' cycles re-sent (a loaded host re-sends some)
 SECTION = {"frames": "1", "echo": "4", "e2e_protect": "2", "resend": "4", "e2e_crc": "2", "e2e_counter": "2",
-           "foreign": "1, 6", "wrap": "4", "sign_amplitude": "3", "sign_quadrature": "3", "sign_angle": "3",
+           "foreign": "1, 6", "sign_amplitude": "3", "sign_quadrature": "3", "sign_angle": "3",
            "sign_nco": "3", "late_start": "4", "deadline": "4"}
 
 
@@ -177,7 +176,7 @@ def check_lockstep(folder: Path, emu: dict[str, Any], contract: Contract) -> dic
     r["e2e_protect"] = _verdict(bool(e) and e.get("error", 1) == 0 and e.get("wrong_sequence", 1) == 0,
                                 f"E2E of the forcer frames: {e}")
     if not log:
-        for clause in ("resend", "e2e_crc", "e2e_counter", "foreign", "wrap", *[c for c in PROBES if c.startswith("sign")]):
+        for clause in ("resend", "e2e_crc", "e2e_counter", "foreign", *[c for c in PROBES if c.startswith("sign")]):
             r[clause] = _verdict(False, "no bus log")
         return r
 
@@ -196,14 +195,15 @@ def check_lockstep(folder: Path, emu: dict[str, Any], contract: Contract) -> dic
     for m in log:
         if not m.is_rx and m.arbitration_id == pick.frame_id and len(m.data) == pick.message.length:
             v = decode(m, pick)
-            if v is not None and pick.crc_ok(m.data):
+            if v is not None and pick.crc_ok(m.data, emu.get("run_nonce")):
                 pickoffs.setdefault(int(v["Counter"]), []).append((m.timestamp, v))
 
     c = round(PROBES["resend"][0] * CYCLE_HZ)
     got = answers.get(c, [])
-    same = len({bytes(m.data) for m in got}) == 1
+    # the same command: every signal but the E2E header (each answer is a new frame, docs/firmware.md section 4)
+    same = len({tuple((k, v) for k, v in decode(m, forcer).items() if not k.startswith("E2e")) for m in got}) == 1
     r["resend"] = _verdict(len(got) >= 2 and same, f"cycle {c}: {len(got)} answers, "
-                           f"{'identical' if same else 'different'} bytes")
+                           f"{'the same' if same else 'different'} command")
     for clause in ("e2e_crc", "e2e_counter"):
         # the cycle's frames as they went out: the spoiled one first (its counter bits may be the corrupted
         # ones), then the clean re-sent ones: the first answer must come after the first clean one
@@ -226,10 +226,6 @@ def check_lockstep(folder: Path, emu: dict[str, Any], contract: Contract) -> dic
             resent += len(pickoffs.get(k, [])) > 1
     r["foreign"] = _verdict(done and resent <= FOREIGN_RESENT_LIMIT * window,
                             f"{resent} of {window} cycles re-sent while foreign frames were on the bus")
-    wrapped = want > 65536
-    r["wrap"] = _verdict(wrapped and 65535 in answers and done and any(
-        m.timestamp > answers[65535][0].timestamp for m in answers.get(0, [])),
-        "answers to Counter 65535 and then 0" if wrapped else "the run is too short to wrap")
     for clause, expect in (("sign_amplitude", ("f_as", +1)), ("sign_quadrature", ("f_qc", -1)),
                            ("sign_angle", ("f_qs", +1)), ("sign_nco", ("nco", -1))):
         k = round(PROBES[clause][0] * CYCLE_HZ)

@@ -93,6 +93,7 @@ def _replay(rec, contract: Contract, cfg: dict[str, Any], firmware: list[str], w
     bus = open_bus_config(cfg)
     proc = subprocess.Popen(firmware, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     answers: dict[int, dict[str, float]] = {}
+    last_status = None    # re-sent before a pickoff while the firmware starts: it gives the run nonce
     try:
         started = False   # the firmware has answered once: it listens
         for i, msg in enumerate(rec.frames):
@@ -101,6 +102,8 @@ def _replay(rec, contract: Contract, cfg: dict[str, Any], firmware: list[str], w
             frame = can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, is_fd=msg.is_fd,
                                 bitrate_switch=msg.bitrate_switch, data=bytes(msg.data))
             bus.send(frame)
+            if frame.arbitration_id == status.frame_id:
+                last_status = frame
             k = rec.sample_of.get(i)
             if k is None:
                 continue
@@ -109,7 +112,7 @@ def _replay(rec, contract: Contract, cfg: dict[str, Any], firmware: list[str], w
             while True:
                 got = bus.recv(max(min(deadline, resend_at) - time.monotonic(), 0.0))
                 if got is not None and got.arbitration_id == forcer.frame_id \
-                        and len(got.data) == forcer.message.length and forcer.crc_ok(got.data):
+                        and len(got.data) == forcer.message.length and forcer.crc_ok(got.data, rec.nonce):
                     v = forcer.decode(got)
                     if int(v["CounterEcho"]) == k % echo_mod:
                         answers.setdefault(k, v)
@@ -118,7 +121,9 @@ def _replay(rec, contract: Contract, cfg: dict[str, Any], firmware: list[str], w
                 now = time.monotonic()
                 if now >= deadline:
                     break
-                if not started and now >= resend_at:  # the firmware may not listen yet: the same frame again
+                if not started and now >= resend_at:  # the firmware may not listen yet: the same frames again
+                    if last_status is not None:
+                        bus.send(last_status)
                     bus.send(frame)
                     resend_at = now + wait_s
     finally:
