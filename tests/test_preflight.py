@@ -199,7 +199,7 @@ def _set_signal(message: str, signal: str, length: int | None = None, scale: str
 
 DBC_EDITS = {
     "counter-4-bits": (_set_signal("HRG_PICKOFF", "Counter", length=4, rng="0|15"),
-                       ["HRG_PICKOFF.Counter", "4 bits", "CounterEcho", "16"]),
+                       ["HRG_PICKOFF.Counter", "4 bits", "CounterEcho", "32"]),
     "fxc-3.28": (_set_signal("HRG_FORCER", "Fxc", rng="-3.28|3.28"), ["HRG_FORCER.Fxc", "3.28", "electronics.force_limit"]),
     "cx-1.28e-7": (_set_signal("HRG_PICKOFF", "Cx", rng="-1.28e-07|1.28e-07"), ["HRG_PICKOFF.Cx", "1.28e-07", "E_cmd"]),
     "cx-coarse-step": (_set_signal("HRG_PICKOFF", "Cx", scale="0.01"), ["HRG_PICKOFF.Cx", "step", "0.01"]),

@@ -3,7 +3,7 @@
     python tests/data/broken_firmware.py BREAK [hrg-controller options]
 
 BREAK: ``fyc_sign`` (the sign of the Fyc component flipped), ``no_echo`` (CounterEcho = Counter + 1),
-``resend_new`` (a re-sent pickoff answered with a newly encoded frame instead of the cached one),
+``resend_new`` (a re-sent pickoff answered with a new control step instead of the cached command),
 ``no_crc_check`` (pickoff frames taken whatever their E2E check says).
 """
 
@@ -42,13 +42,16 @@ def main() -> int:
                 self.contract.forcer.encode = encode
         node.ControllerNode._on_pickoff = shifted
     elif what == "resend_new":
-        def fresh_answer(self, msg):
-            if self.cached is None:
-                return
-            f = self.contract.forcer
-            self.cached = f.encode({k: v for k, v in f.decode(self.cached).items() if not k.startswith("E2e")})
-            self.port.send(self.cached)
-        node.ControllerNode._on_repeat = fresh_answer
+        on_pickoff = node.ControllerNode._on_pickoff
+
+        def step_again(self, msg):
+            # a re-sent pickoff (its Counter the last one taken) taken as a new sample: a new control step
+            if self.last_counter is not None:
+                counter = int(self.contract.pickoff.decode(msg)["Counter"])
+                if counter == self.last_counter:
+                    self.last_counter = counter - 1
+            return on_pickoff(self, msg)
+        node.ControllerNode._on_pickoff = step_again
     else:
         from hrg_wire import e2e
         e2e.Receiver.fresh = lambda self, data, status: True
