@@ -71,9 +71,9 @@ def test_a_killed_and_restarted_firmware_rejoins_and_the_run_ends_0(tmp_path, mo
     # the restarted firmware served the rest of the run, not all of it: it joined in the middle
     assert 0 < c["cycles"] < e["cycles"] - 1000, (c["cycles"], e["cycles"])
     if mode == "lockstep":
-        # the emulator re-sent the cycle the first firmware left unanswered until the second one answered it;
-        # that answer's E2E counter (0) came out of sequence, the one after it in sequence
-        assert e["frames"]["resent"] >= 2 and e["frames"]["e2e"]["HRG_FORCER"]["wrong_sequence"] >= 1
-        assert c["frames"]["resent"] >= 1
+        # the emulator re-sent the cycle the first firmware left unanswered until the second one answered it
+        # (that answer's E2E counter, 0, is as a rule WRONGSEQUENCE, and the answer to the next re-send OK; in
+        # 4 of 256 runs, where 0 follows the killed firmware's last counter, the first answer is taken)
+        assert e["frames"]["resent"] >= 1
     else:
         assert e["frames"]["missing"] > 0   # the command was held while no firmware ran
