@@ -294,6 +294,20 @@ def test_c_firmware_over_localbus_equals_the_reference_controller(firmware, hrg_
     assert fin == json.loads((ref / "emulator.json").read_text())["final"]
 
 
+def test_c_firmware_through_the_bridge_conforms(firmware, tmp_path):
+    """``hrg-run conformance --firmware`` with the bridged firmware (the harness appends the bus options to the
+    bridge's command line): every lock-step clause passes, the re-send and E2E clauses of contract v2 among
+    them (the real-time clauses are not run: a shared host cannot judge deadlines)."""
+    cmd = f"{sys.executable} {FIRMWARE_DIR / 'can_bridge.py'} {shlex.quote(f'{firmware} --stdio -q')}"
+    out = tmp_path / "conf"
+    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "conformance", "--firmware", cmd, "--out", str(out),
+                        "--skip-realtime"], capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    clauses = json.loads((out / "conformance.json").read_text())["clauses"]
+    assert {c for c, r in clauses.items() if r["result"] != "pass"} == {"late_start", "deadline"}, clauses
+    assert {"resend", "e2e_crc", "e2e_counter", "sign_quadrature"} <= set(clauses)
+
+
 def test_c_firmware_restarted_in_the_middle_of_a_run_rejoins(firmware, hrg_rig, tmp_path):
     """docs/firmware.md section 4, "Rejoining": the bridged firmware stopped (SIGTERM) in the middle of a
     lock-step run and a new one started: the new one learns the nonce from the status frame before a re-send,
