@@ -1,7 +1,7 @@
 """Feedback-linearisation drift compensation of the pattern angle (eq. 16-19), and an exact variant.
 
 Paper mode (eq. 19, with tau_e, omega_e read as tau_c, omega_c and the tau_s sign corrected, see
-shared/docs/equations.md notes 2-3):
+docs/equations.md, notes 2 and 3):
 
     f_qs^FL = omega / (a cos dphi) [ E (tau_c sin 2th - tau_s cos 2th) + Q (omega_c cos 2th + omega_s sin 2th) ]
 

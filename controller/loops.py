@@ -14,7 +14,7 @@ cycle k's error).
 
 The signs give negative feedback with the averaged dynamics (E' ~ -(a/w) f_as cos dphi,
 Q' ~ (a/w) f_qc cos dphi, th' ~ -a f_qs cos dphi / (2 w sqrt(E^2-Q^2)), dphi' ~ nu; :mod:`.model`).  The
-pattern-frame forces are rotated into x/y by the *tracked* pattern angle (shared/docs/equations.md, note 8).
+pattern-frame forces are rotated into x/y by the *tracked* pattern angle (docs/equations.md, note 8).
 
 Schedule (times after the start-up stage of ``startup_s``, during which only the PI loops and the
 theta-hold run): the paper's observers on in their windows (omega 10-50 s, tau 50-120 s; outside a window

@@ -5,7 +5,7 @@ The controller derives this itself from the paper (it imports nothing of the emu
 z = [Cx + i Sx, Cy + i Sy] (the pickoff signals), w = [Fxc + i Fxs, Fyc + i Fys] (the forcer amplitudes),
 nu = 2 pi NcoFreqOffset [rad/s] (the NCO command) and the gyro at rest (Omega = 0, as the paper's
 calibration assumes), averaging eq. 3 of Pi & Bang (2013) to second order in the small rates gives
-(derivation: the slow solvent of the complex envelope equation, ``hrg_emulator.plant`` (A2)-(A3), here
+(derivation: the slow solvent of the complex envelope equation, docs/equations.md, section 4.2, here
 written out for Omega = 0 and beta = 1/tau)
 
     z' = [i (nu + n + c) - beta] z + (i/2) W z - (1/2) T z + (i beta / 2 omega) T z + r J z
@@ -16,7 +16,7 @@ written out for Omega = 0 and beta = 1/tau)
     c = (4 beta^2 + omega_c^2 + omega_s^2 + tau_c^2 + tau_s^2) / (8 omega)   the frequency pull
 
 The first-order part is eq. 3 averaged (Lynch 1995): with the slow variables E, Q, theta, dphi
-(``hrg_wire.conventions``) it is eq. 5 with its misprints corrected (shared/docs/equations.md) and its
+(``hrg_wire.conventions``) it is eq. 5 with its misprints corrected (docs/equations.md, notes 1 and 3) and its
 Jacobians in omega_c, omega_s, tau_c, tau_s are F_omega, F_tau of eq. 10 (tests/test_paper.py).
 
 What a real gyro leaves unknown besides the four imperfections of eq. 4: its mean damping and its mean

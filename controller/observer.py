@@ -12,7 +12,7 @@ and Phi of eq. 12, so that with F of eq. 10 the error dynamics are e' = -L e, L_
 L_tau = E diag(K1, K2) (eq. 13).  f is the controller's model (:mod:`.model`: eq. 5 corrected, to second
 order, with the nominal mean damping and frequency) evaluated with the current estimates -- the other
 parameter pair held at its estimate, which is where the paper's steady errors come from
-(shared/docs/equations.md, note 4).
+(docs/equations.md, note 4).
 Discretely, over the cycle [k, k+1] (forcer command u_k held), the update is the exact increment of phi
 plus the midpoint rule for the integral of Phi f:
 

@@ -9,4 +9,4 @@ feedback.  phi_dot is in rad/s; the wire carries Hz (HRG_FORCER.NcoFreqOffset), 
 
 from __future__ import annotations
 
-LI_CMD = 0.0  # eq. 15 (shared/docs/equations.md, note 5)
+LI_CMD = 0.0  # eq. 15 (docs/equations.md, note 5)

@@ -2,7 +2,7 @@
 
 Both sides of the bus read the pickoff signals the same way, so the conventions live here, beside the
 DBC binding.  With phi the NCO phase, x = Cx cos(phi) + Sx sin(phi), y = Cy cos(phi) + Sy sin(phi)
-(shared/docs/equations.md):
+(docs/equations.md, section 2):
 
     E  = Cx^2 + Sx^2 + Cy^2 + Sy^2                 (energy, = a^2 + q^2)
     Q  = 2 (Cx Sy - Cy Sx)                          (quadrature, = 2 a q)
@@ -59,7 +59,7 @@ def track_angle(raw: float, previous: float) -> float:
     """Continuous angle from a readout defined mod pi: the branch of ``raw`` nearest to ``previous``.
 
     Rotating the pattern-frame forces with the raw readout would flip their sign at each pass through
-    +-90 degrees (shared/docs/equations.md, note 8); every angle that rotates forces or is reported is
+    +-90 degrees (docs/equations.md, note 8); every angle that rotates forces or is reported is
     tracked with this.
     """
     return previous + (raw - previous + 0.5 * math.pi) % math.pi - 0.5 * math.pi

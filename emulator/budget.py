@@ -15,9 +15,9 @@ and its z-transform gives the characteristic polynomial
 
 (Without the demodulator's half cycle, y_k = x_k: z^D (z - 1)(z - phi) + a (z - 1 + c h z) = 0; with
 c = 0 and phi = 1, z^(D+1) - z^D + a = 0, stable iff a < 2 sin(pi / (2 (2 D + 1))): D = 0 needs a < 2,
-D = 1 a < 1 -- shared/docs/equations.md's "one cycle of transport delay is marginal at 1 kHz", a = 0.995.)  The loops (plant rates from :mod:`hrg_emulator.plant`'s
-averaged model, docs/firmware.md section 3, at E = E_cmd, Q = Q_cmd, dphi = 0, a = sqrt of the antinode
-energy):
+D = 1 a < 1 -- docs/equations.md, section 5.2: "one cycle of delay is marginal at 1 kHz", a = 0.995.)
+The loops (plant rates from :mod:`hrg_emulator.plant`'s averaged model, docs/firmware.md section 3, at
+E = E_cmd, Q = Q_cmd, dphi = 0, a = sqrt of the antinode energy; docs/equations.md, section 5.1):
 
     PLL         dphi' = nu                                 g = 2 sqrt(E^2 - Q^2)   (Li = sqrt(E^2-Q^2) sin 2 dphi)
     amplitude   E' = -(2/tau) E - (a/omega) f_as          g = a / omega, phi = exp(-2 h / tau)

@@ -1,102 +1,17 @@
 """Averaged (slow-varying) HRG resonator in demodulated coordinates, stepped exactly.
 
-Derivation, from eq. 3 of Pi & Bang (2013) by the method of averaging (Lynch 1995)
--------------------------------------------------------------------------------
-The emulator's reference oscillator (NCO) has phase phi with rate omega_ref = omega + nu, nu the
-detuning [rad/s].  Write the two modal coordinates of eq. 3 in osculating form
+The resonator of eq. 3 of Pi & Bang (2013), averaged over the carrier (Lynch 1995) to second order in the
+small rates: the state is z = [Cx + i Sx, Cy + i Sy], the complex envelope of the two modal displacements
+on the NCO phase; the input is the forcer command w = [Fxc + i Fxs, Fyc + i Fys] with the NCO detuning nu
+[rad/s] and the input rate Omega [rad/s], held over a cycle.  :class:`Propagator` steps z over one cycle
+exactly (z' = M z + G w of (A2)-(A3) is linear with constant coefficients over the cycle) and also gives
+z's mean over the cycle (what the demodulator delivers).  The derivation of (A1), (B1)-(B2), (A2)-(A3)
+and of the exact step, with the sizes of the second-order terms and the accuracy against the exact slow
+dynamics of eq. 3, is docs/equations.md, section 4; the meaning of z in E, Q, theta, dphi is section 2
+(code: ``hrg_wire.conventions``).
 
-    x  = Cx cos(phi) + Sx sin(phi),     x' = omega_ref (-Cx sin(phi) + Sx cos(phi))
-    y  = Cy cos(phi) + Sy sin(phi),     y' = omega_ref (-Cy sin(phi) + Sy cos(phi))
-
-and the forcer inputs as fx = Fxc cos(phi) + Fxs sin(phi), fy = Fyc cos(phi) + Fys sin(phi).  Substituting
-into eq. 3 and averaging over one carrier period gives a linear system in (Cx, Sx, Cy, Sy) whose 2x2
-blocks all have the form alpha*I + beta*J (J the quarter-turn), i.e. complex numbers.  With
-z = [Cx + i Sx, Cy + i Sy] and w = [Fxc + i Fxs, Fyc + i Fys]:
-
-    z' = (i nu I + M0) z + (i / (2 omega)) w                                              (A1)
-
-    M0 = [[-1/tau - tau_c/2 + i omega_c/2,    k Omega - tau_s/2 + i omega_s/2],
-          [-k Omega - tau_s/2 + i omega_s/2,  -1/tau + tau_c/2 - i omega_c/2]]
-
-with omega_c, omega_s, tau_c, tau_s of eq. 4 and first-order averaging (terms of relative size nu/omega
-and Delta omega/omega dropped).  In the slow variables E, Q, theta, delta-phi (conventions of
-``hrg_wire.conventions``) (A1) gives eq. 5 with the corrections listed in shared/docs/equations.md:
-
-    E'  = -2E/tau - (tau_c cos2th + tau_s sin2th) sqrt(E^2-Q^2) - (a/omega) f_as cos dphi
-          + (q/omega)(f_qc cos dphi + f_qs sin dphi)
-    Q'  = -2Q/tau + (-omega_c sin2th + omega_s cos2th) sqrt(E^2-Q^2)
-          + (a/omega)(f_qc cos dphi + f_qs sin dphi) - (q/omega) f_as cos dphi
-    th' = -k Omega + (tau_c sin2th - tau_s cos2th) E / (2 sqrt) + (omega_c cos2th + omega_s sin2th) Q / (2 sqrt)
-          + q f_as sin dphi / (2 omega sqrt) - a (f_qs cos dphi - f_qc sin dphi) / (2 omega sqrt)
-    dphi' = nu + (omega_c cos2th + omega_s sin2th) E / (2 sqrt) + (tau_c sin2th - tau_s cos2th) Q / (2 sqrt)
-          + a f_as sin dphi / (2 omega sqrt) - q (f_qs cos dphi - f_qc sin dphi) / (2 omega sqrt)
-
-Second order in the small rates (what the plant steps)
--------------------------------------------------------
-Write eq. 3 as s'' + D s' + K s = f for s = (x, y), with J = [[0, 1], [-1, 0]],
-
-    D = (2/tau) I + T - 2 k Omega J,   T = [[tau_c, tau_s], [tau_s, -tau_c]]
-    K = omega^2 I - omega W,           W = [[omega_c, omega_s], [omega_s, -omega_c]]        (W^2 = Delta omega^2 I)
-
-and the demodulated amplitudes as the complex envelope of the displacements, s = Re(z e^{-i phi}),
-f = Re(w e^{-i phi}) (Re((C + i S) e^{-i phi}) = C cos phi + S sin phi).  The complex response z e^{-i phi}
-of eq. 3 to w e^{-i phi}, phi' = omega_ref, gives
-
-    z'' + (D - 2 i omega_ref) z' + (K - omega_ref^2 I - i omega_ref D) z = w                    (B1)
-
-and its slow solutions (the two modes near the carrier, w held) are z' = M z + G w with
-
-    M^2 + (D - 2 i omega_ref) M + K - omega_ref^2 I - i omega_ref D = 0,   G = (M + D - 2 i omega_ref I)^-1  (B2)
-
-(substitute z' = M z + G w into (B1)).  Iterating M = (i / 2 omega_ref) (omega_ref^2 - omega^2 + omega W
-- M^2 - D M) - D/2 from M = i nu I - D/2 + i W/2, with eps the size of Delta omega, 1/tau, Delta(1/tau),
-k Omega and nu (all << omega), gives to second order (the nu^2/omega and nu W/omega terms cancel):
-
-    M = i nu I + M0 + N + O(eps^3 / omega^2),     M0 = -D/2 + i W/2  (the M0 of (A1))
-    N = (i / 8 omega) (D^2 + W^2) + (1 / 8 omega) (D W - W D)                                   (A2)
-    G = (i / 2 omega) [(1 - nu / 2 omega) I + (W - i D) / (4 omega)] + O(eps^2 / omega^3)         (A3)
-
-with D^2 + W^2 = (4/tau^2 + Delta(1/tau)^2 + Delta omega^2 - 4 k^2 Omega^2) I + (4/tau) T - (8 k Omega/tau) J
-and D W - W D = 2 (tau_c omega_s - tau_s omega_c) J - 2 k Omega (J W - W J).  So N holds
-
-- a common frequency pull of both modes by -(Delta omega^2 + Delta(1/tau)^2 + 4/tau^2 - 4 k^2 Omega^2) / (8 omega)
-  (1.06e-4 rad/s at Table 1, 9.5e-4 rad/s at a 3 Hz split): the PLL follows it;
-- an apparent input rate, r J with k Omega_apparent = r = (tau_c omega_s - tau_s omega_c) / (4 omega)
-  = Delta omega Delta(1/tau) sin 2(theta_omega - theta_tau) / (4 omega): the pattern drifts by theta' = -r,
-  2.69e-7 rad/s = 0.056 deg/h at Table 1, proportional to the split (this is what the carrier model showed
-  beyond the first-order model: tests/test_plant.py);
-- (i / 2 omega tau) T: the damping split detunes the axes (5e-8 rad/s at Q = 2e4);
-- under rotation, -(k Omega / 4 omega)(J W - W J) - (i k Omega / omega tau) J: a damping anisotropy
-  k Omega Delta omega / (2 omega) along the split's axes (1e-4 1/s at 100 deg/s and 3 Hz) and a detuning.
-
-G adds to the forcer's 1/(2 omega) a relative (W - i D)/(4 omega) - nu/(2 omega): the forcer acts more
-strongly along the axis of the higher mode, by Delta omega/(4 omega) (3.4e-5 at Table 1).  z in (A2)-(A3)
-is the envelope of the displacements x, y alone: what a demodulator fitting x_j = Cx cos phi_j + Sx sin phi_j
-to samples of x delivers (:mod:`.carrier`).  (The osculating amplitudes of x and x'/omega_ref are
-(I + i M / 2 omega_ref) z, a map that commutes with M: same generator, amplitudes Delta omega/(4 omega) apart.)
-Against the exact solvent of (B2), from the eigenvectors of eq. 3, M is right to 8e-9 rad/s at a 1 Hz split and
-1.9e-7 rad/s at 3 Hz (the third-order split correction Delta omega^3/(16 omega^2)), G to 2e-9 (1 Hz) and 2e-8
-(3 Hz) relative (tests/test_plant.py).  Left out: those third-order terms, and the 2 phi ripple that
-averaging removes (the carrier model's demodulator rejects it).
-
-Exact step
-----------
-For inputs (w, nu) held over a cycle of length h, (A2) is linear with constant coefficients, so one cycle
-is  z(h) = exp(M h) z(0) + (integral_0^h exp(M s) ds) g,  M = i nu I + M0 + N,  g = G w of (A3).
-i nu I commutes with M0 + N, so with the eigendecomposition M0 + N = V diag(lam) V^-1 (computed once per
-input rate Omega) both terms are V diag(.) V^-1 with exp((lam + i nu) h) and h phi1((lam + i nu) h),
-phi1(x) = expm1(x)/x.  Where M0 + N is (nearly) defective -- V ill-conditioned, e.g. at a lock-in rate --
-the step falls back to scipy.linalg.expm of the augmented matrix [[M, g], [0, 0]] h.
-
-The modal step runs on Python complex scalars (:func:`step_modal`): for 2x2 blocks numpy's
-per-call overhead (array creation, ufunc dispatch, matmul) is ~4x the arithmetic.  exp and expm1 of a
-complex argument use numpy's own formulas (npy_cexp, nc_expm1) and the products are taken in the order of
-the numpy expression, so the two agree to rounding (~1e-15 relative per step; numpy's SIMD complex
-multiply fuses multiply-adds where the CPU has FMA, plain IEEE arithmetic here does not, which also makes
-the result independent of the CPU).
-
-Everything is SI: rad/s, 1/s, s.  The state is passed in and returned (no hidden state), so a chunked
-run equals a whole one.
+Everything is SI: rad/s, 1/s, s.  The state is passed in and returned (no hidden state, only caches), so
+a chunked run equals a whole one.
 """
 
 from __future__ import annotations
@@ -132,7 +47,16 @@ class PlantParams:
     @classmethod
     def from_table(cls, omega_hz: float, split_hz: float, q_factor: float, damping_split_per_s: float,
                    theta_omega_deg: float, theta_tau_deg: float, angular_gain: float) -> "PlantParams":
-        """Table-1 units: Hz, Hz, quality factor, 1/s, degrees (see shared/docs/equations.md)."""
+        """Parameters from Table 1's units (docs/equations.md, section 1).
+
+        :param omega_hz: mean resonance frequency [Hz]
+        :param split_hz: frequency split Delta omega [Hz] (2 pi rad/s per Hz)
+        :param q_factor: quality factor; the mean damping is 1/tau = omega / (2 q_factor)
+        :param damping_split_per_s: damping split Delta(1/tau) [1/s]
+        :param theta_omega_deg: axis of the frequency split [degrees]
+        :param theta_tau_deg: axis of the damping split [degrees]
+        :param angular_gain: angular gain k (Bryan factor)
+        """
         omega = 2.0 * math.pi * omega_hz
         return cls(omega=omega, inv_tau=omega / (2.0 * q_factor), split=2.0 * math.pi * split_hz,
                    theta_omega=math.radians(theta_omega_deg), damping_split=damping_split_per_s,
@@ -160,7 +84,12 @@ J = np.array([[0.0, 1.0], [-1.0, 0.0]])  # the quarter-turn of (A2)
 
 
 def _axes(p: PlantParams, rate: float) -> tuple[np.ndarray, np.ndarray]:
-    """D and W of eq. 3 written as s'' + D s' + K s = f, K = omega^2 I - omega W (module docstring)."""
+    """D and W of eq. 3 written as s'' + D s' + K s = f, K = omega^2 I - omega W (docs/equations.md, section 4.2).
+
+    :param p: the resonator
+    :param rate: input rate Omega [rad/s]
+    :return: (D, W), real 2x2 arrays
+    """
     T = np.array([[p.tau_c, p.tau_s], [p.tau_s, -p.tau_c]])
     W = np.array([[p.omega_c, p.omega_s], [p.omega_s, -p.omega_c]])
     return 2.0 * p.inv_tau * np.eye(2) + T - 2.0 * p.k * rate * J, W
@@ -280,9 +209,23 @@ def forced(pv: tuple[complex, ...], c0: complex, half_inv_omega: float, w0: comp
 def step_modal(sc: tuple[complex, ...], pv: tuple[complex, ...], c0: complex, half_inv_omega: float, h: float,
                z0: complex, z1: complex, w0: complex, w1: complex, nu: float
                ) -> tuple[complex, complex, complex, complex]:
-    """:meth:`Propagator.step_mean2` through the eigendecomposition M0 + N = V diag(lam) V^-1: ``sc`` =
-    (lam0, lam1, V row-major, V^-1 row-major) (module docstring, "Exact step").  Python complex scalars
-    (the node) or compiled by numba (the campaign kernel, :mod:`.vector`), the same operations."""
+    """:meth:`Propagator.step_mean2` through the eigendecomposition M0 + N = V diag(lam) V^-1.
+
+    The modal step of docs/equations.md, section 4.3.  Python complex scalars (the node) or compiled by
+    numba (the campaign kernel, :mod:`.vector`), the same operations.
+
+    :param sc: (lam0, lam1, V row-major, V^-1 row-major) of M0 + N
+    :param pv: P of (A3), row-major
+    :param c0: i / (2 omega)
+    :param half_inv_omega: 1 / (2 omega) [s/rad]
+    :param h: cycle length [s]
+    :param z0: state, x axis
+    :param z1: state, y axis
+    :param w0: forcer amplitudes Fxc + i Fxs
+    :param w1: forcer amplitudes Fyc + i Fys
+    :param nu: NCO detuning [rad/s]
+    :return: (z0, z1) at the end of the cycle, then (mean0, mean1), z's mean over it
+    """
     g0, g1 = forced(pv, c0, half_inv_omega, w0, w1, nu)
     l0, l1, v00, v01, v10, v11, i00, i01, i10, i11 = sc
     inu = 1j * nu

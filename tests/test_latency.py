@@ -35,7 +35,7 @@ def test_pure_delay_loop_limit_is_the_closed_form():
 
 
 def test_table1_pll_limits():
-    """The PLL at Table 1 (a = 2 sqrt(E^2-Q^2) K_Li h = 0.995 at 1 kHz): shared/docs/equations.md's figures are
+    """The PLL at Table 1 (a = 2 sqrt(E^2-Q^2) K_Li h = 0.995 at 1 kHz): docs/equations.md, section 5.2: the figures are
     for an instantaneous sample (one cycle of delay marginal at 1 kHz, |z| ~ 0.998; 0.71 at 2 kHz); with the
     demodulator's half cycle one cycle of delay is unstable at 1 kHz (|z| = 1.064), damped at 2 kHz (0.847)
     and at 4 kHz (0.68); PLL first, far ahead of the other loops."""

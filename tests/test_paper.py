@@ -43,7 +43,7 @@ def test_jacobians_are_eq10_and_PhiF_is_eq13(E, Q, theta):
     Po, Pt = np.array(observer.Phi_omega(G, E, Q, theta)), np.array(observer.Phi_tau(G, E, Q, theta))
     assert np.allclose(Po @ F_omega, Q * np.diag([G.K3, G.K4]), rtol=1e-10, atol=1e-9)   # eq. 13
     assert np.allclose(Pt @ F_tau, E * np.diag([G.K1, G.K2]), rtol=1e-10, atol=1e-9)     # eq. 13
-    # cross terms (shared/docs/equations.md, note 4): the source of the paper's steady errors
+    # cross terms (docs/equations.md, note 4): the source of the paper's steady errors
     assert np.allclose(Po @ F_tau, G.K3 * E * np.array([[0, -1], [1, 0]]), atol=1e-9)
     assert np.allclose(Pt @ F_omega, G.K1 * Q * np.array([[0, 1], [-1, 0]]), atol=1e-9)
 

@@ -14,7 +14,7 @@ TABLE1 = PlantParams.from_table(omega_hz=7412, split_hz=1.0, q_factor=1e5, dampi
 
 
 def test_table1_imperfection_parameters():
-    # shared/docs/equations.md: omega_c = 2 pi cos(-10 deg) etc.
+    # docs/equations.md, section 1: omega_c = 2 pi cos(-10 deg) etc.
     assert TABLE1.omega_c == pytest.approx(6.18773, rel=1e-5)
     assert TABLE1.omega_s == pytest.approx(-1.09106, rel=1e-5)
     assert TABLE1.tau_c == pytest.approx(-0.0229854, rel=1e-5)
@@ -23,7 +23,7 @@ def test_table1_imperfection_parameters():
 
 
 def _D_W(p, rate):
-    """D and W of eq. 3 as the plant.py docstring defines them (s'' + D s' + (omega^2 I - omega W) s = f)."""
+    """D and W of eq. 3 as docs/equations.md, section 4.2, defines them (s'' + D s' + (omega^2 I - omega W) s = f)."""
     c2t, s2t = math.cos(2 * p.theta_tau), math.sin(2 * p.theta_tau)
     c2w, s2w = math.cos(2 * p.theta_omega), math.sin(2 * p.theta_omega)
     J = np.array([[0.0, 1.0], [-1.0, 0.0]])
