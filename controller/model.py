@@ -3,42 +3,17 @@ what it does not know but for three small products.
 
 The controller derives this itself from the paper (it imports nothing of the emulator).  With
 z = [Cx + i Sx, Cy + i Sy] (the pickoff signals), w = [Fxc + i Fxs, Fyc + i Fys] (the forcer amplitudes),
-nu = 2 pi NcoFreqOffset [rad/s] (the NCO command) and the gyro at rest (Omega = 0, as the paper's
-calibration assumes), averaging eq. 3 of Pi & Bang (2013) to second order in the small rates gives
-(derivation: the slow solvent of the complex envelope equation, docs/equations.md, section 4.2, here
-written out for Omega = 0 and beta = 1/tau)
+nu = 2 pi NcoFreqOffset [rad/s] (the NCO command) and the gyro at rest, z' is (M2) of docs/equations.md,
+section 6.1 (the averaged eq. 3 of section 4.2 at Omega = 0: first order, eq. 5 with notes 1 and 3
+applied; second order, the frequency pull c, the apparent rate r and the forcer's split- and
+detuning-dependent gain).  What it does not know is est = (omega_c, omega_s, tau_c, tau_s, d, n): the
+four imperfections of eq. 4, the mean damping's offset d from the nominal ``inv_tau`` [1/s] and the NCO's
+offset n from the resonator [rad/s].  (M2) is linear in the nine coefficients (M3)
 
-    z' = [i (nu + n + c) - beta] z + (i/2) W z - (1/2) T z + (i beta / 2 omega) T z + r J z
-         + (i / 2 omega) (1 - (nu + n) / 2 omega) w + (2 beta w + T w + i W w) / (8 omega^2)        (M2)
+    theta = (omega_c, omega_s, tau_c, tau_s, d, n + c, r, d tau_c, d tau_s)
 
-    W = [[omega_c, omega_s], [omega_s, -omega_c]],  T = [[tau_c, tau_s], [tau_s, -tau_c]],  J = [[0, 1], [-1, 0]]
-    r = (tau_c omega_s - tau_s omega_c) / (4 omega)         the apparent rate (theta' = -r)
-    c = (4 beta^2 + omega_c^2 + omega_s^2 + tau_c^2 + tau_s^2) / (8 omega)   the frequency pull
-
-The first-order part is eq. 3 averaged (Lynch 1995): with the slow variables E, Q, theta, dphi
-(``hrg_wire.conventions``) it is eq. 5 with its misprints corrected (docs/equations.md, notes 1 and 3) and its
-Jacobians in omega_c, omega_s, tau_c, tau_s are F_omega, F_tau of eq. 10 (tests/test_paper.py).
-
-What a real gyro leaves unknown besides the four imperfections of eq. 4: its mean damping and its mean
-frequency against the NCO.  The model's ``inv_tau`` and ``omega`` are nominal; the estimates carry
-
-    d = beta - inv_tau            the mean damping's offset from the model's [1/s]
-    n                             the NCO's nominal frequency minus the resonator's [rad/s] (plant key
-                                  electronics.nco_offset_hz x 2 pi); the PLL absorbs it, the model must not
-
-so an estimate is est = (omega_c, omega_s, tau_c, tau_s, d, n).  (M2) is linear in the nine coefficients
-
-    theta = (omega_c, omega_s, tau_c, tau_s, d, n + c, r, d tau_c, d tau_s)                         (M3)
-
-(:func:`coefficients`), z' = known(z, w, nu) + sum_j theta_j column_j(z, w) (:func:`columns`): the first six
-are free, the last three are products of them, and c, a constant times i z, only shifts n (its share of the
-forcer term, c w / (4 omega^2), is third order).  The detuning nu + n in the forcer's gain matters: the
-PLL holds the NCO on the pattern's frequency, up to split/2 off the mean, and 1 - nu/(2 omega) = 1 + 3.4e-5
-there at Table 1 is 2 deg/h of the 0.31 rad/s a compensation cancels at Q = 0.01.  Terms left out:
-third order (split^3 / omega^2: 2e-8 relative at a 3 Hz split), the rate-dependent second-order terms (the
-gyro is at rest while it is calibrated; under rotation they act as a damping anisotropy
-k Omega split / (2 omega), hrg_emulator.plant), and nu^2/omega (which cancels).  omega's own offset from
-the resonator (|n| <= 2 pi 10 mHz) scales the 1/omega terms by n/omega ~ 1e-6: left out.
+(:func:`coefficients`): z' = known(z, w, nu) + sum_j theta_j column_j(z, w) (:func:`known`,
+:func:`columns`); the last three are products of the first six.  What is left out, and why: section 6.1.
 
 Every function here is elementwise: z and w components may be Python complex numbers or numpy arrays of
 any common shape (a batch of gyros), with no branching on their values.

@@ -1,67 +1,19 @@
 """Estimators of the imperfection parameters, from the pickoff samples and the controller's own commands.
 
-Paper mode: Friedland's reduced-order observers (eq. 6-14)
------------------------------------------------------------
-    p_hat = phi(x) + z,   z' = -Phi(x) f(x, u, p_hat),   Phi = d phi / dx                     (eq. 6)
+Paper mode (:func:`paper_step`): Friedland's reduced-order observers of eq. 6-14 for P_omega =
+[omega_c, omega_s] and P_tau = [tau_c, tau_s], with phi of eq. 11 and its Jacobian Phi of eq. 12, f the
+controller's model (:mod:`.model`) at the current estimates -- the other pair held at its estimate, which
+is where the paper's steady errors come from (docs/equations.md, note 4).  One cycle is the exact
+increment of phi plus the midpoint rule for the integral of Phi f (docs/equations.md, section 6.2).
 
-for P_omega = [omega_c, omega_s] and P_tau = [tau_c, tau_s] (eq. 9), x = (E, Q, theta, dphi), with
-
-    phi_omega = -sqrt(E^2-Q^2) [-K3 sin 2th, K4 cos 2th],  phi_tau = -sqrt(E^2-Q^2) [K1 cos 2th, K2 sin 2th]
-                                                                                               (eq. 11)
-and Phi of eq. 12, so that with F of eq. 10 the error dynamics are e' = -L e, L_omega = Q diag(K3, K4),
-L_tau = E diag(K1, K2) (eq. 13).  f is the controller's model (:mod:`.model`: eq. 5 corrected, to second
-order, with the nominal mean damping and frequency) evaluated with the current estimates -- the other
-parameter pair held at its estimate, which is where the paper's steady errors come from
-(docs/equations.md, note 4).
-Discretely, over the cycle [k, k+1] (forcer command u_k held), the update is the exact increment of phi
-plus the midpoint rule for the integral of Phi f:
-
-    p_hat_{k+1} = p_hat_k + phi(x_{k+1}) - phi(x_k) - h Phi(x_mid) f(x_mid, u_k, p_hat_k).
-
-Improved mode: joint least squares on the second-order model, with the mean damping and frequency
-------------------------------------------------------------------------------------------------------
-What a real gyro leaves unknown is more than the four imperfections: its Q-factor is known to tens of
-percent (and drifts with temperature), its mean frequency against the NCO to a fraction of the PLL's pull-in
-range.  The estimator identifies est = (omega_c, omega_s, tau_c, tau_s, d, n) of :mod:`.model`: d the mean
-damping's offset from the model's 1/tau, n the NCO's offset from the resonator.  (M2) is linear in the
-nine coefficients theta (M3).  A pickoff is the demodulated mean over the cycle before it (docs/firmware.md,
-section 3), so from sample k to sample k+1 the resonator ran the second half of cycle k-1 under u_{k-1} and
-the first half of cycle k under u_k, and its displacement envelope stepped by (u_k - u_{k-1})/(4 omega^2)
-between them (the response to a changing force, hrg_emulator.gyro).  For the means, exactly,
-(zbar_{k+1} - zbar_k)/h is z' averaged with a triangle over [k-1, k+1], i.e. half the weight on each
-command; with the midpoint rule for z each interval gives four real equations (real and imaginary parts of
-both axes)
-
-    y_k = (z_{k+1} - z_k)/h - known(z_mid, u_mid, nu_mid) - (u_k - u_{k-1}) / (4 omega^2 h) = X_k theta,
-    X_k = columns(z_mid, u_mid),  u_mid = (u_{k-1} + u_k)/2,  nu_mid = (nu_{k-1} + nu_k)/2              (E1)
-
-(the step term: 3e-7 1/s of z' while the excitation moves the forces, which biased tau_s by 3e-4 on the
-carrier model; the half-weights: without them tau_c is 1.4 % off there).
-
-accumulated with exponential forgetting (factor f per cycle) into normal equations A theta = b,
-A = f A + X^T X, b = f b + X^T y.  The six free coefficients solve
-
-    A_66 theta_6 = b_6 - A_6p theta_p(theta_6)                                                     (E2)
-
-with theta_p = (r, d tau_c, d tau_s) the products (M3), by fixed-point iteration from theta_p = 0 (they
-are ~1e-4 of the rest: SOLVE_ITERATIONS = 3 steps leave ~1e-12 relative); n = theta_5 - c(est).
-
-Identifiability.  In the slow variables (:mod:`.model`; eq. 5 corrected) d enters E' as -2 E d beside
--(tau_c cos 2th + tau_s sin 2th) sqrt(E^2-Q^2), and Q' as -2 Q d beside (-omega_c sin 2th + omega_s cos 2th)
-sqrt(E^2-Q^2); n enters dphi' beside (omega_c cos 2th + omega_s sin 2th) E / (2 sqrt).  At one held
-(theta, Q) the four rows give four combinations of six unknowns: the damping along the pattern and the
-frequency of the pattern, not their parts.  What separates them is Q: -2 Q d grows with Q where the split's
-quadrature drive does not, and theta' = (...)E/(2 sqrt) + (omega_c cos 2th + omega_s sin 2th) Q/(2 sqrt)
-gives the frequency along the pattern from its Q-slope, which leaves n in dphi'.  So while it estimates,
-the controller moves the quadrature command, Q_cmd + excitation_Q sin(2 pi t / excitation_period_s): a slow
-sine the quadrature loop follows (its closed-loop time constants are 1.1 s and 2.3 s at Table 1, the period
-20 s), with the pattern angle held.  (Moving the pattern instead would separate them too, but the split's
-quadrature drive turns with it at 2 theta' and the Table-1 quadrature loop cannot follow: a 45 deg turn
-in 20 s leaves Q off by ~0.3, more than E.)  Then the six have full rank at any held theta and any Q_cmd,
-0 included; the four imperfections no longer absorb the mean damping and frequency (the first-order
-estimator's tau_c is 8145 % off at Q-factor 2e4 against the model's 1e5, issue 13), and the second-order
-terms (the frequency pull, the apparent rate r, the forcer's (W - iD)/(4 omega)) no longer bias tau_s by
-0.5 % and tau_c by 0.13 % (the carrier model).  It assumes a gyro at rest during estimation.
+Improved mode (:func:`joint_step`, :func:`joint_solve`): joint least squares on the second-order model for
+est = (omega_c, omega_s, tau_c, tau_s, d, n), the mean damping's offset and the NCO's offset included: each
+interval between two pickoffs gives the four real equations (E1), whose pickoffs are the demodulated means
+over the cycle before (so each interval weighs the two commands half each), accumulated with exponential
+forgetting into normal equations and solved as (E2) by fixed-point iteration over the three product
+coefficients (docs/equations.md, section 6.3).  The six are identifiable at a held pattern angle only
+while the quadrature command is excited (docs/equations.md, section 6.4).  It assumes a gyro at rest
+during estimation.
 
 Every function here works on one gyro (z, w pairs of complex, normal equations (9, 9)) in the subset
 of Python and numpy that numba compiles: the node runs them as plain Python, the campaign kernel
@@ -162,7 +114,7 @@ def _dot(a, b) -> float:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
 
 
-SOLVE_ITERATIONS = 3   # fixed-point steps of (E2)
+SOLVE_ITERATIONS = 3   # fixed-point steps of (E2): the products are ~1e-4 of the rest, 3 steps leave ~1e-12 relative
 MAX_CONDITION = 1e12   # of A_66: beyond it the estimate is not defined by the data (NaN)
 
 
