@@ -115,3 +115,23 @@ DOC = "docs/equations" + ".md"  # spelled apart: these made-up citations are not
 ])
 def test_the_check_finds_a_missing_citation(text, absent):
     assert missing(citations(text), EQUATIONS.read_text()) == absent
+
+
+def test_the_bus_figures_of_section_5_are_the_dbc_s():
+    """Section 5.3's frame times and frame sizes: what ``hrg_wire.busload`` computes for the DBC's frames."""
+    import cantools
+
+    from hrg_wire import busload
+
+    doc = " ".join(EQUATIONS.read_text().split())
+    m = re.search(r"a (\d+)-byte frame takes ([\d.]+) µs and a (\d+)-byte one ([\d.]+) µs", doc)
+    sizes = re.search(r"with the (\d+)-byte pickoff and (\d+)-byte forcer", doc)
+    assert m and sizes
+    for n, us in ((m.group(1), m.group(2)), (m.group(3), m.group(4))):
+        assert busload.frame_time_s(int(n), 1e6, 5e6) * 1e6 == pytest.approx(float(us), abs=0.05)
+    db = cantools.database.load_file(str(ROOT / "dbc" / "hrg.dbc"))
+    got = db.get_message_by_name("HRG_PICKOFF").length, db.get_message_by_name("HRG_FORCER").length
+    assert got == (int(sizes.group(1)), int(sizes.group(2)))
+    total = sum(busload.frame_time_s(n, 1e6, 5e6) for n in got)
+    assert re.search(rf"{round(total * 1e6)} µs a cycle, {round(total * 2e3 * 100)} % of a 2 kHz cycle and "
+                     rf"{round(total * 4e3 * 100)} % of a 4 kHz one", doc)
