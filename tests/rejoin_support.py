@@ -11,20 +11,25 @@ import can
 from hrg_wire.contract import Contract
 
 
+def wait_for_answer(bus: can.BusABC, counter_echo: int, timeout_s: float = 120.0) -> None:
+    """Listen on ``bus`` until a forcer frame answers pickoff ``counter_echo`` or a later one (AssertionError
+    after ``timeout_s``)."""
+    forcer = Contract.load().forcer
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        msg = bus.recv(1.0)
+        if (msg is not None and msg.arbitration_id == forcer.frame_id and len(msg.data) == forcer.message.length
+                and forcer.message.decode(msg.data)["CounterEcho"] >= counter_echo):
+            return
+    raise AssertionError(f"no answer to pickoff {counter_echo} within {timeout_s} s")
+
+
 def stop_after_answer(rig, firmware: subprocess.Popen, counter_echo: int, timeout_s: float = 120.0) -> None:
     """Listen on the rig's bus until a forcer frame answers pickoff ``counter_echo``, then SIGTERM
     ``firmware`` (so that it is stopped in the middle of the run, however slow the host is)."""
-    forcer = Contract.load().forcer
     bus = can.Bus(**rig.bus_config)
     try:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            msg = bus.recv(1.0)
-            if (msg is not None and msg.arbitration_id == forcer.frame_id
-                    and forcer.message.decode(msg.data)["CounterEcho"] >= counter_echo):
-                break
-        else:
-            raise AssertionError(f"no answer to pickoff {counter_echo} within {timeout_s} s")
+        wait_for_answer(bus, counter_echo, timeout_s)
     finally:
         bus.shutdown()
     firmware.terminate()

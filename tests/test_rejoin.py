@@ -6,34 +6,18 @@ firmware team runs them by hand."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
-import time
 import uuid
 
 import can
 import pytest
 
-from hrg_wire.contract import Contract
+from rejoin_support import wait_for_answer
 
 EMULATOR = [sys.executable, "-m", "hrg_emulator.cli"]
 CONTROLLER = [sys.executable, "-m", "hrg_controller.cli"]
-
-
-FORCER = Contract.load().forcer
-
-
-def wait_for_answer(bus: can.BusABC, cycle: int, timeout_s: float) -> bool:
-    """Whether a forcer frame answering ``cycle`` or later went by on ``bus`` within ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        msg = bus.recv(timeout=0.1)
-        if (msg is not None and msg.arbitration_id == FORCER.frame_id and len(msg.data) == FORCER.message.length
-                and FORCER.decode(msg)["CounterEcho"] >= cycle):
-            return True
-    return False
 
 
 @pytest.mark.parametrize("mode,duration_s", [("lockstep", 40.0), ("realtime", 6.0)])
@@ -48,9 +32,9 @@ def test_a_killed_and_restarted_firmware_rejoins_and_the_run_ends_0(tmp_path, mo
     second = None
     try:
         # kill the firmware once it has answered 2000 cycles (1 s simulated), whatever the host's load
-        answered = wait_for_answer(listener, 2000, 120.0)
+        wait_for_answer(listener, 2000, 120.0)
         listener.shutdown()
-        assert answered and emu.poll() is None, "the firmware never ran, or the run ended before the kill"
+        assert emu.poll() is None, "the run ended before the firmware was killed: lengthen it"
         first.send_signal(signal.SIGKILL)
         first.wait(timeout=10)
         second = subprocess.Popen([*CONTROLLER, *bus, *sets, "--quiet", "--results", str(tmp_path / "ctl.json")],
