@@ -239,7 +239,7 @@ def test_forced_inputs_matter(forced_case, variant):
 
 
 # ---------------------------------------------------------------------------------------------------------
-# 3. slow-variable equations of the plant.py docstring against finite differences of Propagator steps
+# 3. slow-variable equations of docs/equations.md, section 4.1, against finite differences of Propagator steps
 
 def _slow(z: np.ndarray) -> tuple[float, float, float, float]:
     v = conventions.slow_variables(*plant.demodulated(z))
@@ -247,7 +247,7 @@ def _slow(z: np.ndarray) -> tuple[float, float, float, float]:
 
 
 def _docstring_rates(p: PlantParams, E, Q, th, dp, f_as, f_qc, f_qs, nu, rate):
-    """Terms of E', Q', theta', dphi' as written in the plant.py module docstring (lists, summed by caller)."""
+    """Terms of E', Q', theta', dphi' as written in docs/equations.md, section 4.1 (lists, summed by caller)."""
     sq = math.sqrt(E * E - Q * Q)
     a = 0.5 * (math.sqrt(E + Q) + math.sqrt(E - Q))
     q = 0.5 * (math.sqrt(E + Q) - math.sqrt(E - Q))
@@ -308,7 +308,7 @@ def test_slow_variable_equations(E, Q, theta, dphi):
         (conventions.track_angle(dpp, dp0) - conventions.track_angle(dpm, dp0)) / (2 * h),
     ]
     # the second-order part of (A2)-(A3) (N z and the forcer's correction), carried into the slow variables by
-    # the chain rule, numerically: the docstring's equations are the first-order ones
+    # the chain rule, numerically: the equations of docs/equations.md, section 4.1, are the first-order ones
     dz2 = plant.generator(p, rate) @ z0 - _first_order_generator(p, rate) @ z0 + (0.5j / p.omega) * (
         -nu / (2 * p.omega) * w + plant.forcing(p, rate) @ w)
     eps = 1e-6
@@ -319,7 +319,7 @@ def test_slow_variable_equations(E, Q, theta, dphi):
         scale = sum(abs(t) for t in terms)
         want = sum(terms) + extra
         assert abs(got - want) < SLOW_REL_TOL * scale, \
-            f"{name}: finite difference {got:.9g}, docstring {want:.9g}, rel {abs(got - want) / scale:.2e}"
+            f"{name}: finite difference {got:.9g}, docs {want:.9g}, rel {abs(got - want) / scale:.2e}"
 
 
 def _first_order_generator(p: PlantParams, rate: float) -> np.ndarray:
@@ -338,7 +338,7 @@ def _inverse_step(prop: Propagator, z1: np.ndarray, w: np.ndarray, nu: float, ra
 
 
 def test_slow_variable_terms_are_resolved():
-    """Each docstring term is, in at least one test state, large enough that flipping its sign would fail."""
+    """Each term of docs/equations.md, section 4.1, is, in at least one test state, large enough that flipping its sign would fail."""
     per_state = [_docstring_rates(TABLE1, *st, *SLOW_FORCES, SLOW_NU, SLOW_RATE) for st in SLOW_STATES]
     for g, name in enumerate(("E'", "Q'", "theta'", "dphi'")):
         n_terms = len(per_state[0][g])
