@@ -11,6 +11,7 @@ from .carrier import CarrierGyroEmulator, CarrierState
 from .config import SCHEMA, electronics_params, plant_params, rate_profile, resolve_emulator, samples_per_cycle
 from .gyro import GyroEmulator, GyroState
 from .node import EmulatorNode, stderr_progress
+from .runner import finish_controller_check, start_controller_check
 
 PROG = "hrg-emulator"
 DESCRIPTION = ("HRG resonator and electronics emulator on a CAN bus: sends demodulated pickoff frames, applies "
@@ -32,13 +33,28 @@ def build_gyro(cfg: dict) -> tuple[GyroEmulator | CarrierGyroEmulator, GyroState
     return gyro, state
 
 
-def make_node(bus, contract, cfg, logger, quiet):
+def make_node(bus, contract, cfg, logger, quiet, commands=None):
     gyro, state = build_gyro(cfg)
-    return EmulatorNode(bus, contract, gyro, state, cfg, logger, None if quiet else stderr_progress)
+    return EmulatorNode(bus, contract, gyro, state, cfg, logger, None if quiet else stderr_progress, commands)
+
+
+def controller_keys(flat: dict) -> dict:
+    """The scenario's controller keys as the controller resolves them (``hrg-controller --check-each``, a
+    subprocess: the emulator imports nothing of hrg_controller): the commands a run is judged by."""
+    return finish_controller_check(start_controller_check({"": flat}))[""]
 
 
 def main(argv: list[str] | None = None) -> int:
-    return node_main(PROG, DESCRIPTION, SCHEMA, resolve_emulator, make_node, argv)
+    raw: dict = {}  # the scenario as given: its controller keys are the commands the lock verdict judges by
+
+    def resolve(flat: dict) -> dict:
+        raw.clear()
+        raw.update(flat)
+        return resolve_emulator(flat)
+
+    def make(bus, contract, cfg, logger, quiet):
+        return make_node(bus, contract, cfg, logger, quiet, lambda: controller_keys(raw))
+    return node_main(PROG, DESCRIPTION, SCHEMA, resolve, make, argv)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,9 @@ after it.  A controller silent for ``run.silence_timeout_s`` puts the electronic
 The node wires its pieces, one job each: :class:`.cycles.CycleLoop` (the cycles under the schedule's
 clock), :class:`.status.StatusReport` (HRG_STATUS: Mode, FaultFlags, counters), :class:`.plant_trace.PlantTrace`
 (the ``--trace`` of the plant truth) and :class:`.stopwatch.Stopwatch` (answer latency per cycle).
+Given ``commands`` (``hrg-emulator``: the scenario's controller keys as ``hrg-controller --check-each``
+resolves them) the results carry the run's verdict as ``hrg-run loop``'s ``summary.json`` does
+(:func:`.verdict.judge`: ``lock``, ``converged``, ``settled_s``), whoever the firmware was.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import numpy as np
 
 from hrg_wire import conventions
 from hrg_wire.contract import FAULT_PEER_SILENT, MODE_DONE, MODE_SAFE, Contract, ContractError
+from hrg_node.scenario import ScenarioError
 from hrg_wire.port import Port, cycle_loop
 
 from .cycles import CycleLoop
@@ -41,13 +45,18 @@ from .plant_trace import PlantTrace
 from .schedule import Inbox, PeerSilent
 from .status import StatusReport
 from .stopwatch import Stopwatch, receive_clock
+from .verdict import judge
 
 
 class EmulatorNode:
     def __init__(self, bus: can.BusABC, contract: Contract, gyro: GyroEmulator, state: GyroState,
                  cfg: dict[str, Any], logger: can.Listener | None = None,
-                 progress: Callable[[str], None] | None = None):
+                 progress: Callable[[str], None] | None = None,
+                 commands: Callable[[], dict[str, Any]] | None = None):
         self.contract = contract
+        self.cfg = cfg
+        self.commands = commands  # the controller keys to judge the run by (lock verdict in the results)
+        self._verdict: dict[str, Any] | None = None
         self.gyro = gyro
         cycles = int(round(cfg["run.duration_s"] * cfg["run.cycle_hz"]))
         self.mode = cfg["run.mode"]
@@ -96,7 +105,7 @@ class EmulatorNode:
         v = conventions.slow_variables(cx, sx, cy, sy)
         tr = self.traces()
         theta = float(tr["theta"][-1]) if len(tr["theta"]) else conventions.pattern_angle(v)
-        return {
+        out = {
             "node": "emulator",
             "mode": self.mode,
             "cycles": state.cycle,
@@ -116,6 +125,20 @@ class EmulatorNode:
                       "dphi_deg": math.degrees(conventions.phase_error(v))},
             "error": self.error,
         }
+        if self.commands is not None:
+            out.update(self.verdict(out))
+        return out
+
+    def verdict(self, results: dict[str, Any]) -> dict[str, Any]:
+        """The lock verdict of :func:`hrg_emulator.verdict.judge` on this run, against :attr:`commands`
+        (computed once, at the first call after the run)."""
+        if self._verdict is None:
+            try:
+                ctl_cfg = self.commands()
+            except ScenarioError as exc:
+                return {"lock": {"locked": False, "reason": f"no commands to judge by: {exc}"}}
+            self._verdict = judge(self.cfg, ctl_cfg, results, self.traces())
+        return self._verdict
 
 
 def stderr_progress(text: str) -> None:

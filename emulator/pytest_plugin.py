@@ -3,18 +3,13 @@ emulated gyro electronics, in your own test suite.
 
 Installed with hrg-hil, it gives every pytest run the fixture :func:`hrg_rig`, a factory: each call starts
 ``hrg-emulator`` as its own process with a scenario, on a bus of its own (by default the embedded
-``localbus`` on a channel of its own, so tests run in parallel without hearing each other), logging every frame to ``bus.blf``, and returns a :class:`Rig` that hands your test the bus options
-to start the firmware with and, when the run is over, the emulator's results::
-
-    def test_my_firmware_locks(hrg_rig):
-        rig = hrg_rig({"run.duration_s": 30, "plant.split_hz": 0.5})
-        fw = subprocess.Popen(["./my_firmware", *rig.cli_args()])      # or can.Bus(**rig.bus_config)
-        res = rig.wait(timeout=600)
-        fw.wait(timeout=30)
-        assert res.error is None
-        assert res.locked(E_cmd=0.1, Q_cmd=0.01, theta_cmd_deg=0.0, window_s=5.0), res.lock_reason
-        assert res.frames["e2e"]["HRG_FORCER"]["error"] == 0
-        assert res.final["E"] == pytest.approx(0.1, rel=5e-3)
+``localbus`` on a channel of its own, so tests run in parallel without hearing each other), logging every
+frame to ``bus.blf``, and returns a :class:`Rig`.  ``rig.start_firmware(cmd)`` starts your firmware with the
+bus options appended, supervised as ``hrg-run`` supervises it (:mod:`hrg_emulator.firmware`: its output in
+the rig's ``firmware.log`` and in the test's report, a firmware that exits ends the run at once and is
+``res.error``, stopped at the end); or start it yourself with ``rig.cli_args()`` / ``can.Bus(**rig.bus_config)``.
+When the run is over, :meth:`Rig.wait` gives the emulator's results (README, "Testing your firmware in your own
+pytest suite", has the example, run as written by ``tests/test_pytest_plugin.py``).
 
 Beyond ``cantools.tester.Tester``: a plant behind the bus (the physics answers the firmware's commands),
 every frame time-stamped in the log (``res.log``, any python-can format by its suffix), the plant's truth
@@ -31,6 +26,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,8 +35,10 @@ import numpy as np
 import pytest
 
 from hrg_node import scenario
+from hrg_node.preflight import OutputError
 from hrg_node.bus import EMBEDDED_INTERFACE, SAFE_HOP_LIMIT, UDP_MULTICAST, free_udp_port, run_channel
 
+from .firmware import Firmware, follow, split_command
 from .verdict import lock_report
 
 
@@ -62,12 +60,15 @@ class Results:
     log: Path
     exit_code: int
     stderr: str
+    firmware: dict[str, Any] | None = None
     _lock: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @property
     def error(self) -> str | None:
-        """The emulator's error (a silent firmware, the safe state), or None."""
-        return self.raw.get("error")
+        """What went wrong, or None: the firmware's failure (:meth:`Rig.start_firmware`: it exited during the
+        run, its last lines in the test's report), else the emulator's error (a silent firmware, the safe
+        state)."""
+        return (self.firmware or {}).get("failure") or self.raw.get("error")
 
     @property
     def final(self) -> dict[str, float]:
@@ -115,8 +116,26 @@ class Rig:
         check = subprocess.run([*cmd, "--check"], capture_output=True, text=True)
         if check.returncode != 0:
             raise pytest.UsageError(check.stderr.strip() or f"hrg-emulator --check exited {check.returncode}")
-        self._proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        with open(folder / "emulator.log", "wb") as err:
+            self._proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
+        self.firmware: Firmware | None = None
         self._results: Results | None = None
+
+    def start_firmware(self, cmd: str | list[str]) -> Firmware:
+        """Start the firmware (a command line, or its words) with the rig's bus options appended
+        (:meth:`cli_args`), supervised (:mod:`hrg_emulator.firmware`): its output in ``firmware.log`` in the
+        rig's folder and in the test's report; if it exits during the run the run ends at once and
+        ``res.error`` says so; still running after the run it is stopped (SIGTERM after 5 s).  A program
+        that is not there or not executable fails the test at once."""
+        if self.firmware is not None:
+            raise RuntimeError("this rig has a firmware already")
+        try:
+            words = split_command(cmd, "firmware")
+        except OutputError as exc:  # one line in the report, not a traceback
+            raise pytest.fail.Exception(str(exc), pytrace=False) from None
+        self.firmware = Firmware(words, self.cli_args(), self.folder / "firmware.log")
+        self.firmware.start()
+        return self.firmware
 
     def cli_args(self) -> list[str]:
         """The bus as python-can's command-line options (``-i``, ``-c``, ``--bus-kwargs``), for any program
@@ -132,13 +151,17 @@ class Rig:
         return out
 
     def wait(self, timeout: float = 600.0) -> Results:
-        """Wait for the emulator to end its run; its results."""
+        """Wait for the emulator to end its run (and stop the firmware :meth:`start_firmware` started); its
+        results."""
         if self._results is None:
             try:
-                _, err = self._proc.communicate(timeout=timeout)
+                follow(self._proc, self.firmware, threading.Event(), timeout)
             except subprocess.TimeoutExpired:
                 self.stop()
                 raise
+            if self.firmware is not None:
+                self.firmware.stop()
+            err = (self.folder / "emulator.log").read_text(errors="replace")
             results = self.folder / "emulator.json"
             if not results.exists():
                 raise RuntimeError(f"hrg-emulator exited with {self._proc.returncode} and wrote no results: "
@@ -146,11 +169,12 @@ class Rig:
             raw = json.loads(results.read_text())
             trace_file = self.folder / "emulator_trace.npz"
             trace = dict(np.load(trace_file)) if trace_file.exists() else {}
-            self._results = Results(raw, trace, self.folder / "bus.blf", self._proc.returncode, err)
+            self._results = Results(raw, trace, self.folder / "bus.blf", self._proc.returncode, err,
+                                    self.firmware.status() if self.firmware is not None else None)
         return self._results
 
     def stop(self) -> None:
-        """End the emulator now (its results are written, marked interrupted)."""
+        """End the emulator now (its results are written, marked interrupted), and the firmware."""
         if self._proc.poll() is None:
             self._proc.terminate()
             try:
@@ -158,6 +182,8 @@ class Rig:
             except subprocess.TimeoutExpired:
                 self._proc.kill()
                 self._proc.wait()
+        if self.firmware is not None:
+            self.firmware.terminate()
 
 
 def _session_bus(config) -> dict[str, Any] | None:
@@ -182,7 +208,7 @@ def hrg_rig(request, tmp_path):
     """Factory fixture: ``hrg_rig(scenario_keys: dict = {}, bus: dict | None = None, dbc=None) -> Rig``.
 
     Each rig is an hrg-emulator process on a bus of its own, in a folder of its own under ``tmp_path``;
-    rigs still running at the end of the test are stopped."""
+    rigs (and their firmware) still running at the end of the test are stopped."""
     rigs: list[Rig] = []
 
     def make(sets: dict[str, Any] | None = None, bus: dict[str, Any] | None = None, dbc: str | None = None) -> Rig:
@@ -197,6 +223,26 @@ def hrg_rig(request, tmp_path):
         rigs.append(rig)
         return rig
 
+    request.node.stash[RIGS] = rigs
     yield make
     for rig in rigs:
         rig.stop()
+
+
+RIGS = pytest.StashKey[list]()
+REPORT_LINES = 200
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """The output of every firmware a rig started (its ``firmware.log``, last lines) as a section of the
+    test's report: shown with a failure (and with ``pytest -rA``)."""
+    outcome = yield
+    if call.when != "call":
+        return
+    report = outcome.get_result()
+    for i, rig in enumerate(item.stash.get(RIGS, [])):
+        if rig.firmware is not None:
+            lines = rig.firmware.tail(REPORT_LINES)
+            report.sections.append((f"hrg_rig firmware rig{i} ({rig.firmware.log}, {rig.firmware.describe_exit()})",
+                                    "\n".join(lines) or "(no output)"))

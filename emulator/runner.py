@@ -4,8 +4,9 @@ One closed-loop run (:func:`run_pair`): the validation pass before any process s
 (:func:`validate_runs`), the output folder held for the run (:func:`exclusive`), the bus options handed to
 each node (:func:`child_bus_args`), the processes supervised (:func:`supervise`: a failed node's peer is
 stopped, an interrupt stops all), the results collected into ``OUT/summary.json`` (:mod:`.verdict`) and
-``OUT/loops.png``.  Also the start of a firmware given as a command beside the emulator
-(:func:`run_with_firmware`, for ``conformance``, ``latency`` and ``replay``).
+``OUT/loops.png``; with ``hrg-run loop --firmware CMD`` a user's firmware in the controller's place.  Also
+the emulator run beside a firmware given as a command (:func:`run_with_firmware`, for ``conformance`` and
+``latency``).  Every firmware is started, watched and stopped by :mod:`.firmware`.
 
 The runner reads the controller's results only as files; it imports nothing of ``hrg_controller``.
 """
@@ -17,7 +18,6 @@ import fcntl
 import json
 import math
 import os
-import shlex
 import signal
 import subprocess
 import sys
@@ -35,6 +35,7 @@ from hrg_wire import headroom
 from hrg_wire.contract import Contract, ContractError
 
 from .config import resolve_emulator
+from .firmware import LOG_NAME as FIRMWARE_LOG, START_S, Firmware, FirmwareFailed, explain, watch
 from .verdict import summarise
 
 PROG = "hrg-run"
@@ -87,14 +88,18 @@ def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
 
 
 def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: str | None = None,
-             log: str | None = None, quiet: bool = False, plot: bool = True) -> tuple[int, dict[str, Any] | None]:
-    """One closed-loop run: both nodes as processes on a bus of their own; results in ``out``.
+             log: str | None = None, quiet: bool = False, plot: bool = True,
+             firmware: list[str] | None = None) -> tuple[int, dict[str, Any] | None]:
+    """One closed-loop run: both nodes as processes on a bus of their own; results in ``out``.  With
+    ``firmware`` (a command, :func:`hrg_emulator.firmware.firmware_command`) that firmware takes the
+    controller's place, supervised (:mod:`.firmware`), and is judged against the scenario's controller keys.
 
     Returns (exit code, summary); the summary is None when a node refused its input (exit code 2)."""
     checked = validate_runs({"": flat}, bus_ns, dbc, out=out, log=log)
     emu_cfg, bus_args, bus_cfg = checked.emulator[""], checked.bus_args, checked.bus_cfg
     with exclusive(out):
-        return _run_pair(flat, emu_cfg, out, bus_args, bus_cfg, dbc, log, quiet, plot)
+        return _run_pair(flat, emu_cfg, out, bus_args, bus_cfg, dbc, log, quiet, plot,
+                         firmware and (firmware, checked.controller[""]))
 
 
 def exclusive(out: Path):
@@ -123,7 +128,7 @@ def exclusive(out: Path):
     return held()
 
 
-def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot):
+def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot, firmware=None):
     scen_path = out / "scenario.toml"
     scen_path.write_text(scenario.to_toml(flat))
 
@@ -148,14 +153,27 @@ def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot
               f"{' port ' + str(bus_cfg['port']) if 'port' in bus_cfg else ''} -> {out}/", file=sys.stderr,
               flush=True)
     t0 = time.perf_counter()
-    codes = supervise({"controller": ctl_cmd, "emulator": emu_cmd})
+    fw = None
+    if firmware:
+        fw = Firmware(firmware[0], bus_args, out / FIRMWARE_LOG)
+        try:
+            codes = {"emulator": watch(emu_cmd, fw, 0.0, STOP), "firmware": fw.poll()}
+        except FirmwareFailed as exc:
+            print(explain(PROG, exc), file=sys.stderr)
+            return EXIT_FAULT, None
+    else:
+        codes = supervise({"controller": ctl_cmd, "emulator": emu_cmd})
     wall = time.perf_counter() - t0
 
-    if not STOP.is_set() and any(code == EXIT_USAGE for code in codes.values()):
+    if not STOP.is_set() and any(c == EXIT_USAGE for n, c in codes.items() if n != "firmware"):
         return EXIT_USAGE, None  # the node printed its one-line error
     results = {name: _read_json(out / f"{name}.json") for name in ("emulator", "controller")}
+    if fw is not None:  # the firmware's commands: the scenario's controller keys, as the controller resolves them
+        results["controller"] = {"config": firmware[1]}
     summary = summarise(emu_cfg, results, bus_cfg, wall, out)
     summary["exit_codes"] = codes
+    if fw is not None:
+        summary["firmware_status"] = fw.status()
     if STOP.is_set():
         summary["interrupted"] = getattr(STOP, "reason", "interrupted")
     write_json(out / "summary.json", summary)
@@ -166,7 +184,10 @@ def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot
         print(f"{PROG}: interrupted ({summary['interrupted']}): nodes stopped, partial results in {out}/",
               file=sys.stderr)
         return EXIT_INTERRUPTED, summary
-    failed = {n: c for n, c in codes.items() if c != EXIT_OK}
+    if fw is not None and fw.failure():
+        print(explain(PROG, fw.failed()), file=sys.stderr)
+        return EXIT_FAULT, summary
+    failed = {n: c for n, c in codes.items() if c != EXIT_OK and not (n == "firmware" and fw.stopped_by_rig)}
     if failed:
         print(f"{PROG}: error: " + ", ".join(f"{n} exited with {c}" for n, c in failed.items()), file=sys.stderr)
         return EXIT_FAULT, summary
@@ -301,23 +322,6 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 
 # -- a firmware given as a command, beside the emulator (conformance, latency, replay) ---------------------
-def add_firmware_argument(p: argparse.ArgumentParser, without: str) -> None:
-    """``--firmware CMD``: the command that starts the firmware, the bus options appended; ``without`` says
-    what happens without it."""
-    p.add_argument("--firmware", metavar="CMD", help="command that starts the firmware; the bus options "
-                   f"(python-can's -i/-c/--bus-kwargs) are appended. {without}")
-
-
-def firmware_command(args: argparse.Namespace) -> list[str] | None:
-    """``--firmware`` split into words (None without it); an empty command is one error line (exit 2)."""
-    if args.firmware is None:
-        return None
-    words = shlex.split(args.firmware)
-    if not words:
-        raise OutputError("--firmware: empty command")
-    return words
-
-
 def emulator_command(folder: Path, sets: dict[str, Any], bus_args: list[str], dbc: str | None,
                      log: bool = True, trace: bool = False) -> list[str]:
     """``hrg-emulator`` on scenario ``sets`` (written to ``folder/scenario.toml``), results in
@@ -337,33 +341,28 @@ def emulator_command(folder: Path, sets: dict[str, Any], bus_args: list[str], db
 def run_with_firmware(folder: Path, emu_cmd: list[str], bus_args: list[str], firmware: list[str] | None,
                       firmware_first: bool) -> dict[str, Any]:
     """Run the emulator (``emu_cmd``, checked first: its one error line is :class:`OutputError`) with the
-    firmware (``firmware`` + ``bus_args``; None: one already on the bus) started a second before it
-    (``firmware_first``) or after it; the emulator's results (an ``error`` if it wrote none)."""
+    firmware (``firmware`` + ``bus_args``, supervised: :mod:`.firmware`, output in ``folder/firmware.log``;
+    None: one already on the bus) started :data:`~.firmware.START_S` before it (``firmware_first``) or
+    after it.  The emulator's results (an ``error`` if it wrote none, its stderr in ``folder/emulator.log``)
+    with ``firmware_status`` (:meth:`~.firmware.Firmware.status`).  A firmware that fails the run raises
+    :class:`~.firmware.FirmwareFailed`; an interrupt, KeyboardInterrupt once both are stopped."""
     check = subprocess.run([*emu_cmd, "--check"], capture_output=True, text=True)
     if check.returncode != 0:
         raise OutputError(check.stderr.strip().splitlines()[-1].split(": error: ", 1)[-1])
-    procs = []
+    fw = Firmware(firmware, bus_args, folder / FIRMWARE_LOG) if firmware else None
+    (folder / "emulator.json").unlink(missing_ok=True)
+    with open(folder / "emulator.log", "wb") as emu_log:
+        watch(emu_cmd, fw, START_S if firmware_first else -START_S, STOP, emulator_stderr=emu_log)
+    if STOP.is_set():
+        raise KeyboardInterrupt(getattr(STOP, "reason", "SIGINT"))
+    if fw is not None and fw.failure():
+        raise fw.failed()
     try:
-        if firmware and firmware_first:
-            procs.append(subprocess.Popen([*firmware, *bus_args], stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.DEVNULL))
-            time.sleep(1.0)
-        emu = subprocess.Popen(emu_cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        if firmware and not firmware_first:
-            time.sleep(1.0)
-            procs.append(subprocess.Popen([*firmware, *bus_args], stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.DEVNULL))
-        emu.communicate()
-        for p in procs:
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-    try:
-        return json.loads((folder / "emulator.json").read_text())
+        results = json.loads((folder / "emulator.json").read_text())
     except (OSError, ValueError):
-        return {"error": "the emulator wrote no results", "frames": {}, "cycles": 0}
+        lines = [ln for ln in (folder / "emulator.log").read_text(errors="replace").splitlines() if ln.strip()]
+        results = {"error": "the emulator wrote no results" + (f": {lines[-1]}" if lines else ""), "frames": {},
+                   "cycles": 0}
+    if fw is not None:
+        results["firmware_status"] = fw.status()
+    return results

@@ -89,34 +89,43 @@ def summarise(emu_cfg: dict[str, Any], results: dict[str, Any], bus_cfg: dict[st
         "errors": {n: r.get("error") for n, r in (("emulator", emu), ("controller", ctl)) if r.get("error")},
         "trace_available": (out / "emulator_trace.npz").exists(),
     }
-    if summary["trace_available"] and "controller.E_cmd" in ctl_cfg:
-        tr = dict(np.load(out / "emulator_trace.npz"))
-        # the theta-hold's command counts while the hold is on: until the cycle the controller releases it
-        # (hrg_node.scenario.schedule_cycle), in simulated time
-        hz = emu_cfg["run.cycle_hz"]
-        release = schedule_cycle(_as_float(ctl_cfg.get("controller.startup_s", 0.0)),
-                                 _as_float(ctl_cfg.get("controller.theta_hold_until_s", math.inf)), hz) / hz
-        held = bool(ctl_cfg.get("controller.theta_hold")) and release > 0.0
-        # the improved estimator's excitation moves Q (and with it E, theta) off their commands on purpose
-        excited = None
-        if ctl_cfg.get("controller.estimator") == "improved":
-            a, b = (_as_float(x) for x in ctl_cfg.get("controller.improved_window_s", (0.0, 0.0)))
-            excited = [schedule_cycle(_as_float(ctl_cfg.get("controller.startup_s", 0.0)), x, hz) / hz for x in (a, b)]
-        cmd = {"E_cmd": ctl_cfg["controller.E_cmd"], "Q_cmd": ctl_cfg["controller.Q_cmd"],
-               "theta_cmd_deg": ctl_cfg["controller.theta_cmd_deg"] if held else None,
-               "theta_hold_until_s": release if held else None, "excited_s": excited}
-        summary["commands"] = cmd
-        hold_until = release if held else math.inf
-        settle = settling(tr, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"], hold_until,
-                          tuple(excited or (0.0, 0.0)))
-        summary["settled_s"] = settle
-        summary["converged"] = settle is not None
-        summary["tolerances"] = {"E_rel": E_REL_TOL, "Q_abs": Q_ABS_TOL, "Li_abs": LI_ABS_TOL,
-                                 "theta_deg": THETA_TOL_DEG}
-        summary["lock"] = lock_report(tr, {**cmd, "theta_hold_until_s": hold_until}, emu, emu_cfg)
-    else:
-        summary["lock"] = {"locked": False, "reason": "no trace (a node failed before the end of the run)"}
+    trace = dict(np.load(out / "emulator_trace.npz")) if summary["trace_available"] else None
+    summary.update(judge(emu_cfg, ctl_cfg, emu, trace))
     return summary
+
+
+def judge(emu_cfg: dict[str, Any], ctl_cfg: dict[str, Any], emu: dict[str, Any],
+          trace: dict[str, np.ndarray] | None) -> dict[str, Any]:
+    """The verdict on a run: ``commands``, ``settled_s``, ``converged``, ``tolerances`` and ``lock``, from the
+    plant's ``trace`` (None: no trace) judged against the controller's resolved keys ``ctl_cfg`` (its
+    results' ``config``, or the scenario's controller keys as ``hrg-controller --check-each`` resolves them)."""
+    if trace is None or "controller.E_cmd" not in ctl_cfg:
+        return {"lock": {"locked": False, "reason": "no trace (a node failed before the end of the run)"}}
+    # the theta-hold's command counts while the hold is on: until the cycle the controller releases it
+    # (hrg_node.scenario.schedule_cycle), in simulated time
+    hz = emu_cfg["run.cycle_hz"]
+    release = schedule_cycle(_as_float(ctl_cfg.get("controller.startup_s", 0.0)),
+                             _as_float(ctl_cfg.get("controller.theta_hold_until_s", math.inf)), hz) / hz
+    held = bool(ctl_cfg.get("controller.theta_hold")) and release > 0.0
+    # the improved estimator's excitation moves Q (and with it E, theta) off their commands on purpose
+    excited = None
+    if ctl_cfg.get("controller.estimator") == "improved":
+        a, b = (_as_float(x) for x in ctl_cfg.get("controller.improved_window_s", (0.0, 0.0)))
+        excited = [schedule_cycle(_as_float(ctl_cfg.get("controller.startup_s", 0.0)), x, hz) / hz for x in (a, b)]
+    cmd = {"E_cmd": ctl_cfg["controller.E_cmd"], "Q_cmd": ctl_cfg["controller.Q_cmd"],
+           "theta_cmd_deg": ctl_cfg["controller.theta_cmd_deg"] if held else None,
+           "theta_hold_until_s": release if held else None, "excited_s": excited}
+    hold_until = release if held else math.inf
+    settle = settling(trace, cmd["E_cmd"], cmd["Q_cmd"], cmd["theta_cmd_deg"], hold_until,
+                      tuple(excited or (0.0, 0.0)))
+    lock = lock_report(trace, {**cmd, "theta_hold_until_s": hold_until}, emu, emu_cfg)
+    want = int(round(emu_cfg["run.duration_s"] * hz))
+    if (emu.get("cycles") or 0) < want:  # a run cut short (a failed firmware, an interrupt) never held lock
+        short = f"the run ended after {emu.get('cycles') or 0} of its {want} cycles"
+        lock.update(locked=False, reason="; ".join(r for r in (short, lock["reason"]) if r))
+    return {"commands": cmd, "settled_s": settle, "converged": settle is not None,
+            "tolerances": {"E_rel": E_REL_TOL, "Q_abs": Q_ABS_TOL, "Li_abs": LI_ABS_TOL, "theta_deg": THETA_TOL_DEG},
+            "lock": lock}
 
 
 def _as_float(v: Any) -> float:

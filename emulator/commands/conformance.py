@@ -48,7 +48,8 @@ from hrg_wire import conventions
 from hrg_wire.contract import Contract
 
 from ..config import resolve_emulator
-from ..runner import add_firmware_argument, child_bus_args, emulator_command, firmware_command, run_with_firmware
+from ..firmware import FirmwareFailed, add_firmware_argument, firmware_command, report_failure
+from ..runner import child_bus_args, emulator_command, run_with_firmware
 
 PROG = "hrg-run conformance"
 EXIT_NONCONFORMING = 5
@@ -103,6 +104,14 @@ def _probe_faults(contract: Contract) -> list[dict[str, Any]]:
 
 
 def run_conformance(args: argparse.Namespace) -> int:
+    try:
+        return _conformance(args)
+    except FirmwareFailed as exc:  # the firmware exited: no clause can be judged
+        return report_failure(PROG, exc, Path(args.out) / "conformance.json",
+                              {"firmware": args.firmware, "clauses": {}})
+
+
+def _conformance(args: argparse.Namespace) -> int:
     contract = Contract.load(args.dbc)
     base = scenario.load(None, args.overrides)
     main_sets = {**base, "run.cycle_hz": CYCLE_HZ, "run.duration_s": RUN_S, "run.mode": "lockstep",
@@ -121,6 +130,7 @@ def run_conformance(args: argparse.Namespace) -> int:
     emu1 = run_with_firmware(out / "lockstep", emulator_command(out / "lockstep", main_sets, bus_args, args.dbc),
                              bus_args, firmware, firmware_first=True)
     results.update(check_lockstep(out / "lockstep", emu1, contract))
+    emu2: dict[str, Any] = {}
     if firmware and not args.skip_realtime:
         rt_sets = {**base, "run.cycle_hz": CYCLE_HZ, "run.duration_s": REALTIME_S, "run.mode": "realtime"}
         emu2 = run_with_firmware(out / "realtime", emulator_command(out / "realtime", rt_sets, bus_args, args.dbc),
@@ -141,7 +151,9 @@ def run_conformance(args: argparse.Namespace) -> int:
     for clause, r in results.items():
         r["section"] = SECTION[clause]
     failed = [c for c, r in results.items() if r["result"] == "FAIL"]
-    report = {"firmware": args.firmware, "bus": {k: v for k, v in cfg.items() if k != "can_filters"},
+    report = {"firmware": args.firmware, "firmware_status": {"lockstep": emu1.get("firmware_status"),
+                                                            "realtime": emu2.get("firmware_status")},
+              "bus": {k: v for k, v in cfg.items() if k != "can_filters"},
               "clauses": results, "passed": not failed}
     write_json(out / "conformance.json", report)
     if args.json:

@@ -1,8 +1,8 @@
 """``hrg-run latency``: the loop latency of a firmware in real time, and its latency budget.
 
 Latency (default).  For each rate (1, 2, 4 kHz) a real-time run of the emulator against the firmware -- the
-reference controller unless ``--firmware`` gives one (started as :func:`hrg_emulator.runner.run_with_firmware`
-starts it for ``conformance``) -- on the bus the options name (python-can's, as every subcommand's), and
+reference controller unless ``--firmware`` gives one (started, watched and stopped by :mod:`hrg_emulator.firmware`,
+as for ``conformance``) -- on the bus the options name (python-can's, as every subcommand's), and
 before it, on the same bus, the bare transport round trip (:mod:`hrg_emulator.bench.roundtrip`).  Per cycle the
 emulator measures the time from the pickoff frame's send to the matching forcer frame's arrival
 (:mod:`hrg_emulator.stopwatch`: kernel time stamps where the bus gives them, else one monotonic clock; the
@@ -36,8 +36,8 @@ from hrg_node.cli import EXIT_FAULT, EXIT_OK, EXIT_USAGE, write_json
 
 from .. import budget
 from ..bench import roundtrip
-from ..runner import (add_firmware_argument, emulator_command, exclusive, firmware_command, run_with_firmware,
-                      validate_runs)
+from ..firmware import FirmwareFailed, add_firmware_argument, firmware_command, report_failure
+from ..runner import emulator_command, exclusive, run_with_firmware, validate_runs
 from ..stopwatch import distribution_us
 
 PROG = "hrg-run latency"
@@ -115,9 +115,13 @@ def run_latency(args: argparse.Namespace) -> int:
     firmware = firmware_command(args)
     base = scenario.load(None, args.overrides)
     out = Path(args.out)
-    if args.budget:
-        return _budget(args, base, rates, schedules, delays, firmware, out)
-    return _latency(args, base, rates, firmware, out)
+    try:
+        if args.budget:
+            return _budget(args, base, rates, schedules, delays, firmware, out)
+        return _latency(args, base, rates, firmware, out)
+    except FirmwareFailed as exc:  # the firmware exited: no run can be measured
+        return report_failure(PROG, exc, out / ("budget.json" if args.budget else "latency.json"),
+                              {"firmware": args.firmware or "reference controller (hrg-controller)"})
 
 
 def _firmware(folder: Path, firmware: list[str] | None, dbc: str | None) -> list[str]:
@@ -204,7 +208,8 @@ def _us(v) -> str:
 def _run_row(folder: Path, emu: dict[str, Any], rtt: dict[str, Any]) -> dict[str, Any]:
     f = emu.get("frames") or {}
     answered = max((emu.get("cycles") or 0) - f.get("startup_unanswered", 0), 0)
-    return {"folder": str(folder), "error": emu.get("error"), "latency": emu.get("latency") or {},
+    return {"folder": str(folder), "error": emu.get("error"), "firmware_status": emu.get("firmware_status"),
+            "latency": emu.get("latency") or {},
             "deadline": {"missing": f.get("missing", 0), "late": f.get("late", 0),
                          "startup_unanswered": f.get("startup_unanswered", 0), "answered_cycles": answered,
                          "missing_fraction": f.get("missing", 0) / answered if answered else None},
@@ -316,7 +321,8 @@ def _budget_row(folder: Path, emu: dict, cfg: dict[str, Any], sched: str, hz: fl
     design = budget.fast_pole(budget.loops(cfg)[0], D)
     row: dict[str, Any] = {"d": d, "D": D, "delay_ms": d * 1e3 / hz, "theory_pole": design,
                            "theory_settling_ms": budget.settling_cycles(design) * 1e3 / hz,
-                           "error": emu.get("error"), "measured_pole": None, "lost": True, "valid": True}
+                           "error": emu.get("error"), "firmware_status": emu.get("firmware_status"),
+                           "measured_pole": None, "lost": True, "valid": True}
     try:
         tr = np.load(folder / "emulator_trace.npz")
     except OSError:

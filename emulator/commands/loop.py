@@ -10,6 +10,7 @@ from typing import Any
 from hrg_node import scenario
 from hrg_node.bus import add_bus_arguments
 
+from ..firmware import add_firmware_argument, firmware_command
 from ..runner import PROG, run_pair
 
 
@@ -25,13 +26,17 @@ def add_parser(sub) -> None:
     loop.add_argument("--log", metavar="FILE", help="bus log written by the emulator node (all frames it "
                       "sends and receives), format by extension (.asc, .blf, .csv, .log, ...); a bare file "
                       "name goes into --out")
+    add_firmware_argument(loop, "It takes the place of hrg-controller and is judged against the scenario's "
+                          "controller keys (controller.E_cmd, Q_cmd, theta_cmd_deg ...). Without it: hrg-controller "
+                          "on the scenario.")
     add_bus_arguments(loop)
     loop.set_defaults(run=run_loop)
 
 
 def run_loop(args: argparse.Namespace) -> int:
+    firmware = firmware_command(args)
     flat = scenario.load(args.scenario, args.overrides)
-    code, summary = run_pair(flat, Path(args.out), args, dbc=args.dbc, log=args.log)
+    code, summary = run_pair(flat, Path(args.out), args, dbc=args.dbc, log=args.log, firmware=firmware)
     if summary is not None:
         _print_summary(summary, Path(args.out))
     return code

@@ -3,7 +3,9 @@
 The electronics' frames of a recorded run (:mod:`hrg_node.recording`: pickoff and status frames, byte for
 byte, in the log's order -- a lock-step run's re-sends included) are fed to a firmware started with the bus
 options appended, in lock-step: after each pickoff frame the replay waits for the forcer frame echoing it
-(up to ``--wait-ms``; the first frame up to ``run.startup_timeout_s``, while the firmware starts).  Its
+(up to ``--wait-ms``; the first frame up to :data:`STARTUP_S`, while the firmware starts).  The firmware is
+supervised (:mod:`hrg_emulator.firmware`, its output in ``OUT/firmware.log``): one that exits, or answers
+nothing in its first :data:`STARTUP_S`, ends the replay at once with exit code 3.  Its
 answer for each cycle is compared with the recorded one, signal by signal: a difference of more than
 ``--tolerance-lsb`` times the signal's scale in the DBC (its resolution) is a mismatch, and so is a cycle
 answered in one and not in the other.  ``OUT/replay.json`` has the counts, the largest difference of each
@@ -14,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -28,7 +30,9 @@ from hrg_node.cli import EXIT_OK, OutputError, strict, write_json
 from hrg_node.recording import cycles, read_log
 from hrg_wire.contract import E2E_SIGNALS, Contract
 
-from ..runner import add_firmware_argument, child_bus_args, firmware_command
+from ..firmware import LOG_NAME as FIRMWARE_LOG, POLL_S, Firmware, FirmwareFailed, add_firmware_argument, \
+    firmware_command, report_failure
+from ..runner import child_bus_args
 
 PROG = "hrg-run replay"
 EXIT_MISMATCH = 5
@@ -69,9 +73,13 @@ def run_replay(args: argparse.Namespace) -> int:
     out = Path(args.out)
     preflight.check_output_dir(out, "--out")
     bus_args, cfg = child_bus_args(args)
-    replayed = _replay(recorded, contract, cfg, [*firmware, *bus_args], args.wait_ms * 1e-3)
+    fw = Firmware(firmware, bus_args, out / FIRMWARE_LOG)
+    try:
+        replayed = _replay(recorded, contract, cfg, fw, args.wait_ms * 1e-3)
+    except FirmwareFailed as exc:
+        return report_failure(PROG, exc, out / "replay.json", {"log": str(args.log), "firmware": args.firmware})
     report = compare(recorded.answers, replayed, contract, args.tolerance_lsb)
-    report.update(log=str(args.log), firmware=args.firmware,
+    report.update(log=str(args.log), firmware=args.firmware, firmware_status=fw.status(),
                   bus={k: v for k, v in cfg.items() if k != "can_filters"})
     write_json(out / "replay.json", report)
     if args.json:
@@ -84,16 +92,18 @@ def run_replay(args: argparse.Namespace) -> int:
     return EXIT_OK if report["passed"] else EXIT_MISMATCH
 
 
-def _replay(rec, contract: Contract, cfg: dict[str, Any], firmware: list[str], wait_s: float
+def _replay(rec, contract: Contract, cfg: dict[str, Any], firmware: Firmware, wait_s: float
             ) -> dict[int, dict[str, float]]:
-    """Send the recording's electronics frames to the firmware; its first valid answer per cycle."""
+    """Send the recording's electronics frames to the firmware (supervised: :mod:`..firmware`); its first
+    valid answer per cycle.  A firmware that exits, or answers nothing in its first :data:`STARTUP_S`, ends
+    the replay (:class:`FirmwareFailed`)."""
     pick, status, forcer = contract.pickoff, contract.status, contract.forcer
     ours = {pick.frame_id, status.frame_id}
     echo_mod = forcer.modulo("CounterEcho")
     bus = open_bus_config(cfg)
-    proc = subprocess.Popen(firmware, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     answers: dict[int, dict[str, float]] = {}
     try:
+        firmware.start()
         started = False   # the firmware has answered once: it listens
         for i, msg in enumerate(rec.frames):
             if msg.arbitration_id not in ours or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
@@ -107,7 +117,7 @@ def _replay(rec, contract: Contract, cfg: dict[str, Any], firmware: list[str], w
             now = time.monotonic()
             deadline, resend_at = now + (wait_s if started else STARTUP_S), now + wait_s
             while True:
-                got = bus.recv(max(min(deadline, resend_at) - time.monotonic(), 0.0))
+                got = bus.recv(max(min(deadline, resend_at, now + POLL_S) - time.monotonic(), 0.0))
                 if got is not None and got.arbitration_id == forcer.frame_id \
                         and len(got.data) == forcer.message.length and forcer.crc_ok(got.data):
                     v = forcer.decode(got)
@@ -116,18 +126,21 @@ def _replay(rec, contract: Contract, cfg: dict[str, Any], firmware: list[str], w
                         started = True
                         break
                 now = time.monotonic()
+                if firmware.poll() is not None:  # it exited: nothing more will be answered
+                    firmware.exited_mid_run = True
+                    raise firmware.failed()
                 if now >= deadline:
+                    if not started:
+                        raise FirmwareFailed(f"the firmware ({shlex.join(firmware.cmd)}) answered no pickoff frame "
+                                             f"in {STARTUP_S:g} s ({firmware.log})", firmware.status(),
+                                             firmware.tail())
                     break
                 if not started and now >= resend_at:  # the firmware may not listen yet: the same frame again
                     bus.send(frame)
                     resend_at = now + wait_s
     finally:
         bus.shutdown()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        firmware.stop()
     return answers
 
 
