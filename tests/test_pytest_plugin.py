@@ -1,13 +1,19 @@
 """The pytest plugin (fixture ``hrg_rig``, emulator/pytest_plugin.py) as a firmware team uses it: the
-reference controller plays "the firmware", started with the bus options the rig hands out. This file is
-the README's example."""
+README's example run as written (copied out of README.md into a folder of its own, pytest run there), the
+reference controller playing "the firmware" started by hand with the bus options the rig hands out, and the
+supervised start (``rig.start_firmware``): a firmware that exits is ``res.error``, its output in the report."""
 
+import re
 import subprocess
 import sys
+import textwrap
+from pathlib import Path
 
 import can
 import pytest
 
+README = Path(__file__).resolve().parents[1] / "README.md"
+SECTION = "## Testing your firmware in your own pytest suite"
 FAST_LOCK = {"run.duration_s": 10.0, "controller.startup_s": 1000.0, "controller.startup_gain": 30.0}
 
 
@@ -53,3 +59,48 @@ def test_faults_are_scripted_per_rig(hrg_rig):
     assert res.faults["inject"][0]["count"] == 2
     assert [e["cycle"] for e in res.faults["events"]] == [10, 20]
     assert res.frames["resent"] >= 2  # the reference firmware refused both frames; the rig re-sent them
+
+
+def readme_example() -> str:
+    """The README's pytest example, verbatim: the first python block of its section."""
+    text = README.read_text()
+    section = text[text.index(SECTION):]
+    section = section[:section.index("\n## ", len(SECTION))]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def run_pytest(folder: Path, source: str, *extra: str) -> subprocess.CompletedProcess:
+    """pytest on ``source`` in a folder of its own (no conftest of this repository), as a user's suite."""
+    (folder / "test_users_suite.py").write_text(source)
+    return subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *extra,
+                           "test_users_suite.py"], cwd=folder, capture_output=True, text=True, timeout=600)
+
+
+def test_the_readmes_example_passes_as_written(tmp_path):
+    p = run_pytest(tmp_path, readme_example(), "-rA")
+    assert p.returncode == 0 and "1 passed" in p.stdout, p.stdout + p.stderr
+    assert "hrg_rig firmware rig0" in p.stdout and "exited with code 0" in p.stdout  # its output, reported
+
+
+def test_a_supervised_firmware_that_exits_is_the_error_and_its_output_is_in_the_report(tmp_path):
+    p = run_pytest(tmp_path, textwrap.dedent("""
+        def test_exits(hrg_rig):
+            rig = hrg_rig({"run.duration_s": 10})
+            rig.start_firmware(["sh", "-c", "echo fw: no bus on $3; exit 7"])
+            res = rig.wait(timeout=600)
+            assert res.firmware["exit_code"] == 7 and res.exit_code == 130
+            assert res.error is None, res.error
+
+        def test_missing(hrg_rig):
+            hrg_rig({"run.duration_s": 10}).start_firmware("./no_such_firmware --opt")
+        """))
+    assert p.returncode == 1 and "2 failed" in p.stdout, p.stdout
+    # the run ended at once (not after the emulator's 30 s start-up wait), the error names the exit
+    assert re.search(r"AssertionError: the firmware \(sh -c .*\) exited with code 7 \(.*firmware.log\)", p.stdout)
+    # the firmware's output, as a section of the failing test's report
+    head = re.search(r"hrg_rig firmware rig0 \((.*firmware.log), exited with code 7\)", p.stdout)
+    assert head and Path(head.group(1)).is_file(), p.stdout
+    assert re.search(r"^fw: no bus on hrg-", p.stdout, re.M)
+    # a missing program: one line, no traceback
+    assert "\nfirmware ./no_such_firmware: no such file\n" in p.stdout
+    assert "Traceback" not in p.stdout and "During handling" not in p.stdout
