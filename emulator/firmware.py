@@ -6,12 +6,12 @@ stops it (``hrg-run loop --firmware``, ``conformance``, ``replay``, ``latency``,
   non-executable one is one ``error:`` line, exit code 2 (:func:`firmware_command`).
 * The firmware is started with python-can's bus options appended, its stdout and stderr going to
   ``firmware.log`` in the run's folder (:class:`Firmware`).
-* While the run lasts it is polled every :data:`POLL_S`: a firmware that exits with a non-zero code or a
-  signal is noticed at once and the run ends within :data:`EXIT_GRACE_S` (the emulator is stopped); one that
-  exits with code 0 before the emulator's run has ended gets :data:`DONE_GRACE_S` for the emulator to end by
-  itself (a firmware may end on ``HRG_STATUS`` DONE, a moment before the emulator writes its results).
-  Either way the run ends as a fault (exit code 3) named by :meth:`Firmware.failure`, with the log's last
-  lines (:func:`explain`).
+* While the run lasts it is polled every :data:`POLL_S`.  A firmware ends on ``HRG_STATUS`` DONE or SAFE a
+  moment before the emulator does; so when it exits, the emulator gets :data:`EXIT_GRACE_S` to end by itself
+  (:data:`DONE_GRACE_S` after an exit with code 0: the emulator may be writing its results).  If it has not,
+  the firmware's exit ended the run: the emulator is stopped, and the command ends as a fault (exit code 3)
+  named by :meth:`Firmware.failure`, with the log's last lines (:func:`explain`).  A firmware that exits
+  in its head start (:data:`START_S`) never sees the emulator started.
 * When the run is over, a firmware still running gets :data:`DONE_GRACE_S` to end by itself, then SIGTERM
   and, :data:`KILL_GRACE_S` later, SIGKILL; an exit after the rig's own signal is not a failure.
 * Every result file carries :meth:`Firmware.status`: the command, its exit code or signal, whether the rig
@@ -96,7 +96,7 @@ class Firmware:
         self.proc: subprocess.Popen | None = None
         self.stopped_by_rig = False
         self.start_error: str | None = None
-        self.exited_mid_run = False   # it exited while the emulator still ran
+        self.ended_run = False   # its exit ended the run: the emulator still ran (and was stopped), or never started
 
     def start(self) -> None:
         """Start it; a program that cannot be started raises :class:`FirmwareFailed` (its reason)."""
@@ -149,19 +149,15 @@ class Firmware:
         return f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with code {code}"
 
     def failure(self) -> str | None:
-        """Why the firmware failed the run, one line; None if it did not: it failed to start, exited with a
-        non-zero code or a signal not the rig's own, or exited 0 while the emulator's run went on."""
-        name = shlex.join(self.cmd)
+        """Why the firmware failed the run, one line; None if it did not: it could not be started, or its exit
+        ended the run (:attr:`ended_run`: the emulator had to be stopped, or was never started).  A firmware
+        that exits because the run ended (``HRG_STATUS`` DONE, or SAFE: the emulator's own error says why) has
+        its exit in :meth:`status`, and is no failure of its own."""
         if self.start_error:
-            return f"the firmware ({name}) could not be started: {self.start_error}"
-        code = self.poll()
-        if code is None or self.stopped_by_rig:
+            return f"the firmware ({shlex.join(self.cmd)}) could not be started: {self.start_error}"
+        if not self.ended_run or self.stopped_by_rig:
             return None
-        if code != 0:
-            return f"the firmware ({name}) {self.describe_exit()} ({self.log})"
-        if self.exited_mid_run:
-            return f"the firmware ({name}) exited with code 0 before the run ended ({self.log})"
-        return None
+        return f"the firmware ({shlex.join(self.cmd)}) {self.describe_exit()} before the run ended ({self.log})"
 
     def tail(self, n: int = TAIL_LINES) -> list[str]:
         """The last ``n`` non-empty lines of its output."""
@@ -259,7 +255,7 @@ def follow(emu: subprocess.Popen, firmware: Firmware | None, stop: threading.Eve
                 ended_at = now
             if ended_at is not None and stopping_at is None and \
                     now - ended_at > (EXIT_GRACE_S if code != 0 else DONE_GRACE_S):
-                firmware.exited_mid_run = True
+                firmware.ended_run = True
                 stopping_at = now
                 emu.terminate()
             time.sleep(POLL_S)
@@ -274,6 +270,6 @@ def _wait_alive(firmware: Firmware, seconds: float, stop: threading.Event) -> No
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline and not stop.is_set():
         if firmware.poll() is not None:
-            firmware.exited_mid_run = True
+            firmware.ended_run = True
             raise firmware.failed()
         time.sleep(POLL_S)

@@ -67,8 +67,8 @@ def test_a_firmware_that_exits_ends_the_command_naming_its_exit(tmp_path, record
     argv, result = commands(recording, out)[command]
     p = harness(*argv, "--firmware", "false")
     assert p.returncode == 3, p.stderr
-    assert f"hrg-run{'' if command == 'loop' else ' ' + command}: error: the firmware (false) exited with code 1" \
-        in p.stderr
+    assert f"hrg-run{'' if command == 'loop' else ' ' + command}: error: the firmware (false) exited with code 1 " \
+           f"before the run ended" in p.stderr
     status = json.loads(result.read_text())["firmware_status"]
     assert status["exit_code"] == 1 and status["signal"] is None and not status["stopped_by_rig"]
     assert status["command"][0] == "false" and "--interface" in status["command"]  # the bus options appended
@@ -83,8 +83,8 @@ def test_the_firmwares_output_and_signal_are_reported(tmp_path):
     p = harness("conformance", "--firmware", str(fw), "--out", str(out))
     assert p.returncode == 3, p.stderr
     lines = p.stderr.splitlines()
-    assert lines[0] == f"hrg-run conformance: error: the firmware ({fw}) was killed by SIGSEGV " \
-                       f"({out / 'lockstep' / 'firmware.log'})"
+    assert lines[0] == f"hrg-run conformance: error: the firmware ({fw}) was killed by SIGSEGV before the run " \
+                       f"ended ({out / 'lockstep' / 'firmware.log'})"
     assert "  | fw: cannot open the bus" in lines and any(ln.startswith("  | fw: listening on --interface localbus")
                                                           for ln in lines)
     rep = json.loads((out / "conformance.json").read_text())

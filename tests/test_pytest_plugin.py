@@ -96,7 +96,8 @@ def test_a_supervised_firmware_that_exits_is_the_error_and_its_output_is_in_the_
         """))
     assert p.returncode == 1 and "2 failed" in p.stdout, p.stdout
     # the run ended at once (not after the emulator's 30 s start-up wait), the error names the exit
-    assert re.search(r"AssertionError: the firmware \(sh -c .*\) exited with code 7 \(.*firmware.log\)", p.stdout)
+    assert re.search(r"AssertionError: the firmware \(sh -c .*\) exited with code 7 before the run ended "
+                     r"\(.*firmware.log\)", p.stdout)
     # the firmware's output, as a section of the failing test's report
     head = re.search(r"hrg_rig firmware rig0 \((.*firmware.log), exited with code 7\)", p.stdout)
     assert head and Path(head.group(1)).is_file(), p.stdout

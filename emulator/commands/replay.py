@@ -127,7 +127,7 @@ def _replay(rec, contract: Contract, cfg: dict[str, Any], firmware: Firmware, wa
                         break
                 now = time.monotonic()
                 if firmware.poll() is not None:  # it exited: nothing more will be answered
-                    firmware.exited_mid_run = True
+                    firmware.ended_run = True
                     raise firmware.failed()
                 if now >= deadline:
                     if not started:
