@@ -38,10 +38,12 @@ def make_node(bus, contract, cfg, logger, quiet, commands=None):
     return EmulatorNode(bus, contract, gyro, state, cfg, logger, None if quiet else stderr_progress, commands)
 
 
-def controller_keys(flat: dict) -> dict:
-    """The scenario's controller keys as the controller resolves them (``hrg-controller --check-each``, a
-    subprocess: the emulator imports nothing of hrg_controller): the commands a run is judged by."""
-    return finish_controller_check(start_controller_check({"": flat}))[""]
+def controller_keys(flat: dict):
+    """The scenario's controller keys as the controller resolves them: the commands a run is judged by.
+    ``hrg-controller --check-each`` (a subprocess: the emulator imports nothing of hrg_controller) is started
+    now, beside the run, so that its answer is there when the run ends; the returned function waits for it."""
+    check = start_controller_check({"": flat})
+    return lambda: finish_controller_check(check)[""]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         return resolve_emulator(flat)
 
     def make(bus, contract, cfg, logger, quiet):
-        return make_node(bus, contract, cfg, logger, quiet, lambda: controller_keys(raw))
+        return make_node(bus, contract, cfg, logger, quiet, controller_keys(raw))
     return node_main(PROG, DESCRIPTION, SCHEMA, resolve, make, argv)
 
 

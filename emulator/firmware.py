@@ -37,7 +37,8 @@ from hrg_node.cli import EXIT_FAULT, OutputError, write_json
 LOG_NAME = "firmware.log"
 POLL_S = 0.05          # how often the processes are looked at
 START_S = 1.0          # a firmware started before the emulator gets this long first (and fails at once if it exits)
-EXIT_GRACE_S = 1.0     # after a firmware's failing exit, the emulator is stopped this much later
+EXIT_GRACE_S = 2.0     # after a firmware's failing exit, the emulator is stopped this much later (a firmware
+                       # that exits on SAFE: the emulator is writing its results, on a loaded host for a while)
 DONE_GRACE_S = 5.0     # a firmware's exit 0 mid-run / the emulator's end: the other process ends by itself within this
 KILL_GRACE_S = 5.0     # SIGTERM, then SIGKILL this much later
 TAIL_LINES = 5

@@ -154,11 +154,15 @@ class Rig:
         """Wait for the emulator to end its run (and stop the firmware :meth:`start_firmware` started); its
         results."""
         if self._results is None:
+            interrupted = threading.Event()
             try:
-                follow(self._proc, self.firmware, threading.Event(), timeout)
+                follow(self._proc, self.firmware, interrupted, timeout)
             except subprocess.TimeoutExpired:
                 self.stop()
                 raise
+            if interrupted.is_set():  # Ctrl-C: both stopped, the test session ends as pytest ends it
+                self.stop()
+                raise KeyboardInterrupt(getattr(interrupted, "reason", "SIGINT"))
             if self.firmware is not None:
                 self.firmware.stop()
             err = (self.folder / "emulator.log").read_text(errors="replace")
