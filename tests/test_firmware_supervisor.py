@@ -6,8 +6,10 @@ status in every result file.  ``hrg-emulator --results`` carries the lock verdic
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -145,3 +147,22 @@ def test_hrg_emulator_results_carry_the_lock_verdict_for_a_firmware_started_by_h
     res = json.loads((tmp_path / "emu.json").read_text())
     assert {k: res[k] for k in ("lock", "converged", "settled_s", "commands")} == \
         {k: default_loop[k] for k in ("lock", "converged", "settled_s", "commands")}
+
+
+def test_an_interrupted_loop_stops_the_firmware_and_writes_its_status(tmp_path):
+    out = tmp_path / "out"
+    p = subprocess.Popen([*HARNESS, "loop", "--out", str(out), "--firmware", "hrg-controller"],
+                         stderr=subprocess.PIPE, text=True)
+    log = out / "firmware.log"
+    for _ in range(600):  # until the firmware has opened its bus (its first line)
+        if log.exists() and "hrg-controller: bus" in log.read_text():
+            break
+        time.sleep(0.1)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["interrupted"] == "SIGINT" and not s["lock"]["locked"]
+    status = s["firmware_status"]
+    assert not status["running"] and status["failure"] is None  # stopped by the rig, or ended on the SAFE/DONE
+    assert status["exit_code"] is not None or status["signal"] is not None
