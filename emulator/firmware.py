@@ -45,12 +45,21 @@ TAIL_LINES = 5
 
 
 class FirmwareFailed(Exception):
-    """The firmware ended the run: it exited (or never started) before the run was over.  ``str`` is one
-    line; :attr:`status` is :meth:`Firmware.status`, :attr:`tail` the log's last lines."""
+    """The firmware ended the run: it exited (or never started, or never answered) before the run was over.
+    ``str`` is one line; :attr:`status` and :attr:`tail` are the firmware's as they are when read (after the
+    rig has stopped it)."""
 
-    def __init__(self, message: str, status: dict[str, Any], tail: list[str]):
+    def __init__(self, message: str, firmware: "Firmware"):
         super().__init__(message)
-        self.status, self.tail = status, tail
+        self.firmware = firmware
+
+    @property
+    def status(self) -> dict[str, Any]:
+        return self.firmware.status()
+
+    @property
+    def tail(self) -> list[str]:
+        return self.firmware.tail()
 
 
 def add_firmware_argument(p: argparse.ArgumentParser, without: str) -> None:
@@ -108,7 +117,7 @@ class Firmware:
                                              stderr=subprocess.STDOUT)
             except OSError as exc:
                 self.start_error = f"{self.cmd[0]}: {exc.strerror or exc}"
-                raise FirmwareFailed(self.failure(), self.status(), []) from None
+                raise FirmwareFailed(self.failure(), self) from None
 
     def poll(self) -> int | None:
         return None if self.proc is None else self.proc.poll()
@@ -169,7 +178,7 @@ class Firmware:
         return [ln for ln in text.splitlines() if ln.strip()][-n:]
 
     def failed(self) -> FirmwareFailed:
-        return FirmwareFailed(self.failure() or f"the firmware {self.describe_exit()}", self.status(), self.tail())
+        return FirmwareFailed(self.failure() or f"the firmware {self.describe_exit()}", self)
 
 
 def explain(prog: str, exc: FirmwareFailed) -> str:

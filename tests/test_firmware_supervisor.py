@@ -130,7 +130,8 @@ def test_loop_with_the_reference_controller_as_a_users_firmware_gives_the_defaul
     assert "hrg-controller: bus" in (out / "firmware.log").read_text()  # its stderr, kept
     # the emulator's own results carry the same verdict (hrg-emulator --results)
     emu = json.loads((out / "emulator.json").read_text())
-    assert {k: emu[k] for k in ("lock", "converged", "settled_s")} == {k: s[k] for k in ("lock", "converged", "settled_s")}
+    keys = ("lock", "converged", "settled_s")
+    assert {k: emu[k] for k in keys} == {k: s[k] for k in keys}
 
 
 def test_hrg_emulator_results_carry_the_lock_verdict_for_a_firmware_started_by_hand(tmp_path, default_loop):
@@ -166,3 +167,13 @@ def test_an_interrupted_loop_stops_the_firmware_and_writes_its_status(tmp_path):
     status = s["firmware_status"]
     assert not status["running"] and status["failure"] is None  # stopped by the rig, or ended on the SAFE/DONE
     assert status["exit_code"] is not None or status["signal"] is not None
+
+
+def test_replay_to_a_firmware_that_never_answers_waits_its_start_up_once(tmp_path, recording):
+    """It waited the 30 s start-up for every cycle (a 10 000-cycle log: ~83 h); now once, then exit 3."""
+    out = tmp_path / "out"
+    p = harness("replay", str(recording), "--out", str(out), "--firmware", "sh -c 'sleep 1000'")
+    assert p.returncode == 3, p.stderr
+    assert "error: the firmware (sh -c 'sleep 1000') answered no pickoff frame in 30 s" in p.stderr
+    status = json.loads((out / "replay.json").read_text())["firmware_status"]
+    assert status["stopped_by_rig"] and status["signal"] == "SIGTERM" and not status["running"]

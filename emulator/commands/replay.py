@@ -132,8 +132,7 @@ def _replay(rec, contract: Contract, cfg: dict[str, Any], firmware: Firmware, wa
                 if now >= deadline:
                     if not started:
                         raise FirmwareFailed(f"the firmware ({shlex.join(firmware.cmd)}) answered no pickoff frame "
-                                             f"in {STARTUP_S:g} s ({firmware.log})", firmware.status(),
-                                             firmware.tail())
+                                             f"in {STARTUP_S:g} s ({firmware.log})", firmware)
                     break
                 if not started and now >= resend_at:  # the firmware may not listen yet: the same frame again
                     bus.send(frame)
