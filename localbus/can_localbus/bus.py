@@ -1,25 +1,30 @@
-"""``LocalBus``: a CAN bus between the processes of one Linux host, serverless and lossless.
+"""``LocalBus``: a CAN bus between the processes of one Linux host and one user, serverless.
 
 A channel name is a bus; every bus instance opened on it is a member.  Each member has a datagram socket in
 the abstract namespace (:mod:`.members`); a frame sent is one datagram (:mod:`.wire`) written to every
 other member's socket, in one ``sendto`` each, stamped with the sender's ``time.time()``.
 
-Lossless: the kernel queues at most ``net.unix.max_dgram_qlen`` + 1 datagrams (11 by default) per
-receiving socket; a sender whose peer is full waits for it to read (back-pressure, in the kernel), up to
-``send_timeout``.  A member that has not read for that long is *overrun*: the frame has gone to every
-other member, the sender counts it in :attr:`LocalBus.undelivered` and logs a warning, later frames to
-that member are counted at once (no more waiting), and when it has room again it first gets an error frame
-(``CAN_ERR_CRTL_RX_OVERFLOW``, as SocketCAN reports an overflow) and a warning says how many it missed.
-Never a silent loss.
+Access (:mod:`.access`): a bus sends to a member only if the kernel says a user it admits owns that
+member's socket, and reads a datagram only if the kernel's credentials on it name such a user; anything
+else is counted (:attr:`LocalBus.stats`), never delivered.
+
+No member stalls a sender: a send never waits.  The kernel queues at most ``net.unix.max_dgram_qlen`` + 1
+datagrams (11 by default) per receiving socket; the frames for a member whose queue is full are *held* by
+the sender, in order, and handed over as soon as the member has room (at the sender's next send, and by
+a thread of the bus every :data:`CATCH_UP_S` while any are held; at shutdown).  A member that keeps up (reads within ``send_timeout`` of a frame's send) so loses nothing.  One
+whose oldest held frame is older than ``send_timeout`` (or that has :data:`HOLD_MAX` frames held) is
+*overrun*: its held frames and later frames are counted as undelivered to it, and when it has room again
+it first gets an error frame (``CAN_ERR_CRTL_RX_OVERFLOW``, as SocketCAN reports an overflow).  A member
+overrun :data:`EVICT_AFTER` times is *evicted*: this bus sends it nothing more.  Never a silent loss.
 
 Membership: a member binds its sockets first, then reads the members from the kernel and sends every bus
 on the channel a hint (``HELLO``) to its control socket.  Before every send a member checks its control
-socket (one ``poll``, no wait); when a hint is there it reads the members from the kernel again.  So a frame sent
-after a member's constructor returned reaches it, also when two members join at once (each binds before
-it reads: the later one sees the earlier, or both see each other).  A member that shuts down closes its
-data socket, then sends ``BYE`` hints; one that dies (``kill -9``) is gone with its process: a send to it
-fails with ``ECONNREFUSED`` and drops it.  A send-only bus (``receive=False``) binds no data socket: it is
-no member anyone sends to, and it learns of members by the same hints.
+socket (one ``poll``, no wait); when a hint from an admitted user is there it reads the members from the
+kernel again.  So a frame sent after a member's constructor returned reaches it, also when two members join
+at once (each binds before it reads: the later one sees the earlier, or both see each other).  A member that
+shuts down closes its data socket, then sends ``BYE`` hints; one that dies (``kill -9``) is gone with its
+process: a send to it fails with ``ECONNREFUSED`` and drops it.  A send-only bus (``receive=False``) binds
+no data socket: it is no member anyone sends to, and it learns of members by the same hints.
 """
 
 from __future__ import annotations
@@ -29,25 +34,28 @@ import math
 import os
 import select
 import socket
-import struct
 import sys
+import threading
 import time
-from typing import Any, Optional
+from collections import deque
+from typing import Any, Optional, Union
 
 import can
 from can import BusABC, BusState, CanProtocol
 from can.typechecking import AutoDetectedConfig, CanFilters
 
-from . import kfilter, members, wire
+from . import access, kfilter, members, wire
 from .polling import Polling
 
 DEFAULT_CHANNEL = "default"
-# How long a send waits for a member whose queue is full before that member is overrun [s]: far longer than
-# any reader's normal pause (a scheduling delay, a log file flushed), short enough that a stopped reader (a
-# logger suspended with Ctrl-Z) is reported instead of stalling the bus for ever.
+# How long a member may be behind (frames held for it because its queue is full) before it is overrun [s]:
+# far longer than any reader's normal pause (a scheduling delay, a log file flushed), short enough that a
+# stopped reader (a logger suspended with Ctrl-Z) is reported.  No send ever waits for it.
 SEND_TIMEOUT_S = 1.0
+HOLD_MAX = 65536      # frames held for one member at most (memory: ~8 MB); one more and it is overrun
+EVICT_AFTER = 3       # overruns after which a member is evicted: sent nothing more by this bus
+CATCH_UP_S = 1e-3     # while frames are held, they are handed over this often (a thread of the bus) [s]
 POLL_US_MAX = 1e6  # poll_us: beyond a second it is a busy loop, not a poll before sleeping
-_TIMEVAL = struct.Struct("@ll")
 _DONTWAIT = socket.MSG_DONTWAIT
 OWN_COPY = "(own copy)"  # the member name of this bus's own copies (receive_own_messages)
 _log = logging.getLogger("can.localbus")
@@ -57,7 +65,7 @@ class LocalBus(BusABC):
     """A python-can bus between processes of this host over abstract AF_UNIX datagram sockets (Linux).
 
     :param channel: the bus: any name of :data:`can_localbus.members.CHANNEL_RULE`; every bus opened with
-        it, in any process of this host (and network namespace), is on the same bus.
+        it, in any process of this host (and network namespace) of an admitted user, is on the same bus.
     :param receive_own_messages: also receive the frames this bus sends (``is_rx = False``).
     :param receive: ``False`` for a bus that only sends (``can.player``, a frame injector): it is no member
         the others send to, so it never fills up (and :meth:`recv` never returns a frame).
@@ -65,8 +73,11 @@ class LocalBus(BusABC):
     :param poll_us: how long a receive polls for a frame before it sleeps [µs] (default 0: sleep at once),
         paused while the process waits for a CPU (:mod:`can_localbus.polling`): for a peer that answers
         within microseconds, on a virtual machine whose idle CPU wakes slowly.
-    :param send_timeout: how long [s] :meth:`send` waits for a member whose receive queue is full when
-        called with ``timeout=None`` before that member is overrun (``inf``: for ever, pure back-pressure).
+    :param send_timeout: how long [s] frames may be held for a member whose receive queue is full before
+        that member is overrun, for a :meth:`send` with ``timeout=None`` (``inf``: until :data:`HOLD_MAX`).
+    :param group: also admit the users of this group (name or gid); default: only this process's user.
+    :param claim: claim the channel (:func:`can_localbus.members.claim`): a second bus or run claiming it
+        fails to open (``can.CanInitializationError``) while this one is open.
     :param state: :attr:`BusState.ACTIVE`, or :attr:`BusState.PASSIVE` (listen only: sending raises).
     :param can_filters: python-can filters, applied in the kernel (a socket filter) and again in software.
     :param kwargs: python-can's common options (``bitrate``, ``data_bitrate``, ``timing``...): accepted, and
@@ -75,6 +86,7 @@ class LocalBus(BusABC):
 
     def __init__(self, channel: str = DEFAULT_CHANNEL, receive_own_messages: bool = False, fd: bool = True,
                  send_timeout: float = SEND_TIMEOUT_S, receive: bool = True, poll_us: float = 0.0,
+                 group: Optional[Union[str, int]] = None, claim: bool = False,
                  state: BusState = BusState.ACTIVE,
                  can_filters: Optional[CanFilters] = None, **kwargs: Any) -> None:
         if not sys.platform.startswith("linux"):
@@ -86,23 +98,37 @@ class LocalBus(BusABC):
         self.receive = bool(receive)
         if self.receive_own_messages and not self.receive:
             raise ValueError("localbus: receive_own_messages needs receive=True")
+        self.uids = access.allowed_uids(group)  # the users admitted
+        self._admitted = access.credential_keys(self.uids)
         self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
         self._fd = bool(fd)
         self._state = BusState.ACTIVE
         self.state = state
         self._polling = Polling(poll_us) if poll_us > 0 else None
         self.undelivered = 0
-        self._ctl = self._sock = None
+        self.undelivered_to: dict[str, int] = {}  # member -> frames not delivered to it (overruns)
+        self.refused: dict[str, int] = {}  # name under the channel -> owner uid (-1: not a member name)
+        self.refused_datagrams = 0  # datagrams whose sender is no admitted user: not read
+        self.invalid = 0  # datagrams of admitted users that are no valid frame (wire.unpack): dropped
+        self.evicted: list[str] = []
+        self._ctl = self._sock = self._claim = None
         self._peers: tuple[tuple[str, bytes], ...] = ()
         self._targets = self._peers  # the peers, and this bus itself with receive_own_messages
         self._overrun: dict[str, int] = {}  # member -> frames not delivered to it since it was overrun
+        self._overruns: dict[str, int] = {}  # member -> times it was overrun
+        self._held: dict[str, tuple[bytes, deque]] = {}  # member -> (address, deque of (deadline, datagram))
+        self._courier: Optional[threading.Thread] = None  # started while frames are held (_carry)
+        self._lock = threading.RLock()  # over the held frames: a send and a receive (Notifier) may both hand them
         self.member = ""
         self.kernel_filtered = False  # whether the receive filters run in the kernel (see kfilter)
         try:
+            if claim:
+                self._claim = members.claim(self.channel)
             self._open()
         except OSError as exc:
             self._close_sockets()
-            raise can.CanInitializationError(f"localbus channel {self.channel}: {exc}") from exc
+            text = str(exc) if isinstance(exc, members.ChannelClaimed) else f"localbus channel {self.channel}: {exc}"
+            raise can.CanInitializationError(text) from exc
         self.channel_info = f"localbus channel {self.channel} (member {self.member})"
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
@@ -120,10 +146,12 @@ class LocalBus(BusABC):
             break
         else:
             raise OSError("no free member name")
+        access.pass_credentials(self._ctl)
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self._sock.settimeout(None)  # blocking: waits happen in the kernel (select, SO_SNDTIMEO)
+        self._sock.settimeout(None)  # blocking: waits happen in the kernel (select)
         self._own = members.data_address(self.channel, self.member)
         if self.receive:
+            access.pass_credentials(self._sock)
             self._sock.bind(self._own)
         self._rlist = [self._sock]
         data_ready = select.poll()
@@ -135,36 +163,56 @@ class LocalBus(BusABC):
         self._read_members()
         if self.receive:  # every bus on the channel (a send-only one too) must now send to this one
             hello = wire.membership(wire.HELLO, self.member)
-            for member in members.controls(self.channel):
-                if member != self.member:
+            for member, uid in members.controls(self.channel):
+                if member != self.member and uid in self.uids and members.MEMBER_RE.fullmatch(member):
                     self._hint(hello, member)
 
     def _read_members(self) -> None:
-        """The other members, as the kernel lists them now."""
-        self._set_peers(tuple((m, members.data_address(self.channel, m)) for m in members.members(self.channel)
-                              if m != self.member))
+        """The other members, as the kernel lists them now: those of admitted users, not evicted."""
+        peers = []
+        for member, uid in members.members(self.channel):
+            if member == self.member or member in self.evicted:
+                continue
+            if uid in self.uids and members.MEMBER_RE.fullmatch(member):
+                peers.append((member, members.data_address(self.channel, member)))
+            elif member not in self.refused:
+                self.refused[member] = uid
+                _log.warning("localbus channel %s: refused member %r of user id %d (admitted: %s)", self.channel,
+                             member, uid, sorted(self.uids))
+        self._set_peers(tuple(peers))
 
     def _hint(self, datagram: bytes, member: str) -> None:
         try:
             self._ctl.sendto(datagram, _DONTWAIT, members.control_address(self.channel, member))
         except OSError:
             # gone (ECONNREFUSED), or its control queue is full (EAGAIN): it has hints to read already and
-            # reads the members from the kernel when it does, which lists this member
+            # reads the members from the kernel when it does (a full queue: whoever filled it), which lists
+            # this member
             pass
 
     def _refresh(self) -> None:
-        """Read every pending hint, then the members from the kernel (a member hints after it bound)."""
+        """Read every pending hint, then, if one came from an admitted user or the queue was full (an
+        admitted one may have found no room), the members from the kernel."""
+        read = admitted = 0
+        recvmsg, size = self._ctl.recvmsg, access.ANCILLARY_SIZE
         while True:
             try:
-                self._ctl.recv(256, _DONTWAIT)
+                _, ancillary, _, _ = recvmsg(256, size, _DONTWAIT)
             except OSError:  # BlockingIOError: read them all
                 break
-        self._read_members()
+            read += 1
+            if access.sender_uid_key(ancillary) in self._admitted:
+                admitted += 1
+            else:
+                self.refused_datagrams += 1
+        if admitted or read >= MAX_DGRAM_QLEN:
+            self._read_members()
 
     def _drop(self, gone: list[str]) -> None:
         self._set_peers(tuple(p for p in self._peers if p[0] not in gone))
         for member in gone:
             self._overrun.pop(member, None)
+            self._held.pop(member, None)
 
     def _set_peers(self, peers: tuple[tuple[str, bytes], ...]) -> None:
         self._peers = peers
@@ -175,11 +223,19 @@ class LocalBus(BusABC):
         """The other members this bus currently sends to (their member names)."""
         return [m for m, _ in self._peers]
 
+    @property
+    def stats(self) -> dict[str, Any]:
+        """What this bus refused, dropped and could not deliver so far (counts; JSON-ready)."""
+        return {"refused_members": len(self.refused), "refused_datagrams": self.refused_datagrams,
+                "invalid_datagrams": self.invalid, "undelivered": self.undelivered,
+                "undelivered_to": dict(self.undelivered_to), "evicted": list(self.evicted),
+                "held": sum(len(q) for _, q in self._held.values())}
+
     # -- python-can ------------------------------------------------------------------------------------
     def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
-        """Write ``msg`` to every member (back-pressure: a member whose queue is full is waited for, up to
-        ``timeout`` seconds in all, None: :attr:`send_timeout`).  A member still full then is *overrun*
-        (see :attr:`undelivered`); the frame has gone to every other member.  Raises
+        """Write ``msg`` to every member; never waits.  A member whose queue is full gets it later, in
+        order (held, see the module's doc), unless it has been behind longer than ``timeout`` seconds (None:
+        :attr:`send_timeout`): then it is *overrun* (see :attr:`undelivered`).  Raises
         :class:`can.CanOperationError` only for this bus's own faults (shut down, passive, a frame that
         cannot be sent)."""
         if self._is_shutdown:
@@ -194,53 +250,104 @@ class LocalBus(BusABC):
             datagram = wire.pack(msg, time.time())
         except ValueError as exc:
             raise can.CanOperationError(f"localbus: {exc}") from None
-        sendto, overrun = self._sock.sendto, self._overrun
-        full: list[tuple[str, bytes]] = []
+        if self._held:  # another thread may hand held frames over (a receive): one at a time
+            with self._lock:
+                self._catch_up()
+                self._deliver(datagram, timeout)
+        else:
+            self._deliver(datagram, timeout)
+
+    def _deliver(self, datagram: bytes, timeout: Optional[float]) -> None:
+        held, overrun, sendto = self._held, self._overrun, self._sock.sendto
         gone: list[str] = []
         for member, address in self._targets:
             if overrun and member in overrun and not self._resume(member, address):
                 continue
+            data = datagram if address is not self._own else wire.own_copy(datagram)
+            if held and member in held:  # frames wait for it already: this one after them
+                self._hold(member, address, data, timeout)
+                continue
             try:
-                sendto(datagram if address is not self._own else wire.own_copy(datagram), _DONTWAIT, address)
+                sendto(data, _DONTWAIT, address)
             except BlockingIOError:
-                full.append((member, address))
+                self._hold(member, address, data, timeout)
             except ConnectionRefusedError:  # closed or dead since we read the members
                 gone.append(member)
             except OSError as exc:
                 raise can.CanOperationError(f"localbus: send to member {member} failed: {exc}") from exc
-        if full:
-            gone += self._wait_for(datagram, full, self.send_timeout if timeout is None else timeout)
         if gone:
             self._drop(gone)
 
-    def _wait_for(self, datagram: bytes, full: list[tuple[str, bytes]], timeout: float) -> list[str]:
-        """Send ``datagram`` to the members whose queue was full, each waited for (in the kernel, until it
-        reads) within ``timeout`` seconds from now in all; those still full then are overrun.  Returns the
-        members found gone."""
-        deadline = time.monotonic() + _number("timeout", timeout, "seconds", math.inf)
+    def _hold(self, member: str, address: bytes, data: bytes, timeout: Optional[float]) -> None:
+        """Keep ``data`` for ``member`` (its queue is full) until it has room, up to ``timeout`` from now."""
+        limit = self.send_timeout if timeout is None else _number("timeout", timeout, "seconds", math.inf)
+        with self._lock:
+            entry = self._held.get(member)
+            if entry is None:
+                entry = self._held[member] = (address, deque())
+            queue = entry[1]
+            queue.append((time.monotonic() + limit, data))
+            if limit <= 0.0 or len(queue) > HOLD_MAX:
+                self._overrun_member(member, len(queue), limit)
+            elif self._courier is None or not self._courier.is_alive():
+                self._courier = threading.Thread(target=self._carry, name=f"localbus {self.member} courier",
+                                                 daemon=True)
+                self._courier.start()
+
+    def _carry(self) -> None:
+        """The courier thread, while frames are held: hands them over every :data:`CATCH_UP_S`, so a member
+        gets them even while this bus neither sends nor receives."""
+        while not self._is_shutdown:
+            time.sleep(CATCH_UP_S)
+            with self._lock:
+                if self._is_shutdown or not self._held:
+                    return
+                self._catch_up()
+
+    def _catch_up(self) -> None:
+        """Hand the held frames to the members that have room now (never waits); overrun those whose
+        oldest held frame is past its time.  Called with the lock held."""
+        sendto, now = self._sock.sendto, time.monotonic()
         gone: list[str] = []
-        sock = self._sock
-        for member, address in full:
-            data = wire.own_copy(datagram) if address is self._own else datagram
-            left = deadline - time.monotonic()
-            try:
-                if left <= 0.0:
-                    sock.sendto(data, _DONTWAIT, address)
-                else:
-                    sec, usec = (0, 0) if math.isinf(left) else (int(left), max(int(left % 1 * 1e6), 1))
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, _TIMEVAL.pack(sec, usec))
-                    sock.sendto(data, address)
-            except BlockingIOError:  # still full at the deadline (SO_SNDTIMEO expired: EAGAIN)
-                self._overrun[member] = 1
-                self.undelivered += 1
-                _log.warning("localbus channel %s: member %s has not read for %g s, its queue is full: frames "
-                             "to it are dropped (counted in undelivered) until it reads again", self.channel,
-                             member, timeout)
-            except ConnectionRefusedError:
-                gone.append(member)
-            except OSError as exc:
-                raise can.CanOperationError(f"localbus: send to member {member} failed: {exc}") from exc
-        return gone
+        for member, (address, queue) in list(self._held.items()):
+            while queue:
+                try:
+                    sendto(queue[0][1], _DONTWAIT, address)
+                except BlockingIOError:
+                    if queue[0][0] <= now:
+                        self._overrun_member(member, len(queue), None)
+                    break
+                except OSError:  # gone (ECONNREFUSED), or worse: the next send finds out
+                    gone.append(member)
+                    break
+                queue.popleft()
+            else:
+                del self._held[member]
+        if gone:
+            self._drop(gone)
+
+    def _overrun_member(self, member: str, frames: int, limit: Optional[float]) -> None:
+        """``member`` is behind for too long: its ``frames`` held are undelivered; evicted after
+        :data:`EVICT_AFTER` overruns."""
+        self._held.pop(member, None)
+        self._count_undelivered(member, frames)
+        self._overrun[member] = frames
+        n = self._overruns[member] = self._overruns.get(member, 0) + 1
+        why = (f"has not read for {limit if limit is not None else self.send_timeout:g} s" if limit is None or limit > 0
+               else "has a full queue (send timeout 0)")
+        if n >= EVICT_AFTER:
+            self._overrun.pop(member)
+            self.evicted.append(member)
+            self._set_peers(tuple(p for p in self._peers if p[0] != member))
+            _log.warning("localbus channel %s: member %s %s, overrun %d times: evicted (sent nothing more by "
+                         "this bus)", self.channel, member, why, n)
+        else:
+            _log.warning("localbus channel %s: member %s %s: frames to it are dropped (counted in undelivered) "
+                         "until it reads again", self.channel, member, why)
+
+    def _count_undelivered(self, member: str, frames: int) -> None:
+        self.undelivered += frames
+        self.undelivered_to[member] = self.undelivered_to.get(member, 0) + frames
 
     def _resume(self, member: str, address: bytes) -> bool:
         """For an overrun member: whether it has room again (it then gets an error frame
@@ -250,7 +357,7 @@ class LocalBus(BusABC):
             self._sock.sendto(wire.pack(wire.RX_OVERFLOW, time.time()), _DONTWAIT, address)
         except BlockingIOError:
             self._overrun[member] += 1
-            self.undelivered += 1
+            self._count_undelivered(member, 1)
             return False
         except OSError:  # gone: the next send finds out
             return False
@@ -263,26 +370,50 @@ class LocalBus(BusABC):
         filter loop, no per-frame debug logging: a lock-step round trip is a few microseconds)."""
         if self._filters is not None or not self._fd:
             return super().recv(timeout)
-        while True:
-            msg, _ = self._recv_internal(timeout)
-            if msg is not None or timeout is not None:
-                return msg
+        return self._recv_internal(timeout)[0]
 
     def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[can.Message], bool]:
+        """The next frame within ``timeout`` (None: no limit); datagrams that are no frame for this bus
+        (refused, invalid, CAN FD on a classic bus) are counted and skipped within the same time."""
         if self._is_shutdown:
             raise can.CanOperationError("localbus: the bus is shut down")
-        try:
-            if not self._ready(0) and (timeout == 0 or not self._wait(timeout)):
+        end = time.monotonic() + timeout if timeout else None
+        left = timeout
+        while True:
+            try:
+                if self._ready(0) or (left != 0 and self._wait(left)):
+                    datagram, ancillary, _, _ = self._sock.recvmsg(wire.MAX_DATAGRAM + 1, access.ANCILLARY_SIZE,
+                                                                   _DONTWAIT)
+                    msg = self._frame(datagram, ancillary)
+                    if msg is not None:
+                        return msg, False
+            except BlockingIOError:  # another thread took it
+                pass
+            except (OSError, ValueError) as exc:
+                raise can.CanOperationError(f"localbus: receive failed: {exc}") from exc
+            if end is not None:
+                left = end - time.monotonic()
+                if left <= 0.0:
+                    return None, False
+            elif left == 0:
                 return None, False
-            datagram = self._sock.recv(wire.MAX_DATAGRAM + 1, _DONTWAIT)
-        except BlockingIOError:  # nothing (timeout 0), or another thread took it
-            return None, False
-        except (OSError, ValueError) as exc:
-            raise can.CanOperationError(f"localbus: receive failed: {exc}") from exc
-        msg = wire.unpack(datagram, self.channel)
+
+    def _frame(self, datagram: bytes, ancillary: list) -> Optional[can.Message]:
+        """The frame of a datagram received; None (counted) if its sender is no admitted user or it is no
+        valid frame (:func:`wire.unpack`)."""
+        if not ancillary or ancillary[0][2][4:8] not in self._admitted:  # SCM_CREDENTIALS, the only kind asked
+            self.refused_datagrams += 1
+            return None
+        try:
+            msg = wire.unpack(datagram, self.channel)
+        except ValueError as exc:
+            self.invalid += 1
+            if self.invalid == 1:
+                _log.warning("localbus channel %s: dropped a datagram (counted in stats): %s", self.channel, exc)
+            return None
         if msg.is_fd and not self._fd:
-            return None, False
-        return msg, False
+            return None
+        return msg
 
     def _wait(self, timeout: Optional[float]) -> bool:
         """Wait up to ``timeout`` seconds (None: no limit) for a datagram; whether one is there.  First poll
@@ -322,28 +453,43 @@ class LocalBus(BusABC):
         self._state = new_state
 
     def flush_tx_buffer(self) -> None:
-        """Nothing to flush: a send returns when every member has the frame queued."""
+        """Hand over the frames held for members whose queue was full, waiting for them up to the time each
+        may be held, at most ``send_timeout`` (:data:`SEND_TIMEOUT_S` if that is infinite): members that keep
+        up get them, the others are overrun."""
+        stop = time.monotonic() + (self.send_timeout if math.isfinite(self.send_timeout) else SEND_TIMEOUT_S)
+        while self._held:
+            with self._lock:
+                self._catch_up()
+                if self._held and time.monotonic() >= stop:
+                    for member, (_, queue) in list(self._held.items()):
+                        self._overrun_member(member, len(queue), None)
+            if self._held:
+                time.sleep(CATCH_UP_S)
 
     def shutdown(self) -> None:
-        """Leave the bus: the data socket closed first (no member sends to it any more), then a ``BYE``
-        hint to every other member."""
+        """Leave the bus: the frames held handed over (:meth:`flush_tx_buffer`), the data socket closed (no
+        member sends to it any more), then a ``BYE`` hint to every other member."""
         if self._is_shutdown:
             return
+        try:
+            self.flush_tx_buffer()
+        except Exception:  # noqa: BLE001 -- the interpreter exiting (__del__): shutdown never raises
+            pass
         super().shutdown()
         if self._sock is not None:
             self._sock.close()
         if self.receive:
             bye = wire.membership(wire.BYE, self.member)
             try:
-                for member in members.controls(self.channel):
-                    if member != self.member:
+                for member, uid in members.controls(self.channel):
+                    if member != self.member and uid in self.uids and members.MEMBER_RE.fullmatch(member):
                         self._hint(bye, member)
-            except Exception:  # noqa: BLE001 -- no /proc, or the interpreter exiting (__del__): the others
+            except Exception:  # noqa: BLE001 -- no netlink, or the interpreter exiting (__del__): the others
                 pass           # find out at their next send (ECONNREFUSED); shutdown never raises
         self._close_sockets()
 
     def _close_sockets(self) -> None:
-        for sock in (self._sock, self._ctl):
+        for sock in (self._sock, self._ctl, self._claim):
             if sock is not None:
                 sock.close()
         if self._polling is not None:
@@ -351,11 +497,23 @@ class LocalBus(BusABC):
 
     @staticmethod
     def _detect_available_configs() -> list[AutoDetectedConfig]:
-        """Every channel with a member now (this network namespace)."""
+        """Every channel with a member of this user now (this network namespace)."""
         try:
-            return [{"interface": "localbus", "channel": c} for c in members.channels()]
+            return [{"interface": "localbus", "channel": c} for c in members.channels(access.allowed_uids(None))]
         except OSError:
             return []
+
+
+def _max_dgram_qlen() -> int:
+    """How many datagrams the kernel queues per socket, less one (``net.unix.max_dgram_qlen``; 10 if unread)."""
+    try:
+        with open("/proc/sys/net/unix/max_dgram_qlen", encoding="ascii") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 10
+
+
+MAX_DGRAM_QLEN = _max_dgram_qlen()
 
 
 def _number(name: str, value: Any, unit: str, high: float) -> float:

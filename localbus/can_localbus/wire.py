@@ -13,6 +13,13 @@ offset size field
 16     n    data, n = 0..64 bytes (the datagram's length gives n)
 ====== ==== ==========================================================================================
 
+A receiver checks every field before anything else sees the frame (:func:`unpack`): format, flags (bit 6
+clear; no remote error frame, no remote or BRS/ESI frame without CAN FD...), reserved byte 0, the id within
+its 11 or 29 bits, DLC and length as python-can's ``Message(check=True)`` wants them, and a time stamp
+that is a number of seconds from 0 to 2**32 (no NaN, no infinity, nothing negative: python-can's log
+writers fail on them).  A datagram failing any of them is no frame: ValueError, and the bus drops and
+counts it.  :func:`pack` refuses, with the same rules, what a receiver would drop.
+
 Membership datagrams (to a member's control socket, never to its data socket) are two bytes,
 :data:`FORMAT` and :data:`HELLO` or :data:`BYE`, followed by the sender's member name: a hint that the
 membership changed, nothing more (the receiver reads the members from the kernel, :mod:`.members`).
@@ -21,11 +28,12 @@ membership changed, nothing more (the receiver reads the members from the kernel
 from __future__ import annotations
 
 import struct
+from typing import Optional
 
 import can
 
 FORMAT = 0x4C
-HEADER = struct.Struct("!BBBxId")
+HEADER = struct.Struct("!BBBBId")
 HEADER_SIZE = HEADER.size  # 16
 _pack, _unpack_from = HEADER.pack, HEADER.unpack_from
 MAX_DATA = 64
@@ -36,6 +44,7 @@ FLAGS_OFFSET = 1
 EXTENDED, REMOTE, ERROR, FD, BRS, ESI, OWN = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20, 0x80
 STANDARD_ID_MAX, EXTENDED_ID_MAX = 0x7FF, 0x1FFFFFFF  # 11-bit and 29-bit identifiers
 CLASSIC_MAX_DATA = 8
+TIMESTAMP_MAX = 2.0 ** 32  # [s] since 1970: a valid time stamp is 0 <= t < this (year 2106)
 
 HELLO, BYE = 1, 2
 # What an overrun member gets when it has room again, as SocketCAN reports a receive overflow
@@ -46,34 +55,66 @@ RX_OVERFLOW = can.Message(is_error_frame=True, arbitration_id=CAN_ERR_CRTL, is_e
 
 
 def pack(msg: can.Message, timestamp: float) -> bytes:
-    """The datagram of ``msg`` stamped ``timestamp``; ValueError for a frame no CAN bus can carry."""
+    """The datagram of ``msg`` stamped ``timestamp``; ValueError for a frame no CAN bus can carry (the
+    rules :func:`unpack` checks)."""
     data, ext, fd, arbitration_id, dlc = msg.data, msg.is_extended_id, msg.is_fd, msg.arbitration_id, msg.dlc
     n = len(data) if data is not None else 0
-    if not 0 <= arbitration_id <= (EXTENDED_ID_MAX if ext else STANDARD_ID_MAX):
-        raise ValueError(f"arbitration id 0x{arbitration_id:X} does not fit a {'29' if ext else '11'}-bit identifier")
-    if n > (MAX_DATA if fd else CLASSIC_MAX_DATA) or not 0 <= dlc <= MAX_DATA:
-        raise ValueError(f"{'a CAN FD' if fd else 'a classic CAN'} frame carries at most "
-                         f"{MAX_DATA if fd else CLASSIC_MAX_DATA} data bytes, got {n} (dlc {dlc})")
     flags = ((EXTENDED if ext else 0) | (REMOTE if msg.is_remote_frame else 0) | (ERROR if msg.is_error_frame else 0)
              | (FD if fd else 0) | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0))
-    head = _pack(FORMAT, flags, dlc, arbitration_id, timestamp)
+    problem = _problem(flags, dlc, 0, arbitration_id, timestamp, n)
+    if problem:
+        raise ValueError(problem)
+    head = _pack(FORMAT, flags, dlc, 0, arbitration_id, timestamp)
     return head + data if n else head
 
 
-# flags byte -> (is_extended_id, is_remote_frame, is_error_frame, is_fd, bitrate_switch, error_state_indicator,
-# is_rx), decoded once
-_DECODED = tuple((bool(f & EXTENDED), bool(f & REMOTE), bool(f & ERROR), bool(f & FD), bool(f & BRS), bool(f & ESI),
-                  not f & OWN) for f in range(256))
+def _rules(f: int) -> Optional[tuple]:
+    """What the flags byte ``f`` decodes to, with its limits: (is_extended_id, is_remote_frame, is_error_frame,
+    is_fd, bitrate_switch, error_state_indicator, is_rx, highest id, most data bytes or DLC); None if no
+    frame has these flags."""
+    ext, remote, error, fd, brs, esi = (bool(f & b) for b in (EXTENDED, REMOTE, ERROR, FD, BRS, ESI))
+    if f & 0x40 or (remote and (error or fd)) or ((brs or esi) and not fd):
+        return None
+    return (ext, remote, error, fd, brs, esi, not f & OWN, EXTENDED_ID_MAX if ext else STANDARD_ID_MAX,
+            MAX_DATA if fd else CLASSIC_MAX_DATA)
+
+
+_DECODED = tuple(_rules(f) for f in range(256))  # flags byte -> _rules(flags), decoded once
+
+
+def _problem(flags: int, dlc: int, reserved: int, arbitration_id: int, timestamp: float, n: int) -> str:
+    """What is wrong with a frame of these fields ("" if nothing)."""
+    rules = _DECODED[flags & ~OWN]
+    if rules is None:
+        return (f"flags 0x{flags:02X}: bit 6 set, a remote frame that is an error or CAN FD frame, or BRS/ESI "
+                f"without CAN FD")
+    ext, remote, _, fd, _, _, _, id_max, most = rules
+    if not 0 <= arbitration_id <= id_max:
+        return f"arbitration id 0x{arbitration_id:X} does not fit a {'29' if ext else '11'}-bit identifier"
+    if n > most or not 0 <= dlc <= most:
+        return (f"{'a CAN FD' if fd else 'a classic CAN'} frame carries at most {most} data bytes, got {n} "
+                f"(dlc {dlc})")
+    if dlc != n and not (remote and n == 0):
+        return f"dlc {dlc} with {n} data bytes ({'a remote frame has none' if remote else 'they must match'})"
+    if reserved:
+        return f"reserved byte {reserved} (must be 0)"
+    if not 0.0 <= timestamp < TIMESTAMP_MAX:
+        return f"time stamp {timestamp!r} (must be seconds from 0 to 2**32)"
+    return ""
 
 
 def unpack(datagram: bytes, channel: str) -> can.Message:
-    """The message of a datagram (``is_rx`` unless it is the receiver's own copy); CanOperationError if
-    the datagram is not a frame of this format."""
-    if not HEADER_SIZE <= len(datagram) <= MAX_DATAGRAM or datagram[0] != FORMAT:
-        raise can.CanOperationError(f"not a localbus frame ({len(datagram)} bytes, "
-                                    f"first byte {datagram[:1].hex() or 'none'})")
-    _, flags, dlc, arbitration_id, timestamp = _unpack_from(datagram)
-    ext, remote, error, fd, brs, esi, rx = _DECODED[flags]
+    """The message of a datagram (``is_rx`` unless it is the receiver's own copy), every field checked
+    (module doc); ValueError naming the field if the datagram is not a valid frame of this format."""
+    n = len(datagram) - HEADER_SIZE
+    if not 0 <= n <= MAX_DATA or datagram[0] != FORMAT:
+        raise ValueError(f"not a localbus frame ({len(datagram)} bytes, first byte {datagram[:1].hex() or 'none'})")
+    _, flags, dlc, reserved, arbitration_id, timestamp = _unpack_from(datagram)
+    rules = _DECODED[flags]
+    if (rules is None or reserved or not 0.0 <= timestamp < TIMESTAMP_MAX or arbitration_id > rules[7]
+            or dlc > rules[8] or (dlc != n and (n or not rules[1]))):
+        raise ValueError(f"not a valid localbus frame: {_problem(flags, dlc, reserved, arbitration_id, timestamp, n)}")
+    ext, remote, error, fd, brs, esi, rx = rules[:7]
     return can.Message(timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=ext, is_remote_frame=remote,
                        is_error_frame=error, channel=channel, dlc=dlc, data=datagram[HEADER_SIZE:], is_fd=fd,
                        bitrate_switch=brs, error_state_indicator=esi, is_rx=rx)

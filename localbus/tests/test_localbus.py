@@ -1,11 +1,15 @@
 """What only localbus does (python-can's ``virtual`` has no counterpart): kernel filters, ``fileno``,
-``BusState``, ``fd=False``, overruns, membership, refusals."""
+``BusState``, ``fd=False``, held frames, overruns, evictions, membership, refusals, claims."""
 
 from __future__ import annotations
 
 import logging
+import math
 import selectors
 import socket
+import struct
+import threading
+import time
 
 import can
 import pytest
@@ -111,9 +115,26 @@ def test_polling_pauses_while_the_thread_waits_for_a_cpu():
     p.close()
 
 
+def test_a_member_that_reads_late_gets_every_frame_in_order(localbuses):
+    """No back-pressure: a sender faster than a reader holds the frames the reader's queue has no room for
+    and hands them over, in order, at its next sends and at shutdown: nothing lost, nothing undelivered."""
+    tx, rx = localbuses(), localbuses()
+    count, got = 2000, []
+    reader = threading.Thread(target=lambda: got.extend(rx.recv(5.0) for _ in range(count)))
+    for k in range(count):
+        tx.send(msg(data=k.to_bytes(2, "big")))
+        if k == queue_depth():
+            assert tx.stats["held"] == 1  # the reader is not started yet: its queue is full, the frame held
+            reader.start()
+    tx.shutdown()  # hands over what is still held
+    reader.join()
+    assert [int.from_bytes(m.data, "big") for m in got] == list(range(count))
+    assert tx.undelivered == 0
+
+
 def test_a_member_that_does_not_read_is_overrun_counted_and_told(localbuses, caplog):
-    """Back-pressure until send_timeout; then the frame is counted as undelivered (the other members have
-    it), later frames to that member too without waiting; when it reads again it first gets SocketCAN's
+    """Frames held for a member past send_timeout are counted as undelivered (the other members have them),
+    later frames to it too, without any send waiting; when it reads again it first gets SocketCAN's
     receive-overflow error frame."""
     tx, reader, sleeper = localbuses(send_timeout=0.05), localbuses(), localbuses()
     depth, extra = queue_depth(), 5
@@ -121,8 +142,13 @@ def test_a_member_that_does_not_read_is_overrun_counted_and_told(localbuses, cap
         for k in range(depth + extra):
             tx.send(msg(data=bytes((k,))))
             assert reader.recv(1.0).data[0] == k  # the member that reads misses nothing
-    assert tx.undelivered == extra
-    assert "has not read" in caplog.text
+        assert tx.stats["held"] == extra and tx.undelivered == 0
+        time.sleep(0.1)  # past send_timeout for the held frames
+        tx.send(msg(data=bytes((depth + extra,))))
+        assert reader.recv(1.0).data[0] == depth + extra
+    assert tx.undelivered == tx.undelivered_to[sleeper.member] == extra + 1
+    assert tx.stats["held"] == 0
+    assert "has not read for 0.05 s" in caplog.text
     got = [sleeper.recv(1.0) for _ in range(depth)]
     assert [m.data[0] for m in got] == list(range(depth))
     tx.send(msg(data=b"\xff"))
@@ -130,7 +156,27 @@ def test_a_member_that_does_not_read_is_overrun_counted_and_told(localbuses, cap
     assert overflow.is_error_frame and overflow.arbitration_id == wire.CAN_ERR_CRTL
     assert overflow.data[1] == wire.CAN_ERR_CRTL_RX_OVERFLOW
     assert sleeper.recv(1.0).data == b"\xff"
-    assert f"{extra} frames were not delivered" in caplog.text
+    assert f"{extra + 1} frames were not delivered" in caplog.text
+
+
+def test_a_member_that_stays_behind_is_evicted(localbuses):
+    """Overrun EVICT_AFTER times (here at once: send_timeout=0, a full queue is an overrun), a member is sent
+    nothing more; the others go on."""
+    tx, reader, slow = localbuses(send_timeout=0), localbuses(), localbuses()
+    k = 0
+    while slow.member not in tx.evicted:
+        tx.send(msg(data=bytes((k % 256,))))
+        assert reader.recv(1.0).data[0] == k % 256
+        k += 1
+        if slow.member in tx.undelivered_to and k % queue_depth() == 0:
+            while slow.recv(0) is not None:  # reads now and then, too late
+                pass
+        assert k < 10 * queue_depth()
+    assert tx.peers == [reader.member] and len(tx.evicted) == 1
+    while slow.recv(0) is not None:
+        pass
+    tx.send(msg(0x33))
+    assert reader.recv(1.0).arbitration_id == 0x33 and slow.recv(0.05) is None
 
 
 def test_peers_follow_joins_and_clean_leaves(localbuses):
@@ -144,14 +190,64 @@ def test_peers_follow_joins_and_clean_leaves(localbuses):
     assert sorted(a.peers) == sorted([c.member])
 
 
-def test_a_foreign_datagram_is_an_error_of_that_receive_only(localbuses):
+def datagram(flags: int = 0, dlc: int = 1, reserved: int = 0, arb_id: int = 0x10, stamp: float = 1.0,
+             data: bytes = b"\x00") -> bytes:
+    return struct.pack("!BBBBId", wire.FORMAT, flags, dlc, reserved, arb_id, stamp) + data
+
+
+@pytest.mark.parametrize("bad", [b"not a frame", datagram(stamp=math.nan), datagram(stamp=math.inf),
+                                 datagram(stamp=-1.0), datagram(stamp=2.0 ** 40), datagram(reserved=1),
+                                 datagram(flags=0x40), datagram(flags=wire.REMOTE | wire.FD, dlc=0, data=b""),
+                                 datagram(flags=wire.BRS), datagram(dlc=2), datagram(dlc=9, data=bytes(9)),
+                                 datagram(arb_id=0x800), datagram(flags=wire.EXTENDED, arb_id=0x20000000),
+                                 datagram(data=bytes(65), dlc=65, flags=wire.FD)],
+                         ids=["garbage", "nan", "inf", "negative", "2**40", "reserved", "flag6", "remote-fd", "brs",
+                              "dlc", "classic9", "id11", "id29", "fd65"])
+def test_a_datagram_that_is_no_valid_frame_is_dropped_and_counted(localbuses, bad):
+    """Every field is checked before python-can (or a log writer) sees the frame: a NaN time stamp never
+    reaches can.BLFWriter.  The datagram is dropped and counted; the same receive goes on to the next frame."""
     tx, rx = localbuses(), localbuses()
     with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
-        s.sendto(b"not a frame", members.data_address(localbuses.channel, rx.member))
-    with pytest.raises(can.CanOperationError, match="not a localbus frame"):
-        rx.recv(1.0)
+        s.sendto(bad, members.data_address(localbuses.channel, rx.member))
     tx.send(msg(0x7))
-    assert rx.recv(1.0).arbitration_id == 0x7
+    got = rx.recv(1.0)
+    assert got.arbitration_id == 0x7 and rx.invalid == rx.stats["invalid_datagrams"] == 1
+    assert rx.recv(0) is None
+
+
+def test_a_remote_frame_datagram_is_valid():
+    d = datagram(flags=wire.REMOTE, dlc=8, data=b"")
+    m = wire.unpack(d, "c")
+    assert m.is_remote_frame and m.dlc == 8 and m.data == b""
+    with pytest.raises(ValueError, match="time stamp nan"):
+        wire.unpack(datagram(stamp=math.nan), "c")
+
+
+@pytest.mark.parametrize("name", [b"\xff", b"x", "12.zzzzzzzz".encode(), b"12.abcdef01/sub"])
+def test_a_socket_under_the_channel_that_is_no_member_name_is_refused(localbuses, name):
+    """A socket bound as can_localbus/CHANNEL/\\xff and a hint: no crash (UnicodeEncodeError), no frames to it,
+    counted in stats."""
+    tx, rx = localbuses(), localbuses()
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as odd:
+        odd.bind(b"\0can_localbus/" + localbuses.channel.encode() + b"/" + name)
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as hint:
+            hint.sendto(wire.membership(wire.HELLO, "x"), members.control_address(localbuses.channel, tx.member))
+        tx.send(msg(0x8))
+        assert rx.recv(1.0).arbitration_id == 0x8
+        assert tx.peers == [rx.member]
+        assert tx.stats["refused_members"] == (0 if b"/" in name else 1)
+        odd.setblocking(False)
+        with pytest.raises(BlockingIOError):
+            odd.recv(100)
+
+
+def test_a_claimed_channel_refuses_a_second_claim(localbuses):
+    first = localbuses(claim=True)
+    with pytest.raises(can.CanInitializationError, match=f"localbus channel {localbuses.channel} is in use"):
+        localbuses(claim=True)
+    assert localbuses().peers == [first.member]  # joining without a claim is not refused
+    first.shutdown()
+    localbuses(claim=True).shutdown()  # released with its bus
 
 
 def test_wire_format_is_the_documented_struct():
@@ -169,7 +265,7 @@ def test_a_send_only_bus_is_no_member_and_never_fills(localbuses):
     to it, so it never needs to read; it still learns of members that join after it."""
     player = localbuses(receive=False, send_timeout=0)
     rx = localbuses()
-    assert members.members(localbuses.channel) == [rx.member]
+    assert [m for m, _ in members.members(localbuses.channel)] == [rx.member]
     for k in range(5 * queue_depth()):
         rx.send(msg(data=bytes((k % 256,))))  # nobody to wait for
         player.send(msg(0x20, data=bytes((k % 256,))))
