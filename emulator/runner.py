@@ -1,7 +1,8 @@
 """The two-process runner of ``hrg-run``: the nodes as separate OS processes on one bus of their own.
 
 One closed-loop run (:func:`run_pair`): the validation pass before any process starts
-(:func:`validate_runs`), the output folder held for the run (:func:`exclusive`), the bus options handed to
+(:func:`validate_runs`), the output folder held for the run (:func:`exclusive`), on localbus the channel
+claimed for the run (:func:`claimed`), the bus options handed to
 each node (:func:`child_bus_args`), the processes supervised (:func:`supervise`: a failed node's peer is
 stopped, an interrupt stops all), the results collected into ``OUT/summary.json`` (:mod:`.verdict`) and
 ``OUT/loops.png``.  Also the start of a firmware given as a command beside the emulator
@@ -93,8 +94,32 @@ def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: s
     Returns (exit code, summary); the summary is None when a node refused its input (exit code 2)."""
     checked = validate_runs({"": flat}, bus_ns, dbc, out=out, log=log)
     emu_cfg, bus_args, bus_cfg = checked.emulator[""], checked.bus_args, checked.bus_cfg
-    with exclusive(out):
+    with exclusive(out), claimed(bus_cfg):
         return _run_pair(flat, emu_cfg, out, bus_args, bus_cfg, dbc, log, quiet, plot)
+
+
+def claimed(bus_cfg: dict[str, Any]):
+    """On localbus, claim the run's channel for the run (``can_localbus.members.claim``): a second run on it
+    is refused (one line, :class:`BusError`), as is a run on a channel that has buses on it already."""
+    import contextlib
+
+    from can_localbus import members
+
+    if bus_cfg.get("interface") != EMBEDDED_INTERFACE:
+        return contextlib.nullcontext()
+    channel = str(bus_cfg.get("channel"))
+    hint = "give each run its own channel (or leave out -c: a run gets one of its own)"
+    try:
+        sock = members.claim(channel)
+    except OSError as exc:
+        raise BusError(f"{exc}; {hint}") from None
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(sock)
+        present = members.controls(channel)
+        if present:
+            raise BusError(f"localbus channel {channel} is in use: {len(present)} bus(es) on it (nodes of another "
+                           f"run, or started by hand); {hint}")
+        return stack.pop_all()
 
 
 def exclusive(out: Path):

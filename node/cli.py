@@ -193,6 +193,8 @@ def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeF
             logger.stop()
     results["config"] = cfg
     results["bus"] = {k: v for k, v in bus_cfg.items() if k != "can_filters"}
+    if isinstance(getattr(bus, "stats", None), dict):  # localbus: members refused, datagrams dropped, overruns
+        results["bus_stats"] = bus.stats
     if args.results:
         write_json(args.results, results)
     if args.trace:

@@ -9,12 +9,15 @@ open, then one JSON line when it is done):
 - ``listen CHANNEL COUNT``: receive COUNT frames on id 0x100 (ignoring others); report their sequence numbers'
   first value and whether they were consecutive.
 - ``idle CHANNEL``: stay on the bus, reading, until killed.
+- ``slow CHANNEL``: stay on the bus, reading one frame every 0.9 s, until killed.
+- ``hung CHANNEL``: stay on the bus, never reading, until killed.
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import time
 
 import can
 
@@ -74,6 +77,13 @@ def main(argv: list[str]) -> int:
         elif mode == "idle":
             while True:
                 bus.recv(1.0)
+        elif mode == "slow":
+            while True:
+                bus.recv(1.0)
+                time.sleep(0.9)
+        elif mode == "hung":
+            while True:
+                time.sleep(1.0)
     finally:
         bus.shutdown()
     return 0

@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -119,3 +121,35 @@ def test_members_are_found_in_the_kernel_and_leave_no_trace(localbuses, procs):
     p.wait()
     a.shutdown()
     assert members.members(localbuses.channel) == []
+
+
+INTRUDER = Path(__file__).with_name("intruder.py")
+SYSTEM_PYTHON = "/usr/bin/python3"
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv") or not os.path.exists(SYSTEM_PYTHON),
+                    reason="needs root, setpriv and the system's Python to run a process as user nobody")
+@pytest.mark.parametrize("group", [None, "nogroup"])
+def test_another_users_member_is_refused_and_counted(localbuses, procs, group):
+    """Issue #20: user nobody, the system's Python, no python-can, joins a root run's channel.  Refused: no
+    frame goes to it, its frame is not read, both counted.  Admitted with group= naming its group."""
+    tx, rx = localbuses(group=group), localbuses(group=group)
+    intruder = subprocess.Popen(["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", SYSTEM_PYTHON,
+                                 "-I", "-c", INTRUDER.read_text(), localbuses.channel, rx.member],
+                                stdout=subprocess.PIPE, text=True)
+    procs.append(intruder)
+    assert intruder.stdout.readline().strip() == "ready"
+    for k in range(5):
+        tx.send(seq_frame(DATA_ID, k))
+    got = [rx.recv(1.0) for _ in range(5 if group is None else 6)]
+    heard = int(intruder.communicate(timeout=TIMEOUT_S)[0].strip())
+    ids = [m.arbitration_id for m in got]
+    if group is None:
+        assert ids == [DATA_ID] * 5 and rx.recv(0.05) is None
+        assert heard == 0
+        assert list(tx.refused.values()) == [65534] and tx.stats["refused_members"] == 1
+        assert rx.stats["refused_datagrams"] == 1  # the intruder's frame
+        assert tx.stats["refused_datagrams"] == 1  # its HELLO hint
+    else:
+        assert sorted(ids) == [DATA_ID] * 5 + [0x666]
+        assert heard == 5 and tx.stats["refused_members"] == 0
