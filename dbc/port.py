@@ -94,8 +94,8 @@ class Port:
 
     def send(self, msg: can.Message) -> None:
         """Send, log and remember ``msg``.  With :attr:`send_timeout` set (a real-time node whose clock runs)
-        the bus is given that long (python-can's ``send(msg, timeout)``; localbus: how long it waits for a
-        full member before that member is overrun) and a frame it refuses (``can.CanError``: a full
+        the bus is given that long (python-can's ``send(msg, timeout)``; localbus: how long it holds frames for
+        a full member before that member is overrun; 0: at once) and a frame it refuses (``can.CanError``: a full
         transmit queue) is dropped and counted in :attr:`tx_dropped`, never waited for."""
         msg.timestamp = time.time()
         msg.is_rx = False
