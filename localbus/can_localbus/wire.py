@@ -61,9 +61,10 @@ def pack(msg: can.Message, timestamp: float) -> bytes:
     n = len(data) if data is not None else 0
     flags = ((EXTENDED if ext else 0) | (REMOTE if msg.is_remote_frame else 0) | (ERROR if msg.is_error_frame else 0)
              | (FD if fd else 0) | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0))
-    problem = _problem(flags, dlc, 0, arbitration_id, timestamp, n)
-    if problem:
-        raise ValueError(problem)
+    rules = _DECODED[flags]
+    if (rules is None or not 0 <= arbitration_id <= rules[7] or not 0 <= dlc <= rules[8] or n > rules[8]
+            or (dlc != n and (n or not rules[1])) or not 0.0 <= timestamp < TIMESTAMP_MAX):
+        raise ValueError(_problem(flags, dlc, 0, arbitration_id, timestamp, n))
     head = _pack(FORMAT, flags, dlc, 0, arbitration_id, timestamp)
     return head + data if n else head
 
