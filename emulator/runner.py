@@ -103,14 +103,14 @@ def claimed(bus_cfg: dict[str, Any]):
     is refused (one line, :class:`BusError`), as is a run on a channel that has buses on it already."""
     import contextlib
 
-    from can_localbus import members
+    from can_localbus import claim, members
 
     if bus_cfg.get("interface") != EMBEDDED_INTERFACE:
         return contextlib.nullcontext()
     channel = str(bus_cfg.get("channel"))
     hint = "give each run its own channel (or leave out -c: a run gets one of its own)"
     try:
-        sock = members.claim(channel)
+        sock = claim(channel)
     except OSError as exc:
         raise BusError(f"{exc}; {hint}") from None
     with contextlib.ExitStack() as stack:

@@ -1,13 +1,14 @@
-"""python-can-localbus: a CAN bus between the processes of one Linux host, for python-can.
+"""python-can-localbus: a CAN bus between the processes of one user on one Linux host, for python-can.
 
 ``can.Bus(interface="localbus", channel="NAME")`` in any number of processes: every bus opened on
-``NAME`` is a member of the same bus.  Serverless (abstract AF_UNIX datagram sockets: no files, no
-network, no root), lossless (back-pressure; a frame a member could not take is reported, never dropped
-unnoticed), CAN FD.  See README.md.
+``NAME`` by the same user (or a group it names) is a member of the same bus; other users' processes are
+refused by the kernel's credentials.  Serverless (abstract AF_UNIX datagram sockets: no files, no
+network, no root), lossless for members that keep up (frames held for a member that reads late, never
+waited for; one that falls behind is reported and evicted, never dropped unnoticed), CAN FD.  See README.md.
 """
 
 from .bus import DEFAULT_CHANNEL, SEND_TIMEOUT_S, LocalBus
-from .members import CHANNEL_RULE, check_channel
+from .members import CHANNEL_RULE, ChannelClaimed, check_channel, claim
 
 __version__ = "0.1.0"
-__all__ = ["CHANNEL_RULE", "DEFAULT_CHANNEL", "LocalBus", "SEND_TIMEOUT_S", "check_channel"]
+__all__ = ["CHANNEL_RULE", "ChannelClaimed", "DEFAULT_CHANNEL", "LocalBus", "SEND_TIMEOUT_S", "check_channel", "claim"]
