@@ -10,12 +10,13 @@ else is counted (:attr:`LocalBus.stats`), never delivered.
 
 No member stalls a sender: a send never waits.  The kernel queues at most ``net.unix.max_dgram_qlen`` + 1
 datagrams (11 by default) per receiving socket; the frames for a member whose queue is full are *held* by
-the sender, in order, and handed over as soon as the member has room (at the sender's next send, and by
-a thread of the bus every :data:`CATCH_UP_S` while any are held; at shutdown).  A member that keeps up (reads within ``send_timeout`` of a frame's send) so loses nothing.  One
-whose oldest held frame is older than ``send_timeout`` (or that has :data:`HOLD_MAX` frames held) is
-*overrun*: its held frames and later frames are counted as undelivered to it, and when it has room again
-it first gets an error frame (``CAN_ERR_CRTL_RX_OVERFLOW``, as SocketCAN reports an overflow).  A member
-overrun :data:`EVICT_AFTER` times is *evicted*: this bus sends it nothing more.  Never a silent loss.
+the sender, in order, and handed over as soon as the member has room (at the sender's next send, and by a
+thread of the bus every :data:`CATCH_UP_S` while any are held; at shutdown).  A member that keeps reading
+(never ``send_timeout`` without taking a frame) so loses nothing.  One that has taken none of its held
+frames for ``send_timeout`` (or has :data:`HOLD_MAX` frames held) is *overrun*: its held frames and later
+frames are counted as undelivered to it, and when it has room again it first gets an error frame
+(``CAN_ERR_CRTL_RX_OVERFLOW``, as SocketCAN reports an overflow).  A member still overrun (no room at all)
+:data:`EVICT_AFTER_S` later is *evicted*: this bus sends it nothing more.  Never a silent loss.
 
 Membership: a member binds its sockets first, then reads the members from the kernel and sends every bus
 on the channel a hint (``HELLO``) to its control socket.  Before every send a member checks its control
@@ -48,12 +49,12 @@ from . import access, kfilter, members, wire
 from .polling import Polling
 
 DEFAULT_CHANNEL = "default"
-# How long a member may be behind (frames held for it because its queue is full) before it is overrun [s]:
+# How long a member may go without taking the frames held for it (its queue full) before it is overrun [s]:
 # far longer than any reader's normal pause (a scheduling delay, a log file flushed), short enough that a
 # stopped reader (a logger suspended with Ctrl-Z) is reported.  No send ever waits for it.
 SEND_TIMEOUT_S = 1.0
 HOLD_MAX = 65536      # frames held for one member at most (memory: ~8 MB); one more and it is overrun
-EVICT_AFTER = 3       # overruns after which a member is evicted: sent nothing more by this bus
+EVICT_AFTER_S = 10.0  # a member overrun that long without room again is evicted: sent nothing more [s]
 CATCH_UP_S = 1e-3     # while frames are held, they are handed over this often (a thread of the bus) [s]
 POLL_US_MAX = 1e6  # poll_us: beyond a second it is a busy loop, not a poll before sleeping
 _DONTWAIT = socket.MSG_DONTWAIT
@@ -73,8 +74,9 @@ class LocalBus(BusABC):
     :param poll_us: how long a receive polls for a frame before it sleeps [µs] (default 0: sleep at once),
         paused while the process waits for a CPU (:mod:`can_localbus.polling`): for a peer that answers
         within microseconds, on a virtual machine whose idle CPU wakes slowly.
-    :param send_timeout: how long [s] frames may be held for a member whose receive queue is full before
-        that member is overrun, for a :meth:`send` with ``timeout=None`` (``inf``: until :data:`HOLD_MAX`).
+    :param send_timeout: how long [s] a member whose receive queue is full may go without taking any of the
+        frames held for it before it is overrun, for a :meth:`send` with ``timeout=None`` (``inf``: until
+        :data:`HOLD_MAX` are held).
     :param group: also admit the users of this group (name or gid); default: only this process's user.
     :param claim: claim the channel (:func:`can_localbus.members.claim`): a second bus or run claiming it
         fails to open (``can.CanInitializationError``) while this one is open.
@@ -115,8 +117,8 @@ class LocalBus(BusABC):
         self._peers: tuple[tuple[str, bytes], ...] = ()
         self._targets = self._peers  # the peers, and this bus itself with receive_own_messages
         self._overrun: dict[str, int] = {}  # member -> frames not delivered to it since it was overrun
-        self._overruns: dict[str, int] = {}  # member -> times it was overrun
-        self._held: dict[str, tuple[bytes, deque]] = {}  # member -> (address, deque of (deadline, datagram))
+        self._overrun_since: dict[str, float] = {}  # member -> time.monotonic() when it was overrun
+        self._held: dict[str, _Held] = {}  # member -> the frames held for it
         self._courier: Optional[threading.Thread] = None  # started while frames are held (_carry)
         self._lock = threading.RLock()  # over the held frames: a send and a receive (Notifier) may both hand them
         self.member = ""
@@ -212,6 +214,7 @@ class LocalBus(BusABC):
         self._set_peers(tuple(p for p in self._peers if p[0] not in gone))
         for member in gone:
             self._overrun.pop(member, None)
+            self._overrun_since.pop(member, None)
             self._held.pop(member, None)
 
     def _set_peers(self, peers: tuple[tuple[str, bytes], ...]) -> None:
@@ -229,7 +232,7 @@ class LocalBus(BusABC):
         return {"refused_members": len(self.refused), "refused_datagrams": self.refused_datagrams,
                 "invalid_datagrams": self.invalid, "undelivered": self.undelivered,
                 "undelivered_to": dict(self.undelivered_to), "evicted": list(self.evicted),
-                "held": sum(len(q) for _, q in self._held.values())}
+                "held": sum(len(h.frames) for h in self._held.values())}
 
     # -- python-can ------------------------------------------------------------------------------------
     def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
@@ -279,16 +282,16 @@ class LocalBus(BusABC):
             self._drop(gone)
 
     def _hold(self, member: str, address: bytes, data: bytes, timeout: Optional[float]) -> None:
-        """Keep ``data`` for ``member`` (its queue is full) until it has room, up to ``timeout`` from now."""
+        """Keep ``data`` for ``member`` (its queue is full) until it has room; the member may go ``timeout``
+        (None: :attr:`send_timeout`) without taking a frame before it is overrun."""
         limit = self.send_timeout if timeout is None else _number("timeout", timeout, "seconds", math.inf)
         with self._lock:
-            entry = self._held.get(member)
-            if entry is None:
-                entry = self._held[member] = (address, deque())
-            queue = entry[1]
-            queue.append((time.monotonic() + limit, data))
-            if limit <= 0.0 or len(queue) > HOLD_MAX:
-                self._overrun_member(member, len(queue), limit)
+            held = self._held.get(member)
+            if held is None:
+                held = self._held[member] = _Held(address)
+            held.frames.append((limit, data))
+            if limit <= 0.0 or len(held.frames) > HOLD_MAX:
+                self._overrun_member(member, len(held.frames), limit)
             elif self._courier is None or not self._courier.is_alive():
                 self._courier = threading.Thread(target=self._carry, name=f"localbus {self.member} courier",
                                                  daemon=True)
@@ -305,45 +308,42 @@ class LocalBus(BusABC):
                 self._catch_up()
 
     def _catch_up(self) -> None:
-        """Hand the held frames to the members that have room now (never waits); overrun those whose
-        oldest held frame is past its time.  Called with the lock held."""
+        """Hand the held frames to the members that have room now (never waits); overrun those that have
+        taken none for longer than the oldest held frame allows.  Called with the lock held."""
         sendto, now = self._sock.sendto, time.monotonic()
         gone: list[str] = []
-        for member, (address, queue) in list(self._held.items()):
-            while queue:
+        for member, held in list(self._held.items()):
+            frames, taken = held.frames, 0
+            while frames:
                 try:
-                    sendto(queue[0][1], _DONTWAIT, address)
+                    sendto(frames[0][1], _DONTWAIT, held.address)
                 except BlockingIOError:
-                    if queue[0][0] <= now:
-                        self._overrun_member(member, len(queue), None)
+                    if taken:
+                        held.since = now
+                    elif now - held.since > frames[0][0]:
+                        self._overrun_member(member, len(frames), frames[0][0])
                     break
                 except OSError:  # gone (ECONNREFUSED), or worse: the next send finds out
                     gone.append(member)
                     break
-                queue.popleft()
+                frames.popleft()
+                taken += 1
             else:
                 del self._held[member]
         if gone:
             self._drop(gone)
 
     def _overrun_member(self, member: str, frames: int, limit: Optional[float]) -> None:
-        """``member`` is behind for too long: its ``frames`` held are undelivered; evicted after
-        :data:`EVICT_AFTER` overruns."""
+        """``member`` is behind for too long: its ``frames`` held are undelivered, and so are later ones
+        until it has room again (:meth:`_resume`)."""
         self._held.pop(member, None)
         self._count_undelivered(member, frames)
         self._overrun[member] = frames
-        n = self._overruns[member] = self._overruns.get(member, 0) + 1
+        self._overrun_since[member] = time.monotonic()
         why = (f"has not read for {limit if limit is not None else self.send_timeout:g} s" if limit is None or limit > 0
                else "has a full queue (send timeout 0)")
-        if n >= EVICT_AFTER:
-            self._overrun.pop(member)
-            self.evicted.append(member)
-            self._set_peers(tuple(p for p in self._peers if p[0] != member))
-            _log.warning("localbus channel %s: member %s %s, overrun %d times: evicted (sent nothing more by "
-                         "this bus)", self.channel, member, why, n)
-        else:
-            _log.warning("localbus channel %s: member %s %s: frames to it are dropped (counted in undelivered) "
-                         "until it reads again", self.channel, member, why)
+        _log.warning("localbus channel %s: member %s %s: frames to it are dropped (counted in undelivered) until "
+                     "it reads again", self.channel, member, why)
 
     def _count_undelivered(self, member: str, frames: int) -> None:
         self.undelivered += frames
@@ -352,18 +352,31 @@ class LocalBus(BusABC):
     def _resume(self, member: str, address: bytes) -> bool:
         """For an overrun member: whether it has room again (it then gets an error frame
         :data:`wire.RX_OVERFLOW` first, as a CAN controller signals an overrun); else the frame is
-        counted as undelivered."""
+        counted as undelivered, and a member without room for :data:`EVICT_AFTER_S` is evicted."""
         try:
             self._sock.sendto(wire.pack(wire.RX_OVERFLOW, time.time()), _DONTWAIT, address)
         except BlockingIOError:
             self._overrun[member] += 1
             self._count_undelivered(member, 1)
+            if time.monotonic() - self._overrun_since[member] > EVICT_AFTER_S:
+                self._evict(member)
             return False
         except OSError:  # gone: the next send finds out
             return False
+        self._overrun_since.pop(member)
         _log.warning("localbus channel %s: member %s reads again; %d frames were not delivered to it",
                      self.channel, member, self._overrun.pop(member))
         return True
+
+    def _evict(self, member: str) -> None:
+        """Send ``member`` nothing more (it stayed overrun for :data:`EVICT_AFTER_S`)."""
+        self._overrun.pop(member)
+        self._overrun_since.pop(member)
+        self.evicted.append(member)
+        self._set_peers(tuple(p for p in self._peers if p[0] != member))
+        _log.warning("localbus channel %s: member %s has had no room for %g s: evicted (sent nothing more by this "
+                     "bus; %d frames not delivered to it in all)", self.channel, member, EVICT_AFTER_S,
+                     self.undelivered_to.get(member, 0))
 
     def recv(self, timeout: Optional[float] = None) -> Optional[can.Message]:
         """python-can's :meth:`BusABC.recv`; without filters on a CAN FD bus straight from the socket (no
@@ -461,8 +474,8 @@ class LocalBus(BusABC):
             with self._lock:
                 self._catch_up()
                 if self._held and time.monotonic() >= stop:
-                    for member, (_, queue) in list(self._held.items()):
-                        self._overrun_member(member, len(queue), None)
+                    for member, held in list(self._held.items()):
+                        self._overrun_member(member, len(held.frames), None)
             if self._held:
                 time.sleep(CATCH_UP_S)
 
@@ -502,6 +515,16 @@ class LocalBus(BusABC):
             return [{"interface": "localbus", "channel": c} for c in members.channels(access.allowed_uids(None))]
         except OSError:
             return []
+
+
+class _Held:
+    """The frames held for one member: its address, (time it may go without taking one [s], datagram) in
+    order, and when it last took one (or the first was held)."""
+
+    __slots__ = ("address", "frames", "since")
+
+    def __init__(self, address: bytes):
+        self.address, self.frames, self.since = address, deque(), time.monotonic()
 
 
 def _max_dgram_qlen() -> int:

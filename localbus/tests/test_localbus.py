@@ -14,6 +14,7 @@ import time
 import can
 import pytest
 
+from can_localbus import bus as bus_module
 from can_localbus import members, wire
 
 from localbus_fixtures import localbuses  # noqa: F401 (fixture)
@@ -159,24 +160,31 @@ def test_a_member_that_does_not_read_is_overrun_counted_and_told(localbuses, cap
     assert f"{extra + 1} frames were not delivered" in caplog.text
 
 
-def test_a_member_that_stays_behind_is_evicted(localbuses):
-    """Overrun EVICT_AFTER times (here at once: send_timeout=0, a full queue is an overrun), a member is sent
-    nothing more; the others go on."""
-    tx, reader, slow = localbuses(send_timeout=0), localbuses(), localbuses()
-    k = 0
-    while slow.member not in tx.evicted:
-        tx.send(msg(data=bytes((k % 256,))))
-        assert reader.recv(1.0).data[0] == k % 256
-        k += 1
-        if slow.member in tx.undelivered_to and k % queue_depth() == 0:
-            while slow.recv(0) is not None:  # reads now and then, too late
+def test_a_member_that_stays_behind_is_evicted(localbuses, monkeypatch):
+    """Overrun and still without room EVICT_AFTER_S later, a member is sent nothing more; the others go on.
+    One that has room again in time is not evicted (a real-time sender, send_timeout=0, overruns a member at
+    its first full queue: a short pause of the reader must not end its run)."""
+    monkeypatch.setattr(bus_module, "EVICT_AFTER_S", 0.05)
+    tx, reader, hung, pausing = localbuses(send_timeout=0), localbuses(), localbuses(), localbuses()
+    for k in range(3 * queue_depth()):
+        tx.send(msg(data=bytes((k,))))
+        assert reader.recv(1.0).data[0] == k
+        if (k + 1) % (queue_depth() + 2) == 0:
+            while pausing.recv(0) is not None:  # reads now and then, just too late
                 pass
-        assert k < 10 * queue_depth()
-    assert tx.peers == [reader.member] and len(tx.evicted) == 1
-    while slow.recv(0) is not None:
+    assert tx.evicted == [] and hung.member in tx.undelivered_to and pausing.member in tx.undelivered_to
+    time.sleep(0.1)
+    while pausing.recv(0) is not None:
         pass
     tx.send(msg(0x33))
-    assert reader.recv(1.0).arbitration_id == 0x33 and slow.recv(0.05) is None
+    assert tx.evicted == [hung.member] and sorted(tx.peers) == sorted([reader.member, pausing.member])
+    assert reader.recv(1.0).arbitration_id == 0x33
+    got = pausing.recv(1.0)
+    assert (pausing.recv(1.0) if got.is_error_frame else got).arbitration_id == 0x33
+    while hung.recv(0) is not None:
+        pass
+    tx.send(msg(0x34))
+    assert reader.recv(1.0).arbitration_id == 0x34 and hung.recv(0.05) is None
 
 
 def test_peers_follow_joins_and_clean_leaves(localbuses):
