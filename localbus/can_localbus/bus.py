@@ -109,7 +109,7 @@ class LocalBus(BusABC):
         self._polling = Polling(poll_us) if poll_us > 0 else None
         self.undelivered = 0
         self.undelivered_to: dict[str, int] = {}  # member -> frames not delivered to it (overruns)
-        self.refused: dict[str, int] = {}  # name under the channel -> owner uid (-1: not a member name)
+        self.refused: dict[str, int] = {}  # socket name under the channel -> owner uid (not admitted, or no member name)
         self.refused_datagrams = 0  # datagrams whose sender is no admitted user: not read
         self.invalid = 0  # datagrams of admitted users that are no valid frame (wire.unpack): dropped
         self.evicted: list[str] = []
@@ -237,8 +237,8 @@ class LocalBus(BusABC):
     # -- python-can ------------------------------------------------------------------------------------
     def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
         """Write ``msg`` to every member; never waits.  A member whose queue is full gets it later, in
-        order (held, see the module's doc), unless it has been behind longer than ``timeout`` seconds (None:
-        :attr:`send_timeout`): then it is *overrun* (see :attr:`undelivered`).  Raises
+        order (held, see the module's doc), unless it takes none of its held frames for ``timeout`` seconds
+        (None: :attr:`send_timeout`): then it is *overrun* (see :attr:`undelivered`).  Raises
         :class:`can.CanOperationError` only for this bus's own faults (shut down, passive, a frame that
         cannot be sent)."""
         if self._is_shutdown:
@@ -291,7 +291,8 @@ class LocalBus(BusABC):
                 held = self._held[member] = _Held(address)
             held.frames.append((limit, data))
             if limit <= 0.0 or len(held.frames) > HOLD_MAX:
-                self._overrun_member(member, len(held.frames), limit)
+                why = f"has had a full queue for {len(held.frames)} frames" if limit else "has a full queue (timeout 0)"
+                self._overrun_member(member, len(held.frames), why)
             elif self._courier is None or not self._courier.is_alive():
                 self._courier = threading.Thread(target=self._carry, name=f"localbus {self.member} courier",
                                                  daemon=True)
@@ -321,7 +322,7 @@ class LocalBus(BusABC):
                     if taken:
                         held.since = now
                     elif now - held.since > frames[0][0]:
-                        self._overrun_member(member, len(frames), frames[0][0])
+                        self._overrun_member(member, len(frames), f"has not read for {frames[0][0]:g} s")
                     break
                 except OSError:  # gone (ECONNREFUSED), or worse: the next send finds out
                     gone.append(member)
@@ -333,15 +334,13 @@ class LocalBus(BusABC):
         if gone:
             self._drop(gone)
 
-    def _overrun_member(self, member: str, frames: int, limit: Optional[float]) -> None:
-        """``member`` is behind for too long: its ``frames`` held are undelivered, and so are later ones
-        until it has room again (:meth:`_resume`)."""
+    def _overrun_member(self, member: str, frames: int, why: str) -> None:
+        """``member`` is behind for too long (``why``, for the warning): its ``frames`` held are undelivered,
+        and so are later ones until it has room again (:meth:`_resume`)."""
         self._held.pop(member, None)
         self._count_undelivered(member, frames)
         self._overrun[member] = frames
         self._overrun_since[member] = time.monotonic()
-        why = (f"has not read for {limit if limit is not None else self.send_timeout:g} s" if limit is None or limit > 0
-               else "has a full queue (send timeout 0)")
         _log.warning("localbus channel %s: member %s %s: frames to it are dropped (counted in undelivered) until "
                      "it reads again", self.channel, member, why)
 
@@ -475,7 +474,7 @@ class LocalBus(BusABC):
                 self._catch_up()
                 if self._held and time.monotonic() >= stop:
                     for member, held in list(self._held.items()):
-                        self._overrun_member(member, len(held.frames), None)
+                        self._overrun_member(member, len(held.frames), "had not read when this bus shut down")
             if self._held:
                 time.sleep(CATCH_UP_S)
 
