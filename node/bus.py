@@ -139,8 +139,9 @@ COMMON_BUS_KEYS = ("interface", "channel", "bitrate", "fd", "data_bitrate", "tim
 # (can.util._create_bus_config: 0 < port < 65535) refuses 0 and 65535; the IPv4 TTL / IPv6 hop limit is
 # one byte.
 BUS_KWARG_RANGES: dict[str, tuple[int, int]] = {"port": (1, 65534), "hop_limit": (0, 255)}
-# Number keywords of localbus and their ranges (the plugin's own, can_localbus.bus): send_timeout, how long
-# frames are held for a member whose queue is full before it is overrun [s] (no send waits); poll_us, how long a receive polls [us].
+# Number keywords of localbus and their ranges (the plugin's own, can_localbus.bus): send_timeout, how long a
+# member whose queue is full may go without reading before it is overrun [s] (no send waits for it); poll_us,
+# how long a receive polls [us].
 FLOAT_KWARG_RANGES: dict[str, tuple[float, float, str]] = {"send_timeout": (0.0, math.inf, "seconds"),
                                                           "poll_us": (0.0, POLL_US_MAX, "microseconds")}
 

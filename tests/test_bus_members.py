@@ -75,7 +75,8 @@ def test_a_second_run_on_a_busy_channel_is_refused_and_the_first_untouched(tmp_p
     second = hrg_run(tmp_path / "second", "-c", ch)
     code, err = finished(second)
     assert code == 2
-    assert err.strip().splitlines() == [err.strip()] and err.startswith(f"hrg-run: error: localbus channel {ch} is in use")
+    assert err.strip().splitlines() == [err.strip()]
+    assert err.startswith(f"hrg-run: error: localbus channel {ch} is in use")
     code, err = finished(first)
     assert code == 0, err
     assert_untouched(tmp_path / "first", clean)

@@ -27,7 +27,8 @@ def allowed_uids(group: Optional[Union[str, int]]) -> frozenset[int]:
     if group is None:
         return frozenset(uids)
     try:
-        entry = grp.getgrgid(group) if isinstance(group, int) and not isinstance(group, bool) else grp.getgrnam(str(group))
+        by_gid = isinstance(group, int) and not isinstance(group, bool)
+        entry = grp.getgrgid(group) if by_gid else grp.getgrnam(str(group))
     except (KeyError, OverflowError):
         raise ValueError(f"localbus: group {group!r} does not exist") from None
     for name in entry.gr_mem:

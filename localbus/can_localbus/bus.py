@@ -109,7 +109,7 @@ class LocalBus(BusABC):
         self._polling = Polling(poll_us) if poll_us > 0 else None
         self.undelivered = 0
         self.undelivered_to: dict[str, int] = {}  # member -> frames not delivered to it (overruns)
-        self.refused: dict[str, int] = {}  # socket name under the channel -> owner uid (not admitted, or no member name)
+        self.refused: dict[str, int] = {}  # socket name on the channel -> owner uid (not admitted / no member name)
         self.refused_datagrams = 0  # datagrams whose sender is no admitted user: not read
         self.invalid = 0  # datagrams of admitted users that are no valid frame (wire.unpack): dropped
         self.evicted: list[str] = []

@@ -78,9 +78,13 @@ def test_fd_false_is_classic_can(localbuses):
 
 
 @pytest.mark.parametrize("bad", [msg(0x800), can.Message(arbitration_id=0x20000000, is_extended_id=True),
-                                 msg(data=bytes(9)), msg(data=bytes(65), is_fd=True)],
-                         ids=["standard-id-12-bits", "extended-id-30-bits", "classic-9-bytes", "fd-65-bytes"])
+                                 msg(data=bytes(9)), msg(data=bytes(65), is_fd=True), msg(data=b"12", dlc=5),
+                                 msg(data=b"", is_remote_frame=True, is_fd=True), msg(bitrate_switch=True),
+                                 msg(data=b"", is_remote_frame=True, is_error_frame=True)],
+                         ids=["standard-id-12-bits", "extended-id-30-bits", "classic-9-bytes", "fd-65-bytes",
+                              "dlc-not-length", "remote-fd", "brs-classic", "remote-error"])
 def test_frames_no_can_bus_carries_are_refused(localbuses, bad):
+    """What a receiver would drop (python-can's Message(check=True) rules) is refused at send."""
     with pytest.raises(can.CanOperationError, match="localbus"):
         localbuses().send(bad)
 
