@@ -99,7 +99,7 @@ def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: s
 
 
 def claimed(bus_cfg: dict[str, Any]):
-    """On localbus, claim the run's channel for the run (``can_localbus.members.claim``): a second run on it
+    """On localbus, claim the run's channel for the run (``can_localbus.claim``): a second run on it
     is refused (one line, :class:`BusError`), as is a run on a channel that has buses on it already."""
     import contextlib
 
