@@ -140,7 +140,8 @@ COMMON_BUS_KEYS = ("interface", "channel", "bitrate", "fd", "data_bitrate", "tim
 # one byte.
 BUS_KWARG_RANGES: dict[str, tuple[int, int]] = {"port": (1, 65534), "hop_limit": (0, 255)}
 # Number keywords of localbus and their ranges (the plugin's own, can_localbus.bus): send_timeout, how long a
-# send waits for a member whose queue is full [s] (inf: for ever); poll_us, how long a receive polls [us].
+# member whose queue is full may go without reading before it is overrun [s] (no send waits for it); poll_us,
+# how long a receive polls [us].
 FLOAT_KWARG_RANGES: dict[str, tuple[float, float, str]] = {"send_timeout": (0.0, math.inf, "seconds"),
                                                           "poll_us": (0.0, POLL_US_MAX, "microseconds")}
 
