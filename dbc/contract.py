@@ -8,6 +8,8 @@ Frame ids, lengths, CAN FD flags, scaling and cycle times all come from the DBC.
 from __future__ import annotations
 
 import math
+import os
+import stat
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -337,6 +339,29 @@ def _signal_range(sig) -> tuple[float, float]:
     return a, b
 
 
+# The data lengths a CAN FD frame can have (ISO 11898-1: DLC 0-8, then 9-15 for these); classic CAN: 0-8.
+CAN_FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+CLASSIC_MAX_LENGTH = 8
+
+
+def check_frames(db: cantools.database.Database, source: str) -> None:
+    """Every frame of the DBC can exist on a CAN bus, and the contract's are CAN FD (docs/firmware.md):
+    a classic frame of at most 8 bytes, a CAN FD frame of one of :data:`CAN_FD_LENGTHS`; each message of
+    :data:`REQUIRED_SIGNALS` with the CAN FD flag (``VFrameFormat`` StandardCAN_FD / ExtendedCAN_FD).
+    Otherwise one :class:`ContractError` line naming the message (cantools loads such DBCs, python-can
+    would refuse the frames at the first send)."""
+    for msg in db.messages:
+        if msg.is_fd and msg.length not in CAN_FD_LENGTHS:
+            raise ContractError(f"{source}: {msg.name}: {msg.length} bytes is no CAN FD frame length "
+                                f"({', '.join(map(str, CAN_FD_LENGTHS))})")
+        if not msg.is_fd and msg.length > CLASSIC_MAX_LENGTH:
+            raise ContractError(f"{source}: {msg.name}: {msg.length} bytes in a classic CAN frame (at most "
+                                f"{CLASSIC_MAX_LENGTH}; the contract's frames are CAN FD: VFrameFormat StandardCAN_FD)")
+        if msg.name in REQUIRED_SIGNALS and not msg.is_fd:
+            raise ContractError(f"{source}: {msg.name}: a classic CAN frame; the contract's frames are CAN FD "
+                                f"(VFrameFormat StandardCAN_FD or ExtendedCAN_FD, docs/firmware.md)")
+
+
 class Contract:
     """The four messages of the contract, looked up by name in a DBC file."""
 
@@ -354,6 +379,7 @@ class Contract:
             missing += [f"{msg_name}.{s}" for s in signals if s not in names]
         if missing:
             raise ContractError(f"{source}: DBC lacks {', '.join(missing)}")
+        check_frames(db, source)
         try:
             self.pickoff = Codec(db.get_message_by_name(PICKOFF))
             self.forcer = Codec(db.get_message_by_name(FORCER))
@@ -378,9 +404,9 @@ class Contract:
         """Load and check a DBC; every failure is one :class:`ContractError` line."""
         path = Path(path) if path else DEFAULT_DBC
         try:
-            db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
-        except FileNotFoundError:
-            raise ContractError(f"{path}: no such DBC file") from None
+            db = cantools.database.load_string(_read_dbc(path), database_format="dbc", strict=True)
+        except ContractError:
+            raise
         except Exception as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ContractError(f"{path}: not a valid DBC: {first}") from None
@@ -388,3 +414,26 @@ class Contract:
 
     def total_saturated(self) -> int:
         return sum(c.saturated for c in self.codecs.values())
+
+
+MAX_DBC_BYTES = 1 << 20  # the bundled DBC is ~10 kB; a DBC is read whole, so its size is bounded
+
+
+def _read_dbc(path: Path) -> str:
+    """The text of a DBC file (cp1252, as cantools reads DBCs): a regular file of at most
+    :data:`MAX_DBC_BYTES`, never more read; a missing, special (``/dev/zero``) or larger file is one
+    :class:`ContractError` line."""
+    try:
+        with open(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:  # a FIFO: no wait for a writer
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                raise ContractError(f"{path}: not a regular file; expected a DBC file")
+            data = f.read(MAX_DBC_BYTES + 1)
+    except FileNotFoundError:
+        raise ContractError(f"{path}: no such DBC file") from None
+    except IsADirectoryError:
+        raise ContractError(f"{path}: a folder; expected a DBC file") from None
+    except OSError as exc:
+        raise ContractError(f"{path}: {exc.strerror or type(exc).__name__}") from None
+    if len(data) > MAX_DBC_BYTES:
+        raise ContractError(f"{path}: larger than {MAX_DBC_BYTES // 1024} KiB; not a DBC file")
+    return data.decode("cp1252", errors="replace")

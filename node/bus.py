@@ -79,13 +79,28 @@ def configured() -> dict[str, Any]:
     """What python-can's own configuration gives (``can.rc``, ``CAN_*`` environment, config files), in its
     order of precedence, without the defaults ``can.Bus`` adds."""
     merged: dict[str, Any] = {}
-    for source in (can.rc, can.util.load_environment_config(), can.util.load_file_config()):
+    for source in (can.rc, _read_config(can.util.load_environment_config, "the CAN_CONFIG / CAN_* environment"),
+                   _read_config(can.util.load_file_config, "python-can's configuration file (~/.canrc, ~/.can, "
+                                "/etc/can.conf, can.ini)")):
         source = dict(source)
         if "bustype" in source and not source.get("interface"):
             source["interface"] = source.pop("bustype")
         for key, value in source.items():
             merged.setdefault(key, value)
     return merged
+
+
+def _read_config(load, where: str) -> dict[str, Any]:
+    """``load()`` (python-can's reader of one configuration source); what it raises on a malformed source
+    (``CAN_CONFIG='{x'``: a JSON error; a config file without a section: a configparser error) is one
+    :class:`BusError` line."""
+    try:
+        config = load()
+        if not isinstance(config, dict):
+            raise TypeError(f"expected a JSON object, got {type(config).__name__}")
+        return config
+    except Exception as exc:  # noqa: BLE001 -- JSONDecodeError, TypeError, configparser.Error, OSError
+        raise BusError(f"cannot read {where}: {_one_line(exc)}") from None
 
 
 def open_bus_config(cfg: dict[str, Any]) -> can.BusABC:

@@ -10,6 +10,8 @@ its schema lives here.
 from __future__ import annotations
 
 import math
+import os
+import stat
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -172,6 +174,71 @@ def check_run(cfg: dict[str, Any]) -> None:
                             f"lower run.duration_s or run.trace_hz")
 
 
+# Input files (scenarios, campaign specs, DBCs) are read whole, so their size is bounded: the largest shipped
+# scenario is ~2 kB, the bundled DBC ~10 kB; 1 MiB is far beyond any hand-written file and reads in
+# milliseconds.  Nesting: a scenario's deepest value is a list of tables of lists (faults.inject: depth 4);
+# tomllib recurses once per level and fails with RecursionError near 1000.
+MAX_INPUT_BYTES = 1 << 20
+MAX_DEPTH = 16
+
+
+def read_bounded(path: str | Path, what: str) -> bytes:
+    """The bytes of a regular file of at most :data:`MAX_INPUT_BYTES`; anything else (a missing file, a
+    folder, a device such as ``/dev/zero``, a FIFO, a larger file) is one :class:`ScenarioError` line, and
+    no more than the bound is ever read."""
+    try:
+        # O_NONBLOCK: opening a FIFO does not wait for a writer (a regular file ignores the flag)
+        with open(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:
+            mode = os.fstat(f.fileno()).st_mode
+            if not stat.S_ISREG(mode):
+                kind = "a folder" if stat.S_ISDIR(mode) else "not a regular file (a device, FIFO or socket)"
+                raise ScenarioError(f"{path}: {kind}; expected a {what}")
+            data = f.read(MAX_INPUT_BYTES + 1)
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise ScenarioError(f"{path}: a folder; expected a {what}") from None
+    except OSError as exc:
+        raise ScenarioError(f"{path}: {exc.strerror or type(exc).__name__}") from None
+    if len(data) > MAX_INPUT_BYTES:
+        raise ScenarioError(f"{path}: larger than {MAX_INPUT_BYTES // 1024} KiB; not a {what}")
+    return data
+
+
+def parse_toml(text: str, where: str) -> dict[str, Any]:
+    """``tomllib.loads(text)``; a malformed or too deeply nested text is one :class:`ScenarioError` line
+    naming ``where``."""
+    try:
+        return _loads(text, where)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{where}: not valid TOML: {exc}") from None
+
+
+def _loads(text: str, where: str) -> dict[str, Any]:
+    """``tomllib.loads(text)``, its values nested at most :data:`MAX_DEPTH` deep (else :class:`ScenarioError`);
+    a malformed text raises ``tomllib.TOMLDecodeError``."""
+    try:
+        table = tomllib.loads(text)
+    except RecursionError:
+        table = None
+    if table is None or _depth(table) > MAX_DEPTH:
+        raise ScenarioError(f"{where}: values nested deeper than {MAX_DEPTH} levels")
+    return table
+
+
+def _depth(value: Any) -> int:
+    """How deep tables and lists nest in ``value`` (a scalar: 0), without recursion."""
+    deepest, stack = 0, [(value, 0)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, dict):
+            v = list(v.values())
+        if isinstance(v, list):
+            deepest = max(deepest, d + 1)
+            stack.extend((x, d + 1) for x in v)
+    return deepest
+
+
 def parse_override(text: str) -> tuple[str, Any]:
     """``key=value`` with a TOML value (``1e5``, ``true``, ``[1, 2]``, ``"x"``); bare words are strings."""
     key, sep, raw = text.partition("=")
@@ -180,7 +247,7 @@ def parse_override(text: str) -> tuple[str, Any]:
         raise ScenarioError(f"--set {text!r}: expected key=value")
     raw = raw.strip()
     try:
-        value = tomllib.loads(f"v = {raw}")["v"]
+        value = _loads(f"v = {raw}", f"--set {key}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
     return key, value
@@ -199,16 +266,14 @@ def flatten(table: dict, prefix: str = "") -> dict[str, Any]:
 
 
 def read_toml(path: str | Path, what: str = "scenario file") -> dict[str, Any]:
-    """A TOML file's tables; a missing, unreadable or malformed file is one :class:`ScenarioError` line."""
+    """A TOML file's tables; a missing, unreadable, special, oversized, malformed or too deeply nested file
+    is one :class:`ScenarioError` line (:func:`read_bounded`, :func:`parse_toml`)."""
+    data = read_bounded(path, what)
     try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such {what}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise ScenarioError(f"{path}: {exc.strerror}") from None
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    return parse_toml(text, str(path))
 
 
 def load(path: str | Path | None, overrides: Iterable[str] = ()) -> dict[str, Any]:

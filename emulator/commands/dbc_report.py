@@ -24,7 +24,8 @@ def add_parser(sub) -> None:
                          "Exit 2 if a signal or counter cannot carry the scenario.")
     rep.add_argument("dbc", nargs="?", metavar="DBC", help="DBC file (default: the bundled hrg.dbc)")
     rep.add_argument("--cycle-hz", type=float, metavar="HZ",
-                     help="control rate to assume for the pickoff and forcer frames instead of the DBC's")
+                     help="control rate to assume for the pickoff and forcer frames instead of the DBC's "
+                     f"({scenario.CYCLE_HZ_RANGE[0]:g}..{scenario.CYCLE_HZ_RANGE[1]:g} Hz, as run.cycle_hz)")
     rep.add_argument("--nominal-bitrate", type=int, metavar="BIT/S", help="default: the DBC's Baudrate")
     rep.add_argument("--data-bitrate", type=int, metavar="BIT/S", help="default: the DBC's BaudrateCANFD")
     rep.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -50,8 +51,10 @@ def dbc_report(args: argparse.Namespace) -> int:
     rows, counters = headroom.report(contract, cfg), headroom.counter_problems(contract)
     override = None
     if args.cycle_hz is not None:
-        if not args.cycle_hz > 0:
-            print(f"{PROG}: error: --cycle-hz must be > 0, got {args.cycle_hz:g}", file=sys.stderr)
+        lo, hi = scenario.CYCLE_HZ_RANGE  # the control rates a run can have (run.cycle_hz)
+        if not lo <= args.cycle_hz <= hi:
+            print(f"{PROG}: error: --cycle-hz must be within {lo:g}..{hi:g} Hz (run.cycle_hz's range), got "
+                  f"{args.cycle_hz:g}", file=sys.stderr)
             return EXIT_USAGE
         us = 1e6 / args.cycle_hz
         override = {contract.pickoff.name: us, contract.forcer.name: us}
