@@ -27,8 +27,9 @@ lock-step the next frame is due within a round trip, which the bus's own polling
 ``poll_us``, :mod:`hrg_node.bus`).
 
 Logging: every frame sent (marked ``is_rx = False``, stamped at the send) and every frame received from
-the bus (stamped by the bus: the kernel, where it can) goes to the optional ``can.Listener`` (a
-``can.Logger``), **in time-stamp order**: a node reads a frame some time after it arrived, and may have
+the bus (stamped by the bus: the kernel, where it can; a stamp no log can hold, NaN or inf, is replaced by
+the time the frame was read: :func:`loggable`) goes to the optional ``can.Listener`` (a
+``can.Logger``; the nodes' is :class:`hrg_node.logwriters.GuardedWriter`), **in time-stamp order**: a node reads a frame some time after it arrived, and may have
 sent its own frames meanwhile, so frames are held for :data:`LOG_HORIZON_S` and handed over sorted, in
 batches, off the lock-step critical path; the rest when the logger is stopped.  (A frame read more than
 LOG_HORIZON_S after it arrived, a node stalled that long, could still come out of order.)
@@ -146,7 +147,7 @@ class Port:
                 if msg.is_fd == codec.message.is_fd and len(msg.data) == codec.message.length:
                     self.received += 1
                     if self.logger is not None:
-                        self._unlogged.append(msg)
+                        self._unlogged.append(loggable(msg))
                     return codec, msg
             if self._echoes is not None and key in self.own and not msg.is_error_frame \
                     and self._echoes.take((key[0], bytes(msg.data))):
@@ -154,7 +155,7 @@ class Port:
                 continue
             self.received += 1
             if self.logger is not None:
-                self._unlogged.append(msg)
+                self._unlogged.append(loggable(msg))
             self._reject(self._kind(msg, key, codec), msg)
 
     def _kind(self, msg: can.Message, key: tuple[int, bool], codec: Codec | None) -> str:
@@ -223,6 +224,24 @@ class Echoes:
             self._pending[key] = n - 1
         elif n:
             del self._pending[key]
+
+
+# The time stamps every log format holds [s since 1970]: BLF and MF4 write the first and last as calendar
+# dates, which end with the year 9999.
+LOG_TIME_RANGE_S = (0.0, 253402300799.0)
+
+
+def loggable(msg: can.Message) -> can.Message:
+    """``msg`` as the log gets it: a frame whose time stamp is not a time a log can hold (NaN, inf, before
+    1970, after the year 9999: :data:`LOG_TIME_RANGE_S`; a bus may yield any float) is logged as a copy
+    stamped with the time it was read (``time.time()``), so that it neither breaks the log's time order nor
+    its writer (python-can's BLF writer raised on a NaN stamp and then lost the whole log at stop)."""
+    t = msg.timestamp
+    if isinstance(t, (int, float)) and LOG_TIME_RANGE_S[0] <= t <= LOG_TIME_RANGE_S[1]:
+        return msg
+    msg = copy.copy(msg)
+    msg.timestamp = time.time()
+    return msg
 
 
 def _stamp(msg: can.Message) -> float:

@@ -58,7 +58,8 @@ class EmulatorNode:
         self.port = Port(bus, contract, (contract.pickoff, contract.status), (contract.forcer, contract.telemetry),
                          logger)
         link = Injector(self.port, self.faults, contract.forcer)
-        self.stopwatch = Stopwatch(cycles, receive_clock(bus))  # answer latency per cycle
+        # answer latency per cycle (kept per cycle in real time, for the trace's latency_us)
+        self.stopwatch = Stopwatch(cycles, receive_clock(bus), gyro.cycle_s, per_cycle=self.mode == "realtime")
         self.inbox = Inbox(contract, link, self.stopwatch, cfg)
         self.status = StatusReport(contract, self.port, link, self.inbox, cfg)
         self.loop = CycleLoop(gyro=gyro, state=state, contract=contract, cycles=cycles,
@@ -87,7 +88,7 @@ class EmulatorNode:
         """The recorded traces, with the slow variables of the plant truth."""
         out = self.trace.arrays()
         if self.loop.realtime:  # per cycle, not per trace sample: the answer latency [us] (NaN: unanswered)
-            out["latency_us"] = (self.stopwatch.latency_s() * 1e6).astype(np.float32)
+            out["latency_us"] = self.stopwatch.latency_us()
         return out
 
     def results(self) -> dict[str, Any]:
@@ -109,7 +110,7 @@ class EmulatorNode:
             "fault_flags": self.status.flags,
             "rx_samples": self.port.rx_samples,
             "faults": self.faults.results(),
-            "latency": self.stopwatch.summary(self.gyro.cycle_s),
+            "latency": self.stopwatch.summary(),
             "saturated_cycles": self.loop.saturated_cycles,
             "codec_clamps": self.contract.total_saturated(),
             "final": {"E": v.E, "Q": v.Q, "Li": v.Li, "theta_deg": math.degrees(theta),

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from hrg_node.trace import Trace
+from hrg_node.trace import Spool, Trace
 from hrg_wire import conventions
 
 from .gyro import Command, GyroEmulator, GyroState
@@ -15,16 +15,20 @@ from .gyro import Command, GyroEmulator, GyroState
 TRACE_NAMES = ("t", "Cx", "Sx", "Cy", "Sy", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz", "input_angle")
 
 
+SLOW_NAMES = ("E", "Q", "Li", "theta", "dphi")
+
+
 def slow_traces(cx, sx, cy, sy) -> dict[str, np.ndarray]:
-    """E, Q, Li, theta (tracked, rad), dphi (rad) along a trace of demodulated signals."""
-    n = len(cx)
-    E, Q, Li, th, dp = (np.zeros(n) for _ in range(5))
+    """E, Q, Li, theta (tracked, rad), dphi (rad) along a trace of demodulated signals (spooled: bounded
+    memory however long the trace, :class:`hrg_node.trace.Spool`)."""
+    rows = Spool(len(SLOW_NAMES))
     prev = 0.0
-    for i in range(n):
-        v = conventions.slow_variables(cx[i], sx[i], cy[i], sy[i])
+    for i in range(len(cx)):
+        v = conventions.slow_variables(float(cx[i]), float(sx[i]), float(cy[i]), float(sy[i]))
         prev = conventions.track_angle(conventions.pattern_angle(v), prev)
-        E[i], Q[i], Li[i], th[i], dp[i] = v.E, v.Q, v.Li, prev, conventions.phase_error(v)
-    return {"E": E, "Q": Q, "Li": Li, "theta": th, "dphi": dp}
+        rows.append((v.E, v.Q, v.Li, prev, conventions.phase_error(v)))
+    data = rows.array()
+    return {n: data[:, i] for i, n in enumerate(SLOW_NAMES)}
 
 
 class PlantTrace:
@@ -34,14 +38,18 @@ class PlantTrace:
         self.gyro = gyro
         self._trace = Trace(TRACE_NAMES, cfg["run.cycle_hz"], cfg["run.trace_hz"])
         self.every = self._trace.every
+        self._arrays: dict[str, np.ndarray] | None = None  # arrays() of the rows so far
 
     def record(self, state: GyroState, cmd: Command) -> None:
         """One row: the plant ``state`` and the command ``cmd`` applied over the cycle before it."""
         z = state.z
         self._trace.record(self.gyro.time(state), z[0].real, z[0].imag, z[1].real, z[1].imag, *cmd, state.angle)
+        self._arrays = None
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The recorded traces, with the slow variables of the plant truth."""
-        out = self._trace.arrays()
-        out.update(slow_traces(out["Cx"], out["Sx"], out["Cy"], out["Sy"]))
-        return out
+        """The recorded traces, with the slow variables of the plant truth (computed once per set of rows)."""
+        if self._arrays is None:
+            out = self._trace.arrays()
+            out.update(slow_traces(out["Cx"], out["Sx"], out["Cy"], out["Sy"]))
+            self._arrays = out
+        return self._arrays

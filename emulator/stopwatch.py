@@ -22,6 +22,8 @@ from typing import Any
 import can
 import numpy as np
 
+from hrg_node.trace import Spool
+
 KERNEL = "kernel"
 MONOTONIC = "monotonic"
 PERCENTILES = (50.0, 90.0, 99.0, 99.9)
@@ -45,14 +47,39 @@ CLOCK_TEXT = {KERNEL: "kernel receive time stamp of the forcer frame (SO_TIMESTA
                          "frame's send and when the forcer frame was read"}
 
 
-class Stopwatch:
-    """Send and answer times of each cycle of a run of ``cycles`` cycles (NaN: not sent / never answered)."""
+# Cycles whose send time is kept for their answer: an answer more than this many cycles after its pickoff
+# cannot be told from a newer cycle's anyway (the 16-bit CounterEcho of hrg.dbc wraps there).  Memory does
+# not grow with the run: 3 x 8 bytes per cycle of this window (1.5 MB), whatever the run's length.
+ANSWER_WINDOW = 1 << 16
+# The latency distribution of a run is a histogram of log-spaced bins, 0.1 % wide from 0.1 us to 1000 s
+# (23 000 counters): its percentiles are within 0.05 % of the exact ones above 0.1 us (a latency below
+# 0.1 us, or <= 0 with kernel stamps, counts as 0.1 us); count, mean and max are exact.
+HIST_MIN_S, HIST_MAX_S, HIST_STEP = 1e-7, 1e3, 1e-3
+_LOG_STEP = math.log1p(HIST_STEP)
+_BINS = int(math.log(HIST_MAX_S / HIST_MIN_S) / _LOG_STEP) + 1
 
-    def __init__(self, cycles: int, clock: str):
+
+class Stopwatch:
+    """Send and answer times of each cycle of a run of ``cycles`` cycles, in bounded memory: the send times
+    of the last :data:`ANSWER_WINDOW` cycles and a histogram of the latencies (:data:`HIST_STEP`).
+    ``per_cycle``: each cycle's latency is also kept, spooled to disk (:class:`hrg_node.trace.Spool`,
+    float32: 4 bytes per cycle), for :meth:`latency_us`."""
+
+    def __init__(self, cycles: int, clock: str, cycle_s: float, per_cycle: bool = False):
         self.clock = clock
+        self.cycle_s = cycle_s
         self.kernel = clock == KERNEL
-        self.sent = array("d", [math.nan]) * cycles
-        self.answered = array("d", [math.nan]) * cycles
+        self.cycles = cycles
+        self._cycle = array("q", [-1]) * min(cycles, ANSWER_WINDOW)   # the cycle in each slot
+        self._sent = array("d", [math.nan]) * len(self._cycle)
+        self._answered = array("d", [math.nan]) * len(self._cycle)
+        self._hist = [0] * _BINS
+        self.sent_count = 0
+        self.answered_count = 0
+        self._sum = 0.0
+        self._min, self._max = math.inf, -math.inf
+        self._over = 0   # answers later than a cycle
+        self._spool = Spool(1, "f") if per_cycle else None
 
     def before_send(self) -> float:
         """The monotonic send time (taken just before the send; unused with kernel stamps)."""
@@ -60,29 +87,67 @@ class Stopwatch:
 
     def on_sent(self, k: int, frame: can.Message, before: float) -> None:
         """Pickoff frame k went out (``frame.timestamp``: Port.send's stamp; 0 if a fault held it back)."""
-        if self.kernel:
-            self.sent[k] = frame.timestamp or math.nan
-        else:
-            self.sent[k] = before
+        self._spool_until(k - len(self._cycle) + 1)
+        i = k % len(self._cycle)
+        self._cycle[i], self._answered[i] = k, math.nan
+        self._sent[i] = (frame.timestamp or math.nan) if self.kernel else before
+        if self._sent[i] == self._sent[i]:
+            self.sent_count += 1
 
     def on_answer(self, k: int, msg_timestamp: float) -> None:
         """A valid forcer frame echoing cycle k arrived (the first one counts)."""
-        if 0 <= k < len(self.answered) and self.answered[k] != self.answered[k]:  # NaN: not yet answered
-            self.answered[k] = msg_timestamp if self.kernel else time.perf_counter()
+        if not 0 <= k < self.cycles:
+            return
+        i = k % len(self._cycle)
+        if self._cycle[i] != k or self._answered[i] == self._answered[i]:  # not in the window, or answered
+            return
+        self._answered[i] = msg_timestamp if self.kernel else time.perf_counter()
+        lat = self._answered[i] - self._sent[i]
+        if math.isfinite(lat):
+            self.answered_count += 1
+            self._sum += lat
+            self._min, self._max = min(self._min, lat), max(self._max, lat)
+            self._over += lat > self.cycle_s
+            self._hist[_bin(lat)] += 1
 
-    def latency_s(self) -> np.ndarray:
-        """Per cycle: answer minus send [s], NaN where either is missing."""
-        return np.frombuffer(self.answered, float) - np.frombuffer(self.sent, float)
+    def _spool_until(self, end: int) -> None:
+        """Spool the latencies of the cycles before ``end`` not spooled yet (their answers are in)."""
+        if self._spool is None:
+            return
+        for k in range(self._spool.rows, min(end, self.cycles)):
+            i = k % len(self._cycle)
+            self._spool.append(((self._answered[i] - self._sent[i]) * 1e6 if self._cycle[i] == k else math.nan,))
 
-    def summary(self, cycle_s: float) -> dict[str, Any]:
-        lat = self.latency_s()
-        ok = lat[np.isfinite(lat)]
+    def latency_us(self) -> np.ndarray:
+        """Per cycle (``per_cycle``): answer minus send [us], NaN where either is missing (float32)."""
+        self._spool_until(self.cycles)
+        return self._spool.array()[:, 0]
+
+    def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {"clock": self.clock, "clock_detail": CLOCK_TEXT[self.clock],
-                               "sent": int(np.isfinite(np.frombuffer(self.sent, float)).sum()),
-                               "answered": int(ok.size)}
-        out.update(distribution_us(ok))
-        out["over_one_cycle"] = int((ok > cycle_s).sum())
+                               "sent": self.sent_count, "answered": self.answered_count}
+        keys = [f"p{p:g}_us" for p in PERCENTILES] + ["max_us", "mean_us"]
+        if not self.answered_count:
+            out.update(dict.fromkeys(keys))
+            out["over_one_cycle"] = 0
+            return out
+        counts = np.asarray(self._hist, float)
+        cum = np.cumsum(counts)
+        centre = HIST_MIN_S * np.exp((np.arange(_BINS) + 0.5) * _LOG_STEP)
+        n = self.answered_count
+        for key, p in zip(keys, PERCENTILES):   # as np.percentile: linear between the order statistics
+            r = p / 100.0 * (n - 1)
+            lo, hi = (centre[np.searchsorted(cum, j, side="right")] for j in (math.floor(r), math.ceil(r)))
+            out[key] = min(max(float(lo + (hi - lo) * (r - math.floor(r))), self._min), self._max) * 1e6
+        out["max_us"], out["mean_us"] = self._max * 1e6, self._sum / n * 1e6
+        out["over_one_cycle"] = self._over
         return out
+
+
+def _bin(latency_s: float) -> int:
+    if not latency_s > HIST_MIN_S:
+        return 0
+    return min(int(math.log(latency_s / HIST_MIN_S) / _LOG_STEP), _BINS - 1)
 
 
 def distribution_us(latency_s: np.ndarray) -> dict[str, float | None]:

@@ -27,7 +27,7 @@ from hrg_wire.contract import Contract, ContractError
 
 from . import preflight, scenario
 from .bus import BusError, add_bus_arguments, bus_config, check_bus_config, describe, open_bus_config
-from .logwriters import open_writer
+from .logwriters import GuardedWriter, open_writer
 from .preflight import OutputError
 from .scenario import ScenarioError
 
@@ -53,19 +53,14 @@ def add_node_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)
 
 
-def open_logger(path: str | None) -> can.Listener | None:
+def open_logger(path: str | None, channel: object = None) -> GuardedWriter | None:
+    """The node's log writer (:class:`hrg_node.logwriters.GuardedWriter`) for a bus on ``channel``."""
     if not path:
         return None
     try:
-        return open_writer(path)
+        return open_writer(path, channel)
     except Exception as exc:  # unknown suffix (ValueError), bad directory (OSError), missing extra
         raise BusError(f"--log {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
-
-
-def check_logger(path: str | None) -> None:
-    """Raise :class:`BusError` unless python-can can write a log of this name there (nothing is left
-    behind; :func:`hrg_node.preflight.check_log`)."""
-    preflight.check_log(path)
 
 
 def strict(obj: Any) -> Any:
@@ -168,12 +163,12 @@ def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeF
         preflight.check_output_file(args.results, "--results")
     if args.trace:
         preflight.check_output_file(args.trace, "--trace")
-    check_logger(args.log)
-    check_bus_config(bus_config(args))
+    bus_cfg = bus_config(args)
+    channel = check_bus_config(bus_cfg).get("channel")
+    preflight.check_log(args.log, channel=channel)
     if args.check:
         return EXIT_OK
-    logger = open_logger(args.log)
-    bus_cfg = bus_config(args)
+    logger = open_logger(args.log, channel)
     bus = open_bus_config(bus_cfg)
     bus_text = f"bus {describe(bus_cfg)}"
     if not args.quiet:
@@ -191,6 +186,8 @@ def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeF
         bus.shutdown()
         if logger is not None:
             logger.stop()
+    if logger is not None:
+        results["log"] = {"unwritable": logger.unwritable, "first_error": logger.first_error}
     results["config"] = cfg
     results["bus"] = {k: v for k, v in bus_cfg.items() if k != "can_filters"}
     if args.results:

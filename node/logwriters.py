@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 
 import can
@@ -47,8 +48,48 @@ class DrainingSqliteWriter(can.SqliteWriter):
         super().stop()
 
 
-def open_writer(path: str) -> can.Listener:
+def raw_writer(path: str) -> can.Listener:
     """``can.Logger(path)``, with the writers above for ``.trc`` and ``.db``."""
     suffix = path.lower().rsplit(".", 1)[-1]
     mended = {"trc": FdTrcWriter, "db": DrainingSqliteWriter}.get(suffix)
     return mended(path) if mended else can.Logger(path)
+
+
+class GuardedWriter(can.Listener):
+    """A log writer (:func:`raw_writer`) that no frame can break: the frame that goes to the writer is the bus's
+    frame with
+
+    - its channel, where the frame has none (the node's own frames: python-can's writers put their default
+      there, ``vcan0`` in a ``.log``), the bus's (``channel``, as the node opened it);
+
+    and a frame the writer still cannot write (python-can's writers raise ``struct.error``, ``ValueError`` or
+    ``OverflowError`` on what their format cannot hold: a channel number above 65535 in a ``.blf``, an id
+    beyond 32 bits...) is left out of the log and counted (:attr:`unwritable`, the first reason in
+    :attr:`first_error`) instead of ending the run.  Time stamps are the port's to mend
+    (:func:`hrg_wire.port.loggable`: a non-finite one would break the log's order before it reaches here)."""
+
+    def __init__(self, writer: can.Listener, channel: object = None):
+        self.writer = writer
+        self.channel = channel
+        self.unwritable = 0
+        self.first_error: str | None = None
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.channel is None and self.channel is not None:
+            msg = copy.copy(msg)
+            msg.channel = self.channel
+        try:
+            self.writer.on_message_received(msg)
+        except Exception as exc:  # noqa: BLE001 -- whatever a format cannot hold; the log goes on
+            self.unwritable += 1
+            if self.first_error is None:
+                self.first_error = f"{type(exc).__name__}: {exc}"
+
+    def stop(self) -> None:
+        self.writer.stop()
+
+
+def open_writer(path: str, channel: object = None) -> GuardedWriter:
+    """The log writer of ``path`` (its format by extension), guarded (:class:`GuardedWriter`), for a bus on
+    ``channel``."""
+    return GuardedWriter(raw_writer(path), channel)

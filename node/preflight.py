@@ -11,11 +11,13 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+import time
 from pathlib import Path
 
 import can
 
 from .bus import BusError
+from .logwriters import raw_writer
 
 
 class OutputError(Exception):
@@ -82,9 +84,14 @@ def check_output_file(path: str | Path, option: str) -> None:
     os.unlink(probe)
 
 
-def check_log(path: str | Path | None, option: str = "--log") -> None:
-    """A bus log python-can can write under this name: a known format (by extension, as ``can.Logger``
-    chooses it, its extra installed) and a writable place.  Nothing is left behind."""
+def check_log(path: str | Path | None, option: str = "--log", channel: object = None,
+              folder_made: bool = False) -> None:
+    """A bus log python-can can write under this name, for a bus on ``channel``: a known format (by extension,
+    as ``can.Logger`` chooses it, its extra installed) that can hold a contract frame of that channel (the BLF
+    format numbers channels 1..65535, by the digits a channel's name ends in: ``-c bench70000`` cannot be
+    logged there), in a folder that exists (python-can's writers create none; ``folder_made``: the caller
+    creates it, e.g. hrg-run's ``--out``) and can be written.  Tried in a private temporary folder: nothing is
+    left behind."""
     if not path:
         return
     path = Path(path)
@@ -93,14 +100,31 @@ def check_log(path: str | Path | None, option: str = "--log") -> None:
                        f"(.asc, .blf, .csv, .log, .mf4, .trc, ...)")
     tmp = tempfile.mkdtemp(prefix="hrg-log-check-")
     try:
-        logger = can.Logger(str(Path(tmp) / path.name))
-        logger.stop()
-    except Exception as exc:  # unknown suffix (ValueError), missing extra (ImportError), ...
-        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise BusError(f"{option} {path}: {text}") from None
+        _try_writer(str(Path(tmp) / path.name), None, option, path)
+        _try_writer(str(Path(tmp) / ("frame-" + path.name)), channel, option, path)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    if not folder_made and not path.parent.is_dir():
+        raise BusError(f"{option} {path}: folder {path.parent} does not exist (python-can's log writers create "
+                       f"no folders)")
     try:
         check_output_file(path, option)
     except OutputError as exc:
         raise BusError(str(exc)) from None
+
+
+def _try_writer(name: str, channel: object, option: str, path: Path) -> None:
+    """Open the writer of ``name``, log one CAN FD frame of ``channel`` to it (unless None: opened only), stop
+    it; a failure is one :class:`BusError` line about ``path``."""
+    try:
+        writer = raw_writer(name)
+        if channel is not None:
+            writer.on_message_received(can.Message(timestamp=time.time(), arbitration_id=0x100, is_fd=True,
+                                                   bitrate_switch=True, data=bytes(64), channel=channel))
+        writer.stop()
+    except Exception as exc:  # unknown suffix (ValueError), missing extra (ImportError), a channel it cannot hold
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if channel is None:
+            raise BusError(f"{option} {path}: {text}") from None
+        raise BusError(f"{option} {path}: this format cannot log frames of channel {channel!r} ({text}; python-can "
+                       f"numbers a channel by the digits its name ends in): choose another channel or format") from None

@@ -115,8 +115,9 @@ Schema = dict  # dotted key -> Key
 # Plausibility bounds shared by both sides (each finite value inside them keeps every quantity on the wire
 # and in the summaries finite; the DBC check, hrg_wire.headroom, narrows them to what a DBC carries).
 # Longest run: 1e5 s (27.8 h) of simulated time is 4.4 h of wall time at the ~6x real time of a lock-step
-# loop, and its traces at the default run.trace_hz = 200 Hz hold 2e7 samples per signal (1.8 GB for the
-# emulator's 11): beyond that a run is not an experiment anyone waits for.
+# loop, and its traces at the default run.trace_hz = 200 Hz hold 2e7 samples per signal (1.8 GB of temporary
+# disk for the emulator's 11, hrg_node.trace; memory does not grow with the run): beyond that a run is not an
+# experiment anyone waits for.
 MAX_DURATION_S = 1e5
 # Trace memory bound: run.duration_s x run.trace_hz samples per signal (2e7 = the longest run at 200 Hz).
 MAX_TRACE_SAMPLES = 2e7
@@ -134,9 +135,9 @@ RUN_SCHEMA: Schema = {
                         why="slower does not sample Table 1's PLL; faster no CAN FD bus carries"),
     "run.mode": Key("str", "lockstep", "", "lockstep: simulated time, deterministic; realtime: wall clock",
                     choices=("lockstep", "realtime")),
-    "run.trace_hz": Key("float", 200.0, "Hz", "sample rate of the recorded traces (at most run.cycle_hz, "
-                        "run.duration_s x run.trace_hz <= 2e7)", positive=True, hi=CYCLE_HZ_RANGE[1],
-                        why="one sample per cycle at most"),
+    "run.trace_hz": Key("float", 200.0, "Hz", "sample rate of the recorded traces (above run.cycle_hz: one "
+                        "sample per cycle; run.duration_s x run.trace_hz <= 2e7)", positive=True, hi=CYCLE_HZ_RANGE[1],
+                        why="the fastest run.cycle_hz"),
     "run.resend_timeout_ms": Key("float", 20.0, "ms", "lock-step: re-send a pickoff frame after this silence",
                                  positive=True, hi=MAX_TIMEOUT_S * 1e3, why="an hour: longer is no re-send"),
     "run.silence_timeout_s": Key("float", 5.0, "s", "a peer silent this long is gone: safe state, exit",
@@ -163,11 +164,12 @@ def schedule_cycle(startup_s: float, t_s: float, cycle_hz: float) -> float:
 
 
 def check_run(cfg: dict[str, Any]) -> None:
-    """Cross-key checks of the shared ``run.*`` keys (both sides call it on their resolved values)."""
-    if cfg["run.trace_hz"] > cfg["run.cycle_hz"]:
-        raise ScenarioError(f"run.trace_hz: at most one sample per cycle, run.cycle_hz = {cfg['run.cycle_hz']:g} "
-                            f"Hz, got {cfg['run.trace_hz']:g} Hz")
-    samples = cfg["run.duration_s"] * cfg["run.trace_hz"]
+    """Cross-key checks of the shared ``run.*`` keys (both sides call it on their resolved values).  A
+    ``run.trace_hz`` above ``run.cycle_hz`` is one sample per cycle (:func:`hrg_node.trace.trace_every`): the
+    default 200 Hz with any ``run.cycle_hz`` of its range [10, 100000] Hz is a run."""
+    from .trace import trace_every
+    cycles = cfg["run.duration_s"] * cfg["run.cycle_hz"]
+    samples = cycles / trace_every(cfg["run.cycle_hz"], cfg["run.trace_hz"])
     if samples > MAX_TRACE_SAMPLES:
         raise ScenarioError(f"run.duration_s: {cfg['run.duration_s']:g} s at run.trace_hz = {cfg['run.trace_hz']:g} "
                             f"Hz is {samples:.3g} trace samples per signal, more than {MAX_TRACE_SAMPLES:g}; "

@@ -1,21 +1,74 @@
-"""Decimated recording of named per-cycle values, for a node's ``--trace`` file."""
+"""Decimated recording of named per-cycle values, for a node's ``--trace`` file, in bounded memory.
+
+A run may last :data:`hrg_node.scenario.MAX_DURATION_S` at any rate, so nothing a node records grows in
+memory with the run: rows go to a :class:`Spool`, a buffer of :data:`SPOOL_BUFFER_VALUES` numbers that is
+written to an unnamed temporary file (in ``TMPDIR``, removed when the node exits) each time it fills, and
+read back as a memory map at the end (``np.savez_compressed`` writes it out in chunks).  Disk, not memory,
+holds the rows: 8 bytes per number (the longest run's emulator trace, 2e7 samples of 11 signals: 1.8 GB of
+temporary disk, its compressed ``.npz`` less).
+"""
 
 from __future__ import annotations
 
+import tempfile
+from array import array
+from typing import Iterable
+
 import numpy as np
+
+SPOOL_BUFFER_VALUES = 1 << 16  # numbers held in memory before they are written to the spool file (512 kB)
+
+
+def trace_every(cycle_hz: float, trace_hz: float) -> int:
+    """Cycles between trace samples: ``run.trace_hz`` as a whole number of cycles, one sample per cycle at
+    most (a ``run.trace_hz`` above ``run.cycle_hz`` records every cycle)."""
+    return max(1, int(round(cycle_hz / trace_hz)))
+
+
+class Spool:
+    """Rows of ``width`` numbers of type ``typecode`` (:mod:`array`'s: "d" float64, "f" float32) appended one
+    by one, in bounded memory (see the module's doc)."""
+
+    def __init__(self, width: int, typecode: str = "d"):
+        self.width = width
+        self.rows = 0
+        self._buf = array(typecode)
+        self._file = None
+
+    def append(self, values: Iterable[float]) -> None:
+        self._buf.extend(values)
+        self.rows += 1
+        if len(self._buf) >= SPOOL_BUFFER_VALUES:
+            self._spill()
+
+    def _spill(self) -> None:
+        if self._file is None:
+            self._file = tempfile.TemporaryFile(prefix="hrg-trace-")
+        self._buf.tofile(self._file)
+        del self._buf[:]
+
+    def array(self) -> np.ndarray:
+        """The rows so far, shape (rows, width): a read-only memory map of the spool file (a copy while they
+        still fit in the buffer)."""
+        dtype = np.dtype(self._buf.typecode)
+        if self._file is None:
+            return np.array(self._buf, dtype).reshape(-1, self.width)
+        self._spill()
+        self._file.flush()
+        return np.memmap(self._file, dtype, mode="r", shape=(self.rows, self.width))
 
 
 class Trace:
-    """Rows of ``names`` recorded every ``every`` cycles (cycle rate / trace rate, at least 1)."""
+    """Rows of ``names`` recorded every ``every`` cycles (:func:`trace_every`)."""
 
     def __init__(self, names: tuple[str, ...], cycle_hz: float, trace_hz: float):
         self.names = names
-        self.every = max(1, int(round(cycle_hz / trace_hz)))
-        self.rows: list[tuple[float, ...]] = []
+        self.every = trace_every(cycle_hz, trace_hz)
+        self._rows = Spool(len(names))
 
     def record(self, *values: float) -> None:
-        self.rows.append(values)
+        self._rows.append(values)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        data = np.array(self.rows, float).reshape(-1, len(self.names))
+        data = self._rows.array()
         return {n: data[:, i] for i, n in enumerate(self.names)}

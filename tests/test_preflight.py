@@ -313,8 +313,7 @@ def test_loop_refuses_implausible_value(override, names, tmp_path):
     (["plant.omega_hz=1000", "plant.split_hz=200"], ["plant.split_hz", "plant.omega_hz"]),
     (["plant.q_factor=100", "plant.damping_split_per_s=1000"], ["plant.damping_split_per_s", "omega/Q"]),
     (["run.duration_s=100000", "run.trace_hz=1000"], ["run.duration_s", "run.trace_hz"]),
-    (["run.trace_hz=5000"], ["run.trace_hz", "run.cycle_hz"]),
-], ids=["split-above-10pc-of-omega", "negative-axis-damping", "trace-too-long", "trace-faster-than-cycle"])
+], ids=["split-above-10pc-of-omega", "negative-axis-damping", "trace-too-long"])
 def test_loop_refuses_cross_key_conflict(overrides, names, tmp_path):
     out = tmp_path / "out"
     args = [a for o in overrides for a in ("--set", o)]

@@ -22,6 +22,7 @@ from typing import Any, Callable, Iterable
 from hrg_controller.config import resolve_controller
 from hrg_node.cli import write_json
 from hrg_node.preflight import OutputError
+from hrg_node.trace import trace_every
 
 from .. import vector
 from ..config import resolve_emulator
@@ -41,7 +42,7 @@ def run_chunk(spec: Spec, indices: range) -> list[dict[str, Any]]:
         flat = member(spec, i)
         try:
             emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
-            every = max(1, int(round(emu_cfg["run.cycle_hz"] / emu_cfg["run.trace_hz"])))
+            every = trace_every(emu_cfg["run.cycle_hz"], emu_cfg["run.trace_hz"])
             r = vector.run(flat, every=every)
             fig = fom.figures(r, emu_cfg, ctl_cfg, spec.estimates_at_s, spec.drift_window_s)
             row.update(fig)
