@@ -286,3 +286,98 @@ def test_shipped_scenarios_are_valid():
         resolve_emulator(flat)
         resolve_controller(flat)
     assert 0 < campaigns < len(files)
+
+
+# -- issue 20: bad input that used to get past validation ----------------------------------------------
+def _limited_memory() -> None:
+    """In the child: at most 3 GB of address space, so that an unbounded read fails fast (MemoryError),
+    never takes the host's memory."""
+    import resource
+    resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
+
+
+def run_env(module: str, args: list[str], cwd: Path, **extra_env: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=cwd, env={**_env(), **extra_env},
+                          capture_output=True, text=True, timeout=TIMEOUT_S, preexec_fn=_limited_memory)
+
+
+def _deep_toml(path: Path) -> str:
+    path.write_text("[run]\nx = " + "[" * 5000 + "]" * 5000 + "\n")
+    return str(path)
+
+
+def _dbc(path: Path, old: str, new: str) -> str:
+    text = BUNDLED_DBC.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new))
+    return str(path)
+
+
+ISSUE_20_CASES = [
+    # (program, args (callable of tmp_path), extra environment, strings the error line must contain)
+    pytest.param(EMULATOR, lambda d: ["--scenario", _deep_toml(d / "deep.toml")], {}, ["deep.toml", "nested"],
+                 id="emu-5000-deep-toml"),
+    pytest.param(HARNESS, lambda d: ["loop", "--scenario", _deep_toml(d / "deep.toml"), "--out", str(d / "o")], {},
+                 ["deep.toml", "nested"], id="loop-5000-deep-toml"),
+    pytest.param(CONTROLLER, lambda d: ["--set", "controller.x=" + "[" * 5000 + "]" * 5000], {},
+                 ["controller.x", "nested"], id="ctl-5000-deep-set"),
+    pytest.param(EMULATOR, lambda d: ["--scenario", "/dev/zero"], {}, ["/dev/zero", "not a regular file"],
+                 id="emu-scenario-dev-zero"),
+    pytest.param(HARNESS, lambda d: ["loop", "--scenario", "/dev/urandom", "--out", str(d / "o")], {},
+                 ["/dev/urandom", "not a regular file"], id="loop-scenario-dev-urandom"),
+    pytest.param(EMULATOR, lambda d: ["--dbc", "/dev/zero"], {}, ["/dev/zero", "not a regular file"],
+                 id="emu-dbc-dev-zero"),
+    pytest.param(EMULATOR, lambda d: ["--dbc", _dbc(d / "len65.dbc", "HRG_STATUS: 48", "HRG_STATUS: 65")], {},
+                 ["HRG_STATUS", "65 bytes", "CAN FD"], id="emu-dbc-65-byte-frame"),
+    pytest.param(HARNESS, lambda d: ["loop", "--dbc", _dbc(d / "len65.dbc", "HRG_STATUS: 48", "HRG_STATUS: 65"),
+                                     "--out", str(d / "o")], {}, ["HRG_STATUS", "65 bytes"], id="loop-dbc-65-byte-frame"),
+    pytest.param(CONTROLLER, lambda d: ["--dbc", _dbc(d / "classic.dbc", 'BA_ "VFrameFormat" BO_ 272 14;',
+                                                      'BA_ "VFrameFormat" BO_ 272 0;')], {},
+                 ["HRG_FORCER", "classic CAN"], id="ctl-dbc-forcer-classic-can"),
+    pytest.param(HARNESS, lambda d: ["dbc-report", _dbc(d / "classic.dbc", 'BA_ "VFrameFormat" BO_ 272 14;',
+                                                        'BA_ "VFrameFormat" BO_ 272 0;')], {},
+                 ["HRG_FORCER", "classic CAN"], id="dbc-report-forcer-classic-can"),
+    pytest.param(EMULATOR, lambda d: ["--log", "/nonexistent/dir/bus.blf"], {}, ["--log", "/nonexistent/dir",
+                                                                                  "does not exist"],
+                 id="emu-log-folder-missing"),
+    pytest.param(HARNESS, lambda d: ["loop", "--log", "/nonexistent/dir/bus.blf", "--out", str(d / "o")], {},
+                 ["--log", "/nonexistent/dir", "does not exist"], id="loop-log-folder-missing"),
+    pytest.param(EMULATOR, lambda d: ["-c", "bench70000", "--log", "bus.blf"], {},
+                 ["--log", "bus.blf", "bench70000"], id="emu-blf-channel-70000"),
+    pytest.param(HARNESS, lambda d: ["loop", "-c", "bench70000", "--log", "bus.blf", "--out", str(d / "o")], {},
+                 ["--log", "bus.blf", "bench70000"], id="loop-blf-channel-70000"),
+    pytest.param(EMULATOR, lambda d: [], {"CAN_CONFIG": "{x"}, ["CAN_CONFIG"], id="emu-can-config-not-json"),
+    pytest.param(HARNESS, lambda d: ["loop", "--out", str(d / "o")], {"CAN_CONFIG": "{x"}, ["CAN_CONFIG"],
+                 id="loop-can-config-not-json"),
+    pytest.param(HARNESS, lambda d: ["dbc-report", "--cycle-hz", "1e9"], {}, ["--cycle-hz", "1e+09"],
+                 id="dbc-report-cycle-hz-1e9"),
+    pytest.param(HARNESS, lambda d: ["dbc-report", "--cycle-hz", "1e-300"], {}, ["--cycle-hz", "1e-300"],
+                 id="dbc-report-cycle-hz-1e-300"),
+]
+
+
+@pytest.mark.parametrize("program, args, env, names", ISSUE_20_CASES)
+def test_issue_20_bad_input_refused_before_the_nodes_start(program, args, env, names, tmp_path):
+    module, prog = program
+    bus = [] if "-c" in args(tmp_path) or module == HARNESS[0] else ["-c", f"bad-{os.getpid()}"]
+    t0 = time.monotonic()
+    proc = run_env(module, [*args(tmp_path), *bus], tmp_path, **env)
+    assert_input_error(proc, prog, *names)
+    assert time.monotonic() - t0 < TIMEOUT_S
+    assert not (tmp_path / "o" / "emulator.json").exists(), "a node ran"
+
+
+def test_scenario_file_size_bounded(tmp_path, bus_kwargs):
+    from hrg_node.scenario import MAX_INPUT_BYTES
+    big = tmp_path / "big.toml"
+    big.write_text("# " + "x" * MAX_INPUT_BYTES + "\n")
+    assert_input_error(run(EMULATOR[0], ["--scenario", str(big), *bus_kwargs], tmp_path), EMULATOR[1],
+                       "big.toml", "larger than")
+
+
+def test_scenario_fifo_refused_without_waiting(tmp_path, bus_kwargs):
+    fifo = tmp_path / "scenario.toml"
+    os.mkfifo(fifo)
+    assert_input_error(run(EMULATOR[0], ["--scenario", str(fifo), *bus_kwargs], tmp_path), EMULATOR[1],
+                       "scenario.toml", "not a regular file")
+

@@ -1,0 +1,98 @@
+"""No value reaches a log writer that it cannot write (issue 20): whatever python-can Message a bus yields,
+the node's logging path (hrg_wire.port's, hrg_node.logwriters.GuardedWriter) writes a log python-can reads
+back, and the node's own frames carry the bus's channel (issue 19: a ``.log`` on localbus named them
+``vcan0``).
+
+The bus here is a stand-in that yields given frames (python-can's ``BusABC`` with ``_recv_internal``), so
+that frames no real bus of this host makes (NaN and inf time stamps, foreign channels) can be handed to the
+port as a bus would hand them."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import can
+import pytest
+
+from hrg_node.logwriters import open_writer
+from hrg_wire.contract import Contract
+from hrg_wire.port import Port
+
+FORMATS = (".blf", ".asc", ".log", ".csv", ".trc", ".db")
+BAD_STAMPS = (math.nan, math.inf, -math.inf, -5.0, 1e300)
+
+
+class GivenFrames(can.BusABC):
+    """A bus that yields ``frames``, then nothing; sends go nowhere."""
+
+    def __init__(self, frames):
+        super().__init__(channel="given")
+        self.frames = list(frames)
+
+    def _recv_internal(self, timeout):
+        return (self.frames.pop(0) if self.frames else None), False
+
+    def send(self, msg, timeout=None):
+        pass
+
+
+def _forcer_frame(contract: Contract, stamp: float, channel=None) -> can.Message:
+    msg = contract.forcer.encode({"CounterEcho": 0, "Fxc": 0.0, "Fxs": 0.0, "Fyc": 0.0, "Fys": 0.0,
+                                  "NcoFreqOffset": 0.0})
+    msg.timestamp, msg.channel = stamp, channel
+    return msg
+
+
+@pytest.mark.parametrize("suffix", FORMATS)
+def test_received_frames_with_bad_time_stamps_are_logged(tmp_path, suffix):
+    contract = Contract.load()
+    path = tmp_path / f"bus{suffix}"
+    logger = open_writer(str(path), "given")
+    frames = [_forcer_frame(contract, t) for t in BAD_STAMPS]
+    port = Port(GivenFrames(frames), contract, (contract.pickoff,), (contract.forcer,), logger)
+    port.send(contract.pickoff.encode({"Counter": 0, "Cx": 0.1, "Sx": 0.0, "Cy": 0.0, "Sy": 0.0}))
+    got = [port.recv(0.01) for _ in BAD_STAMPS]
+    assert all(g is not None for g in got)
+    assert math.isnan(got[0][1].timestamp)  # the node's frame keeps the bus's stamp; the log gets a copy
+    logger.stop()
+    assert logger.unwritable == 0, logger.first_error
+    with can.LogReader(str(path)) as reader:
+        logged = list(reader)
+    assert len(logged) == 1 + len(BAD_STAMPS)
+    stamps = [m.timestamp for m in logged]
+    assert all(math.isfinite(t) for t in stamps), stamps
+    assert stamps == sorted(stamps)
+
+
+@pytest.mark.parametrize("suffix", (".blf", ".asc", ".trc"))
+def test_a_frame_the_format_cannot_hold_is_counted_not_fatal(tmp_path, suffix):
+    """A channel numbered 70000 (python-can numbers a channel by its name's last digits) is beyond the BLF
+    format's 16 bits; the frame is left out and counted, the rest of the log is written."""
+    contract = Contract.load()
+    path = tmp_path / f"bus{suffix}"
+    logger = open_writer(str(path), "given")
+    t = 1.8e9
+    for i, channel in enumerate(("given", "bench70000", "given")):
+        logger.on_message_received(_forcer_frame(contract, t + i, channel))
+    logger.stop()
+    with can.LogReader(str(path)) as reader:
+        logged = list(reader)
+    assert len(logged) + logger.unwritable == 3
+    assert logger.unwritable == (1 if suffix == ".blf" else 0), logger.first_error
+
+
+def test_own_frames_carry_the_bus_channel_in_a_dot_log(tmp_path):
+    """hrg-run loop on a localbus channel of the user's: every line of the .log, Tx and Rx, names it."""
+    channel = f"logchan{abs(hash(tmp_path)) % 1000}x"
+    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(tmp_path), "-c", channel,
+                        "--log", "bus.log", "--set", "run.duration_s=0.2", "--set", "run.require_lock=false"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    lines = (tmp_path / "bus.log").read_text().splitlines()
+    assert len(lines) > 800
+    tx = [ln for ln in lines if ln.endswith(" T")]
+    assert tx and len(tx) < len(lines)
+    named = {ln.split()[1] for ln in lines}
+    assert named == {channel}, named

@@ -1,0 +1,101 @@
+"""Memory bounded whatever the run length (issue 20): the longest run the key ranges allow (1e5 s at
+1e5 Hz, 1e10 cycles) passes validation, and nothing a node records per cycle or per trace sample grows in
+memory (the stopwatch keeps a window of cycles and a histogram; traces are spooled to disk).  Before, the
+stopwatch alone took 16 bytes per cycle (160 GB for that run, 3.2 GB at 2 kHz) and a trace row ~300 bytes."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from hrg_emulator.stopwatch import ANSWER_WINDOW, MONOTONIC, Stopwatch, distribution_us
+from hrg_node.trace import Trace
+
+MB = 1 << 20
+
+
+class Frame:
+    timestamp = 0.0
+
+
+def _peak(fn) -> int:
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def test_the_longest_run_passes_validation(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "hrg_emulator.cli", "--check", "--set", "run.duration_s=1e5",
+                        "--set", "run.cycle_hz=1e5", "-c", "memcheck"], capture_output=True, text=True, timeout=60,
+                       cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+
+
+def test_stopwatch_of_the_longest_run_is_small():
+    assert _peak(lambda: Stopwatch(10 ** 10, MONOTONIC, 1e-5, per_cycle=True)) < 4 * MB
+
+
+def _drive(cycles: int, per_cycle: bool) -> Stopwatch:
+    sw = Stopwatch(cycles, MONOTONIC, 1e-3, per_cycle=per_cycle)
+    for k in range(cycles):
+        sw.on_sent(k, Frame, 0.0)
+        if k % 7:                       # every 7th cycle unanswered
+            sw.on_answer(k, 0.0)
+    return sw
+
+
+@pytest.mark.parametrize("per_cycle", [False, True], ids=["lockstep", "realtime"])
+def test_stopwatch_memory_does_not_grow_with_the_run(per_cycle):
+    small = _peak(lambda: _drive(ANSWER_WINDOW * 2, per_cycle))
+    large = _peak(lambda: _drive(ANSWER_WINDOW * 5, per_cycle))
+    assert large < 4 * MB and large < 1.2 * small, (small, large)
+
+
+def test_stopwatch_distribution_matches_the_exact_one():
+    rng = np.random.default_rng(1)
+    lat = rng.lognormal(math.log(80e-6), 0.8, 50_000)
+    sw = Stopwatch(len(lat), MONOTONIC, 500e-6, per_cycle=True)
+    sw.kernel = True   # the answer's time stamp is taken as given: exact latencies
+    for k, x in enumerate(lat):
+        f = Frame()
+        f.timestamp = 1000.0 + k
+        sw.on_sent(k, f, 0.0)
+        sw.on_answer(k, 1000.0 + k + x)
+    got, exact = sw.summary(), distribution_us(lat)
+    for key, value in exact.items():
+        assert got[key] == pytest.approx(value, rel=1e-3), key
+    assert got["over_one_cycle"] == int((lat > 500e-6).sum())
+    per = sw.latency_us()
+    assert per.shape == (len(lat),) and np.allclose(per, lat * 1e6, rtol=1e-6, atol=1e-4)
+
+
+def test_unanswered_and_unsent_cycles_are_nan():
+    sw = Stopwatch(10, MONOTONIC, 1e-3, per_cycle=True)
+    for k in range(10):
+        if k != 3:
+            sw.on_sent(k, Frame, float(k))
+        if k not in (3, 5):
+            sw.on_answer(k, 0.0)
+    per = sw.latency_us()
+    assert np.isnan(per[[3, 5]]).all() and np.isfinite(np.delete(per, [3, 5])).all()
+    assert sw.summary()["sent"] == 9 and sw.summary()["answered"] == 8
+
+
+def test_trace_memory_does_not_grow_with_the_run():
+    def record(n):
+        tr = Trace(tuple("abcdefghijk"), 2000.0, 2000.0)
+        for i in range(n):
+            tr.record(*(float(i),) * 11)
+        return tr
+    small, large = _peak(lambda: record(50_000)), _peak(lambda: record(500_000))
+    assert large < 4 * MB and large < 1.2 * small, (small, large)
+    arrays = record(200_000).arrays()
+    assert len(arrays["a"]) == 200_000 and arrays["k"][-1] == 199_999.0 and arrays["c"][12345] == 12345.0
