@@ -105,3 +105,15 @@ def test_bad_input_is_one_line(tmp_path, argv, words):
     assert p.returncode == 2
     err = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(err) == 1 and ": error: " in err[0] and words in err[0], err
+
+
+def test_a_rate_below_the_default_trace_rate_runs(tmp_path):
+    """Issue 19: ``--rates 100`` (any run.cycle_hz below the default run.trace_hz, 200 Hz) exited 2 with
+    "run.trace_hz: at most one sample per cycle"; a trace rate above the cycle rate now records every cycle."""
+    p = subprocess.run([*HARNESS, "--rates", "100", "--duration-s", "1", "--rtt-count", "20", "--out",
+                        str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert "trace_hz" not in p.stderr and p.returncode in (0, 3), p.stderr
+    report = strict_json(tmp_path / "latency.json")
+    assert report["rates"]["100"]["runs"][0]["latency"]["sent"] == 100
+    trace = np.load(tmp_path / "100hz_0" / "emulator_trace.npz")
+    assert len(trace["t"]) == 101 and len(trace["latency_us"]) == 100   # every cycle, and the final state
