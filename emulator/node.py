@@ -86,7 +86,7 @@ class EmulatorNode:
 
     def traces(self) -> dict[str, np.ndarray]:
         """The recorded traces, with the slow variables of the plant truth."""
-        out = self.trace.arrays()
+        out = dict(self.trace.arrays())
         if self.loop.realtime:  # per cycle, not per trace sample: the answer latency [us] (NaN: unanswered)
             out["latency_us"] = self.stopwatch.latency_us()
         return out
