@@ -6,6 +6,8 @@
   has them: message type ``FB`` (CAN FD with bit-rate switch) or ``FD`` (without), the ``L`` column the DLC
   code (0-15), the data bytes in hex; python-can's ``TRCReader`` reads them back (``is_fd``,
   ``bitrate_switch``, the bytes, the direction).
+  Error and remote frames, which python-can's writer drops with a warning, are refused (counted by
+  :class:`GuardedWriter`).
 - ``.db``: ``SqliteWriter`` stops its writer thread after the batch under way once ``stop()`` is called, so
   frames handed over just before (a node hands over its last ``LOG_HORIZON_S`` at the end) were lost: about
   half of a 1 s run.  :class:`DrainingSqliteWriter` lets the thread empty its queue first.  (Its format
@@ -15,6 +17,7 @@
 from __future__ import annotations
 
 import copy
+import re
 import time
 
 import can
@@ -25,7 +28,9 @@ DRAIN_POLL_S = 0.01
 
 class FdTrcWriter(can.TRCWriter):
     def on_message_received(self, msg: can.Message) -> None:
-        if not msg.is_fd or msg.is_error_frame or msg.is_remote_frame:
+        if msg.is_error_frame or msg.is_remote_frame:  # python-can's writer drops them with a warning
+            raise ValueError("the TRC writer writes no error or remote frames")
+        if not msg.is_fd:
             super().on_message_received(msg)
             return
         if self.first_timestamp is None:
@@ -60,7 +65,9 @@ class GuardedWriter(can.Listener):
     frame with
 
     - its channel, where the frame has none (the node's own frames: python-can's writers put their default
-      there, ``vcan0`` in a ``.log``), the bus's (``channel``, as the node opened it);
+      there, ``vcan0`` in a ``.log``) or one no log format can name (not a number >= 0 nor a word of
+      letters, digits and ``-_.:``: an empty name or one with a blank made a ``.log`` python-can cannot read
+      back), the bus's (``channel``, as the node opened it);
 
     and a frame the writer still cannot write (python-can's writers raise ``struct.error``, ``ValueError`` or
     ``OverflowError`` on what their format cannot hold: a channel number above 65535 in a ``.blf``, an id
@@ -75,7 +82,7 @@ class GuardedWriter(can.Listener):
         self.first_error: str | None = None
 
     def on_message_received(self, msg: can.Message) -> None:
-        if msg.channel is None and self.channel is not None:
+        if not _plain_channel(msg.channel) and self.channel is not None:
             msg = copy.copy(msg)
             msg.channel = self.channel
         try:
@@ -87,6 +94,16 @@ class GuardedWriter(can.Listener):
 
     def stop(self) -> None:
         self.writer.stop()
+
+
+_CHANNEL_WORD = re.compile(r"[A-Za-z0-9_.:-]+")
+
+
+def _plain_channel(channel: object) -> bool:
+    """Whether every log format can name ``channel`` as it is."""
+    if isinstance(channel, int) and not isinstance(channel, bool):
+        return channel >= 0
+    return isinstance(channel, str) and _CHANNEL_WORD.fullmatch(channel) is not None
 
 
 def open_writer(path: str, channel: object = None) -> GuardedWriter:

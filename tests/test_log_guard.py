@@ -96,3 +96,37 @@ def test_own_frames_carry_the_bus_channel_in_a_dot_log(tmp_path):
     assert tx and len(tx) < len(lines)
     named = {ln.split()[1] for ln in lines}
     assert named == {channel}, named
+
+
+@pytest.mark.parametrize("suffix", FORMATS)
+def test_any_message_a_bus_may_yield(tmp_path, suffix):
+    """Property: whatever python-can Message reaches the node's logging path (hrg_wire.port.loggable, then the
+    GuardedWriter), logging and stopping never raise, and the log reads back: every frame in it or counted."""
+    from hypothesis import HealthCheck, given, settings, strategies as st
+
+    from hrg_wire.port import loggable
+
+    message = st.builds(
+        lambda t, ch, ext, ident, fd, data, rx, kind: can.Message(
+            timestamp=t, channel=ch, is_extended_id=ext, arbitration_id=ident if ext else ident & 0x7FF,
+            is_fd=fd, bitrate_switch=fd, data=data if fd else data[:8], is_rx=rx, is_error_frame=kind == "error",
+            is_remote_frame=kind == "remote" and not fd, check=False),
+        st.floats(allow_nan=True, allow_infinity=True) | st.floats(1.7e9, 1.9e9),
+        st.none() | st.text(max_size=12) | st.integers(0, 1 << 20),
+        st.booleans(), st.integers(0, (1 << 29) - 1), st.booleans(), st.binary(max_size=64), st.booleans(),
+        st.sampled_from(["data", "data", "error", "remote"]))
+
+    @settings(max_examples=10, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(st.lists(message, min_size=1, max_size=20))
+    def check(frames):
+        path = tmp_path / f"bus{suffix}"
+        path.unlink(missing_ok=True)
+        logger = open_writer(str(path), "given")
+        for msg in sorted((loggable(m) for m in frames), key=lambda m: m.timestamp):
+            logger.on_message_received(msg)
+        logger.stop()
+        with can.LogReader(str(path)) as reader:
+            logged = list(reader)
+        assert len(logged) + logger.unwritable == len(frames), logger.first_error
+
+    check()
