@@ -147,6 +147,8 @@ def check_each(resolve_cfg: Callable[[dict[str, Any]], dict[str, Any]], text: st
         runs = json.loads(text)
     except ValueError as exc:
         raise ScenarioError(f"--check-each: stdin is not JSON: {exc}") from None
+    except RecursionError:
+        raise ScenarioError("--check-each: stdin is nested too deeply") from None
     if not isinstance(runs, dict) or not all(isinstance(v, dict) for v in runs.values()):
         raise ScenarioError("--check-each: expected {name: {key: value}} on stdin")
     return scenario.resolve_each(resolve_cfg, runs)

@@ -381,3 +381,10 @@ def test_scenario_fifo_refused_without_waiting(tmp_path, bus_kwargs):
     assert_input_error(run(EMULATOR[0], ["--scenario", str(fifo), *bus_kwargs], tmp_path), EMULATOR[1],
                        "scenario.toml", "not a regular file")
 
+
+
+def test_check_each_deep_json_is_one_line(tmp_path):
+    deep = '{"": {"run.x": ' + "[" * 100_000 + "]" * 100_000 + "}}"
+    proc = subprocess.run([sys.executable, "-m", CONTROLLER[0], "--check-each"], input=deep, cwd=tmp_path,
+                          env=_env(), capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert_input_error(proc, CONTROLLER[1], "--check-each", "nested")
