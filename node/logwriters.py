@@ -6,6 +6,8 @@
   has them: message type ``FB`` (CAN FD with bit-rate switch) or ``FD`` (without), the ``L`` column the DLC
   code (0-15), the data bytes in hex; python-can's ``TRCReader`` reads them back (``is_fd``,
   ``bitrate_switch``, the bytes, the direction).
+  Error and remote frames, which python-can's writer drops with a warning, are refused (counted by
+  :class:`GuardedWriter`).
 - ``.db``: ``SqliteWriter`` stops its writer thread after the batch under way once ``stop()`` is called, so
   frames handed over just before (a node hands over its last ``LOG_HORIZON_S`` at the end) were lost: about
   half of a 1 s run.  :class:`DrainingSqliteWriter` lets the thread empty its queue first.  (Its format
@@ -14,6 +16,8 @@
 
 from __future__ import annotations
 
+import copy
+import re
 import time
 
 import can
@@ -24,7 +28,9 @@ DRAIN_POLL_S = 0.01
 
 class FdTrcWriter(can.TRCWriter):
     def on_message_received(self, msg: can.Message) -> None:
-        if not msg.is_fd or msg.is_error_frame or msg.is_remote_frame:
+        if msg.is_error_frame or msg.is_remote_frame:  # python-can's writer drops them with a warning
+            raise ValueError("the TRC writer writes no error or remote frames")
+        if not msg.is_fd:
             super().on_message_received(msg)
             return
         if self.first_timestamp is None:
@@ -47,8 +53,60 @@ class DrainingSqliteWriter(can.SqliteWriter):
         super().stop()
 
 
-def open_writer(path: str) -> can.Listener:
+def raw_writer(path: str) -> can.Listener:
     """``can.Logger(path)``, with the writers above for ``.trc`` and ``.db``."""
     suffix = path.lower().rsplit(".", 1)[-1]
     mended = {"trc": FdTrcWriter, "db": DrainingSqliteWriter}.get(suffix)
     return mended(path) if mended else can.Logger(path)
+
+
+class GuardedWriter(can.Listener):
+    """A log writer (:func:`raw_writer`) that no frame can break: the frame that goes to the writer is the bus's
+    frame with
+
+    - its channel, where the frame has none (the node's own frames: python-can's writers put their default
+      there, ``vcan0`` in a ``.log``) or one no log format can name (not a number >= 0 nor a word of
+      letters, digits and ``-_.:``: an empty name or one with a blank made a ``.log`` python-can cannot read
+      back), the bus's (``channel``, as the node opened it);
+
+    and a frame the writer still cannot write (python-can's writers raise ``struct.error``, ``ValueError`` or
+    ``OverflowError`` on what their format cannot hold: a channel number above 65535 in a ``.blf``, an id
+    beyond 32 bits...) is left out of the log and counted (:attr:`unwritable`, the first reason in
+    :attr:`first_error`) instead of ending the run.  Time stamps are the port's to mend
+    (:func:`hrg_wire.port.loggable`: a non-finite one would break the log's order before it reaches here)."""
+
+    def __init__(self, writer: can.Listener, channel: object = None):
+        self.writer = writer
+        self.channel = channel
+        self.unwritable = 0
+        self.first_error: str | None = None
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if not _plain_channel(msg.channel) and self.channel is not None:
+            msg = copy.copy(msg)
+            msg.channel = self.channel
+        try:
+            self.writer.on_message_received(msg)
+        except Exception as exc:  # noqa: BLE001 -- whatever a format cannot hold; the log goes on
+            self.unwritable += 1
+            if self.first_error is None:
+                self.first_error = f"{type(exc).__name__}: {exc}"
+
+    def stop(self) -> None:
+        self.writer.stop()
+
+
+_CHANNEL_WORD = re.compile(r"[A-Za-z0-9_.:-]+")
+
+
+def _plain_channel(channel: object) -> bool:
+    """Whether every log format can name ``channel`` as it is."""
+    if isinstance(channel, int) and not isinstance(channel, bool):
+        return channel >= 0
+    return isinstance(channel, str) and _CHANNEL_WORD.fullmatch(channel) is not None
+
+
+def open_writer(path: str, channel: object = None) -> GuardedWriter:
+    """The log writer of ``path`` (its format by extension), guarded (:class:`GuardedWriter`), for a bus on
+    ``channel``."""
+    return GuardedWriter(raw_writer(path), channel)

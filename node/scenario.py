@@ -10,6 +10,8 @@ its schema lives here.
 from __future__ import annotations
 
 import math
+import os
+import stat
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -113,8 +115,9 @@ Schema = dict  # dotted key -> Key
 # Plausibility bounds shared by both sides (each finite value inside them keeps every quantity on the wire
 # and in the summaries finite; the DBC check, hrg_wire.headroom, narrows them to what a DBC carries).
 # Longest run: 1e5 s (27.8 h) of simulated time is 4.4 h of wall time at the ~6x real time of a lock-step
-# loop, and its traces at the default run.trace_hz = 200 Hz hold 2e7 samples per signal (1.8 GB for the
-# emulator's 11): beyond that a run is not an experiment anyone waits for.
+# loop, and its traces at the default run.trace_hz = 200 Hz hold 2e7 samples per signal (1.8 GB of temporary
+# disk for the emulator's 11, hrg_node.trace; memory does not grow with the run): beyond that a run is not an
+# experiment anyone waits for.
 MAX_DURATION_S = 1e5
 # Trace memory bound: run.duration_s x run.trace_hz samples per signal (2e7 = the longest run at 200 Hz).
 MAX_TRACE_SAMPLES = 2e7
@@ -134,9 +137,9 @@ RUN_SCHEMA: Schema = {
                         why="slower does not sample Table 1's PLL; faster no CAN FD bus carries"),
     "run.mode": Key("str", "lockstep", "", "lockstep: simulated time, deterministic; realtime: wall clock",
                     choices=("lockstep", "realtime")),
-    "run.trace_hz": Key("float", 200.0, "Hz", "sample rate of the recorded traces (at most run.cycle_hz, "
-                        "run.duration_s x run.trace_hz <= 2e7)", positive=True, hi=CYCLE_HZ_RANGE[1],
-                        why="one sample per cycle at most"),
+    "run.trace_hz": Key("float", 200.0, "Hz", "sample rate of the recorded traces (above run.cycle_hz: one "
+                        "sample per cycle; run.duration_s x run.trace_hz <= 2e7)", positive=True, hi=CYCLE_HZ_RANGE[1],
+                        why="the fastest run.cycle_hz"),
     "run.resend_timeout_ms": Key("float", 20.0, "ms", "lock-step: re-send a pickoff frame after this silence",
                                  positive=True, hi=MAX_TIMEOUT_S * 1e3, why="an hour: longer is no re-send"),
     "run.silence_timeout_s": Key("float", 5.0, "s", "a peer silent this long is gone: safe state, exit",
@@ -166,20 +169,85 @@ def schedule_cycle(startup_s: float, t_s: float, cycle_hz: float) -> float:
 
 
 def check_run(cfg: dict[str, Any]) -> None:
-    """Cross-key checks of the shared ``run.*`` keys (both sides call it on their resolved values)."""
-    if cfg["run.trace_hz"] > cfg["run.cycle_hz"]:
-        raise ScenarioError(f"run.trace_hz: at most one sample per cycle, run.cycle_hz = {cfg['run.cycle_hz']:g} "
-                            f"Hz, got {cfg['run.trace_hz']:g} Hz")
+    """Cross-key checks of the shared ``run.*`` keys (both sides call it on their resolved values).  A
+    ``run.trace_hz`` above ``run.cycle_hz`` is one sample per cycle (:func:`hrg_node.trace.trace_every`): the
+    default 200 Hz with any ``run.cycle_hz`` of its range [10, 100000] Hz is a run."""
+    from .trace import trace_every
     cycles = cfg["run.duration_s"] * cfg["run.cycle_hz"]
     if cycles >= MAX_CYCLES:
         raise ScenarioError(f"run.duration_s: {cfg['run.duration_s']:g} s at run.cycle_hz = {cfg['run.cycle_hz']:g} Hz "
                             f"is {cycles:.3g} cycles; the 32-bit cycle counter (docs/firmware.md, section 4) allows "
                             f"fewer than {MAX_CYCLES:.4g}")
-    samples = cfg["run.duration_s"] * cfg["run.trace_hz"]
+    samples = cycles / trace_every(cfg["run.cycle_hz"], cfg["run.trace_hz"])
     if samples > MAX_TRACE_SAMPLES:
         raise ScenarioError(f"run.duration_s: {cfg['run.duration_s']:g} s at run.trace_hz = {cfg['run.trace_hz']:g} "
                             f"Hz is {samples:.3g} trace samples per signal, more than {MAX_TRACE_SAMPLES:g}; "
                             f"lower run.duration_s or run.trace_hz")
+
+
+# Input files (scenarios, campaign specs, DBCs) are read whole, so their size is bounded: the largest shipped
+# scenario is ~2 kB, the bundled DBC ~10 kB; 1 MiB is far beyond any hand-written file and reads in
+# milliseconds.  Nesting: a scenario's deepest value is a list of tables of lists (faults.inject: depth 4);
+# tomllib recurses once per level and fails with RecursionError near 1000.
+MAX_INPUT_BYTES = 1 << 20
+MAX_DEPTH = 16
+
+
+def read_bounded(path: str | Path, what: str) -> bytes:
+    """The bytes of a regular file of at most :data:`MAX_INPUT_BYTES`; anything else (a missing file, a
+    folder, a device such as ``/dev/zero``, a FIFO, a larger file) is one :class:`ScenarioError` line, and
+    no more than the bound is ever read."""
+    try:
+        # O_NONBLOCK: opening a FIFO does not wait for a writer (a regular file ignores the flag)
+        with open(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:
+            mode = os.fstat(f.fileno()).st_mode
+            if not stat.S_ISREG(mode):
+                kind = "a folder" if stat.S_ISDIR(mode) else "not a regular file (a device, FIFO or socket)"
+                raise ScenarioError(f"{path}: {kind}; expected a {what}")
+            data = f.read(MAX_INPUT_BYTES + 1)
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise ScenarioError(f"{path}: a folder; expected a {what}") from None
+    except OSError as exc:
+        raise ScenarioError(f"{path}: {exc.strerror or type(exc).__name__}") from None
+    if len(data) > MAX_INPUT_BYTES:
+        raise ScenarioError(f"{path}: larger than {MAX_INPUT_BYTES // 1024} KiB; not a {what}")
+    return data
+
+
+def parse_toml(text: str, where: str) -> dict[str, Any]:
+    """``tomllib.loads(text)``; a malformed or too deeply nested text is one :class:`ScenarioError` line
+    naming ``where``."""
+    try:
+        return _loads(text, where)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{where}: not valid TOML: {exc}") from None
+
+
+def _loads(text: str, where: str) -> dict[str, Any]:
+    """``tomllib.loads(text)``, its values nested at most :data:`MAX_DEPTH` deep (else :class:`ScenarioError`);
+    a malformed text raises ``tomllib.TOMLDecodeError``."""
+    try:
+        table = tomllib.loads(text)
+    except RecursionError:
+        table = None
+    if table is None or _depth(table) > MAX_DEPTH:
+        raise ScenarioError(f"{where}: values nested deeper than {MAX_DEPTH} levels")
+    return table
+
+
+def _depth(value: Any) -> int:
+    """How deep tables and lists nest in ``value`` (a scalar: 0), without recursion."""
+    deepest, stack = 0, [(value, 0)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, dict):
+            v = list(v.values())
+        if isinstance(v, list):
+            deepest = max(deepest, d + 1)
+            stack.extend((x, d + 1) for x in v)
+    return deepest
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -190,7 +258,7 @@ def parse_override(text: str) -> tuple[str, Any]:
         raise ScenarioError(f"--set {text!r}: expected key=value")
     raw = raw.strip()
     try:
-        value = tomllib.loads(f"v = {raw}")["v"]
+        value = _loads(f"v = {raw}", f"--set {key}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
     return key, value
@@ -209,16 +277,14 @@ def flatten(table: dict, prefix: str = "") -> dict[str, Any]:
 
 
 def read_toml(path: str | Path, what: str = "scenario file") -> dict[str, Any]:
-    """A TOML file's tables; a missing, unreadable or malformed file is one :class:`ScenarioError` line."""
+    """A TOML file's tables; a missing, unreadable, special, oversized, malformed or too deeply nested file
+    is one :class:`ScenarioError` line (:func:`read_bounded`, :func:`parse_toml`)."""
+    data = read_bounded(path, what)
     try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such {what}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise ScenarioError(f"{path}: {exc.strerror}") from None
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    return parse_toml(text, str(path))
 
 
 def load(path: str | Path | None, overrides: Iterable[str] = ()) -> dict[str, Any]:
