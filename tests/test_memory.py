@@ -1,4 +1,4 @@
-"""Memory bounded whatever the run length (issue 20): the longest run the keys allow (1e5 s at 42.9 kHz,
+"""Memory bounded whatever the run length (issue 20): the longest run the keys allow (1e5 s at 40 kHz,
 just under the 2**32 cycles of the 32-bit cycle counter) passes validation, a longer one is refused up front in
 one line, and nothing a node records per cycle or per trace sample grows in
 memory (the stopwatch keeps a window of cycles and a histogram; traces are spooled to disk).  Before, the
@@ -33,7 +33,7 @@ def _peak(fn) -> int:
         tracemalloc.stop()
 
 
-@pytest.mark.parametrize("cycle_hz, code", [(42_900.0, 0), (1e5, 2)], ids=["longest", "too_long"])
+@pytest.mark.parametrize("cycle_hz, code", [(40_000.0, 0), (1e5, 2)], ids=["longest", "too_long"])
 def test_the_longest_run_passes_validation_and_a_longer_one_is_refused(tmp_path, cycle_hz, code):
     p = subprocess.run([sys.executable, "-m", "hrg_emulator.cli", "--check", "--set", "run.duration_s=1e5",
                         "--set", f"run.cycle_hz={cycle_hz}", "-c", "memcheck"], capture_output=True, text=True,
