@@ -9,6 +9,9 @@ Subcommands (:mod:`hrg_emulator.commands`, each with ``add_parser(subparsers)`` 
   latency      loop latency of a firmware in real time at 1, 2, 4 kHz, and the latency budget
   decode       a bus log as physical signals per cycle (CSV) and the loops plot
   replay       a log's pickoff frames fed to a firmware, its answers compared with the recording
+
+The signal handlers (:mod:`hrg_node.signals`) come first, the rest is loaded after them: a signal while the
+modules load is an interrupt like any other (exit 130, one line).
 """
 
 from __future__ import annotations
@@ -16,27 +19,35 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hrg_node.cli import guarded, raise_on_signals
+from hrg_node import signals
 
-from .commands import campaign, conformance, dbc_report, decode, latency, loop, paper, replay
-from .runner import PROG
-
-SUBCOMMANDS = (loop, paper, conformance, campaign, dbc_report, latency, decode, replay)
+PROG = "hrg-run"
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .commands import campaign, conformance, dbc_report, decode, latency, loop, paper, replay
+
     p = argparse.ArgumentParser(prog=PROG, description="hrg-hil harness: emulator and controller as two "
                                 "processes on one CAN bus.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for command in SUBCOMMANDS:
+    for command in (loop, paper, conformance, campaign, dbc_report, latency, decode, replay):
         command.add_parser(sub)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    raise_on_signals()
+    try:
+        signals.install()
+        from hrg_node.cli import guarded
+    except KeyboardInterrupt:  # before guarded could be loaded
+        print(f"{PROG}: interrupted ({signals.reason() or 'SIGINT'})", file=sys.stderr)
+        return signals.EXIT_INTERRUPTED
+    return guarded(PROG, lambda: _dispatch(argv))
+
+
+def _dispatch(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    return guarded(PROG, lambda: args.run(args))
+    return args.run(args)
 
 
 if __name__ == "__main__":

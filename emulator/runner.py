@@ -21,12 +21,12 @@ import shlex
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
-from hrg_node import preflight, scenario
+from hrg_node import preflight, scenario, signals
+from hrg_node.atomic import WriteError, atomic
 from hrg_node.bus import (EMBEDDED_INTERFACE, UDP_MULTICAST, BusError, bus_config, check_bus_config, free_udp_port,
                           probe_bus, run_channel)
 from hrg_node.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, EXIT_USAGE, OutputError, write_json
@@ -37,13 +37,13 @@ from hrg_wire.contract import Contract, ContractError
 from .config import resolve_emulator
 from .verdict import summarise
 
-PROG = "hrg-run"
+from .harness import PROG
 
-CHILD_GRACE_S = 5.0  # a node that outlives its peer's failure (or an interrupt) by this long is terminated
-LOCK_FILE = ".hrg-run.lock"  # in OUT: held while a run writes there, so no two runs share files
-
-# Set when hrg-run is interrupted (SIGINT, SIGTERM, SIGHUP): every supervised run stops its nodes.
-STOP = threading.Event()
+CHILD_GRACE_S = 5.0  # a node SIGTERMed this long ago is killed; a failed node's peer gets its timeout + this
+LOCK_FILE = ".hrg-run.lock"  # in OUT: held while a run writes there (by its nodes too), so no two runs share files
+# What a run of the loop writes in OUT (and its bus log, given a bare name): a reused OUT has them removed.
+RUN_FILES = ("scenario.toml", "emulator.json", "controller.json", "summary.json", "loops.png",
+             "emulator_trace.npz", "controller_trace.npz")
 
 
 def child_bus_args(ns: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
@@ -90,15 +90,27 @@ def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: s
              log: str | None = None, quiet: bool = False, plot: bool = True) -> tuple[int, dict[str, Any] | None]:
     """One closed-loop run: both nodes as processes on a bus of their own; results in ``out``.
 
-    Returns (exit code, summary); the summary is None when a node refused its input (exit code 2)."""
+    Returns (exit code, summary); the summary is None when a node refused its input (exit code 2) or an
+    output could not be written (exit code 3, one line).  From the moment the folder is taken a signal only
+    stops the run (:func:`hrg_node.signals.deferred`): the summary is written, marked interrupted."""
     checked = validate_runs({"": flat}, bus_ns, dbc, out=out, log=log)
     emu_cfg, bus_args, bus_cfg = checked.emulator[""], checked.bus_args, checked.bus_cfg
-    with exclusive(out):
-        return _run_pair(flat, emu_cfg, out, bus_args, bus_cfg, dbc, log, quiet, plot)
+    files = [*RUN_FILES, *([log_path(out, log).name] if log and os.sep not in log else [])]
+    with signals.deferred(), exclusive(out, files) as lock:
+        try:
+            return _run_pair(flat, emu_cfg, out, bus_args, bus_cfg, dbc, log, quiet, plot, lock)
+        except WriteError as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return (EXIT_INTERRUPTED if signals.reason() else EXIT_FAULT), None
 
 
-def exclusive(out: Path):
-    """Hold ``OUT/.hrg-run.lock`` for the run: a second run on the same folder is refused (one line)."""
+def exclusive(out: Path, files: list[str] | tuple[str, ...] = ()):
+    """Hold ``OUT/.hrg-run.lock`` for the run (a second run on the same folder is refused, one line);
+    yields its file descriptor, for the nodes to hold it too (so it is held until the last is gone).
+
+    The files the previous run there listed in the lock file are removed first (with ``files`` and any
+    temporary file of theirs a killed run left), then the lock file lists this run's pid and ``files``:
+    a reused folder never mixes two runs' results.  Other files in the folder are left alone."""
     import contextlib
 
     @contextlib.contextmanager
@@ -112,20 +124,41 @@ def exclusive(out: Path):
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
-                other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-                raise OutputError(f"--out {out}: another hrg-run (pid {other}) is writing there; give each run "
-                                  f"its own folder") from None
+                other = _lock_lines(fd)[:1] or ["?"]
+                raise OutputError(f"--out {out}: another hrg-run (pid {other[0]}) is writing there; give each "
+                                  f"run its own folder") from None
+            for name in {*_lock_lines(fd)[1:], *files}:
+                _remove_output(out, name)
             os.ftruncate(fd, 0)
-            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-            yield
+            os.pwrite(fd, "".join(f"{line}\n" for line in (os.getpid(), *files)).encode(), 0)
+            yield fd
         finally:
             os.close(fd)
     return held()
 
 
-def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot):
+def _lock_lines(fd: int) -> list[str]:
+    """The lock file's lines: the pid of the run that holds (or held) it, then the files it writes."""
+    size = os.fstat(fd).st_size
+    return [ln.strip() for ln in os.pread(fd, min(size, 1 << 16), 0).decode(errors="replace").splitlines()
+            if ln.strip()]
+
+
+def _remove_output(out: Path, name: str) -> None:
+    """``out/name`` and the temporary files of :func:`hrg_node.atomic.atomic` for it (a plain name only)."""
+    if not name or os.sep in name or name.startswith("."):
+        return
+    for path in (out / name, *out.glob(f".{name}.*.tmp")):
+        try:
+            path.unlink(missing_ok=True)
+        except OSError as exc:
+            raise OutputError(f"--out {out}: cannot remove the earlier run's {path.name}: {exc.strerror}") from None
+
+
+def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot, lock: int):
     scen_path = out / "scenario.toml"
-    scen_path.write_text(scenario.to_toml(flat))
+    with atomic(scen_path) as f:
+        f.write(scenario.to_toml(flat).encode())
 
     common = ["--scenario", str(scen_path), *bus_args]
     if dbc:
@@ -138,9 +171,6 @@ def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot
         emu_cmd += ["--log", str(log_path(out, log))]
     ctl_cmd = [sys.executable, "-m", "hrg_controller.cli", *common, "--quiet",
                "--results", str(out / "controller.json"), "--trace", str(out / "controller_trace.npz")]
-    for stale in ("emulator.json", "controller.json", "summary.json", "loops.png", "emulator_trace.npz",
-                  "controller_trace.npz"):
-        (out / stale).unlink(missing_ok=True)
 
     if not quiet:
         print(f"{PROG}: {emu_cfg['run.duration_s']:g} s at {emu_cfg['run.cycle_hz']:g} Hz, {emu_cfg['run.mode']}, "
@@ -148,31 +178,34 @@ def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot
               f"{' port ' + str(bus_cfg['port']) if 'port' in bus_cfg else ''} -> {out}/", file=sys.stderr,
               flush=True)
     t0 = time.perf_counter()
-    codes = supervise({"controller": ctl_cmd, "emulator": emu_cmd})
+    codes = supervise({"controller": ctl_cmd, "emulator": emu_cmd}, keep_fds=(lock,),
+                      peer_grace_s=emu_cfg["run.silence_timeout_s"] + CHILD_GRACE_S)
     wall = time.perf_counter() - t0
 
-    if not STOP.is_set() and any(code == EXIT_USAGE for code in codes.values()):
+    interrupted = signals.reason()
+    if not interrupted and any(code == EXIT_USAGE for code in codes.values()):
         return EXIT_USAGE, None  # the node printed its one-line error
     results = {name: _read_json(out / f"{name}.json") for name in ("emulator", "controller")}
     summary = summarise(emu_cfg, results, bus_cfg, wall, out)
     summary["exit_codes"] = codes
-    if STOP.is_set():
-        summary["interrupted"] = getattr(STOP, "reason", "interrupted")
-    write_json(out / "summary.json", summary)
+    if interrupted:
+        summary["interrupted"] = interrupted
+    write_json(out / "summary.json", summary)  # first: whatever else cannot be written, the summary is there
     if plot and summary.get("trace_available"):
         from .plots import plot_loops
-        plot_loops(out / "emulator_trace.npz", summary, out / "loops.png")
-    if STOP.is_set():
-        print(f"{PROG}: interrupted ({summary['interrupted']}): nodes stopped, partial results in {out}/",
-              file=sys.stderr)
+        with atomic(out / "loops.png") as f:
+            plot_loops(out / "emulator_trace.npz", summary, f)
+    if interrupted:
+        print(f"{PROG}: interrupted ({interrupted}): nodes stopped, partial results in {out}/", file=sys.stderr)
         return EXIT_INTERRUPTED, summary
     failed = {n: c for n, c in codes.items() if c != EXIT_OK}
     if failed:
         print(f"{PROG}: error: " + ", ".join(f"{n} exited with {c}" for n, c in failed.items()), file=sys.stderr)
         return EXIT_FAULT, summary
-    lock = summary.get("lock") or {}
-    if emu_cfg["run.require_lock"] and not lock.get("locked", False):
-        print(f"{PROG}: error: the loops did not hold lock: {lock.get('reason', 'no trace')}", file=sys.stderr)
+    lock_report = summary.get("lock") or {}
+    if emu_cfg["run.require_lock"] and not lock_report.get("locked", False):
+        print(f"{PROG}: error: the loops did not hold lock: {lock_report.get('reason', 'no trace')}",
+              file=sys.stderr)
         return EXIT_UNLOCKED, summary
     return EXIT_OK, summary
 
@@ -251,36 +284,40 @@ def validate_runs(runs: dict[str, dict[str, Any]], bus_ns: argparse.Namespace, d
     return Checked(emu, controller, bus_args, bus_cfg)
 
 
-def supervise(commands: dict[str, list[str]]) -> dict[str, int]:
-    """Start the processes, wait for all; when one fails, the others get CHILD_GRACE_S, then SIGTERM.
+def supervise(commands: dict[str, list[str]], keep_fds: tuple[int, ...] = (),
+              peer_grace_s: float = CHILD_GRACE_S) -> dict[str, int | None]:
+    """Start the processes, wait for all; their exit codes (None: not started, hrg-run was interrupted).
 
-    When hrg-run is interrupted (SIGINT, SIGTERM, SIGHUP: :data:`STOP`), every node gets SIGTERM (it
-    writes its results marked interrupted and exits) and, CHILD_GRACE_S later, SIGKILL: no orphans."""
-    procs = {name: subprocess.Popen(cmd) for name, cmd in commands.items()}
-    failed_at: float | None = None
-    stopped_at: float | None = None
+    Each starts with SIGINT, SIGTERM and SIGHUP blocked (its main thread unblocks them: only it takes one,
+    :mod:`hrg_node.signals`), dies with hrg-run (SIGTERM, ``PR_SET_PDEATHSIG``) and holds ``keep_fds``
+    (the folder's lock).  When one fails, the others get ``peer_grace_s`` (their peer-silence timeout and
+    more) to notice and exit with their own code, then SIGTERM.  When hrg-run is interrupted
+    (:func:`hrg_node.signals.reason`), SIGTERM at once (a node writes its results marked interrupted and
+    exits).  CHILD_GRACE_S after a SIGTERM, SIGKILL: no orphans."""
+    procs: dict[str, subprocess.Popen] = {}
+    for name, cmd in commands.items():
+        if signals.reason() is not None:
+            break
+        with signals.blocked():
+            procs[name] = subprocess.Popen(cmd, env=signals.child_env(), pass_fds=keep_fds)
+    term_at = kill_at = math.inf
+    failed = False
     while True:
-        try:
-            codes = [p.poll() for p in procs.values()]  # poll every process, every time
-            if all(c is not None for c in codes):
-                break
-            now = time.monotonic()
-            if STOP.is_set():
-                if stopped_at is None:
-                    stopped_at = now
-                    _signal_all(procs, signal.SIGTERM)
-                elif now - stopped_at > CHILD_GRACE_S:
-                    _signal_all(procs, signal.SIGKILL)
-            if failed_at is None and any(c not in (None, 0) for c in codes):
-                failed_at = now
-            if failed_at is not None and now - failed_at > CHILD_GRACE_S:
-                _signal_all(procs, signal.SIGTERM)
-                failed_at = math.inf
-            time.sleep(0.05)
-        except KeyboardInterrupt as exc:  # in the main thread: SIGINT, or SIGTERM/SIGHUP (raise_on_signals)
-            STOP.reason = str(exc) or "SIGINT"
-            STOP.set()
-    return {name: p.returncode for name, p in procs.items()}
+        codes = [p.poll() for p in procs.values()]  # poll every process, every time
+        if all(c is not None for c in codes):
+            break
+        now = time.monotonic()
+        if signals.reason() is not None:
+            term_at = min(term_at, now)
+        if not failed and any(c not in (None, 0) for c in codes):
+            failed, term_at = True, min(term_at, now + peer_grace_s)
+        if now >= term_at and math.isinf(kill_at):
+            _signal_all(procs, signal.SIGTERM)
+            kill_at = now + CHILD_GRACE_S
+        if now >= kill_at:
+            _signal_all(procs, signal.SIGKILL)
+        time.sleep(0.05)
+    return {name: procs[name].returncode if name in procs else None for name in commands}
 
 
 def _signal_all(procs: dict[str, subprocess.Popen], sig: int) -> None:

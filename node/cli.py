@@ -1,7 +1,8 @@
 """Command-line plumbing both nodes share: scenario, DBC, bus and log options; one-line errors.
 
 Exit codes: 0 success, 2 bad input (scenario, DBC, bus options, log path), 3 fault at run time (a silent
-peer, the safe state), 4 (``hrg-run``) the run ended but its loops did not hold lock, 130 interrupted.
+peer, the safe state, an output file that could not be written: :mod:`.atomic`), 4 (``hrg-run``) the run
+ended but its loops did not hold lock, 130 interrupted (SIGINT, SIGTERM, SIGHUP: :mod:`.signals`).
 
 Results are strict JSON (RFC 8259): a non-finite number is written as ``null`` (NaN) or the string
 ``"inf"`` / ``"-inf"`` (a time that never comes, e.g. ``controller.theta_hold_until_s``), never as the
@@ -13,8 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import signal
 import sys
 from pathlib import Path
 from typing import Any, Callable, Protocol
@@ -25,13 +24,15 @@ import numpy as np
 from hrg_wire import headroom
 from hrg_wire.contract import Contract, ContractError
 
-from . import preflight, scenario
+from . import preflight, scenario, signals
+from .atomic import WriteError, atomic
 from .bus import BusError, add_bus_arguments, bus_config, check_bus_config, describe, open_bus_config
 from .logwriters import open_writer
 from .preflight import OutputError
 from .scenario import ScenarioError
 
-EXIT_OK, EXIT_USAGE, EXIT_FAULT, EXIT_UNLOCKED, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
+EXIT_OK, EXIT_USAGE, EXIT_FAULT, EXIT_UNLOCKED = 0, 2, 3, 4
+EXIT_INTERRUPTED = signals.EXIT_INTERRUPTED
 INPUT_ERRORS = (ScenarioError, ContractError, BusError, OutputError)
 
 
@@ -88,37 +89,31 @@ def dumps(obj: Any) -> str:
 
 
 def write_json(path: str | Path, obj: Any) -> None:
-    """Write ``obj`` as strict JSON, atomically (a reader never sees half a file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(dumps(obj) + "\n")
-    os.replace(tmp, path)
+    """Write ``obj`` as strict JSON, atomically (:func:`hrg_node.atomic.atomic`: whole or not at all)."""
+    with atomic(path) as f:
+        f.write((dumps(obj) + "\n").encode())
 
 
 def guarded(prog: str, body: Callable[[], int]) -> int:
-    """Run ``body``; input errors become one ``prog: error: ...`` line and exit code 2."""
+    """Run ``body`` (after :func:`hrg_node.signals.install`); its exit code, or: input errors one
+    ``prog: error: ...`` line and 2, an output that could not be written one such line and 3.  A program
+    that received SIGINT, SIGTERM or SIGHUP exits 130 whatever else happened (one ``prog: interrupted``
+    line unless ``body`` returned 130 and said so itself)."""
     try:
-        return body()
+        code = body()
     except INPUT_ERRORS as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        code = EXIT_USAGE
+    except WriteError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        code = EXIT_FAULT
     except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-
-
-class Interrupted(KeyboardInterrupt):
-    """SIGTERM or SIGHUP, raised where the program is, like SIGINT's KeyboardInterrupt."""
-
-
-def raise_on_signals() -> None:
-    """SIGTERM and SIGHUP interrupt the program as SIGINT does (so ``timeout N prog`` and a closed terminal
-    stop it through the same clean-up: children stopped, results written, exit 130)."""
-    def handler(signum, frame):
-        raise Interrupted(signal.Signals(signum).name)
-    for sig in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, handler)
+        code = None
+    if signals.reason() is None and code is not None:
+        return code
+    if code != EXIT_INTERRUPTED:
+        print(f"{prog}: interrupted ({signals.reason() or 'SIGINT'})", file=sys.stderr)
+    return EXIT_INTERRUPTED
 
 
 class Node(Protocol):
@@ -133,16 +128,24 @@ def node_main(prog: str, description: str, schema: scenario.Schema,
               resolve_cfg: Callable[[dict[str, Any]], dict[str, Any]], make_node: NodeFactory,
               argv: list[str] | None = None) -> int:
     """The command line of a bus node: parse, check the scenario and DBC, open bus and log, run the node,
-    write its results (with the configuration used) and traces."""
-    parser = argparse.ArgumentParser(prog=prog, description=description)
-    add_node_arguments(parser)
-    parser.add_argument("--help-keys", action="store_true", help="list the scenario keys this node reads")
-    args = parser.parse_args(argv)
-    if args.help_keys:
-        print(scenario.describe(schema))
-        return EXIT_OK
-    raise_on_signals()
-    return guarded(prog, lambda: _run_node(prog, args, resolve_cfg, make_node))
+    write its results (with the configuration used) and traces.
+
+    Signals (:mod:`.signals`): only the run itself (and ``--check-each`` reading its stdin) is interrupted
+    by one; one during the set-up or while the results are written is acted on after it (a run that has
+    not started ends at once): results marked interrupted are written in every case, exit 130."""
+    signals.die_with_parent()
+    signals.install(raising=False)
+
+    def body() -> int:
+        parser = argparse.ArgumentParser(prog=prog, description=description)
+        add_node_arguments(parser)
+        parser.add_argument("--help-keys", action="store_true", help="list the scenario keys this node reads")
+        args = parser.parse_args(argv)
+        if args.help_keys:
+            print(scenario.describe(schema))
+            return EXIT_OK
+        return _run_node(prog, args, resolve_cfg, make_node)
+    return guarded(prog, body)
 
 
 def check_each(resolve_cfg: Callable[[dict[str, Any]], dict[str, Any]], text: str) -> dict[str, Any]:
@@ -159,7 +162,9 @@ def check_each(resolve_cfg: Callable[[dict[str, Any]], dict[str, Any]], text: st
 
 def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeFactory) -> int:
     if args.check_each:
-        print(json.dumps(check_each(resolve_cfg, sys.stdin.read())))
+        with signals.raising():
+            text = sys.stdin.read()
+        print(json.dumps(check_each(resolve_cfg, text)))
         return EXIT_OK
     cfg = resolve_cfg(scenario.load(args.scenario, args.overrides))
     contract = Contract.load(args.dbc)
@@ -179,25 +184,26 @@ def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeF
     if not args.quiet:
         print(f"{prog}: {bus_text}", file=sys.stderr, flush=True)
     node = make_node(bus, contract, cfg, logger, args.quiet)
-    interrupted = None
     try:
-        results = node.run()
-    except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM/SIGHUP (raise_on_signals): results all the same
-        interrupted = str(exc) or "SIGINT"
+        with signals.raising():
+            results = node.run()
+    except KeyboardInterrupt:  # SIGINT, SIGTERM, SIGHUP: results all the same
         results = node.results()
-        results["error"] = f"interrupted ({interrupted})"
-        results["interrupted"] = interrupted
     finally:
         bus.shutdown()
         if logger is not None:
             logger.stop()
+    interrupted = signals.reason()
+    if interrupted:
+        results["error"] = f"interrupted ({interrupted})"
+        results["interrupted"] = interrupted
     results["config"] = cfg
     results["bus"] = {k: v for k, v in bus_cfg.items() if k != "can_filters"}
-    if args.results:
+    if args.results:  # the results first: the traces are the larger file
         write_json(args.results, results)
     if args.trace:
-        Path(args.trace).parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(args.trace, **node.traces())
+        with atomic(args.trace) as f:
+            np.savez_compressed(f, **node.traces())
     if interrupted:
         print(f"{prog}: interrupted ({interrupted})", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -30,20 +30,20 @@ import json
 import math
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hrg_node import scenario
+from hrg_node import scenario, signals
 from hrg_node.scenario import ESTIMATE_KEYS
 from hrg_node.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, write_json
 
 from hrg_node.bus import add_bus_arguments
 
 from ..config import plant_params, resolve_emulator
-from ..runner import PROG, STOP, exclusive, run_pair, validate_runs
+from ..runner import PROG, exclusive, run_pair, validate_runs
 
 STARTUP_S = 30.0        # cold start to settled (E, Q within 1e-5 of their commands) at STARTUP_GAIN
 STARTUP_GAIN = 10.0
@@ -168,24 +168,27 @@ def _execute(runs: dict[str, dict], base: dict, out: Path, args, done: dict, t0:
 
     failures = []
     pool = ThreadPoolExecutor(max_workers=args.jobs)
-    futures = [pool.submit(one, name) for name in runs]
+    pending = {pool.submit(one, name) for name in runs}
     try:
-        for fut in as_completed(futures):
-            name, code, summary = fut.result()
-            done[name] = summary or {}
-            # a run whose loops lost lock (exit 4) is a result here (e.g. eq. 19 running away), not a failure
-            status = {EXIT_OK: "ok", EXIT_UNLOCKED: "ok, lock lost"}.get(code, f"FAILED (exit {code})")
-            rt = (summary or {}).get("realtime_factor") or 0.0
-            print(f"{PROG} paper: [{len(done):2d}/{total}] {name:20s} {status}, "
-                  f"{(summary or {}).get('sim_s') or 0:6.1f} s simulated in {(summary or {}).get('wall_s', 0):5.1f} s "
-                  f"({rt:.2f}x), {time.perf_counter() - t0:6.0f} s elapsed", file=sys.stderr, flush=True)
-            if code not in (EXIT_OK, EXIT_UNLOCKED):
-                failures.append(name)
-    except KeyboardInterrupt as exc:  # SIGINT, or SIGTERM/SIGHUP: the runs under way stop their nodes
-        STOP.reason = str(exc) or "SIGINT"
-        STOP.set()
-        pool.shutdown(wait=True, cancel_futures=True)
-        print(f"{PROG} paper: interrupted ({STOP.reason}); finished runs are in {out}/", file=sys.stderr)
+        while pending:
+            # a bounded wait: a signal another thread took is acted on within it
+            finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                name, code, summary = fut.result()
+                done[name] = summary or {}
+                # a run whose loops lost lock (exit 4) is a result here (e.g. eq. 19 running away), not a failure
+                status = {EXIT_OK: "ok", EXIT_UNLOCKED: "ok, lock lost"}.get(code, f"FAILED (exit {code})")
+                rt = (summary or {}).get("realtime_factor") or 0.0
+                print(f"{PROG} paper: [{len(done):2d}/{total}] {name:20s} {status}, "
+                      f"{(summary or {}).get('sim_s') or 0:6.1f} s simulated in "
+                      f"{(summary or {}).get('wall_s', 0):5.1f} s ({rt:.2f}x), {time.perf_counter() - t0:6.0f} s "
+                      f"elapsed", file=sys.stderr, flush=True)
+                if code not in (EXIT_OK, EXIT_UNLOCKED):
+                    failures.append(name)
+    except KeyboardInterrupt:  # SIGINT, SIGTERM, SIGHUP (signals.reason()): the runs under way stop their nodes
+        with signals.deferred():
+            pool.shutdown(wait=True, cancel_futures=True)
+            print(f"{PROG} paper: interrupted ({signals.reason()}); finished runs are in {out}/", file=sys.stderr)
         return EXIT_INTERRUPTED
     pool.shutdown()
     return EXIT_FAULT if failures else EXIT_OK
