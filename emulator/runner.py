@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from hrg_node import preflight, scenario, signals
-from hrg_node.atomic import WriteError, atomic
+from hrg_node.atomic import WriteError, atomic, reserve
 from hrg_node.bus import (EMBEDDED_INTERFACE, UDP_MULTICAST, BusError, bus_config, check_bus_config, free_udp_port,
                           probe_bus, run_channel)
 from hrg_node.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, EXIT_USAGE, OutputError, write_json
@@ -40,6 +40,7 @@ from .verdict import summarise
 from .harness import PROG
 
 CHILD_GRACE_S = 5.0  # a node SIGTERMed this long ago is killed; a failed node's peer gets its timeout + this
+SUMMARY_ROOM = 1 << 16  # bytes taken for OUT/summary.json before the nodes start (a summary is ~6 kB)
 LOCK_FILE = ".hrg-run.lock"  # in OUT: held while a run writes there (by its nodes too), so no two runs share files
 # What a run of the loop writes in OUT (and its bus log, given a bare name): a reused OUT has them removed.
 RUN_FILES = ("scenario.toml", "emulator.json", "controller.json", "summary.json", "loops.png",
@@ -129,8 +130,11 @@ def exclusive(out: Path, files: list[str] | tuple[str, ...] = ()):
                                   f"run its own folder") from None
             for name in {*_lock_lines(fd)[1:], *files}:
                 _remove_output(out, name)
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, "".join(f"{line}\n" for line in (os.getpid(), *files)).encode(), 0)
+            try:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, "".join(f"{line}\n" for line in (os.getpid(), *files)).encode(), 0)
+            except OSError as exc:
+                raise OutputError(f"--out {out}: {exc.strerror}") from None
             yield fd
         finally:
             os.close(fd)
@@ -148,7 +152,7 @@ def _remove_output(out: Path, name: str) -> None:
     """``out/name`` and the temporary files of :func:`hrg_node.atomic.atomic` for it (a plain name only)."""
     if not name or os.sep in name or name.startswith("."):
         return
-    for path in (out / name, *out.glob(f".{name}.*.tmp")):
+    for path in (out / name, *out.glob(f".tmp-*-{name}")):
         try:
             path.unlink(missing_ok=True)
         except OSError as exc:
@@ -156,6 +160,11 @@ def _remove_output(out: Path, name: str) -> None:
 
 
 def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot, lock: int):
+    with reserve(out / "summary.json", SUMMARY_ROOM):  # the nodes may fill the disk: the summary has its room
+        return _run_reserved(flat, emu_cfg, out, bus_args, bus_cfg, dbc, log, quiet, plot, lock)
+
+
+def _run_reserved(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot, lock: int):
     scen_path = out / "scenario.toml"
     with atomic(scen_path) as f:
         f.write(scenario.to_toml(flat).encode())

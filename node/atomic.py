@@ -1,9 +1,11 @@
 """Output files written whole or not at all: a reader (or the next run) never finds half a file.
 
-:func:`atomic` writes to ``.NAME.PID.tmp`` beside the file, flushes it to the disk (``fsync``) and renames
+:func:`atomic` writes to ``.tmp-PID-NAME`` beside the file (:func:`temp_name`: the suffixes kept, for
+python-can's log writers that choose the format by them), flushes it to the disk (``fsync``) and renames
 it to ``NAME``; on any failure (a full disk, an I/O error, an interrupt) the temporary file is removed and
 the final name is untouched.  A failed write is :class:`WriteError`: one line naming the file and the
-reason, exit code 3 (``guarded`` in :mod:`hrg_node.cli`).
+reason, exit code 3 (``guarded`` in :mod:`hrg_node.cli`).  :func:`reserve` takes the room for a file that
+must be written later (``hrg-run``'s summary, after nodes that may fill the disk) before it is needed.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ class WriteError(Exception):
 
 def temp_name(path: Path) -> Path:
     """Where :func:`atomic` writes ``path`` before the rename."""
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    return path.with_name(f".tmp-{os.getpid()}-{path.name}")
 
 
 @contextlib.contextmanager
@@ -42,6 +44,48 @@ def atomic(path: str | Path) -> Iterator[BinaryIO]:
     except BaseException:
         _remove(tmp)
         raise
+
+
+def commit(tmp: Path, path: Path) -> None:
+    """Flush the finished file ``tmp`` to the disk and rename it to ``path`` (for a file another library
+    wrote to :func:`temp_name`: a bus log); :class:`WriteError` (``tmp`` removed) if that fails."""
+    try:
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+        _sync_dir(path.parent)
+    except OSError as exc:
+        discard(tmp, path, exc)
+
+
+def discard(tmp: Path, path: Path, exc: OSError) -> None:
+    """``path`` could not be written (``exc``): ``tmp`` removed, :class:`WriteError` raised."""
+    _remove(tmp)
+    raise WriteError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+
+@contextlib.contextmanager
+def reserve(path: str | Path, size: int) -> Iterator[None]:
+    """Take ``size`` bytes of the disk now, for an :func:`atomic` write of ``path`` within the block (its
+    temporary file, allocated: that write truncates it and reuses the room at once); given back at the end
+    of the block if unused.  :class:`WriteError` if the disk has not that much."""
+    path = Path(path)
+    tmp = temp_name(path)
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT, 0o644)
+        try:
+            os.posix_fallocate(fd, 0, size)
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        discard(tmp, path, exc)
+    try:
+        yield
+    finally:
+        _remove(tmp)
 
 
 def _sync_dir(folder: Path) -> None:

@@ -25,7 +25,7 @@ from hrg_wire import headroom
 from hrg_wire.contract import Contract, ContractError
 
 from . import preflight, scenario, signals
-from .atomic import WriteError, atomic
+from .atomic import WriteError, atomic, commit, discard, temp_name
 from .bus import BusError, add_bus_arguments, bus_config, check_bus_config, describe, open_bus_config
 from .logwriters import open_writer
 from .preflight import OutputError
@@ -55,12 +55,30 @@ def add_node_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def open_logger(path: str | None) -> can.Listener | None:
+    """python-can's writer for ``--log path``, writing to its temporary name (:func:`close_logger` renames
+    it): a log cut short by a full disk or a crash never stands under the final name."""
     if not path:
         return None
     try:
-        return open_writer(path)
+        return open_writer(str(temp_name(Path(path))))
     except Exception as exc:  # unknown suffix (ValueError), bad directory (OSError), missing extra
         raise BusError(f"--log {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+
+
+def close_logger(logger: can.Listener, path: str) -> None:
+    """Stop ``logger`` (:func:`open_logger`) and give its file the name ``path``; :class:`WriteError`."""
+    tmp = temp_name(Path(path))
+    try:
+        logger.stop()
+    except OSError as exc:
+        file = getattr(logger, "file", None)  # python-can's writers keep their file there: its room given back
+        if file is not None:
+            try:
+                file.close()
+            except OSError:
+                pass
+        discard(tmp, Path(path), exc)
+    commit(tmp, Path(path))
 
 
 def check_logger(path: str | None) -> None:
@@ -113,6 +131,7 @@ def guarded(prog: str, body: Callable[[], int]) -> int:
         return code
     if code != EXIT_INTERRUPTED:
         print(f"{prog}: interrupted ({signals.reason() or 'SIGINT'})", file=sys.stderr)
+    signals.exiting()
     return EXIT_INTERRUPTED
 
 
@@ -177,26 +196,41 @@ def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeF
     check_bus_config(bus_config(args))
     if args.check:
         return EXIT_OK
-    logger = open_logger(args.log)
     bus_cfg = bus_config(args)
     bus = open_bus_config(bus_cfg)
+    try:
+        logger = open_logger(args.log)  # after the bus: a bus that cannot be opened leaves no log file
+    except BaseException:
+        bus.shutdown()
+        raise
     bus_text = f"bus {describe(bus_cfg)}"
     if not args.quiet:
         print(f"{prog}: {bus_text}", file=sys.stderr, flush=True)
     node = make_node(bus, contract, cfg, logger, args.quiet)
+    failed: WriteError | None = None  # the bus log could not be written (a full disk): the run stops
     try:
         with signals.raising():
             results = node.run()
     except KeyboardInterrupt:  # SIGINT, SIGTERM, SIGHUP: results all the same
         results = node.results()
+    except OSError as exc:
+        if logger is None:  # the log is the only file written during the run
+            raise
+        results = node.results()
+        failed = WriteError(f"cannot write {args.log}: {exc.strerror or exc}")
     finally:
         bus.shutdown()
-        if logger is not None:
-            logger.stop()
+    if logger is not None:
+        try:
+            close_logger(logger, args.log)
+        except WriteError as exc:
+            failed = failed or exc
     interrupted = signals.reason()
     if interrupted:
         results["error"] = f"interrupted ({interrupted})"
         results["interrupted"] = interrupted
+    elif failed:
+        results["error"] = str(failed)
     results["config"] = cfg
     results["bus"] = {k: v for k, v in bus_cfg.items() if k != "can_filters"}
     if args.results:  # the results first: the traces are the larger file
@@ -204,6 +238,8 @@ def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeF
     if args.trace:
         with atomic(args.trace) as f:
             np.savez_compressed(f, **node.traces())
+    if failed:
+        raise failed
     if interrupted:
         print(f"{prog}: interrupted ({interrupted})", file=sys.stderr)
         return EXIT_INTERRUPTED

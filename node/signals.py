@@ -3,7 +3,8 @@
 :func:`install` (first thing in ``main``): the first of the three raises :class:`Interrupted` (a
 ``KeyboardInterrupt`` carrying the signal's name) in the main thread, or, inside :func:`deferred`, is only
 recorded (:func:`reason`) for code that polls for it (``hrg-run`` supervising its nodes, a node writing its
-results).  Later signals are ignored: the clean-up the first one started is bounded and runs to its end.
+results).  Later signals are ignored (and, once the exit code is decided, held: :func:`exiting`): the
+clean-up the first one started is bounded and runs to its end.
 A signal the program inherited as ignored (``nohup``) stays ignored.  The program exits 130 (``guarded``
 in :mod:`hrg_node.cli`).
 
@@ -42,7 +43,6 @@ class Interrupted(KeyboardInterrupt):
 class _State:
     reason: str | None = None  # the name of the first signal received
     raising = True             # False inside deferred(): a signal is only recorded
-    ignored: tuple = ()        # the signals set to SIG_IGN after the first (not inherited so)
 
 
 _state = _State()
@@ -53,24 +53,26 @@ def install(raising: bool = True) -> None:
     mode (``raising=False``: as in :func:`deferred`, until :func:`raising`); the three unblocked in the
     calling (main) thread, so that one held since exec is delivered now."""
     for sig in SIGNALS:
-        if signal.getsignal(sig) is not signal.SIG_IGN or sig in _state.ignored:
+        if signal.getsignal(sig) is not signal.SIG_IGN:
             signal.signal(sig, _handler)
-    _state.reason, _state.raising, _state.ignored = None, raising, ()
+    _state.reason, _state.raising = None, raising
     signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
 
 
 def _handler(signum: int, frame) -> None:
-    # The first one: later ones ignored, by the kernel (Python's own exit would restore their default action,
-    # and a second signal then would kill the program that is finishing its clean-up)
-    ours = tuple(sig for sig in SIGNALS if signal.getsignal(sig) is _handler)
-    for sig in ours:
-        signal.signal(sig, signal.SIG_IGN)
-    _state.ignored += ours
     if _state.reason is not None:
         return
     _state.reason = signal.Signals(signum).name
     if _state.raising:
         raise Interrupted(_state.reason)
+
+
+def exiting() -> None:
+    """The exit code of an interrupted program is decided: later signals are held (blocked) until the
+    process is gone.  (Python's exit restores their default action: a second signal, hrg-run's SIGTERM after
+    the terminal's SIGINT, would kill a node in its last milliseconds, exit code -15.)"""
+    if _state.reason is not None:
+        signal.pthread_sigmask(signal.SIG_BLOCK, SIGNALS)
 
 
 def reason() -> str | None:
