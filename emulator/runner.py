@@ -35,9 +35,8 @@ from hrg_wire import headroom
 from hrg_wire.contract import Contract, ContractError
 
 from .config import resolve_emulator
-from .verdict import summarise
-
 from .harness import PROG
+from .verdict import summarise
 
 CHILD_GRACE_S = 5.0  # a node SIGTERMed this long ago is killed; a failed node's peer gets its timeout + this
 SUMMARY_ROOM = 1 << 16  # bytes taken for OUT/summary.json before the nodes start (a summary is ~6 kB)
@@ -99,7 +98,8 @@ def run_pair(flat: dict[str, Any], out: Path, bus_ns: argparse.Namespace, dbc: s
     files = [*RUN_FILES, *([log_path(out, log).name] if log and os.sep not in log else [])]
     with signals.deferred(), exclusive(out, files) as lock:
         try:
-            return _run_pair(flat, emu_cfg, out, bus_args, bus_cfg, dbc, log, quiet, plot, lock)
+            with reserve(out / "summary.json", SUMMARY_ROOM):  # the nodes may fill the disk: not its room
+                return _run_pair(flat, emu_cfg, out, bus_args, bus_cfg, dbc, log, quiet, plot, lock)
         except WriteError as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)
             return (EXIT_INTERRUPTED if signals.reason() else EXIT_FAULT), None
@@ -160,11 +160,6 @@ def _remove_output(out: Path, name: str) -> None:
 
 
 def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot, lock: int):
-    with reserve(out / "summary.json", SUMMARY_ROOM):  # the nodes may fill the disk: the summary has its room
-        return _run_reserved(flat, emu_cfg, out, bus_args, bus_cfg, dbc, log, quiet, plot, lock)
-
-
-def _run_reserved(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot, lock: int):
     scen_path = out / "scenario.toml"
     with atomic(scen_path) as f:
         f.write(scenario.to_toml(flat).encode())
