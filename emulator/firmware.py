@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from hrg_node import signals
 from hrg_node.cli import EXIT_FAULT, OutputError, write_json
 
 LOG_NAME = "firmware.log"
@@ -113,8 +114,9 @@ class Firmware:
         self.log.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log, "wb") as out:
             try:
+                # it dies with the rig (kill -9 of hrg-run leaves no firmware behind), any program it is
                 self.proc = subprocess.Popen([*self.cmd, *self.bus_args], stdin=subprocess.DEVNULL, stdout=out,
-                                             stderr=subprocess.STDOUT)
+                                             stderr=subprocess.STDOUT, preexec_fn=signals.term_with_parent)
             except OSError as exc:
                 self.start_error = f"{self.cmd[0]}: {exc.strerror or exc}"
                 raise FirmwareFailed(self.failure(), self) from None
@@ -199,22 +201,24 @@ def report_failure(prog: str, exc: FirmwareFailed, path: Path, report: dict[str,
 
 
 def watch(emulator_cmd: list[str], firmware: Firmware | None, lead_s: float, stop: threading.Event,
-          emulator_stderr=None) -> int:
+          emulator_stderr=None, keep_fds: tuple[int, ...] = ()) -> int:
     """Run the emulator beside the firmware until the emulator ends (:func:`follow`); the emulator's exit
     code (-1 if an interrupt came before it started).
 
     ``lead_s`` > 0: the firmware starts that long before the emulator, < 0: that long after it, 0: at once
     (``firmware`` None: one already on the bus, not started here); a firmware that exits in its lead never
     sees the emulator started (:class:`FirmwareFailed` at once).  An interrupt here sets ``stop``.  At the
-    end the firmware is stopped (:meth:`Firmware.stop`; at once after an interrupt).
+    end the firmware is stopped (:meth:`Firmware.stop`; at once after an interrupt).  The emulator holds
+    ``keep_fds`` (the ``--out`` lock) and, as every node the rig starts, dies with it (:mod:`hrg_node.signals`).
     """
     emu: subprocess.Popen | None = None
     try:
         if firmware is not None and lead_s >= 0:
             firmware.start()
             _wait_alive(firmware, lead_s, stop)
-        emu = subprocess.Popen(emulator_cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                               stderr=emulator_stderr)
+        with signals.blocked():   # a node, as hrg-run starts its nodes (hrg_node.signals): it dies with the rig
+            emu = subprocess.Popen(emulator_cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                   stderr=emulator_stderr, env=signals.child_env(), pass_fds=keep_fds)
         if firmware is not None and lead_s < 0:
             deadline = time.monotonic() - lead_s
             while emu.poll() is None and time.monotonic() < deadline and not stop.is_set():

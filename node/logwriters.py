@@ -87,6 +87,8 @@ class GuardedWriter(can.Listener):
             msg.channel = self.channel
         try:
             self.writer.on_message_received(msg)
+        except OSError:
+            raise   # the disk, not the frame: the node stops its run (hrg_node.cli, a full disk)
         except Exception as exc:  # noqa: BLE001 -- whatever a format cannot hold; the log goes on
             self.unwritable += 1
             if self.first_error is None:
