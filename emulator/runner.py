@@ -337,10 +337,11 @@ def validate_runs(runs: dict[str, dict[str, Any]], bus_ns: argparse.Namespace, d
         emu = scenario.resolve_each(resolve_emulator, runs)
         contract = Contract.load(dbc)
         preflight.check_output_dir(out, "--out")
-        if log:
-            first = next((n for n in runs if n), "")
-            preflight.check_log(log_path(out / first if run_dirs and first else out, log))
         bus_args, bus_cfg = child_bus_args(bus_ns)
+        if log:  # for the nodes' channel; a bare name goes into the run's folder, which the run creates
+            first = next((n for n in runs if n), "")
+            preflight.check_log(log_path(out / first if run_dirs and first else out, log),
+                                channel=bus_cfg.get("channel"), folder_made=os.sep not in log)
         controller = finish_controller_check(ctl)
     finally:
         if ctl.poll() is None:
