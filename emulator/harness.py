@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from hrg_node import provenance
 from hrg_node.cli import guarded, raise_on_signals
 
 from .commands import campaign, conformance, dbc_report, decode, latency, loop, paper, replay
@@ -27,6 +28,7 @@ SUBCOMMANDS = (loop, paper, conformance, campaign, dbc_report, latency, decode, 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="hrg-hil harness: emulator and controller as two "
                                 "processes on one CAN bus.")
+    provenance.add_version_argument(p, PROG)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for command in SUBCOMMANDS:
         command.add_parser(sub)

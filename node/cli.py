@@ -25,7 +25,7 @@ import numpy as np
 from hrg_wire import headroom
 from hrg_wire.contract import Contract, ContractError
 
-from . import preflight, scenario
+from . import preflight, provenance, scenario
 from .bus import BusError, add_bus_arguments, bus_config, check_bus_config, describe, open_bus_config
 from .logwriters import open_writer
 from .preflight import OutputError
@@ -88,11 +88,12 @@ def dumps(obj: Any) -> str:
 
 
 def write_json(path: str | Path, obj: Any) -> None:
-    """Write ``obj`` as strict JSON, atomically (a reader never sees half a file)."""
+    """Write ``obj`` as strict JSON, atomically (a reader never sees half a file); a result (a dict) gets
+    its ``provenance`` block (:mod:`hrg_node.provenance`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(dumps(obj) + "\n")
+    tmp.write_text(dumps(provenance.stamp(obj)) + "\n")
     os.replace(tmp, path)
 
 
@@ -135,6 +136,7 @@ def node_main(prog: str, description: str, schema: scenario.Schema,
     """The command line of a bus node: parse, check the scenario and DBC, open bus and log, run the node,
     write its results (with the configuration used) and traces."""
     parser = argparse.ArgumentParser(prog=prog, description=description)
+    provenance.add_version_argument(parser, prog)
     add_node_arguments(parser)
     parser.add_argument("--help-keys", action="store_true", help="list the scenario keys this node reads")
     args = parser.parse_args(argv)

@@ -1,0 +1,57 @@
+"""Provenance (hrg_node.provenance): --version on every console script, and the provenance block in every
+JSON result a run writes."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from hrg_node import provenance
+
+KEYS = {"package", "version", "git_commit", "git_dirty", "utc", "host", "python", "python_can", "cantools",
+        "numpy", "load_avg", "cpus"}
+
+
+@pytest.mark.parametrize("module, prog", [("hrg_emulator.harness", "hrg-run"), ("hrg_emulator.cli", "hrg-emulator"),
+                                          ("hrg_controller.cli", "hrg-controller")])
+def test_every_console_script_says_its_version(module, prog):
+    p = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and p.stderr == "", p.stderr
+    assert p.stdout.startswith(f"{prog} (hrg-hil {provenance.version()}") and p.stdout.count("\n") == 1
+
+
+def check_block(block):
+    assert set(block) == KEYS, block
+    assert block["package"] == "hrg-hil" and block["version"] == provenance.version()
+    assert block["utc"].endswith("Z") and len(block["load_avg"]) == 3 and block["cpus"] >= 1
+    assert block["numpy"] and block["python_can"] and block["cantools"]
+
+
+def test_every_json_result_of_a_run_carries_its_provenance(tmp_path):
+    out = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", "--set", "run.duration_s=0.2",
+                        "--set", "run.require_lock=false", "--out", str(out)], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    written = sorted(f.name for f in out.glob("*.json"))
+    assert written == ["controller.json", "emulator.json", "summary.json"]
+    for name in written:
+        check_block(json.loads((out / name).read_text())["provenance"])
+
+
+def test_a_checkout_names_its_commit_and_an_installed_copy_none(tmp_path, monkeypatch):
+    commit, _ = provenance.git_commit()
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=provenance.Path(provenance.__file__).parents[1],
+                          capture_output=True, text=True)
+    assert commit == (head.stdout.strip() if head.returncode == 0 else None)
+    # a copy outside any checkout (an installed package): no commit, no failure
+    fake = tmp_path / "site" / "hrg_node" / "provenance.py"
+    fake.parent.mkdir(parents=True)
+    fake.write_text("")
+    monkeypatch.setattr(provenance, "__file__", str(fake))
+    provenance.git_commit.cache_clear()
+    try:
+        assert provenance.git_commit() == (None, None)
+    finally:
+        provenance.git_commit.cache_clear()
