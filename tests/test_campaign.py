@@ -118,6 +118,14 @@ def test_a_rerun_does_only_missing_chunks_and_another_spec_is_refused(tmp_path, 
     assert kept.stat().st_mtime_ns == kept_stamp           # a finished chunk is never redone
     assert (out / "chunks" / "000001.json").exists()
     assert (out / "gyros.csv").read_text() == first          # and the result is the same
+    assert "compiling the kernel" in err and "kernel ready in" in err
+    s = json.loads((out / "summary.json").read_text())       # its speed: the work of this invocation alone
+    assert s["resumed_gyros"] == 3 and s["sim_s"] == 5.0 and s["run_sim_s"] == 2.0
+    assert s["gyro_s_per_wall_s"] == pytest.approx(2.0 / s["wall_s"]) and s["provenance"]["package"] == "hrg-hil"
+    code, stdout, err = run_cli([p, "--out", out, "--jobs", "1"], capsys)   # nothing left to run
+    s = json.loads((out / "summary.json").read_text())
+    assert code == 0 and s["run_sim_s"] == 0 and s["gyro_s_per_wall_s"] is None and s["compile_s"] is None
+    assert "no gyro run by this invocation" in stdout and "compiling" not in err
     p2 = write_spec(tmp_path, **{"seed = 7": "seed = 9"})
     code, _, err = run_cli([p2, "--out", out, "--jobs", "1"], capsys)
     assert code == 2 and err.count("\n") == 1 and "another spec" in err

@@ -53,9 +53,13 @@ def stats(x: np.ndarray) -> dict[str, Any]:
             "p95": float(p[2]), "max": float(x.max())}
 
 
-def summary(spec: Spec, rows: list[dict[str, Any]], wall_s: float, workers: int, executor: str) -> dict[str, Any]:
+def summary(spec: Spec, rows: list[dict[str, Any]], wall_s: float, workers: int, executor: str,
+            run_sim_s: float) -> dict[str, Any]:
+    """The campaign's figures over all ``rows``; its speed from the work of this invocation alone
+    (``run_sim_s`` simulated seconds in ``wall_s``: a resumed campaign does not count the chunks it found)."""
     failed = sorted((r for r in rows if r["failed"]), key=lambda r: r["gyro"])
     sim = float(sum(r["sim_s"] for r in rows))
+    rate = run_sim_s / wall_s if wall_s > 0 and run_sim_s > 0 else None
     return {
         "spec": str(spec.path), "digest": spec.digest(), "gyros": spec.gyros, "seed": spec.seed,
         "vary": {k: {"distribution": d, "arguments": list(a)} for k, (d, a) in spec.vary.items()},
@@ -65,9 +69,9 @@ def summary(spec: Spec, rows: list[dict[str, Any]], wall_s: float, workers: int,
         "failures": [{"gyro": r["gyro"], "reasons": r["fail_reasons"], "error": r["error"]}
                      for r in failed[:MAX_LISTED_FAILURES]],
         "errors": sum(r["error"] is not None for r in rows),
-        "wall_s": wall_s, "executor": executor, "workers": workers, "sim_s": sim,
-        "gyro_s_per_wall_s": sim / wall_s if wall_s > 0 else None,
-        "gyro_s_per_wall_s_per_worker": sim / wall_s / workers if wall_s > 0 else None,
+        "wall_s": wall_s, "executor": executor, "workers": workers, "sim_s": sim, "run_sim_s": run_sim_s,
+        "gyro_s_per_wall_s": rate,
+        "gyro_s_per_wall_s_per_worker": rate / workers if rate is not None else None,
     }
 
 

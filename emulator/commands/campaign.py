@@ -84,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         done = spec.gyros - sum(len(spec.chunks()[k]) for k in todo)
         if done and not args.quiet:
             print(f"{PROG}: resuming {out}: {done} of {spec.gyros} gyros done", file=sys.stderr)
+        compile_s = _compile(todo, args.quiet)
         progress = runner.Progress(spec.gyros, done) if not args.quiet else None
         t0 = time.perf_counter()
         runner.execute(spec, todo, out, args.jobs, args.dask, progress.update if progress else (lambda rows: None))
@@ -91,17 +92,36 @@ def run(args: argparse.Namespace) -> int:
         rows = runner.load_rows(spec, out)
         report.write_table(spec, rows, out / report.TABLE)
         executor = "dask " + args.dask if args.dask else ("in-process" if args.jobs == 1 else "processes")
-        s = report.summary(spec, rows, wall, args.jobs, executor)
+        ran = {i for k in todo for i in spec.chunks()[k]}
+        s = report.summary(spec, rows, wall, args.jobs, executor, sum(r["sim_s"] for r in rows if r["gyro"] in ran))
         s["resumed_gyros"] = done
+        s["compile_s"] = compile_s
         write_json(out / report.SUMMARY, s)
         report.plot(spec, rows, out)
     _print(s, out)
     return EXIT_UNLOCKED if s["failed"] else EXIT_OK
 
 
+def _compile(todo: list[int], quiet: bool) -> float | None:
+    """Compile (or load from numba's cache) the kernel here, before the chunks: said while it happens, and
+    the workers then load it from the cache.  Its wall time [s], None with nothing to run."""
+    if not todo:
+        return None
+    from .. import vector
+    if not quiet:
+        print(f"{PROG}: compiling the kernel (numba; ~30 s the first time, then loaded from its cache) ...",
+              file=sys.stderr, flush=True)
+    took = vector.compile_s()
+    if not quiet:
+        print(f"{PROG}: kernel ready in {took:.1f} s", file=sys.stderr, flush=True)
+    return took
+
+
 def _print(s: dict, out: Path) -> None:
+    speed = (f"{s['gyro_s_per_wall_s']:.0f} gyro-s per wall s" if s["gyro_s_per_wall_s"] is not None
+             else "no gyro run by this invocation")
     print(f"{s['gyros']} gyros, {s['failed']} failed ({s['errors']} raised), {s['wall_s']:.1f} s wall, "
-          f"{s['gyro_s_per_wall_s'] or 0:.0f} gyro-s per wall s ({s['executor']}, {s['workers']} workers)")
+          f"{speed} ({s['executor']}, {s['workers']} workers)")
     for name, f in s["figures"].items():
         if f["n"]:
             print(f"  {name:14s} median {f['median']:.4g}  p5 {f['p5']:.4g}  p95 {f['p95']:.4g}  "
