@@ -149,6 +149,17 @@ class Rig:
             self._results = Results(raw, trace, self.folder / "bus.blf", self._proc.returncode, err)
         return self._results
 
+    def properties(self) -> list[tuple[str, Any]]:
+        """The run for a JUnit report: folder, and once :meth:`wait` returned the emulator's exit code, error,
+        cycles and the hrg-hil version and git commit it ran (its results' ``provenance``)."""
+        out: list[tuple[str, Any]] = [("folder", str(self.folder))]
+        if self._results is not None:
+            r = self._results
+            prov = r.raw.get("provenance", {})
+            out += [("exit_code", r.exit_code), ("error", r.error), ("cycles", r.raw.get("cycles")),
+                    ("version", prov.get("version")), ("git_commit", prov.get("git_commit"))]
+        return out
+
     def stop(self) -> None:
         """End the emulator now (its results are written, marked interrupted)."""
         if self._proc.poll() is None:
@@ -178,11 +189,12 @@ def _session_bus(config) -> dict[str, Any] | None:
 
 
 @pytest.fixture
-def hrg_rig(request, tmp_path):
+def hrg_rig(request, tmp_path, record_property):
     """Factory fixture: ``hrg_rig(scenario_keys: dict = {}, bus: dict | None = None, dbc=None) -> Rig``.
 
     Each rig is an hrg-emulator process on a bus of its own, in a folder of its own under ``tmp_path``;
-    rigs still running at the end of the test are stopped."""
+    rigs still running at the end of the test are stopped.  Each rig's :meth:`Rig.properties` are recorded
+    (pytest's ``record_property``) as ``hrg_rig0.exit_code`` ...: ``pytest --junitxml`` carries them."""
     rigs: list[Rig] = []
 
     def make(sets: dict[str, Any] | None = None, bus: dict[str, Any] | None = None, dbc: str | None = None) -> Rig:
@@ -198,5 +210,7 @@ def hrg_rig(request, tmp_path):
         return rig
 
     yield make
-    for rig in rigs:
+    for i, rig in enumerate(rigs):
         rig.stop()
+        for name, value in rig.properties():
+            record_property(f"hrg_rig{i}.{name}", value)

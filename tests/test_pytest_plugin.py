@@ -53,3 +53,20 @@ def test_faults_are_scripted_per_rig(hrg_rig):
     assert res.faults["inject"][0]["count"] == 2
     assert [e["cycle"] for e in res.faults["events"]] == [10, 20]
     assert res.frames["resent"] >= 2  # the reference firmware refused both frames; the rig re-sent them
+
+
+def test_a_rigs_results_are_junit_properties(tmp_path):
+    """pytest --junitxml carries each rig's run (Rig.properties, recorded by the fixture)."""
+    (tmp_path / "test_fw.py").write_text(
+        "def test_fw(hrg_rig):\n"
+        "    rig = hrg_rig({'run.duration_s': 1.0, 'run.startup_timeout_s': 1.0})\n"
+        "    assert rig.wait(timeout=120).exit_code == 3\n")
+    xml = tmp_path / "junit.xml"
+    p = subprocess.run([sys.executable, "-m", "pytest", str(tmp_path / "test_fw.py"), f"--junitxml={xml}", "-q",
+                        "-p", "no:cacheprovider"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert p.returncode == 0, p.stdout + p.stderr
+    import xml.etree.ElementTree as ET
+    case = ET.parse(xml).getroot().find(".//testcase")
+    props = {q.get("name"): q.get("value") for q in case.find("properties")}
+    assert props["hrg_rig0.exit_code"] == "3" and "silent" in props["hrg_rig0.error"]
+    assert props["hrg_rig0.cycles"] == "0" and props["hrg_rig0.version"] and props["hrg_rig0.folder"].endswith("rig0")
