@@ -4,6 +4,7 @@ given; a deliberately broken one (tests/data/broken_firmware.py) fails the claus
 import json
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
@@ -38,6 +39,64 @@ def test_a_broken_controller_fails_the_clause_it_breaks(tmp_path, brk, clause):
     p, res = conformance(tmp_path, f"{BROKEN} {brk} --quiet", "--set", "run.silence_timeout_s=2")
     assert p.returncode == 5, p.stderr
     assert res[clause] == "FAIL", res
+    report = json.loads((tmp_path / "conf" / "conformance.json").read_text())
+    assert report["first_failure"] == clause and f"FAIL at {clause}" in p.stderr.splitlines()[-1]
+
+
+def test_a_wrong_forcer_crc_is_one_failure_and_the_rest_not_reached_in_the_report_and_the_junit(tmp_path):
+    junit = tmp_path / "conformance.xml"
+    p, res = conformance(tmp_path, f"{BROKEN} bad_crc --quiet", "--set", "run.startup_timeout_s=3",
+                         "--junit", str(junit))
+    assert p.returncode == 5, p.stderr
+    assert [c for c, v in res.items() if v == "FAIL"] == ["e2e_protect"], res
+    assert res["frames"] == "pass"
+    assert all(v == "not reached" for c, v in res.items() if c not in ("frames", "e2e_protect", "late_start",
+                                                                       "deadline")), res
+    assert res["late_start"] == res["deadline"] == "not run"   # --skip-realtime
+    report = json.loads((tmp_path / "conf" / "conformance.json").read_text())
+    assert report["verdict"] == "FAIL" and report["first_failure"] == "e2e_protect"
+    assert report["clauses"]["echo"]["detail"] == "needs e2e_protect, which failed"
+    assert "before this probe" in report["clauses"]["e2e_crc"]["detail"]   # never "the spoiled frame was answered"
+    assert "FAIL at e2e_protect (section 2)" in p.stderr.splitlines()[-1]
+    suite = ET.parse(junit).getroot().find("testsuite")
+    cases = suite.findall("testcase")
+    assert [c.get("name") for c in cases] == list(res) and suite.get("tests") == str(len(res))
+    assert [c.get("name") for c in cases if c.find("failure") is not None] == ["e2e_protect"]
+    assert suite.get("failures") == "1" and suite.get("skipped") == str(len(res) - 2)
+    assert all(c.find("skipped").get("message").startswith(("not reached", "not run")) for c in cases
+               if c.get("name") not in ("frames", "e2e_protect"))
+    props = {q.get("name"): q.get("value") for q in suite.find("properties")}
+    assert props["verdict"] == "FAIL" and props["package"] == "hrg-hil" and "load_avg" in props
+
+
+def test_a_runaway_angle_and_a_saturated_forcer_are_named(tmp_path):
+    """f_qs with the wrong sign: every probe's immediate answer looks right, the loop runs theta away."""
+    p, res = conformance(tmp_path, f"{BROKEN} fqs_sign --quiet")
+    assert p.returncode == 5, p.stderr
+    assert [c for c, v in res.items() if v == "FAIL"] == ["stability"], res
+    last = p.stderr.splitlines()[-1]
+    assert "FAIL at stability" in last and "theta ran away" in last and "the forcer saturated in" in last
+
+
+def test_the_deadline_of_the_reference_under_two_busy_loops_passes_or_says_the_host_is_too_slow(tmp_path):
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        out = tmp_path / "rt"
+        p = subprocess.run([*HARNESS, "--firmware", REFERENCE, "--out", str(out), "--realtime-only"],
+                           capture_output=True, text=True, timeout=600)
+    finally:
+        for b in busy:
+            b.kill()
+            b.wait()
+    report = json.loads((out / "conformance.json").read_text())
+    deadline = report["clauses"]["deadline"]["result"]
+    assert (p.returncode, report["verdict"], deadline) in ((0, "PASS", "pass"),
+                                                           (6, "HOST TOO SLOW", "host too slow")), p.stderr
+    assert report["failed"] == [] and "FAIL" not in p.stderr
+    assert len(report["host"]["load_avg_before_realtime"]) == 3 and len(report["provenance"]["load_avg"]) == 3
+    if deadline == "host too slow":
+        assert "the reference controller on this host" in report["clauses"]["deadline"]["detail"]
+        assert p.stderr.splitlines()[-1].startswith("hrg-run conformance: HOST TOO SLOW")
 
 
 def test_without_a_firmware_the_bus_channel_is_required(tmp_path):
@@ -63,3 +122,14 @@ def test_the_firmware_from_the_docs_alone_checks_the_documented_vectors():
     p = subprocess.run([*DOCS_ONLY.split(), "--self-test"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stdout + p.stderr
     assert p.stdout.count(": ok") == 4 and "FAIL" not in p.stdout
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--firmware", REFERENCE, "--junit", "/proc/no/such.xml"], "--junit /proc/no/such.xml"),
+    (["-c", "bench1", "--realtime-only"], "--realtime-only needs --firmware"),
+    (["--firmware", REFERENCE, "--max-late-fraction", "1.5"], "--max-late-fraction must be in [0, 1)"),
+])
+def test_bad_conformance_options_are_one_line_before_any_run(tmp_path, extra, message):
+    p = subprocess.run([*HARNESS, "--out", str(tmp_path / "c"), *extra], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and message in p.stderr, p.stderr
+    assert not (tmp_path / "c").exists()

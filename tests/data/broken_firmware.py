@@ -4,7 +4,8 @@
 
 BREAK: ``fyc_sign`` (the sign of the Fyc component flipped), ``no_echo`` (CounterEcho = Counter + 1),
 ``resend_new`` (a re-sent pickoff answered with a newly encoded frame instead of the cached one),
-``no_crc_check`` (pickoff frames taken whatever their E2E check says).
+``no_crc_check`` (pickoff frames taken whatever their CRC, new by their E2E counter alone), ``bad_crc`` (every forcer frame sent
+with a wrong E2E CRC), ``fqs_sign`` (the sign of the commanded f_qs flipped: theta runs away).
 """
 
 import sys
@@ -12,7 +13,7 @@ import sys
 from hrg_controller import cli, node
 from hrg_wire import conventions
 
-BREAKS = ("fyc_sign", "no_echo", "resend_new", "no_crc_check")
+BREAKS = ("fyc_sign", "no_echo", "resend_new", "no_crc_check", "bad_crc", "fqs_sign")
 
 
 def main() -> int:
@@ -49,9 +50,23 @@ def main() -> int:
             self.cached = f.encode({k: v for k, v in f.decode(self.cached).items() if not k.startswith("E2e")})
             self.port.send(self.cached)
         node.ControllerNode._on_repeat = fresh_answer
-    else:
+    elif what == "fqs_sign":
+        forces_xy = conventions.forces_xy
+        conventions.forces_xy = lambda theta, f_as, f_qc, f_qs: forces_xy(theta, f_as, f_qc, -f_qs)
+    elif what == "bad_crc":
+        from hrg_wire.contract import Codec
+        encode = Codec.encode
+
+        def spoiled(self, values, timestamp=0.0):
+            msg = encode(self, values, timestamp)
+            if self.name == "HRG_FORCER":
+                msg.data[self.e2e_offset_byte] ^= 0x01  # the CRC's low byte
+            return msg
+        Codec.encode = spoiled
+    else:  # no_crc_check: a frame whose CRC fails is judged by its counter alone
         from hrg_wire import e2e
-        e2e.Receiver.fresh = lambda self, data, status: True
+        fresh = e2e.Receiver.fresh
+        e2e.Receiver.fresh = lambda self, data, status: fresh(self, data, e2e.OK if status == e2e.ERROR else status)
     return cli.main()
 
 
