@@ -28,16 +28,24 @@ def check_block(block):
     assert block["numpy"] and block["python_can"] and block["cantools"]
 
 
-def test_every_json_result_of_a_run_carries_its_provenance(tmp_path):
-    out = tmp_path / "run"
-    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", "--set", "run.duration_s=0.2",
-                        "--set", "run.require_lock=false", "--out", str(out)], capture_output=True, text=True,
-                       timeout=300)
+def harness(*argv):
+    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", *map(str, argv)], capture_output=True,
+                       text=True, timeout=300)
     assert p.returncode == 0, p.stderr
-    written = sorted(f.name for f in out.glob("*.json"))
-    assert written == ["controller.json", "emulator.json", "summary.json"]
+
+
+def test_every_json_result_of_a_run_carries_its_provenance(tmp_path):
+    """A loop run (with its bus log), the log replayed to the reference controller, a short latency run."""
+    harness("loop", "--set", "run.duration_s=0.2", "--set", "run.require_lock=false", "--log", "bus.blf",
+            "--out", tmp_path / "run")
+    harness("replay", tmp_path / "run" / "bus.blf", "--firmware", f"{sys.executable} -m hrg_controller.cli --quiet",
+            "--out", tmp_path / "replay")
+    harness("latency", "--rates", "1000", "--duration-s", "0.5", "--rtt-count", "20", "--out", tmp_path / "latency")
+    written = sorted(str(f.relative_to(tmp_path)) for f in tmp_path.glob("*/*.json"))
+    assert {"run/controller.json", "run/emulator.json", "run/summary.json", "replay/replay.json",
+            "latency/latency.json"} <= set(written), written
     for name in written:
-        check_block(json.loads((out / name).read_text())["provenance"])
+        check_block(json.loads((tmp_path / name).read_text())["provenance"])
 
 
 def test_a_checkout_names_its_commit_and_an_installed_copy_none(tmp_path, monkeypatch):
