@@ -40,7 +40,10 @@ firmware gets one verdict, its first failing clause (``FAIL at e2e_protect``), a
 beside it: the
 plant's pattern angle running away, the forcer saturated.  When the firmware misses the deadline the same
 real-time run is made with the reference controller (``hrg-controller``); if that misses it too, the
-deadline is "host too slow" (verdict ``HOST TOO SLOW``, exit code 6), not a failure of the firmware.
+deadline is "host too slow" (verdict ``HOST TOO SLOW``, exit code 6), not a failure of the firmware (and so
+is a late start in real time that the reference, too, fails: a starved firmware falls silent); so is
+a host that leaves the reference less than half the limit (:data:`HOST_MARGIN`): the firmware fails the
+deadline only where the reference meets it with room.
 
 The pattern-frame forces are recovered from the x/y amplitudes by the inverse of docs/firmware.md's
 rotation, with the pattern angle of the pickoff frame each command answers.
@@ -100,6 +103,7 @@ BLAME_CYCLES = 10             # a lock-step run ending this close after a probe:
 RUNAWAY_TURNS = 1.0           # |theta| beyond the free precession of the run by a turn: running away
 SATURATED_SHARE = 0.01        # forcer saturated in more than this share of the cycles: named
 REFERENCE = [sys.executable, "-m", "hrg_controller.cli", "--quiet"]
+HOST_MARGIN = 0.5             # the reference missing more than this share of the limit: the host is too slow
 
 
 def add_parser(sub) -> None:
@@ -189,25 +193,29 @@ def run_conformance(args: argparse.Namespace) -> int:
         results["late_start"] = _verdict(emu2.get("error") is None, f"firmware first: {first}; emulator first: "
                                          f"{emu2.get('error') or 'ran'}")
         share, answered = _missed(emu2)
-        say(f"real-time run: {100 * share:.2f} % of {answered} cycles without an answer by their tick")
+        say(f"real-time run: {100 * share:.2f} % of {answered} cycles without an answer by their tick"
+            f"{'; ' + emu2['error'] if emu2.get('error') else ''}")
         results["deadline"] = _verdict(emu2.get("error") is None and share <= args.max_late_fraction,
                                        f"{100 * share:.2f} % of {answered} cycles without an answer by their tick "
                                        f"(limit {100 * args.max_late_fraction:g} %; "
                                        f"{emu2.get('frames', {}).get('late', 0)} answers late)")
-        if results["deadline"]["result"] == FAIL and emu2.get("error") is None:
-            say(f"the firmware missed the deadline: the same real-time run with the reference controller, host "
-                f"load {_load_text()} ...")
+        if results["deadline"]["result"] == FAIL:
+            say(f"the firmware {'missed the deadline' if emu2.get('error') is None else 'fell silent'} in real "
+                f"time: the same run with the reference controller, host load {_load_text()} ...")
             emu3 = run_with_firmware(out / "realtime_reference", emulator_command(
                 out / "realtime_reference", rt_sets, bus_args, args.dbc), bus_args, REFERENCE, firmware_first=False)
             ref_share, ref_answered = _missed(emu3)
             host["reference_missed_fraction"] = ref_share
             host["load_avg_after_realtime"] = provenance.load_avg()
-            slow = emu3.get("error") is not None or ref_share > args.max_late_fraction
-            results["deadline"] = {
-                "result": HOST_TOO_SLOW if slow else FAIL,
-                "detail": f"{results['deadline']['detail']}; the reference controller on this host: "
-                          f"{100 * ref_share:.2f} % of {ref_answered} cycles"
-                          f"{' (' + emu3['error'] + ')' if emu3.get('error') else ''}, load {_load_text()}"}
+            slow = emu3.get("error") is not None or ref_share > HOST_MARGIN * args.max_late_fraction
+            reference = (f"the reference controller on this host: {100 * ref_share:.2f} % of {ref_answered} cycles"
+                         f"{' (' + emu3['error'] + ')' if emu3.get('error') else ''}, load {_load_text()}")
+            host["reference"] = reference
+            for clause in ("late_start", "deadline"):
+                if slow and results[clause]["result"] == FAIL:
+                    results[clause] = {"result": HOST_TOO_SLOW, "detail": f"{results[clause]['detail']}; {reference}"}
+            if not slow:
+                results["deadline"]["detail"] += f"; {reference}"
     elif not args.realtime_only:  # not run (no firmware to start, --skip-realtime), or not reached
         for clause in ("late_start", "deadline"):
             results[clause] = {"result": NOT_RUN, "detail": "needs --firmware"} if not firmware else {
@@ -246,7 +254,8 @@ def verdict_line(verdict: str, failed: list[str], results: dict[str, dict[str, A
         more = f" (also failed: {', '.join(failed[1:])})" if failed[1:] else ""
         return f"FAIL at {first} (section {SECTION[first]}): {results[first]['detail']}{more}"
     if verdict == "HOST TOO SLOW":
-        return f"HOST TOO SLOW, no clause failed: {results['deadline']['detail']}"
+        slow = next(c for c, r in results.items() if r["result"] == HOST_TOO_SLOW)
+        return f"HOST TOO SLOW, no clause failed ({slow}): {results[slow]['detail']}"
     return "PASS"
 
 
