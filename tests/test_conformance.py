@@ -1,5 +1,7 @@
-"""``hrg-run conformance`` (emulator/conformance.py): the reference controller passes every clause it is
-given; a deliberately broken one (tests/data/broken_firmware.py) fails the clause it breaks."""
+"""``hrg-run conformance`` (emulator/commands/conformance.py): the reference controller passes every clause it
+is given; a deliberately broken one (tests/data/broken_firmware.py) fails the clause it breaks, as the first
+failure, the clauses after it "not reached"; the deadline on a loaded host passes or says "host too slow";
+--junit is one testcase per clause."""
 
 import json
 import subprocess

@@ -107,6 +107,10 @@ class Progress:
         self.stream = stream or sys.stderr
         self.tty = self.stream.isatty()
 
+    def start(self) -> None:
+        """Start the clock now (the work begins: the kernel is compiled)."""
+        self.t0 = time.perf_counter()
+
     def update(self, rows: list[dict[str, Any]]) -> None:
         self.done += len(rows)
         self.failed += sum(r["failed"] for r in rows)
@@ -128,12 +132,15 @@ def _duration(s: float) -> str:
 
 
 def execute(spec: Spec, todo: list[int], out: Path, jobs: int, dask: str | None,
-            progress: Callable[[list[dict[str, Any]]], None]) -> None:
-    """Run the chunks ``todo``, storing each as it finishes."""
+            progress: Callable[[list[dict[str, Any]]], None], before: Callable[[], None] = lambda: None) -> None:
+    """Run the chunks ``todo``, storing each as it finishes; ``before()`` once the executor is there (a Dask
+    scheduler reached), before the first chunk."""
     chunks = spec.chunks()
     if dask is not None:
-        _on_dask(spec, todo, chunks, out, jobs, dask, progress)
-    elif jobs == 1 or len(todo) <= 1:
+        _on_dask(spec, todo, chunks, out, jobs, dask, progress, before)
+        return
+    before()
+    if jobs == 1 or len(todo) <= 1:
         for k in todo:
             rows = run_chunk(spec, chunks[k])
             store(out, k, rows)
@@ -157,7 +164,7 @@ def execute(spec: Spec, todo: list[int], out: Path, jobs: int, dask: str | None,
 
 
 def _on_dask(spec: Spec, todo: Iterable[int], chunks: list[range], out: Path, jobs: int, address: str,
-             progress) -> None:
+             progress, before: Callable[[], None]) -> None:
     try:
         from distributed import Client, LocalCluster, as_completed
     except ImportError:
@@ -173,6 +180,7 @@ def _on_dask(spec: Spec, todo: Iterable[int], chunks: list[range], out: Path, jo
         except (OSError, TimeoutError, ValueError) as exc:
             raise OutputError(f"--dask {address}: cannot reach the scheduler: {str(exc).splitlines()[0]}") from None
     try:
+        before()
         futures = {client.submit(run_chunk, spec, chunks[k], pure=False): k for k in todo}
         for f in as_completed(futures):
             rows = f.result()

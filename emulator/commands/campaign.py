@@ -84,11 +84,18 @@ def run(args: argparse.Namespace) -> int:
         done = spec.gyros - sum(len(spec.chunks()[k]) for k in todo)
         if done and not args.quiet:
             print(f"{PROG}: resuming {out}: {done} of {spec.gyros} gyros done", file=sys.stderr)
-        compile_s = _compile(todo, args.quiet)
+        compiled: dict[str, float | None] = {}
         progress = runner.Progress(spec.gyros, done) if not args.quiet else None
-        t0 = time.perf_counter()
-        runner.execute(spec, todo, out, args.jobs, args.dask, progress.update if progress else (lambda rows: None))
-        wall = time.perf_counter() - t0
+
+        def before() -> None:  # the executor is there: the kernel, then the clock of this invocation's work
+            compiled["s"] = _compile(todo, args.quiet)
+            compiled["t0"] = time.perf_counter()
+            if progress:
+                progress.start()
+        runner.execute(spec, todo, out, args.jobs, args.dask, progress.update if progress else (lambda rows: None),
+                       before)
+        wall = time.perf_counter() - compiled["t0"]
+        compile_s = compiled.get("s")
         rows = runner.load_rows(spec, out)
         report.write_table(spec, rows, out / report.TABLE)
         executor = "dask " + args.dask if args.dask else ("in-process" if args.jobs == 1 else "processes")
