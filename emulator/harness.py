@@ -25,10 +25,13 @@ PROG = "hrg-run"
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from hrg_node import provenance
+
     from .commands import campaign, conformance, dbc_report, decode, latency, loop, paper, replay
 
     p = argparse.ArgumentParser(prog=PROG, description="hrg-hil harness: emulator and controller as two "
                                 "processes on one CAN bus.")
+    provenance.add_version_argument(p, PROG)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for command in (loop, paper, conformance, campaign, dbc_report, latency, decode, replay):
         command.add_parser(sub)

@@ -24,7 +24,7 @@ import numpy as np
 from hrg_wire import headroom
 from hrg_wire.contract import Contract, ContractError
 
-from . import preflight, scenario, signals
+from . import preflight, provenance, scenario, signals
 from .atomic import WriteError, atomic, commit, discard, temp_name
 from .bus import BusError, add_bus_arguments, bus_config, check_bus_config, describe, open_bus_config
 from .logwriters import GuardedWriter, open_writer
@@ -102,9 +102,10 @@ def dumps(obj: Any) -> str:
 
 
 def write_json(path: str | Path, obj: Any) -> None:
-    """Write ``obj`` as strict JSON, atomically (:func:`hrg_node.atomic.atomic`: whole or not at all)."""
+    """Write ``obj`` as strict JSON, atomically (:func:`hrg_node.atomic.atomic`: whole or not at all); a result
+    (a dict) gets its ``provenance`` block (:mod:`hrg_node.provenance`)."""
     with atomic(path) as f:
-        f.write((dumps(obj) + "\n").encode())
+        f.write((dumps(provenance.stamp(obj)) + "\n").encode())
 
 
 def guarded(prog: str, body: Callable[[], int]) -> int:
@@ -152,6 +153,7 @@ def node_main(prog: str, description: str, schema: scenario.Schema,
 
     def body() -> int:
         parser = argparse.ArgumentParser(prog=prog, description=description)
+        provenance.add_version_argument(parser, prog)
         add_node_arguments(parser)
         parser.add_argument("--help-keys", action="store_true", help="list the scenario keys this node reads")
         args = parser.parse_args(argv)
