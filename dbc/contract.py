@@ -8,8 +8,6 @@ Frame ids, lengths, CAN FD flags, scaling and cycle times all come from the DBC.
 from __future__ import annotations
 
 import math
-import os
-import stat
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +19,7 @@ import cantools
 from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
 
 from . import e2e
+from .bounded import read_bounded
 from .busload import message_cycle_us
 
 DEFAULT_DBC = Path(__file__).with_name("hrg.dbc")
@@ -436,24 +435,6 @@ class Contract:
         return sum(c.saturated for c in self.codecs.values())
 
 
-MAX_DBC_BYTES = 1 << 20  # the bundled DBC is ~10 kB; a DBC is read whole, so its size is bounded
-
-
 def _read_dbc(path: Path) -> str:
-    """The text of a DBC file (cp1252, as cantools reads DBCs): a regular file of at most
-    :data:`MAX_DBC_BYTES`, never more read; a missing, special (``/dev/zero``) or larger file is one
-    :class:`ContractError` line."""
-    try:
-        with open(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:  # a FIFO: no wait for a writer
-            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
-                raise ContractError(f"{path}: not a regular file; expected a DBC file")
-            data = f.read(MAX_DBC_BYTES + 1)
-    except FileNotFoundError:
-        raise ContractError(f"{path}: no such DBC file") from None
-    except IsADirectoryError:
-        raise ContractError(f"{path}: a folder; expected a DBC file") from None
-    except OSError as exc:
-        raise ContractError(f"{path}: {exc.strerror or type(exc).__name__}") from None
-    if len(data) > MAX_DBC_BYTES:
-        raise ContractError(f"{path}: larger than {MAX_DBC_BYTES // 1024} KiB; not a DBC file")
-    return data.decode("cp1252", errors="replace")
+    """The text of a DBC file (cp1252, as cantools reads DBCs), read bounded (:mod:`hrg_wire.bounded`)."""
+    return read_bounded(path, "DBC file", ContractError).decode("cp1252", errors="replace")

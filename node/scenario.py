@@ -10,8 +10,6 @@ its schema lives here.
 from __future__ import annotations
 
 import math
-import os
-import stat
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +19,9 @@ if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
+
+from hrg_wire import bounded
+from hrg_wire.bounded import MAX_INPUT_BYTES  # noqa: F401 -- the bound, for the callers' messages and tests
 
 EMULATOR_SECTIONS = ("plant", "electronics", "faults", "run")
 CONTROLLER_SECTIONS = ("controller",)
@@ -189,31 +190,13 @@ def check_run(cfg: dict[str, Any]) -> None:
 # scenario is ~2 kB, the bundled DBC ~10 kB; 1 MiB is far beyond any hand-written file and reads in
 # milliseconds.  Nesting: a scenario's deepest value is a list of tables of lists (faults.inject: depth 4);
 # tomllib recurses once per level and fails with RecursionError near 1000.
-MAX_INPUT_BYTES = 1 << 20
 MAX_DEPTH = 16
 
 
 def read_bounded(path: str | Path, what: str) -> bytes:
-    """The bytes of a regular file of at most :data:`MAX_INPUT_BYTES`; anything else (a missing file, a
-    folder, a device such as ``/dev/zero``, a FIFO, a larger file) is one :class:`ScenarioError` line, and
-    no more than the bound is ever read."""
-    try:
-        # O_NONBLOCK: opening a FIFO does not wait for a writer (a regular file ignores the flag)
-        with open(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:
-            mode = os.fstat(f.fileno()).st_mode
-            if not stat.S_ISREG(mode):
-                kind = "a folder" if stat.S_ISDIR(mode) else "not a regular file (a device, FIFO or socket)"
-                raise ScenarioError(f"{path}: {kind}; expected a {what}")
-            data = f.read(MAX_INPUT_BYTES + 1)
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such {what}") from None
-    except IsADirectoryError:
-        raise ScenarioError(f"{path}: a folder; expected a {what}") from None
-    except OSError as exc:
-        raise ScenarioError(f"{path}: {exc.strerror or type(exc).__name__}") from None
-    if len(data) > MAX_INPUT_BYTES:
-        raise ScenarioError(f"{path}: larger than {MAX_INPUT_BYTES // 1024} KiB; not a {what}")
-    return data
+    """The bytes of a regular file of at most :data:`MAX_INPUT_BYTES` (:func:`hrg_wire.bounded.read_bounded`);
+    anything else is one :class:`ScenarioError` line."""
+    return bounded.read_bounded(path, what, ScenarioError)
 
 
 def parse_toml(text: str, where: str) -> dict[str, Any]:
