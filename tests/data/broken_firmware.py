@@ -58,14 +58,16 @@ def main() -> int:
         conventions.forces_xy = lambda theta, f_as, f_qc, f_qs: forces_xy(theta, f_as, f_qc, -f_qs)
     elif what == "bad_crc":
         from hrg_wire.contract import Codec
-        encode = Codec.encode
 
-        def spoiled(self, values, timestamp=0.0):
-            msg = encode(self, values, timestamp)
-            if self.name == "HRG_FORCER":
-                msg.data[self.e2e_offset_byte] ^= 0x01  # the CRC's low byte
-            return msg
-        Codec.encode = spoiled
+        def spoiling(make):
+            def spoiled(self, *args, **kwargs):
+                msg = make(self, *args, **kwargs)
+                if self.name == "HRG_FORCER":
+                    msg.data[self.e2e_offset_byte] ^= 0x01  # the CRC's low byte
+                return msg
+            return spoiled
+        Codec.encode = spoiling(Codec.encode)   # every forcer frame: the answers and their re-sends
+        Codec.renew = spoiling(Codec.renew)
     else:  # no_crc_check: a frame whose CRC fails is judged by its counter alone
         from hrg_wire import e2e
         fresh = e2e.Receiver.fresh
