@@ -100,23 +100,30 @@ class ControllerNode:
             if got is None:
                 self.error = f"electronics silent for {time.monotonic() - heard:.1f} s"
                 return
-            codec, msg = got
-            if codec is self.contract.status:
-                if not self._of_this_run(msg):
-                    continue
-            elif self.contract.run_nonce is None:
-                self.counts.no_nonce += 1
-                continue
-            status = codec.check(msg)
-            if not codec.receiver.fresh(msg.data, status):
-                continue
-            if codec is self.contract.pickoff:
-                if self._on_pickoff(msg):
-                    heard, limit = time.monotonic(), self.silence_timeout
-            else:
-                if self._on_status(msg):
-                    return
+            taken = self.handle(*got)
+            if taken == "pickoff":
+                heard, limit = time.monotonic(), self.silence_timeout
+            elif taken == "status":
                 heard = time.monotonic()
+            elif taken == "end":
+                return
+
+    def handle(self, codec, msg: can.Message) -> str | None:
+        """One frame the port returned (a contract frame of the right format): what it was to the run --
+        ``"pickoff"`` (answered), ``"status"`` (taken), ``"end"`` (a status that ends the run) or None (not used:
+        no run nonce yet, another run's, E2E not new, or judged by its counters, module doc)."""
+        if codec is self.contract.status:
+            if not self._of_this_run(msg):
+                return None
+        elif self.contract.run_nonce is None:
+            self.counts.no_nonce += 1
+            return None
+        status = codec.check(msg)
+        if not codec.receiver.fresh(msg.data, status):
+            return None
+        if codec is self.contract.pickoff:
+            return "pickoff" if self._on_pickoff(msg) else None
+        return "end" if self._on_status(msg) else "status"
 
     def _of_this_run(self, msg: can.Message) -> bool:
         """Whether a status frame may go on to the E2E check: the run nonce of one whose CRC is right (E2E-new

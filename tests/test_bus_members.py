@@ -19,7 +19,7 @@ from can_localbus import members, wire
 
 ROOT = Path(__file__).resolve().parents[1]
 MEMBER = ROOT / "localbus" / "tests" / "member.py"
-RUN = ["--set", "run.duration_s=2", "--set", "run.require_lock=false"]
+RUN = ["--set", "run.duration_s=10", "--set", "run.require_lock=false"]  # ~2 s of wall time: a member joins mid-run
 TIMEOUT_S = 300
 
 

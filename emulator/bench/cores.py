@@ -27,7 +27,7 @@ def bench_codec(a) -> None:
         "HRG_PICKOFF": {"Counter": 1234, "Cx": 0.3162, "Sx": -1.2e-3, "Cy": 4.5e-4, "Sy": 0.0158},
         "HRG_FORCER": {"CounterEcho": 1234, "Fxc": -12.5, "Fxs": 6860.1234, "Fyc": 0.3, "Fys": -151.2,
                        "NcoFreqOffset": -0.4923},
-        "HRG_STATUS": {"Mode": 1, "FaultFlags": 0, "Cycle": 123456,
+        "HRG_STATUS": {"Mode": 1, "FaultFlags": 0, "Cycle": 123456, "RunNonce": 0x1A2B3C4D, "ContractVersion": 2,
                        **{signal: 0 for _, signal in STATUS_COUNTERS}},
         "HRG_CTRL_TELEMETRY": {"Counter": 1234, "E": 0.1, "Q": 0.01, "Theta": 0.001, "DeltaPhi": 1e-4,
                                "OmegaCHat": 6.2, "OmegaSHat": -1.3, "TauCHat": -0.02, "TauSHat": -0.004,

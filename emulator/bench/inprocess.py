@@ -115,11 +115,7 @@ def _nodes_no_transport(flat: dict) -> tuple[float, int]:
     def pump() -> bool:  # one iteration of ControllerNode.run's loop
         if not cb.queue:
             return False
-        codec, msg = ctl.port.recv(0.0)
-        if codec is ctl.contract.pickoff:
-            ctl._on_pickoff(msg)
-        elif codec is ctl.contract.status:
-            ctl._on_status(msg)
+        ctl.handle(*ctl.port.recv(0.0))
         return True
 
     eb.pump = pump
