@@ -46,5 +46,6 @@ def test_firmware_restarted_in_the_middle_of_a_run_rejoins(hrg_rig, tmp_path):
     assert fw1["end"] == "interrupted" and fw2["end"] == "DONE" and fw1["run_nonce"] == fw2["run_nonce"]
     assert fw2["frames"]["resent_answers"] >= 1 or first_answer == "ok"   # its answer refused: the re-send
     assert fw2["frames"]["replayed"] == fw2["frames"]["foreign_run"] == 0
-    # the cycles were taken by one or the other; the one in flight at the stop by both or by the second
-    assert fw1["frames"]["pickoff_taken"] + fw2["frames"]["pickoff_taken"] - res.raw["cycles"] in (0, 1)
+    # the cycles were taken by one or the other; the one in flight at the stop by both, by the second, or by
+    # the first, answered but not yet counted when the signal came (its count follows its send)
+    assert fw1["frames"]["pickoff_taken"] + fw2["frames"]["pickoff_taken"] - res.raw["cycles"] in (-1, 0, 1)

@@ -82,7 +82,7 @@ def test_the_firmwares_output_and_signal_are_reported(tmp_path):
     fw.write_text("#!/bin/sh\necho \"fw: listening on $*\"\necho 'fw: cannot open the bus' >&2\nkill -SEGV $$\n")
     fw.chmod(0o755)
     out = tmp_path / "out"
-    p = harness("conformance", "--firmware", str(fw), "--out", str(out))
+    p = harness("conformance", "-q", "--firmware", str(fw), "--out", str(out))   # -q: no progress lines
     assert p.returncode == 3, p.stderr
     lines = p.stderr.splitlines()
     assert lines[0] == f"hrg-run conformance: error: the firmware ({fw}) was killed by SIGSEGV before the run " \

@@ -95,8 +95,10 @@ def test_the_nodes_take_signals_in_their_main_thread_only_and_die_with_hrg_run(t
     proc = _start_running(tmp_path / "run")
     nodes = _nodes(proc)
     for pid in nodes.values():
-        threads = [int(t.name) for t in Path(f"/proc/{pid}/task").iterdir()]
-        assert len(threads) > 1  # numpy's BLAS threads, at least
+        deadline = time.monotonic() + 30   # a node on a loaded host may still be importing numpy
+        while len(threads := [int(t.name) for t in Path(f"/proc/{pid}/task").iterdir()]) < 2:
+            assert time.monotonic() < deadline, f"node {pid} never started a second thread (numpy's BLAS threads)"
+            time.sleep(0.05)
         for tid in threads:
             blocked = _mask(pid, tid, "SigBlk") & CAUGHT
             assert blocked == (set() if tid == pid else CAUGHT), (pid, tid)

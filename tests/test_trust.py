@@ -561,7 +561,10 @@ def test_a_counter_frozen_for_a_second_is_survived():
     emu, ctl, tr = got = run_inprocess({**base, "faults.inject": [
         {"fault": "freeze_counter", "frame": "pickoff", "from_s": 1.0, "to_s": 2.0}]})
     assert_same_run(got, ref)
-    assert emu["frames"]["resent"] >= 2000 and ctl["frames"]["e2e"]["HRG_PICKOFF"]["repeated"] >= 1
+    # each of the 2000 frozen frames is REPEATED or behind the frame taken last, and its cycle goes on with the
+    # re-send; now and then (as the re-sends move the E2E counter round) a frozen counter lands 1..3 ahead of
+    # the frame taken last: a genuine frame, taken without a re-send
+    assert 1900 <= emu["frames"]["resent"] <= 2000 and ctl["frames"]["e2e"]["HRG_PICKOFF"]["repeated"] >= 1
 
 
 # -- 6. SIGTERM or SIGHUP to hrg-run left the nodes running ----------------------------------------------
