@@ -1,5 +1,5 @@
 """Bare transport round trip for scripts/bench: a CAN FD ping-pong between two processes
-(:mod:`hrg_emulator.bench.transport`, whose docstring has the options).
+(:mod:`hrg_rig.bench.transport`, whose docstring has the options).
 
     python scripts/bench_transport.py ping [--interface localbus|udp_multicast|socketcan] [--channel C]
                                           [--port P] [--count N]
@@ -7,7 +7,7 @@
 
 import sys
 
-from hrg_emulator.bench.transport import main
+from hrg_rig.bench.transport import main
 
 if __name__ == "__main__":
     sys.exit(main())

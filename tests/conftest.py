@@ -13,8 +13,8 @@ import pytest
 
 from hrg_controller.config import controller_params, resolve_controller
 from hrg_controller.node import ControllerNode
-from hrg_emulator import direct
-from hrg_emulator.cli import build_gyro
+from hrg_rig import inprocess
+from hrg_emulator.config import build_gyro
 from hrg_emulator.config import resolve_emulator
 from hrg_emulator.node import EmulatorNode
 from hrg_wire.contract import DEFAULT_DBC, Contract
@@ -75,7 +75,7 @@ def udp_port():
 
 
 def run_direct(flat: dict, every: int = 20):
-    """The in-process fast path (:mod:`hrg_emulator.direct`): (controller trace, emulator truth trace,
+    """The in-process fast path (:mod:`hrg_rig.inprocess`): (controller trace, emulator truth trace,
     final controller state)."""
-    r = direct.run(flat, every)
+    r = inprocess.run(flat, every)
     return r.controller, r.emulator, r.state

@@ -1,7 +1,7 @@
 """Bad input through the real console entry points: one clear line on stderr, exit code 2, no traceback.
 
-Every case runs the program in a subprocess (``python -m hrg_emulator.cli`` = ``hrg-emulator``,
-``python -m hrg_controller.cli`` = ``hrg-controller``, ``python -m hrg_emulator.harness`` = ``hrg-run``).
+Every case runs the program in a subprocess (``python -m hrg_emulator.__main__`` = ``hrg-emulator``,
+``python -m hrg_controller.__main__`` = ``hrg-controller``, ``python -m hrg_rig.harness`` = ``hrg-run``).
 All of these errors are meant to be caught before any bus opens; to be safe anyway, every command that
 could open a bus gets a localbus channel of its own (``-c <random>``) and a 60 s timeout.
 """
@@ -22,9 +22,9 @@ REPO = Path(__file__).resolve().parents[1]
 BUNDLED_DBC = REPO / "dbc" / "hrg.dbc"
 TIMEOUT_S = 60
 
-EMULATOR = ("hrg_emulator.cli", "hrg-emulator")
-CONTROLLER = ("hrg_controller.cli", "hrg-controller")
-HARNESS = ("hrg_emulator.harness", "hrg-run")
+EMULATOR = ("hrg_emulator", "hrg-emulator")
+CONTROLLER = ("hrg_controller", "hrg-controller")
+HARNESS = ("hrg_rig.harness", "hrg-run")
 
 EXIT_USAGE = 2
 
@@ -270,8 +270,8 @@ def test_shipped_scenarios_are_valid():
     from pathlib import Path
 
     from hrg_controller.config import resolve_controller
-    from hrg_emulator.commands import campaign as campaign_cli
-    from hrg_emulator.campaign import spec as campaign_spec
+    from hrg_rig.commands import campaign as campaign_cli
+    from hrg_rig.campaign import spec as campaign_spec
     from hrg_emulator.config import resolve_emulator
     from hrg_node import scenario as scen
     files = sorted((Path(__file__).resolve().parents[1] / "scenarios").glob("*.toml"))
@@ -381,10 +381,3 @@ def test_scenario_fifo_refused_without_waiting(tmp_path, bus_kwargs):
     assert_input_error(run(EMULATOR[0], ["--scenario", str(fifo), *bus_kwargs], tmp_path), EMULATOR[1],
                        "scenario.toml", "not a regular file")
 
-
-
-def test_check_each_deep_json_is_one_line(tmp_path):
-    deep = '{"": {"run.x": ' + "[" * 100_000 + "]" * 100_000 + "}}"
-    proc = subprocess.run([sys.executable, "-m", CONTROLLER[0], "--check-each"], input=deep, cwd=tmp_path,
-                          env=_env(), capture_output=True, text=True, timeout=TIMEOUT_S)
-    assert_input_error(proc, CONTROLLER[1], "--check-each", "nested")

@@ -24,7 +24,7 @@ TIMEOUT_S = 300
 
 
 def hrg_run(out: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "hrg_emulator.harness",
+    return subprocess.Popen([sys.executable, "-m", "hrg_rig.harness",
                              "loop", "--out", str(out), *RUN, *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 

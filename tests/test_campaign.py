@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from hrg_controller.config import resolve_controller
-from hrg_emulator import direct, vector
-from hrg_emulator.campaign import figures, spec
+from hrg_rig import inprocess, kernel
+from hrg_rig.campaign import figures, spec
 from hrg_emulator.config import resolve_emulator
-from hrg_emulator.harness import main
+from hrg_rig.harness import main
 from hrg_node import scenario
 
 SPEC = """
@@ -97,7 +97,7 @@ def test_a_campaign_runs_stores_chunks_and_equals_its_members(tmp_path, capsys):
     sp = spec.load(p)
     flat = spec.member(sp, 3)
     emu, ctl = resolve_emulator(flat), resolve_controller(flat)
-    r = direct.run(flat, every=int(emu["run.cycle_hz"] / emu["run.trace_hz"]))
+    r = inprocess.run(flat, every=int(emu["run.cycle_hz"] / emu["run.trace_hz"]))
     f = figures.figures(r, emu, ctl, 0.9, (0.5, 1.0))
     for name, v in f.items():
         assert (rows[3][name] == "") if v is None else float(rows[3][name]) == pytest.approx(v, rel=1e-9), name
@@ -193,12 +193,12 @@ def test_a_member_equals_the_two_process_bus_run_of_the_same_gyro(tmp_path):
     scen = tmp_path / "gyro2.toml"
     scen.write_text(scenario.to_toml(flat))
     out = tmp_path / "bus"
-    proc = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", "--scenario", str(scen), "--out",
+    proc = subprocess.run([sys.executable, "-m", "hrg_rig.harness", "loop", "--scenario", str(scen), "--out",
                            str(out)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     bus = dict(np.load(out / "emulator_trace.npz"))
     emu = resolve_emulator(flat)
-    r = vector.run(flat, every=int(emu["run.cycle_hz"] / emu["run.trace_hz"]))
+    r = kernel.run(flat, every=int(emu["run.cycle_hz"] / emu["run.trace_hz"]))
     n = len(r.emulator["t"])
     assert len(bus["t"]) >= n > 50
     for key in ("E", "Q", "Li", "theta", "dphi"):
@@ -206,7 +206,7 @@ def test_a_member_equals_the_two_process_bus_run_of_the_same_gyro(tmp_path):
 
 
 def test_histograms_of_errors_far_below_their_limit_are_binned_in_log():
-    from hrg_emulator.campaign.report import histogram_bins
+    from hrg_rig.campaign.report import histogram_bins
     errors = np.geomspace(1e-7, 1e-5, 100)          # estimate errors [%], the limit 1 %
     bins, log = histogram_bins(errors, (1.0,))
     assert log and bins[0] == 1e-7 and bins[-1] >= 1e-5 and np.allclose(np.diff(np.log(bins)), np.log(bins[1] / bins[0]))

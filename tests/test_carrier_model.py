@@ -1,4 +1,4 @@
-"""The carrier-resolved emulator (``emulator/carrier.py``, ``plant.model = "carrier"``).
+"""The carrier-resolved emulator (``emulator/hrg_emulator/carrier.py``, ``plant.model = "carrier"``).
 
 1. Its per-cycle map is the exact solution of eq. 3 with held DAC samples (against solve_ivp, hold by hold).
 2. Its demodulator recovers a sampled sinusoid's amplitudes exactly, at any NCO frequency.

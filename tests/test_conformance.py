@@ -1,4 +1,4 @@
-"""``hrg-run conformance`` (emulator/commands/conformance.py): the reference controller passes every clause it
+"""``hrg-run conformance`` (rig/hrg_rig/commands/conformance.py): the reference controller passes every clause it
 is given; a deliberately broken one (tests/data/broken_firmware.py) fails the clause it breaks, as the first
 failure, the clauses after it "not reached"; the deadline on a loaded host passes or says "host too slow";
 --junit is one testcase per clause."""
@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-HARNESS = [sys.executable, "-m", "hrg_emulator.harness", "conformance"]
-REFERENCE = f"{sys.executable} -m hrg_controller.cli --quiet"
+HARNESS = [sys.executable, "-m", "hrg_rig.harness", "conformance"]
+REFERENCE = f"{sys.executable} -m hrg_controller.__main__ --quiet"
 # written from docs/firmware.md, README.md and the DBC alone, by someone who had not read the source
 DOCS_ONLY = f"{sys.executable} {ROOT / 'examples' / 'firmware_py' / 'firmware.py'} --quiet"
 BROKEN = f"{sys.executable} {ROOT / 'tests' / 'data' / 'broken_firmware.py'}"

@@ -169,11 +169,11 @@ def test_wire_quantisation_drift_is_below_budget():
 def test_dbc_report_cli():
     import subprocess
     import sys
-    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "dbc-report", "--json"], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "hrg_rig.harness", "dbc-report", "--json"], capture_output=True,
                        text=True, check=True)
     import json
     rep = json.loads(p.stdout)
     assert rep["total_load"] <= 0.5 and rep["quantisation_drift_deg_h"]["total_deg_h"] < 0.01
-    p4 = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "dbc-report", "--cycle-hz", "4000", "--json"],
+    p4 = subprocess.run([sys.executable, "-m", "hrg_rig.harness", "dbc-report", "--cycle-hz", "4000", "--json"],
                         capture_output=True, text=True, check=True)
     assert json.loads(p4.stdout)["total_load"] > 0.5

@@ -11,7 +11,7 @@ import can
 import numpy as np
 import pytest
 
-HARNESS = [sys.executable, "-m", "hrg_emulator.harness"]
+HARNESS = [sys.executable, "-m", "hrg_rig.harness"]
 CYCLE_HZ = 2000.0
 PICKOFF_LSB, FORCER_LSB = 1e-9, 1e-4   # dbc/hrg.dbc: Cx..Sy, Fxc..Fys scales
 
@@ -77,7 +77,7 @@ def test_a_candump_log_of_the_same_frames_decodes_to_the_same_signals(run, tmp_p
 
 
 def replay(run, tmp_path, *controller_sets):
-    fw = [sys.executable, "-m", "hrg_controller.cli", "--quiet", "--scenario", str(run / "scenario.toml"),
+    fw = [sys.executable, "-m", "hrg_controller", "--quiet", "--scenario", str(run / "scenario.toml"),
           *(x for s in controller_sets for x in ("--set", s))]
     p = subprocess.run([*HARNESS, "replay", str(run / "bus.blf"), "--firmware", " ".join(fw), "--out",
                         str(tmp_path)], capture_output=True, text=True, timeout=300)

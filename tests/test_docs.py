@@ -70,7 +70,7 @@ def missing(cited: set[tuple[str, str]], doc: str) -> set[tuple[str, str]]:
 
 def test_no_tracked_file_cites_the_private_folder():
     texts = tracked_texts()
-    assert "README.md" in texts and "emulator/plant.py" in texts  # the listing is the tree
+    assert "README.md" in texts and "emulator/hrg_emulator/plant.py" in texts  # the listing is the tree
     hits = [f"{name}:{i}" for name, text in texts.items()
             for i, line in enumerate(text.splitlines(), 1) if OUTSIDE in line]
     assert hits == []

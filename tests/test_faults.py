@@ -1,4 +1,4 @@
-"""Fault injection (``faults.inject``, emulator/faults.py): each fault does what the README says, is
+"""Fault injection (``faults.inject``, emulator/hrg_emulator/faults.py): each fault does what the README says, is
 recorded with its cycle and counted, and the reference controller reacts as docs/firmware.md requires.
 Lock-step runs with faults stay deterministic: a faulty run twice gives the same bits."""
 

@@ -18,7 +18,7 @@ guest, so the firmware runs the amplitude, quadrature and theta-hold loops at ST
 STARTUP_S and hands over bumplessly to Table 1 (the PLL at Table 1 throughout); it then locks by ~6.2 s
 (E within 0.5 %, Q within 5e-4, |Li| < 1e-4).  The same schedule run by the reference controller
 (``controller.startup_gain``/``controller.startup_s``) over the host's default bus is the reference: the
-C firmware is written operation for operation like controller/loops.py, so the plant ends in the same
+C firmware is written operation for operation like controller/hrg_controller/loops.py, so the plant ends in the same
 state to the last digit (lock-step is deterministic; numpy pinned as in test_vcan.py).  Every python
 process of the test imports this checkout (``checkout_path``), wherever the package was installed from.
 
@@ -264,7 +264,7 @@ def test_c_firmware_over_localbus_equals_the_reference_controller(firmware, hrg_
     nothing)."""
     keys = {"run.duration_s": SIM_S, "run.cycle_hz": CYCLE_HZ, "run.trace_hz": TRACE_HZ}
     ref = tmp_path / "ref"
-    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop",
+    p = subprocess.run([sys.executable, "-m", "hrg_rig.harness", "loop",
                         *(a for k, v in keys.items() for a in ("--set", f"{k}={v}")),
                         "--set", f"controller.startup_gain={STARTUP_GAIN}", "--set", f"controller.startup_s={STARTUP_S}",
                         "--set", "run.require_lock=false", "--out", str(ref)], capture_output=True, text=True, timeout=600)
@@ -300,7 +300,7 @@ def test_c_firmware_through_the_bridge_conforms(firmware, tmp_path):
     them (the real-time clauses are not run: a shared host cannot judge deadlines)."""
     cmd = f"{sys.executable} {FIRMWARE_DIR / 'can_bridge.py'} {shlex.quote(f'{firmware} --stdio -q')}"
     out = tmp_path / "conf"
-    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "conformance", "--firmware", cmd, "--out", str(out),
+    p = subprocess.run([sys.executable, "-m", "hrg_rig.harness", "conformance", "--firmware", cmd, "--out", str(out),
                         "--skip-realtime"], capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     clauses = json.loads((out / "conformance.json").read_text())["clauses"]
@@ -345,7 +345,7 @@ def test_c_firmware_restarted_in_the_middle_of_a_run_rejoins(firmware, hrg_rig, 
 def guest_script(exe: str) -> str:
     q = shlex.quote
     fw = " ".join(q(a) for a in [exe, "vcan0", *firmware_args(), "--results", "fw.json"])
-    emu = " ".join(q(a) for a in [sys.executable, "-m", "hrg_emulator.cli", "-i", "socketcan", "-c", "vcan0",
+    emu = " ".join(q(a) for a in [sys.executable, "-m", "hrg_emulator", "-i", "socketcan", "-c", "vcan0",
                                   *scenario_args(), "-q", "--results", "emu.json"])
     return f"""
 set -u
@@ -378,7 +378,7 @@ def guest(firmware, tmp_path_factory) -> Guest:
     pins = {**numeric_pins(), **checkout_path(work)}
     # the reference: the reference controller with the same start-up schedule, over the host's default bus
     ref = work / "ref"
-    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", *scenario_args(),
+    p = subprocess.run([sys.executable, "-m", "hrg_rig.harness", "loop", *scenario_args(),
                         "--set", f"controller.startup_gain={STARTUP_GAIN}", "--set", f"controller.startup_s={STARTUP_S}",
                         "--set", "run.require_lock=false", "--out", str(ref)],
                        cwd=work, capture_output=True, text=True, timeout=600, env={**os.environ, **pins})

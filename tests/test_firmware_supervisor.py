@@ -1,5 +1,5 @@
 """Issue 19, "Your firmware, supervised": every command that starts a firmware (``hrg-run loop --firmware``,
-``conformance``, ``replay``, ``latency``) starts, watches and stops it the same way (emulator/firmware.py):
+``conformance``, ``replay``, ``latency``) starts, watches and stops it the same way (rig/hrg_rig/firmware.py):
 a missing program is one line and exit code 2 before anything starts; a firmware that exits ends the command
 at once with exit code 3 naming its exit, its output in ``firmware.log`` and its last lines in the error; its
 status in every result file.  ``hrg-emulator --results`` carries the lock verdict of ``hrg-run loop``."""
@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-HARNESS = [sys.executable, "-m", "hrg_emulator.harness"]
+HARNESS = [sys.executable, "-m", "hrg_rig.harness"]
 # the reference controller locks within ~6 s with 30x start-up gains for the whole run (Table 1 needs ~72 s)
 FAST = {"controller.startup_s": 1000.0, "controller.startup_gain": 30.0}
 FAST_SETS = [a for k, v in FAST.items() for a in ("--set", f"{k}={v}")]
@@ -139,9 +139,9 @@ def test_hrg_emulator_results_carry_the_lock_verdict_for_a_firmware_started_by_h
     `settled_s`, judged against the scenario's controller keys, as `hrg-run loop`'s summary."""
     channel = f"c1-byhand-{os.getpid()}"
     sets = [*RUN_SETS, *FAST_SETS]
-    emu = subprocess.Popen([sys.executable, "-m", "hrg_emulator.cli", "-c", channel, "--quiet", *sets,
+    emu = subprocess.Popen([sys.executable, "-m", "hrg_emulator", "-c", channel, "--quiet", *sets,
                             "--results", str(tmp_path / "emu.json")], stderr=subprocess.PIPE, text=True)
-    ctl = subprocess.run([sys.executable, "-m", "hrg_controller.cli", "-c", channel, "--quiet", *FAST_SETS],
+    ctl = subprocess.run([sys.executable, "-m", "hrg_controller", "-c", channel, "--quiet", *FAST_SETS],
                          capture_output=True, text=True, timeout=300)
     _, err = emu.communicate(timeout=300)
     assert emu.returncode == 0 and ctl.returncode == 0, (err, ctl.stderr)

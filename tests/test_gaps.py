@@ -11,10 +11,10 @@ import numpy as np
 
 from hrg_controller.config import controller_params, resolve_controller
 from hrg_controller.loops import Output, initial_state, step
-from hrg_emulator.campaign.figures import truth
-from hrg_emulator.cli import build_gyro
+from hrg_rig.campaign.figures import truth
+from hrg_emulator.config import build_gyro
 from hrg_emulator.config import resolve_emulator
-from hrg_emulator.direct import on_wire, wire_steps
+from hrg_rig.inprocess import on_wire, wire_steps
 from hrg_emulator.gyro import Command
 from hrg_wire.contract import DEFAULT_DBC, Contract
 

@@ -19,7 +19,7 @@ import pytest
 
 from hrg_node.atomic import WriteError, atomic, reserve
 
-HARNESS = [sys.executable, "-m", "hrg_emulator.harness"]
+HARNESS = [sys.executable, "-m", "hrg_rig.harness"]
 LONG = ["--set", "run.duration_s=600"]
 SHORT = ["--set", "run.duration_s=1", "--set", "run.require_lock=false"]
 CAUGHT = {signal.SIGHUP, signal.SIGINT, signal.SIGTERM}

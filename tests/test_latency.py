@@ -1,4 +1,4 @@
-"""``hrg-run latency``: the report of a short real-time run, the latency budget's theory (emulator/budget.py)
+"""``hrg-run latency``: the report of a short real-time run, the latency budget's theory (rig/hrg_rig/budget.py)
 against its closed forms, and a lock-step delay sweep against the theory."""
 
 import json
@@ -9,9 +9,9 @@ import sys
 import numpy as np
 import pytest
 
-from hrg_emulator import budget
+from hrg_rig import budget
 
-HARNESS = [sys.executable, "-m", "hrg_emulator.harness", "latency"]
+HARNESS = [sys.executable, "-m", "hrg_rig.harness", "latency"]
 TABLE1 = {"controller.E_cmd": 0.1, "controller.Q_cmd": 0.01, "plant.omega_hz": 7412.0, "plant.q_factor": 1e5,
           "controller.gains.K_E": 2e5, "controller.gains.tau_E": 1.7, "controller.gains.K_Q": 2e5,
           "controller.gains.tau_Q": 1.7, "controller.gains.K_Li": 5e3, "controller.gains.tau_Li": 1.7}

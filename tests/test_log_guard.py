@@ -86,7 +86,7 @@ def test_a_frame_the_format_cannot_hold_is_counted_not_fatal(tmp_path, suffix):
 def test_own_frames_carry_the_bus_channel_in_a_dot_log(tmp_path):
     """hrg-run loop on a localbus channel of the user's: every line of the .log, Tx and Rx, names it."""
     channel = f"logchan{abs(hash(tmp_path)) % 1000}x"
-    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(tmp_path), "-c", channel,
+    p = subprocess.run([sys.executable, "-m", "hrg_rig.harness", "loop", "--out", str(tmp_path), "-c", channel,
                         "--log", "bus.log", "--set", "run.duration_s=0.2", "--set", "run.require_lock=false"],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr

@@ -8,7 +8,7 @@ import sys
 import can
 import pytest
 
-HARNESS = [sys.executable, "-m", "hrg_emulator.harness"]
+HARNESS = [sys.executable, "-m", "hrg_rig.harness"]
 TX_IDS, RX_IDS = {0x100, 0x200}, {0x110, 0x300}   # dbc/hrg.dbc: electronics' frames, the firmware's
 WITH_DIRECTION = (".blf", ".asc", ".log", ".trc")   # python-can's .csv and .db (SQLite) store no direction
 

@@ -67,7 +67,7 @@ def test_closed_loop_converges_two_processes_over_the_embedded_localbus(tmp_path
     """The README's main job: hrg-run starts emulator and controller as separate processes, on a localbus
     channel of the run's own."""
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "hrg_rig.harness", "loop", "--out", str(out),
                            "--set", f"run.duration_s={RUN_S}", "--log", "bus.blf"],
                           capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr
@@ -94,7 +94,7 @@ def test_closed_loop_converges_two_processes_over_the_embedded_localbus(tmp_path
 def test_realtime_mode_keeps_the_loop(tmp_path):
     """Real time over the embedded localbus: wall clock equals simulated time, loop stays locked."""
     out = tmp_path / "rt"
-    proc = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "hrg_rig.harness", "loop", "--out", str(out),
                            "--set", "run.duration_s=4", "--set", "run.mode=realtime",
                            "--set", "run.require_lock=false"],  # 4 s from a cold start cannot be locked yet
                           capture_output=True, text=True, timeout=300)
@@ -259,13 +259,13 @@ def test_the_default_loop_runs_in_a_network_namespace_without_interfaces(tmp_pat
     """The embedded bus needs no network at all: inside ``unshare -rn`` (a new network namespace, not even
     a loopback interface up) the default two-process loop runs (udp_multicast cannot open a socket there)."""
     out = tmp_path / "ns"
-    cmd = ["unshare", "-rn", sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(out),
+    cmd = ["unshare", "-rn", sys.executable, "-m", "hrg_rig.harness", "loop", "--out", str(out),
            "--set", "run.duration_s=2", "--set", "run.require_lock=false"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     s = json.loads((out / "summary.json").read_text())
     assert s["cycles"] == 4000 and s["config"]["bus"]["interface"] == "localbus"
-    udp = subprocess.run(["unshare", "-rn", sys.executable, "-m", "hrg_emulator.harness", "loop", "-i",
+    udp = subprocess.run(["unshare", "-rn", sys.executable, "-m", "hrg_rig.harness", "loop", "-i",
                           "udp_multicast", "--out", str(tmp_path / "udp"), "--set", "run.duration_s=1"],
                          capture_output=True, text=True, timeout=300)
     assert udp.returncode != 0  # the old default: no network, no bus

@@ -35,7 +35,7 @@ def _peak(fn) -> int:
 
 @pytest.mark.parametrize("cycle_hz, code", [(40_000.0, 0), (1e5, 2)], ids=["longest", "too_long"])
 def test_the_longest_run_passes_validation_and_a_longer_one_is_refused(tmp_path, cycle_hz, code):
-    p = subprocess.run([sys.executable, "-m", "hrg_emulator.cli", "--check", "--set", "run.duration_s=1e5",
+    p = subprocess.run([sys.executable, "-m", "hrg_emulator", "--check", "--set", "run.duration_s=1e5",
                         "--set", f"run.cycle_hz={cycle_hz}", "-c", "memcheck"], capture_output=True, text=True,
                        timeout=60, cwd=tmp_path)
     assert p.returncode == code, p.stderr

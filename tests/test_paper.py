@@ -17,7 +17,7 @@ from conftest import run_direct
 TRUTH = PlantParams.from_table(7412, 1.0, 1e5, -0.02334, -5, 5, 0.3)
 W = np.array([TRUTH.omega_c, TRUTH.omega_s])
 T = np.array([TRUTH.tau_c, TRUTH.tau_s])
-from hrg_emulator.commands.paper import STARTUP_GAIN, STARTUP_S as S  # the start-up stage of hrg-run paper
+from hrg_rig.commands.paper import STARTUP_GAIN, STARTUP_S as S  # the start-up stage of hrg-run paper
 DEG_H = math.degrees(1) * 3600
 G = observer.ObserverGains()
 
@@ -183,7 +183,7 @@ def test_improved_estimates_over_the_bus_two_processes(tmp_path):
     out = tmp_path / "improved"
     sets = {"controller.startup_s": S, "controller.startup_gain": STARTUP_GAIN, "controller.estimator": "improved",
             "run.duration_s": S + 120}
-    cmd = [sys.executable, "-m", "hrg_emulator.harness", "loop", "--out", str(out)]
+    cmd = [sys.executable, "-m", "hrg_rig.harness", "loop", "--out", str(out)]
     for k, v in sets.items():
         cmd += ["--set", f"{k}={json.dumps(v)}"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)

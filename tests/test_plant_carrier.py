@@ -1,6 +1,6 @@
 """The averaged plant (A1) against the carrier-resolved model of eq. 3 (Pi & Bang 2013).
 
-This is an independent check of the averaging in ``emulator/plant.py``: eq. 3 is integrated here at
+This is an independent check of the averaging in ``emulator/hrg_emulator/plant.py``: eq. 3 is integrated here at
 the carrier, demodulated with the osculating transform on the NCO phase, and compared with the exact
 steps of :class:`~hrg_emulator.plant.Propagator`.  The carrier comparisons use neither ``plant.generator``
 nor ``plant.derivative``; the carrier model is written out from the paper.  (The second-order terms of

@@ -13,8 +13,8 @@ KEYS = {"package", "version", "git_commit", "git_dirty", "utc", "host", "python"
         "numpy", "load_avg", "cpus"}
 
 
-@pytest.mark.parametrize("module, prog", [("hrg_emulator.harness", "hrg-run"), ("hrg_emulator.cli", "hrg-emulator"),
-                                          ("hrg_controller.cli", "hrg-controller")])
+@pytest.mark.parametrize("module, prog", [("hrg_rig.harness", "hrg-run"), ("hrg_emulator", "hrg-emulator"),
+                                          ("hrg_controller", "hrg-controller")])
 def test_every_console_script_says_its_version(module, prog):
     p = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0 and p.stderr == "", p.stderr
@@ -29,7 +29,7 @@ def check_block(block):
 
 
 def harness(*argv):
-    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", *map(str, argv)], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "hrg_rig.harness", *map(str, argv)], capture_output=True,
                        text=True, timeout=300)
     assert p.returncode == 0, p.stderr
 
@@ -38,7 +38,7 @@ def test_every_json_result_of_a_run_carries_its_provenance(tmp_path):
     """A loop run (with its bus log), the log replayed to the reference controller, a short latency run."""
     harness("loop", "--set", "run.duration_s=0.2", "--set", "run.require_lock=false", "--log", "bus.blf",
             "--out", tmp_path / "run")
-    harness("replay", tmp_path / "run" / "bus.blf", "--firmware", f"{sys.executable} -m hrg_controller.cli --quiet",
+    harness("replay", tmp_path / "run" / "bus.blf", "--firmware", f"{sys.executable} -m hrg_controller.__main__ --quiet",
             "--out", tmp_path / "replay")
     harness("latency", "--rates", "1000", "--duration-s", "0.5", "--rtt-count", "20", "--out", tmp_path / "latency")
     written = sorted(str(f.relative_to(tmp_path)) for f in tmp_path.glob("*/*.json"))
@@ -50,7 +50,7 @@ def test_every_json_result_of_a_run_carries_its_provenance(tmp_path):
 
 def test_a_checkout_names_its_commit_and_an_installed_copy_none(tmp_path, monkeypatch):
     commit, _ = provenance.git_commit()
-    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=provenance.Path(provenance.__file__).parents[1],
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=provenance.Path(provenance.__file__).parents[2],
                           capture_output=True, text=True)
     assert commit == (head.stdout.strip() if head.returncode == 0 else None)
     # a copy outside any checkout (an installed package): no commit, no failure

@@ -1,4 +1,4 @@
-"""The pytest plugin (fixture ``hrg_rig``, emulator/pytest_plugin.py) as a firmware team uses it: the
+"""The pytest plugin (fixture ``hrg_rig``, rig/hrg_rig/pytest_plugin.py) as a firmware team uses it: the
 README's example run as written (copied out of README.md into a folder of its own, pytest run there), the
 reference controller playing "the firmware" started by hand with the bus options the rig hands out, and the
 supervised start (``rig.start_firmware``): a firmware that exits is ``res.error``, its output in the report."""
@@ -19,7 +19,7 @@ FAST_LOCK = {"run.duration_s": 10.0, "controller.startup_s": 1000.0, "controller
 
 def start_firmware(rig, sets):
     """Your firmware here: anything that takes python-can's bus options (or ``can.Bus(**rig.bus_config)``)."""
-    cmd = [sys.executable, "-m", "hrg_controller.cli", "--quiet", *rig.cli_args()]
+    cmd = [sys.executable, "-m", "hrg_controller", "--quiet", *rig.cli_args()]
     for k, v in sets.items():
         cmd += ["--set", f"{k}={v}"]
     return subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)

@@ -7,7 +7,7 @@ import threading
 import can
 import pytest
 
-from hrg_emulator.cli import build_gyro
+from hrg_emulator.config import build_gyro
 from hrg_emulator.config import resolve_emulator
 from hrg_emulator.node import EmulatorNode
 from hrg_wire.contract import Contract

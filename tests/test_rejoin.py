@@ -16,8 +16,8 @@ import pytest
 
 from rejoin_support import wait_for_answer
 
-EMULATOR = [sys.executable, "-m", "hrg_emulator.cli"]
-CONTROLLER = [sys.executable, "-m", "hrg_controller.cli"]
+EMULATOR = [sys.executable, "-m", "hrg_emulator"]
+CONTROLLER = [sys.executable, "-m", "hrg_controller"]
 
 
 @pytest.mark.parametrize("mode,duration_s", [("lockstep", 40.0), ("realtime", 6.0)])

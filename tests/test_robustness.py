@@ -1,4 +1,4 @@
-"""A few rows of the robustness table of issue 13 (hrg_emulator.robustness) as short in-process variants: the
+"""A few rows of the robustness table of issue 13 (hrg_rig.robustness) as short in-process variants: the
 improved estimator on gyros whose mean damping and NCO offset the controller does not know, both plant
 models.  (The table itself: ``scripts/robustness``, README.md.)  Shorter than the table's runs (30 s of
 estimation instead of 110 s, 20 s of drift instead of 60 s, two pattern angles), with the table's goal."""
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from hrg_emulator import robustness
+from hrg_rig import robustness
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -35,7 +35,7 @@ from conftest import run_inprocess
 
 UDP_GROUP = "239.74.163.2"  # python-can's UdpMulticastBus.DEFAULT_GROUP_IPv4
 
-HARNESS = [sys.executable, "-m", "hrg_emulator.harness"]
+HARNESS = [sys.executable, "-m", "hrg_rig.harness"]
 RUN = {"run.duration_s": 1.0}
 CONTRACT = Contract.load(DEFAULT_DBC)
 PICKOFF, FORCER, STATUS, TELEMETRY = (CONTRACT.pickoff, CONTRACT.forcer, CONTRACT.status, CONTRACT.telemetry)

@@ -96,7 +96,7 @@ def guest_script() -> str:
     c = _contract()
     pick = f"{c.pickoff.frame_id:03X}"
     bus = "-i socketcan -c vcan0"
-    hrg = f"python -m hrg_emulator.harness {' '.join(q(a) for a in loop_args('loop', bus.split()))}"
+    hrg = f"python -m hrg_rig.harness {' '.join(q(a) for a in loop_args('loop', bus.split()))}"
     node = f"{bus} {' '.join(q(a) for a in scenario_args())} -q"
     inject = "\n".join(f"cansend vcan0 {frame} >> inject_cansend.err 2>&1; echo $? >> inject_cansend.rc"
                        for _, frame in injections())
@@ -121,9 +121,9 @@ mkdir -p inject
 n=$(nraw); candump -L -r 8388608 vcan0 > inject.log 2>> candump.err & CD=$!
 listening $n || echo "candump did not start" >> candump.err
 # the controller first: once its socket is bound the emulator's first pickoff is answered (no start-up re-send)
-n=$(nraw); python -m hrg_controller.cli {node} --results inject/controller.json > inject_ctl.out 2> inject_ctl.err & CTL=$!
+n=$(nraw); python -m hrg_controller.__main__ {node} --results inject/controller.json > inject_ctl.out 2> inject_ctl.err & CTL=$!
 listening $n 2400 || echo "hrg-controller did not open the bus" >> inject_ctl.err
-python -m hrg_emulator.cli {node} --results inject/emulator.json > inject.out 2> inject.err & EMU=$!
+python -m hrg_emulator.__main__ {node} --results inject/emulator.json > inject.out 2> inject.err & EMU=$!
 timeout 300 candump -n 1 vcan0,{pick}:7FF > first_pickoff.out 2>&1
 {inject}
 wait $EMU; echo $? > inject.rc
@@ -158,7 +158,7 @@ def guest(tmp_path_factory) -> Guest:
     pins = numeric_pins()
     # the reference: the same lock-step run on the host over the default bus (localbus)
     ref = work / "ref"
-    p = subprocess.run([sys.executable, "-m", "hrg_emulator.harness", *loop_args(str(ref), [])], cwd=work,
+    p = subprocess.run([sys.executable, "-m", "hrg_rig.harness", *loop_args(str(ref), [])], cwd=work,
                        capture_output=True, text=True, timeout=300, env={**os.environ, **pins})
     assert p.returncode == 0, p.stderr[-2000:]
     (work / "guest.sh").write_text(guest_script())

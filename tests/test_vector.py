@@ -1,5 +1,5 @@
-"""The campaign kernel (hrg_emulator.vector): the nodes' step functions compiled by numba give what they give
-as plain Python (hrg_emulator.direct), gyro by gyro, on every estimator and compensation mode."""
+"""The campaign kernel (hrg_rig.kernel): the nodes' step functions compiled by numba give what they give
+as plain Python (hrg_rig.inprocess), gyro by gyro, on every estimator and compensation mode."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hrg_controller import observer
-from hrg_emulator import direct, vector
+from hrg_rig import inprocess, kernel
 from hrg_node import scenario
 
 GYROS = [  # short runs that go through every mode's switching points, each a different plant
@@ -33,7 +33,7 @@ def test_the_kernel_equals_the_scalar_cores(extra):
     """Traces (the estimates too, on early, ill-conditioned normal equations) and final state to 1e-9: E, Q,
     Li relative to the energy, angles in rad, the rest relative to their own size.  (On the reference host
     they are equal bit for bit: the kernel's solves are the node's elimination, not LAPACK's.)"""
-    want, got = direct.run(extra, every=10), vector.run(extra, every=10)  # Table 1 but for ``extra``
+    want, got = inprocess.run(extra, every=10), kernel.run(extra, every=10)  # Table 1 but for ``extra``
     assert got.cycles == want.cycles and len(got.emulator["t"]) == len(want.emulator["t"])
     energy = float(np.max(want.emulator["E"]))
     for side in ("emulator", "controller"):
@@ -54,7 +54,7 @@ def _compiled(A, b, X, y, forget):
 
 
 def test_the_kernels_loops_are_the_estimators_numpy_bit_for_bit():
-    """accumulate and solve, which the kernel spells as loops (hrg_emulator.vector), give the node's numpy
+    """accumulate and solve, which the kernel spells as loops (hrg_rig.kernel), give the node's numpy
     results exactly, on normal equations as ill-conditioned as the estimator meets (rows of 1e-6 .. 1e3)."""
     rng = np.random.default_rng(14)
     for _ in range(50):
@@ -71,6 +71,6 @@ def test_the_kernels_loops_are_the_estimators_numpy_bit_for_bit():
 
 def test_unsupported_scenarios_are_refused():
     with pytest.raises(scenario.ScenarioError, match="constant input rate"):
-        vector.run({"plant.rate_profile": [[0.0, 0.0], [1.0, 10.0]], "run.duration_s": 0.01})
+        kernel.run({"plant.rate_profile": [[0.0, 0.0], [1.0, 10.0]], "run.duration_s": 0.01})
     with pytest.raises(scenario.ScenarioError, match="averaged model"):
-        vector.run({"plant.model": "carrier", "run.duration_s": 0.01})
+        kernel.run({"plant.model": "carrier", "run.duration_s": 0.01})

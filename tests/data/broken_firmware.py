@@ -10,7 +10,7 @@ with a wrong E2E CRC), ``fqs_sign`` (the sign of the commanded f_qs flipped: the
 
 import sys
 
-from hrg_controller import cli, node
+from hrg_controller import __main__ as cli, node
 from hrg_wire import conventions
 
 BREAKS = ("fyc_sign", "no_echo", "resend_new", "no_crc_check", "bad_crc", "fqs_sign")

@@ -1,0 +1,232 @@
+"""Estimators of the imperfection parameters, from the pickoff samples and the controller's own commands.
+
+Paper mode (:func:`paper_step`): Friedland's reduced-order observers of eq. 6-14 for P_omega =
+[omega_c, omega_s] and P_tau = [tau_c, tau_s], with phi of eq. 11 and its Jacobian Phi of eq. 12, f the
+controller's model (:mod:`.model`) at the current estimates -- the other pair held at its estimate, which
+is where the paper's steady errors come from (docs/equations.md, note 4).  One cycle is the exact
+increment of phi plus the midpoint rule for the integral of Phi f (docs/equations.md, section 6.2).
+
+Improved mode (:func:`joint_step`, :func:`joint_solve`): joint least squares on the second-order model for
+est = (omega_c, omega_s, tau_c, tau_s, d, n), the mean damping's offset and the NCO's offset included: each
+interval between two pickoffs gives the four real equations (E1), whose pickoffs are the demodulated means
+over the cycle before (so each interval weighs the two commands half each), accumulated with exponential
+forgetting into normal equations and solved as (E2) by fixed-point iteration over the three product
+coefficients (docs/equations.md, section 6.3).  The six are identifiable at a held pattern angle only
+while the quadrature command is excited (docs/equations.md, section 6.4).  It assumes a gyro at rest
+during estimation.
+
+Every function here works on one gyro (z, w pairs of complex, normal equations (9, 9)) in the subset
+of Python and numpy that numba compiles: the node runs them as plain Python, the campaign kernel
+(``hrg_rig.kernel``) compiled.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from . import model
+from .model import ModelParams
+
+class ObserverGains(NamedTuple):
+    K1: float = 1e4   # Table 1
+    K2: float = 1e4
+    K3: float = 1e3
+    K4: float = 1e3
+
+
+class Sample(NamedTuple):
+    """One pickoff sample in the forms the estimators need."""
+
+    z: tuple[complex, complex]
+    E: float
+    Q: float
+    theta: float  # tracked
+
+
+def _root(E: float, Q: float) -> float:
+    return math.sqrt(max(E * E - Q * Q, 0.0))
+
+
+def phi_omega(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[float, float]:
+    r = _root(E, Q)
+    return g.K3 * r * math.sin(2 * theta), -g.K4 * r * math.cos(2 * theta)
+
+
+def phi_tau(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[float, float]:
+    r = _root(E, Q)
+    return -g.K1 * r * math.cos(2 * theta), -g.K2 * r * math.sin(2 * theta)
+
+
+def Phi_omega(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[tuple[float, ...], ...]:
+    """Jacobian of phi_omega in (E, Q, theta, dphi) (eq. 12)."""
+    r = _root(E, Q)
+    s, c = math.sin(2 * theta), math.cos(2 * theta)
+    return ((g.K3 * E * s / r, -g.K3 * Q * s / r, 2 * g.K3 * r * c, 0.0),
+            (-g.K4 * E * c / r, g.K4 * Q * c / r, 2 * g.K4 * r * s, 0.0))
+
+
+def Phi_tau(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[tuple[float, ...], ...]:
+    """Jacobian of phi_tau in (E, Q, theta, dphi) (eq. 12)."""
+    r = _root(E, Q)
+    s, c = math.sin(2 * theta), math.cos(2 * theta)
+    return ((-g.K1 * E * c / r, g.K1 * Q * c / r, 2 * g.K1 * r * s, 0.0),
+            (-g.K2 * E * s / r, g.K2 * Q * s / r, -2 * g.K2 * r * c, 0.0))
+
+
+def slow_model(m: ModelParams, z, w, nu: float, p) -> tuple[float, float, float, float]:
+    """f(x, u, p) of eq. 7: (E', Q', theta', dphi') of the model (M2) with the imperfections p (4) and the
+    nominal mean damping and frequency (d = n = 0), as the paper's observers assume."""
+    zd = model.rate(m, z[0], z[1], w[0], w[1], nu, (p[0], p[1], p[2], p[3], 0.0, 0.0))
+    return model.slow_rates(z, (complex(zd[0]), complex(zd[1])))
+
+
+def paper_step(m: ModelParams, g: ObserverGains, p_hat: tuple[float, ...], prev: Sample, cur: Sample, w,
+               nu: float, h: float, omega_on: bool, tau_on: bool) -> tuple[float, ...]:
+    """New estimate over the cycle from ``prev`` to ``cur`` (command w, nu): p_hat = (omega_c, omega_s, tau_c,
+    tau_s, d, n), of which the paper's observers move the first four."""
+    if not (omega_on or tau_on):
+        return p_hat
+    zm = ((prev.z[0] + cur.z[0]) * 0.5, (prev.z[1] + cur.z[1]) * 0.5)
+    Em, Qm, thm = (prev.E + cur.E) * 0.5, (prev.Q + cur.Q) * 0.5, (prev.theta + cur.theta) * 0.5
+    if _root(Em, Qm) <= 0.0:
+        return p_hat
+    f = slow_model(m, zm, w, nu, p_hat)
+    wc, ws, tc, ts = p_hat[:4]
+    if omega_on:
+        a1, b1 = phi_omega(g, cur.E, cur.Q, cur.theta)
+        a0, b0 = phi_omega(g, prev.E, prev.Q, prev.theta)
+        r0, r1 = Phi_omega(g, Em, Qm, thm)
+        d0, d1 = _dot(r0, f), _dot(r1, f)
+        wc, ws = wc + (a1 - a0) - h * d0, ws + (b1 - b0) - h * d1
+    if tau_on:
+        a1, b1 = phi_tau(g, cur.E, cur.Q, cur.theta)
+        a0, b0 = phi_tau(g, prev.E, prev.Q, prev.theta)
+        r0, r1 = Phi_tau(g, Em, Qm, thm)
+        d0, d1 = _dot(r0, f), _dot(r1, f)
+        tc, ts = tc + (a1 - a0) - h * d0, ts + (b1 - b0) - h * d1
+    return (wc, ws, tc, ts, p_hat[4], p_hat[5])
+
+
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+
+
+SOLVE_ITERATIONS = 3   # fixed-point steps of (E2): the products are ~1e-4 of the rest, 3 steps leave ~1e-12 relative
+MAX_CONDITION = 1e12   # of A_66: beyond it the estimate is not defined by the data (NaN)
+
+
+class LeastSquares(NamedTuple):
+    """Exponentially weighted normal equations A theta = b of (E1): A (9, 9), b (9,)."""
+
+    A: np.ndarray
+    b: np.ndarray
+    samples: int = 0
+
+    @classmethod
+    def empty(cls) -> "LeastSquares":
+        return cls(np.zeros((model.N_COLUMNS, model.N_COLUMNS)), np.zeros(model.N_COLUMNS), 0)
+
+
+def regression(m: ModelParams, z0, z1, w_a, w_b, nu_a: float, nu_b: float, h: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(X, y) of (E1) from pickoff z0 to the next, z1 (pairs of complex: x and y axes), the commands w_a then
+    w_b (pairs) with NCO commands nu_a, nu_b [rad/s]: X real (4, 9), y real (4,) (rows: real x, real y,
+    imaginary x, imaginary y)."""
+    zx, zy = 0.5 * (z0[0] + z1[0]), 0.5 * (z0[1] + z1[1])
+    wx, wy = 0.5 * (w_a[0] + w_b[0]), 0.5 * (w_a[1] + w_b[1])
+    kx, ky = model.known(m, zx, zy, wx, wy, 0.5 * (nu_a + nu_b))
+    step = 4.0 * m.omega * m.omega * h
+    yx = (z1[0] - z0[0]) / h - kx - (w_b[0] - w_a[0]) / step
+    yy = (z1[1] - z0[1]) / h - ky - (w_b[1] - w_a[1]) / step
+    cx, cy = model.column_lists(m, zx, zy, wx, wy)
+    X = np.empty((4, model.N_COLUMNS))
+    for j in range(model.N_COLUMNS):
+        a, b = cx[j], cy[j]
+        X[0, j], X[1, j], X[2, j], X[3, j] = a.real, b.real, a.imag, b.imag
+    return X, np.array([yx.real, yy.real, yx.imag, yy.imag])
+
+
+def accumulate(A: np.ndarray, b: np.ndarray, X: np.ndarray, y: np.ndarray, forget: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """New normal equations (forget A + X^T X, forget b + X^T y) for the four rows of X, as new arrays, the
+    sums over the rows in their order.  Compiled (``hrg_rig.kernel``) the same operations in the same
+    order are written as loops (numba's matrix product calls BLAS, whose set-up for a 4 x 9 block took ~500 ns
+    a cycle, two thirds of the estimator's; its array expressions ~300 ns): bit for bit the same result."""
+    x0, x1, x2, x3 = X[0], X[1], X[2], X[3]
+    return (forget * A + (x0[:, None] * x0 + x1[:, None] * x1 + x2[:, None] * x2 + x3[:, None] * x3),
+            forget * b + (x0 * y[0] + x1 * y[1] + x2 * y[2] + x3 * y[3]))
+
+
+def joint_step(m: ModelParams, ls: LeastSquares, z0, z1, w_a, w_b, nu_a: float, nu_b: float, h: float,
+               forget: float) -> LeastSquares:
+    """Accumulate one interval's equations (E1) (:func:`regression`) with forgetting factor ``forget``."""
+    X, y = regression(m, z0, z1, w_a, w_b, nu_a, nu_b, h)
+    A, b = accumulate(ls.A, ls.b, X, y, forget)
+    return LeastSquares(A, b, ls.samples + 1)
+
+
+def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, float]:
+    """The estimate est = (omega_c, omega_s, tau_c, tau_s, d, n) of (E2), shape (6,), and the condition
+    number of A_66; NaN where the data do not define it (condition above MAX_CONDITION, or none yet)."""
+    A6, Ap = ls.A[:6, :6].copy(), ls.A[:6, 6:].copy()
+    b6 = ls.b[:6].copy()
+    cond = condition(A6)
+    if not cond < MAX_CONDITION:
+        return np.full(model.N_EST, np.nan), cond
+    theta_p = np.zeros(model.N_COLUMNS - model.N_EST)
+    est = np.empty(model.N_EST)
+    for _ in range(SOLVE_ITERATIONS):
+        t6 = solve(A6, b6 - Ap @ theta_p)
+        est = t6.copy()
+        est[5] = t6[5] - model.pull(m, t6)
+        theta_p = np.array(model.coefficients(m, est)[6:])
+    return est, cond
+
+
+def condition(A: np.ndarray) -> float:
+    """The 2-norm condition number of the symmetric matrix A (normal equations): the ratio of its largest to
+    its smallest eigenvalue in magnitude, inf if singular (what np.linalg.cond gives from the SVD, at half
+    its cost)."""
+    lam = np.abs(np.linalg.eigvalsh(A))
+    lo, hi = lam.min(), lam.max()
+    return hi / lo if lo > 0.0 else math.inf
+
+
+def solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with A x = b: Gaussian elimination with partial pivoting (LAPACK's getrf/getrs), written out so that
+    compiled (``hrg_rig.kernel``) it gives the node's result bit for bit."""
+    M, x = eliminate(A, b)
+    return back_substitute(M, x)
+
+
+def eliminate(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The forward elimination of :func:`solve` with partial pivoting, on copies: (upper triangle, rhs).
+    Compiled (``hrg_rig.kernel``) the same operations are written as loops (numba's solve calls LAPACK
+    through copies, ~1.5 us for a 6 x 6 system; its array expressions ~1 us)."""
+    n = A.shape[0]
+    M, x = A.copy(), b.copy()
+    for c in range(n):
+        piv = c + int(np.argmax(np.abs(M[c:, c])))
+        if piv != c:
+            row = M[c].copy()
+            M[c] = M[piv]
+            M[piv] = row
+            x[c], x[piv] = x[piv], x[c]
+        f = M[c + 1:, c] / M[c, c]
+        M[c + 1:, c + 1:] -= f[:, None] * M[c, c + 1:]
+        x[c + 1:] -= f * x[c]
+    return M, x
+
+
+def back_substitute(M: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """x of the upper-triangular system M x = rhs (``x`` holds rhs on entry; overwritten)."""
+    n = M.shape[0]
+    for c in range(n - 1, -1, -1):
+        acc = x[c]
+        for j in range(c + 1, n):
+            acc -= M[c, j] * x[j]
+        x[c] = acc / M[c, c]
+    return x

@@ -1,1 +1,0 @@
-"""The subcommands of ``hrg-run`` (:mod:`hrg_emulator.harness`), one module each."""

@@ -1,0 +1,34 @@
+"""``hrg-emulator``: the HRG plant and its electronics as a CAN node."""
+
+from __future__ import annotations
+
+import sys
+
+from hrg_node.cli import node_main
+from hrg_node.setpoints import resolve_setpoints
+
+from .config import SCHEMA, build_gyro, resolve_emulator
+from .node import EmulatorNode, stderr_progress
+
+PROG = "hrg-emulator"
+DESCRIPTION = ("HRG resonator and electronics emulator on a CAN bus: sends demodulated pickoff frames, applies "
+               "forcer frames (DBC contract).")
+
+
+def main(argv: list[str] | None = None) -> int:
+    raw: dict = {}  # the scenario as given: its set-points are the commands the lock verdict judges by
+
+    def resolve(flat: dict) -> dict:
+        raw.clear()
+        raw.update(flat)
+        return resolve_emulator(flat)
+
+    def make(bus, contract, cfg, logger, quiet):
+        gyro, state = build_gyro(cfg)
+        return EmulatorNode(bus, contract, gyro, state, cfg, logger, None if quiet else stderr_progress,
+                            lambda: resolve_setpoints(raw))
+    return node_main(PROG, DESCRIPTION, SCHEMA, resolve, make, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

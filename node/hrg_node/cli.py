@@ -1,0 +1,229 @@
+"""Command-line plumbing both nodes share: scenario, DBC, bus and log options; one-line errors.
+
+Exit codes: 0 success, 2 bad input (scenario, DBC, bus options, log path), 3 fault at run time (a silent
+peer, the safe state, an output file that could not be written: :mod:`.atomic`), 4 (``hrg-run``) the run
+ended but its loops did not hold lock, 130 interrupted (SIGINT, SIGTERM, SIGHUP: :mod:`.signals`).
+
+Results are strict JSON (RFC 8259): a non-finite number is written as ``null`` (NaN) or the string
+``"inf"`` / ``"-inf"`` (a time that never comes, e.g. ``controller.theta_hold_until_s``), never as the
+``NaN``/``Infinity`` literals strict parsers refuse.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import can
+import numpy as np
+
+from hrg_wire import headroom
+from hrg_wire.contract import Contract, ContractError
+
+from . import preflight, provenance, scenario, signals
+from .atomic import WriteError, atomic, commit, discard, temp_name
+from .bus import BusError, add_bus_arguments, bus_config, check_bus_config, describe, open_bus_config
+from .logwriters import GuardedWriter, open_writer
+from .preflight import OutputError
+from .scenario import ScenarioError
+
+EXIT_OK, EXIT_USAGE, EXIT_FAULT, EXIT_UNLOCKED = 0, 2, 3, 4
+EXIT_INTERRUPTED = signals.EXIT_INTERRUPTED
+INPUT_ERRORS = (ScenarioError, ContractError, BusError, OutputError)
+
+
+def add_node_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", metavar="TOML", help="scenario file (default: Table-1 defaults)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a scenario key, e.g. --set plant.split_hz=0.5 (repeatable)")
+    parser.add_argument("--dbc", metavar="PATH", help="DBC contract (default: the bundled hrg.dbc)")
+    parser.add_argument("--results", metavar="JSON", help="write this node's results here")
+    parser.add_argument("--trace", metavar="NPZ", help="write this node's decimated traces here")
+    parser.add_argument("--log", metavar="FILE", help="log every frame sent and received; format by "
+                        "extension as python-can's can.Logger (.asc, .blf, .csv, .log, .mf4, .trc, ...)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--check", action="store_true", help="check the scenario, DBC, output paths, log and "
+                        "bus options, then exit (0 if usable) without opening the bus")
+    add_bus_arguments(parser)
+
+
+def open_logger(path: str | None, channel: object = None) -> GuardedWriter | None:
+    """The node's log writer (:class:`hrg_node.logwriters.GuardedWriter`) for a bus on ``channel``, writing to
+    its temporary name (:func:`close_logger` renames it): a log cut short by a full disk or a crash never
+    stands under the final name."""
+    if not path:
+        return None
+    try:
+        return open_writer(str(temp_name(Path(path))), channel)
+    except Exception as exc:  # unknown suffix (ValueError), bad directory (OSError), missing extra
+        raise BusError(f"--log {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+
+
+def close_logger(logger: GuardedWriter, path: str) -> None:
+    """Stop ``logger`` (:func:`open_logger`) and give its file the name ``path``; :class:`WriteError`."""
+    tmp = temp_name(Path(path))
+    try:
+        logger.stop()
+    except OSError as exc:
+        file = getattr(logger.writer, "file", None)  # python-can's writers keep their file there: its room back
+        if file is not None:
+            try:
+                file.close()
+            except OSError:
+                pass
+        discard(tmp, Path(path), exc)
+    commit(tmp, Path(path))
+
+
+def strict(obj: Any) -> Any:
+    """``obj`` with every non-finite float made strict-JSON: NaN -> None, +-inf -> "inf" / "-inf"."""
+    if isinstance(obj, float):
+        if math.isfinite(obj):
+            return obj
+        return None if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    if isinstance(obj, dict):
+        return {k: strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return strict(obj.item())
+    return obj
+
+
+def dumps(obj: Any) -> str:
+    return json.dumps(strict(obj), indent=2, allow_nan=False)
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    """Write ``obj`` as strict JSON, atomically (:func:`hrg_node.atomic.atomic`: whole or not at all); a result
+    (a dict) gets its ``provenance`` block (:mod:`hrg_node.provenance`)."""
+    with atomic(path) as f:
+        f.write((dumps(provenance.stamp(obj)) + "\n").encode())
+
+
+def guarded(prog: str, body: Callable[[], int]) -> int:
+    """Run ``body`` (after :func:`hrg_node.signals.install`); its exit code, or: input errors one
+    ``prog: error: ...`` line and 2, an output that could not be written one such line and 3.  A program
+    that received SIGINT, SIGTERM or SIGHUP exits 130 whatever else happened (one ``prog: interrupted``
+    line unless ``body`` returned 130 and said so itself)."""
+    try:
+        code = body()
+    except INPUT_ERRORS as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        code = EXIT_USAGE
+    except WriteError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        code = EXIT_FAULT
+    except KeyboardInterrupt:
+        code = None
+    if signals.reason() is None and code is not None:
+        return code
+    if code != EXIT_INTERRUPTED:
+        print(f"{prog}: interrupted ({signals.reason() or 'SIGINT'})", file=sys.stderr)
+    signals.exiting()
+    return EXIT_INTERRUPTED
+
+
+class Node(Protocol):
+    def run(self) -> dict[str, Any]: ...
+    def traces(self) -> dict[str, np.ndarray]: ...
+
+
+NodeFactory = Callable[[can.BusABC, Contract, dict, "can.Listener | None", bool], Node]
+
+
+def node_main(prog: str, description: str, schema: scenario.Schema,
+              resolve_cfg: Callable[[dict[str, Any]], dict[str, Any]], make_node: NodeFactory,
+              argv: list[str] | None = None) -> int:
+    """The command line of a bus node: parse, check the scenario and DBC, open bus and log, run the node,
+    write its results (with the configuration used) and traces.
+
+    Signals (:mod:`.signals`): only the run itself is interrupted
+    by one; one during the set-up or while the results are written is acted on after it (a run that has
+    not started ends at once): results marked interrupted are written in every case, exit 130."""
+    signals.die_with_parent()
+    signals.install(raising=False)
+
+    def body() -> int:
+        parser = argparse.ArgumentParser(prog=prog, description=description)
+        provenance.add_version_argument(parser, prog)
+        add_node_arguments(parser)
+        parser.add_argument("--help-keys", action="store_true", help="list the scenario keys this node reads")
+        args = parser.parse_args(argv)
+        if args.help_keys:
+            print(scenario.describe(schema))
+            return EXIT_OK
+        return _run_node(prog, args, resolve_cfg, make_node)
+    return guarded(prog, body)
+
+
+def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeFactory) -> int:
+    cfg = resolve_cfg(scenario.load(args.scenario, args.overrides))
+    contract = Contract.load(args.dbc)
+    headroom.check(contract, cfg)
+    if args.results:
+        preflight.check_output_file(args.results, "--results")
+    if args.trace:
+        preflight.check_output_file(args.trace, "--trace")
+    bus_cfg = bus_config(args)
+    channel = check_bus_config(bus_cfg).get("channel")
+    preflight.check_log(args.log, channel=channel)
+    if args.check:
+        return EXIT_OK
+    bus = open_bus_config(bus_cfg)
+    try:
+        logger = open_logger(args.log, channel)  # after the bus: a bus that cannot be opened leaves no log
+    except BaseException:
+        bus.shutdown()
+        raise
+    bus_text = f"bus {describe(bus_cfg)}"
+    if not args.quiet:
+        print(f"{prog}: {bus_text}", file=sys.stderr, flush=True)
+    node = make_node(bus, contract, cfg, logger, args.quiet)
+    failed: WriteError | None = None  # the bus log could not be written (a full disk): the run stops
+    try:
+        with signals.raising():
+            results = node.run()
+    except KeyboardInterrupt:  # SIGINT, SIGTERM, SIGHUP: results all the same
+        results = node.results()
+    except OSError as exc:
+        if logger is None:  # the log is the only file written during the run
+            raise
+        results = node.results()
+        failed = WriteError(f"cannot write {args.log}: {exc.strerror or exc}")
+    finally:
+        bus.shutdown()
+    if logger is not None:
+        try:
+            close_logger(logger, args.log)
+        except WriteError as exc:
+            failed = failed or exc
+        results["log"] = {"unwritable": logger.unwritable, "first_error": logger.first_error}
+    interrupted = signals.reason()
+    if interrupted:
+        results["error"] = f"interrupted ({interrupted})"
+        results["interrupted"] = interrupted
+    elif failed:
+        results["error"] = str(failed)
+    results["config"] = cfg
+    results["bus"] = {k: v for k, v in bus_cfg.items() if k != "can_filters"}
+    if isinstance(getattr(bus, "stats", None), dict):  # localbus: members refused, datagrams dropped, overruns
+        results["bus_stats"] = bus.stats
+    if args.results:  # the results first: the traces are the larger file
+        write_json(args.results, results)
+    if args.trace:
+        with atomic(args.trace) as f:
+            np.savez_compressed(f, **node.traces())
+    if failed:
+        raise failed
+    if interrupted:
+        print(f"{prog}: interrupted ({interrupted})", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    if results["error"]:
+        print(f"{prog}: error: {results['error']}", file=sys.stderr)
+        return EXIT_FAULT
+    return EXIT_OK

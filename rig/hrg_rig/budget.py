@@ -1,0 +1,153 @@
+"""Latency budget: how much command delay each loop of the reference controller tolerates, in theory and
+as measured.
+
+Theory.  Each loop of eq. 15 is, linearised at the operating point, a first-order plant driven by its PI
+law (:class:`hrg_controller.loops.PIGains`; integral a forward sum, so cycle k's command uses cycle k's error) whose
+command is applied D cycles after the sample it answers, the sample being the demodulated mean over the
+cycle before it (docs/firmware.md, section 3), y_k = (x_{k-1} + x_k)/2 (exact for the PLL's phase, which
+moves linearly over a cycle; to O(h^2) for the others):
+
+    x_{k+1} = phi x_k + g h u_{k-D},   u_k = -K (y_k + c S_k),   S_k = S_{k-1} + h y_k,   c = 1/(2 tau_I)
+
+and its z-transform gives the characteristic polynomial
+
+    2 z^(D+1) (z - 1)(z - phi) + a (z - 1 + c h z)(z + 1) = 0,   a = g K h (the loop gain per cycle).   (B1)
+
+(Without the demodulator's half cycle, y_k = x_k: z^D (z - 1)(z - phi) + a (z - 1 + c h z) = 0; with
+c = 0 and phi = 1, z^(D+1) - z^D + a = 0, stable iff a < 2 sin(pi / (2 (2 D + 1))): D = 0 needs a < 2,
+D = 1 a < 1 -- docs/equations.md, section 5.2: "one cycle of delay is marginal at 1 kHz", a = 0.995.)
+The loops (plant rates from :mod:`hrg_emulator.plant`'s averaged model, docs/firmware.md section 3, at
+E = E_cmd, Q = Q_cmd, dphi = 0, a = sqrt of the antinode energy; docs/equations.md, section 5.1):
+
+    PLL         dphi' = nu                                 g = 2 sqrt(E^2 - Q^2)   (Li = sqrt(E^2-Q^2) sin 2 dphi)
+    amplitude   E' = -(2/tau) E - (a/omega) f_as          g = a / omega, phi = exp(-2 h / tau)
+    quadrature  Q' = -(2/tau) Q + (a/omega) f_qc          the same
+    theta-hold  theta' = -a f_qs / (2 omega sqrt(E^2-Q^2))   g = a / (2 omega sqrt(E^2 - Q^2)), phi = 1
+
+D counts every cycle between the sample and its application: lock-step applies the answer to pickoff k over
+cycle k (D = d, the added delay), real time over cycle k + 1 (D = d + 1).  :func:`fast_pole` is the largest
+root of (B1) apart from the PI's slow integral mode near z = exp(-c h): its magnitude is the per-cycle decay
+of a disturbance, >= 1 once the loop has lost stability; :func:`critical_delay` is where it reaches 1, from
+the discrete Nyquist criterion (the phase margin of the delay-free loop at its crossover over the crossover
+frequency, in cycles) -- for the slow loops, whose limit is thousands of cycles, without rooting a
+polynomial of that degree.
+
+Measured: :func:`measured_pole` fits the decay (or growth) of the plant's dphi after a step of it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+SETTLE_FRACTION = 0.02   # settling: a disturbance down to 2 % of itself
+LINEAR_RAD = 0.2         # dphi beyond this is out of the linear range of sin 2 dphi (the fit stops there)
+FLOOR_FRACTION = 1e-3    # ... and below this fraction of the step it is the slow integral mode's tail
+TREND_CYCLES = 50        # dphi's own slow drift before the step, fitted over this many cycles, is taken out
+
+
+@dataclass(frozen=True)
+class Loop:
+    name: str
+    a: float      # loop gain per cycle g K h
+    phi: float    # plant's own decay per cycle
+    ch: float     # PI integral per cycle, c h = h / (2 tau_I)
+
+
+def loops(cfg: dict[str, Any], E: float | None = None, Q: float | None = None) -> list[Loop]:
+    """The four loops of the reference controller (``cfg``: both sides' keys) at E, Q (default: the
+    commands E_cmd, Q_cmd)."""
+    h = 1.0 / cfg["run.cycle_hz"]
+    E = cfg["controller.E_cmd"] if E is None else E
+    Q = cfg["controller.Q_cmd"] if Q is None else Q
+    omega = 2.0 * math.pi * cfg["plant.omega_hz"]
+    inv_tau = omega / (2.0 * cfg["plant.q_factor"])
+    root = math.sqrt(E * E - Q * Q)
+    amp = math.sqrt(0.5 * (E + root))   # antinode amplitude a: E = a^2 + q^2, Q = 2 a q
+    g = cfg["controller.gains.K_E"], cfg["controller.gains.tau_E"], cfg["controller.gains.K_Q"]
+    tau_Q, K_Li, tau_Li = cfg["controller.gains.tau_Q"], cfg["controller.gains.K_Li"], cfg["controller.gains.tau_Li"]
+    decay = math.exp(-2.0 * inv_tau * h)
+    out = [Loop("pll", 2.0 * root * K_Li * h, 1.0, h / (2.0 * tau_Li)),
+           Loop("amplitude", amp / omega * g[0] * h, decay, h / (2.0 * g[1])),
+           Loop("quadrature", amp / omega * g[2] * h, decay, h / (2.0 * tau_Q))]
+    if cfg.get("controller.theta_hold", True):
+        out.append(Loop("theta_hold", amp / (2.0 * omega * root) * g[2] * h, 1.0, h / (2.0 * tau_Q)))
+    return out
+
+
+def poles(loop: Loop, D: int) -> np.ndarray:
+    """The roots of (B1) for a delay of D cycles."""
+    lead = np.polymul([2.0, 0.0], np.polymul([1.0, -1.0], [1.0, -loop.phi]))   # 2 z (z - 1)(z - phi)
+    poly = np.concatenate([lead, np.zeros(D)])                                   # ... z^D
+    poly[-3:] += loop.a * np.polymul([1.0 + loop.ch, -1.0], [1.0, 1.0])          # + a ((1 + c h) z - 1)(z + 1)
+    return np.roots(poly)
+
+
+def fast_pole(loop: Loop, D: int) -> float:
+    """|z| of the loop's own mode: the largest root of (B1) once the PI's integral mode is set aside."""
+    r = poles(loop, D)
+    slow = int(np.argmin(np.abs(r - math.exp(-loop.ch))))
+    rest = np.delete(r, slow)
+    return float(np.max(np.abs(rest))) if rest.size else 0.0
+
+
+def settling_cycles(rho: float) -> float:
+    """Cycles for a disturbance to fall to :data:`SETTLE_FRACTION` at a per-cycle decay rho (inf: never)."""
+    return math.log(SETTLE_FRACTION) / math.log(rho) if 0.0 < rho < 1.0 else math.inf
+
+
+def critical_delay(loop: Loop) -> float:
+    """The delay [cycles] at which the loop loses stability: phase margin / crossover frequency of the
+    delay-free loop L(z) = a (z - 1 + c h z)(z + 1) / (2 z (z - 1)(z - phi)) (discrete Nyquist criterion)."""
+    w = np.geomspace(1e-7, math.pi, 200001)                               # rad per cycle
+    z = np.exp(1j * w)
+    L = loop.a * (z - 1.0 + loop.ch * z) * (z + 1.0) / (2.0 * z * (z - 1.0) * (z - loop.phi))
+    i = int(np.argmax(np.abs(L) < 1.0))
+    if np.abs(L[i]) >= 1.0:
+        return math.inf if np.all(np.abs(L) < 1.0) else 0.0
+    margin = math.remainder(math.pi + float(np.angle(L[i])), 2.0 * math.pi)  # in [-pi, pi]
+    return max(margin, 0.0) / w[i]
+
+
+def first_unstable(loop: Loop, extra: int = 0, limit: int = 64) -> int:
+    """The smallest added delay d (D = d + ``extra``) at which :func:`fast_pole` reaches 1; for loops whose
+    limit is beyond ``limit`` cycles, the discrete Nyquist estimate rounded up."""
+    for d in range(limit + 1):
+        if fast_pole(loop, d + extra) >= 1.0:
+            return d
+    return max(math.ceil(critical_delay(loop)) - extra, 0)
+
+
+def measured_pole(dphi: np.ndarray, k0: int, D: int) -> float | None:
+    """The per-cycle decay (> 1: growth) of dphi [rad, one sample per cycle] after a step at cycle k0: the
+    largest root of the recursion x_{k+1} = sum_i alpha_i x_{k-i}, i = 0..D+1 (B1 without its slow integral
+    mode), fitted by least squares to x, dphi's departure from its trend over the :data:`TREND_CYCLES`
+    before the step (a line), from D + 2 cycles after the step on (before that the command still answers
+    samples the step is not in, or half in: the mean over the cycle it came in) while x is within
+    :data:`LINEAR_RAD` and above :data:`FLOOR_FRACTION` of the step.  None where dphi was not at rest before
+    the step (the loop was lost already) or fewer than 2 (D + 2) samples qualify."""
+    n0 = min(TREND_CYCLES, k0)
+    if n0 < 2 or k0 >= len(dphi):
+        return None
+    before = np.asarray(dphi[k0 - n0:k0], float)
+    trend = np.polyfit(np.arange(-n0, 0, dtype=float), before, 1)
+    rest = before - np.polyval(trend, np.arange(-n0, 0, dtype=float))
+    x = np.asarray(dphi[k0:], float) - np.polyval(trend, np.arange(len(dphi) - k0, dtype=float))
+    step = abs(x[0])
+    if np.ptp(rest) > FLOOR_FRACTION * step:
+        return None   # not at rest before the step: the loop was lost already
+    big = np.flatnonzero(np.abs(x) > LINEAR_RAD)
+    x = x[:big[0]] if big.size else x
+    above = np.flatnonzero(np.abs(x) > FLOOR_FRACTION * step)
+    x = x[:above[-1] + 1] if above.size else x[:1]
+    m = D + 1                                        # the recursion's depth beyond x_k
+    first = 2 * m + 1                                # the first row whose terms all follow the free response
+    rows = len(x) - 1 - first
+    if rows < 2 * (m + 1):
+        return None
+    A = np.column_stack([x[first - i:first - i + rows] for i in range(m + 1)])
+    alpha = np.linalg.lstsq(A, x[first + 1:first + 1 + rows], rcond=None)[0]
+    return float(np.max(np.abs(np.roots(np.concatenate([[1.0], -alpha])))))

@@ -1,0 +1,1 @@
+"""The subcommands of ``hrg-run`` (:mod:`hrg_rig.harness`), one module each."""
