@@ -1,21 +1,24 @@
-"""The packages' layering (README, "What is here"), checked on the import statements of every source file.
+"""The packages' layering and the structure drawing (README, "What is here"), checked on the import
+statements of every source file (scripts/structure.py reads them; lazy imports inside functions count).
 
 Bottom up: ``hrg_wire`` (dbc/hrg_wire: the contract and the wire code both sides need) imports nothing of
 the project; ``hrg_node`` (node/hrg_node: what any node needs) builds on it; ``hrg_emulator`` and
 ``hrg_controller`` (the two sides) build on both and never import each other; ``hrg_rig`` (rig/hrg_rig:
 harness, runner, tools) may import all of them, and nothing imports it.  ``can_localbus`` (the embedded
-bus, a python-can plugin) imports nothing of the project; ``hrg_node`` uses it for the default bus.  Every top folder holds the package of its import name."""
+bus, a python-can plugin) imports nothing of the project; ``hrg_node`` uses it for the default bus."""
 
 from __future__ import annotations
 
-import ast
+import importlib.util
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).parents[1]
-PACKAGES = {"hrg_wire": "dbc", "hrg_node": "node", "hrg_emulator": "emulator", "hrg_controller": "controller",
-            "hrg_rig": "rig", "can_localbus": "localbus"}
+_spec = importlib.util.spec_from_file_location("structure", ROOT / "scripts" / "structure.py")
+structure = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(structure)
+
 ALLOWED = {
     "hrg_wire": set(),
     "hrg_node": {"hrg_wire", "can_localbus"},  # the embedded default bus's channel and polling rules
@@ -26,36 +29,40 @@ ALLOWED = {
 }
 
 
-def imported(package: str) -> set[str]:
-    """The project's top-level packages that the modules of ``package`` import (absolute imports, at any
-    depth, lazy ones inside functions included), other than itself."""
-    found = set()
-    for path in (ROOT / PACKAGES[package] / package).rglob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if isinstance(node, ast.Import):
-                found |= {a.name.split(".")[0] for a in node.names}
-            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                found.add(node.module.split(".")[0])
-    return (found & set(PACKAGES)) - {package}
+def imported(package: str, root: Path = ROOT) -> set[str]:
+    """The project's top-level packages that the modules of ``package`` import, other than itself."""
+    top = lambda m: m.split(".")[0]  # noqa: E731
+    return {top(b) for a, targets in structure.imports(root).items() if top(a) == package
+            for b in targets} - {package}
 
 
-@pytest.mark.parametrize("package", sorted(PACKAGES))
+@pytest.mark.parametrize("package", sorted(ALLOWED))
 def test_imports_follow_the_layers(package):
     assert imported(package) <= ALLOWED[package]
 
 
 def test_every_folder_is_its_package():
-    for package, folder in PACKAGES.items():
+    for package, folder in structure.PACKAGES.items():
         assert (ROOT / folder / package / "__init__.py").is_file(), package
-    for folder in ("dbc", "node", "emulator", "controller", "rig"):  # nothing but the package (and a README)
-        assert {p.name for p in (ROOT / folder).iterdir()} - {"README.md", "hrg.dbc"} \
-            == {next(k for k, v in PACKAGES.items() if v == folder)}, folder
+    for folder in ("dbc", "node", "emulator", "controller", "rig"):  # nothing but the package and a README
+        package = next(k for k, v in structure.PACKAGES.items() if v == folder)
+        assert {p.name for p in (ROOT / folder).iterdir()} - {"README.md", "hrg.dbc"} == {package}, folder
 
 
-def test_the_layer_test_can_fail(tmp_path, monkeypatch):
-    """A controller module importing the emulator is caught (the check reads what it should)."""
-    pkg = tmp_path / "controller" / "hrg_controller"
-    pkg.mkdir(parents=True)
-    (pkg / "x.py").write_text("def f():\n    from hrg_emulator.gyro import GyroEmulator\n")
-    monkeypatch.setitem(globals(), "ROOT", tmp_path)
-    assert imported("hrg_controller") == {"hrg_emulator"}
+def test_no_module_imports_in_a_circle_and_the_drawing_is_current():
+    assert structure.circles() == []
+    assert structure.package_circles() == []
+    assert structure.readme_block((ROOT / "README.md").read_text()) == structure.drawing()
+
+
+def test_the_checks_can_fail(tmp_path):
+    """A controller module importing the emulator, and two modules importing each other, are caught."""
+    for package, folder in structure.PACKAGES.items():
+        (tmp_path / folder / package).mkdir(parents=True)
+        (tmp_path / folder / package / "__init__.py").write_text("")
+    (tmp_path / "controller" / "hrg_controller" / "x.py").write_text(
+        "def f():\n    from hrg_emulator.gyro import GyroEmulator\n")
+    (tmp_path / "emulator" / "hrg_emulator" / "gyro.py").write_text("from . import plant\n")
+    (tmp_path / "emulator" / "hrg_emulator" / "plant.py").write_text("from .gyro import GyroEmulator\n")
+    assert imported("hrg_controller", tmp_path) == {"hrg_emulator"}
+    assert structure.circles(tmp_path) == [["hrg_emulator.gyro", "hrg_emulator.plant"]]

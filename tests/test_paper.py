@@ -17,7 +17,7 @@ from conftest import run_direct
 TRUTH = PlantParams.from_table(7412, 1.0, 1e5, -0.02334, -5, 5, 0.3)
 W = np.array([TRUTH.omega_c, TRUTH.omega_s])
 T = np.array([TRUTH.tau_c, TRUTH.tau_s])
-from hrg_rig.commands.paper import STARTUP_GAIN, STARTUP_S as S  # the start-up stage of hrg-run paper
+from hrg_rig.staging import STARTUP_GAIN, STARTUP_S as S  # the start-up stage of hrg-run paper
 DEG_H = math.degrees(1) * 3600
 G = observer.ObserverGains()
 

@@ -399,7 +399,7 @@ def test_paper_observer_at_its_gain_bound_stays_finite(gains):
     from conftest import run_direct
 
     from hrg_controller.config import MAX_OBSERVER_STEP
-    from hrg_rig.commands.paper import STARTUP_GAIN, STARTUP_S
+    from hrg_rig.staging import STARTUP_GAIN, STARTUP_S
     bound = MAX_OBSERVER_STEP / (0.1 / 2000.0)
     flat = {"controller.estimator": "paper", "run.duration_s": STARTUP_S + 60.0, "controller.startup_s": STARTUP_S,
             "controller.startup_gain": STARTUP_GAIN, **{f"controller.gains.{g}": bound for g in gains}}

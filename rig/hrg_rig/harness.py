@@ -21,7 +21,8 @@ import sys
 
 from hrg_node import signals
 
-PROG = "hrg-run"
+from .pair import PROG
+
 
 
 def build_parser() -> argparse.ArgumentParser:

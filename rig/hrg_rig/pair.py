@@ -39,7 +39,6 @@ from hrg_wire.contract import Contract, ContractError
 from hrg_controller.config import resolve_controller
 from hrg_emulator.config import resolve_emulator
 from .firmware import LOG_NAME as FIRMWARE_LOG, START_S, Firmware, FirmwareFailed, explain, watch
-from .harness import PROG
 from hrg_emulator.verdict import summarise
 
 CHILD_GRACE_S = 5.0  # a node SIGTERMed this long ago is killed; a failed node's peer gets its timeout + this
@@ -48,6 +47,8 @@ LOCK_FILE = ".hrg-run.lock"  # in OUT: held while a run writes there (by its nod
 # What a run of the loop writes in OUT (and its bus log, given a bare name): a reused OUT has them removed.
 RUN_FILES = ("scenario.toml", "emulator.json", "controller.json", "summary.json", "loops.png",
              "emulator_trace.npz", "controller_trace.npz", FIRMWARE_LOG)
+
+PROG = "hrg-run"  # the program name in every line the rig prints
 
 
 class _Interrupt(threading.Event):

@@ -43,7 +43,7 @@ from hrg_node.cli import write_json
 from hrg_node.scenario import ESTIMATE_KEYS
 
 from . import inprocess
-from .commands.paper import STARTUP_GAIN, STARTUP_S, estimates_keys
+from .staging import STARTUP_GAIN, STARTUP_S, estimates_keys
 from hrg_emulator.config import plant_params, resolve_emulator
 
 README = Path(__file__).resolve().parents[2] / "README.md"  # the checkout's (scripts/robustness runs in one)

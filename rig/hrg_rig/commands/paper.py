@@ -44,9 +44,8 @@ from hrg_node.bus import add_bus_arguments
 
 from hrg_emulator.config import plant_params, resolve_emulator
 from ..pair import PROG, exclusive, run_pair, validate_runs
+from ..staging import STARTUP_GAIN, STARTUP_S, estimates_keys
 
-STARTUP_S = 30.0        # cold start to settled (E, Q within 1e-5 of their commands) at STARTUP_GAIN
-STARTUP_GAIN = 10.0
 OBSERVER_S = 120.0      # section 5.1
 DRIFT_S = 60.0          # section 5.2: drift |theta(60 s) - theta0| / 60 s
 THETA0_DEG = tuple(range(0, 90, 10))
@@ -54,11 +53,6 @@ CONVENTIONAL_THETA0_DEG = (0, 20, 40, 60, 80)
 DEG_H = math.degrees(1.0) * 3600.0  # (rad/s) -> (deg/h)
 ROTATION_PROFILE = [[0.0, 0.0], [10.0, 0.0], [20.0, 20.0], [35.0, 20.0], [45.0, -10.0], [60.0, -10.0]]  # [s, deg/s]
 PARAMS = ESTIMATE_KEYS[:4]  # the imperfections of eq. 4
-
-
-def estimates_keys(est: dict[str, float]) -> dict[str, float]:
-    """An estimate (any of ESTIMATE_KEYS) as the scenario keys that hand it to a run."""
-    return {f"controller.estimates.{k}": float(est[k]) for k in ESTIMATE_KEYS if k in est}
 
 
 def plan_first(truth: dict[str, float], Q_cmd: float) -> dict[str, dict[str, Any]]:
