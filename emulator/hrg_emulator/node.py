@@ -18,8 +18,8 @@ after it.  A controller silent for ``run.silence_timeout_s`` puts the electronic
 The node wires its pieces, one job each: :class:`.cycles.CycleLoop` (the cycles under the schedule's
 clock), :class:`.status.StatusReport` (HRG_STATUS: Mode, FaultFlags, counters), :class:`.plant_trace.PlantTrace`
 (the ``--trace`` of the plant truth) and :class:`.stopwatch.Stopwatch` (answer latency per cycle).
-Given ``commands`` (``hrg-emulator``: the scenario's controller keys as ``hrg-controller --check-each``
-resolves them) the results carry the run's verdict as ``hrg-run loop``'s ``summary.json`` does
+Given ``commands`` (``hrg-emulator``: the scenario's set-points, :func:`hrg_node.setpoints.resolve_setpoints`)
+the results carry the run's verdict as ``hrg-run loop``'s ``summary.json`` does
 (:func:`.verdict.judge`: ``lock``, ``converged``, ``settled_s``), whoever the firmware was.
 """
 

@@ -98,7 +98,7 @@ def judge(emu_cfg: dict[str, Any], ctl_cfg: dict[str, Any], emu: dict[str, Any],
           trace: dict[str, np.ndarray] | None) -> dict[str, Any]:
     """The verdict on a run: ``commands``, ``settled_s``, ``converged``, ``tolerances`` and ``lock``, from the
     plant's ``trace`` (None: no trace) judged against the controller's resolved keys ``ctl_cfg`` (its
-    results' ``config``, or the scenario's controller keys as ``hrg-controller --check-each`` resolves them)."""
+    results' ``config``, or the scenario's set-points as :func:`hrg_node.setpoints.resolve_setpoints` gives them)."""
     if trace is None or "controller.E_cmd" not in ctl_cfg:
         return {"lock": {"locked": False, "reason": "no trace (a node failed before the end of the run)"}}
     # the theta-hold's command counts while the hold is on: until the cycle the controller releases it
