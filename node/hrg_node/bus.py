@@ -14,6 +14,8 @@ whatever names ``udp_multicast``, a missing hop limit is set to 0, never left at
 from __future__ import annotations
 
 import argparse
+import importlib
+import inspect
 import math
 import os
 import random
@@ -49,45 +51,87 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def bus_config(namespace: argparse.Namespace) -> dict[str, Any]:
-    """The keyword arguments ``can.Bus`` will get, after defaults; config files still fill the rest."""
+    """The keyword arguments ``can.Bus`` will get, after the nodes' defaults.
+
+    :param namespace: parsed options of :func:`add_bus_arguments`.
+    :returns: the given options, the embedded default where python-can's configuration names no interface
+        (:func:`names_interface`), and :func:`node_defaults`; python-can's configuration still fills the rest
+        when the bus opens.
+    :raises BusError: python-can's configuration cannot be read.
+    """
     explicit: dict[str, Any] = {}
     for key in ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing", "can_filters"):
         if key in namespace:
             explicit[key] = getattr(namespace, key)
     explicit.update(getattr(namespace, "bus_kwargs", {}) or {})
-    file_config = configured()
     cfg: dict[str, Any] = {"fd": True}  # the contract is CAN FD
-    if "interface" not in explicit and not file_config.get("interface"):
+    if "interface" not in explicit and not names_interface():
         cfg.update(interface=EMBEDDED_INTERFACE, channel=EMBEDDED_CHANNEL)
     cfg.update(explicit)
-    return node_defaults(cfg, file_config)
+    return node_defaults(cfg)
 
 
-def node_defaults(cfg: dict[str, Any], file_config: dict[str, Any] | None = None) -> dict[str, Any]:
-    """``cfg`` with the nodes' defaults for its interface where neither it nor python-can's configuration
-    (``file_config``, default: read it) gives them: udp_multicast ``hop_limit=0``, localbus ``poll_us``."""
-    file_config = configured() if file_config is None else file_config
+def node_defaults(cfg: dict[str, Any]) -> dict[str, Any]:
+    """``cfg`` with the nodes' defaults for its interface: udp_multicast ``hop_limit=0``, localbus ``poll_us``.
+
+    :param cfg: keyword arguments for ``can.Bus``.
+    :returns: a copy of ``cfg``, a default added only where neither ``cfg`` nor python-can's configuration
+        (:func:`effective_bus_config`) gives that key.
+    :raises BusError: python-can's configuration cannot be read or names an unknown interface.
+    """
+    effective = effective_bus_config(cfg)
     cfg = dict(cfg)
-    interface = cfg.get("interface") or file_config.get("interface")
     for name, key, value in ((UDP_MULTICAST, "hop_limit", SAFE_HOP_LIMIT), (EMBEDDED_INTERFACE, "poll_us", NODE_POLL_US)):
-        if interface == name and key not in cfg and key not in file_config:
+        if effective["interface"] == name and key not in effective:
             cfg[key] = value
     return cfg
 
 
-def configured() -> dict[str, Any]:
-    """What python-can's own configuration gives (``can.rc``, ``CAN_*`` environment, config files), in its
-    order of precedence, without the defaults ``can.Bus`` adds."""
-    merged: dict[str, Any] = {}
-    for source in (can.rc, _read_config(can.util.load_environment_config, "the CAN_CONFIG / CAN_* environment"),
-                   _read_config(can.util.load_file_config, "python-can's configuration file (~/.canrc, ~/.can, "
-                                "/etc/can.conf, can.ini)")):
-        source = dict(source)
-        if "bustype" in source and not source.get("interface"):
-            source["interface"] = source.pop("bustype")
-        for key, value in source.items():
-            merged.setdefault(key, value)
-    return merged
+ENVIRONMENT = "the CAN_CONFIG / CAN_* environment"
+CONFIG_FILES = "python-can's configuration file (~/.canrc, ~/.can, /etc/can.conf, can.ini)"
+
+
+def effective_bus_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    """What ``can.Bus(**cfg)`` will see: python-can's own ``can.util.load_config(config=cfg)``.
+
+    :param cfg: keyword arguments for ``can.Bus``; they come first, then ``can.rc``, the ``CAN_*``
+        environment, python-can's configuration files (python-can's order); strings are cast as python-can
+        casts them (``"1"`` -> 1), bit-timing keys give ``timing``, ``channel`` is None where nothing names it.
+    :returns: the merged configuration.
+    :raises BusError: a given value of :data:`BUS_KWARG_RANGES` is out of its range (checked first: python-can's
+        own message names no value); a source cannot be read (``CAN_CONFIG='{x'``: a JSON error; a file
+        without a section); python-can refuses the result (no interface, an unknown one, a bad ``port`` or
+        ``state``).
+    """
+    for key in BUS_KWARG_RANGES:  # ours before python-can's own check of port, whose message names no value
+        if key in cfg:
+            _check_value(key, cfg[key], None)
+    _sources()  # a source python-can cannot read is named in the error
+    try:
+        return dict(can.util.load_config(config=dict(cfg)))
+    except can.CanInterfaceNotImplementedError as exc:
+        raise BusError(f"python-can's configuration: {_one_line(exc)} (known: "
+                       f"{', '.join(sorted(can.VALID_INTERFACES))})") from None
+    except Exception as exc:  # noqa: BLE001 -- ValueError, TypeError: python-can's checks of port and state
+        raise BusError(f"python-can's configuration: {_one_line(exc)}") from None
+
+
+def names_interface() -> bool:
+    """Whether python-can's configuration names an interface (``interface`` or its old name ``bustype``).
+
+    :returns: True where ``can.rc``, the ``CAN_*`` environment or a configuration file names one (which one
+        wins is :func:`effective_bus_config`'s, python-can's, answer).
+    :raises BusError: the environment or a configuration file cannot be read.
+    """
+    return any(source.get("interface") or source.get("bustype") for source in _sources())
+
+
+def _sources() -> tuple[dict[str, Any], ...]:
+    """The sources of python-can's configuration as its own readers give them: ``can.rc``,
+    ``can.util.load_environment_config()``, ``can.util.load_file_config()``; :class:`BusError` naming the
+    one that cannot be read."""
+    return (can.rc, _read_config(can.util.load_environment_config, ENVIRONMENT),
+            _read_config(can.util.load_file_config, CONFIG_FILES))
 
 
 def _read_config(load, where: str) -> dict[str, Any]:
@@ -145,14 +189,21 @@ def free_udp_port() -> int:
 
 
 # -- checking a bus configuration before anything opens it ------------------------------------------------
-# Keys that python-can's configuration handling (can.util.load_config / _create_bus_config, can.Bus) takes
-# for every interface, besides the backend class's own __init__ parameters and the bit-timing keys of
-# can.typechecking.BitTimingDict / BitTimingFdDict (read from python-can below).
+# What is checked rests on python-can's public API only: a backend's class comes from python-can's registry
+# (can.interfaces.BACKENDS, which holds the can.interface entry points too), the keys it takes from the
+# signature of its __init__ (inspect.signature: the named parameters) and the keys python-can's own handling
+# takes for every interface (can.util.load_config, can.Bus, can.BusABC) with the bit-timing keys
+# load_config turns into ``timing`` (can.typechecking.BitTimingDict / BitTimingFdDict).
 COMMON_BUS_KEYS = ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing", "can_filters", "state",
                    "receive_own_messages", "auto_reset")
+# Every python-can backend also takes **kwargs, and what a backend reads from it its signature does not say.
+# The interfaces below pass theirs on to can.BusABC.__init__, which ignores what it does not know (python-can
+# 4.x's socketcan, udp_multicast and virtual; this repository's localbus), so a key their signature does not
+# name does nothing there: it is refused (a mistyped key would be silently ignored).  On any other interface
+# the named parameters and the common keys are checked, every other key is passed to the backend unchecked.
+STRICT_INTERFACES = frozenset({EMBEDDED_INTERFACE, UDP_MULTICAST, "socketcan", "virtual"})
 # Integer bus keywords whose range the protocol fixes: a UDP port is 16 bits and python-can's own check
-# (can.util._create_bus_config: 0 < port < 65535) refuses 0 and 65535; the IPv4 TTL / IPv6 hop limit is
-# one byte.
+# (can.util.load_config: 0 < port < 65535) refuses 0 and 65535; the IPv4 TTL / IPv6 hop limit is one byte.
 BUS_KWARG_RANGES: dict[str, tuple[int, int]] = {"port": (1, 65534), "hop_limit": (0, 255)}
 # Number keywords of localbus and their ranges (the plugin's own, can_localbus.bus): send_timeout, how long a
 # member whose queue is full may go without reading before it is overrun [s] (no send waits for it); poll_us,
@@ -161,60 +212,30 @@ FLOAT_KWARG_RANGES: dict[str, tuple[float, float, str]] = {"send_timeout": (0.0,
                                                           "poll_us": (0.0, POLL_US_MAX, "microseconds")}
 
 
-def effective_bus_config(cfg: dict[str, Any]) -> dict[str, Any]:
-    """What ``can.Bus(**cfg)`` will see: ``cfg`` over python-can's configuration (``can.rc``, ``CAN_*``
-    environment, config files), merged in python-can's order (the given keys first)."""
-    merged = dict(cfg)
-    for key, value in configured().items():
-        merged.setdefault(key, value)
-    return merged
-
-
 def _bit_timing_keys() -> tuple[str, ...]:
     keys: list[str] = []
     for name in ("BitTimingDict", "BitTimingFdDict"):
-        keys += list(getattr(getattr(can.typechecking, name, None), "__annotations__", {}))
+        keys += list(getattr(can.typechecking, name).__annotations__)
     return tuple(keys)
 
 
-def _kwargs_read_in(cls: type) -> tuple[set[str], bool]:
-    """Names a backend reads from ``**kwargs`` in its ``__init__`` (``kwargs.get("x")``, ``kwargs["x"]``,
-    ``kwargs.pop("x")``), over its classes up to BusABC: keys it accepts without naming them; and whether
-    that list is complete (False where it also reads keys by computed names, ``kwargs[key]``, ``in kwargs``,
-    or its source cannot be read: then unknown keys cannot be told from known ones)."""
-    import inspect
-    import re
-    names: set[str] = set()
-    complete = True
-    literal = re.compile(r"""kwargs(?:\.get|\.pop|\.setdefault)?\s*[\[(]\s*["'](\w+)["']""")
-    computed = re.compile(r"""kwargs\[\s*[^"'\s]|kwargs\.(?:get|pop)\(\s*[^"'\s)]|\bin\s+kwargs\b|kwargs\.(?:items|keys)\(""")
-    for klass in cls.__mro__:
-        if klass is can.BusABC or klass is object:
-            break
-        init = klass.__dict__.get("__init__")
-        if init is None:
-            continue
-        try:
-            source = inspect.getsource(init)
-        except (OSError, TypeError):
-            complete = False
-            continue
-        names.update(literal.findall(source))
-        complete = complete and not computed.search(source)
-    return names, complete
-
-
 def bus_class(interface: Any) -> type:
-    """The python-can class of ``interface``, imported; :class:`BusError` if unknown or not importable."""
-    from can.interface import _get_class_for_interface
+    """The python-can class of ``interface``, imported from python-can's registry of backends.
+
+    :param interface: an interface name, a key of ``can.interfaces.BACKENDS``.
+    :returns: the backend's bus class.
+    :raises BusError: the name is unknown, or its module or class cannot be imported (a missing driver).
+    """
     from can.interfaces import BACKENDS
     if not isinstance(interface, str) or interface not in BACKENDS:
         raise BusError(f"interface {interface!r} is not one of python-can's: {', '.join(sorted(BACKENDS))}")
+    module_name, class_name = BACKENDS[interface]
     with _quiet_can_logging():  # backends log a warning at import when their driver is missing
         try:
-            return _get_class_for_interface(interface)
-        except Exception as exc:  # CanInterfaceNotImplementedError: a missing driver or extra
-            raise BusError(f"interface {interface}: {_one_line(exc)}") from None
+            return getattr(importlib.import_module(module_name), class_name)
+        except Exception as exc:  # noqa: BLE001 -- ImportError, OSError, AttributeError: a missing driver or extra
+            raise BusError(f"interface {interface}: cannot import {class_name} from {module_name}: "
+                           f"{_one_line(exc)}") from None
 
 
 class _quiet_can_logging:
@@ -247,12 +268,15 @@ def probe_bus(cfg: dict[str, Any]) -> None:
 
 
 def accepted_bus_keys(interface: str) -> dict[str, Any]:
-    """Keyword -> its ``__init__`` parameter (``inspect.Parameter``, or None where python-can's common
-    handling or the backend's ``**kwargs`` takes it) for every key a bus of ``interface`` accepts."""
-    import inspect
+    """The keys a bus of ``interface`` is known to take.
+
+    :param interface: an interface name of python-can's.
+    :returns: keyword -> its ``__init__`` parameter (``inspect.Parameter``), or None for the common keys of
+        python-can's own handling that the signature does not name (:data:`COMMON_BUS_KEYS`, bit timing).
+    :raises BusError: the interface is unknown or cannot be imported (:func:`bus_class`).
+    """
     cls = bus_class(interface)
-    read, _ = _kwargs_read_in(cls)
-    keys: dict[str, Any] = {k: None for k in (*COMMON_BUS_KEYS, *_bit_timing_keys(), *read)}
+    keys: dict[str, Any] = {k: None for k in (*COMMON_BUS_KEYS, *_bit_timing_keys())}
     try:
         params = inspect.signature(cls.__init__).parameters
     except (TypeError, ValueError):
@@ -265,7 +289,6 @@ def accepted_bus_keys(interface: str) -> dict[str, Any]:
 
 def _expected_type(p: Any) -> type | None:
     """int, float, bool or str where the parameter's annotation or default says so plainly."""
-    import inspect
     if p is None:
         return None
     ann = p.annotation
@@ -307,42 +330,53 @@ def _coerce(key: str, value: Any, kind: type) -> Any:
 
 
 def check_bus_config(cfg: dict[str, Any]) -> dict[str, Any]:
-    """Check what a bus would be opened with, without opening it; returns the effective configuration.
+    """Check what a bus would be opened with, without opening it.
 
-    The interface must be python-can's and importable; every key must be one that interface accepts
-    (:func:`accepted_bus_keys`: its ``__init__`` parameters, the keys its ``**kwargs`` reads, python-can's
-    common keys); values of the types its signature states, in :data:`BUS_KWARG_RANGES`; the channel
-    valid (a SocketCAN network interface in ``/sys/class/net``, a multicast group for udp_multicast, a
-    channel name for localbus).
+    The interface must be python-can's and importable; on the interfaces of :data:`STRICT_INTERFACES` every
+    key must be one the interface takes (:func:`accepted_bus_keys`: its ``__init__``'s named parameters,
+    python-can's common keys), on any other interface a key its signature does not name is passed on
+    unchecked; values of the types its signature states, within :data:`BUS_KWARG_RANGES` and
+    :data:`FLOAT_KWARG_RANGES`; the channel valid (a SocketCAN network interface in ``/sys/class/net``, a
+    multicast group for udp_multicast, a channel name for localbus).
+
+    :param cfg: keyword arguments for ``can.Bus``.
+    :returns: the effective configuration (:func:`effective_bus_config`), the keys of ``cfg`` as given.
+    :raises BusError: the first thing found wrong, one line.
     """
-    eff = effective_bus_config(cfg)
-    interface = eff.get("interface")
-    if interface is None:
+    if "interface" not in cfg and not names_interface():
         raise BusError("no bus interface configured (give -i/--interface)")
+    eff = {**effective_bus_config(cfg), **cfg}
+    interface = eff.get("interface")
     known = accepted_bus_keys(interface)
     unknown = [k for k in eff if k not in known]
-    if unknown and _kwargs_read_in(bus_class(interface))[1]:
+    if unknown and interface in STRICT_INTERFACES:
         where = "" if unknown[0] in cfg else " (from python-can's configuration: CAN_* environment or config file)"
         raise BusError(f"bus keyword {unknown[0]!r}{where} is not accepted by interface {interface} "
                        f"(known: {', '.join(sorted(k for k in known if k != 'interface'))})")
     for key, value in list(eff.items()):
-        kind = _expected_type(known[key])
-        if key in BUS_KWARG_RANGES:
-            kind = int
-        if kind is None or value is None or (key == "channel"):
-            continue
-        eff[key] = value = _coerce(key, value, kind)
-        if key in BUS_KWARG_RANGES:
-            lo, hi = BUS_KWARG_RANGES[key]
-            if not lo <= value <= hi:
-                raise BusError(f"bus keyword {key}: must be within {lo}..{hi}, got {value}")
-        if key in FLOAT_KWARG_RANGES:
-            lo, hi, unit = FLOAT_KWARG_RANGES[key]
-            if not lo <= value <= hi:
-                span = f">= {lo:g} (inf: for ever)" if math.isinf(hi) else f"within {lo:g}..{hi:g}"
-                raise BusError(f"bus keyword {key}: must be {unit} {span}, got {value!r}")
+        if key != "channel" and value is not None:
+            eff[key] = _check_value(key, value, known.get(key))
     _check_channel(interface, eff.get("channel"))
     return eff
+
+
+def _check_value(key: str, value: Any, param: Any) -> Any:
+    """``value`` of bus keyword ``key`` as the type its parameter ``param`` states (int for the keys of
+    :data:`BUS_KWARG_RANGES`), within its range; :class:`BusError` if it is not."""
+    kind = int if key in BUS_KWARG_RANGES else _expected_type(param)
+    if kind is None:
+        return value
+    value = _coerce(key, value, kind)
+    if key in BUS_KWARG_RANGES:
+        lo, hi = BUS_KWARG_RANGES[key]
+        if not lo <= value <= hi:
+            raise BusError(f"bus keyword {key}: must be within {lo}..{hi}, got {value}")
+    if key in FLOAT_KWARG_RANGES:
+        lo, hi, unit = FLOAT_KWARG_RANGES[key]
+        if not lo <= value <= hi:
+            span = f">= {lo:g} (inf: for ever)" if math.isinf(hi) else f"within {lo:g}..{hi:g}"
+            raise BusError(f"bus keyword {key}: must be {unit} {span}, got {value!r}")
+    return value
 
 
 def _check_channel(interface: str, channel: Any) -> None:

@@ -36,11 +36,51 @@ EXIT_INTERRUPTED = signals.EXIT_INTERRUPTED
 INPUT_ERRORS = (ScenarioError, ContractError, BusError, OutputError)
 
 
+SCENARIO_HELP = "scenario file (default: Table-1 defaults)"
+SET_HELP = "override a scenario key (repeatable), e.g. --set plant.split_hz=0.5"
+DBC_HELP = "DBC contract (default: the bundled hrg.dbc)"
+
+
+def add_scenario_arguments(parser: argparse.ArgumentParser, *, scenario: str | None = SCENARIO_HELP,
+                           overrides: str | None = SET_HELP, dbc: str | None = DBC_HELP) -> None:
+    """Add the scenario and contract options every command shares, as ``can.cli.add_bus_arguments`` adds
+    the bus's: ``--scenario TOML`` (dest ``scenario``, default None), ``--set KEY=VALUE`` (dest
+    ``overrides``, repeatable, default ``[]``), ``--dbc PATH`` (dest ``dbc``, default None).
+
+    :param parser: the parser (or subcommand parser) to add them to.
+    :param scenario: the help of ``--scenario``, or None: the command takes no scenario file.
+    :param overrides: the help of ``--set``, or None: the command takes no ``--set``.
+    :param dbc: the help of ``--dbc``, or None: the command takes no ``--dbc``.
+    """
+    if scenario is not None:
+        parser.add_argument("--scenario", metavar="TOML", help=scenario)
+    if overrides is not None:
+        parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                            help=overrides)
+    if dbc is not None:
+        parser.add_argument("--dbc", metavar="PATH", help=dbc)
+
+
+def scenario_from_namespace(namespace: argparse.Namespace) -> dict[str, Any]:
+    """The scenario the options of :func:`add_scenario_arguments` give.
+
+    :param namespace: parsed options; a command without ``--scenario`` or ``--set`` reads as without them.
+    :returns: the flat scenario (:func:`hrg_node.scenario.load`): the file's keys over the defaults, then
+        every ``--set``.
+    :raises ScenarioError: the file or an override is bad.
+    """
+    return scenario.load(getattr(namespace, "scenario", None), getattr(namespace, "overrides", []))
+
+
+def scenario_argv(path: str | Path, dbc: str | Path | None = None) -> list[str]:
+    """The options of :func:`add_scenario_arguments` that start a node on scenario file ``path`` and
+    contract ``dbc`` (None: the bundled one)."""
+    return ["--scenario", str(path), *(["--dbc", str(dbc)] if dbc else [])]
+
+
 def add_node_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", metavar="TOML", help="scenario file (default: Table-1 defaults)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a scenario key, e.g. --set plant.split_hz=0.5 (repeatable)")
-    parser.add_argument("--dbc", metavar="PATH", help="DBC contract (default: the bundled hrg.dbc)")
+    """Add a node's options: :func:`add_scenario_arguments`, its outputs, ``--check``, the bus's."""
+    add_scenario_arguments(parser)
     parser.add_argument("--results", metavar="JSON", help="write this node's results here")
     parser.add_argument("--trace", metavar="NPZ", help="write this node's decimated traces here")
     parser.add_argument("--log", metavar="FILE", help="log every frame sent and received; format by "
@@ -162,7 +202,7 @@ def node_main(prog: str, description: str, schema: scenario.Schema,
 
 
 def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeFactory) -> int:
-    cfg = resolve_cfg(scenario.load(args.scenario, args.overrides))
+    cfg = resolve_cfg(scenario_from_namespace(args))
     contract = Contract.load(args.dbc)
     headroom.check(contract, cfg)
     if args.results:

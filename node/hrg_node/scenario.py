@@ -20,8 +20,11 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+import tomli_w
+
 from hrg_wire import bounded
-from hrg_wire.bounded import MAX_INPUT_BYTES  # noqa: F401 -- the bound, for the callers' messages and tests
+
+MAX_INPUT_BYTES = bounded.MAX_INPUT_BYTES  # the bound, for the callers' messages and tests
 
 EMULATOR_SECTIONS = ("plant", "electronics", "faults", "run")
 CONTROLLER_SECTIONS = ("controller",)
@@ -305,21 +308,34 @@ def resolve(flat: dict[str, Any], schema: Schema, foreign: Iterable[str]) -> dic
 
 
 def to_toml(flat: dict[str, Any]) -> str:
-    """A resolved flat scenario as TOML (sections as tables), e.g. to keep beside a run's results."""
-    tables: dict[str, dict[str, Any]] = {}
+    """A resolved flat scenario as TOML, e.g. to keep beside a run's results (written by ``tomli_w``).
+
+    :param flat: ``{dotted.key: value}``; a dotted key becomes nested tables (``[plant]``,
+        ``[controller.estimates]``), tuples arrays, ``inf`` TOML's ``inf``; a None inside a table is left
+        out (TOML has no null).
+    :returns: the TOML text; :func:`load` of it gives ``flat`` back (tuples as lists).
+    """
+    tables: dict[str, Any] = {}
     for name, value in flat.items():
-        table, _, key = name.rpartition(".")
-        tables.setdefault(table, {})[key] = value
-    lines = []
-    for table in sorted(tables):
-        lines.append(f"[{table}]")
-        for key, value in tables[table].items():
-            lines.append(f"{key} = {_toml_value(value)}")
-        lines.append("")
-    return "\n".join(lines)
+        *path, key = name.split(".")
+        table = tables
+        for part in path:
+            table = table.setdefault(part, {})
+        table[key] = _without_none(value)
+    return tomli_w.dumps(dict(sorted(tables.items())))
+
+
+def _without_none(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _without_none(v) for k, v in value.items() if v is not None}
+    if isinstance(value, (list, tuple)):
+        return [_without_none(v) for v in value]
+    return value
 
 
 def _toml_value(value: Any) -> str:
+    """One value as TOML's inline form on one line, as ``--help-keys`` shows a default and a ``--set``
+    takes it (files are :func:`to_toml`'s: ``tomli_w`` writes no single value, and an array over lines)."""
     if isinstance(value, dict):
         return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items() if v is not None) + "}"
     if isinstance(value, bool):

@@ -31,7 +31,8 @@ from hrg_node import preflight, scenario, signals
 from hrg_node.atomic import WriteError, atomic, reserve
 from hrg_node.bus import (EMBEDDED_INTERFACE, UDP_MULTICAST, BusError, bus_config, check_bus_config, free_udp_port,
                           probe_bus, run_channel)
-from hrg_node.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, EXIT_USAGE, OutputError, write_json
+from hrg_node.cli import (EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, EXIT_USAGE, OutputError, scenario_argv,
+                          write_json)
 from hrg_node.scenario import ScenarioError
 from hrg_wire import headroom
 from hrg_wire.contract import Contract, ContractError
@@ -215,9 +216,7 @@ def _run_pair(flat, emu_cfg, out: Path, bus_args, bus_cfg, dbc, log, quiet, plot
     with atomic(scen_path) as f:
         f.write(scenario.to_toml(flat).encode())
 
-    common = ["--scenario", str(scen_path), *bus_args]
-    if dbc:
-        common += ["--dbc", dbc]
+    common = [*scenario_argv(scen_path, dbc), *bus_args]
     emu_cmd = [sys.executable, "-m", "hrg_emulator", *common, "--results", str(out / "emulator.json"),
                "--trace", str(out / "emulator_trace.npz")]
     if quiet:
@@ -394,13 +393,13 @@ def emulator_command(folder: Path, sets: dict[str, Any], bus_args: list[str], db
     (``trace``)."""
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "scenario.toml").write_text(scenario.to_toml(sets))
-    cmd = [sys.executable, "-m", "hrg_emulator", "--scenario", str(folder / "scenario.toml"), "--quiet",
+    cmd = [sys.executable, "-m", "hrg_emulator", *scenario_argv(folder / "scenario.toml", dbc), "--quiet",
            "--results", str(folder / "emulator.json"), *bus_args]
     if log:
         cmd += ["--log", str(folder / "bus.blf")]
     if trace:
         cmd += ["--trace", str(folder / "emulator_trace.npz")]
-    return cmd + (["--dbc", dbc] if dbc else [])
+    return cmd
 
 
 def run_with_firmware(folder: Path, emu_cmd: list[str], bus_args: list[str], firmware: list[str] | None,

@@ -35,6 +35,7 @@ import numpy as np
 import pytest
 
 from hrg_node import scenario
+from hrg_node.cli import scenario_argv
 from hrg_node.preflight import OutputError
 from hrg_node.bus import EMBEDDED_INTERFACE, SAFE_HOP_LIMIT, UDP_MULTICAST, free_udp_port, run_channel
 
@@ -108,11 +109,9 @@ class Rig:
         self.bus_config = dict(bus)
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "scenario.toml").write_text(scenario.to_toml(sets))
-        cmd = [sys.executable, "-m", "hrg_emulator", "--scenario", str(folder / "scenario.toml"),
+        cmd = [sys.executable, "-m", "hrg_emulator", *scenario_argv(folder / "scenario.toml", dbc),
                "--results", str(folder / "emulator.json"), "--trace", str(folder / "emulator_trace.npz"),
                "--log", str(folder / "bus.blf"), "--quiet", *self.cli_args()]
-        if dbc:
-            cmd += ["--dbc", str(dbc)]
         check = subprocess.run([*cmd, "--check"], capture_output=True, text=True)
         if check.returncode != 0:
             raise pytest.UsageError(check.stderr.strip() or f"hrg-emulator --check exited {check.returncode}")

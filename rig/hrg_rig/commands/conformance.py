@@ -61,9 +61,9 @@ from typing import Any
 
 import can
 
-from hrg_node import preflight, provenance, scenario
+from hrg_node import preflight, provenance
 from hrg_node.bus import EMBEDDED_INTERFACE, UDP_MULTICAST, add_bus_arguments, bus_config
-from hrg_node.cli import EXIT_OK, OutputError, strict, write_json
+from hrg_node.cli import EXIT_OK, OutputError, add_scenario_arguments, scenario_from_namespace, strict, write_json
 from hrg_wire import conventions
 from hrg_wire.contract import Contract
 
@@ -116,9 +116,8 @@ def add_parser(sub) -> None:
     add_firmware_argument(p, "Without it the firmware must already be on the bus, and the two clauses that "
                           "need starting it are not run")
     p.add_argument("--out", default="out/conformance", metavar="DIR", help="output folder")
-    p.add_argument("--dbc", metavar="PATH", help="DBC contract (default: the bundled hrg.dbc)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="emulator scenario key for the runs (repeatable), e.g. --set plant.split_hz=0.5")
+    add_scenario_arguments(p, scenario=None, overrides="emulator scenario key for the runs (repeatable), "
+                           "e.g. --set plant.split_hz=0.5")
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of the table")
     p.add_argument("--junit", metavar="FILE", help="also write the clauses as JUnit XML (one testcase per clause)")
     p.add_argument("--max-late-fraction", type=float, default=0.01, metavar="F", help="deadline clause: at most "
@@ -153,7 +152,7 @@ def run_conformance(args: argparse.Namespace) -> int:
 def _conformance(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     contract = Contract.load(args.dbc)
-    base = scenario.load(None, args.overrides)
+    base = scenario_from_namespace(args)
     main_sets = {**base, "run.cycle_hz": CYCLE_HZ, "run.duration_s": RUN_S, "run.mode": "lockstep",
                  "faults.inject": _probe_faults(contract)}
     resolve_emulator(main_sets)

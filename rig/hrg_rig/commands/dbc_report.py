@@ -8,7 +8,7 @@ import json
 import sys
 
 from hrg_node import scenario
-from hrg_node.cli import EXIT_OK, EXIT_USAGE
+from hrg_node.cli import EXIT_OK, EXIT_USAGE, add_scenario_arguments, scenario_from_namespace
 from hrg_wire import busload, headroom, quantisation
 from hrg_wire.contract import Contract
 
@@ -29,15 +29,13 @@ def add_parser(sub) -> None:
     rep.add_argument("--nominal-bitrate", type=int, metavar="BIT/S", help="default: the DBC's Baudrate")
     rep.add_argument("--data-bitrate", type=int, metavar="BIT/S", help="default: the DBC's BaudrateCANFD")
     rep.add_argument("--json", action="store_true", help="print the report as JSON")
-    rep.add_argument("--scenario", metavar="TOML", help="scenario whose values the signals must carry "
-                     "(headroom; default: Table 1)")
-    rep.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a scenario key (repeatable)")
+    add_scenario_arguments(rep, scenario="scenario whose values the signals must carry (headroom; default: "
+                           "Table 1)", dbc=None)  # the DBC is the positional argument
     rep.set_defaults(run=dbc_report)
 
 
 def dbc_report(args: argparse.Namespace) -> int:
-    flat = scenario.load(args.scenario, args.overrides)
+    flat = scenario_from_namespace(args)
     emu_cfg = resolve_emulator(flat)
     ctl_cfg = resolve_controllers({"": flat})[""]
     contract = Contract.load(args.dbc)

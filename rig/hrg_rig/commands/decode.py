@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from hrg_node import preflight
-from hrg_node.cli import EXIT_OK, OutputError
+from hrg_node.cli import EXIT_OK, OutputError, add_scenario_arguments
 from hrg_node.recording import cycles, read_log
 from hrg_wire import conventions
 from hrg_wire.contract import Contract
@@ -46,7 +46,7 @@ def add_parser(sub) -> None:
     p.add_argument("log", metavar="LOG", help="bus log, format by extension as python-can reads it (.blf, .asc, "
                    ".log = candump -L, .csv, .trc, .mf4, ...)")
     p.add_argument("--out", default="out/decode", metavar="DIR", help="output folder (default out/decode)")
-    p.add_argument("--dbc", metavar="PATH", help="DBC contract (default: the bundled hrg.dbc)")
+    add_scenario_arguments(p, scenario=None, overrides=None)
     p.add_argument("--cycle-hz", type=float, metavar="HZ", help="control rate of the recorded run (default: the "
                    "DBC's pickoff cycle time)")
     p.set_defaults(run=run_decode)

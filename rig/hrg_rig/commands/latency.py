@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from hrg_node import scenario
 from hrg_node.bus import add_bus_arguments
-from hrg_node.cli import EXIT_FAULT, EXIT_OK, EXIT_USAGE, write_json
+from hrg_node.cli import (EXIT_FAULT, EXIT_OK, EXIT_USAGE, add_scenario_arguments, scenario_argv, scenario_from_namespace,
+                          write_json)
 
 from .. import budget
 from ..bench import roundtrip
@@ -76,9 +76,7 @@ def add_parser(sub) -> None:
     p.add_argument("--schedules", default=",".join(SCHEDULES), metavar="S,...",
                    help="--budget: lockstep, realtime or both (default both)")
     p.add_argument("--out", default="out/latency", metavar="DIR", help="output folder (default out/latency)")
-    p.add_argument("--dbc", metavar="PATH", help="DBC contract (default: the bundled hrg.dbc)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="scenario key for every run (repeatable)")
+    add_scenario_arguments(p, scenario=None, overrides="a scenario key for every run (repeatable)")
     add_bus_arguments(p)
     p.set_defaults(run=run_latency)
 
@@ -113,7 +111,7 @@ def run_latency(args: argparse.Namespace) -> int:
         if delays is None:
             return _usage(f"--delays: expected cycles >= 0, comma-separated, got {args.delays!r}")
     firmware = firmware_command(args)
-    base = scenario.load(None, args.overrides)
+    base = scenario_from_namespace(args)
     out = Path(args.out)
     try:
         if args.budget:
@@ -128,8 +126,7 @@ def _firmware(folder: Path, firmware: list[str] | None, dbc: str | None) -> list
     """The firmware's command: ``--firmware``, or the reference controller on the run's scenario."""
     if firmware:
         return firmware
-    return [sys.executable, "-m", "hrg_controller", "--quiet", "--scenario", str(folder / "scenario.toml"),
-            *(["--dbc", dbc] if dbc else [])]
+    return [sys.executable, "-m", "hrg_controller", "--quiet", *scenario_argv(folder / "scenario.toml", dbc)]
 
 
 def _loadavg() -> list[float] | None:

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hrg_node import scenario
+from hrg_node.cli import add_scenario_arguments, scenario_from_namespace
 from hrg_node.bus import add_bus_arguments
 
 from ..firmware import add_firmware_argument, firmware_command
@@ -18,10 +18,8 @@ def add_parser(sub) -> None:
     loop = sub.add_parser("loop", help="run the closed loop (emulator + controller processes)",
                           description="Run the closed loop: hrg-emulator and hrg-controller as separate "
                           "processes on one bus.")
-    loop.add_argument("--scenario", metavar="TOML", help="scenario file (default: Table-1 defaults)")
-    loop.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                      help="override a scenario key (repeatable), e.g. --set run.duration_s=20")
-    loop.add_argument("--dbc", metavar="PATH", help="DBC contract for both nodes (default: bundled hrg.dbc)")
+    add_scenario_arguments(loop, overrides="override a scenario key (repeatable), e.g. --set run.duration_s=20",
+                           dbc="DBC contract for both nodes (default: the bundled hrg.dbc)")
     loop.add_argument("--out", default="out", metavar="DIR", help="output folder (default: out)")
     loop.add_argument("--log", metavar="FILE", help="bus log written by the emulator node (all frames it "
                       "sends and receives), format by extension (.asc, .blf, .csv, .log, ...); a bare file "
@@ -35,7 +33,7 @@ def add_parser(sub) -> None:
 
 def run_loop(args: argparse.Namespace) -> int:
     firmware = firmware_command(args)
-    flat = scenario.load(args.scenario, args.overrides)
+    flat = scenario_from_namespace(args)
     code, summary = run_pair(flat, Path(args.out), args, dbc=args.dbc, log=args.log, firmware=firmware)
     if summary is not None:
         _print_summary(summary, Path(args.out))

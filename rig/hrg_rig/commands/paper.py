@@ -36,9 +36,10 @@ from typing import Any
 
 import numpy as np
 
-from hrg_node import scenario, signals
+from hrg_node import signals
 from hrg_node.scenario import ESTIMATE_KEYS
-from hrg_node.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, write_json
+from hrg_node.cli import (EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, add_scenario_arguments,
+                          scenario_from_namespace, write_json)
 
 from hrg_node.bus import add_bus_arguments
 
@@ -108,9 +109,8 @@ def add_parser(sub) -> None:
                        description="Run every simulation of section 5 of Pi & Bang (2013) with emulator and "
                        "controller as separate processes, and the improved estimator beside it.")
     p.add_argument("--out", default="out/paper", metavar="DIR", help="output folder (default: out/paper)")
-    p.add_argument("--scenario", metavar="TOML", help="base scenario (default: Table 1)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a base scenario key (repeatable)")
+    add_scenario_arguments(p, scenario="base scenario (default: Table 1)",
+                           overrides="override a base scenario key (repeatable)", dbc=None)
     p.add_argument("--jobs", type=int, default=2, metavar="N", help="runs in parallel (default 2: one per core)")
     p.add_argument("--log", default="bus.blf", metavar="NAME", help="bus log file name per run (default bus.blf)")
     add_bus_arguments(p)
@@ -121,7 +121,7 @@ def run_paper(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         print(f"{PROG}: error: --jobs must be >= 1, got {args.jobs}", file=sys.stderr)
         return 2
-    base = scenario.load(args.scenario, args.overrides)
+    base = scenario_from_namespace(args)
     cfg = resolve_emulator(base)
     pp = plant_params(cfg)
     truth = {"omega_c": pp.omega_c, "omega_s": pp.omega_s, "tau_c": pp.tau_c, "tau_s": pp.tau_s}

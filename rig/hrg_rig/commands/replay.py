@@ -26,7 +26,7 @@ import can
 
 from hrg_node import preflight
 from hrg_node.bus import add_bus_arguments, open_bus_config
-from hrg_node.cli import EXIT_OK, OutputError, strict, write_json
+from hrg_node.cli import EXIT_OK, OutputError, add_scenario_arguments, strict, write_json
 from hrg_node.recording import cycles, read_log
 from hrg_wire.contract import E2E_SIGNALS, Contract
 
@@ -50,7 +50,7 @@ def add_parser(sub) -> None:
     p.add_argument("log", metavar="LOG", help="bus log of the run (any format python-can reads)")
     add_firmware_argument(p, "Required.")
     p.add_argument("--out", default="out/replay", metavar="DIR", help="output folder (default out/replay)")
-    p.add_argument("--dbc", metavar="PATH", help="DBC contract (default: the bundled hrg.dbc)")
+    add_scenario_arguments(p, scenario=None, overrides=None)
     p.add_argument("--tolerance-lsb", type=float, default=1.0, metavar="N",
                    help="allowed difference per signal, in units of its DBC scale (default 1)")
     p.add_argument("--wait-ms", type=float, default=WAIT_MS, metavar="MS",
