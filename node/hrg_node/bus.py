@@ -193,7 +193,7 @@ def free_udp_port() -> int:
 # (can.interfaces.BACKENDS, which holds the can.interface entry points too), the keys it takes from the
 # signature of its __init__ (inspect.signature: the named parameters) and the keys python-can's own handling
 # takes for every interface (can.util.load_config, can.Bus, can.BusABC) with the bit-timing keys
-# load_config turns into ``timing`` (can.typechecking.BitTimingDict / BitTimingFdDict).
+# load_config turns into ``timing`` (the parameters of can.BitTiming / can.BitTimingFd).
 COMMON_BUS_KEYS = ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing", "can_filters", "state",
                    "receive_own_messages", "auto_reset")
 # Every python-can backend also takes **kwargs, and what a backend reads from it its signature does not say.
@@ -213,9 +213,12 @@ FLOAT_KWARG_RANGES: dict[str, tuple[float, float, str]] = {"send_timeout": (0.0,
 
 
 def _bit_timing_keys() -> tuple[str, ...]:
-    keys: list[str] = []
-    for name in ("BitTimingDict", "BitTimingFdDict"):
-        keys += list(getattr(can.typechecking, name).__annotations__)
+    """The bit-timing keys a configuration may give (``can.util.load_config`` makes them a ``timing``): the
+    parameters of ``can.BitTiming`` and ``can.BitTimingFd``, but ``strict`` (how strictly the class checks
+    them, no timing value)."""
+    keys: dict[str, None] = {}
+    for cls in (can.BitTiming, can.BitTimingFd):
+        keys.update((name, None) for name in list(inspect.signature(cls.__init__).parameters)[1:] if name != "strict")
     return tuple(keys)
 
 
