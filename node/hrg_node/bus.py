@@ -57,7 +57,8 @@ def bus_config(namespace: argparse.Namespace) -> dict[str, Any]:
     :returns: the given options, the embedded default where python-can's configuration names no interface
         (:func:`names_interface`), and :func:`node_defaults`; python-can's configuration still fills the rest
         when the bus opens.
-    :raises BusError: python-can's configuration cannot be read.
+    :raises BusError: python-can's configuration cannot be read, or python-can refuses it
+        (:func:`effective_bus_config`).
     """
     explicit: dict[str, Any] = {}
     for key in ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing", "can_filters"):
