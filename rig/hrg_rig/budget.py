@@ -1,38 +1,15 @@
 """Latency budget: how much command delay each loop of the reference controller tolerates, in theory and
 as measured.
 
-Theory.  Each loop of eq. 15 is, linearised at the operating point, a first-order plant driven by its PI
-law (:class:`hrg_controller.loops.PIGains`; integral a forward sum, so cycle k's command uses cycle k's error) whose
-command is applied D cycles after the sample it answers, the sample being the demodulated mean over the
-cycle before it (docs/firmware.md, section 3), y_k = (x_{k-1} + x_k)/2 (exact for the PLL's phase, which
-moves linearly over a cycle; to O(h^2) for the others):
-
-    x_{k+1} = phi x_k + g h u_{k-D},   u_k = -K (y_k + c S_k),   S_k = S_{k-1} + h y_k,   c = 1/(2 tau_I)
-
-and its z-transform gives the characteristic polynomial
-
-    2 z^(D+1) (z - 1)(z - phi) + a (z - 1 + c h z)(z + 1) = 0,   a = g K h (the loop gain per cycle).   (B1)
-
-(Without the demodulator's half cycle, y_k = x_k: z^D (z - 1)(z - phi) + a (z - 1 + c h z) = 0; with
-c = 0 and phi = 1, z^(D+1) - z^D + a = 0, stable iff a < 2 sin(pi / (2 (2 D + 1))): D = 0 needs a < 2,
-D = 1 a < 1 -- docs/equations.md, section 5.2: "one cycle of delay is marginal at 1 kHz", a = 0.995.)
-The loops (plant rates from :mod:`hrg_emulator.plant`'s averaged model, docs/firmware.md section 3, at
-E = E_cmd, Q = Q_cmd, dphi = 0, a = sqrt of the antinode energy; docs/equations.md, section 5.1):
-
-    PLL         dphi' = nu                                 g = 2 sqrt(E^2 - Q^2)   (Li = sqrt(E^2-Q^2) sin 2 dphi)
-    amplitude   E' = -(2/tau) E - (a/omega) f_as          g = a / omega, phi = exp(-2 h / tau)
-    quadrature  Q' = -(2/tau) Q + (a/omega) f_qc          the same
-    theta-hold  theta' = -a f_qs / (2 omega sqrt(E^2-Q^2))   g = a / (2 omega sqrt(E^2 - Q^2)), phi = 1
-
-D counts every cycle between the sample and its application: lock-step applies the answer to pickoff k over
-cycle k (D = d, the added delay), real time over cycle k + 1 (D = d + 1).  :func:`fast_pole` is the largest
-root of (B1) apart from the PI's slow integral mode near z = exp(-c h): its magnitude is the per-cycle decay
-of a disturbance, >= 1 once the loop has lost stability; :func:`critical_delay` is where it reaches 1, from
-the discrete Nyquist criterion (the phase margin of the delay-free loop at its crossover over the crossover
-frequency, in cycles) -- for the slow loops, whose limit is thousands of cycles, without rooting a
-polynomial of that degree.
-
-Measured: :func:`measured_pole` fits the decay (or growth) of the plant's dphi after a step of it.
+Each loop of eq. 15, linearised at the operating point, is a first-order plant under its PI law whose command
+is applied D cycles after the sample it answers, the sample being the demodulated mean over the cycle
+before it; its characteristic polynomial is (L1) of docs/equations.md, section 5.2, which derives it, gives
+the loops' plant rates and gains (:func:`loops`) and the stability bounds.  :func:`fast_pole` is the largest
+root of (L1) apart from the PI's slow integral mode: the per-cycle decay of a disturbance, >= 1 once the loop
+has lost stability; :func:`critical_delay` is where it reaches 1 by the discrete Nyquist criterion, for the
+slow loops whose limit is thousands of cycles; :func:`first_unstable` the added delay d at which it does.
+Measured: :func:`measured_pole` fits the decay (or growth) of the plant's dphi after a step of it
+(``hrg-run latency --budget``).
 """
 
 from __future__ import annotations
@@ -79,7 +56,7 @@ def loops(cfg: dict[str, Any], E: float | None = None, Q: float | None = None) -
 
 
 def poles(loop: Loop, D: int) -> np.ndarray:
-    """The roots of (B1) for a delay of D cycles."""
+    """The roots of (L1) for a delay of D cycles."""
     lead = np.polymul([2.0, 0.0], np.polymul([1.0, -1.0], [1.0, -loop.phi]))   # 2 z (z - 1)(z - phi)
     poly = np.concatenate([lead, np.zeros(D)])                                   # ... z^D
     poly[-3:] += loop.a * np.polymul([1.0 + loop.ch, -1.0], [1.0, 1.0])          # + a ((1 + c h) z - 1)(z + 1)
@@ -87,7 +64,7 @@ def poles(loop: Loop, D: int) -> np.ndarray:
 
 
 def fast_pole(loop: Loop, D: int) -> float:
-    """|z| of the loop's own mode: the largest root of (B1) once the PI's integral mode is set aside."""
+    """|z| of the loop's own mode: the largest root of (L1) once the PI's integral mode is set aside."""
     r = poles(loop, D)
     slow = int(np.argmin(np.abs(r - math.exp(-loop.ch))))
     rest = np.delete(r, slow)

@@ -228,7 +228,7 @@ def plot_budget(report: dict[str, Any], pll: dict[float, Any], out: Path) -> Non
             d = np.arange(0, max(row["d"] for row in res["delays"]) + 1)
             rho = np.array([fast_pole(pll[hz], int(x) + extra) for x in d])
             ms = d * 1e3 / hz
-            top.plot(ms, rho, "-", color=color, lw=1.0, label=f"{hz:g} Hz theory (B1)")
+            top.plot(ms, rho, "-", color=color, lw=1.0, label=f"{hz:g} Hz theory (L1)")
             bottom.plot(ms, [settling_cycles(x) * 1e3 / hz for x in rho], "-", color=color, lw=1.0)
             rows = [row for row in res["delays"] if row["measured_pole"] is not None and row["valid"]]
             top.plot([row["delay_ms"] for row in rows], [row["measured_pole"] for row in rows], "o", color=color,
@@ -254,7 +254,7 @@ def plot_budget(report: dict[str, Any], pll: dict[float, Any], out: Path) -> Non
         for ax in (top, bottom):
             ax.grid(True, alpha=0.3)
     fig.suptitle(f"latency budget: {report['firmware']}, dphi stepped {report['step']['dphi_deg']:g} deg at "
-                 f"{report['step']['at_s']:g} s. Lines: theory (B1) at E_cmd, Q_cmd; +: at the step's E, Q; "
+                 f"{report['step']['at_s']:g} s. Lines: theory (L1) at E_cmd, Q_cmd; +: at the step's E, Q; "
                  f"o: measured; x: lock lost", fontsize=9)
     fig.tight_layout()
     fig.savefig(out, dpi=110)

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import re
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -42,11 +41,11 @@ from hrg_controller.config import controller_params, resolve_controller
 from hrg_node.cli import write_json
 from hrg_node.scenario import ESTIMATE_KEYS
 
-from . import inprocess
+from . import inprocess, readme
+from .readme import README
 from .commands.paper import STARTUP_GAIN, STARTUP_S, estimates_keys
 from hrg_emulator.config import plant_params, resolve_emulator
 
-README = Path(__file__).resolve().parents[2] / "README.md"  # the checkout's (scripts/robustness runs in one)
 BEGIN, END = "<!-- robustness table: begin (scripts/robustness writes it) -->", "<!-- robustness table: end -->"
 
 ESTIMATION_S = 120.0          # the improved estimator's window ends here (controller.improved_window_s)
@@ -161,12 +160,16 @@ def table_markdown(results: list[dict[str, Any]]) -> str:
 
 
 def write_readme(path: Path, table: str) -> None:
-    """Put ``table`` between the markers of ``path`` (which must have them)."""
-    text = path.read_text()
-    pattern = re.compile(re.escape(BEGIN) + r".*?" + re.escape(END), re.S)
-    if not pattern.search(text):
-        raise SystemExit(f"scripts/robustness: error: {path} has no robustness table markers ({BEGIN})")
-    path.write_text(pattern.sub(lambda _: f"{BEGIN}\n{table}\n{END}", text))
+    """Put the table between the robustness markers of a README.
+
+    :param path: the README
+    :param table: the markdown table (:func:`table_markdown`)
+    :raises SystemExit: if ``path`` does not have the markers
+    """
+    try:
+        readme.write_between(path, BEGIN, END, table)
+    except ValueError:
+        raise SystemExit(f"scripts/robustness: error: {path} has no robustness table markers ({BEGIN})") from None
 
 
 def _one(args: tuple[str, str, float]) -> dict[str, Any]:
