@@ -11,14 +11,15 @@ MAX_INPUT_BYTES = 1 << 20  # 1 MiB: the bundled DBC is ~10 kB, the largest examp
 
 
 def read_bounded(path: str | Path, what: str, error: type[Exception], limit: int = MAX_INPUT_BYTES) -> bytes:
-    """The bytes of the regular file ``path`` of at most ``limit`` bytes; anything else (a missing file, a
-    folder, a device such as ``/dev/zero``, a FIFO, a larger file) raises ``error`` with one line naming the
-    file and ``what`` it should have been, and no more than ``limit`` + 1 bytes are ever read.
+    """The bytes of a regular file of bounded size; no more than ``limit`` + 1 bytes are ever read.
 
     :param path: the file
     :param what: what the file should be, for the message ("scenario file", "DBC file")
     :param error: the exception class of the caller's one-line errors
-    :param limit: the largest size taken
+    :param limit: the largest size taken [bytes]
+    :returns: the file's bytes
+    :raises error: with one line naming the file and ``what`` it should have been, for anything else: a
+        missing file, a folder, a device such as ``/dev/zero``, a FIFO, a larger file
     """
     try:
         # O_NONBLOCK: opening a FIFO does not wait for a writer (a regular file ignores the flag)

@@ -81,11 +81,7 @@ def frame_bits(
     extended_id: bool = False,
     brs: bool = True,
 ) -> tuple[int, int]:
-    """Worst-case bits of one frame incl. stuffing and 3 bit intermission.
-
-    Returns ``(bits_nominal, bits_data)``: bits sent at the nominal
-    (arbitration) rate and bits sent at the data rate.  ``bits_data`` is 0 for
-    classical CAN and for CAN FD without bit-rate switch (``brs=False``).
+    """Worst-case bits of one frame, stuffing and the 3-bit intermission included.
 
     CAN FD (ISO 11898-1:2015), ``p`` = payload bytes, standard id:
 
@@ -107,7 +103,13 @@ def frame_bits(
     2007, eq. 1): ``g + 8p + 13 + floor((g + 8p - 1)/4)``, g = 34 (standard)
     or 54 (extended); 135 bits for 8 bytes with an 11-bit id.
 
-    Raises ``ValueError`` for a length the frame type cannot carry.
+    :param payload_bytes: the data length [bytes]
+    :param fd: a CAN FD frame (else classical CAN)
+    :param extended_id: a 29-bit id (else 11-bit)
+    :param brs: CAN FD with bit-rate switch
+    :returns: ``(bits_nominal, bits_data)``: the bits sent at the nominal (arbitration) rate and those sent at
+        the data rate; ``bits_data`` is 0 for classical CAN and for CAN FD without bit-rate switch
+    :raises ValueError: for a length the frame type cannot carry
     """
     if isinstance(payload_bytes, bool) or not isinstance(payload_bytes, int):
         raise ValueError(
@@ -160,10 +162,14 @@ def frame_time_s(
     data_bitrate: float,
     **kw: Any,
 ) -> float:
-    """Worst-case duration of one frame in seconds (incl. 3 bit intermission).
+    """Worst-case duration of one frame, the 3-bit intermission included.
 
-    ``kw`` is passed on to :func:`frame_bits` (``fd``, ``extended_id``,
-    ``brs``).  ``data_bitrate`` is only used for the bits of the data phase.
+    :param payload_bytes: the data length [bytes]
+    :param nominal_bitrate: the arbitration phase's bit rate [bit/s]
+    :param data_bitrate: the data phase's bit rate [bit/s], used only for the bits of the data phase
+    :param kw: passed on to :func:`frame_bits` (``fd``, ``extended_id``, ``brs``)
+    :returns: the frame's time [s]
+    :raises ValueError: for a bit rate that is not > 0, or a length the frame type cannot carry
     """
     if not nominal_bitrate or nominal_bitrate <= 0:
         raise ValueError(f"nominal_bitrate must be > 0, got {nominal_bitrate!r}")
@@ -190,7 +196,11 @@ def _dbc_attributes(obj: Any) -> Mapping[str, Any] | None:
 
 
 def message_cycle_us(message: Any) -> float | None:
-    """Cycle time [us] of a cantools message: GenMsgCycleTimeUs if set, else GenMsgCycleTime [ms] * 1000."""
+    """The cycle time of a cantools message.
+
+    :param message: a ``cantools.database.can.Message``
+    :returns: its ``GenMsgCycleTimeUs`` [µs] if set, else ``GenMsgCycleTime`` [ms] * 1000, else None
+    """
     us = _attr(_dbc_attributes(message), "GenMsgCycleTimeUs")
     if us:
         return float(us)
@@ -208,19 +218,20 @@ def bus_load_report(
 ) -> dict:
     """Worst-case bus load of the cyclic messages of a cantools ``Database``.
 
-    * cycle time per message: ``cycle_us[name]`` if given, else the message
-      attribute ``GenMsgCycleTimeUs`` (µs, authoritative), else
-      ``message.cycle_time`` (ms, from ``GenMsgCycleTime``) * 1000; a message
-      with none of them is listed with ``cycle_us`` None and load 0;
-    * bit rates default to the database attributes ``Baudrate`` (nominal) and
-      ``BaudrateCANFD`` (data); ``ValueError`` if neither given nor in the DBC;
-    * FD messages (``message.is_fd``) are assumed to use the bit-rate switch
-      (BRS), classical messages are sent entirely at the nominal rate.
+    FD messages (``message.is_fd``) are assumed to use the bit-rate switch (BRS), classical messages are sent
+    entirely at the nominal rate.
 
-    Returns ``{"nominal_bitrate", "data_bitrate", "messages": [...],
-    "total_load"}``, each message a dict with ``name, frame_id, length, fd,
-    cycle_us, bits_nominal, bits_data, frame_us, load`` where ``load`` is
-    frame time / cycle time as a fraction (not percent).
+    :param db: a ``cantools.database.can.Database``
+    :param nominal_bitrate: the arbitration bit rate [bit/s]; default the database attribute ``Baudrate``
+    :param data_bitrate: the data bit rate [bit/s]; default the database attribute ``BaudrateCANFD``
+    :param cycle_us: cycle time per message name [µs], overriding the message attribute ``GenMsgCycleTimeUs``
+        (authoritative) and ``message.cycle_time`` (ms, from ``GenMsgCycleTime``); a message with none of them
+        is listed with ``cycle_us`` None and load 0
+    :returns: ``{"nominal_bitrate", "data_bitrate", "messages": [...], "total_load"}``, each message a dict with
+        ``name, frame_id, length, fd, cycle_us, bits_nominal, bits_data, frame_us, load`` where ``load`` is
+        frame time / cycle time as a fraction (not percent)
+    :raises ValueError: for a bit rate neither given nor in the DBC, or not > 0, or an override for an unknown
+        message or not > 0
     """
     db_attrs = _dbc_attributes(db)
     if nominal_bitrate is None:
@@ -285,7 +296,11 @@ def bus_load_report(
 
 
 def format_report(report: dict) -> str:
-    """Fixed-width table of a :func:`bus_load_report` result (load in %)."""
+    """Fixed-width table of a bus load report (load in %).
+
+    :param report: what :func:`bus_load_report` returned
+    :returns: the table's lines, joined
+    """
     nb = report["nominal_bitrate"]
     db_ = report["data_bitrate"]
     head = (

@@ -66,22 +66,40 @@ AUTOSAR_STATUS_CODE = {OK: 0x00, NO_NEW_DATA: 0x01, ERROR: 0x07, REPEATED: 0x08,
 
 
 def implicit_bytes(data_id: int, nonce: int | None = None) -> bytes:
-    """The bytes the CRC covers after the frame's own: the Data ID (low byte first), then the run nonce's four
-    bytes (least significant first) where there is one."""
+    """The bytes the CRC covers after the frame's own.
+
+    :param data_id: the message's E2E Data ID (16 bit)
+    :param nonce: the run nonce (32 bit), or None for plain profile 5
+    :returns: the Data ID, low byte first, then the nonce's four bytes, least significant first, where there is one
+    """
     tail = bytes((data_id & 0xFF, (data_id >> 8) & 0xFF))
     return tail if nonce is None else tail + (nonce & 0xFFFFFFFF).to_bytes(4, "little")
 
 
 def crc(data: bytes | bytearray, offset_byte: int, data_id: int, nonce: int | None = None) -> int:
-    """The profile-5 CRC of a frame whose header starts at byte ``offset_byte`` (E2E_P05ComputeCRC), bound to
-    the run ``nonce`` if one is given."""
+    """The profile-5 CRC of a frame (E2E_P05ComputeCRC), bound to a run if a nonce is given.
+
+    :param data: the frame's data bytes
+    :param offset_byte: where the E2E header starts [byte]
+    :param data_id: the message's E2E Data ID
+    :param nonce: the run nonce, or None for plain profile 5
+    :returns: the CRC-16/CCITT-FALSE over the bytes before the header, those after its CRC and the implicit bytes
+    """
     value = crc_hqx(data[:offset_byte], CRC_START) if offset_byte else CRC_START
     value = crc_hqx(data[offset_byte + 2:], value)
     return crc_hqx(implicit_bytes(data_id, nonce), value)
 
 
 def protect(data: bytearray, offset_byte: int, data_id: int, counter: int, nonce: int | None = None) -> bytearray:
-    """Write ``counter`` and then the CRC into the header of ``data`` (in place; returned)."""
+    """Write a counter and then the CRC into a frame's E2E header (E2E_P05Protect without its state).
+
+    :param data: the frame's data bytes, changed in place
+    :param offset_byte: where the E2E header starts [byte]
+    :param data_id: the message's E2E Data ID
+    :param counter: the sequence counter (taken modulo 256)
+    :param nonce: the run nonce, or None for plain profile 5
+    :returns: ``data``
+    """
     data[offset_byte + 2] = counter & 0xFF
     value = crc(data, offset_byte, data_id, nonce)
     data[offset_byte] = value & 0xFF
@@ -90,12 +108,22 @@ def protect(data: bytearray, offset_byte: int, data_id: int, counter: int, nonce
 
 
 def received_crc(data: bytes | bytearray, offset_byte: int) -> int:
+    """The CRC a frame carries.
+
+    :param data: the frame's data bytes
+    :param offset_byte: where the E2E header starts [byte]
+    :returns: the header's CRC (little endian)
+    """
     return data[offset_byte] | (data[offset_byte + 1] << 8)
 
 
 class Sender:
-    """E2E_P05Protect's state: the next counter to send, and the run nonce the frames are bound to (None:
-    plain profile 5)."""
+    """E2E_P05Protect's state: the next counter to send, and the run nonce the frames are bound to.
+
+    :param offset_byte: where the E2E header starts [byte]
+    :param data_id: the message's E2E Data ID
+    :param nonce: the run nonce, or None for plain profile 5
+    """
 
     __slots__ = ("offset_byte", "data_id", "counter", "nonce")
 
@@ -106,13 +134,24 @@ class Sender:
         self.nonce = nonce
 
     def protect(self, data: bytearray) -> bytearray:
+        """Protect a frame with the next counter, and count on.
+
+        :param data: the frame's data bytes, changed in place
+        :returns: ``data``
+        """
         protect(data, self.offset_byte, self.data_id, self.counter, self.nonce)
         self.counter = (self.counter + 1) % COUNTER_MODULO
         return data
 
 
 class Receiver:
-    """E2E_P05Check's state and the count of each status it returned."""
+    """E2E_P05Check's state and the count of each status it returned.
+
+    :param offset_byte: where the E2E header starts [byte]
+    :param data_id: the message's E2E Data ID
+    :param max_delta_counter: the largest counter step still OKSOMELOST (the message's ``E2EMaxDeltaCounter``)
+    :param nonce: the run nonce, or None for plain profile 5
+    """
 
     __slots__ = ("offset_byte", "data_id", "max_delta", "nonce", "counter", "taken", "counts")
 
@@ -126,7 +165,11 @@ class Receiver:
         self.counts = dict.fromkeys(STATUSES, 0)
 
     def check(self, data: bytes | bytearray) -> str:
-        """The status of one received frame (the caller has checked its length)."""
+        """The status of one received frame (E2E_P05Check), counted; the stored counter follows every right CRC.
+
+        :param data: the frame's data bytes (the caller has checked its length)
+        :returns: one of :data:`STATUSES` but :data:`NO_NEW_DATA`
+        """
         o = self.offset_byte
         if received_crc(data, o) != crc(data, o, self.data_id, self.nonce):
             status = ERROR
@@ -146,7 +189,13 @@ class Receiver:
         return status
 
     def fresh(self, data: bytes | bytearray, status: str) -> bool:
-        """Whether a checked frame may be taken as new data (see the module's doc)."""
+        """Whether a checked frame may be taken as new data (the rule of the module's doc).
+
+        :param data: the frame's data bytes
+        :param status: what :meth:`check` returned for it
+        :returns: True if its CRC is right, its counter not the last taken one's, and it is ahead of that by at most
+            max_delta_counter or in sequence by the check
+        """
         if status == ERROR:
             return False
         if self.taken is not None:
@@ -158,10 +207,16 @@ class Receiver:
         return status in (OK, OK_SOME_LOST)
 
     def take(self, data: bytes | bytearray) -> None:
-        """Record that this frame was taken as new data."""
+        """Record that this frame was taken as new data.
+
+        :param data: the frame's data bytes
+        """
         self.taken = data[self.offset_byte + 2]
 
     def no_new_data(self) -> str:
-        """A frame was due and none arrived (E2E_P05Check with NewDataAvailable = FALSE)."""
+        """A frame was due and none arrived (E2E_P05Check with NewDataAvailable = FALSE), counted.
+
+        :returns: :data:`NO_NEW_DATA`
+        """
         self.counts[NO_NEW_DATA] += 1
         return NO_NEW_DATA

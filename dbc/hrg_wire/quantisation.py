@@ -22,8 +22,16 @@ DEG_PER_H_PER_RAD_S = math.degrees(1.0) * 3600.0
 
 def drift_bound_deg_h(contract: Contract, E: float = 0.1, Q: float = 0.0, omega: float = 2 * math.pi * 7412,
                       split: float = 2 * math.pi * 1.0) -> dict[str, float]:
-    """Worst-case drift [deg/h] from each path at operating point E, Q, omega [rad/s], split [rad/s]
-    (defaults: Table 1 of Pi & Bang 2013)."""
+    """Worst-case pattern-angle drift the wire's quantisation adds, per path (dbc/README.md, "Quantisation").
+
+    :param contract: the DBC contract, whose pickoff and forcer scales are the LSBs
+    :param E: the operating point's energy (default Table 1 of Pi & Bang 2013)
+    :param Q: its quadrature
+    :param omega: the resonance frequency [rad/s]
+    :param split: the frequency split [rad/s]
+    :returns: the LSBs (``pickoff_lsb``, ``forcer_lsb``) and the drift of each path and in all
+        (``pickoff_deg_h``, ``forcer_deg_h``, ``total_deg_h``) [deg/h]
+    """
     root = math.sqrt(E * E - Q * Q)
     a = 0.5 * (math.sqrt(E + Q) + math.sqrt(E - Q))
     pick = max(contract.pickoff.message.get_signal_by_name(n).scale for n in ("Cx", "Sx", "Cy", "Sy"))

@@ -1,41 +1,17 @@
 """Carrier-resolved gyro: eq. 3 of Pi & Bang (2013) at the carrier, behind sampled electronics.
 
 Where :mod:`.gyro` steps the averaged model (A2) and reads the demodulated amplitudes off its state, this
-model keeps the two modal displacements and velocities s = (x, y, x', y') of eq. 3 and lets the
-electronics do what real ones do, at an ADC/DAC rate f_s = N x the control rate:
+model (``plant.model = "carrier"``) keeps the two modal displacements and velocities s = (x, y, x', y') of
+eq. 3 and lets the electronics do what real ones do, at an ADC/DAC rate f_s = N x the control rate: the NCO
+as a phase accumulator, the forcer DAC's zero-order hold calibrated to unit gain, the pickoff ADC sampled
+mid-hold, and the demodulator as a one-cycle sine fit whose output is the cycle's mean (half a cycle of
+latency, as the averaged model's pickoff).  The resonator is stepped exactly, one linear map per cycle
+interpolated over a grid of input rates (:data:`RATE_GRID_RAD_S`).  What each part does and why, with its
+sizes: docs/equations.md, section 4.4.
 
-- **NCO** (reference oscillator): phase phi advancing at omega_ref = 2 pi (nco_nominal_hz + NcoFreqOffset)
-  over each cycle, continuous across cycles (a phase accumulator), kept mod 2 pi in the state.
-- **Forcer DAC**: sample j of a cycle holds fx = Fxc cos(phi) + Fxs sin(phi) (fy alike) over
-  T_s = 1/f_s (zero-order hold).  The samples are computed at the NCO phase of the middle of the hold,
-  which cancels the hold's half-sample lag, and scaled by the inverse of its gain at the cycle's NCO
-  frequency, x / sin(x) with x = omega_ref T_s / 2 (1.0055 at 17 samples per period): the forcer chain is
-  calibrated to unit gain, as a real one is, so a commanded amplitude means what it means in (A2).  (At the
-  nominal frequency alone the gain would be off by (x^2/3) nu/omega, 7e-7 where the PLL holds the NCO
-  half a 1 Hz split below it: 0.045 deg/h of the 0.31 rad/s a compensation cancels at Q = 0.01.)
-- **Pickoff ADC**: x and y sampled in the middle of each hold (N samples per cycle, symmetric about the
-  cycle's midpoint, at the NCO phases the DAC's samples are computed at), optionally quantised to
-  ``adc_lsb``.
-- **Demodulator**: over each cycle, the least-squares fit of x_j = Cx cos(phi_j) + Sx sin(phi_j) (y alike)
-  to the cycle's N samples (a one-cycle sine-fit FIR).  It rejects the 2 phi mixing product exactly for
-  any NCO frequency, where a plain mix-and-average over a non-integer number of carrier periods leaves a
-  ripple of up to 1 / (omega h) (4 % at 2 kHz).  What it reports at the start of cycle k is the fit over
-  cycle k-1: the amplitudes at mid-cycle (the samples are symmetric about it), the cycle's mean to
-  O((M h)^2) -- half a cycle of latency, as the averaged model's pickoff has (:mod:`.gyro`).  (Samples at the
-  ends of the holds would put the fit Ts/2 later: 0.8 % of the latency at 64 samples a cycle, which moves an
-  estimator's tau_c by 2e-4.)  Demodulator gain, noise and quantisation (:func:`.electronics.pickoff`) act
-  on its output, as in the averaged model.
-
-The resonator is stepped exactly: within a cycle the input rate Omega is held (its mid-cycle value, as in
-:mod:`.gyro`) and the DAC holds each sample, so eq. 3 is linear time-invariant between samples and
-s_{j+1} = Phi s_j + Gamma u_j with Phi, Gamma from one matrix exponential.  The N ADC samples and the state
-at the end of the cycle are one linear map of (s_0, u_0..u_{N-1}), applied with one matrix product per
-cycle.  The map is built (~0.2 ms) at the points of a fine grid of input rates (RATE_GRID_RAD_S, cached)
-and interpolated linearly in between, to ~3e-15 relative: a rate profile costs one build per grid step
-crossed rather than one per cycle.  The state goes in and out explicitly (chunked runs equal a whole one);
-the averaged model's truth z is reported as the osculating amplitudes of s on the NCO phase.
-
-Everything is SI: rad/s, 1/s, s; displacements and forces in the units of eq. 3.
+The state goes in and out explicitly (chunked runs equal a whole one); the averaged model's truth z is
+reported as the osculating amplitudes of s on the NCO phase.  Everything is SI: rad/s, 1/s, s;
+displacements and forces in the units of eq. 3.
 """
 
 from __future__ import annotations
