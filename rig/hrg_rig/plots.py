@@ -254,7 +254,7 @@ def plot_budget(report: dict[str, Any], pll: dict[float, Any], out: Path) -> Non
         for ax in (top, bottom):
             ax.grid(True, alpha=0.3)
     fig.suptitle(f"latency budget: {report['firmware']}, dphi stepped {report['step']['dphi_deg']:g} deg at "
-                 f"{report['step']['at_s']:g} s. Lines: theory (L1) at E_cmd, Q_cmd; +: at the step's E, Q; "
+                 f"{report['step']['at_s']:g} s.\nLines: theory (L1) at E_cmd, Q_cmd; +: at the step's E, Q; "
                  f"o: measured; x: lock lost", fontsize=9)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
