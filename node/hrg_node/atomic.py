@@ -21,13 +21,22 @@ class WriteError(Exception):
 
 
 def temp_name(path: Path) -> Path:
-    """Where :func:`atomic` writes ``path`` before the rename."""
+    """Where :func:`atomic` writes a file before the rename.
+
+    :param path: the final file
+    :returns: ``.tmp-PID-NAME`` beside it (its suffixes kept)
+    """
     return path.with_name(f".tmp-{os.getpid()}-{path.name}")
 
 
 @contextlib.contextmanager
 def atomic(path: str | Path) -> Iterator[BinaryIO]:
-    """A binary file to write ``path``'s content to; it becomes ``path`` when the block ends without error."""
+    """A binary file to write a file's content to; it becomes the file when the block ends without error.
+
+    :param path: the final file (its folder is made if missing)
+    :returns: (as a context manager) the open temporary file
+    :raises WriteError: if it cannot be written, flushed or renamed; the temporary file is removed
+    """
     path = Path(path)
     tmp = temp_name(path)
     try:
@@ -47,8 +56,14 @@ def atomic(path: str | Path) -> Iterator[BinaryIO]:
 
 
 def commit(tmp: Path, path: Path) -> None:
-    """Flush the finished file ``tmp`` to the disk and rename it to ``path`` (for a file another library
-    wrote to :func:`temp_name`: a bus log); :class:`WriteError` (``tmp`` removed) if that fails."""
+    """Flush a finished temporary file to the disk and rename it to the final name.
+
+    For a file another library wrote to :func:`temp_name` (a bus log).
+
+    :param tmp: the finished temporary file
+    :param path: the final file
+    :raises WriteError: if that fails (``tmp`` removed)
+    """
     try:
         fd = os.open(tmp, os.O_RDONLY)
         try:
@@ -62,16 +77,28 @@ def commit(tmp: Path, path: Path) -> None:
 
 
 def discard(tmp: Path, path: Path, exc: OSError) -> None:
-    """``path`` could not be written (``exc``): ``tmp`` removed, :class:`WriteError` raised."""
+    """A file could not be written: its temporary file removed, the failure raised.
+
+    :param tmp: the temporary file
+    :param path: the final file, for the message
+    :param exc: what failed
+    :raises WriteError: always (``cannot write PATH: reason``)
+    """
     _remove(tmp)
     raise WriteError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
 @contextlib.contextmanager
 def reserve(path: str | Path, size: int) -> Iterator[None]:
-    """Take ``size`` bytes of the disk now, for an :func:`atomic` write of ``path`` within the block (its
-    temporary file, allocated: that write truncates it and reuses the room at once); given back at the end
-    of the block if unused.  :class:`WriteError` if the disk has not that much."""
+    """Take room on the disk now, for an :func:`atomic` write of a file within the block.
+
+    The room is its temporary file, allocated: that write truncates it and reuses the room at once; given back
+    at the end of the block if unused.
+
+    :param path: the file to be written later
+    :param size: the room [bytes]
+    :raises WriteError: if the disk has not that much
+    """
     path = Path(path)
     tmp = temp_name(path)
     try:

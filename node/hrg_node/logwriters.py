@@ -27,7 +27,17 @@ DRAIN_POLL_S = 0.01
 
 
 class FdTrcWriter(can.TRCWriter):
+    """python-can's ``TRCWriter`` that writes CAN FD frames, as PEAK's TRC 2.1 has them (the module's doc).
+
+    :param file: as ``can.TRCWriter``'s
+    """
+
     def on_message_received(self, msg: can.Message) -> None:
+        """Write one frame: a CAN FD frame as type ``FB`` or ``FD``, a classic one as python-can does.
+
+        :param msg: the frame
+        :raises ValueError: for an error or a remote frame (python-can's writer drops them with a warning)
+        """
         if msg.is_error_frame or msg.is_remote_frame:  # python-can's writer drops them with a warning
             raise ValueError("the TRC writer writes no error or remote frames")
         if not msg.is_fd:
@@ -47,22 +57,34 @@ class FdTrcWriter(can.TRCWriter):
 
 
 class DrainingSqliteWriter(can.SqliteWriter):
+    """python-can's ``SqliteWriter`` that writes every frame handed over before :meth:`stop` (the module's doc).
+
+    :param file: as ``can.SqliteWriter``'s
+    """
+
     def stop(self) -> None:
+        """Let the writer thread empty its queue, then stop as python-can's writer does."""
         while not self.buffer.empty() and self._writer_thread.is_alive():
             time.sleep(DRAIN_POLL_S)
         super().stop()
 
 
 def raw_writer(path: str) -> can.Listener:
-    """``can.Logger(path)``, with the writers above for ``.trc`` and ``.db``."""
+    """python-can's log writer of a file, with the writers above for ``.trc`` and ``.db``.
+
+    :param path: the log; its extension chooses the format, as ``can.Logger`` does
+    :returns: the writer
+    :raises ValueError: for an unknown extension (and what ``can.Logger`` raises: a missing extra, an I/O error)
+    """
     suffix = path.lower().rsplit(".", 1)[-1]
     mended = {"trc": FdTrcWriter, "db": DrainingSqliteWriter}.get(suffix)
     return mended(path) if mended else can.Logger(path)
 
 
 class GuardedWriter(can.Listener):
-    """A log writer (:func:`raw_writer`) that no frame can break: the frame that goes to the writer is the bus's
-    frame with
+    """A log writer that no frame can break.
+
+    The frame that goes to the writer is the bus's frame with
 
     - its channel, where the frame has none (the node's own frames: python-can's writers put their default
       there, ``vcan0`` in a ``.log``) or one no log format can name (not a number >= 0 nor a word of
@@ -73,7 +95,11 @@ class GuardedWriter(can.Listener):
     ``OverflowError`` on what their format cannot hold: a channel number above 65535 in a ``.blf``, an id
     beyond 32 bits...) is left out of the log and counted (:attr:`unwritable`, the first reason in
     :attr:`first_error`) instead of ending the run.  Time stamps are the port's to mend
-    (:func:`hrg_wire.port.loggable`: a non-finite one would break the log's order before it reaches here)."""
+    (:func:`hrg_wire.port.loggable`: a non-finite one would break the log's order before it reaches here).
+
+    :param writer: the log writer (:func:`raw_writer`)
+    :param channel: the bus's channel, as the node opened it
+    """
 
     def __init__(self, writer: can.Listener, channel: object = None):
         self.writer = writer
@@ -82,6 +108,11 @@ class GuardedWriter(can.Listener):
         self.first_error: str | None = None
 
     def on_message_received(self, msg: can.Message) -> None:
+        """Write one frame, its channel mended; a frame the format cannot hold is counted, not written.
+
+        :param msg: the frame
+        :raises OSError: the disk's failure, not the frame's (the node stops its run)
+        """
         if not _plain_channel(msg.channel) and self.channel is not None:
             msg = copy.copy(msg)
             msg.channel = self.channel
@@ -95,6 +126,7 @@ class GuardedWriter(can.Listener):
                 self.first_error = f"{type(exc).__name__}: {exc}"
 
     def stop(self) -> None:
+        """Stop the writer (python-can's writers flush and close their file)."""
         self.writer.stop()
 
 
@@ -109,6 +141,10 @@ def _plain_channel(channel: object) -> bool:
 
 
 def open_writer(path: str, channel: object = None) -> GuardedWriter:
-    """The log writer of ``path`` (its format by extension), guarded (:class:`GuardedWriter`), for a bus on
-    ``channel``."""
+    """The guarded log writer of a file, for a bus on a channel.
+
+    :param path: the log; its extension chooses the format
+    :param channel: the bus's channel, as the node opened it
+    :returns: :func:`raw_writer`'s writer in a :class:`GuardedWriter`
+    """
     return GuardedWriter(raw_writer(path), channel)

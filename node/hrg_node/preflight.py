@@ -46,10 +46,13 @@ def _try_create_dir_in(folder: Path, what: str) -> None:
 
 
 def check_output_dir(path: str | Path, option: str) -> None:
-    """``path`` is, or can be made, a writable folder.
+    """Check that a path is, or can be made, a writable folder.
 
-    Refused: an existing non-folder, a path under a file, a folder (or the nearest existing ancestor)
-    in which nothing can be created (``/proc``, read-only file systems, permissions)."""
+    :param path: the folder
+    :param option: the option that named it, for the message
+    :raises OutputError: for an existing non-folder, a path under a file, a folder (or the nearest existing
+        ancestor) in which nothing can be created (``/proc``, read-only file systems, permissions)
+    """
     path = Path(path)
     what = f"{option} {path}"
     if path.exists() and not path.is_dir():
@@ -61,8 +64,14 @@ def check_output_dir(path: str | Path, option: str) -> None:
 
 
 def check_output_file(path: str | Path, option: str) -> None:
-    """``path`` can be written as a file: not a folder, its folder exists or can be created, and a file
-    can be created there."""
+    """Check that a path can be written as a file.
+
+    Not a folder, its folder exists or can be made, and a file can be created there.
+
+    :param path: the file
+    :param option: the option that named it, for the message
+    :raises OutputError: one line, if it cannot
+    """
     path = Path(path)
     what = f"{option} {path}"
     if path.is_dir():
@@ -86,12 +95,20 @@ def check_output_file(path: str | Path, option: str) -> None:
 
 def check_log(path: str | Path | None, option: str = "--log", channel: object = None,
               folder_made: bool = False) -> None:
-    """A bus log python-can can write under this name, for a bus on ``channel``: a known format (by extension,
-    as ``can.Logger`` chooses it, its extra installed) that can hold a contract frame of that channel (the BLF
-    format numbers channels 1..65535, by the digits a channel's name ends in: ``-c bench70000`` cannot be
-    logged there), in a folder that exists (python-can's writers create none; ``folder_made``: the caller
-    creates it, e.g. hrg-run's ``--out``) and can be written.  Tried in a private temporary folder: nothing is
-    left behind."""
+    """Check that python-can can write a bus log under this name, for a bus on a channel.
+
+    A known format (by extension, as ``can.Logger`` chooses it, its extra installed) that can hold a contract
+    frame of that channel (the BLF format numbers channels 1..65535, by the digits a channel's name ends in:
+    ``-c bench70000`` cannot be logged there), in a folder that exists (python-can's writers create none) and
+    can be written.  Tried in a private temporary folder: nothing is left behind.
+
+    :param path: the log, or None (nothing to check)
+    :param option: the option that named it, for the message
+    :param channel: the bus's channel (None: the writer is only opened)
+    :param folder_made: the caller creates the log's folder (e.g. hrg-run's ``--out``)
+    :raises BusError: one line, for a folder, a format python-can cannot write or one that cannot hold the
+        channel, a log's folder that is missing (unless ``folder_made``) or cannot be written
+    """
     if not path:
         return
     path = Path(path)

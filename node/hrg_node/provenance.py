@@ -34,7 +34,10 @@ GIT_TIMEOUT_S = 5.0
 
 
 def version() -> str:
-    """The installed package's version, or "unknown" for a source tree that is not installed."""
+    """The installed package's version.
+
+    :returns: its version, or "unknown" for a source tree that is not installed
+    """
     try:
         return metadata.version(PACKAGE)
     except metadata.PackageNotFoundError:
@@ -42,14 +45,22 @@ def version() -> str:
 
 
 def version_line(prog: str) -> str:
-    """What ``prog --version`` prints: program, package version and the git commit when known."""
+    """What ``prog --version`` prints: program, package version and the git commit when known.
+
+    :param prog: the program's name
+    :returns: the line
+    """
     commit, dirty = git_commit()
     where = f", git {commit[:12]}{' (modified)' if dirty else ''}" if commit else ""
     return f"{prog} ({PACKAGE} {version()}{where}; Python {platform.python_version()})"
 
 
 def add_version_argument(parser: argparse.ArgumentParser, prog: str) -> None:
-    """``--version``: print :func:`version_line` and exit 0 (the git look-up only when asked)."""
+    """Add ``--version``: print :func:`version_line` and exit 0 (the git look-up only when asked).
+
+    :param parser: the program's parser
+    :param prog: the program's name
+    """
     class Version(argparse.Action):
         def __call__(self, parser, namespace, values, option_string=None):
             print(version_line(prog))
@@ -60,7 +71,10 @@ def add_version_argument(parser: argparse.ArgumentParser, prog: str) -> None:
 
 @functools.lru_cache(maxsize=1)
 def git_commit() -> tuple[str | None, bool | None]:
-    """(commit, dirty) of the source tree if it is a git checkout, else (None, None); never raises."""
+    """The commit of the source tree if it is a git checkout; never raises.
+
+    :returns: (commit, dirty), or (None, None) for an installed package or where git fails
+    """
     root = Path(__file__).resolve().parents[2]
     if not (root / ".git").exists() or not (root / "pyproject.toml").exists():
         return None, None  # an installed package: no checkout of its own (never a repository around it)
@@ -91,7 +105,10 @@ def _static() -> dict[str, Any]:
 
 
 def load_avg() -> list[float] | None:
-    """The host's 1, 5 and 15 minute load averages (None where the OS has none)."""
+    """The host's 1, 5 and 15 minute load averages.
+
+    :returns: the three, rounded to 0.01, or None where the OS has none
+    """
     try:
         return [round(x, 2) for x in os.getloadavg()]
     except OSError:
@@ -99,13 +116,20 @@ def load_avg() -> list[float] | None:
 
 
 def current() -> dict[str, Any]:
-    """The provenance block as of now."""
+    """The provenance block as of now.
+
+    :returns: package, version, git commit, host, library versions, UTC time, load average, CPUs
+    """
     utc = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
     return {**_static(), "utc": utc, "load_avg": load_avg(), "cpus": os.cpu_count()}
 
 
 def stamp(obj: Any) -> Any:
-    """``obj`` with a ``provenance`` block if it is a result (a dict without one); anything else as it is."""
+    """A result with its provenance block.
+
+    :param obj: what is to be written
+    :returns: ``obj`` with a ``provenance`` block if it is a result (a dict without one); anything else as it is
+    """
     if isinstance(obj, dict) and KEY not in obj:
         return {**obj, KEY: current()}
     return obj

@@ -35,7 +35,13 @@ class Recording:
 
 
 def read_log(path: str | Path) -> list[can.Message]:
-    """Every frame of a log python-can reads; an unreadable log is one line (:class:`OutputError`)."""
+    """Every frame of a log python-can reads.
+
+    :param path: the log (any format ``can.LogReader`` reads)
+    :returns: its frames, in log order
+    :raises OutputError: one line, for a log that cannot be read (unknown suffix, missing file, cut or
+        foreign content)
+    """
     try:
         with can.LogReader(str(path)) as reader:
             return list(reader)
@@ -59,7 +65,12 @@ def _values(msg: can.Message, codec: Codec, nonce: int | None = None) -> dict[st
 
 
 def cycles(frames: list[can.Message], contract: Contract) -> Recording:
-    """The cycles of ``frames`` (see the module's doc)."""
+    """The control cycles of a log's frames (see the module's doc).
+
+    :param frames: the frames, in log order (:func:`read_log`)
+    :param contract: the DBC contract the frames are matched to, by id and length
+    :returns: the frames and, per cycle, the sample and the answer
+    """
     pick, forcer, status = contract.pickoff, contract.forcer, contract.status
     mod, echo_mod = pick.modulo("Counter"), forcer.modulo("CounterEcho")
     rec = Recording(frames)

@@ -49,9 +49,13 @@ _state = _State()
 
 
 def install(raising: bool = True) -> None:
-    """The handlers of :data:`SIGNALS` (those not inherited as ignored), nothing received yet, in raising
-    mode (``raising=False``: as in :func:`deferred`, until :func:`raising`); the three unblocked in the
-    calling (main) thread, so that one held since exec is delivered now."""
+    """Install the handlers of :data:`SIGNALS` (those not inherited as ignored), nothing received yet.
+
+    The three are unblocked in the calling (main) thread, so that one held since exec is delivered now.
+
+    :param raising: a signal raises at once (True), or is only recorded as in :func:`deferred` until
+        :func:`raising` (False)
+    """
     for sig in SIGNALS:
         if signal.getsignal(sig) is not signal.SIG_IGN:
             signal.signal(sig, _handler)
@@ -76,7 +80,10 @@ def exiting() -> None:
 
 
 def reason() -> str | None:
-    """The name of the signal that interrupted the program (None: none came)."""
+    """The name of the signal that interrupted the program.
+
+    :returns: e.g. "SIGTERM", or None if none came
+    """
     return _state.reason
 
 
@@ -122,7 +129,10 @@ def blocked() -> Iterator[None]:
 
 
 def child_env() -> dict[str, str]:
-    """The environment of a node started by this process: it dies with it (:func:`die_with_parent`)."""
+    """The environment of a node started by this process: it dies with it (:func:`die_with_parent`).
+
+    :returns: this process's environment with :data:`PARENT_ENV` set
+    """
     return {**os.environ, PARENT_ENV: str(os.getpid())}
 
 

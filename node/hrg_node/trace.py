@@ -20,14 +20,21 @@ SPOOL_BUFFER_VALUES = 1 << 16  # numbers held in memory before they are written 
 
 
 def trace_every(cycle_hz: float, trace_hz: float) -> int:
-    """Cycles between trace samples: ``run.trace_hz`` as a whole number of cycles, one sample per cycle at
-    most (a ``run.trace_hz`` above ``run.cycle_hz`` records every cycle)."""
+    """Cycles between trace samples: ``run.trace_hz`` as a whole number of cycles, one sample per cycle at most.
+
+    :param cycle_hz: the control rate ``run.cycle_hz`` [Hz]
+    :param trace_hz: the trace rate ``run.trace_hz`` [Hz] (above ``cycle_hz``: every cycle is recorded)
+    :returns: the number of cycles, >= 1
+    """
     return max(1, int(round(cycle_hz / trace_hz)))
 
 
 class Spool:
-    """Rows of ``width`` numbers of type ``typecode`` (:mod:`array`'s: "d" float64, "f" float32) appended one
-    by one, in bounded memory (see the module's doc)."""
+    """Rows of numbers appended one by one, in bounded memory (see the module's doc).
+
+    :param width: numbers per row
+    :param typecode: :mod:`array`'s type code of the numbers: "d" float64, "f" float32
+    """
 
     def __init__(self, width: int, typecode: str = "d"):
         self.width = width
@@ -36,6 +43,10 @@ class Spool:
         self._file = None
 
     def append(self, values: Iterable[float]) -> None:
+        """Append one row.
+
+        :param values: the row's ``width`` numbers
+        """
         self._buf.extend(values)
         self.rows += 1
         if len(self._buf) >= SPOOL_BUFFER_VALUES:
@@ -48,8 +59,11 @@ class Spool:
         del self._buf[:]
 
     def array(self) -> np.ndarray:
-        """The rows so far, shape (rows, width): a read-only memory map of the spool file (a copy while they
-        still fit in the buffer)."""
+        """The rows so far.
+
+        :returns: shape (rows, width): a read-only memory map of the spool file (a copy while they still fit in
+            the buffer)
+        """
         dtype = np.dtype(self._buf.typecode)
         if self._file is None:
             return np.array(self._buf, dtype).reshape(-1, self.width)
@@ -59,7 +73,12 @@ class Spool:
 
 
 class Trace:
-    """Rows of ``names`` recorded every ``every`` cycles (:func:`trace_every`)."""
+    """Rows of named values recorded every :attr:`every` cycles (:func:`trace_every`), in a :class:`Spool`.
+
+    :param names: the values' names, in the order of :meth:`record`'s arguments
+    :param cycle_hz: the control rate [Hz]
+    :param trace_hz: the trace rate [Hz]
+    """
 
     def __init__(self, names: tuple[str, ...], cycle_hz: float, trace_hz: float):
         self.names = names
@@ -67,8 +86,16 @@ class Trace:
         self._rows = Spool(len(names))
 
     def record(self, *values: float) -> None:
+        """Record one row (the caller calls it every :attr:`every` cycles).
+
+        :param values: one number per name
+        """
         self._rows.append(values)
 
     def arrays(self) -> dict[str, np.ndarray]:
+        """The recorded rows, per name.
+
+        :returns: ``{name: 1-d array}`` (views of the spool)
+        """
         data = self._rows.array()
         return {n: data[:, i] for i, n in enumerate(self.names)}
