@@ -37,10 +37,14 @@ RATE_CACHE_SIZE = 8  # grid maps kept (a ramp needs two at a time; a profile tha
 
 
 def resonator_matrix(p: PlantParams, rate: float) -> np.ndarray:
-    """A of eq. 3, ds/dt = A s + B (fx, fy), s = (x, y, x', y'), for input rate Omega = ``rate`` [rad/s].
+    """A of eq. 3, ds/dt = A s + B (fx, fy), s = (x, y, x', y').
 
     x'' = -(omega^2 - omega omega_c) x + omega omega_s y - (2/tau + tau_c) x' + (2 k Omega - tau_s) y' + fx
     y'' = omega omega_s x - (omega^2 + omega omega_c) y - (2 k Omega + tau_s) x' - (2/tau - tau_c) y' + fy
+
+    :param p: the resonator
+    :param rate: input rate Omega [rad/s]
+    :returns: the real 4x4 A
     """
     W = p.omega
     two_k_om = 2.0 * p.k * rate
@@ -53,12 +57,18 @@ def resonator_matrix(p: PlantParams, rate: float) -> np.ndarray:
 
 
 def cycle_map(p: PlantParams, rate: float, ts: float, n: int) -> np.ndarray:
-    """The exact linear map of one cycle of ``n`` holds of ``ts`` seconds at input rate ``rate`` [rad/s].
+    """The exact linear map of one cycle of holds at an input rate.
 
-    Returns M of shape (2n + 4, 4 + 2n):  [x_0..x_{n-1}, y_0..y_{n-1}, s_n] = M [s_0, fx_0..fx_{n-1}, fy_0..fy_{n-1}],
-    x_j, y_j the displacements in the middle of hold j, s_n the state at the end of the cycle.
-    With Phi = exp(A ts), Gamma = int_0^ts exp(A r) dr B (and Phi_h, Gamma_h the same over ts/2):
+    [x_0..x_{n-1}, y_0..y_{n-1}, s_n] = M [s_0, fx_0..fx_{n-1}, fy_0..fy_{n-1}], x_j, y_j the displacements in
+    the middle of hold j, s_n the state at the end of the cycle.  With Phi = exp(A ts),
+    Gamma = int_0^ts exp(A r) dr B (and Phi_h, Gamma_h the same over ts/2):
     s_j = Phi^j s_0 + sum_{i<j} Phi^{j-1-i} Gamma u_i, and the mid-hold state Phi_h s_j + Gamma_h u_j.
+
+    :param p: the resonator
+    :param rate: input rate Omega [rad/s]
+    :param ts: the hold's length [s]
+    :param n: holds per cycle
+    :returns: M, shape (2n + 4, 4 + 2n)
     """
     aug = np.zeros((6, 6))
     aug[:4, :4] = resonator_matrix(p, rate)
@@ -101,10 +111,13 @@ def _lower_toeplitz(h: np.ndarray) -> np.ndarray:
 
 
 def sine_fit(samples: np.ndarray, basis: np.ndarray) -> tuple[complex, complex]:
-    """Least-squares fit of samples[r, j] = C_r cos(phi_j) + S_r sin(phi_j) + e_rj for the two rows r:
-    (C_0 + i S_0, C_1 + i S_1).  ``basis``: the rows cos(phi_j) and sin(phi_j).
+    """Least-squares fit of samples[r, j] = C_r cos(phi_j) + S_r sin(phi_j) + e_rj for the two rows r.
 
     The normal equations [[cc, cs], [cs, ss]] (C, S) = (xc, xs) are solved in closed form (2 x 2).
+
+    :param samples: shape (2, N): the x and y samples of a cycle
+    :param basis: shape (2, N): the rows cos(phi_j) and sin(phi_j)
+    :returns: (C_0 + i S_0, C_1 + i S_1)
     """
     (cc, cs), (_, ss) = (basis @ basis.T).tolist()
     (x0c, x0s), (x1c, x1s) = (samples @ basis.T).tolist()
@@ -114,9 +127,16 @@ def sine_fit(samples: np.ndarray, basis: np.ndarray) -> tuple[complex, complex]:
 
 
 def osculating(s, phase: float, omega_ref: float) -> tuple[complex, complex]:
-    """Demodulated amplitudes z = (Cx + i Sx, Cy + i Sy) of s = (x, y, x', y') on NCO phase and rate:
+    """Demodulated amplitudes z = (Cx + i Sx, Cy + i Sy) of a carrier state on the NCO's phase and rate.
+
     Cx = x cos(phi) - x'/omega_ref sin(phi), Sx = x sin(phi) + x'/omega_ref cos(phi) (the inverse of
-    x = Cx cos(phi) + Sx sin(phi), x' = omega_ref (-Cx sin(phi) + Sx cos(phi)))."""
+    x = Cx cos(phi) + Sx sin(phi), x' = omega_ref (-Cx sin(phi) + Sx cos(phi))).
+
+    :param s: (x, y, x', y') of eq. 3
+    :param phase: the NCO phase phi [rad]
+    :param omega_ref: the NCO's frequency [rad/s]
+    :returns: (z0, z1)
+    """
     c, sn = math.cos(phase), math.sin(phase)
     x, y, xd, yd = s
     xd, yd = xd / omega_ref, yd / omega_ref
@@ -124,6 +144,7 @@ def osculating(s, phase: float, omega_ref: float) -> tuple[complex, complex]:
 
 
 class CarrierState(NamedTuple):
+    """The carrier model's state at a cycle boundary (the fields' comments); passed in and returned."""
     z: tuple[complex, complex]      # truth: osculating amplitudes of s on the NCO (as z of gyro.GyroState)
     cycle: int                      # control cycles done
     angle: float                    # input angle, the integral of the input rate [rad]
@@ -133,7 +154,17 @@ class CarrierState(NamedTuple):
 
 
 class CarrierGyroEmulator:
-    """Same interface as :class:`.gyro.GyroEmulator` (initial_state, sense, advance, time)."""
+    """The carrier-resolved core, with the interface of :class:`.gyro.GyroEmulator`.
+
+    :param plant: the resonator
+    :param elec: the electronics
+    :param cycle_s: the control cycle [s]
+    :param samples_per_cycle: N, the ADC/DAC samples of a cycle
+    :param rate: the input rate profile (default: at rest)
+    :param seed: the seed of the pickoff noise
+    :param adc_lsb: the ADC's quantisation step (0: none) [displacement unit]
+    :raises ValueError: for fewer than 2 samples per cycle
+    """
 
     def __init__(self, plant: PlantParams, elec: ElectronicsParams, cycle_s: float, samples_per_cycle: int,
                  rate: RateProfile | None = None, seed: int = 0, adc_lsb: float = 0.0):
@@ -167,7 +198,12 @@ class CarrierGyroEmulator:
         return m
 
     def apply_map(self, rate: float, v: np.ndarray) -> np.ndarray:
-        """(cycle map at ``rate`` [rad/s]) @ v: exact on the rate grid, linear between its two neighbours."""
+        """The cycle map at an input rate applied to a vector: exact on the rate grid, linear in between.
+
+        :param rate: input rate Omega [rad/s]
+        :param v: [s_0, fx_0..fx_{n-1}, fy_0..fy_{n-1}]
+        :returns: [x_0..x_{n-1}, y_0..y_{n-1}, s_n] (:func:`cycle_map`)
+        """
         x = rate / RATE_GRID_RAD_S
         i = math.floor(x)
         f = x - i
@@ -177,8 +213,16 @@ class CarrierGyroEmulator:
         return out
 
     def initial_state(self, E: float, Q: float, theta: float, dphi: float) -> CarrierState:
-        """The state whose osculating amplitudes at NCO phase 0 and nominal frequency are those of (E, Q,
-        theta, dphi); the first pickoff reports them exactly (no cycle demodulated yet)."""
+        """The state whose osculating amplitudes at NCO phase 0 and nominal frequency are those of slow variables.
+
+        The first pickoff reports them exactly (no cycle demodulated yet).
+
+        :param E: energy
+        :param Q: quadrature
+        :param theta: pattern angle [rad]
+        :param dphi: phase error [rad]
+        :returns: the state at cycle 0
+        """
         z = state_from_slow(E, Q, theta, dphi)
         wr = electronics.TWO_PI * self.elec.nco_nominal_hz
         z0, z1 = complex(z[0]), complex(z[1])
@@ -186,11 +230,20 @@ class CarrierGyroEmulator:
         return CarrierState((z0, z1), 0, 0.0, s, 0.0, (z0, z1))
 
     def sense(self, st: CarrierState) -> tuple[float, float, float, float]:
-        """Pickoff (Cx, Sx, Cy, Sy) at the start of cycle ``st.cycle``: the demodulated last cycle."""
+        """The pickoff at the start of a cycle: the demodulated last cycle, through the electronics.
+
+        :param st: the state
+        :returns: (Cx, Sx, Cy, Sy)
+        """
         return electronics.pickoff(self.elec, st.demod, self.rng)
 
     def advance(self, st: CarrierState, cmd: Command) -> tuple[CarrierState, bool]:
-        """State one cycle later with ``cmd`` held over the cycle; and whether the forcers saturated."""
+        """The state one cycle later with a command held over the cycle.
+
+        :param st: the state
+        :param cmd: the forcer amplitudes and the NCO offset of the cycle
+        :returns: (the new state, whether the forcers saturated)
+        """
         w, saturated = electronics.forcer(self.elec, cmd.fxc, cmd.fxs, cmd.fyc, cmd.fys)
         wr = electronics.TWO_PI * (self.elec.nco_nominal_hz + cmd.nco_hz)
         rate = self.rate((st.cycle + 0.5) * self.cycle_s)
@@ -217,4 +270,9 @@ class CarrierGyroEmulator:
                             demod), saturated
 
     def time(self, st: CarrierState) -> float:
+        """The run time at a state's cycle boundary.
+
+        :param st: the state
+        :returns: cycles done x cycle length [s]
+        """
         return st.cycle * self.cycle_s

@@ -18,6 +18,7 @@ TWO_PI = 2.0 * math.pi
 
 
 class ElectronicsParams(NamedTuple):
+    """The electronics' parameters (scenario section ``electronics``), in SI and displacement units."""
     nco_nominal_hz: float       # nominal reference frequency [Hz]
     pickoff_gain: float = 1.0   # demodulator gain [-]
     pickoff_noise_rms: float = 0.0  # white noise per demodulated signal [displacement unit]
@@ -26,7 +27,13 @@ class ElectronicsParams(NamedTuple):
 
 
 def detuning(p: ElectronicsParams, omega: float, nco_offset_hz: float) -> float:
-    """nu [rad/s] of the reference at nominal + offset [Hz] against the resonator's omega [rad/s]."""
+    """The reference's detuning from the resonator: nu = 2 pi f_ref - omega.
+
+    :param p: the electronics
+    :param omega: the resonator's mean frequency [rad/s]
+    :param nco_offset_hz: the NCO's offset from its nominal frequency [Hz] (the controller's ``NcoFreqOffset``)
+    :returns: nu [rad/s]
+    """
     return TWO_PI * (p.nco_nominal_hz + nco_offset_hz) - omega
 
 
@@ -34,17 +41,30 @@ NO_NOISE = (0.0, 0.0, 0.0, 0.0)
 
 
 def pickoff(p: ElectronicsParams, z, rng: np.random.Generator | None) -> tuple[float, ...]:
-    """Measured (Cx, Sx, Cy, Sy) of plant state z = (z0, z1) (complex; a tuple or an array), the noise drawn
-    from ``rng`` (4 normal draws a call, when the noise is on)."""
+    """The measured pickoff signals of a plant state: gain, white noise, quantisation.
+
+    :param p: the electronics
+    :param z: plant state (z0, z1), complex (a tuple or an array)
+    :param rng: where the noise is drawn from (4 normal draws a call, when the noise is on); None: no noise
+    :returns: (Cx, Sx, Cy, Sy)
+    """
     noise = rng.normal(0.0, p.pickoff_noise_rms, 4).tolist() if p.pickoff_noise_rms > 0.0 and rng is not None \
         else NO_NOISE
     return measured(p, z[0], z[1], noise)
 
 
 def measured(p: ElectronicsParams, z0: complex, z1: complex, noise) -> tuple[float, float, float, float]:
-    """:func:`pickoff` with its noise given (4 values, added when the noise is on).  Python floats: the same
-    arithmetic as element-wise numpy without its per-call overhead, and compiled by numba as it stands (the
-    campaign kernel, :mod:`.vector`)."""
+    """:func:`pickoff` with its noise given.
+
+    Python floats: the same arithmetic as element-wise numpy without its per-call overhead, and compiled by
+    numba as it stands (the campaign kernel, ``hrg_rig.kernel``).
+
+    :param p: the electronics
+    :param z0: plant state, x axis
+    :param z1: plant state, y axis
+    :param noise: 4 values, added when the noise is on
+    :returns: (Cx, Sx, Cy, Sy)
+    """
     g = p.pickoff_gain
     v0, v1, v2, v3 = z0.real * g, z0.imag * g, z1.real * g, z1.imag * g
     if p.pickoff_noise_rms > 0.0:
@@ -62,7 +82,15 @@ def _rint(x: float) -> float:
 
 def forcer(p: ElectronicsParams, fxc: float, fxs: float, fyc: float, fys: float
            ) -> tuple[tuple[complex, complex], bool]:
-    """Complex forcer amplitudes w = (Fxc + i Fxs, Fyc + i Fys) after saturation, and whether it saturated."""
+    """The forcer's drive of commanded amplitudes, each saturated at +-``force_limit``.
+
+    :param p: the electronics
+    :param fxc: commanded x amplitude, cos(phi)
+    :param fxs: commanded x amplitude, sin(phi)
+    :param fyc: commanded y amplitude, cos(phi)
+    :param fys: commanded y amplitude, sin(phi)
+    :returns: ((Fxc + i Fxs, Fyc + i Fys) after saturation, whether it saturated); a NaN saturates
+    """
     lim = p.force_limit
     nlim = -lim
     if nlim <= fxc <= lim and nlim <= fxs <= lim and nlim <= fyc <= lim and nlim <= fys <= lim:

@@ -77,6 +77,8 @@ PERTURB_FIELDS = ("dE", "dQ", "dtheta_deg", "dphi_deg")
 
 @dataclass(frozen=True)
 class Fault:
+    """One checked entry of ``faults.inject`` (:func:`parse`): its kind, frame, window and the kind's keys."""
+
     index: int
     kind: str
     frame: str | None = None
@@ -98,14 +100,24 @@ class Fault:
     dphi_deg: float = 0.0
 
     def active(self, k: int, h: float) -> bool:
-        """Whether cycle k is in the window; [from_s, to_s) taken in whole cycles: cycle k starts at k h,
-        and k h >= from_s is decided on the integer k >= ceil(from_s / h) (to 1e-6 of a cycle), never on
-        a float product."""
+        """Whether a cycle is in the fault's window.
+
+        [from_s, to_s) is taken in whole cycles: cycle k starts at k h, and k h >= from_s is decided on the integer
+        k >= ceil(from_s / h) (to 1e-6 of a cycle), never on a float product.
+
+        :param k: the cycle
+        :param h: the cycle's length [s]
+        :returns: True in ``at_cycles`` or the window
+        """
         if self.at_cycles is not None:
             return k in self.at_cycles
         return _first_cycle(self.from_s, h) <= k < _first_cycle(self.to_s, h)
 
     def describe(self) -> dict[str, Any]:
+        """The fault as the results report it.
+
+        :returns: index, kind, frame, and ``at_cycles`` or the window (``to_s`` "inf" where open)
+        """
         out: dict[str, Any] = {"index": self.index, "fault": self.kind}
         if self.frame:
             out["frame"] = self.frame
@@ -118,7 +130,13 @@ class Fault:
 
 
 def parse(name: str, entries: Any) -> list[dict[str, Any]]:
-    """Check ``faults.inject`` (a list of tables); the checked tables (one-line :class:`ScenarioError`)."""
+    """Check ``faults.inject``.
+
+    :param name: the key, for the messages
+    :param entries: its value: a list of tables
+    :returns: the checked tables
+    :raises ScenarioError: one line, for anything else
+    """
     if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
         raise ScenarioError(f"{name}: expected a list of tables ([[faults.inject]] or "
                             f"[{{fault = \"drop\", frame = \"pickoff\", at_cycles = [5]}}]), got {entries!r}")
@@ -199,7 +217,11 @@ def _check(where: str, e: dict[str, Any]) -> dict[str, Any]:
 class FaultPlan:
     """The faults of a run, and what they did (:attr:`events`, :attr:`counts`).
 
-    ``codecs``: frame name -> :class:`hrg_wire.contract.Codec` (pickoff, status, forcer)."""
+    :param entries: the checked tables of ``faults.inject`` (:func:`parse`)
+    :param cycle_s: the cycle's length [s]
+    :param codecs: frame name -> :class:`hrg_wire.contract.Codec` (pickoff, status, forcer)
+    :param seed: the seed of the noise and babble draws
+    """
 
     def __init__(self, entries: list[dict[str, Any]], cycle_s: float, codecs: dict[str, Any], seed: int = 0):
         self.h = cycle_s
@@ -230,17 +252,32 @@ class FaultPlan:
         self.events.append(ev)
 
     def active_any(self, k: int) -> bool:
+        """Whether any fault's window holds a cycle.
+
+        :param k: the cycle
+        :returns: True if one does
+        """
         return any(f.active(k, self.h) for f in self.faults)
 
     # -- the electronics' side ----------------------------------------------------------------------------
     def silent(self, k: int) -> bool:
+        """Whether the electronics send nothing in a cycle (``silence``), counted.
+
+        :param k: the cycle
+        :returns: True in a silence
+        """
         hit = self._active(k, ("silence",))
         for f in hit:
             self._event(k, f)
         return bool(hit)
 
     def signal(self, k: int, values: tuple[float, float, float, float]) -> tuple[float, ...]:
-        """The pickoff signals of cycle k after the signal faults."""
+        """The pickoff signals of a cycle after the signal faults (stuck, gain step, noise burst).
+
+        :param k: the cycle
+        :param values: (Cx, Sx, Cy, Sy) as the electronics measured them
+        :returns: the signals sent
+        """
         for f in self._active(k, SIGNAL_FAULTS):
             if f.kind == "stuck":
                 values = self._stuck.setdefault(f.index, values)
@@ -254,7 +291,13 @@ class FaultPlan:
         return values
 
     def outgoing(self, k: int, frame: str, msg: can.Message) -> tuple[list[can.Message], list[tuple[int, float, can.Message]]]:
-        """What to send of ``msg`` (the frame of cycle k): (frames now, [(due cycle, wall delay [s], frame)])."""
+        """What to send of a frame of the electronics.
+
+        :param k: the cycle the frame belongs to
+        :param frame: its name: "pickoff" or "status"
+        :param msg: the frame
+        :returns: (frames to send now, [(due cycle, wall delay [s], frame)] to send later)
+        """
         now: list[can.Message] = [msg]
         later: list[tuple[int, float, can.Message]] = []
         codec = self.codecs[frame]
@@ -286,8 +329,15 @@ class FaultPlan:
         return now, later
 
     def incoming(self, k: int, msg: can.Message) -> list[can.Message]:
-        """The forcer frames to take for ``msg``, received during cycle k: a fault acts on the first forcer
-        frame of a cycle (as on the first transmission of a sent frame; lock-step re-sends go clean)."""
+        """The forcer frames to take for a received one.
+
+        A fault acts on the first forcer frame of a cycle (as on the first transmission of a sent frame; lock-step
+        re-sends go clean).
+
+        :param k: the cycle it was received during
+        :param msg: the frame
+        :returns: none, it, copies, or it corrupted
+        """
         out = [msg]
         for f in self._active(k, ("drop", "duplicate", "corrupt"), "forcer"):
             if self._acted.get(f.index) == k:
@@ -305,14 +355,22 @@ class FaultPlan:
         return out
 
     def command_delay(self, k: int) -> int:
-        """Cycles by which the command of cycle k is applied late (0: none)."""
+        """Cycles by which the command of a cycle is applied late (the forcer ``delay``).
+
+        :param k: the cycle
+        :returns: the delay [cycles], 0 for none
+        """
         hit = self._active(k, ("delay",), "forcer")
         for f in hit:
             self._event(k, f)
         return max((f.delay_cycles for f in hit), default=0)
 
     def perturbation(self, k: int) -> tuple[float, float, float, float] | None:
-        """(dE, dQ, dtheta [rad], dphi [rad]) to apply to the resonator at the start of cycle k, if any."""
+        """The step of the resonator's slow variables at the start of a cycle (``perturb``).
+
+        :param k: the cycle
+        :returns: (dE, dQ, dtheta [rad], dphi [rad]), or None if there is none
+        """
         hit = self._active(k, PLANT_FAULTS)
         if not hit:
             return None
@@ -322,7 +380,11 @@ class FaultPlan:
                 math.radians(sum(f.dphi_deg for f in hit)))
 
     def babble(self, k: int) -> list[can.Message]:
-        """The babbled frames of cycle k (rate_hz x cycle, the fraction carried over)."""
+        """The babbled frames of a cycle (rate_hz x cycle, the fraction carried over).
+
+        :param k: the cycle
+        :returns: the frames, random data of the given id and length
+        """
         out = []
         for f in self._active(k, ("babble",)):
             self._babble_due[f.index] += f.rate_hz * self.h
@@ -341,6 +403,10 @@ class FaultPlan:
         return f.bit if f.bit is not None else 8 * (codec.e2e_offset_byte + 3)
 
     def results(self) -> dict[str, Any]:
+        """What the faults did, for the results.
+
+        :returns: ``inject`` (each fault described, with its count) and ``events``
+        """
         return {"inject": [{**f.describe(), "count": n} for f, n in zip(self.faults, self.counts)],
                 "events": self.events}
 

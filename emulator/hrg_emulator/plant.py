@@ -56,6 +56,7 @@ class PlantParams:
         :param theta_omega_deg: axis of the frequency split [degrees]
         :param theta_tau_deg: axis of the damping split [degrees]
         :param angular_gain: angular gain k (Bryan factor)
+        :returns: the parameters in SI units
         """
         omega = 2.0 * math.pi * omega_hz
         return cls(omega=omega, inv_tau=omega / (2.0 * q_factor), split=2.0 * math.pi * split_hz,
@@ -65,18 +66,22 @@ class PlantParams:
     # Imperfection parameters of eq. 4 (with 2 theta, as the simulations of section 5 use).
     @property
     def omega_c(self) -> float:
+        """omega_c = Delta omega cos 2 theta_omega of eq. 4 [rad/s]."""
         return self.split * math.cos(2.0 * self.theta_omega)
 
     @property
     def omega_s(self) -> float:
+        """omega_s = Delta omega sin 2 theta_omega of eq. 4 [rad/s]."""
         return self.split * math.sin(2.0 * self.theta_omega)
 
     @property
     def tau_c(self) -> float:
+        """tau_c = Delta(1/tau) cos 2 theta_tau of eq. 4 [1/s]."""
         return self.damping_split * math.cos(2.0 * self.theta_tau)
 
     @property
     def tau_s(self) -> float:
+        """tau_s = Delta(1/tau) sin 2 theta_tau of eq. 4 [1/s]."""
         return self.damping_split * math.sin(2.0 * self.theta_tau)
 
 
@@ -96,8 +101,12 @@ def _axes(p: PlantParams, rate: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def generator(p: PlantParams, rate: float) -> np.ndarray:
-    """M0 + N of (A2) for input rate Omega = ``rate`` [rad/s]: the averaged eq. 3, to second order, without
-    the NCO detuning (which adds i nu I)."""
+    """M0 + N of (A2): the averaged eq. 3, to second order, without the NCO detuning (which adds i nu I).
+
+    :param p: the resonator
+    :param rate: input rate Omega [rad/s]
+    :returns: the 2x2 complex generator [1/s]
+    """
     D, W = _axes(p, rate)
     m0 = -0.5 * D + 0.5j * W
     n = (0.125j / p.omega) * (D @ D + W @ W) + (0.125 / p.omega) * (D @ W - W @ D)
@@ -105,22 +114,39 @@ def generator(p: PlantParams, rate: float) -> np.ndarray:
 
 
 def forcing(p: PlantParams, rate: float) -> np.ndarray:
-    """P of (A3): G = (i / 2 omega) [(1 - nu / 2 omega) I + P], P = (W - i D) / (4 omega)."""
+    """P of (A3): G = (i / 2 omega) [(1 - nu / 2 omega) I + P], P = (W - i D) / (4 omega).
+
+    :param p: the resonator
+    :param rate: input rate Omega [rad/s]
+    :returns: the 2x2 complex P
+    """
     D, W = _axes(p, rate)
     return (W - 1j * D) / (4.0 * p.omega)
 
 
 def derivative(p: PlantParams, z: np.ndarray, w: np.ndarray, nu: float, rate: float) -> np.ndarray:
-    """Right-hand side of (A2)-(A3): dz/dt for state z, forcer amplitudes w, detuning nu [rad/s], rate [rad/s]."""
+    """Right-hand side of (A2)-(A3).
+
+    :param p: the resonator
+    :param z: state, complex (2,)
+    :param w: forcer amplitudes [Fxc + i Fxs, Fyc + i Fys]
+    :param nu: NCO detuning [rad/s]
+    :param rate: input rate Omega [rad/s]
+    :returns: dz/dt, complex (2,)
+    """
     w = np.asarray(w, complex)
     g = (0.5j / p.omega) * ((1.0 - nu / (2.0 * p.omega)) * w + forcing(p, rate) @ w)
     return (generator(p, rate) + 1j * nu * np.eye(2)) @ z + g
 
 
 class Propagator:
-    """Exact one-cycle propagator of (A2)-(A3) for a cycle of ``h`` seconds.
+    """Exact one-cycle propagator of (A2)-(A3) (docs/equations.md, section 4.3).
 
     Holds only caches (eigendecompositions per input rate); the state goes in and out of :meth:`step`.
+
+    :param params: the resonator
+    :param h: the cycle's length [s]
+    :raises ValueError: if ``h`` is not positive
     """
 
     def __init__(self, params: PlantParams, h: float):
@@ -152,24 +178,46 @@ class Propagator:
             self._scalars = tuple(complex(x) for x in (*lam, *vec.ravel(), *inv.ravel()))
 
     def step(self, z: np.ndarray, w: np.ndarray, nu: float, rate: float = 0.0) -> np.ndarray:
-        """State after one cycle with forcer amplitudes ``w`` and detuning ``nu`` [rad/s] held.
+        """State after one cycle with forcer amplitudes and detuning held.
 
-        z, w: complex arrays of shape (2,) as in (A2).  Returns a new array.
+        :param z: state, complex (2,) as in (A2)
+        :param w: forcer amplitudes, complex (2,)
+        :param nu: NCO detuning [rad/s]
+        :param rate: input rate Omega [rad/s]
+        :returns: a new state array
         """
         w = np.asarray(w, complex)
         return np.array(self.step2(complex(z[0]), complex(z[1]), complex(w[0]), complex(w[1]), nu, rate))
 
     def step2(self, z0: complex, z1: complex, w0: complex, w1: complex, nu: float, rate: float = 0.0
               ) -> tuple[complex, complex]:
-        """:meth:`step` on scalars: z = (z0, z1), w = (w0, w1); returns the new (z0, z1)."""
+        """:meth:`step` on scalars.
+
+        :param z0: state, x axis (Cx + i Sx)
+        :param z1: state, y axis (Cy + i Sy)
+        :param w0: forcer amplitudes Fxc + i Fxs
+        :param w1: forcer amplitudes Fyc + i Fys
+        :param nu: NCO detuning [rad/s]
+        :param rate: input rate Omega [rad/s]
+        :returns: the new (z0, z1)
+        """
         return self.step_mean2(z0, z1, w0, w1, nu, rate)[:2]
 
     def step_mean2(self, z0: complex, z1: complex, w0: complex, w1: complex, nu: float, rate: float = 0.0
                    ) -> tuple[complex, complex, complex, complex]:
-        """:meth:`step2` and the mean of z over the cycle: (z0, z1) at its end, then (mean0, mean1).
+        """:meth:`step2` and the mean of z over the cycle.
 
         The mean is (1/h) int_0^h z dt = phi1(M h) z(0) + h phi2(M h) g, phi2(x) = (expm1(x)/x - 1)/x: what a
-        demodulator averaging over the cycle delivers (:mod:`.gyro`)."""
+        demodulator averaging over the cycle delivers (:mod:`.gyro`).
+
+        :param z0: state, x axis
+        :param z1: state, y axis
+        :param w0: forcer amplitudes Fxc + i Fxs
+        :param w1: forcer amplitudes Fyc + i Fys
+        :param nu: NCO detuning [rad/s]
+        :param rate: input rate Omega [rad/s]
+        :returns: (z0, z1) at the end of the cycle, then (mean0, mean1)
+        """
         if rate != self._rate:
             self._prepare(rate)
         if self._scalars is None:
@@ -192,15 +240,27 @@ class Propagator:
         return complex(out[0]), complex(out[1]), complex(mean[0]), complex(mean[1])
 
     def modal(self, rate: float) -> tuple[tuple[complex, ...], tuple[complex, ...], complex, float] | None:
-        """The arguments of :func:`step_modal` at input rate ``rate`` [rad/s] but the state, command and
-        detuning: (modal scalars, P, c, 1 / (2 omega)); None where M0 + N is (nearly) defective."""
+        """The arguments of :func:`step_modal` at an input rate but the state, command and detuning.
+
+        :param rate: input rate Omega [rad/s]
+        :returns: (modal scalars, P, c, 1 / (2 omega)); None where M0 + N is (nearly) defective
+        """
         self._prepare(rate)
         return None if self._scalars is None else (self._scalars, self._p, self._c, self._half_inv_omega)
 
 
 def forced(pv: tuple[complex, ...], c0: complex, half_inv_omega: float, w0: complex, w1: complex, nu: float
            ) -> tuple[complex, complex]:
-    """g = G w of (A3): G = c0 [(1 - nu / 2 omega) I + P], c0 = i / (2 omega), P = ``pv`` row-major."""
+    """g = G w of (A3): G = c0 [(1 - nu / 2 omega) I + P].
+
+    :param pv: P of (A3), row-major
+    :param c0: i / (2 omega)
+    :param half_inv_omega: 1 / (2 omega) [s/rad]
+    :param w0: forcer amplitudes Fxc + i Fxs
+    :param w1: forcer amplitudes Fyc + i Fys
+    :param nu: NCO detuning [rad/s]
+    :returns: (g0, g1)
+    """
     p00, p01, p10, p11 = pv
     c = c0 * (1.0 - nu * half_inv_omega)
     return c * w0 + c0 * (p00 * w0 + p01 * w1), c * w1 + c0 * (p10 * w0 + p11 * w1)
@@ -212,7 +272,7 @@ def step_modal(sc: tuple[complex, ...], pv: tuple[complex, ...], c0: complex, ha
     """:meth:`Propagator.step_mean2` through the eigendecomposition M0 + N = V diag(lam) V^-1.
 
     The modal step of docs/equations.md, section 4.3.  Python complex scalars (the node) or compiled by
-    numba (the campaign kernel, :mod:`.vector`), the same operations.
+    numba (the campaign kernel, ``hrg_rig.kernel``), the same operations.
 
     :param sc: (lam0, lam1, V row-major, V^-1 row-major) of M0 + N
     :param pv: P of (A3), row-major
@@ -224,7 +284,7 @@ def step_modal(sc: tuple[complex, ...], pv: tuple[complex, ...], c0: complex, ha
     :param w0: forcer amplitudes Fxc + i Fxs
     :param w1: forcer amplitudes Fyc + i Fys
     :param nu: NCO detuning [rad/s]
-    :return: (z0, z1) at the end of the cycle, then (mean0, mean1), z's mean over it
+    :returns: (z0, z1) at the end of the cycle, then (mean0, mean1), z's mean over it
     """
     g0, g1 = forced(pv, c0, half_inv_omega, w0, w1, nu)
     l0, l1, v00, v01, v10, v11, i00, i01, i10, i11 = sc
@@ -243,8 +303,15 @@ def step_modal(sc: tuple[complex, ...], pv: tuple[complex, ...], c0: complex, ha
 
 
 def modal_exponentials(x0: complex, x1: complex) -> tuple[complex, complex, complex, complex]:
-    """exp(x) and expm1(x)/x of both modal exponents: (e0, p0, e1, p1); numpy's IEEE results where Python's
-    math raises (non-finite or huge exponents; compiled, math does not raise and gives the same)."""
+    """exp(x) and expm1(x)/x of both modal exponents.
+
+    numpy's IEEE results where Python's math raises (non-finite or huge exponents; compiled, math does not
+    raise and gives the same).
+
+    :param x0: the first modal exponent (lam0 + i nu) h
+    :param x1: the second
+    :returns: (e0, p0, e1, p1)
+    """
     try:
         return modal_exponentials_math(x0, x1)
     except (OverflowError, ValueError):
@@ -252,7 +319,14 @@ def modal_exponentials(x0: complex, x1: complex) -> tuple[complex, complex, comp
 
 
 def modal_exponentials_math(x0: complex, x1: complex) -> tuple[complex, complex, complex, complex]:
-    """:func:`modal_exponentials` in Python's math: _exp and _phi1_scalar inlined (the same operations)."""
+    """:func:`modal_exponentials` in Python's math: _exp and _phi1_scalar inlined (the same operations).
+
+    :param x0: the first modal exponent
+    :param x1: the second
+    :returns: (e0, p0, e1, p1)
+    :raises OverflowError: where Python's math does (a huge exponent)
+    :raises ValueError: where Python's math does (a non-finite exponent)
+    """
     re, im = x0.real, x0.imag
     r, co, si, a = math.exp(re), math.cos(im), math.sin(im), math.sin(im / 2)
     e0 = complex(r * co, r * si)
@@ -298,11 +372,18 @@ def _phi1_scalar(x: complex) -> complex:
 
 
 def state_from_slow(E: float, Q: float, theta: float, dphi: float) -> np.ndarray:
-    """z for given energy E, quadrature Q (|Q| < E), pattern angle theta [rad] and phase delta-phi [rad].
+    """The state of given slow variables: the inverse of the readout conventions (docs/equations.md, section 2).
 
-    Inverse of the readout conventions: a^2 + q^2 = E, 2 a q = Q, and
+    a^2 + q^2 = E, 2 a q = Q, and
     Cx = a cos(th) cos(dp) + q sin(th) sin(dp),  Sx = a cos(th) sin(dp) - q sin(th) cos(dp),
     Cy = a sin(th) cos(dp) - q cos(th) sin(dp),  Sy = a sin(th) sin(dp) + q cos(th) cos(dp).
+
+    :param E: energy
+    :param Q: quadrature, |Q| <= E
+    :param theta: pattern angle [rad]
+    :param dphi: phase error delta-phi [rad]
+    :returns: z, complex (2,)
+    :raises ValueError: unless E >= |Q| >= 0
     """
     if not (E >= 0 and abs(Q) <= E):
         raise ValueError(f"need E >= |Q| >= 0, got E={E!r}, Q={Q!r}")
@@ -317,5 +398,9 @@ def state_from_slow(E: float, Q: float, theta: float, dphi: float) -> np.ndarray
 
 
 def demodulated(z: np.ndarray) -> tuple[float, float, float, float]:
-    """(Cx, Sx, Cy, Sy) of state z."""
+    """The demodulated signals of a state.
+
+    :param z: state, complex (2,)
+    :returns: (Cx, Sx, Cy, Sy)
+    """
     return float(z[0].real), float(z[0].imag), float(z[1].real), float(z[1].imag)

@@ -19,8 +19,16 @@ SLOW_NAMES = ("E", "Q", "Li", "theta", "dphi")
 
 
 def slow_traces(cx, sx, cy, sy) -> dict[str, np.ndarray]:
-    """E, Q, Li, theta (tracked, rad), dphi (rad) along a trace of demodulated signals (spooled: bounded
-    memory however long the trace, :class:`hrg_node.trace.Spool`)."""
+    """E, Q, Li, theta (tracked) and dphi along a trace of demodulated signals.
+
+    Spooled: bounded memory however long the trace (:class:`hrg_node.trace.Spool`).
+
+    :param cx: the Cx samples
+    :param sx: the Sx samples
+    :param cy: the Cy samples
+    :param sy: the Sy samples
+    :returns: {name: array} for :data:`SLOW_NAMES` (angles in rad)
+    """
     rows = Spool(len(SLOW_NAMES))
     prev = 0.0
     for i in range(len(cx)):
@@ -32,7 +40,11 @@ def slow_traces(cx, sx, cy, sy) -> dict[str, np.ndarray]:
 
 
 class PlantTrace:
-    """Rows of :data:`TRACE_NAMES` every :attr:`every` cycles (cycle rate / trace rate)."""
+    """Rows of :data:`TRACE_NAMES` every :attr:`every` cycles (cycle rate / trace rate).
+
+    :param gyro: the core whose states are recorded (either model)
+    :param cfg: the emulator's resolved keys (``run.cycle_hz``, ``run.trace_hz``)
+    """
 
     def __init__(self, gyro: GyroEmulator, cfg: dict[str, Any]):
         self.gyro = gyro
@@ -41,13 +53,20 @@ class PlantTrace:
         self._arrays: dict[str, np.ndarray] | None = None  # arrays() of the rows so far
 
     def record(self, state: GyroState, cmd: Command) -> None:
-        """One row: the plant ``state`` and the command ``cmd`` applied over the cycle before it."""
+        """Record one row.
+
+        :param state: the plant's state
+        :param cmd: the command applied over the cycle before it
+        """
         z = state.z
         self._trace.record(self.gyro.time(state), z[0].real, z[0].imag, z[1].real, z[1].imag, *cmd, state.angle)
         self._arrays = None
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The recorded traces, with the slow variables of the plant truth (computed once per set of rows)."""
+        """The recorded traces, with the slow variables of the plant truth (computed once per set of rows).
+
+        :returns: {name: array}: :data:`TRACE_NAMES` and :func:`slow_traces`'
+        """
         if self._arrays is None:
             out = self._trace.arrays()
             out.update(slow_traces(out["Cx"], out["Sx"], out["Cy"], out["Sy"]))

@@ -30,7 +30,11 @@ PERCENTILES = (50.0, 90.0, 99.0, 99.9)
 
 
 def receive_clock(bus: can.BusABC) -> str:
-    """:data:`KERNEL` where ``bus`` stamps received frames in the kernel, else :data:`MONOTONIC`."""
+    """The clock a bus's received frames can be timed by.
+
+    :param bus: the emulator's bus
+    :returns: :data:`KERNEL` where the bus stamps received frames in the kernel, else :data:`MONOTONIC`
+    """
     from can.interfaces.udp_multicast import UdpMulticastBus
     if isinstance(bus, UdpMulticastBus):
         return KERNEL if getattr(getattr(bus, "_multicast", None), "timestamp_nanosecond", False) else MONOTONIC
@@ -60,10 +64,17 @@ _BINS = int(math.log(HIST_MAX_S / HIST_MIN_S) / _LOG_STEP) + 1
 
 
 class Stopwatch:
-    """Send and answer times of each cycle of a run of ``cycles`` cycles, in bounded memory: the send times
-    of the last :data:`ANSWER_WINDOW` cycles and a histogram of the latencies (:data:`HIST_STEP`).
-    ``per_cycle``: each cycle's latency is also kept, spooled to disk (:class:`hrg_node.trace.Spool`,
-    float32: 4 bytes per cycle), for :meth:`latency_us`."""
+    """Send and answer times of each cycle of a run, in bounded memory.
+
+    The send times of the last :data:`ANSWER_WINDOW` cycles and a histogram of the latencies
+    (:data:`HIST_STEP`); with ``per_cycle`` each cycle's latency is also kept, spooled to disk
+    (:class:`hrg_node.trace.Spool`, float32: 4 bytes per cycle), for :meth:`latency_us`.
+
+    :param cycles: the run's cycles
+    :param clock: :data:`KERNEL` or :data:`MONOTONIC` (:func:`receive_clock`)
+    :param cycle_s: the cycle's length [s]
+    :param per_cycle: keep each cycle's latency
+    """
 
     def __init__(self, cycles: int, clock: str, cycle_s: float, per_cycle: bool = False):
         self.clock = clock
@@ -82,11 +93,19 @@ class Stopwatch:
         self._spool = Spool(1, "f") if per_cycle else None
 
     def before_send(self) -> float:
-        """The monotonic send time (taken just before the send; unused with kernel stamps)."""
+        """The monotonic send time, taken just before the send.
+
+        :returns: ``time.perf_counter()`` [s]; 0 with kernel stamps (unused)
+        """
         return 0.0 if self.kernel else time.perf_counter()
 
     def on_sent(self, k: int, frame: can.Message, before: float) -> None:
-        """Pickoff frame k went out (``frame.timestamp``: Port.send's stamp; 0 if a fault held it back)."""
+        """Record that a pickoff frame went out.
+
+        :param k: its cycle
+        :param frame: the frame; its ``timestamp`` is Port.send's stamp, 0 if a fault held it back
+        :param before: :meth:`before_send`'s time
+        """
         self._spool_until(k - len(self._cycle) + 1)
         i = k % len(self._cycle)
         self._cycle[i], self._answered[i] = k, math.nan
@@ -95,7 +114,11 @@ class Stopwatch:
             self.sent_count += 1
 
     def on_answer(self, k: int, msg_timestamp: float) -> None:
-        """A valid forcer frame echoing cycle k arrived (the first one counts)."""
+        """Record that a valid forcer frame echoing a cycle arrived (the first one counts).
+
+        :param k: the cycle it echoes
+        :param msg_timestamp: its receive time stamp (used with kernel stamps) [s]
+        """
         if not 0 <= k < self.cycles:
             return
         i = k % len(self._cycle)
@@ -119,11 +142,19 @@ class Stopwatch:
             self._spool.append(((self._answered[i] - self._sent[i]) * 1e6 if self._cycle[i] == k else math.nan,))
 
     def latency_us(self) -> np.ndarray:
-        """Per cycle (``per_cycle``): answer minus send [us], NaN where either is missing (float32)."""
+        """The latency of each cycle (``per_cycle``).
+
+        :returns: answer minus send [us], NaN where either is missing (float32), one per cycle
+        """
         self._spool_until(self.cycles)
         return self._spool.array()[:, 0]
 
     def summary(self) -> dict[str, Any]:
+        """The latency distribution of the run, from the histogram.
+
+        :returns: the clock, its description, the counts, p50 ... p99.9, max and mean [us] (None without answers),
+            and the answers later than a cycle
+        """
         out: dict[str, Any] = {"clock": self.clock, "clock_detail": CLOCK_TEXT[self.clock],
                                "sent": self.sent_count, "answered": self.answered_count}
         keys = [f"p{p:g}_us" for p in PERCENTILES] + ["max_us", "mean_us"]
@@ -151,7 +182,11 @@ def _bin(latency_s: float) -> int:
 
 
 def distribution_us(latency_s: np.ndarray) -> dict[str, float | None]:
-    """p50, p90, p99, p99.9, max and mean of latencies given in [s], in [us] (None for no samples)."""
+    """p50, p90, p99, p99.9, max and mean of latencies, exactly.
+
+    :param latency_s: the latencies [s]
+    :returns: ``{"p50_us": ..., "max_us": ..., "mean_us": ...}`` [us], None for no samples
+    """
     us = np.asarray(latency_s, float) * 1e6
     keys = [f"p{p:g}_us" for p in PERCENTILES] + ["max_us", "mean_us"]
     if not us.size:

@@ -21,11 +21,20 @@ THETA_TOL_DEG = 0.1
 
 def within(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None,
            hold_until_s: float = math.inf, excited_s: tuple[float, float] = (0.0, 0.0)) -> dict:
-    """Per trace sample, whether E, Q, Li (and theta, where it is held: ``theta_cmd_deg`` not None, before
-    ``hold_until_s`` of simulated time) are within the convergence tolerances; by variable, and ``all``.
-    In ``excited_s`` = [from, to] the controller moves its quadrature command on purpose (the improved
-    estimator's excitation): E, Q and theta are not judged there (nor at ``to``: the sample at the window's
-    end still carries the excitation, the loops settle after it)."""
+    """Per trace sample, whether E, Q, Li (and theta, while it is held) are within the convergence tolerances.
+
+    In ``excited_s`` the controller moves its quadrature command on purpose (the improved estimator's
+    excitation): E, Q and theta are not judged there (nor at ``to``: the sample at the window's end still
+    carries the excitation, the loops settle after it).
+
+    :param trace: the plant's trace (``t``, ``E``, ``Q``, ``Li``, ``theta`` per sample)
+    :param E_cmd: the energy command
+    :param Q_cmd: the quadrature command
+    :param theta_cmd_deg: the pattern angle command [deg], or None where theta is not held
+    :param hold_until_s: simulated time at which the theta-hold is released [s]
+    :param excited_s: [from, to] of the estimator's excitation of the quadrature command [s]
+    :returns: boolean arrays by variable, and ``all``
+    """
     t = trace["t"]
     free = (t >= excited_s[0]) & (t <= excited_s[1])
     ok = {"E": (np.abs(trace["E"] - E_cmd) <= E_REL_TOL * E_cmd) | free,
@@ -38,8 +47,16 @@ def within(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_d
 
 def settling(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None,
              hold_until_s: float = math.inf, excited_s: tuple[float, float] = (0.0, 0.0)) -> float | None:
-    """First time after which E, Q, Li and theta (while held) all stay within the convergence tolerances to
-    the end of the trace (:func:`within`); None if they are not all within them at the end."""
+    """First time after which E, Q, Li and theta (while held) all stay within the tolerances (:func:`within`).
+
+    :param trace: the plant's trace (``t``, ``E``, ``Q``, ``Li``, ``theta`` per sample)
+    :param E_cmd: the energy command
+    :param Q_cmd: the quadrature command
+    :param theta_cmd_deg: the pattern angle command [deg], or None where theta is not held
+    :param hold_until_s: simulated time at which the theta-hold is released [s]
+    :param excited_s: [from, to] of the estimator's excitation of the quadrature command [s]
+    :returns: that time [s], or None if they are not all within them at the end of the trace
+    """
     ok = within(trace, E_cmd, Q_cmd, theta_cmd_deg, hold_until_s, excited_s)["all"]
     if not len(ok) or not ok[-1]:
         return None
@@ -48,11 +65,20 @@ def settling(trace: dict[str, np.ndarray], E_cmd: float, Q_cmd: float, theta_cmd
 
 
 def lock_report(trace: dict[str, np.ndarray], cmd: dict[str, Any], emu: dict[str, Any], cfg: dict[str, Any]) -> dict:
-    """The lock criterion of a run: over the last ``run.lock_window_s`` of the plant's trace, E, Q, Li (and
-    theta, while it is held: before ``cmd["theta_hold_until_s"]``, default never released; none of E, Q,
-    theta in ``cmd["excited_s"]``) within the convergence tolerances at every sample; in real time also at
-    most ``run.max_late_fraction`` of the cycles after the first answer without an answer by their tick
-    (``missing``; a late answer's cycle is one of them)."""
+    """The lock criterion of a run.
+
+    Over the last ``run.lock_window_s`` of the plant's trace, E, Q, Li (and theta, while it is held; none of
+    E, Q, theta in ``excited_s``) within the convergence tolerances at every sample; in real time also at most
+    ``run.max_late_fraction`` of the cycles after the first answer without an answer by their tick
+    (``missing``; a late answer's cycle is one of them).
+
+    :param trace: the plant's trace
+    :param cmd: ``E_cmd``, ``Q_cmd``, ``theta_cmd_deg`` and optionally ``theta_hold_until_s`` (default never
+        released) and ``excited_s``
+    :param emu: the emulator's results (its frame counts)
+    :param cfg: the emulator's resolved keys (``run.*``)
+    :returns: ``locked``, ``window_s``, ``checks`` per variable and ``reason`` (None when locked)
+    """
     window = min(cfg["run.lock_window_s"], cfg["run.duration_s"])
     t = trace["t"]
     m = t >= (t[-1] - window) if len(t) else np.zeros(0, bool)
@@ -73,6 +99,15 @@ def lock_report(trace: dict[str, np.ndarray], cmd: dict[str, Any], emu: dict[str
 
 def summarise(emu_cfg: dict[str, Any], results: dict[str, Any], bus_cfg: dict[str, Any], wall: float,
               out: Path) -> dict[str, Any]:
+    """A run's summary: configuration, counts, the nodes' final values and the verdict (:func:`judge`).
+
+    :param emu_cfg: the emulator's resolved keys
+    :param results: the nodes' results, ``{"emulator": ..., "controller": ...}`` (None where a node wrote none)
+    :param bus_cfg: the bus's configuration
+    :param wall: the run's wall time [s]
+    :param out: the run's folder (its ``emulator_trace.npz``)
+    :returns: the summary, as ``summary.json`` holds it
+    """
     emu, ctl = results["emulator"] or {}, results["controller"] or {}
     ctl_cfg = ctl.get("config", {})
     summary: dict[str, Any] = {
@@ -96,9 +131,15 @@ def summarise(emu_cfg: dict[str, Any], results: dict[str, Any], bus_cfg: dict[st
 
 def judge(emu_cfg: dict[str, Any], ctl_cfg: dict[str, Any], emu: dict[str, Any],
           trace: dict[str, np.ndarray] | None) -> dict[str, Any]:
-    """The verdict on a run: ``commands``, ``settled_s``, ``converged``, ``tolerances`` and ``lock``, from the
-    plant's ``trace`` (None: no trace) judged against the controller's resolved keys ``ctl_cfg`` (its
-    results' ``config``, or the scenario's controller keys as ``hrg-controller --check-each`` resolves them)."""
+    """The verdict on a run, from the plant's trace judged against the controller's resolved keys.
+
+    :param emu_cfg: the emulator's resolved keys
+    :param ctl_cfg: the controller's resolved keys (its results' ``config``, or the scenario's controller keys
+        as ``hrg-controller --check-each`` resolves them)
+    :param emu: the emulator's results
+    :param trace: the plant's trace, or None (no trace)
+    :returns: ``commands``, ``settled_s``, ``converged``, ``tolerances`` and ``lock`` (only ``lock`` without a trace)
+    """
     if trace is None or "controller.E_cmd" not in ctl_cfg:
         return {"lock": {"locked": False, "reason": "no trace (a node failed before the end of the run)"}}
     # the theta-hold's command counts while the hold is on: until the cycle the controller releases it
