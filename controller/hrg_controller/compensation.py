@@ -34,7 +34,17 @@ MIN_LEVERAGE = 0.05  # |cos dphi| (paper), or each direct lever relative to its 
 
 
 def fl_paper(m: ModelParams, E: float, Q: float, theta: float, dphi: float, p) -> float:
-    """eq. 19; NaN where a cos(dphi) is too small to divide by (a float either way: numba compiles it)."""
+    """The paper's compensating node force f_qs^FL of eq. 19 (the module's doc).
+
+    :param m: the controller's nominal model
+    :param E: energy
+    :param Q: quadrature
+    :param theta: pattern angle [rad]
+    :param dphi: phase error [rad]
+    :param p: the estimate (omega_c, omega_s, tau_c, tau_s, ...) [rad/s, 1/s]
+    :returns: f_qs^FL; NaN where a cos(dphi) is below :data:`MIN_LEVERAGE` of a (a float either way: numba
+        compiles it)
+    """
     a = 0.5 * (math.sqrt(max(E + Q, 0.0)) + math.sqrt(max(E - Q, 0.0)))
     lever = a * math.cos(dphi)
     if not abs(lever) > MIN_LEVERAGE * a or a <= 0.0:
@@ -46,14 +56,24 @@ def fl_paper(m: ModelParams, E: float, Q: float, theta: float, dphi: float, p) -
 
 def linearising_forces(m: ModelParams, z, E: float, Q: float, theta: float, est, nu: float, f_as_pi: float,
                        f_qc_pi: float) -> tuple[float, float, float] | None:
-    """Pattern-frame forces (f_as, f_qc, f_qs) with which the model moves E and Q as the PI forces alone
-    would through their direct levers, with the mean damping and the imperfections cancelled, and keeps
-    theta' = 0 but for the unknown -k Omega; None where the forcer's leverage is too small.
+    """Pattern-frame forces that linearise E, Q and theta together on the model (M2), the improved mode.
 
-    The slow rates are affine in the three forces at a given state, so four evaluations of the model give
-    the 3x3 system J f = r_des - r0 exactly (r0: the rates without forces, J: their force Jacobian).
-    ``est`` = (omega_c, omega_s, tau_c, tau_s, d, n) (:mod:`.model`); ``nu`` the NCO command [rad/s] (the
-    forcer's gain depends on the detuning)."""
+    With them the model moves E and Q as the PI forces alone would through their direct levers, with the mean
+    damping and the imperfections cancelled, and keeps theta' = 0 but for the unknown -k Omega.  The slow
+    rates are affine in the three forces at a given state, so four evaluations of the model give the 3x3
+    system J f = r_des - r0 exactly (r0: the rates without forces, J: their force Jacobian).
+
+    :param m: the controller's nominal model
+    :param z: the pickoff state (Cx + i Sx, Cy + i Sy)
+    :param E: energy
+    :param Q: quadrature
+    :param theta: pattern angle [rad]
+    :param est: the estimate (omega_c, omega_s, tau_c, tau_s, d, n) (:mod:`.model`)
+    :param nu: the NCO command [rad/s] (the forcer's gain depends on the detuning)
+    :param f_as_pi: the amplitude loop's PI force
+    :param f_qc_pi: the quadrature loop's PI force
+    :returns: (f_as, f_qc, f_qs), or None where the forcer's leverage is too small
+    """
     def rates(f_as: float, f_qc: float, f_qs: float) -> tuple[float, float, float]:
         fxc, fxs, fyc, fys = forces_xy(theta, f_as, f_qc, f_qs)
         zd = model.rate(m, z[0], z[1], complex(fxc, fxs), complex(fyc, fys), nu, est)

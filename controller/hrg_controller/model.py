@@ -31,32 +31,60 @@ EST_NAMES = ("omega_c", "omega_s", "tau_c", "tau_s", "d", "n")
 
 
 class ModelParams(NamedTuple):
+    """What the controller's model knows of the gyro: its nominal frequency and damping."""
     omega: float     # mean resonance frequency [rad/s] (nominal, known to the controller)
     inv_tau: float   # mean damping 1/tau [1/s] (nominal)
 
 
 def pull(m: ModelParams, est):
-    """c of (M2): the second-order frequency pull of both modes [rad/s] at estimate ``est``."""
+    """c of (M2): the second-order frequency pull of both modes (docs/equations.md, section 6.1).
+
+    :param m: the controller's nominal model
+    :param est: the estimate (omega_c, omega_s, tau_c, tau_s, d, n) [rad/s, 1/s, 1/s, rad/s]
+    :returns: c [rad/s]
+    """
     wc, ws, tc, ts, d = est[0], est[1], est[2], est[3], est[4]
     beta = m.inv_tau + d
     return (4.0 * beta * beta + wc * wc + ws * ws + tc * tc + ts * ts) / (8.0 * m.omega)
 
 
 def coefficients(m: ModelParams, est) -> tuple:
-    """The nine coefficients theta of (M3) for est = (omega_c, omega_s, tau_c, tau_s, d, n)."""
+    """The nine coefficients theta of (M3).
+
+    :param m: the controller's nominal model
+    :param est: the estimate (omega_c, omega_s, tau_c, tau_s, d, n) [rad/s, 1/s, 1/s, rad/s]
+    :returns: (omega_c, omega_s, tau_c, tau_s, d, n + c, r, d tau_c, d tau_s)
+    """
     wc, ws, tc, ts, d, n = est[0], est[1], est[2], est[3], est[4], est[5]
     return (wc, ws, tc, ts, d, n + pull(m, est), (tc * ws - ts * wc) / (4.0 * m.omega), d * tc, d * ts)
 
 
 def known(m: ModelParams, zx, zy, wx, wy, nu) -> tuple:
-    """The part of (M2) that the nominal model knows: NCO rotation, nominal damping, forcers."""
+    """The part of (M2) that the nominal model knows: NCO rotation, nominal damping, forcers.
+
+    :param m: the controller's nominal model
+    :param zx: pickoff state, x axis (Cx + i Sx)
+    :param zy: pickoff state, y axis (Cy + i Sy)
+    :param wx: forcer amplitudes, x axis (Fxc + i Fxs)
+    :param wy: forcer amplitudes, y axis (Fyc + i Fys)
+    :param nu: the NCO command 2 pi NcoFreqOffset [rad/s]
+    :returns: (x, y) rows of that part of z'
+    """
     a = 1j * nu - m.inv_tau
     g = (0.5j / m.omega) * (1.0 - nu / (2.0 * m.omega)) + m.inv_tau / (4.0 * m.omega * m.omega)
     return a * zx + g * wx, a * zy + g * wy
 
 
 def column_lists(m: ModelParams, zx, zy, wx, wy) -> tuple[tuple, tuple]:
-    """The nine columns of (M3), the x and y rows as tuples (:func:`columns` stacks them)."""
+    """The nine columns of (M3), the x and y rows as tuples (:func:`columns` stacks them).
+
+    :param m: the controller's nominal model
+    :param zx: pickoff state, x axis (Cx + i Sx)
+    :param zy: pickoff state, y axis (Cy + i Sy)
+    :param wx: forcer amplitudes, x axis (Fxc + i Fxs)
+    :param wy: forcer amplitudes, y axis (Fyc + i Fys)
+    :returns: (the x row's nine, the y row's nine)
+    """
     o = m.omega
     f = 1.0 / (8.0 * o * o)
     k = 0.5j * m.inv_tau / o - 0.5
@@ -69,17 +97,36 @@ def column_lists(m: ModelParams, zx, zy, wx, wy) -> tuple[tuple, tuple]:
 
 
 def columns(m: ModelParams, zx, zy, wx, wy) -> np.ndarray:
-    """d z' / d theta_j of (M2) for the nine coefficients (M3): complex array of shape (..., 2, 9), the
-    x and y rows.  With Wc = [[1, 0], [0, -1]] and Ws = [[0, 1], [1, 0]] (W = omega_c Wc + omega_s Ws,
+    """d z' / d theta_j of (M2) for the nine coefficients (M3).
+
+    With Wc = [[1, 0], [0, -1]] and Ws = [[0, 1], [1, 0]] (W = omega_c Wc + omega_s Ws,
     T = tau_c Wc + tau_s Ws):  omega_j: (i/2) W_j z + i W_j w / (8 omega^2);  tau_j: -(1/2) W_j z
     + (i inv_tau / 2 omega) W_j z + W_j w / (8 omega^2);  d: -z + w / (4 omega^2);  n + c: i z
-    - i w / (4 omega^2);  r: J z;  d tau_j: (i / 2 omega) W_j z."""
+    - i w / (4 omega^2);  r: J z;  d tau_j: (i / 2 omega) W_j z.
+
+    :param m: the controller's nominal model
+    :param zx: pickoff state, x axis (Cx + i Sx)
+    :param zy: pickoff state, y axis (Cy + i Sy)
+    :param wx: forcer amplitudes, x axis (Fxc + i Fxs)
+    :param wy: forcer amplitudes, y axis (Fyc + i Fys)
+    :returns: complex array of shape (..., 2, 9): the x and y rows
+    """
     cx, cy = column_lists(m, zx, zy, wx, wy)
     return np.stack((np.stack(np.broadcast_arrays(*cx), -1), np.stack(np.broadcast_arrays(*cy), -1)), -2)
 
 
 def rate(m: ModelParams, zx, zy, wx, wy, nu, est) -> tuple:
-    """z' of (M2) for the estimate est = (omega_c, omega_s, tau_c, tau_s, d, n)."""
+    """z' of (M2) at an estimate.
+
+    :param m: the controller's nominal model
+    :param zx: pickoff state, x axis (Cx + i Sx)
+    :param zy: pickoff state, y axis (Cy + i Sy)
+    :param wx: forcer amplitudes, x axis (Fxc + i Fxs)
+    :param wy: forcer amplitudes, y axis (Fyc + i Fys)
+    :param nu: the NCO command [rad/s]
+    :param est: the estimate (omega_c, omega_s, tau_c, tau_s, d, n) [rad/s, 1/s, 1/s, rad/s]
+    :returns: (zx', zy')
+    """
     kx, ky = known(m, zx, zy, wx, wy, nu)
     cx, cy = column_lists(m, zx, zy, wx, wy)
     for th, a, b in zip(coefficients(m, est), cx, cy):
@@ -89,7 +136,12 @@ def rate(m: ModelParams, zx, zy, wx, wy, nu, est) -> tuple:
 
 
 def slow_rates(z: tuple[complex, complex], zd: tuple[complex, complex]) -> tuple[float, float, float, float]:
-    """(E', Q', theta', dphi') for demodulated state z moving at z' = zd (chain rule of the definitions)."""
+    """The rates of the slow variables of a moving demodulated state (chain rule of the definitions).
+
+    :param z: the state (Cx + i Sx, Cy + i Sy)
+    :param zd: its rate z'
+    :returns: (E', Q', theta', dphi') [1/s, 1/s, rad/s, rad/s]
+    """
     cx, sx, cy, sy = z[0].real, z[0].imag, z[1].real, z[1].imag
     dcx, dsx, dcy, dsy = zd[0].real, zd[0].imag, zd[1].real, zd[1].imag
     e_d = 2.0 * (cx * dcx + sx * dsx + cy * dcy + sy * dsy)

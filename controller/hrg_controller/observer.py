@@ -31,6 +31,7 @@ from . import model
 from .model import ModelParams
 
 class ObserverGains(NamedTuple):
+    """The gains K1..K4 of the paper's observers (eq. 11, Table 1)."""
     K1: float = 1e4   # Table 1
     K2: float = 1e4
     K3: float = 1e3
@@ -51,17 +52,40 @@ def _root(E: float, Q: float) -> float:
 
 
 def phi_omega(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[float, float]:
+    """phi of eq. 11 for P_omega = [omega_c, omega_s].
+
+    :param g: the observer gains
+    :param E: energy
+    :param Q: quadrature
+    :param theta: pattern angle [rad]
+    :returns: (K3 sqrt(E^2-Q^2) sin 2 theta, -K4 sqrt(E^2-Q^2) cos 2 theta)
+    """
     r = _root(E, Q)
     return g.K3 * r * math.sin(2 * theta), -g.K4 * r * math.cos(2 * theta)
 
 
 def phi_tau(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[float, float]:
+    """phi of eq. 11 for P_tau = [tau_c, tau_s].
+
+    :param g: the observer gains
+    :param E: energy
+    :param Q: quadrature
+    :param theta: pattern angle [rad]
+    :returns: (-K1 sqrt(E^2-Q^2) cos 2 theta, -K2 sqrt(E^2-Q^2) sin 2 theta)
+    """
     r = _root(E, Q)
     return -g.K1 * r * math.cos(2 * theta), -g.K2 * r * math.sin(2 * theta)
 
 
 def Phi_omega(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[tuple[float, ...], ...]:
-    """Jacobian of phi_omega in (E, Q, theta, dphi) (eq. 12)."""
+    """Jacobian of :func:`phi_omega` in (E, Q, theta, dphi) (eq. 12).
+
+    :param g: the observer gains
+    :param E: energy
+    :param Q: quadrature
+    :param theta: pattern angle [rad]
+    :returns: 2 rows of 4
+    """
     r = _root(E, Q)
     s, c = math.sin(2 * theta), math.cos(2 * theta)
     return ((g.K3 * E * s / r, -g.K3 * Q * s / r, 2 * g.K3 * r * c, 0.0),
@@ -69,7 +93,14 @@ def Phi_omega(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[tuple
 
 
 def Phi_tau(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[tuple[float, ...], ...]:
-    """Jacobian of phi_tau in (E, Q, theta, dphi) (eq. 12)."""
+    """Jacobian of :func:`phi_tau` in (E, Q, theta, dphi) (eq. 12).
+
+    :param g: the observer gains
+    :param E: energy
+    :param Q: quadrature
+    :param theta: pattern angle [rad]
+    :returns: 2 rows of 4
+    """
     r = _root(E, Q)
     s, c = math.sin(2 * theta), math.cos(2 * theta)
     return ((-g.K1 * E * c / r, g.K1 * Q * c / r, 2 * g.K1 * r * s, 0.0),
@@ -77,16 +108,38 @@ def Phi_tau(g: ObserverGains, E: float, Q: float, theta: float) -> tuple[tuple[f
 
 
 def slow_model(m: ModelParams, z, w, nu: float, p) -> tuple[float, float, float, float]:
-    """f(x, u, p) of eq. 7: (E', Q', theta', dphi') of the model (M2) with the imperfections p (4) and the
-    nominal mean damping and frequency (d = n = 0), as the paper's observers assume."""
+    """f(x, u, p) of eq. 7, as the paper's observers assume it.
+
+    (E', Q', theta', dphi') of the model (M2) with the imperfections p and the nominal mean damping and
+    frequency (d = n = 0).
+
+    :param m: the controller's nominal model
+    :param z: the pickoff state (pair of complex)
+    :param w: the forcer command (pair of complex)
+    :param nu: the NCO command [rad/s]
+    :param p: the imperfections (omega_c, omega_s, tau_c, tau_s, ...)
+    :returns: (E', Q', theta', dphi')
+    """
     zd = model.rate(m, z[0], z[1], w[0], w[1], nu, (p[0], p[1], p[2], p[3], 0.0, 0.0))
     return model.slow_rates(z, (complex(zd[0]), complex(zd[1])))
 
 
 def paper_step(m: ModelParams, g: ObserverGains, p_hat: tuple[float, ...], prev: Sample, cur: Sample, w,
                nu: float, h: float, omega_on: bool, tau_on: bool) -> tuple[float, ...]:
-    """New estimate over the cycle from ``prev`` to ``cur`` (command w, nu): p_hat = (omega_c, omega_s, tau_c,
-    tau_s, d, n), of which the paper's observers move the first four."""
+    """One cycle of the paper's observers (eq. 6-14; docs/equations.md, section 6.2).
+
+    :param m: the controller's nominal model
+    :param g: the observer gains
+    :param p_hat: the estimate (omega_c, omega_s, tau_c, tau_s, d, n), of which the observers move the first four
+    :param prev: the sample at the cycle's start
+    :param cur: the sample at its end
+    :param w: the forcer command over the cycle (pair of complex)
+    :param nu: the NCO command over the cycle [rad/s]
+    :param h: the cycle's length [s]
+    :param omega_on: the omega observer runs
+    :param tau_on: the tau observer runs
+    :returns: the new estimate (the old one where neither runs, or at E = |Q|)
+    """
     if not (omega_on or tau_on):
         return p_hat
     zm = ((prev.z[0] + cur.z[0]) * 0.5, (prev.z[1] + cur.z[1]) * 0.5)
@@ -127,14 +180,27 @@ class LeastSquares(NamedTuple):
 
     @classmethod
     def empty(cls) -> "LeastSquares":
+        """No equations yet.
+
+        :returns: A and b zero, no samples
+        """
         return cls(np.zeros((model.N_COLUMNS, model.N_COLUMNS)), np.zeros(model.N_COLUMNS), 0)
 
 
 def regression(m: ModelParams, z0, z1, w_a, w_b, nu_a: float, nu_b: float, h: float
                ) -> tuple[np.ndarray, np.ndarray]:
-    """(X, y) of (E1) from pickoff z0 to the next, z1 (pairs of complex: x and y axes), the commands w_a then
-    w_b (pairs) with NCO commands nu_a, nu_b [rad/s]: X real (4, 9), y real (4,) (rows: real x, real y,
-    imaginary x, imaginary y)."""
+    """(X, y) of (E1) for one interval between two pickoffs (docs/equations.md, section 6.3).
+
+    :param m: the controller's nominal model
+    :param z0: the pickoff at the interval's start (pair of complex: x and y axes)
+    :param z1: the next pickoff
+    :param w_a: the earlier of the two forcer commands the interval weighs half each (pair of complex)
+    :param w_b: the later one
+    :param nu_a: the NCO command with ``w_a`` [rad/s]
+    :param nu_b: the NCO command with ``w_b`` [rad/s]
+    :param h: the cycle's length [s]
+    :returns: X real (4, 9), y real (4,) (rows: real x, real y, imaginary x, imaginary y)
+    """
     zx, zy = 0.5 * (z0[0] + z1[0]), 0.5 * (z0[1] + z1[1])
     wx, wy = 0.5 * (w_a[0] + w_b[0]), 0.5 * (w_a[1] + w_b[1])
     kx, ky = model.known(m, zx, zy, wx, wy, 0.5 * (nu_a + nu_b))
@@ -151,10 +217,19 @@ def regression(m: ModelParams, z0, z1, w_a, w_b, nu_a: float, nu_b: float, h: fl
 
 def accumulate(A: np.ndarray, b: np.ndarray, X: np.ndarray, y: np.ndarray, forget: float
                ) -> tuple[np.ndarray, np.ndarray]:
-    """New normal equations (forget A + X^T X, forget b + X^T y) for the four rows of X, as new arrays, the
-    sums over the rows in their order.  Compiled (``hrg_rig.kernel``) the same operations in the same
+    """New normal equations for four more rows, with forgetting.
+
+    The sums over the rows in their order.  Compiled (``hrg_rig.kernel``) the same operations in the same
     order are written as loops (numba's matrix product calls BLAS, whose set-up for a 4 x 9 block took ~500 ns
-    a cycle, two thirds of the estimator's; its array expressions ~300 ns): bit for bit the same result."""
+    a cycle, two thirds of the estimator's; its array expressions ~300 ns): bit for bit the same result.
+
+    :param A: the normal matrix (9, 9)
+    :param b: the right-hand side (9,)
+    :param X: the rows (4, 9)
+    :param y: their right-hand sides (4,)
+    :param forget: the forgetting factor applied to A and b first
+    :returns: (forget A + X^T X, forget b + X^T y), new arrays
+    """
     x0, x1, x2, x3 = X[0], X[1], X[2], X[3]
     return (forget * A + (x0[:, None] * x0 + x1[:, None] * x1 + x2[:, None] * x2 + x3[:, None] * x3),
             forget * b + (x0 * y[0] + x1 * y[1] + x2 * y[2] + x3 * y[3]))
@@ -162,15 +237,33 @@ def accumulate(A: np.ndarray, b: np.ndarray, X: np.ndarray, y: np.ndarray, forge
 
 def joint_step(m: ModelParams, ls: LeastSquares, z0, z1, w_a, w_b, nu_a: float, nu_b: float, h: float,
                forget: float) -> LeastSquares:
-    """Accumulate one interval's equations (E1) (:func:`regression`) with forgetting factor ``forget``."""
+    """Accumulate one interval's equations (E1) (:func:`regression`) with forgetting.
+
+    :param m: the controller's nominal model
+    :param ls: the normal equations so far
+    :param z0: the pickoff at the interval's start (pair of complex: x and y axes)
+    :param z1: the next pickoff
+    :param w_a: the earlier of the two forcer commands the interval weighs half each (pair of complex)
+    :param w_b: the later one
+    :param nu_a: the NCO command with ``w_a`` [rad/s]
+    :param nu_b: the NCO command with ``w_b`` [rad/s]
+    :param h: the cycle's length [s]
+    :param forget: the forgetting factor
+    :returns: the new normal equations
+    """
     X, y = regression(m, z0, z1, w_a, w_b, nu_a, nu_b, h)
     A, b = accumulate(ls.A, ls.b, X, y, forget)
     return LeastSquares(A, b, ls.samples + 1)
 
 
 def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, float]:
-    """The estimate est = (omega_c, omega_s, tau_c, tau_s, d, n) of (E2), shape (6,), and the condition
-    number of A_66; NaN where the data do not define it (condition above MAX_CONDITION, or none yet)."""
+    """The estimate of (E2) from the normal equations, by fixed-point iteration over the three products.
+
+    :param m: the controller's nominal model
+    :param ls: the normal equations
+    :returns: (est = (omega_c, omega_s, tau_c, tau_s, d, n), shape (6,), the condition number of A_66); est NaN
+        where the data do not define it (condition above :data:`MAX_CONDITION`, or none yet)
+    """
     A6, Ap = ls.A[:6, :6].copy(), ls.A[:6, 6:].copy()
     b6 = ls.b[:6].copy()
     cond = condition(A6)
@@ -187,25 +280,41 @@ def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, float]:
 
 
 def condition(A: np.ndarray) -> float:
-    """The 2-norm condition number of the symmetric matrix A (normal equations): the ratio of its largest to
-    its smallest eigenvalue in magnitude, inf if singular (what np.linalg.cond gives from the SVD, at half
-    its cost)."""
+    """The 2-norm condition number of a symmetric matrix (normal equations).
+
+    What np.linalg.cond gives from the SVD, at half its cost.
+
+    :param A: the matrix
+    :returns: the ratio of its largest to its smallest eigenvalue in magnitude, inf if singular
+    """
     lam = np.abs(np.linalg.eigvalsh(A))
     lo, hi = lam.min(), lam.max()
     return hi / lo if lo > 0.0 else math.inf
 
 
 def solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x with A x = b: Gaussian elimination with partial pivoting (LAPACK's getrf/getrs), written out so that
-    compiled (``hrg_rig.kernel``) it gives the node's result bit for bit."""
+    """x with A x = b: Gaussian elimination with partial pivoting (LAPACK's getrf/getrs).
+
+    Written out so that compiled (``hrg_rig.kernel``) it gives the node's result bit for bit.
+
+    :param A: the matrix (n, n)
+    :param b: the right-hand side (n,)
+    :returns: x (n,)
+    """
     M, x = eliminate(A, b)
     return back_substitute(M, x)
 
 
 def eliminate(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The forward elimination of :func:`solve` with partial pivoting, on copies: (upper triangle, rhs).
+    """The forward elimination of :func:`solve` with partial pivoting, on copies.
+
     Compiled (``hrg_rig.kernel``) the same operations are written as loops (numba's solve calls LAPACK
-    through copies, ~1.5 us for a 6 x 6 system; its array expressions ~1 us)."""
+    through copies, ~1.5 us for a 6 x 6 system; its array expressions ~1 us).
+
+    :param A: the matrix (n, n)
+    :param b: the right-hand side (n,)
+    :returns: (the upper triangle, the right-hand side), new arrays
+    """
     n = A.shape[0]
     M, x = A.copy(), b.copy()
     for c in range(n):
@@ -222,7 +331,12 @@ def eliminate(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def back_substitute(M: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """x of the upper-triangular system M x = rhs (``x`` holds rhs on entry; overwritten)."""
+    """x of an upper-triangular system M x = rhs.
+
+    :param M: the upper triangle (n, n)
+    :param x: the right-hand side on entry; overwritten
+    :returns: ``x``, the solution
+    """
     n = M.shape[0]
     for c in range(n - 1, -1, -1):
         acc = x[c]
