@@ -28,6 +28,12 @@ TREND_CYCLES = 50        # dphi's own slow drift before the step, fitted over th
 
 @dataclass(frozen=True)
 class Loop:
+    """One loop of (L1) (docs/equations.md, section 5.2): its gain, its plant's decay, its PI integral.
+
+    ``a`` the loop gain per cycle g K h, ``phi`` the plant's own decay per cycle, ``ch`` the PI integral per
+    cycle c h = h / (2 tau_I).
+    """
+
     name: str
     a: float      # loop gain per cycle g K h
     phi: float    # plant's own decay per cycle
@@ -35,8 +41,13 @@ class Loop:
 
 
 def loops(cfg: dict[str, Any], E: float | None = None, Q: float | None = None) -> list[Loop]:
-    """The four loops of the reference controller (``cfg``: both sides' keys) at E, Q (default: the
-    commands E_cmd, Q_cmd)."""
+    """The four loops of the reference controller at an operating point (docs/equations.md, section 5.2).
+
+    :param cfg: both sides' resolved keys (``run.cycle_hz``, ``plant.*``, ``controller.*``)
+    :param E: energy (default: the command E_cmd)
+    :param Q: quadrature (default: the command Q_cmd)
+    :returns: the PLL, amplitude, quadrature and, when ``controller.theta_hold`` is on, theta-hold loops
+    """
     h = 1.0 / cfg["run.cycle_hz"]
     E = cfg["controller.E_cmd"] if E is None else E
     Q = cfg["controller.Q_cmd"] if Q is None else Q
@@ -56,7 +67,12 @@ def loops(cfg: dict[str, Any], E: float | None = None, Q: float | None = None) -
 
 
 def poles(loop: Loop, D: int) -> np.ndarray:
-    """The roots of (L1) for a delay of D cycles."""
+    """The roots of (L1) for a delay of D cycles.
+
+    :param loop: the loop
+    :param D: the cycles between a sample and its command's application
+    :returns: the roots, complex
+    """
     lead = np.polymul([2.0, 0.0], np.polymul([1.0, -1.0], [1.0, -loop.phi]))   # 2 z (z - 1)(z - phi)
     poly = np.concatenate([lead, np.zeros(D)])                                   # ... z^D
     poly[-3:] += loop.a * np.polymul([1.0 + loop.ch, -1.0], [1.0, 1.0])          # + a ((1 + c h) z - 1)(z + 1)
@@ -64,7 +80,12 @@ def poles(loop: Loop, D: int) -> np.ndarray:
 
 
 def fast_pole(loop: Loop, D: int) -> float:
-    """|z| of the loop's own mode: the largest root of (L1) once the PI's integral mode is set aside."""
+    """|z| of the loop's own mode: the largest root of (L1) once the PI's integral mode is set aside.
+
+    :param loop: the loop
+    :param D: the cycles between a sample and its command's application
+    :returns: the per-cycle decay of a disturbance, >= 1 once the loop has lost stability
+    """
     r = poles(loop, D)
     slow = int(np.argmin(np.abs(r - math.exp(-loop.ch))))
     rest = np.delete(r, slow)
@@ -72,13 +93,23 @@ def fast_pole(loop: Loop, D: int) -> float:
 
 
 def settling_cycles(rho: float) -> float:
-    """Cycles for a disturbance to fall to :data:`SETTLE_FRACTION` at a per-cycle decay rho (inf: never)."""
+    """Cycles for a disturbance to fall to :data:`SETTLE_FRACTION` of itself.
+
+    :param rho: its per-cycle decay
+    :returns: the cycles; inf where it never does (rho outside (0, 1))
+    """
     return math.log(SETTLE_FRACTION) / math.log(rho) if 0.0 < rho < 1.0 else math.inf
 
 
 def critical_delay(loop: Loop) -> float:
-    """The delay [cycles] at which the loop loses stability: phase margin / crossover frequency of the
-    delay-free loop L(z) = a (z - 1 + c h z)(z + 1) / (2 z (z - 1)(z - phi)) (discrete Nyquist criterion)."""
+    """The delay at which the loop loses stability, by the discrete Nyquist criterion.
+
+    The phase margin of the delay-free loop L(z) = a (z - 1 + c h z)(z + 1) / (2 z (z - 1)(z - phi)) at its
+    crossover over the crossover frequency.
+
+    :param loop: the loop
+    :returns: the delay [cycles], >= 0; 0 where |L| never falls below 1
+    """
     w = np.geomspace(1e-7, math.pi, 200001)                               # rad per cycle
     z = np.exp(1j * w)
     L = loop.a * (z - 1.0 + loop.ch * z) * (z + 1.0) / (2.0 * z * (z - 1.0) * (z - loop.phi))
@@ -90,8 +121,16 @@ def critical_delay(loop: Loop) -> float:
 
 
 def first_unstable(loop: Loop, extra: int = 0, limit: int = 64) -> int:
-    """The smallest added delay d (D = d + ``extra``) at which :func:`fast_pole` reaches 1; for loops whose
-    limit is beyond ``limit`` cycles, the discrete Nyquist estimate rounded up."""
+    """The smallest added delay d at which :func:`fast_pole` reaches 1.
+
+    For loops whose limit is beyond ``limit`` cycles, the discrete Nyquist estimate (:func:`critical_delay`)
+    rounded up.
+
+    :param loop: the loop
+    :param extra: the cycles the schedule adds, D = d + extra (0 lock-step, 1 real time)
+    :param limit: the largest d rooted
+    :returns: d [cycles], >= 0
+    """
     for d in range(limit + 1):
         if fast_pole(loop, d + extra) >= 1.0:
             return d
@@ -99,13 +138,20 @@ def first_unstable(loop: Loop, extra: int = 0, limit: int = 64) -> int:
 
 
 def measured_pole(dphi: np.ndarray, k0: int, D: int) -> float | None:
-    """The per-cycle decay (> 1: growth) of dphi [rad, one sample per cycle] after a step at cycle k0: the
-    largest root of the recursion x_{k+1} = sum_i alpha_i x_{k-i}, i = 0..D+1 (B1 without its slow integral
-    mode), fitted by least squares to x, dphi's departure from its trend over the :data:`TREND_CYCLES`
+    """The per-cycle decay (> 1: growth) of dphi after a step of it.
+
+    The largest root of the recursion x_{k+1} = sum_i alpha_i x_{k-i}, i = 0..D+1 ((L1) without its slow
+    integral mode), fitted by least squares to x, dphi's departure from its trend over the :data:`TREND_CYCLES`
     before the step (a line), from D + 2 cycles after the step on (before that the command still answers
     samples the step is not in, or half in: the mean over the cycle it came in) while x is within
-    :data:`LINEAR_RAD` and above :data:`FLOOR_FRACTION` of the step.  None where dphi was not at rest before
-    the step (the loop was lost already) or fewer than 2 (D + 2) samples qualify."""
+    :data:`LINEAR_RAD` and above :data:`FLOOR_FRACTION` of the step.
+
+    :param dphi: the plant's dphi [rad], one sample per cycle
+    :param k0: the cycle of the step
+    :param D: the cycles between a sample and its command's application
+    :returns: the decay; None where dphi was not at rest before the step (the loop was lost already) or fewer
+        than 2 (D + 2) samples qualify
+    """
     n0 = min(TREND_CYCLES, k0)
     if n0 < 2 or k0 >= len(dphi):
         return None

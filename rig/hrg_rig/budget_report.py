@@ -124,6 +124,12 @@ def _rates(text: str) -> tuple[float, ...] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``scripts/budget``: the sweep run, the tables printed and written into the README, the figure copied.
+
+    :param argv: the arguments (default ``sys.argv[1:]``)
+    :returns: the exit code: 0, 2 for bad arguments or a README without the markers
+    :raises SystemExit: with the sweep's exit code if it fails
+    """
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     ap.add_argument("--rates", default=",".join(f"{hz:g}" for hz in RATES_HZ), metavar="HZ,...",
                     help="control rates (default 1000,2000,4000)")

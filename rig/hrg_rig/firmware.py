@@ -47,8 +47,13 @@ TAIL_LINES = 5
 
 class FirmwareFailed(Exception):
     """The firmware ended the run: it exited (or never started, or never answered) before the run was over.
+
     ``str`` is one line; :attr:`status` and :attr:`tail` are the firmware's as they are when read (after the
-    rig has stopped it)."""
+    rig has stopped it).
+
+    :param message: the line
+    :param firmware: the firmware
+    """
 
     def __init__(self, message: str, firmware: "Firmware"):
         super().__init__(message)
@@ -56,31 +61,46 @@ class FirmwareFailed(Exception):
 
     @property
     def status(self) -> dict[str, Any]:
+        """The firmware's :meth:`Firmware.status`, read now."""
         return self.firmware.status()
 
     @property
     def tail(self) -> list[str]:
+        """The last lines of the firmware's output (:meth:`Firmware.tail`), read now."""
         return self.firmware.tail()
 
 
 def add_firmware_argument(p: argparse.ArgumentParser, without: str) -> None:
-    """``--firmware CMD``: the command that starts the firmware, the bus options appended; ``without`` says
-    what happens without it."""
+    """Add ``--firmware CMD``: the command that starts the firmware, the bus options appended.
+
+    :param p: the subcommand's parser
+    :param without: what happens without it, for the help
+    """
     p.add_argument("--firmware", metavar="CMD", help="command that starts the firmware; the bus options "
                    "(python-can's -i/-c/--bus-kwargs) are appended, its output goes to firmware.log in the run's "
                    f"folder. {without}")
 
 
 def firmware_command(args: argparse.Namespace) -> list[str] | None:
-    """``--firmware`` split into words (None without it), its program checked: an empty command, a missing
-    or non-executable program is one error line (:class:`OutputError`, exit code 2)."""
+    """``--firmware`` split into words, its program checked.
+
+    :param args: the parsed arguments
+    :returns: the words (:func:`split_command`), or None without ``--firmware``
+    :raises OutputError: one error line (exit code 2), for an empty command, a missing or non-executable program
+    """
     if args.firmware is None:
         return None
     return split_command(args.firmware, "--firmware")
 
 
 def split_command(cmd: str | list[str], what: str) -> list[str]:
-    """A firmware command as words, its program found and executable, else :class:`OutputError`."""
+    """A firmware command as words, its program found and executable.
+
+    :param cmd: the command, a shell-quoted string or words
+    :param what: the option or key that gave it, for the message
+    :returns: the words
+    :raises OutputError: one line, for bad quoting, an empty command, a missing, non-executable or folder program
+    """
     try:
         words = shlex.split(cmd) if isinstance(cmd, str) else [str(w) for w in cmd]
     except ValueError as exc:
@@ -100,7 +120,12 @@ def split_command(cmd: str | list[str], what: str) -> list[str]:
 
 
 class Firmware:
-    """One firmware process: started with the bus options appended, output to ``log``."""
+    """One firmware process: started with the bus options appended, its output to a log.
+
+    :param cmd: the firmware's command, as words
+    :param bus_args: the bus options appended to it
+    :param log: where its stdout and stderr go
+    """
 
     def __init__(self, cmd: list[str], bus_args: list[str], log: Path):
         self.cmd, self.bus_args, self.log = list(cmd), list(bus_args), Path(log)
@@ -110,7 +135,10 @@ class Firmware:
         self.ended_run = False   # its exit ended the run: the emulator still ran (and was stopped), or never started
 
     def start(self) -> None:
-        """Start it; a program that cannot be started raises :class:`FirmwareFailed` (its reason)."""
+        """Start it, its output to the log.
+
+        :raises FirmwareFailed: with its reason, for a program that cannot be started
+        """
         self.log.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log, "wb") as out:
             try:
@@ -122,6 +150,10 @@ class Firmware:
                 raise FirmwareFailed(self.failure(), self) from None
 
     def poll(self) -> int | None:
+        """Its exit code.
+
+        :returns: the code (negative: the signal), or None while it runs or before it started
+        """
         return None if self.proc is None else self.proc.poll()
 
     def stop(self) -> None:
@@ -146,7 +178,11 @@ class Firmware:
             self.proc.wait()
 
     def status(self) -> dict[str, Any]:
-        """The firmware's part of every result: command, exit code or signal, who stopped it, the log."""
+        """The firmware's part of every result: command, exit code or signal, who stopped it, the log.
+
+        :returns: ``command``, ``pid``, ``exit_code``, ``signal``, ``running``, ``stopped_by_rig``, ``start_error``,
+            ``failure`` and ``log``
+        """
         code = self.poll()
         return {"command": [*self.cmd, *self.bus_args], "pid": self.proc.pid if self.proc else None,
                 "exit_code": code if code is not None and code >= 0 else None,
@@ -155,16 +191,24 @@ class Firmware:
                 "start_error": self.start_error, "failure": self.failure(), "log": str(self.log)}
 
     def describe_exit(self) -> str:
+        """Its exit, in words.
+
+        :returns: "is running", "was killed by SIGNAME" or "exited with code N"
+        """
         code = self.poll()
         if code is None:
             return "is running"
         return f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with code {code}"
 
     def failure(self) -> str | None:
-        """Why the firmware failed the run, one line; None if it did not: it could not be started, or its exit
-        ended the run (:attr:`ended_run`: the emulator had to be stopped, or was never started).  A firmware
-        that exits because the run ended (``HRG_STATUS`` DONE, or SAFE: the emulator's own error says why) has
-        its exit in :meth:`status`, and is no failure of its own."""
+        """Why the firmware failed the run, one line.
+
+        It could not be started, or its exit ended the run (:attr:`ended_run`: the emulator had to be stopped, or
+        was never started).  A firmware that exits because the run ended (``HRG_STATUS`` DONE, or SAFE: the
+        emulator's own error says why) has its exit in :meth:`status`, and is no failure of its own.
+
+        :returns: the line, or None if it did not fail the run
+        """
         if self.start_error:
             return f"the firmware ({shlex.join(self.cmd)}) could not be started: {self.start_error}"
         if not self.ended_run or self.stopped_by_rig:
@@ -172,7 +216,11 @@ class Firmware:
         return f"the firmware ({shlex.join(self.cmd)}) {self.describe_exit()} before the run ended ({self.log})"
 
     def tail(self, n: int = TAIL_LINES) -> list[str]:
-        """The last ``n`` non-empty lines of its output."""
+        """The last lines of its output.
+
+        :param n: how many non-empty lines
+        :returns: the lines, of the log's last 16 kB ([] where it cannot be read)
+        """
         try:
             text = self.log.read_bytes()[-16384:].decode(errors="replace")
         except OSError:
@@ -180,11 +228,20 @@ class Firmware:
         return [ln for ln in text.splitlines() if ln.strip()][-n:]
 
     def failed(self) -> FirmwareFailed:
+        """The exception for its failure.
+
+        :returns: :class:`FirmwareFailed` with :meth:`failure`'s line (or its exit)
+        """
         return FirmwareFailed(self.failure() or f"the firmware {self.describe_exit()}", self)
 
 
 def explain(prog: str, exc: FirmwareFailed) -> str:
-    """The error of a run the firmware ended: one ``prog: error:`` line, then the log's last lines."""
+    """The error of a run the firmware ended: one ``prog: error:`` line, then the log's last lines.
+
+    :param prog: the program, for the line
+    :param exc: the failure
+    :returns: the text to print
+    """
     lines = [f"{prog}: error: {exc}"]
     if exc.tail:
         lines.append(f"  last lines of {exc.status.get('log')}:")
@@ -193,8 +250,14 @@ def explain(prog: str, exc: FirmwareFailed) -> str:
 
 
 def report_failure(prog: str, exc: FirmwareFailed, path: Path, report: dict[str, Any]) -> int:
-    """A command the firmware ended: ``report`` written to ``path`` with ``firmware_status`` and ``error``,
-    :func:`explain` printed; exit code 3 (a fault at run time)."""
+    """Report a command the firmware ended: its report written, :func:`explain` printed.
+
+    :param prog: the program
+    :param exc: the failure
+    :param path: the command's JSON report
+    :param report: what the report holds so far; ``firmware_status``, ``error`` and ``passed`` False are added
+    :returns: the exit code 3 (a fault at run time)
+    """
     write_json(path, {**report, "firmware_status": exc.status, "error": str(exc), "passed": False})
     print(explain(prog, exc), file=sys.stderr)
     return EXIT_FAULT
@@ -202,14 +265,21 @@ def report_failure(prog: str, exc: FirmwareFailed, path: Path, report: dict[str,
 
 def watch(emulator_cmd: list[str], firmware: Firmware | None, lead_s: float, stop: threading.Event,
           emulator_stderr=None, keep_fds: tuple[int, ...] = ()) -> int:
-    """Run the emulator beside the firmware until the emulator ends (:func:`follow`); the emulator's exit
-    code (-1 if an interrupt came before it started).
+    """Run the emulator beside the firmware until the emulator ends (:func:`follow`).
 
-    ``lead_s`` > 0: the firmware starts that long before the emulator, < 0: that long after it, 0: at once
-    (``firmware`` None: one already on the bus, not started here); a firmware that exits in its lead never
-    sees the emulator started (:class:`FirmwareFailed` at once).  An interrupt here sets ``stop``.  At the
-    end the firmware is stopped (:meth:`Firmware.stop`; at once after an interrupt).  The emulator holds
-    ``keep_fds`` (the ``--out`` lock) and, as every node the rig starts, dies with it (:mod:`hrg_node.signals`).
+    A firmware that exits in its lead never sees the emulator started (:class:`FirmwareFailed` at once).  An
+    interrupt here sets ``stop``.  At the end the firmware is stopped (:meth:`Firmware.stop`; at once after an
+    interrupt).  The emulator holds ``keep_fds`` and, as every node the rig starts, dies with it
+    (:mod:`hrg_node.signals`).
+
+    :param emulator_cmd: the emulator's command
+    :param firmware: the firmware, or None: one already on the bus, not started here
+    :param lead_s: > 0: the firmware starts that long before the emulator, < 0: that long after it, 0: at once
+    :param stop: set to end both (and set here by an interrupt)
+    :param emulator_stderr: where the emulator's stderr goes (default: inherited)
+    :param keep_fds: file descriptors the emulator keeps (the ``--out`` lock)
+    :returns: the emulator's exit code (-1 if an interrupt came before it started)
+    :raises FirmwareFailed: if the firmware exits in its lead or cannot be started
     """
     emu: subprocess.Popen | None = None
     try:
@@ -242,13 +312,20 @@ def watch(emulator_cmd: list[str], firmware: Firmware | None, lead_s: float, sto
 
 def follow(emu: subprocess.Popen, firmware: Firmware | None, stop: threading.Event,
            timeout: float | None = None) -> int:
-    """Watch the running emulator ``emu`` and ``firmware`` until the emulator ends; its exit code.
+    """Watch the running emulator and the firmware until the emulator ends.
 
     A firmware exit before then stops the emulator (SIGTERM: it writes its results, marked interrupted),
     :data:`EXIT_GRACE_S` after a failing exit, :data:`DONE_GRACE_S` after exit 0, and marks the firmware's
     exit as mid-run (:meth:`Firmware.failure`).  ``stop`` set, or an interrupt here (which sets it), ends
-    both: SIGTERM, SIGKILL :data:`KILL_GRACE_S` later.  After ``timeout`` seconds
-    :class:`subprocess.TimeoutExpired` (both still running)."""
+    both: SIGTERM, SIGKILL :data:`KILL_GRACE_S` later.
+
+    :param emu: the emulator's process
+    :param firmware: the firmware, or None
+    :param stop: set to end both
+    :param timeout: the longest wait [s] (None: no limit)
+    :returns: the emulator's exit code
+    :raises subprocess.TimeoutExpired: after ``timeout`` (both still running)
+    """
     t0 = time.monotonic()
     ended_at: float | None = None   # when the firmware exited while the emulator ran
     stopping_at: float | None = None

@@ -18,7 +18,15 @@ PASSED = ("pass",)
 
 def write(path: str | Path, suite: str, cases: dict[str, dict[str, Any]], properties: dict[str, Any],
           wall_s: float) -> None:
-    """``cases``: {name: {"result": ..., "detail": ..., "section": ...}} in order; written atomically."""
+    """Write the JUnit XML of a checklist, atomically (a temporary file renamed).
+
+    :param path: the XML file
+    :param suite: the suite's name (its classname, blanks as dots)
+    :param cases: {name: {"result": ..., "detail": ..., "section": ...}} in order; result "FAIL" a failure,
+        "pass" a pass, anything else skipped with its reason
+    :param properties: the suite's properties (the provenance block)
+    :param wall_s: the suite's time [s]
+    """
     failures = sum(c["result"] == FAILED for c in cases.values())
     skipped = sum(c["result"] not in PASSED and c["result"] != FAILED for c in cases.values())
     root = ET.Element("testsuites")

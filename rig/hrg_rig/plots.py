@@ -13,7 +13,13 @@ import numpy as np  # noqa: E402
 
 
 def plot_loops(trace_path: Path, summary: dict[str, Any], out: Path, source: str = "plant (emulator truth)") -> None:
-    """E, Q, theta, delta-phi of ``trace_path`` (a trace .npz: t, E, Q, theta, dphi) against time."""
+    """E, Q, theta, delta-phi of a trace against time, with the commands and tolerance bands.
+
+    :param trace_path: a trace .npz (t, E, Q, theta, dphi)
+    :param summary: the run's summary (its ``commands`` and ``tolerances``)
+    :param out: the .png to write
+    :param source: whose trace it is, for the title
+    """
     tr = np.load(trace_path)
     t = tr["t"]
     cmd = summary.get("commands", {})
@@ -99,7 +105,11 @@ def _angle_figure(path: Path, runs: list[tuple[str, dict, str]], t0: float, titl
 
 
 def paper_figures(out: Path, s: dict[str, Any]) -> None:
-    """fig2.png ... fig8.png of the paper, plus drift_sweep.png and rotation.png."""
+    """fig2.png ... fig8.png of the paper, plus drift_sweep.png and rotation.png.
+
+    :param out: the folder to write them into
+    :param s: ``hrg-run paper``'s summary (``summary.json``)
+    """
     t0 = s["startup_s"]
     truth = s["truth"]
     emu = _load(out / "observer", "emulator")
@@ -183,8 +193,14 @@ def paper_figures(out: Path, s: dict[str, Any]) -> None:
 
 
 def plot_latency(hists: dict[str, tuple[np.ndarray, np.ndarray, float]], report: dict[str, Any], out: Path) -> None:
-    """``hrg-run latency``: per rate, the histogram of the answer latency and of the bare round trip [us],
-    the cycle (the deadline) marked.  ``hists``: rate -> (latencies, round trips, cycle), all in us."""
+    """``hrg-run latency``: per rate, the histogram of the answer latency and of the bare round trip.
+
+    The cycle (the deadline) is marked.
+
+    :param hists: rate -> (latencies, round trips, cycle), all in us
+    :param report: the report (``latency.json``)
+    :param out: the .png to write
+    """
     fig, axes = plt.subplots(len(hists), 1, figsize=(10, 3.2 * len(hists)), squeeze=False)
     for ax, (rate, (lat, rtt, cycle_us)) in zip(axes[:, 0], hists.items()):
         both = np.concatenate([lat, rtt]) if len(lat) or len(rtt) else np.array([1.0, 10.0])
@@ -215,8 +231,14 @@ def plot_latency(hists: dict[str, tuple[np.ndarray, np.ndarray, float]], report:
 
 
 def plot_budget(report: dict[str, Any], pll: dict[float, Any], out: Path) -> None:
-    """``hrg-run latency --budget``: the PLL's per-cycle decay |z| and settling time against the added
-    command delay, measured (markers) beside the theory (lines, :mod:`hrg_rig.budget`)."""
+    """``hrg-run latency --budget``: the PLL's per-cycle decay |z| and settling time against the added delay.
+
+    Measured (markers) beside the theory (lines, :mod:`hrg_rig.budget`), one column per schedule.
+
+    :param report: the report (``budget.json``)
+    :param pll: rate [Hz] -> the PLL's :class:`hrg_rig.budget.Loop` at the commands
+    :param out: the .png to write
+    """
     from .budget import fast_pole, settling_cycles
     scheds = sorted({r["schedule"] for r in report["sweeps"].values()}, reverse=False)
     fig, axes = plt.subplots(2, len(scheds), figsize=(6.5 * len(scheds), 8), squeeze=False, sharex="col")
