@@ -43,6 +43,10 @@ from hrg_emulator.verdict import lock_report
 
 
 def pytest_addoption(parser) -> None:
+    """The plugin's options: the bus of every rig (``--hrg-interface``, ``--hrg-channel``, ``--hrg-bus-kwargs``).
+
+    :param parser: pytest's option parser
+    """
     group = parser.getgroup("hrg_hil", "hrg-hil: the emulated HRG electronics (fixture hrg_rig)")
     group.addoption("--hrg-interface", default=None, help="python-can interface for hrg_rig (default: "
                     "localbus, a channel of its own per rig)")
@@ -87,8 +91,18 @@ class Results:
 
     def locked(self, E_cmd: float, Q_cmd: float, theta_cmd_deg: float | None = None, window_s: float = 10.0,
                max_late_fraction: float = 0.01) -> bool:
-        """The lock criterion of ``hrg-run`` (README, "Lock") against the firmware's commands: over the last
-        ``window_s`` of the run E, Q, Li (and theta, if given) within the tolerances at every sample."""
+        """The lock criterion of ``hrg-run`` (README, "Lock") against the firmware's commands.
+
+        Over the last ``window_s`` of the run E, Q, Li (and theta, if given) within the tolerances at every sample;
+        in real time also at most ``max_late_fraction`` of the cycles without an answer by their tick.
+
+        :param E_cmd: the energy command
+        :param Q_cmd: the quadrature command
+        :param theta_cmd_deg: the pattern angle command [deg], or None: theta not judged
+        :param window_s: the window at the end of the run [s]
+        :param max_late_fraction: the largest share of cycles without an answer by their tick (real time)
+        :returns: True if locked (:attr:`lock_reason` says why not)
+        """
         cfg = {**self.raw["config"], "run.lock_window_s": window_s, "run.max_late_fraction": max_late_fraction}
         self._lock = lock_report(self.trace, {"E_cmd": E_cmd, "Q_cmd": Q_cmd, "theta_cmd_deg": theta_cmd_deg},
                                  self.raw, cfg)
@@ -101,7 +115,13 @@ class Results:
 
 
 class Rig:
-    """One emulator process on its own bus; :meth:`wait` for its results."""
+    """One emulator process on its own bus; :meth:`wait` for its results.
+
+    :param sets: the scenario keys of the run
+    :param folder: the rig's folder (scenario, results, traces, bus log, the firmware's log)
+    :param bus: the bus's python-can configuration
+    :param dbc: the DBC contract (default: the bundled hrg.dbc)
+    """
 
     def __init__(self, sets: dict[str, Any], folder: Path, bus: dict[str, Any], dbc: str | None = None):
         self.folder = folder
@@ -122,11 +142,16 @@ class Rig:
         self._results: Results | None = None
 
     def start_firmware(self, cmd: str | list[str]) -> Firmware:
-        """Start the firmware (a command line, or its words) with the rig's bus options appended
-        (:meth:`cli_args`), supervised (:mod:`hrg_rig.firmware`): its output in ``firmware.log`` in the
-        rig's folder and in the test's report; if it exits during the run the run ends at once and
-        ``res.error`` says so; still running after the run it is stopped (SIGTERM after 5 s).  A program
-        that is not there or not executable fails the test at once."""
+        """Start the firmware with the rig's bus options appended (:meth:`cli_args`), supervised.
+
+        Supervised by :mod:`hrg_rig.firmware`: its output in ``firmware.log`` in the rig's folder and in the test's
+        report; if it exits during the run the run ends at once and ``res.error`` says so; still running after the
+        run it is stopped (SIGTERM after 5 s).  A program that is not there or not executable fails the test at once.
+
+        :param cmd: a command line, or its words
+        :returns: the firmware
+        :raises RuntimeError: if the rig has a firmware already
+        """
         if self.firmware is not None:
             raise RuntimeError("this rig has a firmware already")
         try:
@@ -138,8 +163,12 @@ class Rig:
         return self.firmware
 
     def cli_args(self) -> list[str]:
-        """The bus as python-can's command-line options (``-i``, ``-c``, ``--bus-kwargs``), for any program
-        built on ``can.cli`` (hrg-controller, ``python -m can.logger``, cantools monitor)."""
+        """The bus as python-can's command-line options, for any program built on ``can.cli``.
+
+        hrg-controller, ``python -m can.logger``, cantools monitor.
+
+        :returns: ``-i``, ``-c``, ``--bus-kwargs`` and their values
+        """
         cfg = dict(self.bus_config)
         out = ["--interface", str(cfg.pop("interface"))]
         if "channel" in cfg:
@@ -151,8 +180,14 @@ class Rig:
         return out
 
     def wait(self, timeout: float = 600.0) -> Results:
-        """Wait for the emulator to end its run (and stop the firmware :meth:`start_firmware` started); its
-        results."""
+        """Wait for the emulator to end its run (and stop the firmware :meth:`start_firmware` started).
+
+        :param timeout: the longest wait [s]
+        :returns: its results
+        :raises subprocess.TimeoutExpired: after ``timeout`` (the emulator and the firmware stopped)
+        :raises KeyboardInterrupt: on an interrupt (both stopped)
+        :raises RuntimeError: if the emulator wrote no results
+        """
         if self._results is None:
             interrupted = threading.Event()
             try:
@@ -178,8 +213,11 @@ class Rig:
         return self._results
 
     def properties(self) -> list[tuple[str, Any]]:
-        """The run for a JUnit report: folder, and once :meth:`wait` returned the emulator's exit code, error,
-        cycles and the hrg-hil version and git commit it ran (its results' ``provenance``)."""
+        """The run for a JUnit report.
+
+        :returns: (name, value) pairs: folder, and once :meth:`wait` returned the emulator's exit code, error,
+            cycles and the hrg-hil version and git commit it ran (its results' ``provenance``)
+        """
         out: list[tuple[str, Any]] = [("folder", str(self.folder))]
         if self._results is not None:
             r = self._results
@@ -225,7 +263,13 @@ def hrg_rig(request, tmp_path, record_property):
     Each rig is an hrg-emulator process on a bus of its own, in a folder of its own under ``tmp_path``;
     rigs (and their firmware) still running at the end of the test are stopped.  Each rig's
     :meth:`Rig.properties` are recorded (pytest's ``record_property``) as ``hrg_rig0.exit_code`` ...:
-    ``pytest --junitxml`` carries them."""
+    ``pytest --junitxml`` carries them.
+
+    :param request: pytest's request (the plugin's options, the test's stash)
+    :param tmp_path: the test's folder
+    :param record_property: pytest's fixture
+    :returns: (yields) the factory
+    """
     rigs: list[Rig] = []
 
     def make(sets: dict[str, Any] | None = None, bus: dict[str, Any] | None = None, dbc: str | None = None) -> Rig:
@@ -254,8 +298,13 @@ REPORT_LINES = 200
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
-    """The output of every firmware a rig started (its ``firmware.log``, last lines) as a section of the
-    test's report: shown with a failure (and with ``pytest -rA``)."""
+    """The output of every firmware a rig started as a section of the test's report.
+
+    Its ``firmware.log``, last lines: shown with a failure (and with ``pytest -rA``).
+
+    :param item: the test
+    :param call: the phase's call info (only ``call`` adds the sections)
+    """
     outcome = yield
     if call.when != "call":
         return

@@ -18,10 +18,10 @@ plant model and Q_cmd, the runs of ``hrg-run paper``'s improved mode:
 
 Goal (issue 13): every imperfection within 1 % and the drift at most 0.01 deg/h.
 
-Each run is the in-process fast path (:mod:`.direct`: the gyro core of ``plant.model`` and the reference
+Each run is the in-process fast path (:mod:`.inprocess`: the gyro core of ``plant.model`` and the reference
 controller's core called in turn, the values at the DBC's resolution): the same numbers as a lock-step run
 of the two processes over the bus, ~10x faster.  ``--jobs`` runs the (row, model, Q_cmd) sets in parallel
-processes.  The table goes into README.md between the markers below.  Like :mod:`.direct` a harness-level
+processes.  The table goes into README.md between the markers below.  Like :mod:`.inprocess` a harness-level
 tool (it holds both sides), never part of either node.
 """
 
@@ -76,15 +76,28 @@ ROWS: dict[str, tuple[str, dict[str, Any]]] = {
 
 
 def startup_gain(plant: dict[str, Any]) -> float:
-    """The start-up stage's gain: ``hrg-run paper``'s 10x for Table 1's 1 Hz split, times the split in Hz above
-    it.  The quadrature loop must outrun the split's quadrature drive, Q' ~ split sqrt(E^2 - Q^2): at 3 Hz,
+    """The start-up stage's gain: ``hrg-run paper``'s 10x for Table 1's 1 Hz split, times the split in Hz above it.
+
+    The quadrature loop must outrun the split's quadrature drive, Q' ~ split sqrt(E^2 - Q^2): at 3 Hz,
     theta0 = 50 deg and Q_cmd = 0, 10x lets |Q| reach E within 0.18 s of the cold start and the loops are
-    lost (2017 deg/h); 30x holds them (drift 8e-7 deg/h with the true parameters)."""
+    lost (2017 deg/h); 30x holds them (drift 8e-7 deg/h with the true parameters).
+
+    :param plant: the row's plant keys
+    :returns: the gain
+    """
     return STARTUP_GAIN * max(1.0, float(plant.get("plant.split_hz", 1.0)))
 
 
 def estimation_keys(plant: dict[str, Any], model: str, Q_cmd: float, estimation_s: float = ESTIMATION_S
                     ) -> dict[str, Any]:
+    """The scenario keys of a row's estimation run: the start-up stage, then the improved estimator.
+
+    :param plant: the row's plant keys
+    :param model: the plant model, "averaged" or "carrier"
+    :param Q_cmd: the quadrature command
+    :param estimation_s: where the estimator's window ends [s]
+    :returns: the flat keys
+    """
     return {**plant, "plant.model": model, "controller.Q_cmd": Q_cmd, "controller.startup_s": STARTUP_S,
             "controller.startup_gain": startup_gain(plant), "controller.estimator": "improved",
             "controller.improved_window_s": [10.0, estimation_s], "run.duration_s": STARTUP_S + estimation_s}
@@ -92,6 +105,16 @@ def estimation_keys(plant: dict[str, Any], model: str, Q_cmd: float, estimation_
 
 def drift_keys(plant: dict[str, Any], model: str, Q_cmd: float, theta0: float, est: dict[str, float],
                drift_s: float = DRIFT_S) -> dict[str, Any]:
+    """The scenario keys of a row's drift run: the start-up stage at theta0, then the hold released.
+
+    :param plant: the row's plant keys
+    :param model: the plant model
+    :param Q_cmd: the quadrature command
+    :param theta0: the initial and commanded pattern angle [deg]
+    :param est: the estimate the compensation uses
+    :param drift_s: the drift window [s]
+    :returns: the flat keys
+    """
     return {**plant, "plant.model": model, "controller.Q_cmd": Q_cmd, "controller.startup_s": STARTUP_S,
             "controller.startup_gain": startup_gain(plant), "plant.initial.theta_deg": float(theta0),
             "controller.theta_cmd_deg": float(theta0), "controller.theta_hold_until_s": 0.0,
@@ -99,11 +122,17 @@ def drift_keys(plant: dict[str, Any], model: str, Q_cmd: float, theta0: float, e
 
 
 def closed_loop(flat: dict[str, Any], drift_s: tuple[float, float] | None = None) -> dict[str, Any]:
-    """One in-process run (:func:`.inprocess.run`): the controller's final estimate (ESTIMATE_KEYS) and 1/tau,
-    and with ``drift_s`` = (from, to) the plant's pattern-angle rate over that window [deg/h]: the
-    least-squares slope of its trace (200 Hz).  (Not the end points' difference, as ``hrg-run paper``
-    takes: the carrier model's truth is the osculating amplitudes at the cycle boundary, whose 2 phi ripple
-    moves theta by ~2e-7 rad from one sample to the next, 0.0007 deg/h over 60 s.)"""
+    """One in-process run (:func:`.inprocess.run`): the controller's final estimate and 1/tau.
+
+    With ``drift_s`` also the plant's pattern-angle rate over that window: the least-squares slope of its
+    trace (200 Hz).  (Not the end points' difference, as ``hrg-run paper`` takes: the carrier model's truth is
+    the osculating amplitudes at the cycle boundary, whose 2 phi ripple moves theta by ~2e-7 rad from one
+    sample to the next, 0.0007 deg/h over 60 s.)
+
+    :param flat: the run's scenario keys
+    :param drift_s: (from, to) [s], or None
+    :returns: ``estimates`` (ESTIMATE_KEYS), ``inv_tau`` and, with ``drift_s``, ``drift_deg_per_h``
+    """
     r = inprocess.run(flat, every=TRACE_EVERY)
     e = r.emulator
     wc, ws, tc, ts, d, n = r.state.p_hat
@@ -117,6 +146,11 @@ def closed_loop(flat: dict[str, Any], drift_s: tuple[float, float] | None = None
 
 
 def truth(plant: dict[str, Any]) -> dict[str, float]:
+    """A row's true imperfections, as the emulator builds its plant.
+
+    :param plant: the row's plant keys
+    :returns: omega_c, omega_s, tau_c, tau_s, inv_tau and nco_offset_hz
+    """
     cfg = resolve_emulator(plant)
     p = plant_params(cfg)
     return {"omega_c": p.omega_c, "omega_s": p.omega_s, "tau_c": p.tau_c, "tau_s": p.tau_s, "inv_tau": p.inv_tau,
@@ -125,7 +159,16 @@ def truth(plant: dict[str, Any]) -> dict[str, float]:
 
 def evaluate(row: str, model: str, Q_cmd: float, thetas: tuple[float, ...] = THETA0_DEG,
              estimation_s: float = ESTIMATION_S, drift_s: float = DRIFT_S) -> dict[str, Any]:
-    """One (row, plant model, Q_cmd): the estimation run, its errors, and the drift runs over ``thetas``."""
+    """One (row, plant model, Q_cmd): the estimation run, its errors, and the drift runs over the angles.
+
+    :param row: the row's name (:data:`ROWS`)
+    :param model: the plant model
+    :param Q_cmd: the quadrature command
+    :param thetas: the drift runs' theta0 [deg]
+    :param estimation_s: where the estimator's window ends [s]
+    :param drift_s: the drift window [s]
+    :returns: the row's result: truth, estimates, errors, drifts, the worst, whether within the goal
+    """
     t0 = time.perf_counter()
     plant = ROWS[row][1]
     tr = truth(plant)
@@ -146,6 +189,11 @@ def evaluate(row: str, model: str, Q_cmd: float, thetas: tuple[float, ...] = THE
 
 
 def table_markdown(results: list[dict[str, Any]]) -> str:
+    """The robustness table.
+
+    :param results: :func:`evaluate`'s results, in order
+    :returns: a markdown table
+    """
     lines = ["| row | plant model | Q_cmd | ωc | ωs | τc | τs | 1/τ | NCO offset | worst drift over θ0 = 0…80° | goal |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
@@ -177,6 +225,11 @@ def _one(args: tuple[str, str, float]) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``scripts/robustness``: the rows run, the table printed and written into the README.
+
+    :param argv: the arguments (default ``sys.argv[1:]``)
+    :returns: the exit code: 0, 2 for bad arguments
+    """
     ap = argparse.ArgumentParser(prog="scripts/robustness", description=__doc__.splitlines()[0])
     ap.add_argument("--rows", default=",".join(ROWS), help=f"rows, comma separated (default all: {','.join(ROWS)})")
     ap.add_argument("--models", default=",".join(MODELS), help="plant models (default averaged,carrier)")
