@@ -93,7 +93,7 @@ def _axes(p: PlantParams, rate: float) -> tuple[np.ndarray, np.ndarray]:
 
     :param p: the resonator
     :param rate: input rate Omega [rad/s]
-    :return: (D, W), real 2x2 arrays
+    :returns: (D, W), real 2x2 arrays
     """
     T = np.array([[p.tau_c, p.tau_s], [p.tau_s, -p.tau_c]])
     W = np.array([[p.omega_c, p.omega_s], [p.omega_s, -p.omega_c]])
