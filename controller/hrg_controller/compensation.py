@@ -1,24 +1,11 @@
 """Feedback-linearisation drift compensation of the pattern angle (eq. 16-19), and an exact variant.
 
-Paper mode (eq. 19, with tau_e, omega_e read as tau_c, omega_c and the tau_s sign corrected, see
-docs/equations.md, notes 2 and 3):
-
-    f_qs^FL = omega / (a cos dphi) [ E (tau_c sin 2th - tau_s cos 2th) + Q (omega_c cos 2th + omega_s sin 2th) ]
-
-Improved mode: feedback linearisation of E, Q and theta together (:func:`linearising_forces`) on the
-second-order model (M2) with the estimated mean damping: the imperfections and the mean damping are
-cancelled in all three equations, the PI loops keep only the residuals, and theta' is zero but for the
-unknown -k Omega; the terms eq. 19 drops (q f_as sin dphi, a f_qc sin dphi) are cancelled too, and so are
-the second-order ones: the apparent rate r = (tau_c omega_s - tau_s omega_c) / (4 omega) (0.056 deg/h at
-Table 1, 0.17 deg/h at a 3 Hz split) and the forcer's gain, split-dependent by (W - i D) / (4 omega) and
-detuning-dependent by -(nu + n) / (2 omega): the NCO command nu of the cycle and the estimated NCO offset n
-(which otherwise only turns the phase, i n z): at Q = 0.01 the compensation cancels 0.31 rad/s, and a
-10 mHz offset left out is 0.043 deg/h.  Cancelling the imperfections in Q' matters under rotation: the
-quadrature drive of the split turns with the pattern, at twice its rate, and the Table-1 quadrature loop
-(~1.4 1/s) cannot follow it on its own.
-
-Both divide by the forcer's leverage on theta' (a cos dphi): below ``MIN_LEVERAGE`` of its nominal size
-the compensation is withheld (f_qs = 0) and the cycle is counted, never a huge or undefined force.
+Paper mode (:func:`fl_paper`): the node force f_qs^FL of eq. 19, with tau_e, omega_e read as tau_c, omega_c
+and the tau_s sign corrected (docs/equations.md, notes 2 and 3).  Improved mode (:func:`linearising_forces`):
+E, Q and theta linearised together on the second-order model (M2) with the estimated mean damping, the
+second-order terms and the forcer's split- and detuning-dependent gain cancelled too.  Both divide by the
+forcer's leverage on theta' (a cos dphi) and withhold the compensation below ``MIN_LEVERAGE`` of it.  The
+equations, the terms and their sizes: docs/equations.md, section 6.5.
 """
 
 from __future__ import annotations
