@@ -134,8 +134,8 @@ def judge(emu_cfg: dict[str, Any], ctl_cfg: dict[str, Any], emu: dict[str, Any],
     """The verdict on a run, from the plant's trace judged against the controller's resolved keys.
 
     :param emu_cfg: the emulator's resolved keys
-    :param ctl_cfg: the controller's resolved keys (its results' ``config``, or the scenario's controller keys
-        as ``hrg-controller --check-each`` resolves them)
+    :param ctl_cfg: the controller's resolved keys (its results' ``config``, or the scenario's set-points as
+        :func:`hrg_node.setpoints.resolve_setpoints` gives them)
     :param emu: the emulator's results
     :param trace: the plant's trace, or None (no trace)
     :returns: ``commands``, ``settled_s``, ``converged``, ``tolerances`` and ``lock`` (only ``lock`` without a trace)
