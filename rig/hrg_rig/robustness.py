@@ -41,8 +41,8 @@ from hrg_controller.config import controller_params, resolve_controller
 from hrg_node.cli import write_json
 from hrg_node.scenario import ESTIMATE_KEYS
 
-from . import inprocess, readme
-from .readme import README
+from .readme import README, write_between
+from . import inprocess
 from .commands.paper import STARTUP_GAIN, STARTUP_S, estimates_keys
 from hrg_emulator.config import plant_params, resolve_emulator
 
@@ -215,7 +215,7 @@ def write_readme(path: Path, table: str) -> None:
     :raises SystemExit: if ``path`` does not have the markers
     """
     try:
-        readme.write_between(path, BEGIN, END, table)
+        write_between(path, BEGIN, END, table)
     except ValueError:
         raise SystemExit(f"scripts/robustness: error: {path} has no robustness table markers ({BEGIN})") from None
 
