@@ -28,7 +28,11 @@ def test_markers_are_replaced_and_required(tmp_path):
     with pytest.raises(ValueError, match="no markers"):
         readme.write_between(path, *budget_report.LOCKSTEP, "x")
 
-def test_bad_rates_is_one_line_exit_2(capsys):
-    assert budget_report.main(["--rates", "0", "--readme", "", "--figure", ""]) == 2
+@pytest.mark.parametrize("argv, words", [(["--rates", "0"], "--rates"),
+                                         (["--readme", "/nonexistent/README.md"], "README.md"),
+                                         (["--figure", "/nonexistent/budget.png"], "--figure")])
+def test_bad_input_is_one_line_exit_2_before_any_run(tmp_path, capsys, argv, words):
+    assert budget_report.main([*argv, "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("scripts/budget: error: --rates") and err.count("\n") == 1
+    assert err.startswith("scripts/budget: error:") and words in err and err.count("\n") == 1
+    assert not (tmp_path / "out").exists()

@@ -127,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     """``scripts/budget``: the sweep run, the tables printed and written into the README, the figure copied.
 
     :param argv: the arguments (default ``sys.argv[1:]``)
-    :returns: the exit code: 0, 2 for bad arguments or a README without the markers
+    :returns: the exit code: 0, or 2 (one line, before any run) for bad arguments, a README without the
+        markers or a figure without a folder
     :raises SystemExit: with the sweep's exit code if it fails
     """
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
@@ -142,17 +143,21 @@ def main(argv: list[str] | None = None) -> int:
     if rates is None:
         print(f"{PROG}: error: --rates: expected rates in Hz > 0, comma-separated, got {a.rates!r}", file=sys.stderr)
         return 2
+    try:  # before the sweep: the README must have both blocks, the figure a folder
+        for markers in (THEORY, LOCKSTEP) if a.readme else ():
+            readme.read_between(Path(a.readme), *markers)
+        if a.figure and not Path(a.figure).parent.is_dir():
+            raise ValueError(f"--figure {a.figure}: no folder {Path(a.figure).parent}")
+    except (OSError, ValueError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
     out = Path(a.out)
     report = run_sweep(rates, out)
     theory, measured = theory_table(rates), lockstep_table(report)
     print(f"{theory}\n\n{measured}")
-    try:
-        if a.readme:
-            readme.write_between(Path(a.readme), *THEORY, theory)
-            readme.write_between(Path(a.readme), *LOCKSTEP, measured)
-    except ValueError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    if a.readme:
+        readme.write_between(Path(a.readme), *THEORY, theory)
+        readme.write_between(Path(a.readme), *LOCKSTEP, measured)
     if a.figure:
         shutil.copyfile(out / "budget.png", a.figure)
     return 0
