@@ -1,24 +1,11 @@
 """Feedback-linearisation drift compensation of the pattern angle (eq. 16-19), and an exact variant.
 
-Paper mode (eq. 19, with tau_e, omega_e read as tau_c, omega_c and the tau_s sign corrected, see
-docs/equations.md, notes 2 and 3):
-
-    f_qs^FL = omega / (a cos dphi) [ E (tau_c sin 2th - tau_s cos 2th) + Q (omega_c cos 2th + omega_s sin 2th) ]
-
-Improved mode: feedback linearisation of E, Q and theta together (:func:`linearising_forces`) on the
-second-order model (M2) with the estimated mean damping: the imperfections and the mean damping are
-cancelled in all three equations, the PI loops keep only the residuals, and theta' is zero but for the
-unknown -k Omega; the terms eq. 19 drops (q f_as sin dphi, a f_qc sin dphi) are cancelled too, and so are
-the second-order ones: the apparent rate r = (tau_c omega_s - tau_s omega_c) / (4 omega) (0.056 deg/h at
-Table 1, 0.17 deg/h at a 3 Hz split) and the forcer's gain, split-dependent by (W - i D) / (4 omega) and
-detuning-dependent by -(nu + n) / (2 omega): the NCO command nu of the cycle and the estimated NCO offset n
-(which otherwise only turns the phase, i n z): at Q = 0.01 the compensation cancels 0.31 rad/s, and a
-10 mHz offset left out is 0.043 deg/h.  Cancelling the imperfections in Q' matters under rotation: the
-quadrature drive of the split turns with the pattern, at twice its rate, and the Table-1 quadrature loop
-(~1.4 1/s) cannot follow it on its own.
-
-Both divide by the forcer's leverage on theta' (a cos dphi): below ``MIN_LEVERAGE`` of its nominal size
-the compensation is withheld (f_qs = 0) and the cycle is counted, never a huge or undefined force.
+Paper mode (:func:`fl_paper`): the node force f_qs^FL of eq. 19, with tau_e, omega_e read as tau_c, omega_c
+and the tau_s sign corrected (docs/equations.md, notes 2 and 3).  Improved mode (:func:`linearising_forces`):
+E, Q and theta linearised together on the second-order model (M2) with the estimated mean damping, the
+second-order terms and the forcer's split- and detuning-dependent gain cancelled too.  Both divide by the
+forcer's leverage on theta' (a cos dphi) and withhold the compensation below ``MIN_LEVERAGE`` of it.  The
+equations, the terms and their sizes: docs/equations.md, section 6.5.
 """
 
 from __future__ import annotations
@@ -34,7 +21,17 @@ MIN_LEVERAGE = 0.05  # |cos dphi| (paper), or each direct lever relative to its 
 
 
 def fl_paper(m: ModelParams, E: float, Q: float, theta: float, dphi: float, p) -> float:
-    """eq. 19; NaN where a cos(dphi) is too small to divide by (a float either way: numba compiles it)."""
+    """The paper's compensating node force f_qs^FL of eq. 19 (the module's doc).
+
+    :param m: the controller's nominal model
+    :param E: energy
+    :param Q: quadrature
+    :param theta: pattern angle [rad]
+    :param dphi: phase error [rad]
+    :param p: the estimate (omega_c, omega_s, tau_c, tau_s, ...) [rad/s, 1/s]
+    :returns: f_qs^FL; NaN where a cos(dphi) is below :data:`MIN_LEVERAGE` of a (a float either way: numba
+        compiles it)
+    """
     a = 0.5 * (math.sqrt(max(E + Q, 0.0)) + math.sqrt(max(E - Q, 0.0)))
     lever = a * math.cos(dphi)
     if not abs(lever) > MIN_LEVERAGE * a or a <= 0.0:
@@ -46,14 +43,24 @@ def fl_paper(m: ModelParams, E: float, Q: float, theta: float, dphi: float, p) -
 
 def linearising_forces(m: ModelParams, z, E: float, Q: float, theta: float, est, nu: float, f_as_pi: float,
                        f_qc_pi: float) -> tuple[float, float, float] | None:
-    """Pattern-frame forces (f_as, f_qc, f_qs) with which the model moves E and Q as the PI forces alone
-    would through their direct levers, with the mean damping and the imperfections cancelled, and keeps
-    theta' = 0 but for the unknown -k Omega; None where the forcer's leverage is too small.
+    """Pattern-frame forces that linearise E, Q and theta together on the model (M2), the improved mode.
 
-    The slow rates are affine in the three forces at a given state, so four evaluations of the model give
-    the 3x3 system J f = r_des - r0 exactly (r0: the rates without forces, J: their force Jacobian).
-    ``est`` = (omega_c, omega_s, tau_c, tau_s, d, n) (:mod:`.model`); ``nu`` the NCO command [rad/s] (the
-    forcer's gain depends on the detuning)."""
+    With them the model moves E and Q as the PI forces alone would through their direct levers, with the mean
+    damping and the imperfections cancelled, and keeps theta' = 0 but for the unknown -k Omega.  The slow
+    rates are affine in the three forces at a given state, so four evaluations of the model give the 3x3
+    system J f = r_des - r0 exactly (r0: the rates without forces, J: their force Jacobian).
+
+    :param m: the controller's nominal model
+    :param z: the pickoff state (Cx + i Sx, Cy + i Sy)
+    :param E: energy
+    :param Q: quadrature
+    :param theta: pattern angle [rad]
+    :param est: the estimate (omega_c, omega_s, tau_c, tau_s, d, n) (:mod:`.model`)
+    :param nu: the NCO command [rad/s] (the forcer's gain depends on the detuning)
+    :param f_as_pi: the amplitude loop's PI force
+    :param f_qc_pi: the quadrature loop's PI force
+    :returns: (f_as, f_qc, f_qs), or None where the forcer's leverage is too small
+    """
     def rates(f_as: float, f_qc: float, f_qs: float) -> tuple[float, float, float]:
         fxc, fxs, fyc, fys = forces_xy(theta, f_as, f_qc, f_qs)
         zd = model.rate(m, z[0], z[1], complex(fxc, fxs), complex(fyc, fys), nu, est)
