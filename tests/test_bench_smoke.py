@@ -245,6 +245,7 @@ def test_bench_bad_input_is_one_line(tmp_path, args, says):
 def test_port_logs_received_frames_after_answering_and_on_stop(tmp_path):
     """Sent and received frames reach the log in time-stamp order, marked Tx or Rx, at the latest when the
     logger is stopped (off the lock-step critical path)."""
+    from hrg_node.runtime import flush_before_stop
     from hrg_wire.port import Port
     c = Contract.load()
     channel = f"bench-port-{id(tmp_path)}"
@@ -252,6 +253,7 @@ def test_port_logs_received_frames_after_answering_and_on_stop(tmp_path):
     try:
         logger = can.Logger(str(tmp_path / "log.asc"))
         port = Port(a, c, (c.pickoff,), (c.forcer,), logger)
+        flush_before_stop(logger, port)  # as the nodes do (hrg_node.runtime)
         pick = c.pickoff.encode({"Counter": 1, "Cx": 0.1, "Sx": 0.0, "Cy": 0.0, "Sy": 0.0})
         force = c.forcer.encode({"CounterEcho": 1, "Fxc": 1.0, "Fxs": 2.0, "Fyc": 3.0, "Fys": 4.0,
                                  "NcoFreqOffset": 0.5})

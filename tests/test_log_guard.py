@@ -18,6 +18,7 @@ import pytest
 
 from hrg_node.logwriters import open_writer
 from hrg_wire.contract import Contract
+from hrg_node.runtime import flush_before_stop
 from hrg_wire.port import Port
 
 FORMATS = (".blf", ".asc", ".log", ".csv", ".trc", ".db")
@@ -52,6 +53,7 @@ def test_received_frames_with_bad_time_stamps_are_logged(tmp_path, suffix):
     logger = open_writer(str(path), "given")
     frames = [_forcer_frame(contract, t) for t in BAD_STAMPS]
     port = Port(GivenFrames(frames), contract, (contract.pickoff,), (contract.forcer,), logger)
+    flush_before_stop(logger, port)  # as the nodes do (hrg_node.runtime)
     port.send(contract.pickoff.encode({"Counter": 0, "Cx": 0.1, "Sx": 0.0, "Cy": 0.0, "Sy": 0.0}))
     got = [port.recv(0.01) for _ in BAD_STAMPS]
     assert all(g is not None for g in got)

@@ -42,8 +42,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hrg_node.scenario import schedule_cycle
-from hrg_node.setpoints import ESTIMATORS
+from hrg_node.schedule import ESTIMATORS, schedule_cycle
 from hrg_wire import conventions
 
 from . import compensation, observer

@@ -28,10 +28,11 @@ from typing import Any
 import can
 import numpy as np
 
+from hrg_node.runtime import cycle_loop, flush_before_stop
 from hrg_node.trace import Trace
 from hrg_wire.conventions import wrapped
 from hrg_wire.contract import CONTRACT_VERSION, MODE_DONE, MODE_SAFE, Contract, FrameError
-from hrg_wire.port import Port, cycle_loop
+from hrg_wire.port import Port
 
 from .loops import ControllerParams, Output, Readout, initial_state, step
 
@@ -73,6 +74,8 @@ class ControllerNode:
         self.tele_mod = contract.telemetry.modulo("Counter")
         self.port = Port(bus, contract, (contract.forcer, contract.telemetry), (contract.pickoff, contract.status),
                          logger)
+        if logger is not None:
+            flush_before_stop(logger, self.port)
         self.last_counter: int | None = None
         self.cached: can.Message | None = None  # the answer to the pickoff last taken
         self.readout: Readout | None = None

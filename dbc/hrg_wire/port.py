@@ -31,22 +31,18 @@ the bus (stamped by the bus: the kernel, where it can; a stamp no log can hold, 
 the time the frame was read: :func:`loggable`) goes to the optional ``can.Listener`` (a
 ``can.Logger``; the nodes' is :class:`hrg_node.logwriters.GuardedWriter`), **in time-stamp order**: a node reads a frame some time after it arrived, and may have
 sent its own frames meanwhile, so frames are held for :data:`LOG_HORIZON_S` and handed over sorted, in
-batches, off the lock-step critical path; the rest when the logger is stopped.  (A frame read more than
+batches, off the lock-step critical path; the rest at :meth:`Port.flush_log` (the nodes: when the logger is
+stopped, :func:`hrg_node.runtime.flush_before_stop`).  (A frame read more than
 LOG_HORIZON_S after it arrived, a node stalled that long, could still come out of order.)
 """
 
 from __future__ import annotations
 
 import bisect
-import contextlib
 import copy
-import ctypes
-import gc
 import math
-import sys
 import time
 from collections import deque
-from typing import Iterator
 
 import can
 
@@ -90,8 +86,6 @@ class Port:
         # (id, payload) of frames sent, where the bus loops them back (echo detection); else None
         self._echoes = Echoes(ECHO_MEMORY) if _loops_back(bus) else None
         self._unlogged: list[can.Message] = []  # sent and received, not yet handed to the logger
-        if logger is not None:
-            _flush_before_stop(logger, self)
 
     def send(self, msg: can.Message) -> None:
         """Send, log and remember ``msg``.  With :attr:`send_timeout` set (a real-time node whose clock runs)
@@ -261,56 +255,3 @@ def _cause(exc: BaseException) -> str:
     if inner is not None and str(inner).strip():
         text = f"{text} ({str(inner).strip().splitlines()[0]})" if text else str(inner).strip().splitlines()[0]
     return text[:200]
-
-
-def _flush_before_stop(logger: can.Listener, port: Port) -> None:
-    """Make ``logger.stop()`` log this port's pending frames first (whoever stops the logger)."""
-    stop = logger.stop
-
-    def stop_after_flush() -> None:
-        if port._unlogged:
-            port.flush_log()
-        stop()
-
-    logger.stop = stop_after_flush  # type: ignore[method-assign]
-
-
-# Timer slack (Linux prctl): how late the kernel may end a timed wait to batch wake-ups; 50 us by default.
-_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
-CYCLE_TIMER_SLACK_NS = 1000
-
-
-@contextlib.contextmanager
-def cycle_loop() -> Iterator[None]:
-    """What a node's cycle loop runs under (both nodes, both schedules), undone on exit:
-
-    - the cyclic garbage collector paused: in a node its collections took 0.3-1.2 ms each (several per
-      20 s run), more than a 4 kHz cycle; the nodes make no reference cycles per cycle (checked: the
-      unreachable objects found after a run do not grow with its length), so memory does not grow;
-    - on Linux a timer slack of 1 us for this thread instead of 50 us: a timed wait (the real-time tick)
-      then ends ~30 us after its deadline instead of ~90 us (measured on the 2-core reference VM).
-    """
-    gc_was_enabled = gc.isenabled()
-    gc.disable()
-    slack = _timer_slack(CYCLE_TIMER_SLACK_NS)
-    try:
-        yield
-    finally:
-        if slack is not None:
-            _timer_slack(slack)
-        if gc_was_enabled:
-            gc.enable()
-
-
-def _timer_slack(ns: int) -> int | None:
-    """Set this thread's timer slack; the previous value, or None where that is not possible."""
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        prctl = ctypes.CDLL(None, use_errno=True).prctl
-        old = prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
-        if old < 0 or prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) != 0:
-            return None
-        return old
-    except (OSError, AttributeError):
-        return None

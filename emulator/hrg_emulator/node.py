@@ -36,8 +36,9 @@ import numpy as np
 
 from hrg_wire import conventions
 from hrg_wire.contract import FAULT_PEER_SILENT, MODE_DONE, MODE_SAFE, Contract, ContractError
+from hrg_node.runtime import cycle_loop, flush_before_stop
 from hrg_node.scenario import ScenarioError
-from hrg_wire.port import Port, cycle_loop
+from hrg_wire.port import Port
 
 from .cycles import CycleLoop
 from .faults import FaultPlan
@@ -69,6 +70,8 @@ class EmulatorNode:
         self.trace = PlantTrace(gyro, cfg)
         self.port = Port(bus, contract, (contract.pickoff, contract.status), (contract.forcer, contract.telemetry),
                          logger)
+        if logger is not None:
+            flush_before_stop(logger, self.port)
         link = Injector(self.port, self.faults, contract.forcer)
         # answer latency per cycle (kept per cycle in real time, for the trace's latency_us)
         self.stopwatch = Stopwatch(cycles, receive_clock(bus), gyro.cycle_s, per_cycle=self.mode == "realtime")

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from hrg_node.scenario import schedule_cycle
+from hrg_node.schedule import schedule_cycle
 
 # Convergence criteria of the closed loop (issue "Closed loop over CAN"): E within 0.5 % of E_cmd,
 # Q within 5e-4 of Q_cmd, |Li| below 1e-4, theta held within 0.1 deg of its command.
@@ -102,7 +102,7 @@ def judge(emu_cfg: dict[str, Any], ctl_cfg: dict[str, Any], emu: dict[str, Any],
     if trace is None or "controller.E_cmd" not in ctl_cfg:
         return {"lock": {"locked": False, "reason": "no trace (a node failed before the end of the run)"}}
     # the theta-hold's command counts while the hold is on: until the cycle the controller releases it
-    # (hrg_node.scenario.schedule_cycle), in simulated time
+    # (hrg_node.schedule.schedule_cycle), in simulated time
     hz = emu_cfg["run.cycle_hz"]
     release = schedule_cycle(_as_float(ctl_cfg.get("controller.startup_s", 0.0)),
                              _as_float(ctl_cfg.get("controller.theta_hold_until_s", math.inf)), hz) / hz

@@ -160,15 +160,6 @@ RUN_SCHEMA: Schema = {
 }
 
 
-def schedule_cycle(startup_s: float, t_s: float, cycle_hz: float) -> float:
-    """The controller's schedule in whole cycles: the first cycle (sample count) at or after ``t_s`` seconds
-    after the start-up stage of ``startup_s`` seconds, which itself ends on the nearest whole cycle; +-inf
-    kept.  (A float time compared cycle by cycle can meet a threshold on two successive cycles.)"""
-    if math.isinf(t_s):
-        return t_s
-    return round(startup_s * cycle_hz) + math.ceil(t_s * cycle_hz - 1e-9)
-
-
 def check_run(cfg: dict[str, Any]) -> None:
     """Cross-key checks of the shared ``run.*`` keys (both sides call it on their resolved values).  A
     ``run.trace_hz`` above ``run.cycle_hz`` is one sample per cycle (:func:`hrg_node.trace.trace_every`): the

@@ -12,11 +12,11 @@ import math
 from typing import Any
 
 from .scenario import MAX_DURATION_S, Key, Schema
+from .schedule import ESTIMATORS
 
 INF = math.inf
 # Energy command: 1000x the Table-1 E_cmd = 0.1 (model units); the DBC's pickoff range narrows it.
 MAX_ENERGY = 100.0
-ESTIMATORS = ("off", "paper", "improved")
 
 SETPOINTS: Schema = {
     "controller.E_cmd": Key("float", 0.1, "", "energy command E_cmd (Table 1)", positive=True, hi=MAX_ENERGY,
