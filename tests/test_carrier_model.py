@@ -21,7 +21,8 @@ from scipy.integrate import solve_ivp
 from conftest import run_direct, run_inprocess, tail_within_tolerance
 from hrg_emulator.carrier import CarrierGyroEmulator, cycle_map, resonator_matrix, sine_fit
 from hrg_emulator.electronics import TWO_PI, ElectronicsParams
-from hrg_emulator.gyro import Command, RateProfile
+from hrg_emulator.gyro import RateProfile
+from hrg_wire.conventions import ForcerCommand
 from hrg_emulator.plant import Propagator, state_from_slow
 from test_plant_carrier import NU_FORCED, RATE_FORCED, TABLE1, W_FORCED, averaging_tolerance
 
@@ -94,7 +95,7 @@ def _open_loop(n: int, dac_calibrated: bool = True) -> tuple[float, float, float
         cg.dac_calibrated = False
     z0 = state_from_slow(0.1, 0.01, 0.3, 0.0)
     st = cg.initial_state(0.1, 0.01, 0.3, 0.0)
-    cmd = Command(W_FORCED[0].real, W_FORCED[0].imag, W_FORCED[1].real, W_FORCED[1].imag, NU_FORCED / TWO_PI)
+    cmd = ForcerCommand(W_FORCED[0].real, W_FORCED[0].imag, W_FORCED[1].real, W_FORCED[1].imag, NU_FORCED / TWO_PI)
     full, half = Propagator(TABLE1, H), Propagator(TABLE1, H / 2)
     z, dev, dev_demod = z0.copy(), 0.0, 0.0
     for _ in range(int(round(WINDOW_S / H))):
@@ -174,7 +175,7 @@ def test_closed_loop_matches_averaged_model(closed_loops):
 # 5. state in, state out
 
 def test_chunked_run_equals_whole_run():
-    cmd = Command(300.0, -200.0, 150.0, 50.0, 0.4)
+    cmd = ForcerCommand(300.0, -200.0, 150.0, 50.0, 0.4)
     profile = RateProfile(points=[(0.0, 0.0), (0.05, 0.3)])
 
     def emulator():

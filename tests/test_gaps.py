@@ -10,13 +10,14 @@ import math
 import numpy as np
 
 from hrg_controller.config import controller_params, resolve_controller
-from hrg_controller.loops import Output, initial_state, step
+from hrg_controller.loops import initial_state, step
 from hrg_rig.campaign.figures import truth
 from hrg_emulator.config import build_gyro
 from hrg_emulator.config import resolve_emulator
-from hrg_rig.inprocess import on_wire, wire_steps
-from hrg_emulator.gyro import Command
+from hrg_rig.inprocess import wire_resolutions
 from hrg_wire.contract import DEFAULT_DBC, Contract
+from hrg_wire.conventions import ForcerCommand
+from hrg_wire.quantisation import on_wire
 
 ESTIMATING = {"controller.estimator": "improved", "controller.improved_window_s": [2.0, 20.0],
               "run.duration_s": 21.0}
@@ -30,18 +31,18 @@ def closed_loop(flat, lost: float, gaps: bool, seed: int = 1):
     emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
     gyro, state = build_gyro(emu_cfg)
     p = controller_params(ctl_cfg)
-    ps, q = wire_steps(Contract.load(DEFAULT_DBC))
+    ps, q = wire_resolutions(Contract.load(DEFAULT_DBC))
     cs, applied, gap = initial_state(p), None, 0
     n = int(round(emu_cfg["run.duration_s"] * emu_cfg["run.cycle_hz"]))
     rng = np.random.default_rng(seed)
     for k in range(n):
-        cx, sx, cy, sy = (on_wire(x, ps) for x in gyro.sense(state))
+        cx, sx, cy, sy = (on_wire(x, r) for x, r in zip(gyro.sense(state), ps))
         if k > 0 and rng.random() < lost:
             gap += 1
         else:
             cs, out, _ = step(p, cs, cx, sx, cy, sy, applied, gap if gaps else 0)
-            applied, gap = Output(*(on_wire(x, r) for x, r in zip(out, q))), 0
-        state, _ = gyro.advance(state, Command(*applied))
+            applied, gap = ForcerCommand(*(on_wire(x, r) for x, r in zip(out, q))), 0
+        state, _ = gyro.advance(state, applied)
     return cs, n, truth(emu_cfg)
 
 

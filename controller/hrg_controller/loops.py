@@ -44,6 +44,7 @@ import numpy as np
 
 from hrg_node.schedule import ESTIMATORS, schedule_cycle
 from hrg_wire import conventions
+from hrg_wire.conventions import FORCER_OFF, ForcerCommand
 
 from . import compensation, observer
 from .model import ModelParams
@@ -148,16 +149,6 @@ class ControllerParams(_Fields):
         return schedule_cycle(self.startup_s, t_s, 1.0 / self.dt)
 
 
-class Output(NamedTuple):
-    """Forcer amplitudes [1/s^2 units] and NCO offset [Hz]: the HRG_FORCER frame."""
-
-    fxc: float
-    fxs: float
-    fyc: float
-    fys: float
-    nco_hz: float
-
-
 class Readout(NamedTuple):
     E: float
     Q: float
@@ -174,7 +165,6 @@ class Readout(NamedTuple):
     f_qs_fl: float  # drift compensation force (0 when off or withheld)
 
 
-NO_OUTPUT = Output(0.0, 0.0, 0.0, 0.0, 0.0)
 NO_SAMPLE = Sample((0j, 0j), 0.0, 0.0, 0.0)
 
 
@@ -192,9 +182,9 @@ class ControllerState(NamedTuple):
     p_hat: tuple[float, ...] = (0.0,) * 6  # (omega_c, omega_s, tau_c, tau_s, d, n) estimate (:mod:`.model`)
     joint: LeastSquares = LeastSquares.empty()  # improved estimator's normal equations
     prev: Sample = NO_SAMPLE      # last sample (estimators, improved compensation), if has_prev
-    last_out: Output = NO_OUTPUT  # last command (unquantised), if has_last
+    last_out: ForcerCommand = FORCER_OFF  # last command (unquantised), if has_last
     fl_withheld: int = 0   # cycles where the compensation could not be computed
-    before: Output = NO_OUTPUT    # the command applied over the cycle before the last one, if has_before
+    before: ForcerCommand = FORCER_OFF    # the command applied over the cycle before the last one, if has_before
     has_prev: bool = False
     has_last: bool = False
     has_before: bool = False
@@ -210,7 +200,7 @@ def _within(j: int, window: tuple[float, float]) -> bool:
 
 
 def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: float, sy: float,
-         applied: Output | None = None, gap: int = 0) -> tuple[ControllerState, Output, Readout]:
+         applied: ForcerCommand | None = None, gap: int = 0) -> tuple[ControllerState, ForcerCommand, Readout]:
     """One control cycle on one pickoff sample; ``applied`` is the command of the last cycle as the
     electronics received it (None: as computed); ``gap`` the samples missed since the last one (a jump of
     the pickoff's Counter, minus one), over which the electronics held that command: the schedule counts
@@ -328,7 +318,7 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
                 f_qs += f_fl
 
     fxc, fxs, fyc, fys = conventions.forces_xy(theta, f_as, f_qc, f_qs)
-    out = Output(fxc, fxs, fyc, fys, nco_hz)
+    out = ForcerCommand(fxc, fxs, fyc, fys, nco_hz)
     state = ControllerState(i_E, i_Q, i_Li, i_theta, theta, k + 1, p_hat, joint, cur, out, withheld, last,
                             True, True, has_last)
     wc, ws, tc, ts, d, n = p_hat

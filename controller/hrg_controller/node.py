@@ -30,15 +30,18 @@ import numpy as np
 
 from hrg_node.runtime import cycle_loop, flush_before_stop
 from hrg_node.trace import Trace
-from hrg_wire.conventions import wrapped
+from hrg_wire.conventions import ForcerCommand, wrapped
+from hrg_wire.accept import accept
 from hrg_wire.contract import CONTRACT_VERSION, MODE_DONE, MODE_SAFE, Contract, FrameError
 from hrg_wire.port import Port
 
-from .loops import ControllerParams, Output, Readout, initial_state, step
+from .loops import ControllerParams, Readout, initial_state, step
 
 
 @dataclass
-class FrameCounts:
+class ControllerFrameCounts:
+    """What the controller counts of the electronics' frames: its judgement of them (module doc)."""
+
     resent: int = 0         # pickoff frames answered again from the cache (the emulator re-sent them)
     missing: int = 0        # pickoff counters skipped (real-time frame loss)
     replayed: int = 0       # E2E-valid pickoff frames behind the last one taken, status frames behind it
@@ -62,7 +65,7 @@ class ControllerNode:
         self.silence_timeout = cfg["run.silence_timeout_s"]
         self.startup_timeout = cfg["run.startup_timeout_s"]
         self.realtime = cfg["run.mode"] == "realtime"
-        self.counts = FrameCounts()
+        self.counts = ControllerFrameCounts()
         self.trace = Trace(TRACE_NAMES, cfg["run.cycle_hz"], cfg["run.trace_hz"])
         tele_us = contract.telemetry.cycle_us
         self.telemetry_every = max(1, int(round(tele_us * 1e-6 / params.dt))) if tele_us else 0
@@ -79,7 +82,7 @@ class ControllerNode:
         self.last_counter: int | None = None
         self.cached: can.Message | None = None  # the answer to the pickoff last taken
         self.readout: Readout | None = None
-        self.applied: Output | None = None
+        self.applied: ForcerCommand | None = None
         self.electronics_status: dict[str, float] = {}
         self.error: str | None = None
         self.wall_s = 0.0
@@ -114,19 +117,20 @@ class ControllerNode:
     def handle(self, codec, msg: can.Message) -> str | None:
         """One frame the port returned (a contract frame of the right format): what it was to the run --
         ``"pickoff"`` (answered), ``"status"`` (taken), ``"end"`` (a status that ends the run) or None (not used:
-        no run nonce yet, another run's, E2E not new, or judged by its counters, module doc)."""
+        no run nonce yet, another run's, E2E not new or undecodable (:func:`hrg_wire.accept.accept`), or judged by its
+        counters, module doc)."""
         if codec is self.contract.status:
             if not self._of_this_run(msg):
                 return None
         elif self.contract.run_nonce is None:
             self.counts.no_nonce += 1
             return None
-        status = codec.check(msg)
-        if not codec.receiver.fresh(msg.data, status):
+        v = accept(self.port, codec, msg)[1]
+        if v is None:
             return None
         if codec is self.contract.pickoff:
-            return "pickoff" if self._on_pickoff(msg) else None
-        return "end" if self._on_status(msg) else "status"
+            return "pickoff" if self._on_pickoff(msg, v) else None
+        return "end" if self._on_status(msg, v) else "status"
 
     def _of_this_run(self, msg: can.Message) -> bool:
         """Whether a status frame may go on to the E2E check: the run nonce of one whose CRC is right (E2E-new
@@ -149,13 +153,8 @@ class ControllerNode:
         self.counts.foreign_run += 1
         return False
 
-    def _on_status(self, msg: can.Message) -> bool:
-        """An E2E-valid status frame; True when the run is over."""
-        try:
-            v = self.contract.status.decode(msg)
-        except FrameError:
-            self.port._reject("undecodable", msg, "status payload does not decode")
-            return False
+    def _on_status(self, msg: can.Message, v: dict[str, float]) -> bool:
+        """An E2E-valid status frame ``msg`` of values ``v``; True when the run is over."""
         if int(v["ContractVersion"]) != CONTRACT_VERSION:
             self.error = (f"the electronics speak contract version {int(v['ContractVersion'])}, this controller "
                           f"{CONTRACT_VERSION} (docs/firmware.md)")
@@ -171,17 +170,12 @@ class ControllerNode:
             return True
         return v["Mode"] == MODE_DONE
 
-    def _on_pickoff(self, msg: can.Message) -> bool:
-        """An E2E-fresh pickoff frame, judged by its Counter (module doc): decode, step, encode, send; only then
-        what the reply does not need (the command as the wire carries it, for the next step; trace;
-        telemetry), while the emulator steps the plant.  A re-send is answered from the cache.  False if the
-        frame was not used."""
+    def _on_pickoff(self, msg: can.Message, v: dict[str, float]) -> bool:
+        """An E2E-fresh pickoff frame ``msg`` of values ``v``, judged by its Counter (module doc): step, encode,
+        send; only then what the reply does not need (the command as the wire carries it, for the next step;
+        trace; telemetry), while the emulator steps the plant.  A re-send is answered from the cache.  False if
+        the frame was not used."""
         codec = self.contract.pickoff
-        try:
-            v = codec.decode(msg)
-        except FrameError:
-            self.port._reject("undecodable", msg, "pickoff payload does not decode")
-            return False
         counter = int(v["Counter"])
         gap = 0
         if self.last_counter is not None:
@@ -211,7 +205,7 @@ class ControllerNode:
         self.port.send(self.cached)
         # the command as the electronics will apply it: what the wire carries, not our float
         f = self.contract.forcer.decode(self.cached)
-        self.applied = Output(f["Fxc"], f["Fxs"], f["Fyc"], f["Fys"], f["NcoFreqOffset"])
+        self.applied = ForcerCommand(f["Fxc"], f["Fxs"], f["Fyc"], f["Fys"], f["NcoFreqOffset"])
         n = self.state.cycles - 1  # this sample's cycle; a multiple of a period in [n - gap, n] is due now
         if n // self.trace.every != (n - gap - 1) // self.trace.every:
             self.trace.record(n * self.params.dt, *readout, *out)

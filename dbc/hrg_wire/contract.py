@@ -11,7 +11,7 @@ import math
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 import cantools
@@ -71,6 +71,15 @@ class FrameError(Exception):
     """A received frame does not decode under the contract."""
 
 
+class Resolution(NamedTuple):
+    """How a linear integer DBC signal carries a physical value: ``raw * scale + offset``, within [lo, hi]."""
+
+    scale: float
+    offset: float
+    lo: float      # the signal's range as the codec clamps to it (declared [min|max] within the raw bits)
+    hi: float
+
+
 @dataclass
 class Codec:
     """Encoder/decoder of one message: clamps values to the signals' ranges and counts the clamps, and
@@ -121,6 +130,20 @@ class Codec:
     def modulo(self, signal: str) -> int:
         """Wrap-around of an unsigned integer counter signal (2**length)."""
         return 1 << self.message.get_signal_by_name(signal).length
+
+    def resolution(self, signal: str) -> Resolution:
+        """How ``signal`` carries a value (:func:`hrg_wire.quantisation.on_wire` quantises as this codec does).
+
+        :param signal: the signal's name
+        :returns: its scale, offset and the range this codec clamps to
+        :raises ContractError: the signal is not a linear integer signal (a float or a non-linear one)
+        """
+        sig = self.message.get_signal_by_name(signal)
+        conv = getattr(sig.conversion, "_conversion", sig.conversion)
+        if sig.is_float or type(conv) not in (LinearConversion, IdentityConversion):
+            raise ContractError(f"{self.name}.{signal}: not a linear integer signal")
+        lo, hi = self._ranges[signal]
+        return Resolution(float(conv.scale), float(conv.offset), float(lo), float(hi))
 
     def encode(self, values: dict[str, float], timestamp: float = 0.0) -> can.Message:
         """A can.Message carrying ``values`` (physical units of the DBC; every signal but the E2E header),

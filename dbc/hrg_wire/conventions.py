@@ -24,6 +24,22 @@ import math
 from typing import NamedTuple
 
 
+class ForcerCommand(NamedTuple):
+    """One HRG_FORCER frame's content (:data:`FORCER_SIGNALS`): the forcer amplitudes [1/s^2 units] and the NCO
+    frequency offset [Hz], as the controller commands them and the electronics apply them over a cycle."""
+
+    fxc: float
+    fxs: float
+    fyc: float
+    fys: float
+    nco_hz: float
+
+
+PICKOFF_SIGNALS = ("Cx", "Sx", "Cy", "Sy")  # the HRG_PICKOFF signals of a sample, in order
+FORCER_SIGNALS = ("Fxc", "Fxs", "Fyc", "Fys", "NcoFreqOffset")  # the HRG_FORCER signals of its fields, in order
+FORCER_OFF = ForcerCommand(0.0, 0.0, 0.0, 0.0, 0.0)  # forcers off, NCO at nominal (no command yet, safe state)
+
+
 class SlowVariables(NamedTuple):
     E: float
     Q: float

@@ -124,7 +124,7 @@ class Port:
             try:
                 msg = self.bus.recv(timeout=POLL_SLICE_S if poll and left > POLL_SLICE_S else left)
             except Exception as exc:  # noqa: BLE001 -- whatever a bus raises on a bad reception, never ours
-                self._reject("undecodable", None, f"{type(exc).__name__}: {_cause(exc)}")
+                self.reject("undecodable", None, f"{type(exc).__name__}: {_cause(exc)}")
                 if time.monotonic() >= deadline:
                     return None
                 continue
@@ -150,7 +150,7 @@ class Port:
             self.received += 1
             if self.logger is not None:
                 self._unlogged.append(loggable(msg))
-            self._reject(self._kind(msg, key, codec), msg)
+            self.reject(self._kind(msg, key, codec), msg)
 
     def _kind(self, msg: can.Message, key: tuple[int, bool], codec: Codec | None) -> str:
         if msg.is_error_frame:
@@ -163,7 +163,13 @@ class Port:
             return "unknown_id"
         return "wrong_format" if msg.is_fd != codec.message.is_fd else "wrong_length"
 
-    def _reject(self, kind: str, msg: can.Message | None, why: str = "") -> None:
+    def reject(self, kind: str, msg: can.Message | None, why: str = "") -> None:
+        """Count a reception the node cannot use, and describe it while fewer than :data:`RX_SAMPLES` are.
+
+        :param kind: what it was, one of :data:`RX_KINDS`
+        :param msg: the frame, or None where the bus raised instead of yielding one
+        :param why: the error, in one line ("" for none)
+        """
         self.rx[kind] += 1
         if len(self.rx_samples) < RX_SAMPLES:
             sample = {"kind": kind, "wall_time": time.time()}

@@ -47,9 +47,11 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg
 
+from hrg_wire.conventions import ForcerCommand
+
 from . import electronics
 from .electronics import ElectronicsParams
-from .gyro import Command, RateProfile
+from .gyro import RateProfile
 from .plant import PlantParams, state_from_slow
 
 # The cycle map is built exactly at input rates on a grid of this step [rad/s] and interpolated linearly in
@@ -213,7 +215,7 @@ class CarrierGyroEmulator:
         """Pickoff (Cx, Sx, Cy, Sy) at the start of cycle ``st.cycle``: the demodulated last cycle."""
         return electronics.pickoff(self.elec, st.demod, self.rng)
 
-    def advance(self, st: CarrierState, cmd: Command) -> tuple[CarrierState, bool]:
+    def advance(self, st: CarrierState, cmd: ForcerCommand) -> tuple[CarrierState, bool]:
         """State one cycle later with ``cmd`` held over the cycle; and whether the forcers saturated."""
         w, saturated = electronics.forcer(self.elec, cmd.fxc, cmd.fxs, cmd.fyc, cmd.fys)
         wr = electronics.TWO_PI * (self.elec.nco_nominal_hz + cmd.nco_hz)

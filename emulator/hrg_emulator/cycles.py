@@ -18,10 +18,11 @@ from typing import Callable
 import can
 
 from hrg_wire.contract import FAULT_INJECTING, FAULT_SATURATED, Contract
+from hrg_wire.conventions import FORCER_OFF, ForcerCommand
 from hrg_wire.port import Port
 
 from .faults import FaultPlan
-from .gyro import SAFE_COMMAND, Command, GyroEmulator, GyroState
+from .gyro import GyroEmulator, GyroState
 from .injector import Injector
 from .plant_trace import PlantTrace
 from .schedule import Inbox, Lockstep, Realtime
@@ -61,7 +62,7 @@ class CycleLoop:
         return self.contract.pickoff.encode(
             {"Counter": k % self.counter_mod, "Cx": cx, "Sx": sx, "Cy": cy, "Sy": sy})
 
-    def _periodic(self, k: int, cmd: Command, t_wall0: float, silent: bool) -> None:
+    def _periodic(self, k: int, cmd: ForcerCommand, t_wall0: float, silent: bool) -> None:
         if k % self.trace.every == 0:
             self.trace.record(self.state, cmd)
         if not silent:
@@ -72,7 +73,7 @@ class CycleLoop:
             self.progress(f"emulator: {sim:7.1f} / {self.cycles * self.gyro.cycle_s:.1f} s simulated, "
                           f"{sim / wall:5.2f}x real time")
 
-    def _advance(self, cmd: Command) -> None:
+    def _advance(self, cmd: ForcerCommand) -> None:
         self.state, saturated = self.gyro.advance(self.state, cmd)
         if saturated:
             self.saturated_cycles += 1
@@ -87,7 +88,7 @@ class CycleLoop:
         self.inbox.started_at = time.monotonic()
         clock = (Realtime(self.inbox, self.port, self.cycles, h) if self.realtime
                  else Lockstep(self.inbox, self.port, h))
-        cmd = SAFE_COMMAND   # the command applied over the last cycle
+        cmd = FORCER_OFF   # the command applied over the last cycle
         frame = self._pickoff_frame(0)
         last = self.cycles - 1
         for k in range(self.cycles):

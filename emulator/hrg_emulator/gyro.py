@@ -21,23 +21,11 @@ from typing import NamedTuple
 import numpy as np
 
 from hrg_wire import conventions
+from hrg_wire.conventions import ForcerCommand
 
 from . import electronics
 from .electronics import ElectronicsParams
 from .plant import PlantParams, Propagator, state_from_slow
-
-
-class Command(NamedTuple):
-    """One forcer frame's content: forcer amplitudes [1/s^2 units] and NCO offset [Hz]."""
-
-    fxc: float = 0.0
-    fxs: float = 0.0
-    fyc: float = 0.0
-    fys: float = 0.0
-    nco_hz: float = 0.0
-
-
-SAFE_COMMAND = Command()  # forcers off, NCO at nominal
 
 
 class GyroState(NamedTuple):
@@ -84,7 +72,7 @@ class GyroEmulator:
         """Pickoff (Cx, Sx, Cy, Sy) at the start of cycle ``s.cycle``: the mean over the cycle before."""
         return electronics.pickoff(self.elec, s.z if s.demod is None else s.demod, self.rng)
 
-    def advance(self, s: GyroState, cmd: Command) -> tuple[GyroState, bool]:
+    def advance(self, s: GyroState, cmd: ForcerCommand) -> tuple[GyroState, bool]:
         """State one cycle later with ``cmd`` held over the cycle; and whether the forcers saturated."""
         w, saturated = electronics.forcer(self.elec, cmd.fxc, cmd.fxs, cmd.fyc, cmd.fys)
         nu = electronics.detuning(self.elec, self.plant.omega, cmd.nco_hz)

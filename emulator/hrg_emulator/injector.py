@@ -14,10 +14,10 @@ from collections import deque
 import can
 
 from hrg_wire.contract import Codec
+from hrg_wire.conventions import ForcerCommand
 from hrg_wire.port import Port
 
 from .faults import MAX_DELAY_CYCLES, FaultPlan
-from .gyro import Command
 
 
 class Injector:
@@ -27,7 +27,7 @@ class Injector:
         self.forcer = forcer
         self._pending: list[can.Message] = []    # forcer frames a fault makes the node take again
         self._later: list[tuple[int, float | None, can.Message]] = []  # delayed: (cycle, wall time, frame)
-        self._history: deque[Command] = deque(maxlen=MAX_DELAY_CYCLES + 1)  # commands by cycle
+        self._history: deque[ForcerCommand] = deque(maxlen=MAX_DELAY_CYCLES + 1)  # commands by cycle
 
     def send(self, k: int, name: str, frame: can.Message) -> None:
         """Send ``frame`` (message ``name``) of cycle k, as the faults of cycle k make of it."""
@@ -87,7 +87,7 @@ class Injector:
                 return self.forcer, taken[0]
             timeout = 0.0  # dropped: return what else is there, or nothing
 
-    def applied(self, k: int, cmd: Command) -> Command:
+    def applied(self, k: int, cmd: ForcerCommand) -> ForcerCommand:
         """The command applied over cycle k: ``cmd``, or under a forcer delay fault the one of cycle k - N."""
         if not self.plan:
             return cmd

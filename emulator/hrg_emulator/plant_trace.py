@@ -9,8 +9,9 @@ import numpy as np
 
 from hrg_node.trace import Spool, Trace
 from hrg_wire import conventions
+from hrg_wire.conventions import ForcerCommand
 
-from .gyro import Command, GyroEmulator, GyroState
+from .gyro import GyroEmulator, GyroState
 
 TRACE_NAMES = ("t", "Cx", "Sx", "Cy", "Sy", "Fxc", "Fxs", "Fyc", "Fys", "nco_hz", "input_angle")
 
@@ -40,7 +41,7 @@ class PlantTrace:
         self.every = self._trace.every
         self._arrays: dict[str, np.ndarray] | None = None  # arrays() of the rows so far
 
-    def record(self, state: GyroState, cmd: Command) -> None:
+    def record(self, state: GyroState, cmd: ForcerCommand) -> None:
         """One row: the plant ``state`` and the command ``cmd`` applied over the cycle before it."""
         z = state.z
         self._trace.record(self.gyro.time(state), z[0].real, z[0].imag, z[1].real, z[1].imag, *cmd, state.angle)

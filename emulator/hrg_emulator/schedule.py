@@ -34,9 +34,10 @@ from typing import Any
 import can
 
 from hrg_wire import e2e
-from hrg_wire.contract import FAULT_E2E, FAULT_LATE, FAULT_REPLAYED, Contract, FrameError
+from hrg_wire.accept import accept
+from hrg_wire.contract import FAULT_E2E, FAULT_LATE, FAULT_REPLAYED, Contract
+from hrg_wire.conventions import ForcerCommand
 
-from .gyro import Command
 from .injector import Injector
 from .stopwatch import Stopwatch
 
@@ -48,7 +49,9 @@ class PeerSilent(Exception):
 
 
 @dataclass
-class FrameCounts:
+class ElectronicsFrameCounts:
+    """What the electronics count of the exchange: their re-sends and their judgement of the answers."""
+
     resent: int = 0              # lock-step: pickoff frames re-sent after silence
     resent_startup: int = 0      # the same for pickoff 0, while the controller starts
     stale: int = 0               # E2E-valid forcer frames answering the cycle before the one awaited
@@ -74,13 +77,13 @@ class Inbox:
         # real time: an answer older than this many cycles cannot be the firmware's (it would have timed out)
         self.replay_window = max(1, math.ceil(self.silence_timeout * cfg["run.cycle_hz"]))
         self.announce = lambda: None           # sends HRG_STATUS before a re-send (set by the node)
-        self.counts = FrameCounts()
+        self.counts = ElectronicsFrameCounts()
         self.flags = 0                         # HRG_STATUS FaultFlags raised here (E2E, late), sticky
         self.k = 0                             # the cycle being run (fault windows of received frames)
         self.started_at = time.monotonic()     # start of the run (start-up timeout; reset by the node)
         self.answered_at: float | None = None  # when the controller last answered validly
 
-    def receive(self, timeout: float, poll: bool) -> tuple[int, Command, bytes, float] | None | bool:
+    def receive(self, timeout: float, poll: bool) -> tuple[int, ForcerCommand, bytes, float] | None | bool:
         """One frame: (echoed counter, command, payload, time stamp) for a forcer frame that passes the E2E
         check and is new data, True for any other frame heard, None on timeout.  ``poll``: ask the bus
         without sleeping (:class:`hrg_wire.port.Port`)."""
@@ -89,21 +92,17 @@ class Inbox:
         if got is None:
             return None
         codec, msg = got
-        status = codec.check(msg)
         if codec is not forcer:
+            codec.check(msg)   # counted by its E2E status, never used
             self.counts.telemetry += 1
             return True
-        if not codec.receiver.fresh(msg.data, status):
+        status, v = accept(self.link.port, codec, msg)
+        if v is None:
             if status in (e2e.ERROR, e2e.WRONG_SEQUENCE):
                 self.flags |= FAULT_E2E
             return True
-        try:
-            v = codec.decode(msg)
-        except FrameError:
-            self.link.port._reject("undecodable", msg, "forcer payload does not decode")
-            return True
-        # on the critical path: tuple.__new__ is Command(...) without its Python-level __new__
-        return (int(v["CounterEcho"]), _new(Command, (v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"], v["NcoFreqOffset"])),
+        # on the critical path: tuple.__new__ is ForcerCommand(...) without its Python-level __new__
+        return (int(v["CounterEcho"]), _new(ForcerCommand, (v["Fxc"], v["Fxs"], v["Fyc"], v["Fys"], v["NcoFreqOffset"])),
                 msg.data, msg.timestamp)
 
     def replayed(self) -> None:
@@ -132,16 +131,16 @@ class Lockstep:
         self.cycle_s = cycle_s
         self._wall_next = 0.0  # silence: when the next silent cycle ends
 
-    def before_send(self, k: int, held: Command, silent: bool) -> None:
+    def before_send(self, k: int, held: ForcerCommand, silent: bool) -> None:
         pass
 
-    def after_send(self, k: int, frame: can.Message, held: Command, silent: bool) -> Command:
+    def after_send(self, k: int, frame: can.Message, held: ForcerCommand, silent: bool) -> ForcerCommand:
         if silent:
             self._silent_cycle()
             return held
         return self._exchange(k, frame)
 
-    def finish(self, held: Command) -> None:
+    def finish(self, held: ForcerCommand) -> None:
         pass
 
     def _silent_cycle(self) -> None:
@@ -151,13 +150,13 @@ class Lockstep:
         time.sleep(max(self._wall_next - now, 0.0))
         self.inbox.silent_cycle()
 
-    def _exchange(self, k: int, frame: can.Message) -> Command:
+    def _exchange(self, k: int, frame: can.Message) -> ForcerCommand:
         cmd, stamp = exchange(self.inbox, self.port, k, frame)
         self.inbox.stopwatch.on_answer(k, stamp)
         return cmd
 
 
-def exchange(inbox: Inbox, port, k: int, frame: can.Message) -> tuple[Command, float]:
+def exchange(inbox: Inbox, port, k: int, frame: can.Message) -> tuple[ForcerCommand, float]:
     """The forcer command that echoes pickoff k (sent already as ``frame``) and its frame's time stamp,
     re-sending on silence (an HRG_STATUS frame, then the cycle's frame as encoded, without the faults of its
     first send, as a new frame: the next E2E counter): lock-step's every cycle, real time's start handshake."""
@@ -204,19 +203,19 @@ class Realtime:
         self.cycles = cycles
         self.cycle_s = cycle_s
         self.t_start = math.nan          # perf_counter of tick 0, set by cycle 0
-        self._applied: Command | None = None
-        self._pending: Command | None = None  # the handshake's answer, applied from tick 1
+        self._applied: ForcerCommand | None = None
+        self._pending: ForcerCommand | None = None  # the handshake's answer, applied from tick 1
 
-    def before_send(self, k: int, held: Command, silent: bool) -> None:
+    def before_send(self, k: int, held: ForcerCommand, silent: bool) -> None:
         self._applied = held if k == 0 else self._command_at_tick(k, self.t_start + k * self.cycle_s, held,
                                                                     silent)
 
-    def after_send(self, k: int, frame: can.Message, held: Command, silent: bool) -> Command:
+    def after_send(self, k: int, frame: can.Message, held: ForcerCommand, silent: bool) -> ForcerCommand:
         if k == 0:
             self._start(frame, silent)
         return self._applied
 
-    def finish(self, held: Command) -> None:
+    def finish(self, held: ForcerCommand) -> None:
         """The run lasts its simulated time: up to tick N, where the last state is.  The end of the run's
         frames (HRG_STATUS DONE) wait for the bus again."""
         self._command_at_tick(self.cycles, self.t_start + self.cycles * self.cycle_s, held, False)
@@ -232,7 +231,7 @@ class Realtime:
         self.t_start = time.perf_counter()
         self.port.send_timeout = 0.0
 
-    def _command_at_tick(self, k: int, tick: float, held: Command, silent: bool) -> Command:
+    def _command_at_tick(self, k: int, tick: float, held: ForcerCommand, silent: bool) -> ForcerCommand:
         """Receive until wall time ``tick`` (tick k); the command for cycle k is the answer to pickoff k-1
         received by then, else ``held``.
 

@@ -1,7 +1,7 @@
 """The campaign kernel: many gyros' closed loops compiled by numba from the nodes' own step functions.
 
 Per cycle it does what :func:`hrg_rig.inprocess.run` does -- the pickoff (:func:`.electronics.measured`)
-quantised as the DBC carries it (:func:`.inprocess.on_wire`), one controller cycle
+quantised as the DBC carries it (:func:`hrg_wire.quantisation.on_wire`), one controller cycle
 (:func:`hrg_controller.loops.step`), the command quantised, the forcer (:func:`.electronics.forcer`) and
 the exact plant step (:func:`.plant.step_modal`) -- with the very same functions: they are plain Python in
 the nodes (which never import numba), and registered here with numba (``register_jitable``), which compiles
@@ -41,10 +41,10 @@ from numba.extending import overload, register_jitable
 
 from hrg_controller import compensation, loops, model, observer
 from hrg_controller.config import controller_params, resolve_controller
-from hrg_controller.loops import Output
 from hrg_node.scenario import ScenarioError
-from hrg_wire import conventions
-from hrg_wire.contract import DEFAULT_DBC, Contract
+from hrg_wire import conventions, quantisation
+from hrg_wire.conventions import FORCER_OFF, ForcerCommand
+from hrg_wire.contract import DEFAULT_DBC, Contract, Resolution
 
 from hrg_emulator import electronics, plant
 
@@ -65,7 +65,7 @@ CORES = (
     compensation.fl_paper, compensation.linearising_forces, compensation._solve3, compensation._det3,
     electronics.measured, electronics._rint, electronics.forcer, electronics.detuning,
     plant.forced, plant.step_modal, plant._phi2, plant.modal_exponentials_math,
-    inprocess.on_wire,
+    quantisation.on_wire,
 )
 for _f in CORES:
     register_jitable(_f)
@@ -134,12 +134,11 @@ _user_cache_dir, numba.config.CACHE_DIR = numba.config.CACHE_DIR, _cache_dir()
 
 
 @numba.njit(cache=True)
-def _kernel(p, cs, elec, omega, step_gain, modal, rate, cycle_s, n, every, wire, noise, z0, z1):
+def _kernel(p, cs, elec, omega, step_gain, modal, rate, cycle_s, n, every, quantise, wire, noise, z0, z1):
     """One gyro's closed loop of ``n`` cycles from plant state (z0, z1) and controller state ``cs``: its
     traces every ``every`` cycles (CONTROLLER_COLUMNS, EMULATOR_COLUMNS) and the final controller state."""
     sc, pv, c0, half_inv_omega = modal
-    ps, q0, q1, q2, q3, q4 = wire
-    quantise = ps > 0.0
+    (p0, p1, p2, p3), (q0, q1, q2, q3, q4) = wire
     noisy = elec.pickoff_noise_rms > 0.0
     ntrace = (n + every - 1) // every
     ctl = np.empty((ntrace, len(CONTROLLER_COLUMNS)))
@@ -149,20 +148,21 @@ def _kernel(p, cs, elec, omega, step_gain, modal, rate, cycle_s, n, every, wire,
     m0, m1 = z0, z1         # the pickoff's demodulated mean: the initial state before the first cycle
     angle = 0.0
     prev_th = 0.0
-    applied = Output(0.0, 0.0, 0.0, 0.0, 0.0)
+    applied = FORCER_OFF
     for k in range(n):
         nz = (noise[k, 0], noise[k, 1], noise[k, 2], noise[k, 3]) if noisy else (0.0, 0.0, 0.0, 0.0)
         cx, sx, cy, sy = electronics.measured(elec, m0, m1, nz)
         if quantise:
-            cx, sx, cy, sy = inprocess.on_wire(cx, ps), inprocess.on_wire(sx, ps), inprocess.on_wire(cy, ps), \
-                inprocess.on_wire(sy, ps)
+            cx, sx, cy, sy = quantisation.on_wire(cx, p0), quantisation.on_wire(sx, p1), \
+                quantisation.on_wire(cy, p2), quantisation.on_wire(sy, p3)
         if k == 0:
             cs, out, ro = loops.step(p, cs, cx, sx, cy, sy, None)
         else:
             cs, out, ro = loops.step(p, cs, cx, sx, cy, sy, applied)
         if quantise:
-            applied = Output(inprocess.on_wire(out.fxc, q0), inprocess.on_wire(out.fxs, q1), inprocess.on_wire(out.fyc, q2),
-                             inprocess.on_wire(out.fys, q3), inprocess.on_wire(out.nco_hz, q4))
+            applied = ForcerCommand(quantisation.on_wire(out.fxc, q0), quantisation.on_wire(out.fxs, q1),
+                                    quantisation.on_wire(out.fyc, q2), quantisation.on_wire(out.fys, q3),
+                                    quantisation.on_wire(out.nco_hz, q4))
         else:
             applied = out
         if k % every == 0:
@@ -206,21 +206,19 @@ def run(flat: dict[str, Any], every: int = 20, dbc=DEFAULT_DBC, quantise: bool =
     if modal is None:
         raise ValueError("the plant's M0 + N is (nearly) defective at this input rate (a lock-in): the kernel "
                          "runs only its modal step")
-    wire = _wire(dbc) if quantise else (0.0,) * 6
     n = int(round(emu_cfg["run.duration_s"] * emu_cfg["run.cycle_hz"]))
     elec = gyro.elec
     noise = gyro.rng.normal(0.0, elec.pickoff_noise_rms, (n, 4)) if gyro.rng is not None else np.zeros((1, 4))
     ctl, emu, cs = _kernel(p, loops.initial_state(p), elec, gyro.plant.omega, gyro.step_gain, modal, rate,
-                           gyro.cycle_s, n, every, wire, noise, state.z[0], state.z[1])
+                           gyro.cycle_s, n, every, quantise, _wire(dbc), noise, state.z[0], state.z[1])
     return DirectRun({nm: ctl[:, i] for i, nm in enumerate(CONTROLLER_COLUMNS)},
                      {nm: emu[:, i] for i, nm in enumerate(EMULATOR_COLUMNS)}, cs, n)
 
 
 @functools.lru_cache(maxsize=8)
-def _wire(dbc) -> tuple[float, ...]:
-    """The DBC's resolutions (:func:`.inprocess.wire_steps`), read once per DBC and process."""
-    ps, q = inprocess.wire_steps(Contract.load(dbc))
-    return (ps, *q)
+def _wire(dbc) -> tuple[tuple[Resolution, ...], tuple[Resolution, ...]]:
+    """The DBC's resolutions (:func:`.inprocess.wire_resolutions`), read once per DBC and process."""
+    return inprocess.wire_resolutions(Contract.load(dbc))
 
 
 def compile_s() -> float:

@@ -53,7 +53,7 @@ def bench_codec(a) -> None:
 def bench_plant(a) -> None:
     from hrg_emulator.config import build_gyro
     from hrg_emulator.config import resolve_emulator
-    from hrg_emulator.gyro import Command
+    from hrg_wire.conventions import ForcerCommand
     gyro, state = build_gyro(resolve_emulator({}))
     prop = gyro.propagator
     z0, z1 = state.z
@@ -67,7 +67,7 @@ def bench_plant(a) -> None:
     t2, _ = timed(lambda: prop.step(za, wa, nu, 0.0), n, a.repeat_micro)
     emit("plant_step", model="averaged", what="Propagator.step (array API on top of step2)", per_cycle_us=t2 * 1e6,
          sim_s_per_wall_s=H / t2, repeats=a.repeat_micro, calls=n)
-    cmd = Command(1.0, 6860.0, -0.3, -151.0, 0.49)
+    cmd = ForcerCommand(1.0, 6860.0, -0.3, -151.0, 0.49)
     t3, _ = timed(lambda: (gyro.sense(state), gyro.advance(state, cmd)), n, a.repeat_micro)
     emit("plant_step", model="averaged", what="GyroEmulator.sense + advance (electronics + plant)",
          per_cycle_us=t3 * 1e6, sim_s_per_wall_s=H / t3, repeats=a.repeat_micro, calls=n)
@@ -107,7 +107,6 @@ def _closed_loop_inputs(flat: dict, cycles: int):
     from hrg_controller.loops import ControllerState, step
     from hrg_emulator.config import build_gyro
     from hrg_emulator.config import resolve_emulator
-    from hrg_emulator.gyro import Command
     ce, cc = resolve_emulator(flat), resolve_controller(flat)
     gyro, s = build_gyro(ce)
     p = controller_params(cc)
@@ -117,7 +116,7 @@ def _closed_loop_inputs(flat: dict, cycles: int):
         smp = gyro.sense(s)
         samples.append(smp)
         cs, out, _ = step(p, cs, *smp)
-        s, _ = gyro.advance(s, Command(*out))
+        s, _ = gyro.advance(s, out)
     return p, samples
 
 
