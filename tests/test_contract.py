@@ -159,8 +159,10 @@ def test_cycle_report_is_under_half_load():
 
 def test_wire_quantisation_drift_is_below_budget():
     """Issue requirement: wire quantisation adds < 0.01 deg/h of pattern-angle drift at Table 1."""
+    from hrg_node import table1
     from hrg_wire.quantisation import drift_bound_deg_h
-    d = drift_bound_deg_h(Contract.load(DEFAULT_DBC))
+    d = drift_bound_deg_h(Contract.load(DEFAULT_DBC), table1.E_CMD, 0.0, 2 * math.pi * table1.OMEGA_HZ,
+                          2 * math.pi * table1.SPLIT_HZ)
     assert d["total_deg_h"] < 0.01
     # the bound is not vacuous: 10x coarser pickoff signals would break the budget
     assert d["pickoff_deg_h"] * 10 > 0.01

@@ -21,6 +21,7 @@ import subprocess
 import sys
 
 from test_bad_input import BUNDLED_DBC, CONTROLLER, EMULATOR, HARNESS, _env, assert_input_error, bus_kwargs, run  # noqa: F401 (fixture)
+from hrg_node.sizing import run_values
 
 SLOW_S = 10.0  # the goal is 2 s (issue #8); anything that starts a node takes longer than this
 
@@ -276,7 +277,7 @@ def test_long_rotations_fit_the_wrapped_angles(tmp_path):
     from hrg_wire import headroom
     from hrg_wire.contract import Contract
     flat = {"plant.rate_deg_s": 20.0, "run.duration_s": 120.0}
-    headroom.check(Contract.load(), {**resolve_emulator(flat), **resolve_controller(flat)})
+    headroom.check(Contract.load(), run_values(resolve_emulator(flat), resolve_controller(flat)))
 
 
 def test_telemetry_too_slow_to_unwrap_the_angles_is_refused(tmp_path):
@@ -370,8 +371,7 @@ def test_bounds_keep_everything_finite():
                 continue
             flat = {name: value, "run.duration_s": 0.1}
             try:
-                cfg = {**resolve_emulator(flat), **resolve_controller(flat)}
-                headroom.check(contract, cfg)
+                headroom.check(contract, run_values(resolve_emulator(flat), resolve_controller(flat)))
             except (ScenarioError, ContractError):  # refused by a cross-key or headroom check: fine
                 continue
             ctl, emu, _ = run_direct(flat, every=10)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from hrg_node import table1
 from hrg_node.scenario import (EMULATOR_SECTIONS, ESTIMATE_KEYS, MAX_DURATION_S, RUN_SCHEMA, SHARED_SECTIONS, Key,
                                ScenarioError, Schema, check_run, resolve)
 from hrg_node.setpoints import MAX_ENERGY, SETPOINTS
@@ -44,7 +45,7 @@ CONTROLLER_SCHEMA: Schema = {
     "controller.Q_cmd": SETPOINTS["controller.Q_cmd"],
     "controller.theta_hold": SETPOINTS["controller.theta_hold"],
     "controller.theta_cmd_deg": SETPOINTS["controller.theta_cmd_deg"],
-    "controller.angular_gain": Key("float", 0.3, "", "k used by the angle readout -theta/k", positive=True, hi=1.0,
+    "controller.angular_gain": Key("float", table1.ANGULAR_GAIN, "", "k used by the angle readout -theta/k", positive=True, hi=1.0,
                                     why="a Bryan factor lies in (0, 1]"),
     "controller.gains.K_E": Key("float", TABLE1_AMPLITUDE.K, "", "amplitude loop gain (Table 1)", **_GAIN),
     "controller.gains.tau_E": Key("float", TABLE1_AMPLITUDE.tau, "s", "amplitude loop tau_E (Table 1)",
@@ -54,14 +55,14 @@ CONTROLLER_SCHEMA: Schema = {
                                   **_TAU),
     "controller.gains.K_Li": Key("float", TABLE1_PLL.K, "", "PLL gain (Table 1)", **_GAIN),
     "controller.gains.tau_Li": Key("float", TABLE1_PLL.tau, "s", "PLL tau_Li (Table 1)", **_TAU),
-    "controller.gains.K1": Key("float", 1e4, "", "tau observer gain K1 (Table 1)", **_GAIN),
-    "controller.gains.K2": Key("float", 1e4, "", "tau observer gain K2 (Table 1)", **_GAIN),
-    "controller.gains.K3": Key("float", 1e3, "", "omega observer gain K3 (Table 1)", **_GAIN),
-    "controller.gains.K4": Key("float", 1e3, "", "omega observer gain K4 (Table 1)", **_GAIN),
-    "controller.model.omega_hz": Key("float", 7412.0, "Hz", "nominal mean resonance frequency the controller "
+    "controller.gains.K1": Key("float", table1.K1, "", "tau observer gain K1 (Table 1)", **_GAIN),
+    "controller.gains.K2": Key("float", table1.K2, "", "tau observer gain K2 (Table 1)", **_GAIN),
+    "controller.gains.K3": Key("float", table1.K3, "", "omega observer gain K3 (Table 1)", **_GAIN),
+    "controller.gains.K4": Key("float", table1.K4, "", "omega observer gain K4 (Table 1)", **_GAIN),
+    "controller.model.omega_hz": Key("float", table1.OMEGA_HZ, "Hz", "nominal mean resonance frequency the controller "
                                      "assumes", lo=OMEGA_HZ_RANGE[0], hi=OMEGA_HZ_RANGE[1],
                                      why="as plant.omega_hz"),
-    "controller.model.q_factor": Key("float", 1e5, "", "nominal quality factor the controller assumes",
+    "controller.model.q_factor": Key("float", table1.Q_FACTOR, "", "nominal quality factor the controller assumes",
                                      lo=Q_FACTOR_RANGE[0], hi=Q_FACTOR_RANGE[1], why="as plant.q_factor"),
     "controller.startup_s": SETPOINTS["controller.startup_s"],
     "controller.startup_gain": Key("float", 1.0, "", "amplitude, quadrature and theta-hold gains are "

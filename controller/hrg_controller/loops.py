@@ -42,6 +42,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from hrg_node import table1
 from hrg_node.schedule import ESTIMATORS, schedule_cycle
 from hrg_wire import conventions
 from hrg_wire.conventions import FORCER_OFF, ForcerCommand
@@ -61,12 +62,12 @@ class PIGains(NamedTuple):
 # note 5).  Its output phi' is in rad/s; the wire carries Hz (HRG_FORCER.NcoFreqOffset), hence a 2 pi.
 LI_CMD = 0.0
 
-# Table 1 of Pi & Bang (2013).
-TABLE1_AMPLITUDE = PIGains(K=2e5, tau=1.7)
-TABLE1_QUADRATURE = PIGains(K=2e5, tau=1.7)
-TABLE1_PLL = PIGains(K=5e3, tau=1.7)
-TABLE1_OMEGA = 2 * math.pi * 7412.0
-TABLE1_MODEL = ModelParams(omega=TABLE1_OMEGA, inv_tau=TABLE1_OMEGA / (2 * 1e5))
+# Table 1 of Pi & Bang (2013) (hrg_node.table1).
+TABLE1_AMPLITUDE = PIGains(K=table1.K_E, tau=table1.TAU_E_S)
+TABLE1_QUADRATURE = PIGains(K=table1.K_Q, tau=table1.TAU_Q_S)
+TABLE1_PLL = PIGains(K=table1.K_LI, tau=table1.TAU_LI_S)
+TABLE1_OMEGA = 2 * math.pi * table1.OMEGA_HZ
+TABLE1_MODEL = ModelParams(omega=TABLE1_OMEGA, inv_tau=TABLE1_OMEGA / (2 * table1.Q_FACTOR))
 
 INF = math.inf
 TWO_PI = 2.0 * math.pi

@@ -27,14 +27,16 @@ from typing import NamedTuple
 
 import numpy as np
 
+from hrg_node import table1
+
 from . import model
 from .model import ModelParams
 
 class ObserverGains(NamedTuple):
-    K1: float = 1e4   # Table 1
-    K2: float = 1e4
-    K3: float = 1e3
-    K4: float = 1e3
+    K1: float = table1.K1   # Table 1
+    K2: float = table1.K2
+    K3: float = table1.K3
+    K4: float = table1.K4
 
 
 class Sample(NamedTuple):

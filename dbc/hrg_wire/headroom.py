@@ -5,11 +5,11 @@ range of +-3.28 clamps nearly every command; a pickoff range of +-1.28e-7 blinds
 whose step is too coarse quantises the loops away; cycle counters of different widths stall the
 lock-step handshake at the narrower one's wrap.  The angles of the telemetry are sent wrapped (``Theta``
 mod 2 pi, ``AngleReadout`` mod 360 deg): their signals must carry half a period, and a receiver can unwrap
-them only while the angle turns by less than half a period between two frames.  :func:`requirements` derives, from a resolved scenario
-(the emulator's keys, the controller's, or both merged; a missing key falls back to the other side's
-equivalent or its Table-1 default), what each signal must carry; :func:`check` refuses the first one that
-does not fit with one line naming the signal and the scenario key to change; ``hrg-run dbc-report``
-prints them all with their headroom (range / need).
+them only while the angle turns by less than half a period between two frames.  :func:`requirements` derives, from the
+values a run puts on the wire (:class:`RunValues`, which the rig and the nodes build from their resolved
+scenario keys: :func:`hrg_node.sizing.run_values`), what each signal must carry; :func:`check` refuses the
+first one that does not fit with one line naming the signal and the scenario key to change; ``hrg-run
+dbc-report`` prints them all with their headroom (range / need).
 """
 
 from __future__ import annotations
@@ -34,8 +34,6 @@ NOISE_SIGMAS = 5.0
 # quadrature readout error |dQ| <= 2 sqrt(E) LSB (dbc/README.md) stays below 2e-3 E: 2e-4 at Table 1,
 # inside the 5e-4 lock tolerance of Q.  The same number of steps for the force that holds the amplitude.
 MIN_STEPS = 1000.0
-# Table-1 values used where neither side's key is in the scenario (Pi & Bang 2013).
-TABLE1 = {"E": 0.1, "k": 0.3, "omega_hz": 7412.0, "q_factor": 1e5}
 # The wrapped telemetry angles: signal -> period [signal unit] (docs/firmware.md, section 1).
 WRAPPED = {"Theta": 2 * math.pi, "AngleReadout": 360.0}
 
@@ -53,51 +51,67 @@ class Need:
     remedy: str = "widen the signal in the DBC"
 
 
-def _get(cfg: dict[str, Any], *names: str, default: float) -> float:
-    for n in names:
-        if n in cfg and cfg[n] is not None:
-            return float(cfg[n])
-    return default
+@dataclass(frozen=True)
+class RunValues:
+    """What a run puts on the wire, as far as the DBC's signals must carry it (units in the names).
+
+    Each side fills what it knows (:func:`hrg_node.sizing.run_values`); an optional field left None is a
+    value no side knows, and the signals it sizes are not checked.
+    """
+
+    E_cmd: float                 # energy command (the operating amplitude is sqrt(E_cmd))
+    E_initial: float             # the plant's initial energy (0: not known)
+    pickoff_gain: float          # the pickoff demodulator's gain
+    pickoff_noise_rms: float     # white noise on each demodulated signal
+    angular_gain_plant: float    # k of the plant (Bryan factor)
+    angular_gain_controller: float  # k the controller's angle readout assumes
+    omega_hz: float              # mean resonance frequency [Hz]
+    q_factor: float              # quality factor
+    split_hz: float              # frequency split [Hz] (0: not known)
+    rate_deg_s: float            # the largest |input rate| of the run [deg/s]
+    force_limit: float | None = None    # the forcer's saturation per amplitude (None: forcers not sized)
+    nco_offset_hz: float | None = None  # the NCO's offset [Hz] (None: the NCO command not sized)
+    damping_split_per_s: float = 0.0    # damping split [1/s]
+    # the controller's initial estimates (omega_c, omega_s [rad/s], tau_c, tau_s [1/s]); None: the
+    # telemetry's estimates not sized (neither the split nor the estimates known)
+    estimates: tuple[float, float, float, float] | None = None
 
 
-def largest_rate_deg_s(cfg: dict[str, Any]) -> float:
-    """The largest |input rate| [deg/s] of the run: plant.rate_deg_s, or the largest of the rate profile's
-    breakpoints (piecewise linear, held beyond its ends)."""
-    pts = cfg.get("plant.rate_profile") or []
-    return max([abs(_get(cfg, "plant.rate_deg_s", default=0.0))] + [abs(r) for _, r in pts])
+def requirements(v: RunValues, telemetry_s: float | None = None) -> list[Need]:
+    """What a run puts on each signal it sizes.
 
-
-def requirements(cfg: dict[str, Any], telemetry_s: float | None = None) -> list[Need]:
-    """What a run with resolved scenario ``cfg`` puts on each signal the scenario sizes (``telemetry_s``: the
-    telemetry's cycle [s], for the wrapped angles' turn between frames)."""
-    E_cmd = _get(cfg, "controller.E_cmd", "plant.initial.E", default=TABLE1["E"])
-    E_max = max(E_cmd, _get(cfg, "plant.initial.E", default=0.0))
-    gain = _get(cfg, "electronics.pickoff_gain", default=1.0)
-    noise = _get(cfg, "electronics.pickoff_noise_rms", default=0.0)
-    k_plant = _get(cfg, "plant.angular_gain", "controller.angular_gain", default=TABLE1["k"])
-    k_ctl = _get(cfg, "controller.angular_gain", "plant.angular_gain", default=TABLE1["k"])
-    omega = 2 * math.pi * _get(cfg, "plant.omega_hz", "controller.model.omega_hz", default=TABLE1["omega_hz"])
-    q_factor = _get(cfg, "plant.q_factor", "controller.model.q_factor", default=TABLE1["q_factor"])
-    split_hz = _get(cfg, "plant.split_hz", default=0.0)
-    rate = largest_rate_deg_s(cfg)
+    :param v: the run's values
+    :param telemetry_s: the telemetry's cycle [s], for the wrapped angles' turn between frames (None: not
+        checked)
+    :returns: one :class:`Need` per signal and reason
+    """
+    E_cmd = v.E_cmd
+    E_max = max(E_cmd, v.E_initial)
+    gain = v.pickoff_gain
+    noise = v.pickoff_noise_rms
+    k_plant = v.angular_gain_plant
+    k_ctl = v.angular_gain_controller
+    omega = 2 * math.pi * v.omega_hz
+    q_factor = v.q_factor
+    split_hz = v.split_hz
+    rate = v.rate_deg_s
 
     amp = gain * AMPLITUDE_MARGIN * math.sqrt(E_max) + NOISE_SIGMAS * noise
     needs = [Need(f"{PICKOFF}.{s}", amp, "plant.initial.E, controller.E_cmd, electronics.pickoff_gain",
                   f"{AMPLITUDE_MARGIN:g} sqrt(E) + {NOISE_SIGMAS:g} noise rms",
                   step=gain * math.sqrt(E_cmd) / MIN_STEPS) for s in ("Cx", "Sx", "Cy", "Sy")]
-    if "electronics.force_limit" in cfg:
+    if v.force_limit is not None:
         hold = omega * omega * math.sqrt(E_cmd) / q_factor  # 2 omega a / tau: the force that holds the amplitude
         # the quadrature drive of the split, Q' = split sqrt(E^2-Q^2) at most, against the lever a/omega:
         # omega split sqrt(E) (2.8e5 for a 3 Hz split at Table 1), with the amplitude hold, times the margin
         drive = AMPLITUDE_MARGIN * (omega * 2 * math.pi * split_hz * math.sqrt(E_max) + hold)
-        limit = float(cfg["electronics.force_limit"])
+        limit = v.force_limit
         needs += [Need(f"{FORCER}.{s}", max(limit, drive), "electronics.force_limit, plant.split_hz",
                        "the forcer saturation" if limit >= drive else
                        f"{AMPLITUDE_MARGIN:g} (omega split sqrt(E) + hold): the split's quadrature drive",
                        step=hold / MIN_STEPS) for s in ("Fxc", "Fxs", "Fyc", "Fys")]
-    if "electronics.nco_offset_hz" in cfg or "plant.split_hz" in cfg:
-        needs.append(Need(f"{FORCER}.NcoFreqOffset", abs(_get(cfg, "electronics.nco_offset_hz", default=0.0))
-                          + split_hz, "electronics.nco_offset_hz, plant.split_hz", "|NCO offset| + split [Hz]"))
+    if v.nco_offset_hz is not None:
+        needs.append(Need(f"{FORCER}.NcoFreqOffset", abs(v.nco_offset_hz) + split_hz, "electronics.nco_offset_hz, plant.split_hz", "|NCO offset| + split [Hz]"))
     needs += [
         Need(f"{TELEMETRY}.E", AMPLITUDE_MARGIN ** 2 * E_max, "plant.initial.E, controller.E_cmd",
              f"{AMPLITUDE_MARGIN ** 2:g} E"),
@@ -112,12 +126,10 @@ def requirements(cfg: dict[str, Any], telemetry_s: float | None = None) -> list[
             needs.append(Need(f"{TELEMETRY}.{name}", turn[name] * telemetry_s, "plant.rate_deg_s / plant.rate_profile",
                               "its turn between two frames, unwrapped while below half the period",
                               capacity=period / 2, remedy=f"send {TELEMETRY} more often (GenMsgCycleTimeUs)"))
-    if "plant.split_hz" in cfg or any(k.startswith("controller.estimates.") for k in cfg):
-        w = max(2 * math.pi * split_hz, abs(_get(cfg, "controller.estimates.omega_c", default=0.0)),
-                abs(_get(cfg, "controller.estimates.omega_s", default=0.0)))
-        t = max(abs(_get(cfg, "plant.damping_split_per_s", default=0.0)),
-                abs(_get(cfg, "controller.estimates.tau_c", default=0.0)),
-                abs(_get(cfg, "controller.estimates.tau_s", default=0.0)))
+    if v.estimates is not None:
+        omega_c, omega_s, tau_c, tau_s = v.estimates
+        w = max(2 * math.pi * split_hz, abs(omega_c), abs(omega_s))
+        t = max(abs(v.damping_split_per_s), abs(tau_c), abs(tau_s))
         needs += [Need(f"{TELEMETRY}.{s}", w, "plant.split_hz, controller.estimates.*", "|split| [rad/s]")
                   for s in ("OmegaCHat", "OmegaSHat")]
         needs += [Need(f"{TELEMETRY}.{s}", t, "plant.damping_split_per_s, controller.estimates.*",
@@ -149,11 +161,16 @@ def counter_problems(contract: Contract) -> list[str]:
     return problems
 
 
-def report(contract: Contract, cfg: dict[str, Any]) -> list[dict[str, Any]]:
-    """One row per need: signal, need, range, headroom (range / need), scale, coarsest step, ok."""
+def report(contract: Contract, v: RunValues) -> list[dict[str, Any]]:
+    """One row per need: signal, need, range, headroom (range / need), scale, coarsest step, ok.
+
+    :param contract: the DBC contract
+    :param v: the run's values
+    :returns: the rows, in the order of :func:`requirements`
+    """
     rows = []
     tele_us = contract.telemetry.cycle_us
-    for n in requirements(cfg, tele_us * 1e-6 if tele_us else None):
+    for n in requirements(v, tele_us * 1e-6 if tele_us else None):
         sig = _signal(contract, n.signal)
         lo, hi = _signal_range(sig) if n.capacity is None else (-n.capacity, n.capacity)
         carry = hi if lo >= 0 else min(-lo, hi)
@@ -166,12 +183,18 @@ def report(contract: Contract, cfg: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
-def check(contract: Contract, cfg: dict[str, Any]) -> None:
-    """:class:`ContractError` (one line) for the first counter or signal that cannot carry the run."""
+def check(contract: Contract, v: RunValues) -> None:
+    """Refuse a contract whose counters or signals cannot carry the run.
+
+    :param contract: the DBC contract
+    :param v: the run's values
+    :raises ContractError: the first counter or signal that cannot carry the run, in one line naming the
+        scenario keys to change
+    """
     problems = counter_problems(contract)
     if problems:
         raise ContractError(f"{contract.source}: {problems[0]}")
-    for row in report(contract, cfg):
+    for row in report(contract, v):
         if row["ok"]:
             continue
         lo, hi = row["range"]

@@ -43,10 +43,17 @@ def on_wire(x: float, r: Resolution) -> float:
 DEG_PER_H_PER_RAD_S = math.degrees(1.0) * 3600.0
 
 
-def drift_bound_deg_h(contract: Contract, E: float = 0.1, Q: float = 0.0, omega: float = 2 * math.pi * 7412,
-                      split: float = 2 * math.pi * 1.0) -> dict[str, float]:
-    """Worst-case drift [deg/h] from each path at operating point E, Q, omega [rad/s], split [rad/s]
-    (defaults: Table 1 of Pi & Bang 2013)."""
+def drift_bound_deg_h(contract: Contract, E: float, Q: float, omega: float, split: float) -> dict[str, float]:
+    """Worst-case drift from each path at an operating point (``hrg-run dbc-report``: Table 1's,
+    :mod:`hrg_node.table1`).
+
+    :param contract: the DBC contract (its pickoff's and forcer's LSBs)
+    :param E: energy
+    :param Q: quadrature
+    :param omega: mean resonance frequency [rad/s]
+    :param split: frequency split [rad/s]
+    :returns: the LSBs and the drift [deg/h] of each path and in total
+    """
     root = math.sqrt(E * E - Q * Q)
     a = 0.5 * (math.sqrt(E + Q) + math.sqrt(E - Q))
     pick = max(contract.pickoff.message.get_signal_by_name(n).scale for n in PICKOFF_SIGNALS)

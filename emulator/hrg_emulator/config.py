@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+from hrg_node import table1
 from hrg_node.scenario import (CONTROLLER_SECTIONS, MAX_DURATION_S, RUN_SCHEMA, Key, ScenarioError, Schema,
                                check_run, resolve)
 
@@ -54,27 +55,27 @@ PLANT_SCHEMA: Schema = {
     "plant.model": Key("str", "averaged", "", "resonator model: averaged = (A1) stepped exactly, ideal demodulation "
                        "(emulator/hrg_emulator/plant.py); carrier = eq. 3 at the carrier behind a sampled forcer DAC, pickoff "
                        "ADC and sine-fit demodulator (emulator/hrg_emulator/carrier.py)", choices=("averaged", "carrier")),
-    "plant.omega_hz": Key("float", 7412.0, "Hz", "mean resonance frequency (Table 1)", lo=OMEGA_HZ_RANGE[0],
+    "plant.omega_hz": Key("float", table1.OMEGA_HZ, "Hz", "mean resonance frequency (Table 1)", lo=OMEGA_HZ_RANGE[0],
                           hi=OMEGA_HZ_RANGE[1], why="HRGs 3-10 kHz, MEMS gyros up to ~50 kHz"),
-    "plant.split_hz": Key("float", 1.0, "Hz", "frequency split Delta omega / 2pi (Table 1), at most 10 % of "
+    "plant.split_hz": Key("float", table1.SPLIT_HZ, "Hz", "frequency split Delta omega / 2pi (Table 1), at most 10 % of "
                           "plant.omega_hz", lo=0.0, hi=MAX_SPLIT_FRACTION * OMEGA_HZ_RANGE[1],
                           why="the averaged model drops terms of order split/omega"),
-    "plant.q_factor": Key("float", 1e5, "", "quality factor, 1/tau = omega / (2 Q) (Table 1)", lo=Q_FACTOR_RANGE[0],
+    "plant.q_factor": Key("float", table1.Q_FACTOR, "", "quality factor, 1/tau = omega / (2 Q) (Table 1)", lo=Q_FACTOR_RANGE[0],
                           hi=Q_FACTOR_RANGE[1], why="averaging needs Q >> 1; fused silica reaches ~2.6e7"),
-    "plant.damping_split_per_s": Key("float", -0.02334, "1/s", "damping split Delta(1/tau) (Table 1), "
+    "plant.damping_split_per_s": Key("float", table1.DAMPING_SPLIT_PER_S, "1/s", "damping split Delta(1/tau) (Table 1), "
                                      "|Delta(1/tau)| <= 2/tau = omega/Q", lo=-2 * math.pi * OMEGA_HZ_RANGE[1] / Q_FACTOR_RANGE[0],
                                      hi=2 * math.pi * OMEGA_HZ_RANGE[1] / Q_FACTOR_RANGE[0],
                                      why="neither axis may have negative damping"),
-    "plant.theta_omega_deg": Key("float", -5.0, "deg", "frequency axis theta_omega (Table 1)", **_ANGLE),
-    "plant.theta_tau_deg": Key("float", 5.0, "deg", "damping axis theta_tau (Table 1)", **_ANGLE),
-    "plant.angular_gain": Key("float", 0.3, "", "angular gain k (Bryan factor) (Table 1)", lo=0.0, hi=1.0,
+    "plant.theta_omega_deg": Key("float", table1.THETA_OMEGA_DEG, "deg", "frequency axis theta_omega (Table 1)", **_ANGLE),
+    "plant.theta_tau_deg": Key("float", table1.THETA_TAU_DEG, "deg", "damping axis theta_tau (Table 1)", **_ANGLE),
+    "plant.angular_gain": Key("float", table1.ANGULAR_GAIN, "", "angular gain k (Bryan factor) (Table 1)", lo=0.0, hi=1.0,
                               why="a Bryan factor lies in [0, 1] (0.277-0.3 for a hemisphere)"),
     "plant.rate_deg_s": Key("float", 0.0, "deg/s", "input rate Omega (constant)", lo=-MAX_RATE_DEG_S,
                             hi=MAX_RATE_DEG_S, why="10x a tactical gyro's range; k Omega << omega"),
     "plant.rate_profile": Key("point_list", [], "[s, deg/s]", "input rate profile: [[t, rate], ...], "
                               "piecewise linear, held beyond the ends (instead of plant.rate_deg_s); rates "
                               f"within +-{MAX_RATE_DEG_S:g} deg/s, times within +-{MAX_DURATION_S:g} s"),
-    "plant.initial.E": Key("float", 0.1, "", "initial energy", lo=0.0, hi=MAX_ENERGY,
+    "plant.initial.E": Key("float", table1.E_CMD, "", "initial energy (Table 1's E_cmd)", lo=0.0, hi=MAX_ENERGY,
                            why="1000x Table 1; the DBC's pickoff range narrows it"),
     "plant.initial.Q": Key("float", 0.0, "", "initial quadrature, |Q| <= E"),
     "plant.initial.theta_deg": Key("float", 0.0, "deg", "initial pattern angle", **_ANGLE),

@@ -24,7 +24,7 @@ import numpy as np
 from hrg_wire import headroom
 from hrg_wire.contract import Contract, ContractError
 
-from . import preflight, provenance, scenario, signals
+from . import preflight, provenance, scenario, signals, sizing
 from .atomic import WriteError, atomic, commit, discard, temp_name
 from .bus import BusError, add_bus_arguments, bus_config, check_bus_config, describe, open_bus_config
 from .logwriters import GuardedWriter, open_writer
@@ -164,7 +164,7 @@ def node_main(prog: str, description: str, schema: scenario.Schema,
 def _run_node(prog: str, args: argparse.Namespace, resolve_cfg, make_node: NodeFactory) -> int:
     cfg = resolve_cfg(scenario.load(args.scenario, args.overrides))
     contract = Contract.load(args.dbc)
-    headroom.check(contract, cfg)
+    headroom.check(contract, sizing.run_values(cfg))  # this node's side: what it knows
     if args.results:
         preflight.check_output_file(args.results, "--results")
     if args.trace:

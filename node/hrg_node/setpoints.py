@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from . import table1
 from .scenario import MAX_DURATION_S, Key, Schema
 from .schedule import ESTIMATORS
 
@@ -19,9 +20,9 @@ INF = math.inf
 MAX_ENERGY = 100.0
 
 SETPOINTS: Schema = {
-    "controller.E_cmd": Key("float", 0.1, "", "energy command E_cmd (Table 1)", positive=True, hi=MAX_ENERGY,
+    "controller.E_cmd": Key("float", table1.E_CMD, "", "energy command E_cmd (Table 1)", positive=True, hi=MAX_ENERGY,
                              why="1000x Table 1; the DBC's pickoff range narrows it"),
-    "controller.Q_cmd": Key("float", 0.01, "", "quadrature command Q_cmd (Table 1), |Q_cmd| < E_cmd"),
+    "controller.Q_cmd": Key("float", table1.Q_CMD, "", "quadrature command Q_cmd (Table 1), |Q_cmd| < E_cmd"),
     "controller.theta_hold": Key("bool", True, "", "pattern-angle hold PI loop (section 5.1)"),
     "controller.theta_cmd_deg": Key("float", 0.0, "deg", "pattern-angle hold command", lo=-180.0, hi=180.0,
                                      why="defined mod 180 deg"),

@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hrg_node import preflight, scenario, signals
+from hrg_node import preflight, scenario, signals, sizing
 from hrg_node.atomic import WriteError, atomic, reserve
 from hrg_node.bus import (EMBEDDED_INTERFACE, UDP_MULTICAST, BusError, bus_config, check_bus_config, free_udp_port,
                           probe_bus, run_channel)
@@ -327,7 +327,7 @@ def validate_runs(runs: dict[str, dict[str, Any]], bus_ns: argparse.Namespace, d
                             channel=bus_cfg.get("channel"), folder_made=os.sep not in log)
     for name in runs:
         try:
-            headroom.check(contract, {**emu[name], **controller.get(name, {})})
+            headroom.check(contract, sizing.run_values(emu[name], controller.get(name, {})))
         except ContractError as exc:
             raise ContractError(f"{exc} (run {name})" if name else str(exc)) from None
     return Checked(emu, controller, bus_args, bus_cfg)

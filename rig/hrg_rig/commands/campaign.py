@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from hrg_node import preflight
+from hrg_node import preflight, sizing
 from hrg_node.cli import EXIT_OK, EXIT_UNLOCKED, write_json
 from hrg_node.preflight import OutputError
 from hrg_node.scenario import ScenarioError
@@ -53,7 +53,7 @@ def validate(spec: Spec) -> None:
         flat = member(spec, i)
         try:
             emu, ctl = resolve_emulator(flat), resolve_controller(flat)
-            headroom.check(contract, {**emu, **ctl})
+            headroom.check(contract, sizing.run_values(emu, ctl))
             check(emu)
         except (ScenarioError, ContractError) as exc:
             raise type(exc)(f"{exc} (gyro {i} of {spec.path})") from None

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
-from hrg_node import scenario
+from hrg_node import scenario, sizing, table1
 from hrg_node.cli import EXIT_OK, EXIT_USAGE
 from hrg_wire import busload, headroom, quantisation
 from hrg_wire.contract import Contract
@@ -41,8 +42,8 @@ def dbc_report(args: argparse.Namespace) -> int:
     emu_cfg = resolve_emulator(flat)
     ctl_cfg = resolve_controllers({"": flat})[""]
     contract = Contract.load(args.dbc)
-    cfg = {**emu_cfg, **ctl_cfg}
-    rows, counters = headroom.report(contract, cfg), headroom.counter_problems(contract)
+    values = sizing.run_values(emu_cfg, ctl_cfg)
+    rows, counters = headroom.report(contract, values), headroom.counter_problems(contract)
     override = None
     if args.cycle_hz is not None:
         lo, hi = scenario.CYCLE_HZ_RANGE  # the control rates a run can have (run.cycle_hz)
@@ -57,7 +58,8 @@ def dbc_report(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    report["quantisation_drift_deg_h"] = drift = quantisation.drift_bound_deg_h(contract)
+    report["quantisation_drift_deg_h"] = drift = quantisation.drift_bound_deg_h(
+        contract, E=table1.E_CMD, Q=0.0, omega=2 * math.pi * table1.OMEGA_HZ, split=2 * math.pi * table1.SPLIT_HZ)
     report["headroom"] = {"signals": rows, "counter_problems": counters}
     if args.json:
         print(json.dumps(report, indent=2))
@@ -68,5 +70,5 @@ def dbc_report(args: argparse.Namespace) -> int:
               f"{drift['forcer_deg_h']:.4f} deg/h, total {drift['total_deg_h']:.4f} deg/h")
         print("what the scenario puts on each signal (headroom = range / need):")
         print(headroom.format_report(rows, counters))
-    headroom.check(contract, cfg)  # the first signal that cannot carry the run: one error line, exit 2
+    headroom.check(contract, values)  # the first signal that cannot carry the run: one error line, exit 2
     return EXIT_OK
