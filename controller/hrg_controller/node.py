@@ -30,9 +30,9 @@ import numpy as np
 
 from hrg_node.runtime import cycle_loop, flush_before_stop
 from hrg_node.trace import Trace
-from hrg_wire.conventions import ForcerCommand, wrapped
 from hrg_wire.accept import accept
 from hrg_wire.contract import CONTRACT_VERSION, MODE_DONE, MODE_SAFE, Contract, FrameError
+from hrg_wire.conventions import ForcerCommand, wrapped
 from hrg_wire.port import Port
 
 from .loops import ControllerParams, Readout, initial_state, step
@@ -117,8 +117,8 @@ class ControllerNode:
     def handle(self, codec, msg: can.Message) -> str | None:
         """One frame the port returned (a contract frame of the right format): what it was to the run --
         ``"pickoff"`` (answered), ``"status"`` (taken), ``"end"`` (a status that ends the run) or None (not used:
-        no run nonce yet, another run's, E2E not new or undecodable (:func:`hrg_wire.accept.accept`), or judged by its
-        counters, module doc)."""
+        no run nonce yet, another run's, E2E not new or undecodable (:func:`hrg_wire.accept.accept`), or judged
+        by its counters, module doc)."""
         if codec is self.contract.status:
             if not self._of_this_run(msg):
                 return None
