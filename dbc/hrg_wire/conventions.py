@@ -15,7 +15,8 @@ theta is the antinode (pattern) angle from the x axis, counter-clockwise towards
 of the reference ahead of the resonator (the resonator moves as cos(phi - dphi) along the antinode), so a
 positive NCO frequency offset makes dphi grow.  The pattern-frame forces (f_as on the antinode, in
 phase with sin(phi); f_qc and f_qs on the node, with cos(phi) and sin(phi)) map to the forcer
-amplitudes by the rotation through theta (:func:`forces_xy`).
+amplitudes by the rotation through theta (:func:`forces_xy`).  What one HRG_FORCER frame carries, the
+controller's command and the electronics' input alike, is a :class:`ForcerCommand`.
 """
 
 from __future__ import annotations
