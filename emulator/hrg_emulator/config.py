@@ -75,7 +75,7 @@ PLANT_SCHEMA: Schema = {
     "plant.rate_profile": Key("point_list", [], "[s, deg/s]", "input rate profile: [[t, rate], ...], "
                               "piecewise linear, held beyond the ends (instead of plant.rate_deg_s); rates "
                               f"within +-{MAX_RATE_DEG_S:g} deg/s, times within +-{MAX_DURATION_S:g} s"),
-    "plant.initial.E": Key("float", table1.E_CMD, "", "initial energy (Table 1's E_cmd)", lo=0.0, hi=MAX_ENERGY,
+    "plant.initial.E": Key("float", table1.E_CMD, "", "initial energy", lo=0.0, hi=MAX_ENERGY,
                            why="1000x Table 1; the DBC's pickoff range narrows it"),
     "plant.initial.Q": Key("float", 0.0, "", "initial quadrature, |Q| <= E"),
     "plant.initial.theta_deg": Key("float", 0.0, "deg", "initial pattern angle", **_ANGLE),
