@@ -15,13 +15,30 @@ theta is the antinode (pattern) angle from the x axis, counter-clockwise towards
 of the reference ahead of the resonator (the resonator moves as cos(phi - dphi) along the antinode), so a
 positive NCO frequency offset makes dphi grow.  The pattern-frame forces (f_as on the antinode, in
 phase with sin(phi); f_qc and f_qs on the node, with cos(phi) and sin(phi)) map to the forcer
-amplitudes by the rotation through theta (:func:`forces_xy`).
+amplitudes by the rotation through theta (:func:`forces_xy`).  What one HRG_FORCER frame carries, the
+controller's command and the electronics' input alike, is a :class:`ForcerCommand`.
 """
 
 from __future__ import annotations
 
 import math
 from typing import NamedTuple
+
+
+class ForcerCommand(NamedTuple):
+    """One HRG_FORCER frame's content (:data:`FORCER_SIGNALS`): the forcer amplitudes [1/s^2 units] and the NCO
+    frequency offset [Hz], as the controller commands them and the electronics apply them over a cycle."""
+
+    fxc: float
+    fxs: float
+    fyc: float
+    fys: float
+    nco_hz: float
+
+
+PICKOFF_SIGNALS = ("Cx", "Sx", "Cy", "Sy")  # the HRG_PICKOFF signals of a sample, in order
+FORCER_SIGNALS = ("Fxc", "Fxs", "Fyc", "Fys", "NcoFreqOffset")  # the HRG_FORCER signals of its fields, in order
+FORCER_OFF = ForcerCommand(0.0, 0.0, 0.0, 0.0, 0.0)  # forcers off, NCO at nominal (no command yet, safe state)
 
 
 class SlowVariables(NamedTuple):

@@ -23,9 +23,11 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg
 
+from hrg_wire.conventions import ForcerCommand
+
 from . import electronics
 from .electronics import ElectronicsParams
-from .gyro import Command, RateProfile
+from .gyro import RateProfile
 from .plant import PlantParams, state_from_slow
 
 # The cycle map is built exactly at input rates on a grid of this step [rad/s] and interpolated linearly in
@@ -237,7 +239,7 @@ class CarrierGyroEmulator:
         """
         return electronics.pickoff(self.elec, st.demod, self.rng)
 
-    def advance(self, st: CarrierState, cmd: Command) -> tuple[CarrierState, bool]:
+    def advance(self, st: CarrierState, cmd: ForcerCommand) -> tuple[CarrierState, bool]:
         """The state one cycle later with a command held over the cycle.
 
         :param st: the state
