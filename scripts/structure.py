@@ -130,10 +130,10 @@ def drawing(root: Path = ROOT) -> str:
     return "\n".join(lines)
 
 
-def readme_block(text: str) -> str | None:
-    if BEGIN not in text or END not in text:
-        return None
-    return text.split(BEGIN, 1)[1].split(END, 1)[0].strip("\n")
+def readme_block(path: Path = ROOT / "README.md") -> str:
+    """The drawing README.md has between the markers (:func:`hrg_rig.readme.read_between`)."""
+    from hrg_rig.readme import read_between
+    return read_between(path, BEGIN, END)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -145,18 +145,19 @@ def main(argv: list[str] | None = None) -> int:
     if not (a.write or a.check):
         print(drawing())
         return 0
+    from hrg_rig.readme import write_between
     readme = ROOT / "README.md"
-    text = readme.read_text()
-    if readme_block(text) is None:
-        print(f"scripts/structure.py: error: README.md has no {BEGIN} ... {END} markers", file=sys.stderr)
+    try:
+        current = readme_block(readme)
+    except ValueError as exc:
+        print(f"scripts/structure.py: error: {exc}", file=sys.stderr)
         return 2
     if a.write:
-        head, rest = text.split(BEGIN, 1)
-        readme.write_text(head + BEGIN + "\n" + drawing() + "\n" + END + rest.split(END, 1)[1])
+        write_between(readme, BEGIN, END, drawing())
         return 0
     if a.check:
         bad = [f"modules import in a circle: {', '.join(c)}" for c in circles()]
-        if readme_block(text) != drawing():
+        if current != drawing():
             bad.append("README.md's structure drawing is stale: run python scripts/structure.py --write")
         for line in bad:
             print(f"scripts/structure.py: {line}", file=sys.stderr)

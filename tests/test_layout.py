@@ -52,7 +52,7 @@ def test_every_folder_is_its_package():
 def test_no_module_imports_in_a_circle_and_the_drawing_is_current():
     assert structure.circles() == []
     assert structure.package_circles() == []
-    assert structure.readme_block((ROOT / "README.md").read_text()) == structure.drawing()
+    assert structure.readme_block() == structure.drawing()
 
 
 def test_the_checks_can_fail(tmp_path):
