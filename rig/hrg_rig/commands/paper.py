@@ -209,6 +209,21 @@ def drift_deg_h(run_dir: Path) -> float:
     return abs(_at(tr, "theta", STARTUP_S + DRIFT_S) - _at(tr, "theta", STARTUP_S)) / DRIFT_S * DEG_H
 
 
+def fig6_error_growth(run_dir: Path, truth: dict[str, float]) -> dict[str, float]:
+    """Fig. 6: how the omega observer's error grows without excitation, from its start to its end.
+
+    :param run_dir: the ``fig6`` run's folder (its ``controller_trace.npz``)
+    :param truth: the plant's ``omega_c``, ``omega_s`` [rad/s]
+    :returns: ``initial_error_norm`` and ``final_error_norm``, the norm of omega - omega_hat [rad/s] 10 s and
+        50 s after the start-up stage, and ``omega_hat_error_growth``, their ratio
+    """
+    f6 = _trace(run_dir, "controller")
+    w_true = np.array([truth["omega_c"], truth["omega_s"]])
+    e0 = np.linalg.norm(w_true - [_at(f6, "omega_c", STARTUP_S + 10.0), _at(f6, "omega_s", STARTUP_S + 10.0)])
+    e1 = np.linalg.norm(w_true - [_at(f6, "omega_c", STARTUP_S + 50.0), _at(f6, "omega_s", STARTUP_S + 50.0)])
+    return {"omega_hat_error_growth": float(e1 / e0), "initial_error_norm": float(e0), "final_error_norm": float(e1)}
+
+
 def _sweep(out: Path, prefix: str, thetas) -> dict[str, Any]:
     vals = [drift_deg_h(out / f"{prefix}_{th}") for th in thetas]
     return {"theta0_deg": list(thetas), "deg_per_h": vals, "worst_deg_per_h": max(vals),
@@ -223,10 +238,6 @@ def summarise(out: Path, truth: dict[str, float], done: dict[str, dict], wall: f
     dev = np.hypot(obs["omega_c"][m] - w_end[0], obs["omega_s"][m] - w_end[1])
     out_of_band = np.flatnonzero(dev > 0.01 * np.linalg.norm(w_end))
     settle = float(obs["t"][m][out_of_band[-1] + 1] - (STARTUP_S + 10.0)) if len(out_of_band) else 0.0
-    w_true = np.array([truth["omega_c"], truth["omega_s"]])
-    f6 = _trace(out / "fig6", "controller")
-    e0 = np.linalg.norm(w_true - [_at(f6, "omega_c", STARTUP_S + 10.0), _at(f6, "omega_s", STARTUP_S + 10.0)])
-    e1 = np.linalg.norm(w_true - [_at(f6, "omega_c", STARTUP_S + 50.0), _at(f6, "omega_s", STARTUP_S + 50.0)])
     f5 = _trace(out / "fig5", "controller")
     imp = final_estimates(out / "improved")
     sweep_off = _sweep(out, "drift_off", THETA0_DEG)
@@ -250,8 +261,7 @@ def summarise(out: Path, truth: dict[str, float], done: dict[str, dict], wall: f
                      "omega_settle_definition": "time after the stage-2 start after which omega_hat stays within "
                                                 "1 % (of its norm) of its end-of-stage-2 value"},
         "fig5": {"tau_hat_end": [_at(f5, "tau_c", t3), _at(f5, "tau_s", t3)]},
-        "fig6": {"omega_hat_error_growth": float(e1 / e0), "initial_error_norm": float(e0),
-                 "final_error_norm": float(e1)},
+        "fig6": fig6_error_growth(out / "fig6", truth),
         "drift": {"uncompensated_deg_per_h": sweep_off["deg_per_h"][0],
                   "compensated_deg_per_h": sweep_paper["deg_per_h"][0],
                   "reduction": sweep_off["deg_per_h"][0] / max(sweep_paper["deg_per_h"][0], 1e-300)},
