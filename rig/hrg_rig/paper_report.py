@@ -23,7 +23,6 @@ from typing import Any
 from hrg_node.cli import write_json
 
 from . import readme
-from .commands.paper import DRIFT_S
 from .readme import README
 
 PROG = "scripts/paper_readme"
@@ -32,7 +31,7 @@ END = "<!-- paper: end -->"
 DOCS = README.parent / "docs"
 FIGURES = ("fig3.png", "fig4.png", "drift_sweep.png")  # the run's figures README.md shows, copied to docs/
 PARAMS = ("omega_c", "omega_s", "tau_c", "tau_s")
-RUNAWAY_DEG = 1.0  # a pattern that turns more than this in the DRIFT_S of a drift run has run away
+RUNAWAY_DEG = 1.0  # a pattern that turns more than this in a drift run (drift_s) has run away
 
 
 def _relative(est: dict[str, float], truth: dict[str, float], keys) -> float:
@@ -54,7 +53,8 @@ def figures(summary: dict[str, Any]) -> dict[str, Any]:
         relative errors; ``fig3`` (the omega observer's settling time and its worst steady error), ``fig4``,
         ``fig5`` (tau_hat), ``fig6`` (the error growth); ``drift``, the paper's and the improved compensation
         from theta0 = 0, and over theta0 at the estimation point (``sweep_*``) and in conventional operation
-        (``conventional_*``); ``rotation``; ``runs`` (how many) and ``wall_s`` as measured; ``provenance``
+        (``conventional_*``); ``drift_s``, a drift run's length after its start-up [s]; ``rotation``; ``runs``
+        (how many) and ``wall_s`` as measured; ``provenance``
     :raises KeyError: if ``summary`` lacks a key ``hrg-run paper`` writes
     :raises TypeError: if a value is not of its type
     """
@@ -88,6 +88,7 @@ def figures(summary: dict[str, Any]) -> dict[str, Any]:
         "rotation": {"rates_deg_s": list(dict.fromkeys(r for _, r in rot["profile_s_deg_s"] if r != 0.0)),
                      "input_angle_end_deg": rot["input_angle_end_deg"],
                      "max_readout_error_deg": rot["max_readout_error_deg"]},
+        "drift_s": summary["runs"]["drift_paper_0"]["sim_s"] - summary["startup_s"],  # after the start-up
         "runs": len(summary["runs"]),
         "wall_s": float(summary["wall_s"]),
         "provenance": dict(summary["provenance"]),
@@ -133,12 +134,11 @@ def render(fig: dict[str, Any]) -> str:
     t, p, imp, d = fig["truth"], fig["paper"], fig["improved"], fig["drift"]
     sp, si, cp, ci = fig["sweep_paper"], fig["sweep_improved"], fig["conventional_paper"], fig["conventional_improved"]
     f3, f6, rot, load = fig["fig3"], fig["fig6"], fig["rotation"], fig["provenance"]["load_avg"]
-    th, cth = sp["theta0_deg"], cp["theta0_deg"]
+    th, cth, drift_h = sp["theta0_deg"], cp["theta0_deg"], fig["drift_s"] / 3600.0
     worse = [a for a, off, c in zip(th, sp["uncompensated_deg_per_h"], sp["compensated_deg_per_h"]) if c > off]
-    runaway = [(a, c * DRIFT_S / 3600.0) for a, c in zip(th, sp["compensated_deg_per_h"])
-               if c * DRIFT_S / 3600.0 > RUNAWAY_DEG]
+    runaway = [(a, c * drift_h) for a, c in zip(th, sp["compensated_deg_per_h"]) if c * drift_h > RUNAWAY_DEG]
     conv_worse = [a for a, off, c in zip(cth, cp["uncompensated_deg_per_h"], cp["compensated_deg_per_h"]) if c > off]
-    turned = f" (θ turns {', '.join(f'{_num(deg)}°' for _, deg in runaway)} in the {DRIFT_S:g} s)" if runaway else ""
+    turned = f" (θ turns {', '.join(f'{_num(deg)}°' for _, deg in runaway)} in the {fig['drift_s']:g} s)" if runaway else ""
     digits5 = int(-math.log10(max(fig["fig5"]["max_relative_error"], 1e-16)))
     sub = {"omega_c": "ω_c", "omega_s": "ω_s"}
     lines = [
