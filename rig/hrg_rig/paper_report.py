@@ -63,7 +63,8 @@ def figures(summary: dict[str, Any]) -> dict[str, Any]:
     paper = dict(zip(PARAMS, [*obs["omega_hat_end_stage2"], *obs["tau_hat_end_stage3"]]))
     steady = max(PARAMS[:2], key=lambda k: abs(paper[k] - truth[k]))
     fig5 = dict(zip(PARAMS[2:], summary["fig5"]["tau_hat_end"]))
-    ds, ids, conv, iconv = summary["drift_sweep"], imp["drift_sweep"], summary["drift_conventional"], imp["conventional"]
+    ds, ids = summary["drift_sweep"], imp["drift_sweep"]
+    conv, iconv = summary["drift_conventional"], imp["conventional"]
     rot = imp["rotation"]
     return {
         "truth": truth,
@@ -133,18 +134,21 @@ def render(fig: dict[str, Any]) -> str:
     """
     t, p, imp, d = fig["truth"], fig["paper"], fig["improved"], fig["drift"]
     sp, si, cp, ci = fig["sweep_paper"], fig["sweep_improved"], fig["conventional_paper"], fig["conventional_improved"]
-    f3, f6, rot, load = fig["fig3"], fig["fig6"], fig["rotation"], fig["provenance"]["load_avg"]
+    f3, f6, rot, prov = fig["fig3"], fig["fig6"], fig["rotation"], fig["provenance"]
+    load, cpus = prov["load_avg"][-1], prov["cpus"]
+    busy = ", a high load: the machine was shared with other jobs" if load > cpus else ""
     th, cth, drift_h = sp["theta0_deg"], cp["theta0_deg"], fig["drift_s"] / 3600.0
     worse = [a for a, off, c in zip(th, sp["uncompensated_deg_per_h"], sp["compensated_deg_per_h"]) if c > off]
     runaway = [(a, c * drift_h) for a, c in zip(th, sp["compensated_deg_per_h"]) if c * drift_h > RUNAWAY_DEG]
     conv_worse = [a for a, off, c in zip(cth, cp["uncompensated_deg_per_h"], cp["compensated_deg_per_h"]) if c > off]
-    turned = f" (θ turns {', '.join(f'{_num(deg)}°' for _, deg in runaway)} in the {fig['drift_s']:g} s)" if runaway else ""
+    turned = (f" (θ turns {', '.join(f'{_num(deg)}°' for _, deg in runaway)} in the {fig['drift_s']:g} s)"
+              if runaway else "")
     digits5 = int(-math.log10(max(fig["fig5"]["max_relative_error"], 1e-16)))
     sub = {"omega_c": "ω_c", "omega_s": "ω_s"}
     lines = [
         f"Measured (`hrg-run paper`, 2 kHz lock-step, {fig['runs']} runs in {fig['wall_s'] / 60:.0f} min on "
-        f"{fig['provenance']['cpus']} cores at a high load, load average ~{load[-1]:.0f} over its last 15 min, the "
-        "machine shared with other jobs; lock-step runs are deterministic, a rerun on any bus gives the same digits):",
+        f"{cpus} cores at load average ~{load:.0f} over its last 15 min{busy}; lock-step runs are deterministic, "
+        "a rerun on any bus gives the same digits):",
         "",
         "| | truth | paper (eq. 6-19) | improved |",
         "|---|---|---|---|",
@@ -174,8 +178,8 @@ def render(fig: dict[str, Any]) -> str:
         f"({f6['initial_error_norm']:.2f} → {f6['final_error_norm']:.1f} rad/s): it diverges.",
         f"- **Figs. 7-8**: from θ0 = 0 the pattern drifts {d['uncompensated_deg_per_h']:.0f} °/h without compensation "
         f"and {_num(d['paper_deg_per_h'])} °/h with the paper's estimates: {d['paper_reduction']:.0f}x less.",
-        f"- **Elsewhere on the circle** the paper's estimates fare much worse: {_nums(sp['compensated_deg_per_h'])} °/h "
-        f"for θ0 = {th[0]}°, {th[1]}°, …, {th[-1]}°, worse than no compensation {_where(th, worse)}. Their errors "
+        "- **Elsewhere on the circle** the paper's estimates fare much worse: "
+        f"{_nums(sp['compensated_deg_per_h'])} °/h for θ0 = {th[0]}°, {th[1]}°, …, {th[-1]}°, worse than no compensation {_where(th, worse)}. Their errors "
         "cancel in θ' only while Q stays at Q_cmd; once θ moves, the quadrature loop lags behind the turning "
         "quadrature drive, Q leaves Q_cmd and the cancellation breaks — the pattern runs away "
         f"{_where(th, [a for a, _ in runaway])}{turned}. In conventional operation (Q_cmd = 0) they make the "
@@ -219,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             fig = figures(summary)
             block = render(fig)
-        except (KeyError, TypeError, IndexError, ValueError) as exc:
+        except (KeyError, TypeError, IndexError, ValueError, ArithmeticError) as exc:
             raise ValueError(f"{out / 'summary.json'}: not hrg-run paper's summary ({type(exc).__name__}: "
                              f"{exc})") from None
         for name in FIGURES:
