@@ -3,13 +3,15 @@
 import binascii
 import math
 import struct
+from pathlib import Path
 
+import can
 import cantools
 import numpy as np
 import pytest
 
-from hrg_wire.contract import (DEFAULT_DBC, E2E_SIGNALS, REQUIRED_SIGNALS, STATUS_COUNTERS, Contract, ContractError,
-                               FrameError)
+from hrg_wire.contract import (DEFAULT_DBC, E2E_SIGNALS, REQUIRED_SIGNALS, STATUS_COUNTERS, Codec, Contract,
+                               ContractError, FrameError)
 
 from conftest import RESHUFFLED_DBC
 
@@ -177,3 +179,129 @@ def test_dbc_report_cli():
     p4 = subprocess.run([sys.executable, "-m", "hrg_rig.harness", "dbc-report", "--cycle-hz", "4000", "--json"],
                         capture_output=True, text=True, check=True)
     assert json.loads(p4.stdout)["total_load"] > 0.5
+
+
+EXTRA_DBC = '''VERSION ""
+NS_ :
+BS_:
+BU_: A B
+BO_ 100 BIG: 16 A
+ SG_ U16 : 7|16@0+ (0.5,10) [10|32777.5] "" B
+ SG_ S32 : 23|32@0- (1e-3,-2) [-2147485.648|2147481.647] "" B
+ SG_ U8 : 63|8@0+ (1,0) [0|200] "" B
+ SG_ S64 : 71|64@0- (1,0) [-9223372036854775808|9223372036854775807] "" B
+BO_ 101 FLOATS: 16 A
+ SG_ F32 : 0|32@1- (1,0) [0|0] "" B
+ SG_ F64 : 64|64@1- (2,1) [-1e300|1e300] "" B
+ SG_ I16 : 32|16@1- (3,-7) [-98311|98297] "" B
+BO_ 102 UNALIGNED: 8 A
+ SG_ Nibble : 0|4@1+ (1,0) [0|15] "" B
+ SG_ Rest : 8|16@1+ (0.1,0) [0|6553.5] "" B
+BO_ 103 CHOICES: 8 A
+ SG_ Mode : 0|8@1+ (1,0) [0|3] "" B
+ SG_ Int : 8|16@1- (2,4) [-65532|65538] "" B
+VAL_ 103 Mode 0 "A" 1 "B" 2 "C" 3 "D" ;
+SIG_VALTYPE_ 101 F32 : 1;
+SIG_VALTYPE_ 101 F64 : 2;
+'''
+
+
+def _codecs(tmp_path):
+    out = []
+    for dbc in (DEFAULT_DBC, RESHUFFLED_DBC):
+        c = Contract.load(dbc)
+        out += [(f"{Path(dbc).stem}.{x.name}", x.message) for x in c.codecs.values()]
+    path = tmp_path / "extra.dbc"
+    path.write_text(EXTRA_DBC)
+    db = cantools.database.load_file(str(path), strict=True)
+    out += [(f"extra.{m.name}", m) for m in db.messages]
+    return out
+
+
+def _pair(message):
+    fast, slow = Codec(message), Codec(message)
+    slow._layout = None
+    return fast, slow
+
+
+def _outcome(codec, values):
+    try:
+        msg = codec.encode(values)
+    except Exception as exc:  # noqa: BLE001 -- the point is to compare whatever happens
+        return ("raised", type(exc), str(exc), codec.saturated)
+    return ("ok", bytes(msg.data), msg.arbitration_id, msg.is_fd, msg.bitrate_switch, msg.is_extended_id,
+            codec.saturated)
+
+
+def _values(message, ranges, rng, trial):
+    values = {}
+    for sig in message.signals:
+        lo, hi = ranges[sig.name]
+        lo_f, hi_f = max(lo, -1e15), min(hi, 1e15)
+        pick = trial % 7
+        if pick == 0:
+            v = lo_f
+        elif pick == 1:
+            v = hi_f
+        elif pick == 2:  # out of range on either side: clamped
+            v = float(rng.choice([lo_f - abs(lo_f) - 1.0, hi_f + abs(hi_f) + 1.0]))
+        else:
+            v = float(rng.uniform(lo_f, hi_f))
+        if trial % 5 == 0 and not sig.is_float:
+            v = int(round(v))  # ints as well as floats
+        values[sig.name] = v
+    return values
+
+
+def test_struct_codec_is_cantools_for_every_signal(tmp_path):
+    rng = np.random.default_rng(4)
+    fast_layouts = 0
+    for label, message in _codecs(tmp_path):
+        fast, slow = _pair(message)
+        fast_layouts += fast._layout is not None
+        for trial in range(300):
+            values = _values(message, fast._ranges, rng, trial)
+            a, b = _outcome(fast, values), _outcome(slow, values)
+            assert a == b, (label, values)
+            if a[0] == "ok":
+                msg = can.Message(arbitration_id=message.frame_id, data=a[1], is_fd=True)
+                da, db_ = fast.decode(msg), slow.decode(msg)
+                assert list(da) == list(db_), label  # same signals, same order
+                for k in da:
+                    assert type(da[k]) is type(db_[k]) and (da[k] == db_[k] or (da[k] != da[k] and db_[k] != db_[k])), \
+                        (label, k, da[k], db_[k])
+        # random payloads decode to the same values as cantools
+        for _ in range(300):
+            msg = can.Message(arbitration_id=message.frame_id, data=rng.bytes(message.length), is_fd=True)
+            da, db_ = fast.decode(msg), slow.decode(msg)
+            assert list(da) == list(db_)
+            for k in da:
+                same = da[k] == db_[k] or (isinstance(da[k], float) and math.isnan(da[k]) and math.isnan(db_[k]))
+                assert type(da[k]) is type(db_[k]) and same, (label, k, da[k], db_[k])
+    # the project's messages, the reshuffled ones and the extra big-endian/float ones take the struct path
+    # (HRG_STATUS, with its 4-bit Mode, and UNALIGNED do not)
+    assert fast_layouts == 3 + 3 + 3
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, "1.0", None, np.int64(3)])
+def test_struct_codec_refuses_and_falls_back_like_cantools(tmp_path, bad):
+    for label, message in _codecs(tmp_path):
+        for victim in [s.name for s in message.signals][:3]:
+            fast, slow = _pair(message)
+            values = {s.name: 0.0 if s.is_float else int(max(fast._ranges[s.name][0], 0)) for s in message.signals}
+            values[next(iter(values))] = 1e30  # a clamp counted before the bad value, in either path
+            values[victim] = bad
+            assert _outcome(fast, values) == _outcome(slow, values), (label, victim)
+            # missing and extra signals
+            missing = dict(values)
+            missing.pop(victim)
+            assert _outcome(fast, missing) == _outcome(slow, missing)
+            extra = {**values, "NoSuchSignal": 1.0}
+            assert _outcome(fast, extra) == _outcome(slow, extra)
+
+
+def test_non_finite_is_still_refused_on_the_fast_path():
+    c = Contract.load()
+    assert c.forcer._layout is not None
+    with pytest.raises(ContractError, match="non-finite"):
+        c.forcer.encode({"CounterEcho": 1, "Fxc": 0.0, "Fxs": math.inf, "Fyc": 0.0, "Fys": 0.0, "NcoFreqOffset": 0.0})

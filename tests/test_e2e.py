@@ -10,15 +10,13 @@ import shutil
 import subprocess
 from pathlib import Path
 
-import can
 import pytest
 from cantools.autosar.end_to_end import compute_profile5_crc
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hrg_wire import e2e
-from hrg_wire.contract import DEFAULT_DBC, Contract
-from hrg_wire.port import RX_KINDS, Port
+from hrg_wire.contract import Contract
 
 ROOT = Path(__file__).resolve().parents[1]
 C_DIR = ROOT / "examples" / "e2e"
@@ -270,53 +268,3 @@ def test_c_reference_checks_like_python(c_tool, counters, corrupt, nonce):
         fs.append(bytes(f))
     want = [(CODE[s], int(fresh)) for s, fresh in run_receiver(fs, 0x0A02, nonce=nonce)]
     assert c_check(c_tool, 3, 0, 0x0A02, nonce, fs) == want
-
-
-# -- no frame crashes the receive path -------------------------------------------------------------------
-CONTRACT = Contract.load(DEFAULT_DBC)
-IDS = [c.frame_id for c in CONTRACT.codecs.values()]
-
-frame_strategy = st.builds(
-    dict,
-    arbitration_id=st.one_of(st.sampled_from(IDS), st.integers(0, 0x7FF), st.integers(0, (1 << 29) - 1)),
-    is_extended_id=st.booleans(),
-    is_fd=st.booleans(),
-    is_error_frame=st.booleans(),
-    is_remote_frame=st.booleans(),
-    data=st.binary(max_size=64),
-)
-
-
-@settings(max_examples=300, deadline=None)
-@given(st.lists(frame_strategy, min_size=1, max_size=20))
-def test_port_returns_only_usable_frames_and_counts_the_rest(specs):
-    channel = f"hyp-{id(specs)}"
-    a, b = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
-    try:
-        port = Port(a, CONTRACT, (CONTRACT.pickoff, CONTRACT.status), (CONTRACT.forcer, CONTRACT.telemetry))
-        sent = 0
-        for spec in specs:
-            spec = dict(spec)
-            if not spec["is_extended_id"]:
-                spec["arbitration_id"] &= 0x7FF
-            if not spec["is_fd"]:
-                spec["data"] = spec["data"][:8]
-            if spec["is_remote_frame"]:
-                spec.update(is_fd=False, data=b"", is_error_frame=False)
-            try:
-                msg = can.Message(**spec, check=True)
-            except ValueError:
-                continue  # python-can refuses to build it: not a frame any bus could carry
-            b.send(msg)
-            sent += 1
-        taken = 0
-        while (got := port.recv(0.0)) is not None:
-            codec, msg = got
-            assert codec in (CONTRACT.forcer, CONTRACT.telemetry)
-            assert msg.arbitration_id == codec.frame_id and not msg.is_extended_id and msg.is_fd
-            assert len(msg.data) == codec.message.length and not msg.is_error_frame and not msg.is_remote_frame
-            taken += 1
-        assert taken + sum(port.rx[k] for k in RX_KINDS) == sent
-    finally:
-        a.shutdown()
-        b.shutdown()

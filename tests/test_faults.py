@@ -11,6 +11,7 @@ from hrg_emulator.config import resolve_emulator
 from hrg_node.scenario import ScenarioError
 
 from conftest import run_inprocess
+from frames_support import assert_same_run
 
 # Re-sends are also made by a loaded host (a frame later than run.resend_timeout_ms): counts of re-sends are
 # bounded below here, the final state compared exactly.
@@ -156,3 +157,17 @@ def test_short_silence_is_survived(clean):
 def test_bad_fault_tables_are_one_line_errors(bad, what):
     with pytest.raises(ScenarioError, match=what):
         resolve_emulator({"faults.inject": bad})
+
+
+def test_a_counter_frozen_for_a_second_is_survived():
+    """faults.inject freeze_counter on the pickoff for 1 s (version 1 deadlocked past 255 cycles: the clean
+    re-send carried the frozen counter); each frozen cycle goes on with its re-send, a new frame."""
+    base = {"run.duration_s": 2.5, "run.resend_timeout_ms": 1.0}
+    ref = run_inprocess(base)
+    emu, ctl, tr = got = run_inprocess({**base, "faults.inject": [
+        {"fault": "freeze_counter", "frame": "pickoff", "from_s": 1.0, "to_s": 2.0}]})
+    assert_same_run(got, ref)
+    # each of the 2000 frozen frames is REPEATED or behind the frame taken last, and its cycle goes on with the
+    # re-send; now and then (as the re-sends move the E2E counter round) a frozen counter lands 1..3 ahead of
+    # the frame taken last: a genuine frame, taken without a re-send
+    assert 1900 <= emu["frames"]["resent"] <= 2000 and ctl["frames"]["e2e"]["HRG_PICKOFF"]["repeated"] >= 1

@@ -8,6 +8,8 @@ import sys
 import numpy as np
 import pytest
 
+from hrg_node.scenario import _toml_value as toml_value
+
 from conftest import RESHUFFLED_DBC, run_inprocess, tail_within_tolerance
 
 # Convergence tolerances of the issue "Closed loop over CAN", and how long the Table-1 loops take to
@@ -279,3 +281,48 @@ def test_run_channels_are_numbered_by_no_log_writer():
     from hrg_node.bus import run_channel
     names = {run_channel() for _ in range(2000)}
     assert len(names) == 2000 and all(can.util.channel2int(n) is None for n in names)
+
+
+HARNESS = [sys.executable, "-m", "hrg_rig.harness"]
+
+
+# -- 8. a run that lost lock exited 0 --------------------------------------------------------------------
+FAST_LOCK = {"run.duration_s": 10.0, "controller.startup_s": 1000.0, "controller.startup_gain": 30.0,
+             "run.lock_window_s": 2.0}  # x30 gains: locked from 6.2 s on (measured)
+
+
+def test_lost_lock_is_exit_code_4_and_said_in_the_summary(tmp_path):
+    def run(name, sets):
+        out = tmp_path / name
+        cmd = [*HARNESS, "loop", "--out", str(out)]
+        for k, v in sets.items():
+            cmd += ["--set", f"{k}={toml_value(v)}"]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        return p, json.loads((out / "summary.json").read_text())
+
+    p, s = run("locked", FAST_LOCK)
+    assert p.returncode == 0, p.stderr
+    assert s["lock"]["locked"] and s["lock"]["checks"] == {"E": True, "Q": True, "Li": True, "theta": True}
+    # 20 cycles (10 ms) of command delay from 7 s: the PLL (~1000 1/s) cannot hold
+    p, s = run("delayed", {**FAST_LOCK, "faults.inject": [{"fault": "delay", "frame": "forcer", "delay_cycles": 20,
+                                                          "from_s": 7.0}]})
+    assert p.returncode == 4, p.stderr
+    assert not s["lock"]["locked"] and not s["lock"]["checks"]["Li"]
+    assert "did not hold lock" in p.stderr
+
+
+# -- 9. summary.json was not JSON ------------------------------------------------------------------------
+def test_results_are_strict_json(tmp_path):
+    out = tmp_path / "run"
+    p = subprocess.run([*HARNESS, "loop", "--out", str(out), "--set", "run.duration_s=0.2",
+                        "--set", "run.require_lock=false"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+
+    def refuse(name):
+        raise ValueError(f"non-JSON constant {name}")
+
+    for name in ("summary.json", "emulator.json", "controller.json"):
+        data = json.loads((out / name).read_text(), parse_constant=refuse)
+        assert data
+    s = json.loads((out / "summary.json").read_text())
+    assert s["config"]["scenario"]["controller.theta_hold_until_s"] == "inf"

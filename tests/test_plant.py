@@ -207,3 +207,47 @@ def test_angle_tracking_is_continuous_through_90_degrees():
         raw = 0.5 * math.atan2(math.sin(2 * math.radians(deg)), math.cos(2 * math.radians(deg)))
         prev = conventions.track_angle(raw, prev)
         assert prev == pytest.approx(math.radians(deg), abs=1e-12)
+
+
+def _numpy_step(prop, z, w, nu):
+    """The numpy expression Propagator.step used before step2 (modal branch), with the forcer of (A3)."""
+    lam, vec, inv = prop._modal
+    w = np.asarray(w, complex)
+    om = prop.params.omega
+    g = (0.5j / om) * ((1 - nu / (2 * om)) * w + np.array(prop._p).reshape(2, 2) @ w)
+    x = (lam + 1j * nu) * prop.h
+    phi1 = np.expm1(x) / x
+    return vec @ (np.exp(x) * (inv @ z) + prop.h * phi1 * (inv @ g))
+
+
+@pytest.mark.parametrize("rate", [0.0, 0.3, math.radians(45)])
+def test_scalar_plant_step_is_the_numpy_step(rate):
+    from hrg_emulator import plant
+    p = plant.PlantParams.from_table(7412, 1.0, 1e5, -0.02334, -5, 5, 0.3)
+    prop = plant.Propagator(p, 5e-4)
+    rng = np.random.default_rng(2)
+    z = plant.state_from_slow(0.1, 0.01, 0.3, 0.1)
+    for _ in range(3000):
+        w = rng.normal(0, 3000, 2) + 1j * rng.normal(0, 3000, 2)
+        nu = float(rng.normal(0, 3))
+        got = np.array(prop.step2(complex(z[0]), complex(z[1]), complex(w[0]), complex(w[1]), nu, rate))
+        ref = _numpy_step(prop, z, w, nu)
+        assert np.max(np.abs(got - ref)) <= 4e-15 * np.max(np.abs(ref))
+        assert np.array_equal(prop.step(z, w, nu, rate), got)
+        z = got
+
+
+def test_scalar_plant_step_on_the_expm_fallback():
+    import scipy.linalg
+    from hrg_emulator import plant
+    p = plant.PlantParams(omega=1000.0, inv_tau=0.2, split=0.0, theta_omega=0.0, damping_split=0.4, theta_tau=0.0,
+                          k=1.0)
+    prop = plant.Propagator(p, 1e-3)
+    z0, w = (0.3 + 0.1j, -0.2 + 0.05j), (3.0 + 1j, 0.5 - 2j)
+    got = prop.step2(*z0, *w, 0.7, p.tau_c / 2)
+    assert prop._scalars is None
+    aug = np.zeros((3, 3), complex)
+    aug[:2, :2] = plant.generator(p, p.tau_c / 2) + 0.7j * np.eye(2)
+    aug[:2, 2] = 0.5j / p.omega * ((1 - 0.7 / (2 * p.omega)) * np.array(w) + plant.forcing(p, p.tau_c / 2) @ w)
+    ex = scipy.linalg.expm(aug * 1e-3)
+    assert np.allclose(got, ex[:2, :2] @ np.array(z0) + ex[:2, 2], rtol=1e-13, atol=1e-16)

@@ -20,7 +20,7 @@ import pytest
 import subprocess
 import sys
 
-from test_bad_input import BUNDLED_DBC, CONTROLLER, EMULATOR, HARNESS, _env, assert_input_error, bus_kwargs, run  # noqa: F401 (fixture)
+from test_cli import BUNDLED_DBC, CONTROLLER, EMULATOR, HARNESS, _env, assert_input_error, bus_kwargs, run  # noqa: F401 (fixture)
 
 SLOW_S = 10.0  # the goal is 2 s (issue #8); anything that starts a node takes longer than this
 

@@ -17,8 +17,6 @@ import can
 import numpy as np
 import pytest
 
-from hrg_node.atomic import WriteError, atomic, reserve
-
 HARNESS = [sys.executable, "-m", "hrg_rig.harness"]
 LONG = ["--set", "run.duration_s=600"]
 SHORT = ["--set", "run.duration_s=1", "--set", "run.require_lock=false"]
@@ -272,24 +270,88 @@ def test_a_full_disk_gives_one_line_per_program_and_no_truncated_file(small_disk
     assert set(s["exit_codes"]) == {"emulator", "controller"}
 
 
-def test_an_atomic_write_that_fails_leaves_neither_file_nor_temporary(tmp_path):
-    target = tmp_path / "x.json"
-    target.write_text("old")
-    with pytest.raises(RuntimeError):
-        with atomic(target) as f:
-            f.write(b"half")
-            raise RuntimeError("cut")
-    assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["x.json"]
-    with atomic(target) as f:
-        f.write(b"new")
-    assert target.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["x.json"]
+# -- 6. SIGTERM or SIGHUP to hrg-run left the nodes running ----------------------------------------------
+def _processes_mentioning(text: str) -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text.encode() in (d / "cmdline").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
 
 
-def test_reserve_takes_the_room_and_gives_it_back(tmp_path):
-    with reserve(tmp_path / "s.json", 4096):
-        (tmp, ) = [p for p in tmp_path.iterdir()]
-        assert tmp.name.startswith(".tmp-") and os.stat(tmp).st_blocks * 512 >= 4096
-    assert list(tmp_path.iterdir()) == []
-    with pytest.raises(WriteError, match="cannot write"):
-        with reserve(tmp_path / "gone" / "s.json", 4096):
-            pass
+def _start_long_run(out: Path) -> subprocess.Popen:
+    proc = subprocess.Popen([*HARNESS, "loop", "--out", str(out), "--set", "run.duration_s=600"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    for line in proc.stderr:  # wait until the emulator runs (it prints its bus)
+        if line.startswith("hrg-emulator: bus"):
+            break
+    time.sleep(1.0)
+    return proc
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+def test_signals_stop_the_nodes_and_write_an_interrupted_summary(tmp_path, sig):
+    out = tmp_path / "run"
+    proc = _start_long_run(out)
+    assert len(_processes_mentioning(str(out))) == 3  # hrg-run and its two nodes
+    proc.send_signal(sig)
+    rest = proc.stderr.read()
+    proc.wait(timeout=60)
+    assert proc.returncode == 130, rest
+    assert "Traceback" not in rest
+    deadline = time.monotonic() + 10
+    while _processes_mentioning(str(out)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _processes_mentioning(str(out)) == []
+    s = json.loads((out / "summary.json").read_text())
+    assert s["interrupted"] == signal.Signals(sig).name
+    assert 0 < s["cycles"] < 600 * 2000
+    emu = json.loads((out / "emulator.json").read_text())
+    assert emu["interrupted"]
+
+
+# -- 7. two runs shared one --out; CAN_INTERFACE=udp_multicast chose no private port (localbus: channel) ---
+def test_a_second_run_on_the_same_out_is_refused(tmp_path):
+    out = tmp_path / "run"
+    first = _start_long_run(out)
+    try:
+        t0 = time.monotonic()
+        second = subprocess.run([*HARNESS, "loop", "--out", str(out), "--set", "run.duration_s=1"],
+                                capture_output=True, text=True, timeout=60)
+        assert second.returncode == 2
+        lines = second.stderr.strip().splitlines()
+        assert len(lines) == 1 and "another hrg-run" in lines[0] and f"pid {first.pid}" in lines[0], lines
+        assert time.monotonic() - t0 < 10
+    finally:
+        first.send_signal(signal.SIGTERM)
+        first.wait(timeout=60)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["config"]["scenario"]["run.duration_s"] == 600  # the first run's, untouched
+
+
+@pytest.mark.parametrize("env, key, shared", [
+    ({"CAN_INTERFACE": "udp_multicast"}, "port", 43113),           # python-can's default port
+    ({"CAN_INTERFACE": "localbus", "CAN_CHANNEL": "shared"}, "channel", "shared"),
+], ids=["udp_multicast", "localbus"])
+def test_a_bus_named_by_environment_gets_a_private_channel(tmp_path, env, key, shared):
+    runs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        runs.append((out, subprocess.Popen([*HARNESS, "loop", "--out", str(out), "--set", "run.duration_s=1",
+                                            "--set", "run.require_lock=false"], stderr=subprocess.PIPE, text=True,
+                                           env={**os.environ, **env})))
+    got = []
+    for out, p in runs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+        s = json.loads((out / "summary.json").read_text())
+        if key == "port":
+            assert s["config"]["bus"]["hop_limit"] == 0
+        got.append(s["config"]["bus"][key])
+        emu = json.loads((out / "emulator.json").read_text())
+        assert emu["bus"][key] == s["config"]["bus"][key]  # the node records the bus it used
+    assert got[0] != got[1] and shared not in got  # what the environment names is shared by all runs

@@ -381,3 +381,12 @@ def test_scenario_fifo_refused_without_waiting(tmp_path, bus_kwargs):
     assert_input_error(run(EMULATOR[0], ["--scenario", str(fifo), *bus_kwargs], tmp_path), EMULATOR[1],
                        "scenario.toml", "not a regular file")
 
+
+@pytest.mark.parametrize("cycle_hz, code", [(40_000.0, 0), (1e5, 2)], ids=["longest", "too_long"])
+def test_the_longest_run_passes_validation_and_a_longer_one_is_refused(tmp_path, cycle_hz, code):
+    p = subprocess.run([sys.executable, "-m", "hrg_emulator", "--check", "--set", "run.duration_s=1e5",
+                        "--set", f"run.cycle_hz={cycle_hz}", "-c", "memcheck"], capture_output=True, text=True,
+                       timeout=60, cwd=tmp_path)
+    assert p.returncode == code, p.stderr
+    if code:
+        assert len(p.stderr.strip().splitlines()) == 1 and "32-bit cycle counter" in p.stderr, p.stderr

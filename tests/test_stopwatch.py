@@ -7,44 +7,21 @@ stopwatch alone took 16 bytes per cycle (160 GB for that run, 3.2 GB at 2 kHz) a
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
-import tracemalloc
 
 import numpy as np
 import pytest
 
 from hrg_emulator.stopwatch import ANSWER_WINDOW, MONOTONIC, Stopwatch, distribution_us
-from hrg_node.trace import Trace
 
-MB = 1 << 20
+from memory_support import MB, peak
 
 
 class Frame:
     timestamp = 0.0
 
 
-def _peak(fn) -> int:
-    tracemalloc.start()
-    try:
-        fn()
-        return tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
-
-
-@pytest.mark.parametrize("cycle_hz, code", [(40_000.0, 0), (1e5, 2)], ids=["longest", "too_long"])
-def test_the_longest_run_passes_validation_and_a_longer_one_is_refused(tmp_path, cycle_hz, code):
-    p = subprocess.run([sys.executable, "-m", "hrg_emulator", "--check", "--set", "run.duration_s=1e5",
-                        "--set", f"run.cycle_hz={cycle_hz}", "-c", "memcheck"], capture_output=True, text=True,
-                       timeout=60, cwd=tmp_path)
-    assert p.returncode == code, p.stderr
-    if code:
-        assert len(p.stderr.strip().splitlines()) == 1 and "32-bit cycle counter" in p.stderr, p.stderr
-
-
 def test_stopwatch_of_the_longest_run_is_small():
-    assert _peak(lambda: Stopwatch(10 ** 10, MONOTONIC, 1e-5, per_cycle=True)) < 4 * MB
+    assert peak(lambda: Stopwatch(10 ** 10, MONOTONIC, 1e-5, per_cycle=True)) < 4 * MB
 
 
 def _drive(cycles: int, per_cycle: bool) -> Stopwatch:
@@ -58,8 +35,8 @@ def _drive(cycles: int, per_cycle: bool) -> Stopwatch:
 
 @pytest.mark.parametrize("per_cycle", [False, True], ids=["lockstep", "realtime"])
 def test_stopwatch_memory_does_not_grow_with_the_run(per_cycle):
-    small = _peak(lambda: _drive(ANSWER_WINDOW * 2, per_cycle))
-    large = _peak(lambda: _drive(ANSWER_WINDOW * 5, per_cycle))
+    small = peak(lambda: _drive(ANSWER_WINDOW * 2, per_cycle))
+    large = peak(lambda: _drive(ANSWER_WINDOW * 5, per_cycle))
     assert large < 4 * MB and large < 1.2 * small, (small, large)
 
 
@@ -91,15 +68,3 @@ def test_unanswered_and_unsent_cycles_are_nan():
     per = sw.latency_us()
     assert np.isnan(per[[3, 5]]).all() and np.isfinite(np.delete(per, [3, 5])).all()
     assert sw.summary()["sent"] == 9 and sw.summary()["answered"] == 8
-
-
-def test_trace_memory_does_not_grow_with_the_run():
-    def record(n):
-        tr = Trace(tuple("abcdefghijk"), 2000.0, 2000.0)
-        for i in range(n):
-            tr.record(*(float(i),) * 11)
-        return tr
-    small, large = _peak(lambda: record(50_000)), _peak(lambda: record(500_000))
-    assert large < 4 * MB and large < 1.2 * small, (small, large)
-    arrays = record(200_000).arrays()
-    assert len(arrays["a"]) == 200_000 and arrays["k"][-1] == 199_999.0 and arrays["c"][12345] == 12345.0
