@@ -3,7 +3,9 @@
 Every case runs the program in a subprocess (``python -m hrg_emulator.__main__`` = ``hrg-emulator``,
 ``python -m hrg_controller.__main__`` = ``hrg-controller``, ``python -m hrg_rig.harness`` = ``hrg-run``).
 All of these errors are meant to be caught before any bus opens; to be safe anyway, every command that
-could open a bus gets a localbus channel of its own (``-c <random>``) and a 60 s timeout.
+could open a bus gets a localbus channel of its own (``-c <random>``) and a 60 s timeout.  The longest run the
+keys allow (1e5 s at 40 kHz, just under the 2**32 cycles of the 32-bit cycle counter) passes validation, a
+longer one is refused up front in one line (issue 20).
 """
 
 from __future__ import annotations
@@ -13,7 +15,6 @@ import random
 import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -221,12 +222,10 @@ def test_harness_bad_emulator_key_fails_fast(tmp_path, bus_kwargs):
 
 def test_harness_bad_controller_key_fails_before_starting_nodes(tmp_path, bus_kwargs):
     out = tmp_path / "out"
-    t0 = time.monotonic()
     proc = run(HARNESS[0], ["loop", "--set", "controller.nope=1", "--set", "run.duration_s=1",
                             "--out", str(out), *bus_kwargs], tmp_path)
-    elapsed = time.monotonic() - t0
-    assert_input_error(proc, HARNESS[1], "controller.nope")
-    assert elapsed < 4.0, f"took {elapsed:.1f} s: the nodes were started before the key was checked"
+    assert_input_error(proc, HARNESS[1], "controller.nope")  # its one line: no node started (none printed its bus)
+    assert not out.exists(), "output folder created: the nodes were started before the key was checked"
 
 
 # -- bus log -------------------------------------------------------------------------------------------
@@ -240,12 +239,10 @@ def test_log_unknown_extension(program, tmp_path, bus_kwargs):
 
 def test_harness_log_unknown_extension(tmp_path, bus_kwargs):
     out = tmp_path / "out"
-    t0 = time.monotonic()
     proc = run(HARNESS[0], ["loop", "--log", "out.unknownext", "--set", "run.duration_s=1", "--out", str(out),
                             *bus_kwargs], tmp_path)
-    elapsed = time.monotonic() - t0
-    assert_input_error(proc, HARNESS[1], "--log", "out.unknownext")
-    assert elapsed < 4.0, f"took {elapsed:.1f} s: the nodes were started before --log was checked"
+    assert_input_error(proc, HARNESS[1], "--log", "out.unknownext")  # its one line: no node started
+    assert not out.exists(), "output folder created: the nodes were started before --log was checked"
 
 
 # -- positive control ----------------------------------------------------------------------------------
@@ -360,10 +357,8 @@ ISSUE_20_CASES = [
 def test_issue_20_bad_input_refused_before_the_nodes_start(program, args, env, names, tmp_path):
     module, prog = program
     bus = [] if "-c" in args(tmp_path) or module == HARNESS[0] else ["-c", f"bad-{os.getpid()}"]
-    t0 = time.monotonic()
-    proc = run_env(module, [*args(tmp_path), *bus], tmp_path, **env)
+    proc = run_env(module, [*args(tmp_path), *bus], tmp_path, **env)   # a hang: TimeoutExpired after TIMEOUT_S
     assert_input_error(proc, prog, *names)
-    assert time.monotonic() - t0 < TIMEOUT_S
     assert not (tmp_path / "o" / "emulator.json").exists(), "a node ran"
 
 

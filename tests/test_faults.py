@@ -129,8 +129,10 @@ def test_silence_lets_the_firmware_time_out():
     emu, ctl, _ = run_inprocess({"run.duration_s": 1.0, "run.silence_timeout_s": 0.2,
                                  "faults.inject": [{"fault": "silence", "from_s": 0.3, "to_s": 0.6}]})
     assert emu["faults"]["inject"][0]["count"] == 600
-    assert ctl["error"] and "silent" in ctl["error"]
-    assert emu["wall_s"] >= 0.3
+    # the controller gave up within the silence (0.3 s of cycles, its timeout 0.2 s: the silent cycles took
+    # their real time) after serving the 600 cycles before it; the emulator ran through the 600 silent cycles
+    assert ctl["error"] and "silent" in ctl["error"] and ctl["cycles"] == 600
+    assert emu["cycles"] == 1200 and "controller silent" in emu["error"]
 
 
 def test_short_silence_is_survived(clean):

@@ -319,13 +319,13 @@ def test_a_second_run_on_the_same_out_is_refused(tmp_path):
     out = tmp_path / "run"
     first = _start_long_run(out)
     try:
-        t0 = time.monotonic()
+        # refused, not queued behind the first run (600 s): a wait is TimeoutExpired
         second = subprocess.run([*HARNESS, "loop", "--out", str(out), "--set", "run.duration_s=1"],
                                 capture_output=True, text=True, timeout=60)
         assert second.returncode == 2
         lines = second.stderr.strip().splitlines()
         assert len(lines) == 1 and "another hrg-run" in lines[0] and f"pid {first.pid}" in lines[0], lines
-        assert time.monotonic() - t0 < 10
+        assert first.poll() is None  # the first run goes on
     finally:
         first.send_signal(signal.SIGTERM)
         first.wait(timeout=60)

@@ -209,14 +209,14 @@ def test_malformed_datagrams_and_random_frames_at_3000_per_s_are_counted_and_cha
     assert "Traceback" not in err
     s = json.loads((out / "summary.json").read_text())
     r = json.loads((ref_out / "summary.json").read_text())
-    assert s["cycles"] == r["cycles"] and s["wall_s"] > 1.0   # the datagrams all came while both ran
+    assert s["cycles"] == r["cycles"]
     assert s["final"] == r["final"]  # lock-step over udp_multicast: bit for bit the clean run
     for node in ("emulator", "controller"):
         f = s["frames"][node]
         assert f["undecodable"] >= n // 3 * 0.98, (node, f)
         heard = sum(f[k] for k in RX_KINDS) + sum(v["error"] for v in f["e2e"].values())
-        # every datagram counted once, by kind (a loopback datagram is lost only when a socket buffer
-        # overflows: 2 % allowed)
+        # every datagram counted once, by kind, so all came while both nodes ran (a loopback datagram is lost
+        # only when a socket buffer overflows: 2 % allowed)
         assert 0.98 * sent <= heard <= sent, (node, heard, sent, f)
     samples = json.loads((out / "emulator.json").read_text())["rx_samples"]
     assert samples and all(x["kind"] in RX_KINDS for x in samples)

@@ -22,10 +22,16 @@ import sys
 
 from test_cli import BUNDLED_DBC, CONTROLLER, EMULATOR, HARNESS, _env, assert_input_error, bus_kwargs, run  # noqa: F401 (fixture)
 
-SLOW_S = 10.0  # the goal is 2 s (issue #8); anything that starts a node takes longer than this
+# What a program prints once a run starts: hrg-run its plan ("hrg-run: 1 s at 2000 Hz, lockstep, bus ..."), a node
+# its bus ("hrg-emulator: bus ..."); a refusal before the run prints neither.
+RUN_STARTED = re.compile(r"^(hrg-run: \S+ s at \S+ Hz, .*\bbus |hrg-(emulator|controller): bus )", re.MULTILINE)
 
 
 def timed(module: str, args: list[str], cwd: Path, env: dict | None = None) -> tuple[subprocess.CompletedProcess, float]:
+    """Run ``module`` (a hang: TimeoutExpired after 60 s); (the process, its wall time, printed for information).
+
+    :raises AssertionError: when a run started (a node or hrg-run said its bus) before the input was refused.
+    """
     t0 = time.monotonic()
     if env is None:
         proc = run(module, args, cwd)
@@ -34,7 +40,8 @@ def timed(module: str, args: list[str], cwd: Path, env: dict | None = None) -> t
                               text=True, timeout=60)
     elapsed = time.monotonic() - t0
     print(f"{module} {' '.join(args)}: exit {proc.returncode} in {elapsed:.2f} s")
-    assert elapsed < SLOW_S, f"took {elapsed:.1f} s (goal 2 s): something ran before the check"
+    started = RUN_STARTED.search(proc.stderr)
+    assert started is None, f"a run started before the check: {started.group(0)!r}\n{proc.stderr}"
     return proc, elapsed
 
 
@@ -276,7 +283,12 @@ def test_long_rotations_fit_the_wrapped_angles(tmp_path):
     from hrg_wire import headroom
     from hrg_wire.contract import Contract
     flat = {"plant.rate_deg_s": 20.0, "run.duration_s": 120.0}
-    headroom.check(Contract.load(), {**resolve_emulator(flat), **resolve_controller(flat)})
+    cfg = {**resolve_emulator(flat), **resolve_controller(flat)}
+    headroom.check(Contract.load(), cfg)   # ContractError for a signal that cannot carry the run
+    rows = [r for r in headroom.report(Contract.load(), cfg) if r["signal"] == "HRG_CTRL_TELEMETRY.AngleReadout"]
+    # wrapped, the readout needs half a period and the turn between two telemetry frames (20 deg/s x 10 ms), not
+    # the 2400 deg turned in all; both fit its [-180, 180]
+    assert [r["need"] for r in rows] == pytest.approx([180.0, 0.2]) and all(r["ok"] for r in rows), rows
 
 
 def test_telemetry_too_slow_to_unwrap_the_angles_is_refused(tmp_path):
