@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from conftest import run_direct, run_inprocess, tail_within_tolerance
+from conftest import run_direct, run_inprocess
 from hrg_emulator.carrier import CarrierGyroEmulator, cycle_map, resonator_matrix, sine_fit
 from hrg_emulator.electronics import TWO_PI, ElectronicsParams
 from hrg_emulator.gyro import Command, RateProfile

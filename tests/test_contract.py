@@ -1,4 +1,8 @@
-"""The DBC contract: loads in cantools, declares what the design needs, and round-trips every signal."""
+"""The DBC contract (hrg_wire.contract): loads in cantools, declares what the design needs, and round-trips every
+signal; the struct layout of :class:`hrg_wire.contract.Codec` (the fast path of issue 4) against the cantools
+path, for every signal of every message of both DBCs and of layouts the project's DBC does not use (big endian,
+float, scale/offset, fallback for unaligned signals): same bytes, same clamp counts, same errors, same decoded
+values and types."""
 
 import binascii
 import math

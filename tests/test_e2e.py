@@ -1,7 +1,7 @@
 """AUTOSAR E2E profile 5 (hrg_wire/e2e.py): the CRC against independent implementations (cantools' for plain
 profile 5, the C reference in examples/e2e/ for plain and run-bound), the check states, the take-as-new-data
-rule, error detection, the run nonce (a frame of another run fails), the test vectors of docs/firmware.md,
-and a receive path that no frame can crash (hypothesis)."""
+rule, error detection, the run nonce (a frame of another run fails), the test vectors of docs/firmware.md.
+The receive path that no frame can crash: tests/test_port.py."""
 
 from __future__ import annotations
 

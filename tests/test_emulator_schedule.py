@@ -1,4 +1,8 @@
-"""Real-time schedule of the emulator node: the start handshake, what it counts as start-up, missing and late."""
+"""The emulator's schedules (emulator/hrg_emulator/schedule.py).  Real time: the start handshake, what it counts
+as start-up, missing and late.  A firmware killed and restarted in the middle of a run takes up the stream
+(docs/firmware.md, section 4, "Rejoining"): in lock-step from the emulator's re-sends (each a new frame, after a
+status frame with the run nonce), in real time from the running stream; the run ends 0 in both.  Two processes
+on localbus, as a firmware team runs them by hand."""
 
 import itertools
 import json

@@ -1,9 +1,13 @@
-"""No value reaches a log writer that it cannot write (issue 20): whatever python-can Message a bus yields,
+"""The bus logs (hrg_node.logwriters).  The emulator's log in every python-can writer format the rig writes: frames
+marked Tx (sent by the electronics: pickoff, status) and Rx (received: forcer, telemetry) as they happened, where
+the format stores a direction, and time stamps that never go backwards.
+
+No value reaches a log writer that it cannot write (issue 20): whatever python-can Message a bus yields,
 the node's logging path (hrg_wire.port's, hrg_node.logwriters.GuardedWriter) writes a log python-can reads
 back, and the node's own frames carry the bus's channel (issue 19: a ``.log`` on localbus named them
 ``vcan0``).
 
-The bus here is a stand-in that yields given frames (python-can's ``BusABC`` with ``_recv_internal``), so
+The bus of those tests is a stand-in that yields given frames (python-can's ``BusABC`` with ``_recv_internal``), so
 that frames no real bus of this host makes (NaN and inf time stamps, foreign channels) can be handed to the
 port as a bus would hand them."""
 

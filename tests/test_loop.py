@@ -1,5 +1,6 @@
-"""Closed loop: converges in one process over ``virtual`` and in two processes over ``udp_multicast``;
-lock-step survives lost frames and stays deterministic."""
+"""``hrg-run loop`` and the closed loop: converges in one process over ``virtual`` and in two processes over
+the embedded localbus; lock-step survives lost frames and stays deterministic; a run that lost lock exits 4 and
+says so; its results are strict JSON."""
 
 import json
 import subprocess

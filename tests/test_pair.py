@@ -1,5 +1,7 @@
-"""Process hygiene of ``hrg-run`` and its nodes (issue 19, item 3): signals at any moment, kill -9 of hrg-run
-or of one node, the --out lock and a reused --out, a full disk.  Every test runs the real programs."""
+"""``hrg-run``'s two-process runner (rig/hrg_rig/pair.py) and the process hygiene of its nodes (issue 19, item 3):
+signals at any moment, kill -9 of hrg-run or of one node, the --out lock and a reused --out, a full disk;
+SIGTERM, SIGHUP and SIGINT stop the nodes and leave an interrupted summary; a second run on the same --out is
+refused; a bus named by the environment gets a channel of the run's own.  Every test runs the real programs."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The averaged plant (A1): exact step against a direct numerical integration of the same ODE."""
+"""The averaged plant (A1): exact step against a direct numerical integration of the same ODE; the scalar step
+(:meth:`Propagator.step2`) against the numpy expression it replaced, and on the expm fallback."""
 
 import math
 

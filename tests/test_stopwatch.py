@@ -1,8 +1,7 @@
-"""Memory bounded whatever the run length (issue 20): the longest run the keys allow (1e5 s at 40 kHz,
-just under the 2**32 cycles of the 32-bit cycle counter) passes validation, a longer one is refused up front in
-one line, and nothing a node records per cycle or per trace sample grows in
-memory (the stopwatch keeps a window of cycles and a histogram; traces are spooled to disk).  Before, the
-stopwatch alone took 16 bytes per cycle (160 GB for that run, 3.2 GB at 2 kHz) and a trace row ~300 bytes."""
+"""The emulator's stopwatch (emulator/hrg_emulator/stopwatch.py): its memory does not grow with the run (issue 20:
+it keeps a window of cycles and a histogram; before, it took 16 bytes per cycle, 160 GB for the longest run the
+keys allow, 1e5 s at 40 kHz, and 3.2 GB at 2 kHz); its distribution is the exact one's; unanswered and unsent
+cycles are NaN."""
 
 from __future__ import annotations
 

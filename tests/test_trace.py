@@ -1,4 +1,5 @@
-"""Traces (hrg_node.trace): spooled to disk, their memory does not grow with the run."""
+"""Traces (hrg_node.trace): spooled to disk, their memory does not grow with the run (issue 20; before, a row took
+~300 bytes)."""
 
 from hrg_node.trace import Trace
 

@@ -1,5 +1,5 @@
 """python-can's log writers (``can.Logger``, format by extension), mended where they lose frames
-(python-can 4.6, checked by tests/test_logs.py for every format the rig writes):
+(python-can 4.6, checked by tests/test_logwriters.py for every format the rig writes):
 
 - ``.trc``: ``TRCWriter`` drops every CAN FD frame ("Logging CAN FD is not implemented"), and every contract
   frame is CAN FD, so a ``--log bus.trc`` came out empty.  :class:`FdTrcWriter` writes them as PEAK's TRC 2.1

@@ -9,7 +9,7 @@ them together into one kernel per process.  So there is one source of truth for 
 controller; what is specific to this module is the loop, its state in local variables, and the trace.
 Three functions are spelled otherwise compiled (below, "Where the compiled function differs"): the
 estimator's normal-equation update and its 6 x 6 elimination as loops doing the node's numpy operations in
-the node's order (so the kernel's estimates are the node's bit for bit, tests/test_vector.py), and the modal
+the node's order (so the kernel's estimates are the node's bit for bit, tests/test_kernel.py), and the modal
 exponentials without Python's exceptions.
 
 Numba was chosen over numpy arrays of shape (N,) through the same functions: the cycle has ~1000
