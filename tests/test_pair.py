@@ -87,13 +87,14 @@ def _nodes(proc: subprocess.Popen) -> dict[str, int]:
     for pid in _children(proc.pid):
         cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
         for name in ("emulator", "controller"):
-            if f"hrg_{name}.cli".encode() in cmd:
+            if f"\0-m\0hrg_{name}\0".encode() in cmd:   # python -m hrg_emulator (rig/hrg_rig/pair.py)
                 names[name] = pid
     assert set(names) == {"emulator", "controller"}, names
     return names
 
 
 # -- kill -9 of hrg-run left both nodes running to the end of the run, and a second run was let in -------
+@pytest.mark.realtime
 def test_the_nodes_take_signals_in_their_main_thread_only_and_die_with_hrg_run(tmp_path):
     proc = _start_running(tmp_path / "run")
     nodes = _nodes(proc)
