@@ -12,6 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not (ROOT / "scripts" / "bench").exists(), reason="scripts/bench not present")
 def test_bench_quick_writes_json_lines_and_markdown(tmp_path):
     md = tmp_path / "BENCHMARKS.md"

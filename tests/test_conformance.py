@@ -36,7 +36,8 @@ def test_the_reference_and_a_firmware_from_the_docs_alone_conform(tmp_path, firm
     assert "PASS" in p.stderr and "sign_quadrature" in p.stderr
 
 
-@pytest.mark.parametrize("brk, clause", [("fyc_sign", "sign_quadrature"), ("no_echo", "echo"),
+@pytest.mark.parametrize("brk, clause", [("fyc_sign", "sign_quadrature"),
+                                         pytest.param("no_echo", "echo", marks=pytest.mark.slow),
                                          ("resend_new", "resend"), ("no_crc_check", "e2e_crc")])
 def test_a_broken_controller_fails_the_clause_it_breaks(tmp_path, brk, clause):
     p, res = conformance(tmp_path, f"{BROKEN} {brk} --quiet", "--set", "run.silence_timeout_s=2")
@@ -81,6 +82,7 @@ def test_a_runaway_angle_and_a_saturated_forcer_are_named(tmp_path):
     assert "FAIL at stability" in last and "theta ran away" in last and "the forcer saturated in" in last
 
 
+@pytest.mark.realtime
 def test_the_deadline_of_the_reference_under_two_busy_loops_passes_or_says_the_host_is_too_slow(tmp_path):
     busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
     try:

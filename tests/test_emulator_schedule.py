@@ -57,6 +57,7 @@ def run_with_scripted_controller(flat: dict, answer) -> dict:
         ctl_bus.shutdown()
 
 
+@pytest.mark.realtime
 def test_the_clock_starts_at_the_first_answer_then_counts_misses_and_late_answers():
     """The controller ignores the first 5 copies of pickoff 0 (its process still starting): the electronics
     re-send it until the 6th is answered, and only then start the clock, so no tick goes unanswered for the
@@ -82,6 +83,7 @@ def test_the_clock_starts_at_the_first_answer_then_counts_misses_and_late_answer
     assert r["latency"]["answered"] <= r["latency"]["sent"] - 1  # cycle 0, the handshake, is not timed
 
 
+@pytest.mark.realtime
 def test_without_a_handshake_the_ticks_before_the_first_answer_are_start_up():
     """Cycle 0 silent (the electronics off the bus from the start, 0.1 s): no handshake, the clock starts at
     once; the ticks before the controller's first answer are counted apart, not as misses."""
@@ -94,6 +96,7 @@ def test_without_a_handshake_the_ticks_before_the_first_answer_are_start_up():
     assert f["missing"] < 40, f
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("interface", ["virtual", "localbus"])
 def test_polling_receive_waits_out_its_timeout(interface):
     """Port.recv(poll=True) asks the bus again and again without waiting: a frame arriving 20 ms later is
@@ -123,7 +126,8 @@ EMULATOR = [sys.executable, "-m", "hrg_emulator"]
 CONTROLLER = [sys.executable, "-m", "hrg_controller"]
 
 
-@pytest.mark.parametrize("mode,duration_s", [("lockstep", 40.0), ("realtime", 6.0)])
+@pytest.mark.parametrize("mode,duration_s", [("lockstep", 40.0),
+                                             pytest.param("realtime", 6.0, marks=pytest.mark.realtime)])
 def test_a_killed_and_restarted_firmware_rejoins_and_the_run_ends_0(tmp_path, mode, duration_s):
     channel = f"rejoin-{uuid.uuid4().hex[:8]}"
     bus = ["-i", "localbus", "-c", channel]

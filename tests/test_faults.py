@@ -161,6 +161,7 @@ def test_bad_fault_tables_are_one_line_errors(bad, what):
         resolve_emulator({"faults.inject": bad})
 
 
+@pytest.mark.realtime  # run.resend_timeout_ms = 1: a host late by 1 ms re-sends too (2217 re-sends at load 16)
 def test_a_counter_frozen_for_a_second_is_survived():
     """faults.inject freeze_counter on the pickoff for 1 s (version 1 deadlocked past 255 cycles: the clean
     re-send carried the frozen counter); each frozen cycle goes on with its re-send, a new frame."""

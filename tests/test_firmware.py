@@ -169,6 +169,7 @@ def test_an_interrupted_loop_stops_the_firmware_and_writes_its_status(tmp_path):
     assert status["exit_code"] is not None or status["signal"] is not None
 
 
+@pytest.mark.slow
 def test_replay_to_a_firmware_that_never_answers_waits_its_start_up_once(tmp_path, recording):
     """It waited the 30 s start-up for every cycle (a 10 000-cycle log: ~83 h); now once, then exit 3."""
     out = tmp_path / "out"

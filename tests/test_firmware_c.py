@@ -62,6 +62,8 @@ STARTUP_S = 6.0        # ... for the first 6 s, then Table 1
 RESEND_MS = 5000       # the slow guest: no lock-step re-sends (test_vcan.py)
 TRACE_HZ = 10
 GUEST_TIMEOUT_S = 600
+# per-test timeout above the guest's bound and the bridge conformance run's 900 s, so that those speak first
+pytestmark = pytest.mark.timeout(1200)
 
 
 
@@ -395,6 +397,7 @@ def guest(firmware, tmp_path_factory) -> Guest:
     return Guest(work, ref)
 
 
+@pytest.mark.slow
 def test_c_firmware_locks_the_emulator_on_vcan0(guest):
     """Emulator results: no error, every cycle run, no E2E error on HRG_FORCER, and the plant locked at the
     end: E within 0.5 % of 0.1, Q within 5e-4 of 0.01, |Li| < 1e-4."""
@@ -416,6 +419,7 @@ def test_c_firmware_locks_the_emulator_on_vcan0(guest):
     assert abs(fin["theta_deg"]) < 0.1
 
 
+@pytest.mark.slow
 def test_c_firmware_ends_on_done_with_clean_counts(guest):
     """The firmware stopped on the E2E-valid DONE (exit 0), answered every pickoff once, saw no E2E errors."""
     assert guest.rc("fw") == 0, guest.err("fw")
@@ -430,6 +434,7 @@ def test_c_firmware_ends_on_done_with_clean_counts(guest):
     assert abs(fw["final"]["Q"] - 0.01) < 5e-4 and abs(fw["final"]["Li"]) < 1e-4
 
 
+@pytest.mark.slow
 def test_c_firmware_equals_the_reference_controller(guest):
     """The same start-up schedule with the reference controller (Python, host, the default localbus): the plant ends
     in exactly the same state (every digit of E, Q, Li, theta, dphi), and the same frames flowed."""

@@ -62,6 +62,7 @@ def test_measured_pole_recovers_the_recursion():
         assert budget.measured_pole(x + 1e-3, 300, D) == pytest.approx(rho, rel=1e-6)
 
 
+@pytest.mark.realtime
 def test_latency_report_of_a_short_real_time_run(tmp_path):
     p = subprocess.run([*HARNESS, "--rates", "2000", "--duration-s", "2", "--rtt-count", "300", "--out",
                         str(tmp_path)], capture_output=True, text=True, timeout=300)
@@ -107,6 +108,7 @@ def test_bad_input_is_one_line(tmp_path, argv, words):
     assert len(err) == 1 and ": error: " in err[0] and words in err[0], err
 
 
+@pytest.mark.realtime
 def test_a_rate_below_the_default_trace_rate_runs(tmp_path):
     """Issue 19: ``--rates 100`` (any run.cycle_hz below the default run.trace_hz, 200 Hz) exited 2 with
     "run.trace_hz: at most one sample per cycle"; a trace rate above the cycle rate now records every cycle."""

@@ -32,6 +32,7 @@ def test_cold_start_is_not_converged_early():
     assert e > E_REL or q > Q_ABS or th > THETA_DEG
 
 
+@pytest.mark.realtime  # a host late by 20 ms re-sends a pickoff: one 'stale' at load 6 (passes at load 2)
 def test_closed_loop_converges_inprocess_on_a_reshuffled_dbc():
     emu, ctl, tr = run_inprocess({"run.duration_s": RUN_S}, dbc=RESHUFFLED_DBC)
     assert_converged(tr)
@@ -66,6 +67,7 @@ def test_lost_frames_are_recovered_and_the_run_is_unchanged():
         assert np.array_equal(tr[key], ref_tr[key])
 
 
+@pytest.mark.slow
 def test_closed_loop_converges_two_processes_over_the_embedded_localbus(tmp_path):
     """The README's main job: hrg-run starts emulator and controller as separate processes, on a localbus
     channel of the run's own."""
@@ -94,6 +96,7 @@ def test_closed_loop_converges_two_processes_over_the_embedded_localbus(tmp_path
     assert n == emu["sent"] + emu["received"]
 
 
+@pytest.mark.realtime
 def test_realtime_mode_keeps_the_loop(tmp_path):
     """Real time over the embedded localbus: wall clock equals simulated time, loop stays locked."""
     out = tmp_path / "rt"

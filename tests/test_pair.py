@@ -163,6 +163,7 @@ def test_a_reused_out_keeps_no_file_of_the_earlier_run(tmp_path):
 
 
 # -- Ctrl-C (SIGINT to the process group) at any moment ---------------------------------------------------
+@pytest.mark.slow
 def test_ctrl_c_at_random_moments_never_hangs_and_always_gives_130(tmp_path):
     rng = random.Random(19)
     for i in range(20):

@@ -44,6 +44,9 @@ TRACE_HZ = 10        # low: fewer trace rows to write in the slow guest
 # the frame counts differ from run to run.  A long timeout keeps them at zero.
 RESEND_MS = 5000
 GUEST_TIMEOUT_S = 900
+# the module's first test boots the VM and runs the whole guest script (~190 s at load 4-5, above): slow, and a
+# per-test timeout above the guest's own bound, so that GUEST_TIMEOUT_S speaks first
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(GUEST_TIMEOUT_S + 300)]
 FD_LENGTHS = (8, 12, 16, 20, 24, 32, 48, 64)
 
 
