@@ -70,12 +70,14 @@ pytestmark = pytest.mark.timeout(1200)
 
 
 def checkout_path(work: Path) -> dict[str, str]:
-    """PYTHONPATH that makes the python processes of this test import THIS checkout's packages (symlinks per
-    pyproject's package-dir in ``work``, which the guest shares), whatever checkout the package was last
-    installed from in editable mode (an editable install from a tmp dir is invisible in the guest, whose
-    /tmp is its own)."""
+    """PYTHONPATH that makes the python processes of this test import THIS checkout's packages (symlinks in
+    ``work``, which the guest shares, to each package of pyproject's ``packages.find`` folders), whatever
+    checkout the package was last installed from in editable mode (an editable install from a tmp dir is
+    invisible in the guest, whose /tmp is its own)."""
     import tomllib
-    dirs = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+    find = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    dirs = {pkg.name: pkg.relative_to(ROOT) for where in find["where"] for pkg in sorted((ROOT / where).iterdir())
+            if (pkg / "__init__.py").is_file()}
     path = work / "pypath"
     path.mkdir(exist_ok=True)
     for pkg, sub in dirs.items():
