@@ -131,7 +131,6 @@ class LateReplayer:
                 return
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("frame,lag", [("pickoff", 33_000), ("forcer", 65_536)])
 def test_genuine_frames_replayed_a_counter_wrap_later_are_never_used(clean_long, frame, lag):
     """Two pickoffs 33 000 cycles later (the 16-bit Counter of version 1 took them as a jump ahead) and a

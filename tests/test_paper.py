@@ -174,7 +174,6 @@ def test_observer_scenario_needs_persistent_excitation():
         resolve_controller({"controller.estimator": "paper", "controller.Q_cmd": 0.2})
 
 
-@pytest.mark.slow
 def test_improved_estimates_over_the_bus_two_processes(tmp_path):
     """The improved estimation stage as hrg-run paper runs it: emulator and controller as two processes
     over the embedded localbus, the estimates read from the controller's results."""

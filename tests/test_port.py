@@ -16,7 +16,6 @@ from pathlib import Path
 
 import can
 import numpy as np
-import pytest
 from can.interfaces.udp_multicast.utils import pack_message
 from hypothesis import given, settings, strategies as st
 
@@ -188,7 +187,6 @@ def _wait_for_forcer(port: int, timeout: float = 60.0) -> None:
         bus.shutdown()
 
 
-@pytest.mark.slow
 def test_malformed_datagrams_and_random_frames_at_3000_per_s_are_counted_and_change_nothing(tmp_path):
     """Over udp_multicast (two processes): a mix of datagrams that are no python-can frame at all, a frame
     python-can refuses (id 0xFFF as an 11-bit id) and the random frames of the fuzz run, 1500 of them at
