@@ -94,7 +94,6 @@ def _nodes(proc: subprocess.Popen) -> dict[str, int]:
 
 
 # -- kill -9 of hrg-run left both nodes running to the end of the run, and a second run was let in -------
-@pytest.mark.realtime
 def test_the_nodes_take_signals_in_their_main_thread_only_and_die_with_hrg_run(tmp_path):
     proc = _start_running(tmp_path / "run")
     nodes = _nodes(proc)
@@ -110,7 +109,7 @@ def test_the_nodes_take_signals_in_their_main_thread_only_and_die_with_hrg_run(t
             assert blocked == (set() if tid == pid else CAUGHT), (pid, tid)
     proc.kill()
     proc.wait()
-    deadline = time.monotonic() + 1.0
+    deadline = time.monotonic() + 10.0   # a hang bound: how they died is the SIGTERM in their results below
     while any(_alive(p) for p in nodes.values()) and time.monotonic() < deadline:
         time.sleep(0.02)
     assert not any(_alive(p) for p in nodes.values())
