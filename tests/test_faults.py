@@ -11,6 +11,7 @@ from hrg_emulator.config import resolve_emulator
 from hrg_node.scenario import ScenarioError
 
 from conftest import run_inprocess
+from frames_support import assert_same_run
 
 # Re-sends are also made by a loaded host (a frame later than run.resend_timeout_ms): counts of re-sends are
 # bounded below here, the final state compared exactly.
@@ -128,8 +129,10 @@ def test_silence_lets_the_firmware_time_out():
     emu, ctl, _ = run_inprocess({"run.duration_s": 1.0, "run.silence_timeout_s": 0.2,
                                  "faults.inject": [{"fault": "silence", "from_s": 0.3, "to_s": 0.6}]})
     assert emu["faults"]["inject"][0]["count"] == 600
-    assert ctl["error"] and "silent" in ctl["error"]
-    assert emu["wall_s"] >= 0.3
+    # the controller gave up within the silence (0.3 s of cycles, its timeout 0.2 s: the silent cycles took
+    # their real time) after serving the 600 cycles before it; the emulator ran through the 600 silent cycles
+    assert ctl["error"] and "silent" in ctl["error"] and ctl["cycles"] == 600
+    assert emu["cycles"] == 1200 and "controller silent" in emu["error"]
 
 
 def test_short_silence_is_survived(clean):
@@ -156,3 +159,18 @@ def test_short_silence_is_survived(clean):
 def test_bad_fault_tables_are_one_line_errors(bad, what):
     with pytest.raises(ScenarioError, match=what):
         resolve_emulator({"faults.inject": bad})
+
+
+@pytest.mark.realtime  # run.resend_timeout_ms = 1: a host late by 1 ms re-sends too (2217 re-sends at load 16)
+def test_a_counter_frozen_for_a_second_is_survived():
+    """faults.inject freeze_counter on the pickoff for 1 s (version 1 deadlocked past 255 cycles: the clean
+    re-send carried the frozen counter); each frozen cycle goes on with its re-send, a new frame."""
+    base = {"run.duration_s": 2.5, "run.resend_timeout_ms": 1.0}
+    ref = run_inprocess(base)
+    emu, ctl, tr = got = run_inprocess({**base, "faults.inject": [
+        {"fault": "freeze_counter", "frame": "pickoff", "from_s": 1.0, "to_s": 2.0}]})
+    assert_same_run(got, ref)
+    # each of the 2000 frozen frames is REPEATED or behind the frame taken last, and its cycle goes on with the
+    # re-send; now and then (as the re-sends move the E2E counter round) a frozen counter lands 1..3 ahead of
+    # the frame taken last: a genuine frame, taken without a re-send
+    assert 1900 <= emu["frames"]["resent"] <= 2000 and ctl["frames"]["e2e"]["HRG_PICKOFF"]["repeated"] >= 1

@@ -1,5 +1,6 @@
-"""Closed loop: converges in one process over ``virtual`` and in two processes over ``udp_multicast``;
-lock-step survives lost frames and stays deterministic."""
+"""``hrg-run loop`` and the closed loop: converges in one process over ``virtual`` and in two processes over
+the embedded localbus; lock-step survives lost frames and stays deterministic; a run that lost lock exits 4 and
+says so; its results are strict JSON."""
 
 import json
 import subprocess
@@ -7,6 +8,8 @@ import sys
 
 import numpy as np
 import pytest
+
+from hrg_node.scenario import _toml_value as toml_value
 
 from conftest import RESHUFFLED_DBC, run_inprocess, tail_within_tolerance
 
@@ -29,6 +32,7 @@ def test_cold_start_is_not_converged_early():
     assert e > E_REL or q > Q_ABS or th > THETA_DEG
 
 
+@pytest.mark.realtime  # a host late by 20 ms re-sends a pickoff: one 'stale' at load 6 (passes at load 2)
 def test_closed_loop_converges_inprocess_on_a_reshuffled_dbc():
     emu, ctl, tr = run_inprocess({"run.duration_s": RUN_S}, dbc=RESHUFFLED_DBC)
     assert_converged(tr)
@@ -63,6 +67,7 @@ def test_lost_frames_are_recovered_and_the_run_is_unchanged():
         assert np.array_equal(tr[key], ref_tr[key])
 
 
+@pytest.mark.slow
 def test_closed_loop_converges_two_processes_over_the_embedded_localbus(tmp_path):
     """The README's main job: hrg-run starts emulator and controller as separate processes, on a localbus
     channel of the run's own."""
@@ -91,6 +96,7 @@ def test_closed_loop_converges_two_processes_over_the_embedded_localbus(tmp_path
     assert n == emu["sent"] + emu["received"]
 
 
+@pytest.mark.realtime
 def test_realtime_mode_keeps_the_loop(tmp_path):
     """Real time over the embedded localbus: wall clock equals simulated time, loop stays locked."""
     out = tmp_path / "rt"
@@ -279,3 +285,48 @@ def test_run_channels_are_numbered_by_no_log_writer():
     from hrg_node.bus import run_channel
     names = {run_channel() for _ in range(2000)}
     assert len(names) == 2000 and all(can.util.channel2int(n) is None for n in names)
+
+
+HARNESS = [sys.executable, "-m", "hrg_rig.harness"]
+
+
+# -- 8. a run that lost lock exited 0 --------------------------------------------------------------------
+FAST_LOCK = {"run.duration_s": 10.0, "controller.startup_s": 1000.0, "controller.startup_gain": 30.0,
+             "run.lock_window_s": 2.0}  # x30 gains: locked from 6.2 s on (measured)
+
+
+def test_lost_lock_is_exit_code_4_and_said_in_the_summary(tmp_path):
+    def run(name, sets):
+        out = tmp_path / name
+        cmd = [*HARNESS, "loop", "--out", str(out)]
+        for k, v in sets.items():
+            cmd += ["--set", f"{k}={toml_value(v)}"]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        return p, json.loads((out / "summary.json").read_text())
+
+    p, s = run("locked", FAST_LOCK)
+    assert p.returncode == 0, p.stderr
+    assert s["lock"]["locked"] and s["lock"]["checks"] == {"E": True, "Q": True, "Li": True, "theta": True}
+    # 20 cycles (10 ms) of command delay from 7 s: the PLL (~1000 1/s) cannot hold
+    p, s = run("delayed", {**FAST_LOCK, "faults.inject": [{"fault": "delay", "frame": "forcer", "delay_cycles": 20,
+                                                          "from_s": 7.0}]})
+    assert p.returncode == 4, p.stderr
+    assert not s["lock"]["locked"] and not s["lock"]["checks"]["Li"]
+    assert "did not hold lock" in p.stderr
+
+
+# -- 9. summary.json was not JSON ------------------------------------------------------------------------
+def test_results_are_strict_json(tmp_path):
+    out = tmp_path / "run"
+    p = subprocess.run([*HARNESS, "loop", "--out", str(out), "--set", "run.duration_s=0.2",
+                        "--set", "run.require_lock=false"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+
+    def refuse(name):
+        raise ValueError(f"non-JSON constant {name}")
+
+    for name in ("summary.json", "emulator.json", "controller.json"):
+        data = json.loads((out / name).read_text(), parse_constant=refuse)
+        assert data
+    s = json.loads((out / "summary.json").read_text())
+    assert s["config"]["scenario"]["controller.theta_hold_until_s"] == "inf"

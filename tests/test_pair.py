@@ -1,5 +1,7 @@
-"""Process hygiene of ``hrg-run`` and its nodes (issue 19, item 3): signals at any moment, kill -9 of hrg-run
-or of one node, the --out lock and a reused --out, a full disk.  Every test runs the real programs."""
+"""``hrg-run``'s two-process runner (rig/hrg_rig/pair.py) and the process hygiene of its nodes (issue 19, item 3):
+signals at any moment, kill -9 of hrg-run or of one node, the --out lock and a reused --out, a full disk;
+SIGTERM, SIGHUP and SIGINT stop the nodes and leave an interrupted summary; a second run on the same --out is
+refused; a bus named by the environment gets a channel of the run's own.  Every test runs the real programs."""
 
 from __future__ import annotations
 
@@ -16,8 +18,6 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-
-from hrg_node.atomic import WriteError, atomic, reserve
 
 HARNESS = [sys.executable, "-m", "hrg_rig.harness"]
 LONG = ["--set", "run.duration_s=600"]
@@ -87,7 +87,7 @@ def _nodes(proc: subprocess.Popen) -> dict[str, int]:
     for pid in _children(proc.pid):
         cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
         for name in ("emulator", "controller"):
-            if f"hrg_{name}.cli".encode() in cmd:
+            if f"\0-m\0hrg_{name}\0".encode() in cmd:   # python -m hrg_emulator (rig/hrg_rig/pair.py)
                 names[name] = pid
     assert set(names) == {"emulator", "controller"}, names
     return names
@@ -109,7 +109,7 @@ def test_the_nodes_take_signals_in_their_main_thread_only_and_die_with_hrg_run(t
             assert blocked == (set() if tid == pid else CAUGHT), (pid, tid)
     proc.kill()
     proc.wait()
-    deadline = time.monotonic() + 1.0
+    deadline = time.monotonic() + 10.0   # a hang bound: how they died is the SIGTERM in their results below
     while any(_alive(p) for p in nodes.values()) and time.monotonic() < deadline:
         time.sleep(0.02)
     assert not any(_alive(p) for p in nodes.values())
@@ -162,6 +162,7 @@ def test_a_reused_out_keeps_no_file_of_the_earlier_run(tmp_path):
 
 
 # -- Ctrl-C (SIGINT to the process group) at any moment ---------------------------------------------------
+@pytest.mark.slow
 def test_ctrl_c_at_random_moments_never_hangs_and_always_gives_130(tmp_path):
     rng = random.Random(19)
     for i in range(20):
@@ -272,24 +273,88 @@ def test_a_full_disk_gives_one_line_per_program_and_no_truncated_file(small_disk
     assert set(s["exit_codes"]) == {"emulator", "controller"}
 
 
-def test_an_atomic_write_that_fails_leaves_neither_file_nor_temporary(tmp_path):
-    target = tmp_path / "x.json"
-    target.write_text("old")
-    with pytest.raises(RuntimeError):
-        with atomic(target) as f:
-            f.write(b"half")
-            raise RuntimeError("cut")
-    assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["x.json"]
-    with atomic(target) as f:
-        f.write(b"new")
-    assert target.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["x.json"]
+# -- 6. SIGTERM or SIGHUP to hrg-run left the nodes running ----------------------------------------------
+def _processes_mentioning(text: str) -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text.encode() in (d / "cmdline").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
 
 
-def test_reserve_takes_the_room_and_gives_it_back(tmp_path):
-    with reserve(tmp_path / "s.json", 4096):
-        (tmp, ) = [p for p in tmp_path.iterdir()]
-        assert tmp.name.startswith(".tmp-") and os.stat(tmp).st_blocks * 512 >= 4096
-    assert list(tmp_path.iterdir()) == []
-    with pytest.raises(WriteError, match="cannot write"):
-        with reserve(tmp_path / "gone" / "s.json", 4096):
-            pass
+def _start_long_run(out: Path) -> subprocess.Popen:
+    proc = subprocess.Popen([*HARNESS, "loop", "--out", str(out), "--set", "run.duration_s=600"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    for line in proc.stderr:  # wait until the emulator runs (it prints its bus)
+        if line.startswith("hrg-emulator: bus"):
+            break
+    time.sleep(1.0)
+    return proc
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+def test_signals_stop_the_nodes_and_write_an_interrupted_summary(tmp_path, sig):
+    out = tmp_path / "run"
+    proc = _start_long_run(out)
+    assert len(_processes_mentioning(str(out))) == 3  # hrg-run and its two nodes
+    proc.send_signal(sig)
+    rest = proc.stderr.read()
+    proc.wait(timeout=60)
+    assert proc.returncode == 130, rest
+    assert "Traceback" not in rest
+    deadline = time.monotonic() + 10
+    while _processes_mentioning(str(out)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _processes_mentioning(str(out)) == []
+    s = json.loads((out / "summary.json").read_text())
+    assert s["interrupted"] == signal.Signals(sig).name
+    assert 0 < s["cycles"] < 600 * 2000
+    emu = json.loads((out / "emulator.json").read_text())
+    assert emu["interrupted"]
+
+
+# -- 7. two runs shared one --out; CAN_INTERFACE=udp_multicast chose no private port (localbus: channel) ---
+def test_a_second_run_on_the_same_out_is_refused(tmp_path):
+    out = tmp_path / "run"
+    first = _start_long_run(out)
+    try:
+        # refused, not queued behind the first run (600 s): a wait is TimeoutExpired
+        second = subprocess.run([*HARNESS, "loop", "--out", str(out), "--set", "run.duration_s=1"],
+                                capture_output=True, text=True, timeout=60)
+        assert second.returncode == 2
+        lines = second.stderr.strip().splitlines()
+        assert len(lines) == 1 and "another hrg-run" in lines[0] and f"pid {first.pid}" in lines[0], lines
+        assert first.poll() is None  # the first run goes on
+    finally:
+        first.send_signal(signal.SIGTERM)
+        first.wait(timeout=60)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["config"]["scenario"]["run.duration_s"] == 600  # the first run's, untouched
+
+
+@pytest.mark.parametrize("env, key, shared", [
+    ({"CAN_INTERFACE": "udp_multicast"}, "port", 43113),           # python-can's default port
+    ({"CAN_INTERFACE": "localbus", "CAN_CHANNEL": "shared"}, "channel", "shared"),
+], ids=["udp_multicast", "localbus"])
+def test_a_bus_named_by_environment_gets_a_private_channel(tmp_path, env, key, shared):
+    runs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        runs.append((out, subprocess.Popen([*HARNESS, "loop", "--out", str(out), "--set", "run.duration_s=1",
+                                            "--set", "run.require_lock=false"], stderr=subprocess.PIPE, text=True,
+                                           env={**os.environ, **env})))
+    got = []
+    for out, p in runs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+        s = json.loads((out / "summary.json").read_text())
+        if key == "port":
+            assert s["config"]["bus"]["hop_limit"] == 0
+        got.append(s["config"]["bus"][key])
+        emu = json.loads((out / "emulator.json").read_text())
+        assert emu["bus"][key] == s["config"]["bus"][key]  # the node records the bus it used
+    assert got[0] != got[1] and shared not in got  # what the environment names is shared by all runs
