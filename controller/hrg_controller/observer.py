@@ -32,6 +32,7 @@ from hrg_node import table1
 from . import model
 from .model import ModelParams
 
+
 class ObserverGains(NamedTuple):
     """The gains K1..K4 of the paper's observers (eq. 11, Table 1)."""
     K1: float = table1.K1   # Table 1

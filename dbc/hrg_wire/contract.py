@@ -15,7 +15,6 @@ from typing import Any, NamedTuple
 
 import can
 import cantools
-
 from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
 
 from . import e2e

@@ -9,8 +9,8 @@ import math
 from typing import TYPE_CHECKING, Any
 
 from hrg_node import table1
-from hrg_node.scenario import (CONTROLLER_SECTIONS, MAX_DURATION_S, RUN_SCHEMA, Key, ScenarioError, Schema,
-                               check_run, resolve)
+from hrg_node.scenario import (CONTROLLER_SECTIONS, MAX_DURATION_S, RUN_SCHEMA, Key, ScenarioError, Schema, check_run,
+                               resolve)
 
 from . import faults
 

@@ -34,10 +34,10 @@ from typing import Any, Callable
 import can
 import numpy as np
 
-from hrg_wire import conventions
-from hrg_wire.contract import FAULT_PEER_SILENT, MODE_DONE, MODE_SAFE, Contract, ContractError
 from hrg_node.runtime import cycle_loop, flush_before_stop
 from hrg_node.scenario import ScenarioError
+from hrg_wire import conventions
+from hrg_wire.contract import FAULT_PEER_SILENT, MODE_DONE, MODE_SAFE, Contract, ContractError
 from hrg_wire.port import Port
 
 from .cycles import CycleLoop

@@ -27,6 +27,7 @@ from typing import Any
 
 import can
 import can.cli
+
 from can_localbus import check_channel
 from can_localbus.bus import POLL_US_MAX
 

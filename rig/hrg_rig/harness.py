@@ -24,7 +24,6 @@ from hrg_node import signals
 from .pair import PROG
 
 
-
 def build_parser() -> argparse.ArgumentParser:
     from hrg_node import provenance
 

@@ -17,13 +17,11 @@ import numpy as np
 
 from hrg_controller.config import controller_params, resolve_controller
 from hrg_controller.loops import ControllerState, Readout, initial_state, step
+from hrg_emulator.config import build_gyro, resolve_emulator
 from hrg_wire import conventions
-from hrg_wire.conventions import FORCER_SIGNALS, PICKOFF_SIGNALS, ForcerCommand
 from hrg_wire.contract import DEFAULT_DBC, Contract, Resolution
+from hrg_wire.conventions import FORCER_SIGNALS, PICKOFF_SIGNALS, ForcerCommand
 from hrg_wire.quantisation import on_wire
-
-from hrg_emulator.config import build_gyro
-from hrg_emulator.config import resolve_emulator
 
 CONTROLLER_COLUMNS = ("t",) + Readout._fields
 EMULATOR_COLUMNS = ("t", "E", "Q", "Li", "theta", "dphi", "input_angle")

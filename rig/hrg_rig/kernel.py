@@ -41,16 +41,14 @@ from numba.extending import overload, register_jitable
 
 from hrg_controller import compensation, loops, model, observer
 from hrg_controller.config import controller_params, resolve_controller
+from hrg_emulator import electronics, plant
+from hrg_emulator.config import build_gyro, resolve_emulator
 from hrg_node.scenario import ScenarioError
 from hrg_wire import conventions, quantisation
-from hrg_wire.conventions import FORCER_OFF, ForcerCommand
 from hrg_wire.contract import DEFAULT_DBC, Contract, Resolution
-
-from hrg_emulator import electronics, plant
+from hrg_wire.conventions import FORCER_OFF, ForcerCommand
 
 from . import inprocess
-from hrg_emulator.config import build_gyro
-from hrg_emulator.config import resolve_emulator
 from .inprocess import CONTROLLER_COLUMNS, EMULATOR_COLUMNS, DirectRun
 
 # The step functions the kernel calls, directly or through each other: compiled as they stand.

@@ -27,6 +27,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from hrg_controller.config import resolve_controller
+from hrg_emulator.config import resolve_emulator
+from hrg_emulator.verdict import summarise
 from hrg_node import preflight, scenario, signals, sizing
 from hrg_node.atomic import WriteError, atomic, reserve
 from hrg_node.bus import (EMBEDDED_INTERFACE, UDP_MULTICAST, BusError, bus_config, check_bus_config, free_udp_port,
@@ -37,10 +40,8 @@ from hrg_node.scenario import ScenarioError
 from hrg_wire import headroom
 from hrg_wire.contract import Contract, ContractError
 
-from hrg_controller.config import resolve_controller
-from hrg_emulator.config import resolve_emulator
-from .firmware import LOG_NAME as FIRMWARE_LOG, START_S, Firmware, FirmwareFailed, explain, watch
-from hrg_emulator.verdict import summarise
+from .firmware import LOG_NAME as FIRMWARE_LOG
+from .firmware import START_S, Firmware, FirmwareFailed, explain, watch
 
 CHILD_GRACE_S = 5.0  # a node SIGTERMed this long ago is killed; a failed node's peer gets its timeout + this
 SUMMARY_ROOM = 1 << 16  # bytes taken for OUT/summary.json before the nodes start (a summary is ~6 kB)

@@ -34,13 +34,13 @@ from typing import Any
 import numpy as np
 import pytest
 
+from hrg_emulator.verdict import lock_report
 from hrg_node import scenario
+from hrg_node.bus import EMBEDDED_INTERFACE, SAFE_HOP_LIMIT, UDP_MULTICAST, free_udp_port, run_channel
 from hrg_node.cli import scenario_argv
 from hrg_node.preflight import OutputError
-from hrg_node.bus import EMBEDDED_INTERFACE, SAFE_HOP_LIMIT, UDP_MULTICAST, free_udp_port, run_channel
 
 from .firmware import Firmware, follow, split_command
-from hrg_emulator.verdict import lock_report
 
 
 def pytest_addoption(parser) -> None:

@@ -38,13 +38,13 @@ from typing import Any
 import numpy as np
 
 from hrg_controller.config import controller_params, resolve_controller
+from hrg_emulator.config import plant_params, resolve_emulator
 from hrg_node.cli import write_json
 from hrg_node.scenario import ESTIMATE_KEYS
 
-from .readme import README, write_between
 from . import inprocess
+from .readme import README, write_between
 from .staging import STARTUP_GAIN, STARTUP_S, estimates_keys
-from hrg_emulator.config import plant_params, resolve_emulator
 
 BEGIN, END = "<!-- robustness table: begin (scripts/robustness writes it) -->", "<!-- robustness table: end -->"
 

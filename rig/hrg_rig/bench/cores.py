@@ -51,8 +51,7 @@ def bench_codec(a) -> None:
 
 # -- plant -----------------------------------------------------------------------------------------------
 def bench_plant(a) -> None:
-    from hrg_emulator.config import build_gyro
-    from hrg_emulator.config import resolve_emulator
+    from hrg_emulator.config import build_gyro, resolve_emulator
     from hrg_wire.conventions import ForcerCommand
     gyro, state = build_gyro(resolve_emulator({}))
     prop = gyro.propagator
@@ -88,8 +87,7 @@ def bench_plant(a) -> None:
 
 def _gyro_cycles(flat: dict, cmd, n: int) -> float:
     """Wall seconds per cycle of n successive sense + advance calls of the gyro core of ``flat``."""
-    from hrg_emulator.config import build_gyro
-    from hrg_emulator.config import resolve_emulator
+    from hrg_emulator.config import build_gyro, resolve_emulator
     gyro, s = build_gyro(resolve_emulator(flat))
     sense, advance = gyro.sense, gyro.advance
     s, _ = advance(s, cmd)  # warm: the first cycle builds the cycle map of a constant rate
@@ -105,8 +103,7 @@ def _closed_loop_inputs(flat: dict, cycles: int):
     """Pickoff samples and applied commands of a direct closed loop (for replaying the controller alone)."""
     from hrg_controller.config import controller_params, resolve_controller
     from hrg_controller.loops import ControllerState, step
-    from hrg_emulator.config import build_gyro
-    from hrg_emulator.config import resolve_emulator
+    from hrg_emulator.config import build_gyro, resolve_emulator
     ce, cc = resolve_emulator(flat), resolve_controller(flat)
     gyro, s = build_gyro(ce)
     p = controller_params(cc)

@@ -41,10 +41,10 @@ def bench_direct(a) -> None:
 # -- in-process over the virtual bus ---------------------------------------------------------------------
 def _inprocess(flat: dict) -> tuple[float, int]:
     import can
+
     from hrg_controller.config import controller_params, resolve_controller
     from hrg_controller.node import ControllerNode
-    from hrg_emulator.config import build_gyro
-    from hrg_emulator.config import resolve_emulator
+    from hrg_emulator.config import build_gyro, resolve_emulator
     from hrg_emulator.node import EmulatorNode
     from hrg_wire.contract import Contract
     channel = f"hrg-bench-{os.getpid()}-{time.monotonic_ns()}"
@@ -79,11 +79,12 @@ def _nodes_no_transport(flat: dict) -> tuple[float, int]:
     """The two bus nodes (Port, codec, node bookkeeping, cores) in one thread over an in-memory bus that hands
     each frame straight to the peer node: the nodes' CPU time per cycle without any transport."""
     import collections
+
     import can
+
     from hrg_controller.config import controller_params, resolve_controller
     from hrg_controller.node import ControllerNode
-    from hrg_emulator.config import build_gyro
-    from hrg_emulator.config import resolve_emulator
+    from hrg_emulator.config import build_gyro, resolve_emulator
     from hrg_emulator.node import EmulatorNode
     from hrg_wire.contract import Contract
 

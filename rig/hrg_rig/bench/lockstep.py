@@ -6,8 +6,8 @@ from __future__ import annotations
 
 from . import transport
 from .goals import GOALS
-from .user_loop import UDP_ARGS, figures, loop
 from .record import emit, med, rows
+from .user_loop import UDP_ARGS, figures, loop
 
 
 def bench_lockstep(a) -> None:

@@ -4,8 +4,8 @@ and late answers, start-up ticks apart) and the answer latency (``summary.json``
 
 from __future__ import annotations
 
-from .user_loop import loop
 from .record import emit
+from .user_loop import loop
 
 
 def bench_realtime(a) -> None:

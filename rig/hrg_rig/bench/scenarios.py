@@ -8,8 +8,8 @@ import shutil
 import subprocess
 
 from .goals import CYCLE_HZ, GOALS, PAPER_OBSERVER
-from .user_loop import figures, loop
 from .record import emit, med
+from .user_loop import figures, loop
 
 
 def bench_default(a) -> None:

@@ -10,8 +10,8 @@ import time
 from pathlib import Path
 
 from . import cores, inprocess, lockstep, realtime, record, scenarios
-from .latency_rates import bench_latency
 from .cycle import bench_cycle
+from .latency_rates import bench_latency
 from .machine import ROOT, machine
 from .markdown import markdown
 

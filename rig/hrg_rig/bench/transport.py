@@ -108,8 +108,10 @@ def parts(count: int, repeat: int) -> dict[str, float]:
     of a frame already queued, the datagram's ``wire.pack`` / ``wire.unpack`` (the latter builds the
     python-can Message), and the same send + receive of raw AF_UNIX datagrams (the syscalls alone)."""
     import can
+
     from can_localbus import wire
     from hrg_node.bus import node_defaults, open_bus_config, run_channel
+
     from .cores import timed
     cfg = node_defaults({"interface": "localbus", "channel": run_channel(), "fd": True})
     tx, rx = open_bus_config(cfg), open_bus_config(cfg)

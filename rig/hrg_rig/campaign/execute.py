@@ -20,12 +20,12 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from hrg_controller.config import resolve_controller
+from hrg_emulator.config import resolve_emulator
 from hrg_node.cli import write_json
 from hrg_node.preflight import OutputError
 from hrg_node.trace import trace_every
 
 from .. import kernel
-from hrg_emulator.config import resolve_emulator
 from . import figures as fom
 from .spec import Spec, draw, member
 

@@ -12,8 +12,9 @@ from typing import Any
 import numpy as np
 
 from hrg_emulator.config import plant_params
-from ..inprocess import DirectRun
 from hrg_emulator.verdict import lock_report, settling
+
+from ..inprocess import DirectRun
 
 DEG_H = math.degrees(1.0) * 3600.0  # (rad/s) -> (deg/h)
 

@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+from hrg_emulator.config import resolve_emulator
 from hrg_node import preflight, sizing
 from hrg_node.cli import EXIT_OK, EXIT_UNLOCKED, write_json
 from hrg_node.preflight import OutputError
@@ -18,7 +19,6 @@ from hrg_wire.contract import Contract, ContractError
 
 from ..campaign import report
 from ..campaign.spec import Spec, load, member
-from hrg_emulator.config import resolve_emulator
 from ..pair import exclusive
 
 PROG = "hrg-run campaign"

@@ -61,6 +61,7 @@ from typing import Any
 
 import can
 
+from hrg_emulator.config import resolve_emulator
 from hrg_node import preflight, provenance
 from hrg_node.bus import EMBEDDED_INTERFACE, UDP_MULTICAST, add_bus_arguments, bus_config
 from hrg_node.cli import EXIT_OK, OutputError, add_scenario_arguments, scenario_from_namespace, strict, write_json
@@ -68,7 +69,6 @@ from hrg_wire import conventions
 from hrg_wire.contract import Contract
 
 from .. import junit
-from hrg_emulator.config import resolve_emulator
 from ..firmware import FirmwareFailed, add_firmware_argument, firmware_command, report_failure
 from ..pair import child_bus_args, emulator_command, run_with_firmware
 

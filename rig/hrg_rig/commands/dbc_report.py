@@ -8,12 +8,12 @@ import json
 import math
 import sys
 
+from hrg_emulator.config import resolve_emulator
 from hrg_node import scenario, sizing, table1
 from hrg_node.cli import EXIT_OK, EXIT_USAGE, add_scenario_arguments, scenario_from_namespace
 from hrg_wire import busload, headroom, quantisation
 from hrg_wire.contract import Contract
 
-from hrg_emulator.config import resolve_emulator
 from ..pair import PROG, resolve_controllers
 
 

@@ -30,15 +30,15 @@ from typing import Any
 
 import numpy as np
 
+from hrg_emulator.stopwatch import distribution_us
 from hrg_node.bus import add_bus_arguments
-from hrg_node.cli import (EXIT_FAULT, EXIT_OK, EXIT_USAGE, add_scenario_arguments, scenario_argv, scenario_from_namespace,
-                          write_json)
+from hrg_node.cli import (EXIT_FAULT, EXIT_OK, EXIT_USAGE, add_scenario_arguments, scenario_argv,
+                          scenario_from_namespace, write_json)
 
 from .. import budget
 from ..bench import roundtrip
 from ..firmware import FirmwareFailed, add_firmware_argument, firmware_command, report_failure
 from ..pair import emulator_command, exclusive, run_with_firmware, validate_runs
-from hrg_emulator.stopwatch import distribution_us
 
 PROG = "hrg-run latency"
 RATES_HZ = "1000,2000,4000"

@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hrg_node.cli import add_scenario_arguments, scenario_from_namespace
 from hrg_node.bus import add_bus_arguments
+from hrg_node.cli import add_scenario_arguments, scenario_from_namespace
 
 from ..firmware import add_firmware_argument, firmware_command
 from ..pair import PROG, run_pair

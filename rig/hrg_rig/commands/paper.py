@@ -36,14 +36,13 @@ from typing import Any
 
 import numpy as np
 
+from hrg_emulator.config import plant_params, resolve_emulator
 from hrg_node import signals
-from hrg_node.scenario import ESTIMATE_KEYS
+from hrg_node.bus import add_bus_arguments
 from hrg_node.cli import (EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNLOCKED, add_scenario_arguments,
                           scenario_from_namespace, write_json)
+from hrg_node.scenario import ESTIMATE_KEYS
 
-from hrg_node.bus import add_bus_arguments
-
-from hrg_emulator.config import plant_params, resolve_emulator
 from ..pair import PROG, exclusive, run_pair, validate_runs
 from ..staging import STARTUP_GAIN, STARTUP_S, estimates_keys
 

@@ -30,8 +30,8 @@ from hrg_node.cli import EXIT_OK, OutputError, add_scenario_arguments, strict, w
 from hrg_node.recording import cycles, read_log
 from hrg_wire.contract import E2E_SIGNALS, Contract
 
-from ..firmware import LOG_NAME as FIRMWARE_LOG, POLL_S, Firmware, FirmwareFailed, add_firmware_argument, \
-    firmware_command, report_failure
+from ..firmware import LOG_NAME as FIRMWARE_LOG
+from ..firmware import POLL_S, Firmware, FirmwareFailed, add_firmware_argument, firmware_command, report_failure
 from ..pair import child_bus_args
 
 PROG = "hrg-run replay"
