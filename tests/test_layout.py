@@ -66,3 +66,33 @@ def test_the_checks_can_fail(tmp_path):
     (tmp_path / "emulator" / "hrg_emulator" / "plant.py").write_text("from .gyro import GyroEmulator\n")
     assert imported("hrg_controller", tmp_path) == {"hrg_emulator"}
     assert structure.circles(tmp_path) == [["hrg_emulator.gyro", "hrg_emulator.plant"]]
+
+
+@pytest.mark.parametrize("package", sorted(structure.PACKAGES))
+def test_each_folder_readme_names_its_modules_and_only_those(package):
+    """The folder's README table names every module of its package (subpackages as ``name/``), and every
+    ``name.py`` or ``name/`` its table names exists."""
+    import re
+    folder = ROOT / structure.PACKAGES[package]
+    text = (folder / "README.md").read_text()
+    here = folder / package
+    modules = {p.name for p in here.glob("*.py") if p.name != "__init__.py"}
+    modules |= {p.name + "/" for p in here.iterdir() if (p / "__init__.py").is_file()}
+    named = set()
+    for line in text.splitlines():
+        if line.startswith("| `"):
+            named |= set(re.findall(r"`([\w.]+\.py|\w+/)`", line.split("|")[1]))
+    assert modules - named == set(), f"{folder.name}/README.md does not name these"
+    assert named - modules == set(), f"{folder.name}/README.md names what is not there"
+
+
+@pytest.mark.parametrize("package", sorted(structure.PACKAGES))
+def test_the_readme_layout_table_names_every_module(package):
+    """README.md's "What is here" row of each folder names every module of its package."""
+    import re
+    folder = structure.PACKAGES[package]
+    row = next(line for line in (ROOT / "README.md").read_text().splitlines() if line.startswith(f"| `{folder}/`"))
+    here = ROOT / folder / package
+    modules = {p.stem for p in here.glob("*.py") if p.name not in ("__init__.py", "__main__.py")}
+    modules |= {p.name for p in here.iterdir() if (p / "__init__.py").is_file()}
+    assert modules - set(re.findall(r"`(\w+)/?`", row)) == set()
