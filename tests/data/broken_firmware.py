@@ -31,27 +31,25 @@ def main() -> int:
     elif what == "no_echo":
         on_pickoff = node.ControllerNode._on_pickoff
 
-        def shifted(self, msg):
+        def shifted(self, msg, v):
             encode = self.contract.forcer.encode
 
             def enc(values, timestamp=0.0):
-                return encode({**values, "CounterEcho": (values["CounterEcho"] + 1) % 65536}, timestamp)
+                return encode({**values, "CounterEcho": (values["CounterEcho"] + 1) % 2**32}, timestamp)
             self.contract.forcer.encode = enc
             try:
-                return on_pickoff(self, msg)
+                return on_pickoff(self, msg, v)
             finally:
                 self.contract.forcer.encode = encode
         node.ControllerNode._on_pickoff = shifted
     elif what == "resend_new":
         on_pickoff = node.ControllerNode._on_pickoff
 
-        def step_again(self, msg):
+        def step_again(self, msg, v):
             # a re-sent pickoff (its Counter the last one taken) taken as a new sample: a new control step
-            if self.last_counter is not None:
-                counter = int(self.contract.pickoff.decode(msg)["Counter"])
-                if counter == self.last_counter:
-                    self.last_counter = counter - 1
-            return on_pickoff(self, msg)
+            if self.last_counter is not None and int(v["Counter"]) == self.last_counter:
+                self.last_counter -= 1
+            return on_pickoff(self, msg, v)
         node.ControllerNode._on_pickoff = step_again
     elif what == "fqs_sign":
         forces_xy = conventions.forces_xy
