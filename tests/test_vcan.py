@@ -275,7 +275,11 @@ def test_malformed_and_foreign_frames_are_counted_and_ignored(guest):
     want = {**dict.fromkeys(RX_KINDS, 0), "unknown_id": 2, "wrong_length": 1, "wrong_format": 1}
     assert {k: hit["frames"][k] for k in RX_KINDS} == want
     assert {k: clean["frames"][k] for k in RX_KINDS} == dict.fromkeys(RX_KINDS, 0)
-    assert hit["frames"]["sent"] == clean["frames"]["sent"]
+    # every re-sent pickoff goes with a status frame before it (docs/firmware.md): a re-send is two frames, and
+    # how many the start-up needs depends on when the controller joins in the guest, not on the injection
+    def own(r):
+        return r["frames"]["sent"] - 2 * (r["frames"]["resent"] + r["frames"]["resent_startup"])
+    assert own(hit) == own(clean)
 
 
 def test_canplayer_replay_is_heard_in_order(guest):
