@@ -60,3 +60,16 @@ def test_bench_bad_input_is_one_line(tmp_path, args, says):
     assert p.returncode == 2 and p.stdout == ""
     err = p.stderr.strip().splitlines()
     assert err[-1].startswith("scripts/bench: error: ") and says in err[-1] and "Traceback" not in p.stderr, err
+
+
+def test_a_new_run_keeps_the_campaign_section(tmp_path):
+    """scripts/bench rewrites BENCHMARKS.md but for scripts/bench_campaign's section, which it keeps as it is."""
+    from hrg_rig.bench import steps
+    md = tmp_path / "B.md"
+    campaign = f"{steps.CAMPAIGN_HEADING} (`scripts/bench_campaign`)\n\n| figure | measured |\n|---|---|\n| x | 1 |\n"
+    md.write_text("# Benchmarks\n\nold rows\n\n" + campaign)
+    steps.write_markdown(md, "# Benchmarks\n\nnew rows\n")
+    assert md.read_text() == "# Benchmarks\n\nnew rows\n\n" + campaign
+    fresh = tmp_path / "new.md"
+    steps.write_markdown(fresh, "# Benchmarks\n\nnew rows\n")
+    assert fresh.read_text() == "# Benchmarks\n\nnew rows\n"

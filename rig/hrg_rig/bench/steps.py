@@ -27,6 +27,18 @@ DEFAULT_MARKDOWN = ROOT / "BENCHMARKS.md"
 BUSY_LOAD = 0.7  # a 1-minute load average above this at the start is said on stderr
 
 
+# BENCHMARKS.md from this heading on is scripts/bench_campaign's (its rows pasted with their dates): kept
+CAMPAIGN_HEADING = "## Monte Carlo campaigns"
+
+
+def write_markdown(path: Path, text: str) -> None:
+    """Write this run's markdown to ``path``, keeping the campaign section (:data:`CAMPAIGN_HEADING` on) that
+    ``path`` has."""
+    old = path.read_text() if path.exists() else ""
+    at = old.find("\n" + CAMPAIGN_HEADING)
+    path.write_text(text.rstrip("\n") + "\n\n" + old[at + 1:] if at >= 0 else text)
+
+
 class BenchError(Exception):
     """A run that cannot be done or rendered; the message is one line."""
 
@@ -66,7 +78,7 @@ def measure(a) -> int:
     record.emit("machine_end", loadavg_end=m["loadavg_end"], elapsed_s=elapsed,
                 foreign_cpu_share_whole_run=m["foreign_cpu_share"], argv=a.argv)
     if a.markdown != "-":
-        Path(a.markdown).write_text(markdown(a, elapsed))
+        write_markdown(Path(a.markdown), markdown(a, elapsed))
         record.note(f"wrote {a.markdown}")
     return 0
 
