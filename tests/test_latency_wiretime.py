@@ -4,6 +4,9 @@ contract and each rate's latency against bare round trip + pickoff + forcer wire
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -59,3 +62,27 @@ def test_the_round_trip_frames_are_the_ones_counted():
     for arb_id, n in ((roundtrip.PING_ID, 20), (roundtrip.PONG_ID, 24)):
         f = roundtrip.frame(arb_id, n)
         assert (bytes(f.data), f.is_fd, f.bitrate_switch, f.is_extended_id) == (bytes(n), True, True, False)
+
+
+def test_budget_sweep_as_on_a_1m_5m_bus(tmp_path):
+    """``hrg-run latency --budget`` on a localbus with wire time: lock-step's verdict is the bare bus's (the
+    theory's first unstable delay, 3 cycles at 2 kHz), and budget.json says what the two frames' wire time takes
+    of each cycle (the arithmetic of frame_us)."""
+    p = subprocess.run([sys.executable, "-m", "hrg_rig.harness", "latency", "--budget", "--rates", "2000", "--schedules",
+                        "lockstep", "--delays", "2,3", "--out", str(tmp_path), "--bus-kwargs", "bitrate=1000000",
+                        "data_bitrate=5000000"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    r = json.loads((tmp_path / "budget.json").read_text(), parse_constant=_no_constant)
+    sweep = r["sweeps"]["lockstep_2000"]
+    assert sweep["theory_first_unstable_d"] == 3 and sweep["measured_first_unstable_d"] == 3
+    w = r["wire"]
+    pick, force = w["frame_us"]["HRG_PICKOFF"], w["frame_us"]["HRG_FORCER"]
+    assert pick["min"] == pytest.approx(us(0x100, 24, b"\x55" * 24))
+    assert w["loop_us"] == pytest.approx({"min": pick["min"] + force["min"], "max": pick["max"] + force["max"]})
+    assert w["loop_share_of_cycle"]["2000"] == pytest.approx({k: v * 2000e-6 for k, v in w["loop_us"].items()})
+    assert "wire time at 1 / 5 Mbit/s: pickoff + forcer 191.4-220.0 us a cycle, 38-44 % of the 2000 Hz cycle" \
+        in p.stderr
+
+
+def _no_constant(name):
+    raise ValueError(f"not strict JSON: {name}")

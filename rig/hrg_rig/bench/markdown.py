@@ -56,7 +56,7 @@ def markdown(a, elapsed_s: float) -> str:
          "- on a virtual machine the same figure can vary by up to ~1.7x between runs even with no other job in the "
          "guest (the hypervisor's other guests; seen on the reference VM): compare figures within one run", ""]
 
-    L += ["## Goals (issues 11 and 4)", "",
+    L += ["## Goals (issues 4, 11 and 21)", "",
           "Load = the host's 1-minute load average when the row was measured (2 CPUs).", "",
           "| goal | measured | load | status |", "|---|---|---|---|"]
 
@@ -136,7 +136,17 @@ def markdown(a, elapsed_s: float) -> str:
              f"under a rate ramp **{_f(ramp['sim_s_per_wall_s'])}x**", cd[0],
              f"{_met(cd[0]['meets_goal'])} (closed loop, constant rate); {_met(ramp['meets_goal'])} for the model "
              "under a ramp")
+    steps_ = {r["config"]: r for r in rows("controller_step")}
+    imp = steps_.get("improved (compiled)")
+    if imp and "goal_us" in imp:
+        goal(f"the controller's step with the improved estimator ≤ {imp['goal_us']:g} µs (compiled)",
+             f"**{_f(imp['median_call_us'], '{:.2f}')} µs** median call ({_f(imp['per_cycle_us'], '{:.2f}')} µs per "
+             f"cycle; plain Python {_f(steps_.get('improved', {}).get('per_cycle_us'), '{:.1f}')} µs)", imp,
+             _met(imp["meets_goal"]) + " (below)" * (not imp["meets_goal"]))
     _wire_goals(goal)
+    L.append("")
+    L.append("A campaign's gyro-seconds per wall second per core (issue 21: ≥ 2000) is `scripts/bench_campaign`'s "
+             "figure, in its section at the end.")
     L.append("")
 
     L += ["## Two processes, lock-step, 2 kHz", "",
@@ -305,21 +315,23 @@ def markdown(a, elapsed_s: float) -> str:
                     L += [f"| `{t['function']}` | {t['own_us_per_cycle']:.2f} | {100 * t['share']:.1f} % | "
                           f"{t['calls_per_cycle']:g} |" for t in x["top"]]
                     L.append("")
-        L.append("In one process with the paper observers, the controller step (13-14 µs against 3.9 µs for the PI "
-                 "loops) is the gap to 50x: cProfile of 4000 steps puts 60 % of it in the observer update "
-                 "(`observer.paper_step`: the model f(x, u, p) of eq. 7 at mid-cycle, phi and Phi of eq. 11-12 for "
-                 "both pairs, about 20 Python calls and a few hundred float operations per cycle, no single hot "
-                 "spot).  50x needs plant + controller within 10 µs per cycle, i.e. the observers compiled "
-                 "(numba or C), not done.  The PI fast path, what a sweep of loop gains or imperfections runs, "
-                 "meets it.")
-        L.append("")
-        L.append("Real time: the steady-state misses are not the nodes' work (the controller's turnaround stays "
-                 "20-60 µs) but wake-ups: a process that slept between frames was woken 0.2-2.7 ms late.  Since "
-                 "commit 96e51ae both nodes poll between frames once the peer runs, with the cyclic GC paused "
-                 "(collections took 0.3-1.4 ms) and a 1 µs timer slack; what remains matches the VM's own stalls "
-                 "(a spinning probe sees gaps > 1 ms about once a second per vCPU while both vCPUs are busy).  "
-                 "A host with isolated cores (isolcpus, SCHED_FIFO) should not have them; not measured: this VM "
-                 "has no such core to give.")
+        cores = {r["config"]: r for r in rows("controller_step")}
+        py, cc = cores.get("paper_observers_compensation"), cores.get("paper_observers_compensation (compiled)")
+        if py and cc:
+            L.append(f"In one process with the paper observers, the controller step in plain Python ({py['per_cycle_us']:.1f} "
+                     f"µs per cycle) is the gap to 50x: the observer update (`observer.paper_step`: the model f(x, u, "
+                     "p) of eq. 7 at mid-cycle, phi and Phi of eq. 11-12 for both pairs, about 20 Python calls and a "
+                     "few hundred float operations per cycle, no single hot spot).  Compiled (`run.compiled`, the "
+                     f"nodes' default where numba is installed) the same step takes {cc['per_cycle_us']:.1f} µs (Cores "
+                     "above); the direct-call rows run the plain-Python cores, the reference.")
+            L.append("")
+        L.append("Real time: without `--rt` the steady-state misses are not the nodes' work but wake-ups and "
+                 "preemptions (both nodes poll between frames, the cyclic GC paused).  With `--rt` (SCHED_FIFO, "
+                 "memory locked, a CPU per node) nothing of this host's own runs before the nodes, yet the "
+                 "wake-up lateness still reaches milliseconds (the `--rt` table above): the vCPU itself was not "
+                 "running -- the hypervisor's other guests (steal) -- which no process in the guest can shorten.  "
+                 "On a kernel with PREEMPT_RT, an isolated core and no hypervisor the same loop has a bounded "
+                 "wake-up (README, \"Real time\").")
         L.append("")
         L.append("The embedded bus (`localbus/`, python-can interface `localbus`): one AF_UNIX datagram per frame "
                  "and member; a node's receive polls up to `poll_us` = 300 µs before it sleeps, paused while the "
@@ -333,8 +345,8 @@ def markdown(a, elapsed_s: float) -> str:
 
 
 def gaps(m: dict) -> list[str]:
-    """Issue 11's goals not met: where the microseconds go, from this run's rows, and what would close it."""
-    L = ["## Where issue 11's microseconds go", ""]
+    """The goals not met (issues 11, 21): where the microseconds go, from this run's rows, what would close it."""
+    L = ["## Where the goals' microseconds go", ""]
     tr, fl = rows("transport_rtt", interface="localbus"), {r["poll"]: r for r in rows("transport_floor")}
     pa, cp = rows("transport_parts"), rows("cycle_profile")
     if tr and fl.get(True) and pa:
@@ -385,6 +397,19 @@ def gaps(m: dict) -> list[str]:
                  "(numba or C) and a node path that builds no python-can Message per frame; the ratio is "
                  "hardest on the fastest bus (against python-can's udp_multicast round trip the same cycle "
                  "is a smaller multiple).")
+        L.append("")
+    st = {r["config"]: r for r in rows("controller_step")}
+    imp, pic = st.get("improved (compiled)"), st.get("pi (compiled)")
+    if imp and pic and "goal_us" in imp and not imp["meets_goal"]:
+        L.append(f"**Controller step** (not met: {imp['median_call_us']:.2f} µs against {imp['goal_us']:g}).  The "
+                 f"compiled PI step alone costs {pic['median_call_us']:.2f} µs a call, where the campaign kernel runs "
+                 "the same compiled loops in ~0.3 µs a cycle (its `cycle` rows): the rest of a call is its "
+                 "boundary -- numba's dispatcher unboxing the call's 19 arguments (13 arrays: parameters, state, "
+                 "normal equations, codec tables), and the command and readout built as NamedTuples from the "
+                 f"output array.  The estimator's own compiled work is the difference, "
+                 f"{imp['median_call_us'] - pic['median_call_us']:.2f} µs.  What would close it: fewer, larger "
+                 "arguments (one state buffer), or the node's whole receive-step-send cycle inside one compiled "
+                 "call so the boundary is crossed once per frame, not per step.")
         L.append("")
     dl = [x for x in rows("default_loop", where="host") if x.get("harness_wall_s")]
     if dl and dl[0].get("per_cycle_us"):
@@ -462,11 +487,13 @@ def latency() -> list[str]:
                      f"{_f(r['rtt'].get('p99_us'), '{:.0f}')} | {_load(r)} |")
         L.append("")
     L += latency_rt()
-    L += ["Latency budget (`hrg-run latency --budget`, lock-step, deterministic; measured apart on 2026-12-14, "
-          "udp_multicast, not re-measured by scripts/bench): the PLL loses lock from an added command delay of "
-          "2 cycles at 1 kHz, 3 at 2 kHz, 7 at 4 kHz (theory: 2, 3, 6); real time at 1 kHz from 1 (theory 1; "
-          "from a sweep at load ~1.5, 0.7-0.9 % misses).  Real time at 2 and 4 kHz: every run of three sweeps "
-          "had more than 1 % deadline misses on the shared host, so no point counted.", ""]
+    L += ["Latency budget (`hrg-run latency --budget`; measured apart, not by scripts/bench; README, \"Latency "
+          "budget\"): in lock-step (deterministic) the PLL loses lock from an added command delay of 1 cycle at 1 "
+          "kHz, 3 at 2 kHz, 6 at 4 kHz (theory: 1, 3, 6).  In real time with `--rt` (2026-12-25, this host, load "
+          "~1, 2.6 s runs): from 0 at 1 kHz and 2 at 2 kHz (theory 0 and 2; the stable runs' measured decay "
+          "within 0.006 of the theory's), every run's deadline misses 0.04-0.3 %; at 4 kHz no run counted (1-6 % "
+          "misses).  On localbus with 1M/5M wire time (`--bus-kwargs bitrate=1000000 data_bitrate=5000000`) at 2 "
+          "kHz the same: from 2, the two frames' wire time 38-44 % of the cycle.", ""]
     return L
 
 

@@ -43,12 +43,18 @@ def loop(overrides: dict, bus_args: list[str] = (), timeout: float = 1800, prefi
 
 def frames_lost(s: dict) -> int | None:
     """Frames one node sent that the other never received, from the nodes' counts: the controller stops at
-    the first of the emulator's DONE_REPEATS closing status frames, so the others are not counted."""
+    the first of the emulator's DONE_REPEATS closing status frames, so the others are not counted; and the
+    emulator's start-up handshake, pickoff 0 with its status frame sent again until the controller answers,
+    may have been sent before the controller (which loads its compiled cycle before it joins the bus) was there
+    to receive them: up to 2 frames per ``resent_startup`` (docs/firmware.md, section 4) missing at the
+    controller are those, not losses."""
     from hrg_emulator.status import DONE_REPEATS
     e, c = s["frames"]["emulator"], s["frames"]["controller"]
     if not e or not c:
         return None
-    return (e["sent"] - (DONE_REPEATS - 1) - c["received"]) + (c["sent"] - e["received"])
+    to_controller = e["sent"] - (DONE_REPEATS - 1) - c["received"]
+    to_controller -= min(max(to_controller, 0), 2 * e.get("resent_startup", 0))
+    return to_controller + (c["sent"] - e["received"])
 
 
 def figures(r: dict) -> dict:

@@ -294,39 +294,53 @@ def format_latency(r: dict[str, Any], out: Path) -> str:
 
 
 # -- wire time (a localbus with bitrate=: each frame delivered after its time on the wire) ----------------
-def _add_wire(report: dict[str, Any], bus_cfg: dict[str, Any], dbc: str | None) -> None:
-    """On a bus that models wire time (localbus with ``bitrate``), ``report["wire"]``: the bit rates and
-    ``frame_us`` per message of the contract, ``{min, max}`` over every payload of its length (the exact
-    arithmetic, :func:`can_localbus.bittime.fd_bits_range`: the id and length fixed, the data field's stuff
-    bits from fewest to most; the run's frames lie within); and per rate ``wire`` in ``report["rates"]``: the
-    bare round trip (the one measured on this bus, less its two frames' exact wire time), the theory (that +
-    the pickoff's and the forcer's wire time, min and max) and the measured latency p50 beside it."""
+def wire_times(bus_cfg: dict[str, Any], dbc: str | None) -> dict[str, Any] | None:
+    """On a bus that models wire time (localbus with ``bitrate``): the bit rates and ``frame_us`` per message
+    of the contract, ``{min, max}`` over every payload of its length (the exact arithmetic,
+    :func:`can_localbus.bittime.fd_bits_range`: the id and length fixed, the data field's stuff bits from
+    fewest to most; the run's frames lie within), and ``loop_us``, the pickoff's and the forcer's together;
+    None on any other bus."""
     if bus_cfg.get("interface") != "localbus" or not bus_cfg.get("bitrate"):
-        return
+        return None
     rate = float(bus_cfg["bitrate"])
     data_rate = float(bus_cfg.get("data_bitrate") or rate)
     contract = Contract.load(dbc)
-
-    def us(bits: tuple[int, int]) -> float:
-        return (bits[0] / rate + bits[1] / data_rate) * 1e6
-
     frame_us = {}
     for c in contract.codecs.values():
         m = c.message
         lo, hi = fd_bits_range(m.frame_id, m.length, extended=m.is_extended_frame, brs=m.is_fd)
-        frame_us[m.name] = {"min": us(lo), "max": us(hi)}
-    rtt_frames_us = sum(us(wire_bits(roundtrip.frame(i, n))) for i, n in ((roundtrip.PING_ID, 20), (roundtrip.PONG_ID, 24)))
-    loop = [frame_us[contract.pickoff.message.name], frame_us[contract.forcer.message.name]]
-    report["wire"] = {"bitrate": rate, "data_bitrate": data_rate, "frame_us": frame_us,
-                      "frame_us_is": "min/max over every payload of the message's length (exact arithmetic)"}
+        frame_us[m.name] = {"min": _wire_us(lo, rate, data_rate), "max": _wire_us(hi, rate, data_rate)}
+    pick, force = frame_us[contract.pickoff.message.name], frame_us[contract.forcer.message.name]
+    return {"bitrate": rate, "data_bitrate": data_rate, "frame_us": frame_us,
+            "frame_us_is": "min/max over every payload of the message's length (exact arithmetic)",
+            "loop_us": {"min": pick["min"] + force["min"], "max": pick["max"] + force["max"]}}
+
+
+def _wire_us(bits: tuple[int, int], rate: float, data_rate: float) -> float:
+    """The wire time [us] of (arbitration-phase bits, data-phase bits) at the two bit rates [bit/s]."""
+    return (bits[0] / rate + bits[1] / data_rate) * 1e6
+
+
+def _add_wire(report: dict[str, Any], bus_cfg: dict[str, Any], dbc: str | None) -> None:
+    """On a bus that models wire time, ``report["wire"]`` (:func:`wire_times`) and per rate ``wire`` in
+    ``report["rates"]``: the bare round trip (the one measured on this bus, less its two frames' exact wire
+    time), the theory (that + the pickoff's and the forcer's wire time, min and max) and the measured latency
+    p50 beside it."""
+    wire = wire_times(bus_cfg, dbc)
+    if wire is None:
+        return
+    rate, data_rate = wire["bitrate"], wire["data_bitrate"]
+    rtt_frames_us = sum(_wire_us(wire_bits(roundtrip.frame(i, n)), rate, data_rate)
+                        for i, n in ((roundtrip.PING_ID, 20), (roundtrip.PONG_ID, 24)))
+    loop = wire["loop_us"]
+    report["wire"] = {k: v for k, v in wire.items() if k != "loop_us"}
     for r in report["rates"].values():
         rtt = (r.get("rtt") or {}).get("p50_us")
         if rtt is None:
             continue
         bare = rtt - rtt_frames_us
         lat = r["latency"].get("p50_us")
-        r["wire"] = {"bare_rtt_p50_us": bare, "theory_p50_us": [bare + loop[0]["min"] + loop[1]["min"],
-                                                                bare + loop[0]["max"] + loop[1]["max"]],
+        r["wire"] = {"bare_rtt_p50_us": bare, "theory_p50_us": [bare + loop["min"], bare + loop["max"]],
                      "latency_p50_us": lat}
 
 
@@ -416,6 +430,11 @@ def _budget(args, base: dict, rates, schedules, delays, firmware, out: Path) -> 
                   "agrees_within_one_cycle": all(r["agrees_within_one_cycle"] is not False for r in results.values())
                   and any(r["agrees_within_one_cycle"] for r in results.values()),
                   "wall_s": time.perf_counter() - t0}
+        wire = wire_times(checked.bus_cfg, args.dbc)
+        if wire is not None:  # the frames' own time on the wire, of each cycle (real time: of the answer's slack)
+            wire["loop_share_of_cycle"] = {f"{hz:g}": {k: v * 1e-6 * hz for k, v in wire["loop_us"].items()}
+                                           for hz in rates}
+            report["wire"] = wire
         write_json(out / "budget.json", report)
         from ..plots import plot_budget
         plot_budget(report, {hz: pll[hz] for hz in rates}, out / "budget.png")
@@ -474,5 +493,11 @@ def format_budget(r: dict[str, Any], out: Path) -> str:
         rows.append(f"  theory at {hz} Hz, critical delay: " + ", ".join(
             f"{lp['loop']} {lp['critical_delay_cycles']:.1f} cycles ({lp['critical_delay_ms']:.3g} ms)"
             for lp in loops))
+    w = r.get("wire")
+    if w:
+        rows.append(f"  wire time at {w['bitrate'] / 1e6:g} / {w['data_bitrate'] / 1e6:g} Mbit/s: pickoff + forcer "
+                    f"{w['loop_us']['min']:.1f}-{w['loop_us']['max']:.1f} us a cycle, " + ", ".join(
+                        f"{100 * x['min']:.0f}-{100 * x['max']:.0f} % of the {hz} Hz cycle"
+                        for hz, x in w["loop_share_of_cycle"].items()))
     rows.append(f"  {out / 'budget.json'}, {out / 'budget.png'}")
     return "\n".join(rows)
