@@ -411,6 +411,18 @@ def gaps(m: dict) -> list[str]:
                  "arguments (one state buffer), or the node's whole receive-step-send cycle inside one compiled "
                  "call so the boundary is crossed once per frame, not per step.")
         L.append("")
+    wl = [r for r in rows("wire_latency") if r.get("status") != "error"]
+    if wl and not wl[0]["meets_goal"]:
+        r = wl[0]
+        over = r["timed"]["p50_us"] - r["predicted_p50_us"]
+        over10 = r["timed"]["p10_us"] - r["bare"]["p10_us"] - r["frames_wire_us"]
+        L.append(f"**Round trip on an emulated 1M/5M bus** (not met: {100 * r['error']:+.1f} %).  The timed round "
+                 f"trip is {over:.1f} µs above bare + the two frames' wire time at the median ({over10:.1f} µs at "
+                 "p10), i.e. about half of that per frame: what each end does per frame with wire time on and not "
+                 "without -- the channel's schedule (`can_localbus.schedule`: a /dev/shm table under flock, read "
+                 "and written per frame), the heap of received frames by end time -- not profiled further.  What "
+                 "would close it: the schedule's bookkeeping out of the per-frame path (one lock per burst).")
+        L.append("")
     dl = [x for x in rows("default_loop", where="host") if x.get("harness_wall_s")]
     if dl and dl[0].get("per_cycle_us"):
         r = dl[0]
