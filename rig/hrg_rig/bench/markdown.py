@@ -418,10 +418,15 @@ def gaps(m: dict) -> list[str]:
         over10 = r["timed"]["p10_us"] - r["bare"]["p10_us"] - r["frames_wire_us"]
         L.append(f"**Round trip on an emulated 1M/5M bus** (not met: {100 * r['error']:+.1f} %).  The timed round "
                  f"trip is {over:.1f} µs above bare + the two frames' wire time at the median ({over10:.1f} µs at "
-                 "p10), i.e. about half of that per frame: what each end does per frame with wire time on and not "
-                 "without -- the channel's schedule (`can_localbus.schedule`: a /dev/shm table under flock, read "
-                 "and written per frame), the heap of received frames by end time -- not profiled further.  What "
-                 "would close it: the schedule's bookkeeping out of the per-frame path (one lock per burst).")
+                 "p10), about half of that per frame.  cProfile of both ends (5000 round trips of these frames, "
+                 "measured apart on 2026-12-25, shared host; the profiler inflates every call alike) names it: "
+                 "per round trip each end takes the channel's lock (`fcntl.flock` on the /dev/shm schedule, "
+                 "`can_localbus.schedule`) 4 times, and blocks there while the other end holds it; and per frame "
+                 "it computes the frame's exact bit stream in Python (`bittime.wire_bits`, ~8-10 µs profiled: "
+                 "stuff bits from the actual bits, the CRC), settles the schedule (`settle`, 3 calls) and reads "
+                 "the frames' ends (`ends`), ~35 µs profiled per frame and side, none of which runs without wire "
+                 "time.  What would close it: the bit count compiled or table-driven (the CRC by bytes), one lock "
+                 "per frame instead of two.")
         L.append("")
     dl = [x for x in rows("default_loop", where="host") if x.get("harness_wall_s")]
     if dl and dl[0].get("per_cycle_us"):
