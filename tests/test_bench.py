@@ -73,3 +73,21 @@ def test_a_new_run_keeps_the_campaign_section(tmp_path):
     fresh = tmp_path / "new.md"
     steps.write_markdown(fresh, "# Benchmarks\n\nnew rows\n")
     assert fresh.read_text() == "# Benchmarks\n\nnew rows\n"
+
+
+def test_frames_lost_leaves_out_the_start_up_handshake():
+    """The emulator's pickoff 0 and its status frame, sent again until the controller answers, may go out before
+    the controller has joined (it loads its compiled cycle first): up to two frames per ``resent_startup`` missing
+    at the controller are not losses; a frame missing beyond them, or in the other direction, is."""
+    from hrg_emulator.status import DONE_REPEATS
+    from hrg_rig.bench.user_loop import frames_lost
+
+    def summary(e_sent, resent_startup, c_received, c_sent, e_received):
+        return {"frames": {"emulator": {"sent": e_sent, "resent_startup": resent_startup, "received": e_received},
+                           "controller": {"sent": c_sent, "received": c_received}}}
+    done = DONE_REPEATS - 1
+    assert frames_lost(summary(1000 + done, 0, 1000, 990, 990)) == 0
+    assert frames_lost(summary(1006 + done, 3, 1000, 990, 990)) == 0     # six sent before the controller joined
+    assert frames_lost(summary(1006 + done, 3, 1006, 990, 990)) == 0     # ... or all received after all
+    assert frames_lost(summary(1008 + done, 3, 1000, 990, 990)) == 2     # two more than the handshake explains
+    assert frames_lost(summary(1000 + done, 0, 1000, 990, 989)) == 1     # a forcer frame lost
