@@ -110,7 +110,7 @@ DOC = "docs/equations" + ".md"  # spelled apart: these made-up citations are not
     (f"see {DOC}, note 99", {("note", "99")}),
     (f"{DOC}, notes 2 and 98", {("note", "98")}),
     (f"({DOC}, section 4.9)", {("section", "4.9")}),
-    (f"[{DOC}]({DOC}) section 7's figure", {("section", "7")}),
+    (f"[{DOC}]({DOC}) section 97's figure", {("section", "97")}),
     (f"{DOC},\nnotes 1-3", set()),
 ])
 def test_the_check_finds_a_missing_citation(text, absent):

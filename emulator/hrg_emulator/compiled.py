@@ -5,9 +5,12 @@ without Python's exceptions.  The node (:class:`Advancer`) and the campaign kern
 the very same functions.
 
 What it runs (:func:`check`, the kernel's limits too): the averaged plant at a constant input rate whose
-M0 + N is not (nearly) defective (the modal step); anything else runs as plain Python.  The pickoff noise is
-drawn in Python from the gyro's own generator, as :func:`.electronics.pickoff` draws it.  The arguments are
-flat arrays (a NamedTuple argument costs numba more to convert than the cycle's arithmetic).  The same call
+M0 + N is not (nearly) defective (the modal step); anything else runs as plain Python (and a cycle of an
+update interval whose slowly varying parameters make it defective).  The noise is drawn in Python from the
+gyro's own generators, as :class:`.gyro.GyroEmulator` draws it; the rate noise's turn of the pattern
+(:func:`.plant.rotated`) is applied in Python before the compiled step, the force noise inside it (after the
+forcers' saturation); the modal step is reloaded at each update interval of the slowly varying parameters.
+The arguments are flat arrays (a NamedTuple argument costs numba more to convert than the cycle's arithmetic).  The same call
 packs and protects the next pickoff frame (:class:`hrg_wire.compiled.Packer`) where the DBC's layout allows;
 it is counted (E2E counter, clamps) only when it is sent (:meth:`Advancer.frame`).
 """
@@ -26,11 +29,11 @@ from hrg_wire.conventions import PICKOFF_SIGNALS, ForcerCommand
 
 from . import electronics, plant
 from .electronics import ElectronicsParams
-from .gyro import GyroEmulator, GyroState
+from .gyro import GyroEmulator, GyroState, Stage
 
 # The step functions the cycle calls, directly or through each other: compiled as they stand.
 CORES = (electronics.measured, electronics._rint, electronics.forcer, electronics.detuning,
-         plant.forced, plant.step_modal, plant._phi2, plant.modal_exponentials_math)
+         plant.forced, plant.step_modal, plant._phi2, plant.modal_exponentials_math, plant.rotated)
 PICKOFF = ("Counter", *PICKOFF_SIGNALS)  # the pickoff frame's signals, in the order cycle packs them
 
 
@@ -59,9 +62,11 @@ if wire.AVAILABLE:
         return plant.modal_exponentials_math  # compiled, math gives the IEEE results instead of raising
 
     @wire.jit((electronics, plant, wire, sys.modules[__name__]))
-    def cycle(modal, real, elec, z, cmd, noise, out, counter, pack, ints, conv, header, table, frame):
-        """One cycle of the averaged gyro on flat arrays: the forcer of command ``cmd`` (5), the plant's modal
-        step from state ``z`` = (z0, z1, w0, w1), then the pickoff of its mean with ``noise`` (4).
+    def cycle(modal, real, elec, z, cmd, noise, force_on, fnoise, out, counter, pack, ints, conv, header, table,
+              frame):
+        """One cycle of the averaged gyro on flat arrays: the forcer of command ``cmd`` (5), with ``force_on`` the
+        force noise ``fnoise`` (4) added, the plant's modal step from state ``z`` = (z0, z1, w0, w1), then the
+        pickoff of its mean with ``noise`` (4).
 
         ``modal``: the modal scalars (10), P (4), c0; ``real``: 1 / (2 omega), h, the step gain, omega, the rate;
         ``elec``: :class:`.electronics.ElectronicsParams` in field order.  ``out`` (complex, 4): z0, z1, w0, w1
@@ -74,6 +79,8 @@ if wire.AVAILABLE:
         pv = (modal[10], modal[11], modal[12], modal[13])
         hio, h, k, omega = real[0], real[1], real[2], real[3]
         w, saturated = electronics.forcer(e, cmd[0], cmd[1], cmd[2], cmd[3])
+        if force_on:
+            w = (w[0] + complex(fnoise[0], fnoise[1]), w[1] + complex(fnoise[2], fnoise[3]))
         nu = electronics.detuning(e, omega, cmd[4])
         z0, z1, m0, m1 = plant.step_modal(sc, pv, modal[14], hio, h, z[0] + k * (w[0] - z[2]),
                                           z[1] + k * (w[1] - z[3]), w[0], w[1], nu)
@@ -102,15 +109,16 @@ class Advancer:
     """
 
     def __init__(self, gyro: GyroEmulator, pickoff: Codec | None = None):
-        sc, pv, c0, hio = gyro.propagator.modal(gyro.rate.constant)
         self.gyro = gyro
         self.rate = gyro.rate.constant
-        self.modal = np.array((*sc, *pv, c0), complex)
-        self.real = np.array((hio, gyro.cycle_s, gyro.step_gain, gyro.plant.omega, self.rate))
+        self.modal, self.real = np.zeros(15, complex), np.zeros(5)
+        self._stage: Stage | None = None  # the plant's stage loaded into modal and real
+        self._modal_ok = False            # whether it has a modal step (else the cycle runs as plain Python)
         self.elec = np.array(gyro.elec, float)
         self.noisy = gyro.rng is not None and gyro.elec.pickoff_noise_rms > 0.0
         self._z, self._cmd, self._out = np.zeros(4, complex), np.zeros(5), np.zeros(4, complex)
         self._quiet = np.zeros(4)
+        self._fnoise = np.zeros(4)
         self.packer = None if pickoff is None else wire.Packer.of(pickoff, PICKOFF)
         self._counter_mod = 0 if pickoff is None else pickoff.modulo("Counter")
         self._packed: tuple[int, int] | None = None  # (Counter, clamps) of the frame in packer.frame
@@ -123,11 +131,27 @@ class Advancer:
         :param cmd: the command applied over the cycle
         :returns: as :meth:`.gyro.GyroEmulator.advance`, then :meth:`~.gyro.GyroEmulator.sense` of the new state
         """
+        gyro = self.gyro
+        stage = gyro.stage(s.cycle)
+        if stage is not self._stage:
+            self._load(stage)
+        if not self._modal_ok:  # this interval's parameters make M0 + N (nearly) defective: the expm step
+            self._packed = None
+            state, saturated = gyro.advance(s, cmd)
+            return state, saturated, gyro.sense(state)
         z = self._z
         z[0], z[1] = s.z
         z[2], z[3] = s.w
+        angle = s.angle + self.rate * gyro.cycle_s
+        if gyro.rate_noise is not None:
+            d = gyro.rate_noise.row(s.cycle)[0]
+            z[0], z[1] = plant.rotated(s.z[0], s.z[1], -gyro.plant.k * d * gyro.cycle_s)
+            angle = s.angle + (self.rate + d) * gyro.cycle_s
+        force_on = gyro.force_noise is not None
+        if force_on:
+            self._fnoise[:] = gyro.force_noise.row(s.cycle)
         self._cmd[:] = cmd
-        noise = self.gyro.rng.normal(0.0, self.gyro.elec.pickoff_noise_rms, 4) if self.noisy else self._quiet
+        noise = gyro.rng.normal(0.0, gyro.elec.pickoff_noise_rms, 4) if self.noisy else self._quiet
         packer, counter = self.packer, 0
         if packer is not None:
             packer.before()
@@ -136,12 +160,22 @@ class Advancer:
         else:
             ints, conv, header, frame = self._unpacked
         cx, sx, cy, sy, saturated, m0, m1, clamps = cycle(self.modal, self.real, self.elec, z, self._cmd, noise,
-                                                          self._out, float(counter), packer is not None, ints, conv,
-                                                          header, wire.CRC_TABLE, frame)
+                                                          force_on, self._fnoise, self._out, float(counter),
+                                                          packer is not None, ints, conv, header, wire.CRC_TABLE,
+                                                          frame)
         self._packed = (counter, clamps) if packer is not None and clamps >= 0 else None
         z0, z1, w0, w1 = self._out.tolist()
-        return (GyroState((z0, z1), s.cycle + 1, s.angle + self.rate * self.gyro.cycle_s, (w0, w1), (m0, m1)),
-                saturated, (cx, sx, cy, sy))
+        return GyroState((z0, z1), s.cycle + 1, angle, (w0, w1), (m0, m1)), saturated, (cx, sx, cy, sy)
+
+    def _load(self, stage: Stage) -> None:
+        """The modal step of ``stage`` into :attr:`modal` and :attr:`real`."""
+        self._stage = stage
+        modal = stage.propagator.modal(self.rate)
+        self._modal_ok = modal is not None
+        if modal is not None:
+            sc, pv, c0, hio = modal
+            self.modal[:] = (*sc, *pv, c0)
+            self.real[:] = (hio, self.gyro.cycle_s, stage.step_gain, stage.params.omega, self.rate)
 
 
     def frame(self, k: int) -> can.Message | None:

@@ -12,6 +12,15 @@ of (A2)-(A3), the slow solution of (B1) under a varying w has z' = M z + G w - G
 to leading order (substitute into (B1); the carrier model shows it as the mean over the switching phases
 of the step its displacement envelope takes).  It is 3e-6 of the amplitude per 1e4 of force, and while an
 estimator moves the forces it is 3e-7 1/s of z' that would bias tau_s by 3e-4 (issue 13).
+
+The sources of noise and drift with a physical meaning (docs/equations.md, section 7), each off unless given:
+white input-rate noise (``rate_noise``: the pattern turned by -k dOmega h at the cycle's start, the input
+angle advanced by dOmega h), white force noise on the four forcer amplitudes (``force_noise``, added after
+the forcers' saturation) and the slowly varying parameters (``slow``: temperature, bias instability; the
+modal step recomputed once per update interval, :meth:`GyroEmulator.stage`).  Per cycle k, each draws from
+its own generator (:mod:`.noise`): the pickoff noise 4 values as the pickoff of cycle k is sensed (from
+``numpy.random.default_rng(seed)``, as always), the rate noise row k of its stream, the force noise row k of
+its own; the bias instability row j of its stream at the first cycle of interval j.
 """
 
 from __future__ import annotations
@@ -24,8 +33,10 @@ from hrg_wire import conventions
 from hrg_wire.conventions import ForcerCommand
 
 from . import electronics
+from .drift import SlowParameters
 from .electronics import ElectronicsParams
-from .plant import PlantParams, Propagator, state_from_slow
+from .noise import WhiteStream
+from .plant import PlantParams, Propagator, rotated, state_from_slow
 
 
 class GyroState(NamedTuple):
@@ -53,9 +64,40 @@ class RateProfile:
         return float(np.interp(t, self.t, self.r)) if len(self.t) else self.constant
 
 
+class Stage(NamedTuple):
+    """The plant over one update interval of its parameters (all of the run where they do not vary)."""
+
+    params: PlantParams
+    propagator: Propagator
+    step_gain: float  # the step of z per step of w, 1/(4 omega^2)
+
+
+def stage_of(params: PlantParams, cycle_s: float) -> Stage:
+    """The plant's :class:`Stage` of ``params``.
+
+    :param params: the resonator
+    :param cycle_s: the cycle's length [s]
+    :returns: its propagator and step gain
+    """
+    return Stage(params, Propagator(params, cycle_s), 0.25 / (params.omega * params.omega))
+
+
 class GyroEmulator:
+    """The averaged gyro's core (module docstring).
+
+    :param plant: the resonator (at the reference temperature, without bias instability)
+    :param elec: the electronics
+    :param cycle_s: the cycle's length [s]
+    :param rate: the input rate (None: 0)
+    :param seed: the pickoff noise's seed (``electronics.seed``)
+    :param rate_noise: the white input-rate noise [rad/s] per cycle, width 1 (None: off)
+    :param force_noise: the white force noise per cycle on (Fxc, Fxs, Fyc, Fys), width 4 (None: off)
+    :param slow: the slowly varying parameters (None: constant, ``plant``)
+    """
+
     def __init__(self, plant: PlantParams, elec: ElectronicsParams, cycle_s: float,
-                 rate: RateProfile | None = None, seed: int = 0):
+                 rate: RateProfile | None = None, seed: int = 0, rate_noise: WhiteStream | None = None,
+                 force_noise: WhiteStream | None = None, slow: SlowParameters | None = None):
         self.plant = plant
         self.elec = elec
         self.cycle_s = cycle_s
@@ -63,6 +105,22 @@ class GyroEmulator:
         self.propagator = Propagator(plant, cycle_s)
         self.step_gain = 0.25 / (plant.omega * plant.omega)  # the step of z per step of w, 1/(4 omega^2)
         self.rng = np.random.default_rng(seed) if elec.pickoff_noise_rms > 0 else None
+        self.rate_noise, self.force_noise, self.slow = rate_noise, force_noise, slow
+        self._stage = Stage(plant, self.propagator, self.step_gain)
+        self._stage_j = 0 if slow is None else -1  # the update interval of _stage
+
+    def stage(self, cycle: int) -> Stage:
+        """The plant over cycle ``cycle``: its update interval's (computed at the interval's first call).
+
+        :param cycle: the cycle
+        :returns: the plant's stage
+        """
+        if self.slow is not None:
+            j = cycle // self.slow.update_cycles
+            if j != self._stage_j:
+                self._stage = stage_of(self.slow.params(j), self.cycle_s)
+                self._stage_j = j
+        return self._stage
 
     def initial_state(self, E: float, Q: float, theta: float, dphi: float) -> GyroState:
         z = state_from_slow(E, Q, theta, dphi)
@@ -75,13 +133,24 @@ class GyroEmulator:
     def advance(self, s: GyroState, cmd: ForcerCommand) -> tuple[GyroState, bool]:
         """State one cycle later with ``cmd`` held over the cycle; and whether the forcers saturated."""
         w, saturated = electronics.forcer(self.elec, cmd.fxc, cmd.fxs, cmd.fyc, cmd.fys)
-        nu = electronics.detuning(self.elec, self.plant.omega, cmd.nco_hz)
+        if self.force_noise is not None:
+            f = self.force_noise.row(s.cycle)
+            w = (w[0] + complex(f[0], f[1]), w[1] + complex(f[2], f[3]))
+        st = self.stage(s.cycle)
+        nu = electronics.detuning(self.elec, st.params.omega, cmd.nco_hz)
         # Omega at mid-cycle, held over the cycle: exact for the input angle of a piecewise-linear profile
         rate = self.rate((s.cycle + 0.5) * self.cycle_s)
-        k = self.step_gain
-        z0, z1, m0, m1 = self.propagator.step_mean2(s.z[0] + k * (w[0] - s.w[0]), s.z[1] + k * (w[1] - s.w[1]),
-                                                    w[0], w[1], nu, rate)
-        return GyroState((z0, z1), s.cycle + 1, s.angle + rate * self.cycle_s, w, (m0, m1)), saturated
+        k = st.step_gain
+        z0, z1 = s.z
+        if self.rate_noise is None:
+            angle = s.angle + rate * self.cycle_s
+        else:
+            d = self.rate_noise.row(s.cycle)[0]
+            z0, z1 = rotated(z0, z1, -self.plant.k * d * self.cycle_s)
+            angle = s.angle + (rate + d) * self.cycle_s
+        z0, z1, m0, m1 = st.propagator.step_mean2(z0 + k * (w[0] - s.w[0]), z1 + k * (w[1] - s.w[1]),
+                                                  w[0], w[1], nu, rate)
+        return GyroState((z0, z1), s.cycle + 1, angle, w, (m0, m1)), saturated
 
     def perturbed(self, s: GyroState, dE: float, dQ: float, dtheta: float, dphi: float) -> GyroState:
         """The state with its slow variables stepped by dE, dQ, dtheta, dphi [rad] (fault ``perturb``), at the

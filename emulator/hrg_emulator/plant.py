@@ -302,6 +302,21 @@ def step_modal(sc: tuple[complex, ...], pv: tuple[complex, ...], c0: complex, ha
     return v00 * m0 + v01 * m1, v10 * m0 + v11 * m1, v00 * n0 + v01 * n1, v10 * n0 + v11 * n1
 
 
+def rotated(z0: complex, z1: complex, alpha: float) -> tuple[complex, complex]:
+    """The state with its vibration pattern turned by ``alpha`` about the case: the x/y rotation
+    [[cos, -sin], [sin, cos]] on the envelope (theta + alpha; E, Q, delta-phi kept).  An input rate Omega held
+    over a time t turns an isotropic resonator's pattern by -k Omega t (the k Omega J of (A1)): the rate noise's
+    step (docs/equations.md, section 7.1).  Python complex scalars, compiled by numba as it stands.
+
+    :param z0: state, x axis
+    :param z1: state, y axis
+    :param alpha: the angle [rad]
+    :returns: the turned (z0, z1)
+    """
+    c, s = math.cos(alpha), math.sin(alpha)
+    return c * z0 - s * z1, s * z0 + c * z1
+
+
 def modal_exponentials(x0: complex, x1: complex) -> tuple[complex, complex, complex, complex]:
     """exp(x) and expm1(x)/x of both modal exponents.
 
