@@ -47,6 +47,7 @@ class SlowParameters:
                                - self.ref_k)
         if self.bias is not None:
             xc, xs = self.bias.at(j)
-            tau_c, tau_s = p.tau_c + xc, p.tau_s + xs
+            two = 2.0 * p.theta_tau
+            tau_c, tau_s = p.damping_split * math.cos(two) + xc, p.damping_split * math.sin(two) + xs
             p = replace(p, damping_split=math.hypot(tau_c, tau_s), theta_tau=0.5 * math.atan2(tau_s, tau_c))
         return p

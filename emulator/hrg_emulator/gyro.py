@@ -36,7 +36,7 @@ from . import electronics
 from .drift import SlowParameters
 from .electronics import ElectronicsParams
 from .noise import WhiteStream
-from .plant import PlantParams, Propagator, rotated, state_from_slow
+from .plant import PlantParams, Propagator, propagators, rotated, state_from_slow
 
 
 class GyroState(NamedTuple):
@@ -72,14 +72,20 @@ class Stage(NamedTuple):
     step_gain: float  # the step of z per step of w, 1/(4 omega^2)
 
 
-def stage_of(params: PlantParams, cycle_s: float) -> Stage:
-    """The plant's :class:`Stage` of ``params``.
+# Update intervals whose stages are computed together (plant.propagators), in whole batches j // STAGE_BATCH:
+# the same numbers whichever cycle asks first (the node, a kernel chunk).
+STAGE_BATCH = 64
 
-    :param params: the resonator
+
+def stages_of(params: list[PlantParams], cycle_s: float, rate: float) -> list[Stage]:
+    """The plant's :class:`Stage` s of ``params``, prepared at input rate ``rate``.
+
+    :param params: the resonators
     :param cycle_s: the cycle's length [s]
-    :returns: its propagator and step gain
+    :param rate: the input rate [rad/s]
+    :returns: a stage per resonator: its propagator and step gain
     """
-    return Stage(params, Propagator(params, cycle_s), 0.25 / (params.omega * params.omega))
+    return [Stage(p, prop, 0.25 / (p.omega * p.omega)) for p, prop in zip(params, propagators(params, cycle_s, rate))]
 
 
 class GyroEmulator:
@@ -107,20 +113,24 @@ class GyroEmulator:
         self.rng = np.random.default_rng(seed) if elec.pickoff_noise_rms > 0 else None
         self.rate_noise, self.force_noise, self.slow = rate_noise, force_noise, slow
         self._stage = Stage(plant, self.propagator, self.step_gain)
-        self._stage_j = 0 if slow is None else -1  # the update interval of _stage
+        self._batch, self._stages = -1, []  # the batch of stages of the slowly varying parameters at hand
 
     def stage(self, cycle: int) -> Stage:
-        """The plant over cycle ``cycle``: its update interval's (computed at the interval's first call).
+        """The plant over cycle ``cycle``: its update interval's (the interval's batch computed at its first call,
+        at the input rate there: the kernel's, :func:`.compiled.check`'s constant one).
 
         :param cycle: the cycle
         :returns: the plant's stage
         """
-        if self.slow is not None:
-            j = cycle // self.slow.update_cycles
-            if j != self._stage_j:
-                self._stage = stage_of(self.slow.params(j), self.cycle_s)
-                self._stage_j = j
-        return self._stage
+        if self.slow is None:
+            return self._stage
+        batch, i = divmod(cycle // self.slow.update_cycles, STAGE_BATCH)
+        if batch != self._batch:
+            j0 = batch * STAGE_BATCH
+            self._stages = stages_of([self.slow.params(j) for j in range(j0, j0 + STAGE_BATCH)], self.cycle_s,
+                                     self.rate((j0 + 0.5) * self.slow.update_cycles * self.cycle_s))
+            self._batch = batch
+        return self._stages[i]
 
     def initial_state(self, E: float, Q: float, theta: float, dphi: float) -> GyroState:
         z = state_from_slow(E, Q, theta, dphi)

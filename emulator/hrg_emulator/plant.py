@@ -249,6 +249,39 @@ class Propagator:
         return None if self._scalars is None else (self._scalars, self._p, self._c, self._half_inv_omega)
 
 
+def propagators(params: list[PlantParams], h: float, rate: float) -> list[Propagator]:
+    """:class:`Propagator` s of many resonators prepared at one input rate, their generators (:func:`generator`,
+    :func:`forcing`) and eigendecompositions computed together: numpy's stacked matmul and linalg, one call for
+    all instead of ~10 per resonator (the slowly varying plant's update intervals, :mod:`.drift`).  The numbers
+    of a resonator depend only on it and on the batch it comes in (the callers give whole, fixed batches);
+    they agree with :meth:`Propagator.modal`'s to rounding.
+
+    :param params: the resonators
+    :param h: the cycle's length [s]
+    :param rate: input rate Omega [rad/s]
+    :returns: one prepared propagator per resonator
+    """
+    n = len(params)
+    D, W = np.empty((n, 2, 2)), np.empty((n, 2, 2))
+    for i, p in enumerate(params):
+        D[i], W[i] = _axes(p, rate)
+    omega = np.array([p.omega for p in params])[:, None, None]
+    gen = -0.5 * D + 0.5j * W + (0.125j / omega) * (D @ D + W @ W) + (0.125 / omega) * (D @ W - W @ D)
+    pm = (W - 1j * D) / (4.0 * omega)
+    lam, vec = np.linalg.eig(gen)
+    ok = np.linalg.cond(vec) <= MAX_EIGENVECTOR_COND
+    inv = np.linalg.inv(np.where(ok[:, None, None], vec, np.eye(2)))
+    out = []
+    for i, p in enumerate(params):
+        prop = Propagator(p, h)
+        prop._rate, prop._m0, prop._p = rate, gen[i], tuple(complex(x) for x in pm[i].ravel())
+        if ok[i]:
+            prop._modal = (lam[i], vec[i], inv[i])
+            prop._scalars = tuple(complex(x) for x in (*lam[i], *vec[i].ravel(), *inv[i].ravel()))
+        out.append(prop)
+    return out
+
+
 def forced(pv: tuple[complex, ...], c0: complex, half_inv_omega: float, w0: complex, w1: complex, nu: float
            ) -> tuple[complex, complex]:
     """g = G w of (A3): G = c0 [(1 - nu / 2 omega) I + P].
