@@ -6,15 +6,22 @@ and compiled) and the campaign kernel, whole or in chunks."""
 
 from __future__ import annotations
 
+import itertools
 import math
+import os
+import threading
 
+import can
 import numpy as np
 import pytest
 
 from hrg_controller.config import controller_params, resolve_controller
-from hrg_emulator import noise
+from hrg_controller.node import ControllerNode
+from hrg_emulator import noise, plant
 from hrg_emulator.config import build_gyro, resolve_emulator
+from hrg_emulator.node import EmulatorNode
 from hrg_node.scenario import ScenarioError
+from hrg_wire.contract import Contract
 from hrg_wire.conventions import ForcerCommand
 
 numba = pytest.importorskip("numba")
@@ -198,6 +205,63 @@ def test_the_compiled_plant_is_advance_and_sense_bit_for_bit_with_every_source_o
         s1, sat1, pick = adv.advance_sense(s1, cmd)
         assert (s1, sat1, pick) == (s0, sat, g0.sense(s0)), i
     assert g0.stage(999).params != g0.plant  # the parameters moved
+
+
+def test_a_defective_interval_runs_its_cycles_as_plain_python(monkeypatch):
+    """Where an update interval's M0 + N has no modal step (here: every one, the bound set to 0), the compiled
+    plant runs those cycles as GyroEmulator.advance does (the expm step), and packs no frame."""
+    monkeypatch.setattr(plant, "MAX_EIGENVECTOR_COND", 0.0)
+    cfg = resolve_emulator(EVERY_SOURCE)
+    (g0, s0), (g1, s1) = build_gyro(cfg), build_gyro(cfg)
+    adv = emulator_compiled.Advancer(g1)
+    for i in range(50):
+        cmd = ForcerCommand(100.0, 2e3, -50.0, 10.0, 0.01)
+        s0, sat = g0.advance(s0, cmd)
+        s1, sat1, pick = adv.advance_sense(s1, cmd)
+        assert (s1, sat1, pick) == (s0, sat, g0.sense(s0)), i
+    assert g1.stage(0).propagator.modal(g1.rate.constant) is None and adv.frame(50) is None
+
+
+_channels = itertools.count()
+
+
+def _lockstep_frames(flat: dict, mode: str) -> tuple[dict[int, list[bytes]], dict]:
+    """Both nodes in one process (python-can's virtual bus, two threads), lock-step, run.compiled = ``mode``:
+    every frame the emulator's port logged, per id, and the emulator's results."""
+    flat = {**flat, "run.compiled": mode, "run.nonce": 91}
+    channel = f"hrg-noise-{os.getpid()}-{next(_channels)}"
+    emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
+    frames: dict[int, list[bytes]] = {}
+
+    class Log(can.Listener):
+        def on_message_received(self, msg):
+            frames.setdefault(msg.arbitration_id, []).append(bytes(msg.data))
+
+    emu_bus, ctl_bus = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
+    try:
+        ctl = ControllerNode(ctl_bus, Contract.load(), controller_params(ctl_cfg), ctl_cfg)
+        gyro, state = build_gyro(emu_cfg)
+        emu = EmulatorNode(emu_bus, Contract.load(), gyro, state, emu_cfg, Log())
+        th = threading.Thread(target=ctl.run, daemon=True)
+        th.start()
+        results = emu.run()
+        emu.port.flush_log()
+        th.join(timeout=60)
+        assert not th.is_alive()
+    finally:
+        emu_bus.shutdown()
+        ctl_bus.shutdown()
+    return frames, results
+
+
+def test_the_nodes_put_the_same_frames_on_the_bus_compiled_or_not_with_every_source_on():
+    """Lock-step over a bus, every source on: the emulator's compiled cycle and its plain-Python one, byte for byte."""
+    on, emu_on = _lockstep_frames({**EVERY_SOURCE, "run.duration_s": 1.0}, "on")
+    off, emu_off = _lockstep_frames({**EVERY_SOURCE, "run.duration_s": 1.0}, "off")
+    assert (emu_on["compiled"], emu_off["compiled"]) == (True, False) and emu_on["cycles"] == 2000
+    assert set(on) == set(off)
+    for frame_id in on:
+        assert on[frame_id] == off[frame_id], hex(frame_id)
 
 
 def test_the_same_seed_gives_the_same_run_and_another_seed_another():
