@@ -135,7 +135,7 @@ def test_a_gauss_markov_term_has_its_variance_and_correlation_time():
 
 def test_bias_instability_drifts_the_readout_by_BI1():
     """The readout's angle is the integral of (BI1), b = -(x_c sin 2 theta - x_s cos 2 theta) E / (2 k
-    sqrt(E^2 - Q^2)), of the process's own samples, within 2 % of its largest excursion."""
+    sqrt(E^2 - Q^2)), of the process's own samples, within 0.1 % of its largest excursion (measured 0.014 %)."""
     flat = {**ISOTROPIC, "plant.bias_instability": [[20.0, 1e-4]], "run.duration_s": 200.0, "electronics.seed": 4}
     cfg = resolve_emulator(flat)
     n_u = round(cfg["plant.parameter_update_s"] * cfg["run.cycle_hz"])
@@ -148,7 +148,7 @@ def test_bias_instability_drifts_the_readout_by_BI1():
     got = r.controller["angle"] - r.controller["angle"][0]
     scale = np.max(np.abs(predicted))
     assert scale > 1e-4  # rad: the drift is there to see
-    assert np.max(np.abs(got - predicted)) < 0.02 * scale
+    assert np.max(np.abs(got - predicted)) < 1e-3 * scale
 
 
 def test_a_temperature_ramp_moves_the_frequency_and_the_pll_follows():

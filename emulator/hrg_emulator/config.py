@@ -119,8 +119,8 @@ PLANT_SCHEMA: Schema = {
                                    "resonator's at it", lo=TEMPERATURE_K_RANGE[0], hi=TEMPERATURE_K_RANGE[1],
                                    why="cryogenic to far above any gyro's range"),
     "plant.tempco.omega_hz_per_k": Key("float", 0.0, "Hz/K", "mean frequency's temperature coefficient, 0: none "
-                                       "(fused silica's Young's modulus rises with T, so does omega: of order "
-                                       "+1e-4 of it per K; Sensors 20(4) 1032, 2020, measured it linear over "
+                                       "(fused silica's Young's modulus rises with T, so does omega, by ~1e-5 "
+                                       "to 1e-4 of it per K; Sensors 20(4) 1032, 2020, measured it linear over "
                                        "253-353 K)", lo=-MAX_OMEGA_TEMPCO_HZ_PER_K, hi=MAX_OMEGA_TEMPCO_HZ_PER_K,
                                        why="1 % of a 10 kHz resonator per K"),
     "plant.tempco.split_hz_per_k": Key("float", 0.0, "Hz/K", "frequency split's coefficient, along theta_omega, 0: "
