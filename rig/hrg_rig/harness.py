@@ -5,6 +5,7 @@ Subcommands (:mod:`hrg_rig.commands`, each with ``add_parser(subparsers)`` and i
   paper        every simulation of section 5 of the paper, over the bus
   conformance  a firmware against the contract of docs/firmware.md, one probe per clause
   campaign     Monte Carlo campaigns of the in-process core (:mod:`.campaign`)
+  characterise a gyro test lab: IEEE Std 1431's procedures and a report (:mod:`.characterise`)
   dbc-report   worst-case bus load of a DBC at its declared cycle times, and its headroom
   latency      loop latency of a firmware in real time at 1, 2, 4 kHz, and the latency budget
   decode       a bus log as physical signals per cycle (CSV) and the loops plot
@@ -27,13 +28,13 @@ from .pair import PROG
 def build_parser() -> argparse.ArgumentParser:
     from hrg_node import provenance
 
-    from .commands import campaign, conformance, dbc_report, decode, latency, loop, paper, replay
+    from .commands import campaign, characterise, conformance, dbc_report, decode, latency, loop, paper, replay
 
     p = argparse.ArgumentParser(prog=PROG, description="hrg-hil harness: emulator and controller as two "
                                 "processes on one CAN bus.")
     provenance.add_version_argument(p, PROG)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for command in (loop, paper, conformance, campaign, dbc_report, latency, decode, replay):
+    for command in (loop, paper, conformance, campaign, characterise, dbc_report, latency, decode, replay):
         command.add_parser(sub)
     return p
 

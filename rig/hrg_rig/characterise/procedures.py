@@ -1,0 +1,216 @@
+"""The procedures of a spec (IEEE Std 1431's), each a set of runs of the gyro and the figures read from
+their angle readouts (:class:`.backends.Record`).
+
+Every run is the spec's base scenario, the procedure's own keys (``[NAME.set]``), what the procedure varies,
+``run.trace_hz`` = the spec's ``sample_hz`` and ``run.duration_s`` = ``settle_s`` + ``measure_s``; its
+figures are read over the measurement window, the last ``measure_s`` of the run.  A rate is the slope of a
+line fitted to the readout over the window (:func:`.backends.angle_rate`).
+
+- static: the readout's rate, sample by sample (differences of the readout over each sample period), its
+  Allan deviation and the figures read off its slopes (:mod:`.allan`), and its mean: the bias;
+- rate_table: the readout's rate at each input rate (``plant.rate_deg_s``, held from the cold start) against
+  the least-squares line through all (output = SF x input + bias): the scale-factor error of each rate,
+  (output - bias) / input - 1 [ppm], the fit's, the nonlinearity (the largest residual from the line over
+  the full-scale output [ppm]) and the asymmetry (SF+ - SF-) / ((SF+ + SF-) / 2) [ppm] of the lines through
+  the bias over the positive and the negative rates; with ``ramp_s`` and a backend that runs a rate profile,
+  a ramp from 0 to the largest |rate| after ``settle_s``, its output against its input over 1 s blocks;
+- theta_bias: the bias at each initial pattern angle (``plant.initial.theta_deg``, held there by the
+  start-up's theta-hold command ``controller.theta_cmd_deg``), and the least-squares fit
+  C + A sin 2(theta0 - theta_p) (a damping split's drift, docs/equations.md section 4);
+- max_rate: bisection between a rate held (``from_deg_s``) and one not held (``to_deg_s``) on the rig's lock
+  verdict, to ``resolution_deg_s``: the largest rate held;
+- turn_on: the bias of each turn-on (``electronics.seed``) and their standard deviation.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import numpy as np
+
+from .allan import adev, noise_figures
+from .backends import Record, angle_rate
+from .spec import Procedure, Spec
+
+DEG_H = math.degrees(1.0) * 3600.0  # (rad/s) -> (deg/h)
+RAMP_BLOCK_S = 1.0
+
+
+def scenario_of(spec: Spec, proc: Procedure, keys: dict[str, Any], measure_s: float | None = None) -> dict[str, Any]:
+    """A run's scenario (flat): the base, the procedure's keys, ``keys``, the trace rate and the duration."""
+    return {**spec.base, **proc.set, **keys, "run.trace_hz": spec.sample_hz,
+            "run.duration_s": spec.settle_s + (proc.measure_s if measure_s is None else measure_s)}
+
+
+def window(spec: Spec, proc: Procedure) -> tuple[float, float]:
+    return spec.settle_s, spec.settle_s + proc.measure_s
+
+
+def ramp_profile(spec: Spec, proc: Procedure) -> list[list[float]]:
+    """The ramp's input-rate profile [[s, deg/s], ...]: 0 until ``settle_s``, then 0 -> the largest |rate|."""
+    top = max(proc.params["rates_deg_s"], key=abs)
+    return [[0.0, 0.0], [spec.settle_s, 0.0], [spec.settle_s + proc.params["ramp_s"], top]]
+
+
+def plan(spec: Spec, profiles: bool) -> dict[str, dict[str, Any]]:
+    """Every run of every procedure but max_rate's (those depend on each other), by name.
+
+    :param profiles: whether the backend runs a rate profile (the ramp)
+    """
+    runs: dict[str, dict[str, Any]] = {}
+    procs = spec.procedures
+    if "static" in procs:
+        runs["static"] = scenario_of(spec, procs["static"], {})
+    if "rate_table" in procs:
+        p = procs["rate_table"]
+        for r in p.params["rates_deg_s"]:
+            runs[f"rate_{r:+g}"] = scenario_of(spec, p, {"plant.rate_deg_s": r})
+        if profiles and "ramp_s" in p.params:
+            runs["ramp"] = scenario_of(spec, p, {"plant.rate_deg_s": 0.0, "plant.rate_profile": ramp_profile(spec, p)},
+                                       p.params["ramp_s"])
+    if "theta_bias" in procs:
+        for th in procs["theta_bias"].params["theta0_deg"]:
+            runs[f"theta_{th:g}"] = scenario_of(spec, procs["theta_bias"], {"plant.initial.theta_deg": th,
+                                                                          "controller.theta_cmd_deg": th})
+    if "turn_on" in procs:
+        for s in procs["turn_on"].params["seeds"]:
+            runs[f"turn_on_{s}"] = scenario_of(spec, procs["turn_on"], {"electronics.seed": s})
+    return runs
+
+
+def max_rate_run(spec: Spec, rate: float) -> tuple[str, dict[str, Any]]:
+    return f"max_rate_{rate:g}", scenario_of(spec, spec.procedures["max_rate"], {"plant.rate_deg_s": rate})
+
+
+def static(spec: Spec, rec: Record) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The static run's figures and its rate record (``t`` [s], ``rate_deg_h``)."""
+    a, b = window(spec, spec.procedures["static"])
+    inside = (rec.t >= a) & (rec.t <= b)
+    t, ang = rec.t[inside], rec.angle[inside]
+    if len(t) < 9:
+        raise ValueError(f"static: {len(t)} readout samples in the window [{a:g}, {b:g}] s: too few for an "
+                         f"Allan deviation")
+    dt = np.diff(t)
+    rate = np.diff(ang) / dt * DEG_H
+    hz = 1.0 / float(np.median(dt))
+    tau, sigma = adev(rate, hz)
+    out = {"bias_deg_h": angle_rate(rec, (a, b)) * DEG_H, "locked": rec.locked, "window_s": [a, b],
+           "sample_hz": hz, "samples": int(len(rate)), **noise_figures(tau, sigma),
+           "allan": {"tau_s": tau.tolist(), "adev_deg_h": sigma.tolist()}}
+    return out, {"t": 0.5 * (t[1:] + t[:-1]), "rate_deg_h": rate}
+
+
+def rate_table(spec: Spec, recs: dict[str, Record]) -> dict[str, Any]:
+    """The rate table's figures (module docstring) from its runs' records, by run name."""
+    p = spec.procedures["rate_table"]
+    w = window(spec, p)
+    rin = np.array(p.params["rates_deg_s"], float)
+    rout = np.array([angle_rate(recs[f"rate_{r:+g}"], w) for r in rin]) * math.degrees(1.0)  # deg/s
+    locked = [recs[f"rate_{r:+g}"].locked for r in rin]
+    out: dict[str, Any] = {"rates_deg_s": rin.tolist(), "output_deg_s": rout.tolist(), "locked": locked}
+    if len(rin) < 2 or len(set(rin.tolist())) < 2:
+        out["reason"] = "a scale factor's line needs two different rates"
+        return out
+    sf, bias = np.polyfit(rin, rout, 1)
+    resid = rout - (sf * rin + bias)
+    out["scale_factor"] = float(sf)
+    out["scale_factor_ppm"] = float((sf - 1.0) * 1e6)
+    out["bias_deg_h"] = float(bias * 3600.0)
+    nz = rin != 0.0
+    out["sf_ppm"] = [float(((o - bias) / r - 1.0) * 1e6) if r != 0 else None for r, o in zip(rin, rout)]
+    out["residual_ppm_fs"] = (resid / (sf * np.max(np.abs(rin))) * 1e6).tolist()
+    out["sfn_ppm"] = float(np.max(np.abs(resid)) / (abs(sf) * np.max(np.abs(rin))) * 1e6)
+    pos, neg = nz & (rin > 0), nz & (rin < 0)
+    if pos.any() and neg.any():
+        sfp = float(np.sum((rout[pos] - bias) * rin[pos]) / np.sum(rin[pos] ** 2))
+        sfn = float(np.sum((rout[neg] - bias) * rin[neg]) / np.sum(rin[neg] ** 2))
+        out["sf_positive"], out["sf_negative"] = sfp, sfn
+        out["asymmetry_ppm"] = (sfp - sfn) / ((sfp + sfn) / 2.0) * 1e6
+    else:
+        out["asymmetry_ppm"] = None
+        out["asymmetry_reason"] = "needs positive and negative rates"
+    return out
+
+
+def ramp(spec: Spec, rec: Record | None, profiles: bool) -> dict[str, Any]:
+    """The ramp's figures: its output against its input rate over 1 s blocks, the line through them."""
+    p = spec.procedures["rate_table"]
+    if "ramp_s" not in p.params:
+        return {"reason": "no rate_table.ramp_s in the spec"}
+    if not profiles or rec is None:
+        return {"reason": "skipped: the kernel runs constant input rates only (plant.rate_profile needs the bus "
+                          "backend: --backend bus or --firmware)"}
+    prof = np.array(ramp_profile(spec, p), float)
+    a, b = spec.settle_s, spec.settle_s + p.params["ramp_s"]
+    edges = np.arange(a, b + 1e-9, RAMP_BLOCK_S)
+    rin, rout = [], []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        r = angle_rate(rec, (lo, hi))
+        if math.isfinite(r):
+            t = np.linspace(lo, hi, 101)
+            rin.append(float(np.mean(np.interp(t, prof[:, 0], prof[:, 1]))))
+            rout.append(math.degrees(r))
+    rin_a, rout_a = np.array(rin), np.array(rout)
+    if len(rin_a) < 3:
+        return {"reason": f"{len(rin_a)} blocks of {RAMP_BLOCK_S:g} s in the ramp: too few"}
+    sf, bias = np.polyfit(rin_a, rout_a, 1)
+    resid = rout_a - (sf * rin_a + bias)
+    top = float(np.max(np.abs(rin_a)))
+    return {"input_deg_s": rin, "output_deg_s": rout, "locked": rec.locked, "scale_factor": float(sf),
+            "scale_factor_ppm": float((sf - 1.0) * 1e6), "bias_deg_h": float(bias * 3600.0),
+            "sfn_ppm": float(np.max(np.abs(resid)) / (abs(sf) * top) * 1e6)}
+
+
+def theta_bias(spec: Spec, recs: dict[str, Record]) -> dict[str, Any]:
+    """The bias at each theta0, and the fit C + A sin 2(theta0 - theta_p) where three angles or more."""
+    p = spec.procedures["theta_bias"]
+    w = window(spec, p)
+    th = np.array(p.params["theta0_deg"], float)
+    bias = np.array([angle_rate(recs[f"theta_{x:g}"], w) for x in th]) * DEG_H
+    out: dict[str, Any] = {"theta_deg": th.tolist(), "bias_deg_h": bias.tolist(),
+                           "locked": [recs[f"theta_{x:g}"].locked for x in th],
+                           "peak_deg_h": float(np.max(np.abs(bias)))}
+    if len(set(np.mod(th, 180.0).tolist())) >= 3:
+        x = np.radians(2.0 * th)
+        (c, s, m), *_ = np.linalg.lstsq(np.column_stack([np.sin(x), -np.cos(x), np.ones_like(x)]), bias, rcond=None)
+        # c sin 2th - s cos 2th = A sin 2(th - th_p) with A cos 2th_p = c, A sin 2th_p = s
+        out["fit"] = {"amplitude_deg_h": float(math.hypot(c, s)), "theta_p_deg": float(math.degrees(math.atan2(s, c)) / 2),
+                      "mean_deg_h": float(m), "form": "mean + amplitude sin 2(theta0 - theta_p)"}
+    return out
+
+
+def turn_on(spec: Spec, recs: dict[str, Record]) -> dict[str, Any]:
+    p = spec.procedures["turn_on"]
+    w = window(spec, p)
+    seeds = p.params["seeds"]
+    bias = np.array([angle_rate(recs[f"turn_on_{s}"], w) for s in seeds]) * DEG_H
+    return {"seeds": list(seeds), "bias_deg_h": bias.tolist(), "locked": [recs[f"turn_on_{s}"].locked for s in seeds],
+            "mean_deg_h": float(np.mean(bias)),
+            "repeatability_deg_h": float(np.std(bias, ddof=1)) if len(bias) > 1 else 0.0}
+
+
+def max_rate(spec: Spec, run: Callable[[str, dict[str, Any]], Record]) -> dict[str, Any]:
+    """The bisection for the largest rate held, each step one run through ``run(name, flat)``."""
+    p = spec.procedures["max_rate"].params
+    lo, hi = p["from_deg_s"], p["to_deg_s"]
+    tried: list[list[Any]] = []
+
+    def held(rate: float) -> bool:
+        ok = run(*max_rate_run(spec, rate)).locked
+        tried.append([rate, ok])
+        return ok
+
+    out: dict[str, Any] = {"tried": tried, "resolution_deg_s": p["resolution_deg_s"]}
+    if not held(lo):
+        out.update(max_rate_deg_s=None, reason=f"lock not held at from_deg_s = {lo:g} deg/s")
+        return out
+    if held(hi):
+        out.update(max_rate_deg_s=hi, reason=f"lock held at to_deg_s = {hi:g} deg/s: the maximum is above it")
+        return out
+    while hi - lo > p["resolution_deg_s"]:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if held(mid) else (lo, mid)
+    out["max_rate_deg_s"] = lo
+    out["lost_at_deg_s"] = hi
+    return out

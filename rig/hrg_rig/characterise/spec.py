@@ -1,0 +1,183 @@
+"""A characterisation's spec: the gyro (a base scenario), the procedures to run and the spec sheet's
+limits (a TOML file; ``scenarios/characterise.toml`` is the example, ``scenarios/characterise_smoke.toml``
+the smallest).
+
+    [characterise]
+    scenario = "table1.toml"      # optional base scenario, relative to this file
+    settle_s = 150.0              # run time before each measurement window (start-up, estimation, ...)
+    sample_hz = 10.0              # the readout's sample rate (run.trace_hz; the bus: the telemetry's)
+
+    [set]                         # scenario keys (dotted) of every run
+    controller.theta_hold_until_s = 0.0
+
+    [static]                      # Allan deviation of the readout's rate: ARW, BI, RRW
+    measure_s = 10800.0
+    [rate_table]                  # scale factor per rate, SFN, asymmetry; ramp_s: a ramp (bus only)
+    rates_deg_s = [-100.0, -10.0, 10.0, 100.0]
+    measure_s = 20.0
+    ramp_s = 60.0                 # optional: 0 -> the largest |rate| over this time, after settle_s
+    [theta_bias]                  # the bias at each initial pattern angle (plant.initial.theta_deg)
+    theta0_deg = [0.0, 20.0, 40.0, 60.0, 80.0]
+    measure_s = 60.0
+    [max_rate]                    # the largest rate the gyro holds lock at, by bisection
+    from_deg_s = 100.0            # held (checked)
+    to_deg_s = 5000.0             # not held (checked)
+    resolution_deg_s = 10.0
+    measure_s = 10.0
+    [turn_on]                     # the bias of each turn-on (electronics.seed), its spread
+    seeds = [1, 2, 3, 4, 5]
+    measure_s = 60.0
+
+    [limits]                      # the spec sheet: each figure's limit (LIMITS)
+    arw_deg_rt_h = 0.001
+
+Each procedure table may hold a ``set`` table of scenario keys for its runs alone (``[rate_table.set]``).
+Every run's scenario is checked as a single run's would be before the first one runs (:mod:`.procedures`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hrg_node import scenario
+from hrg_node.scenario import ScenarioError
+
+# The spec sheet's figures (the report's names): unit, "max" (|figure| <= limit passes) or "min"
+# (figure >= limit passes), meaning.
+LIMITS = {
+    "arw_deg_rt_h": ("deg/sqrt(h)", "max", "angle random walk (static)"),
+    "bias_instability_deg_h": ("deg/h", "max", "bias instability (static)"),
+    "rrw_deg_h_rt_h": ("deg/h/sqrt(h)", "max", "rate random walk (static)"),
+    "bias_deg_h": ("deg/h", "max", "|bias| of the static run"),
+    "sf_ppm": ("ppm", "max", "worst |scale-factor error| over the rate table"),
+    "sfn_ppm": ("ppm", "max", "scale-factor nonlinearity over the rate table"),
+    "asymmetry_ppm": ("ppm", "max", "|scale-factor asymmetry|"),
+    "bias_vs_theta_deg_h": ("deg/h", "max", "peak |bias| over theta0"),
+    "max_rate_deg_s": ("deg/s", "min", "largest rate with lock held"),
+    "turn_on_deg_h": ("deg/h", "max", "turn-on bias repeatability (standard deviation over seeds)"),
+}
+
+
+@dataclass(frozen=True)
+class Procedure:
+    """One procedure of a spec: its measurement window's length, its own scenario keys, its parameters."""
+
+    name: str
+    measure_s: float
+    set: dict[str, Any]
+    params: dict[str, Any]
+
+
+# Each procedure's parameters: name -> (kind, required); kinds: "rates" (a non-empty list of numbers),
+# "seeds" (a non-empty list of ints >= 0), "positive" (a number > 0), "number".
+PROCEDURES = {
+    "static": {},
+    "rate_table": {"rates_deg_s": ("rates", True), "ramp_s": ("positive", False)},
+    "theta_bias": {"theta0_deg": ("rates", True)},
+    "max_rate": {"from_deg_s": ("positive", True), "to_deg_s": ("positive", True),
+                 "resolution_deg_s": ("positive", True)},
+    "turn_on": {"seeds": ("seeds", True)},
+}
+CHARACTERISE_KEYS = {"scenario": str, "settle_s": (int, float), "sample_hz": (int, float)}
+
+
+@dataclass(frozen=True)
+class Spec:
+    path: Path
+    base: dict[str, Any]             # base scenario with [set] applied (flat, dotted keys)
+    settle_s: float
+    sample_hz: float
+    procedures: dict[str, Procedure]  # in PROCEDURES' order
+    limits: dict[str, float] = field(default_factory=dict)
+
+
+def load(path: str | Path) -> Spec:
+    """The spec at ``path``, checked (the module docstring).
+
+    :raises ScenarioError: one line naming the file and the first bad table or key
+    """
+    path = Path(path)
+    raw = scenario.read_toml(path, "characterisation spec")
+    known = {"characterise", "set", "limits", *PROCEDURES}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise ScenarioError(f"{path}: unknown table {unknown[0]!r} (tables: {', '.join(sorted(known))})")
+    head = _table(raw, "characterise", path)
+    for key, value in head.items():
+        if key not in CHARACTERISE_KEYS:
+            raise ScenarioError(f"{path}: unknown key characterise.{key} (known: {', '.join(CHARACTERISE_KEYS)})")
+        if not isinstance(value, CHARACTERISE_KEYS[key]) or isinstance(value, bool):
+            raise ScenarioError(f"{path}: characterise.{key} must be a {'string' if key == 'scenario' else 'number'}"
+                                f", got {value!r}")
+    settle, hz = head.get("settle_s", 0.0), head.get("sample_hz", 10.0)
+    if not (_number(settle) and settle >= 0):
+        raise ScenarioError(f"{path}: characterise.settle_s must be a time >= 0 [s], got {settle!r}")
+    if not (_number(hz) and hz > 0):
+        raise ScenarioError(f"{path}: characterise.sample_hz must be > 0 [Hz], got {hz!r}")
+    base: dict[str, Any] = {}
+    if "scenario" in head:
+        base = scenario.load(path.parent / head["scenario"])
+    base.update(scenario.flatten(_table(raw, "set", path)))
+    procs = {name: _procedure(path, name, _table(raw, name, path)) for name in PROCEDURES if name in raw}
+    if not procs:
+        raise ScenarioError(f"{path}: names no procedure (tables: {', '.join(PROCEDURES)})")
+    mr = procs.get("max_rate")
+    if mr is not None and not mr.params["from_deg_s"] < mr.params["to_deg_s"]:
+        raise ScenarioError(f"{path}: max_rate.from_deg_s must be below max_rate.to_deg_s")
+    limits = {}
+    for key, limit in _table(raw, "limits", path).items():
+        if key not in LIMITS:
+            raise ScenarioError(f"{path}: unknown figure limits.{key} (figures: {', '.join(LIMITS)})")
+        if not (_number(limit) and limit >= 0):
+            raise ScenarioError(f"{path}: limits.{key} must be a limit >= 0, got {limit!r}")
+        limits[key] = float(limit)
+    return Spec(path, base, float(settle), float(hz), procs, limits)
+
+
+def _procedure(path: Path, name: str, table: dict) -> Procedure:
+    params = PROCEDURES[name]
+    for key in table:
+        if key not in ("measure_s", "set", *params):
+            raise ScenarioError(f"{path}: unknown key {name}.{key} (known: measure_s, set, {', '.join(params)})")
+    measure = table.get("measure_s")
+    if not (_number(measure) and measure > 0):
+        raise ScenarioError(f"{path}: {name}.measure_s must be a time > 0 [s], got {measure!r}")
+    own = table.get("set", {})
+    if not isinstance(own, dict):
+        raise ScenarioError(f"{path}: {name}.set must be a table")
+    out: dict[str, Any] = {}
+    for key, (kind, required) in params.items():
+        if key not in table:
+            if required:
+                raise ScenarioError(f"{path}: {name}.{key} is required")
+            continue
+        v = table[key]
+        if kind == "rates":
+            ok = isinstance(v, list) and v and all(_number(x) for x in v)
+            v = [float(x) for x in v] if ok else v
+        elif kind == "seeds":
+            ok = isinstance(v, list) and v and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0
+                                                   for x in v)
+        else:
+            ok = _number(v) and v > 0
+            v = float(v) if ok else v
+        if not ok:
+            what = {"rates": "a non-empty list of numbers", "seeds": "a non-empty list of integers >= 0",
+                    "positive": "a number > 0"}[kind]
+            raise ScenarioError(f"{path}: {name}.{key} must be {what}, got {table[key]!r}")
+        out[key] = v
+    return Procedure(name, float(measure), scenario.flatten(own), out)
+
+
+def _table(raw: dict, name: str, path: Path) -> dict:
+    t = raw.get(name, {})
+    if not isinstance(t, dict):
+        raise ScenarioError(f"{path}: {name} must be a table")
+    return t
+
+
+def _number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
