@@ -52,8 +52,8 @@ def adev(rate_deg_h: np.ndarray, sample_hz: float) -> tuple[np.ndarray, np.ndarr
 
     :param rate_deg_h: the rate samples [deg/h], evenly spaced
     :param sample_hz: their sample rate [Hz]
-    :returns: the taus [s] (:data:`TAUS_PER_DECADE` a decade from one sample to a quarter of the record, as
-        allantools rounds them to whole samples) and the deviation at each [deg/h]
+    :returns: the taus [s] (:data:`TAUS_PER_DECADE` a decade from one sample to a quarter of the record, in
+        whole samples, each once) and the deviation at each [deg/h]
     :raises ValueError: a record of fewer than 8 samples
     """
     import allantools
@@ -61,10 +61,9 @@ def adev(rate_deg_h: np.ndarray, sample_hz: float) -> tuple[np.ndarray, np.ndarr
     n = len(rate_deg_h)
     if n < 8:
         raise ValueError(f"an Allan deviation needs 8 samples or more, got {n}")
-    t_lo, t_hi = 1.0 / sample_hz, n / sample_hz / 4.0
-    taus = np.logspace(math.log10(t_lo), math.log10(t_hi), max(2, int(TAUS_PER_DECADE * math.log10(t_hi / t_lo)) + 1))
+    m = np.unique(np.round(np.logspace(0.0, math.log10(n / 4.0), int(TAUS_PER_DECADE * math.log10(n / 4.0)) + 1)))
     taus_used, dev, _, _ = allantools.oadev(np.asarray(rate_deg_h, float), rate=sample_hz, data_type="freq",
-                                            taus=taus)
+                                            taus=m / sample_hz)
     return np.asarray(taus_used, float), np.asarray(dev, float)
 
 

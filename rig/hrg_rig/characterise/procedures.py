@@ -16,7 +16,7 @@ line fitted to the readout over the window (:func:`.backends.angle_rate`).
   a ramp from 0 to the largest |rate| after ``settle_s``, its output against its input over 1 s blocks;
 - theta_bias: the bias at each initial pattern angle (``plant.initial.theta_deg``, held there by the
   start-up's theta-hold command ``controller.theta_cmd_deg``), and the least-squares fit
-  C + A sin 2(theta0 - theta_p) (a damping split's drift, docs/equations.md section 4);
+  C + A sin 2(theta0 - theta_p) (a damping split's drift, docs/equations.md, section 4.1);
 - max_rate: bisection between a rate held (``from_deg_s``) and one not held (``to_deg_s``) on the rig's lock
   verdict, to ``resolution_deg_s``: the largest rate held;
 - turn_on: the bias of each turn-on (``electronics.seed``) and their standard deviation.

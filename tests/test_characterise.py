@@ -1,0 +1,237 @@
+"""hrg-run characterise: the smoke spec end to end (report, rate record, plots, exit codes), the known answers
+of the procedures (a scale-factor error, a pure angle-dependent term), and a firmware over the bus."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hrg_rig.harness import main
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "scenarios" / "characterise_smoke.toml"
+EXAMPLE = ROOT / "scenarios" / "characterise.toml"
+FIRMWARE_PY = ROOT / "examples" / "firmware_py" / "firmware.py"
+
+
+def strict(text: str):
+    def refuse(name):
+        raise ValueError(f"not strict JSON: {name}")
+    return json.loads(text, parse_constant=refuse)
+
+
+def characterise(argv, capsys):
+    code = main(["characterise", *map(str, argv)])
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+def write(tmp_path: Path, text: str, name: str = "spec.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text.replace("TABLE1", str(ROOT / "scenarios" / "table1.toml")))
+    return p
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke")
+    code = main(["characterise", str(SMOKE), "--out", str(out), "-q"])
+    return code, out, strict((out / "report.json").read_text())
+
+
+def test_smoke_spec_writes_the_report_the_rate_record_and_the_plots(smoke):
+    code, out, r = smoke
+    assert code == 0 and r["passed"] and r["limits"] == {} and r["errors"] == {}
+    for key in ("arw_deg_rt_h", "bias_instability_deg_h", "rrw_deg_h_rt_h", "allan", "sf_ppm", "sfn_ppm",
+                "asymmetry_ppm", "bias_vs_theta", "max_rate_deg_s", "turn_on", "limits", "provenance"):
+        assert key in r
+    assert r["backend"] == "kernel"
+    assert len(r["sf_ppm"]) == len(r["rates_deg_s"]) == 4
+    assert r["bias_vs_theta"]["theta_deg"] == [0.0, 30.0, 60.0] and len(r["bias_vs_theta"]["bias_deg_h"]) == 3
+    assert r["turn_on"]["seeds"] == [1, 2]
+    assert 100.0 <= r["max_rate_deg_s"] <= 9000.0 or r["procedures"]["max_rate"]["reason"]
+    assert "kernel runs constant input rates only" in r["procedures"]["ramp"]["reason"]
+    rec = np.load(out / "rate.npz")
+    assert set(rec.files) == {"t", "rate_deg_h"} and len(rec["t"]) == len(rec["rate_deg_h"])
+    assert rec["t"][0] >= 40.0 and rec["t"][-1] <= 240.0   # the measurement window: settle_s + measure_s
+    for png in ("allan.png", "scale_factor.png", "bias_vs_theta.png"):
+        assert (out / png).stat().st_size > 10_000
+
+
+def test_the_allan_deviation_is_allantools_on_the_exported_record(smoke):
+    import allantools
+    _, out, r = smoke
+    rec = np.load(out / "rate.npz")
+    hz = 1.0 / float(np.median(np.diff(rec["t"])))
+    assert hz == pytest.approx(20.0)   # the smoke spec's sample_hz
+    tau = np.array(r["allan"]["tau_s"])
+    t2, dev, _, _ = allantools.oadev(rec["rate_deg_h"], rate=hz, data_type="freq", taus=tau)
+    np.testing.assert_allclose(t2, tau)
+    np.testing.assert_allclose(r["allan"]["adev_deg_h"], dev, rtol=0.03)
+    # and the record is the readout's rate: its mean is the static bias
+    assert np.mean(rec["rate_deg_h"]) == pytest.approx(r["bias_deg_h"], rel=0.05, abs=1e-3)
+
+
+STATIC_ONLY = """
+[characterise]
+scenario = "TABLE1"
+settle_s = 40.0
+sample_hz = 20.0
+[set]
+controller.startup_s = 30.0
+controller.startup_gain = 10.0
+controller.theta_hold = false
+[static]
+measure_s = 60.0
+[limits]
+{limits}
+"""
+
+
+def test_exit_codes_follow_the_spec_sheet(tmp_path, capsys):
+    spec = write(tmp_path, STATIC_ONLY.format(limits="bias_deg_h = 1e6\nbias_instability_deg_h = 1e6"))
+    code, _, err = characterise([spec, "--out", tmp_path / "pass", "-q"], capsys)
+    r = strict((tmp_path / "pass" / "report.json").read_text())
+    assert code == 0 and r["passed"] and all(v["pass"] for v in r["limits"].values()), err
+    spec = write(tmp_path, STATIC_ONLY.format(limits="bias_deg_h = 1e6\nbias_instability_deg_h = 0.0\n"
+                                                     "sfn_ppm = 1.0"))
+    code, _, err = characterise([spec, "--out", tmp_path / "fail", "-q"], capsys)
+    r = strict((tmp_path / "fail" / "report.json").read_text())
+    assert code == 1 and not r["passed"]
+    assert r["limits"]["bias_deg_h"]["pass"] and not r["limits"]["bias_instability_deg_h"]["pass"]
+    assert r["limits"]["sfn_ppm"] == {"value": None, "limit": 1.0, "unit": "ppm", "kind": "<=",
+                                      "meaning": "scale-factor nonlinearity over the rate table", "pass": False}
+    assert "FAIL" in err
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[static]\nmeasure_s = 1.0\n[oops]\n", "unknown table 'oops'"),
+    ("[characterise]\nsettle_s = -1.0\n[static]\nmeasure_s = 1.0\n", "characterise.settle_s must be a time >= 0"),
+    ("[static]\nmeasure_s = 0.0\n", "static.measure_s must be a time > 0"),
+    ("[rate_table]\nmeasure_s = 1.0\n", "rate_table.rates_deg_s is required"),
+    ("[rate_table]\nmeasure_s = 1.0\nrates_deg_s = []\n", "rate_table.rates_deg_s must be a non-empty list"),
+    ("[turn_on]\nmeasure_s = 1.0\nseeds = [-1]\n", "turn_on.seeds must be a non-empty list of integers >= 0"),
+    ("[max_rate]\nmeasure_s = 1.0\nfrom_deg_s = 5.0\nto_deg_s = 1.0\nresolution_deg_s = 1.0\n",
+     "max_rate.from_deg_s must be below max_rate.to_deg_s"),
+    ("[static]\nmeasure_s = 1.0\n[limits]\nnoise = 1.0\n", "unknown figure limits.noise"),
+    ("[characterise]\nsettle_s = 1.0\n", "names no procedure"),
+    ("[static]\nmeasure_s = 1.0\n[static.set]\nplant.q_factor = -1.0\n", "plant.q_factor"),
+    ("[static]\nmeasure_s = 1.0\n[set]\nplant.rate_profile = [[0.0, 1.0], [1.0, 2.0]]\n", "plant.rate_profile"),
+])
+def test_bad_specs_are_one_line_and_exit_2(tmp_path, capsys, text, message):
+    spec = write(tmp_path, text)
+    code, out, err = characterise([spec, "--out", tmp_path / "out"], capsys)
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and err.startswith("hrg-run: error: ") and message in err, err
+    assert "Traceback" not in err
+    assert not (tmp_path / "out" / "report.json").exists()
+
+
+def test_firmware_is_run_over_the_bus_not_the_kernel(tmp_path, capsys):
+    code, _, err = characterise([SMOKE, "--out", tmp_path, "--backend", "kernel", "--firmware",
+                                 f"{sys.executable} {FIRMWARE_PY}"], capsys)
+    assert code == 2 and "--firmware runs over the bus" in err
+
+
+# A gyro without imperfections: no split, no damping split (a rate reads back as itself but for the
+# angular gains' ratio); the PI loops alone from a 30 s start-up.
+IDEAL = """
+[characterise]
+scenario = "TABLE1"
+settle_s = 40.0
+sample_hz = 20.0
+[set]
+plant.split_hz = 0.0
+plant.damping_split_per_s = {damping}
+plant.theta_tau_deg = 5.0
+controller.startup_s = 30.0
+controller.startup_gain = 10.0
+controller.theta_hold = false
+controller.angular_gain = {k_ctl!r}
+"""
+SF_ERROR = 500e-6
+
+
+def test_a_known_scale_factor_error_is_read_back_per_rate(tmp_path, capsys):
+    """The controller's angular gain k_c below the plant's k = 0.3 by 1 + 500 ppm: the readout -theta/k_c of
+    theta' = -k Omega is (k / k_c) Omega, a scale-factor error of 500 ppm at every rate, linear and symmetric."""
+    text = IDEAL.format(damping=0.0, k_ctl=0.3 / (1 + SF_ERROR)) + """
+[rate_table]
+rates_deg_s = [-200.0, -20.0, -2.0, 2.0, 20.0, 200.0]
+measure_s = 10.0
+"""
+    code, _, err = characterise([write(tmp_path, text), "--out", tmp_path / "out", "-q"], capsys)
+    r = strict((tmp_path / "out" / "report.json").read_text())
+    assert code == 0, err
+    rt = r["procedures"]["rate_table"]
+    assert all(rt["locked"])
+    for sf in r["sf_ppm"]:
+        assert sf == pytest.approx(SF_ERROR * 1e6, abs=5.0)
+    assert rt["scale_factor_ppm"] == pytest.approx(SF_ERROR * 1e6, abs=1.0)
+    assert r["sfn_ppm"] < 5.0 and abs(r["asymmetry_ppm"]) < 5.0
+
+
+DAMPING_SPLIT = 1e-4   # 1/s
+
+
+def test_a_pure_damping_split_gives_the_sin_2_theta_bias_of_its_size(tmp_path, capsys):
+    """A damping split alone (docs/equations.md, section 4.1: theta' = -k Omega + (tau_c sin 2th - tau_s cos 2th)
+    E / (2 sqrt(E^2 - Q^2)), tau_c + i tau_s = D e^{2i theta_tau}), compensation off: the readout -theta/k drifts
+    by -(D / 2k) E / sqrt(E^2 - Q^2) sin 2(theta0 - theta_tau), a sine of amplitude 34.5 deg/h at 2 theta0."""
+    text = IDEAL.format(damping=DAMPING_SPLIT, k_ctl=0.3) + """
+[theta_bias]
+theta0_deg = [0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0, 120.0, 150.0]
+measure_s = 10.0
+[theta_bias.set]
+controller.theta_hold = true          # the start-up holds the pattern at theta0, released at its end
+controller.theta_hold_until_s = 0.0
+"""
+    code, _, err = characterise([write(tmp_path, text), "--out", tmp_path / "out", "-q"], capsys)
+    r = strict((tmp_path / "out" / "report.json").read_text())
+    assert code == 0, err
+    E, Q, k = 0.1, 0.01, 0.3
+    amplitude = DAMPING_SPLIT / (2 * k) * E / math.sqrt(E * E - Q * Q) * math.degrees(1.0) * 3600.0
+    th = np.array(r["bias_vs_theta"]["theta_deg"])
+    expect = -amplitude * np.sin(np.radians(2 * (th - 5.0)))
+    np.testing.assert_allclose(r["bias_vs_theta"]["bias_deg_h"], expect, rtol=0.01, atol=0.01 * amplitude)
+    fit = r["procedures"]["theta_bias"]["fit"]
+    assert fit["amplitude_deg_h"] == pytest.approx(amplitude, rel=0.01)
+    assert math.cos(math.radians(2 * (fit["theta_p_deg"] - 5.0 - 90.0))) > 0.9999   # -sin 2(th - 5) = sin 2(th - 95)
+    assert abs(fit["mean_deg_h"]) < 0.01 * amplitude
+
+
+BUS = """
+[characterise]
+scenario = "TABLE1"
+settle_s = 35.0
+sample_hz = 20.0
+[set]
+controller.startup_s = 30.0
+controller.startup_gain = 10.0
+controller.theta_hold = false
+[rate_table]
+rates_deg_s = [-20.0, 20.0]
+measure_s = 5.0
+ramp_s = 8.0
+"""
+
+
+def test_a_firmware_over_the_bus_is_characterised_from_its_own_angle_readout(tmp_path, capsys):
+    """examples/firmware_py, pattern free, its AngleReadout = -theta/k with k 500 ppm below the plant's: the
+    rate table and the ramp read its 500 ppm from its telemetry frames in the bus logs."""
+    k = 0.3 / (1 + SF_ERROR)
+    fw = f"{sys.executable} {FIRMWARE_PY} --quiet --no-theta-hold --angular-gain {k!r} --boost-gain 10 --boost-s 30"
+    code, _, err = characterise([write(tmp_path, BUS), "--out", tmp_path / "out", "--firmware", fw, "-q"], capsys)
+    r = strict((tmp_path / "out" / "report.json").read_text())
+    assert code == 0 and r["backend"] == "bus" and r["errors"] == {}, err
+    assert (tmp_path / "out" / "runs" / "rate_+20" / "bus.blf").exists()
+    for sf in r["sf_ppm"]:
+        assert sf == pytest.approx(SF_ERROR * 1e6, abs=20.0)
+    ramp = r["procedures"]["ramp"]
+    assert ramp["scale_factor_ppm"] == pytest.approx(SF_ERROR * 1e6, abs=50.0)
+    assert max(ramp["input_deg_s"]) > 15.0
