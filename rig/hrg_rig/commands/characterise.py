@@ -105,6 +105,8 @@ def execute(backend, runs: dict[str, dict[str, Any]], jobs: int, say) -> tuple[d
     records: dict[str, Record] = {}
     errors: dict[str, str] = {}
     t0 = time.perf_counter()
+    say(f"{len(runs)} runs on the {backend.name} backend, {sum(f['run.duration_s'] for f in runs.values()):.0f} s "
+        f"simulated, {jobs} at a time ...")
 
     def done(n: str, rec: Record | None, exc: BaseException | None) -> None:
         if exc is not None:
