@@ -15,6 +15,7 @@ Either way the lock verdict is the rig's (:func:`hrg_emulator.verdict.lock_repor
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -26,7 +27,7 @@ from hrg_emulator.config import resolve_emulator
 from hrg_node import sizing
 from hrg_node.preflight import OutputError
 from hrg_node.recording import cycles, read_log
-from hrg_node.scenario import ScenarioError
+from hrg_node.scenario import ESTIMATE_KEYS, ScenarioError
 from hrg_node.trace import trace_every
 from hrg_wire import headroom
 from hrg_wire.contract import Contract, ContractError
@@ -40,6 +41,7 @@ class Record(NamedTuple):
     t: np.ndarray      # run time [s] (t = 0 at the cold start)
     angle: np.ndarray  # input-angle readout [rad], continuous
     locked: bool       # the rig's verdict: lock held over the run's last run.lock_window_s
+    estimates: dict[str, float] | None = None  # the controller's final estimates (ESTIMATE_KEYS), if it tells
 
 
 class KernelBackend:
@@ -70,7 +72,9 @@ class KernelBackend:
         emu, ctl = resolve_emulator(flat), resolve_controller(flat)
         r = kernel.run(flat, every=trace_every(emu["run.cycle_hz"], emu["run.trace_hz"]))
         locked = figures(r, emu, ctl, None, None)["locked"] == 1.0
-        return Record(r.controller["t"], r.controller["angle"], bool(locked))
+        wc, ws, tc, ts, d, n = r.state.p_hat
+        est = dict(zip(ESTIMATE_KEYS, (wc, ws, tc, ts, d, n / (2 * math.pi))))
+        return Record(r.controller["t"], r.controller["angle"], bool(locked), {k: float(v) for k, v in est.items()})
 
 
 class BusBackend:
@@ -98,7 +102,17 @@ class BusBackend:
         if not len(t):
             raise OutputError(f"run {name}: the firmware sent no HRG_CTRL_TELEMETRY frame with a right CRC "
                               f"({folder / BUS_LOG}); its angle readout is what the procedures read")
-        return Record(t, angle, bool((summary.get("lock") or {}).get("locked")))
+        return Record(t, angle, bool((summary.get("lock") or {}).get("locked")), controller_estimates(folder))
+
+
+def controller_estimates(folder: Path) -> dict[str, float] | None:
+    """The reference controller's final estimates of a bus run (its ``controller.json``); None for a firmware
+    (whose results the rig does not read) or a controller without them."""
+    try:
+        est = json.loads((folder / "controller.json").read_text()).get("estimates")
+    except (OSError, ValueError):
+        return None
+    return {k: float(est[k]) for k in ESTIMATE_KEYS} if isinstance(est, dict) else None
 
 
 def telemetry_angle(frames: list, contract: Contract, cycle_hz: float) -> tuple[np.ndarray, np.ndarray]:

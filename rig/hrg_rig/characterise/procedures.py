@@ -17,6 +17,10 @@ line fitted to the readout over the window (:func:`.backends.angle_rate`).
 - theta_bias: the bias at each initial pattern angle (``plant.initial.theta_deg``, held there by the
   start-up's theta-hold command ``controller.theta_cmd_deg``), and the least-squares fit
   C + A sin 2(theta0 - theta_p) (a damping split's drift, docs/equations.md, section 4.1);
+With ``static_estimates`` (rate_table, theta_bias, max_rate) a procedure's runs take the static run's final
+estimates as their own (``controller.estimates.*``, estimator off): a gyro calibrated at rest, then rotated
+(the kernel holds a rate from the cold start, and the estimator assumes a gyro at rest).
+
 - max_rate: bisection between a rate held (``from_deg_s``) and one not held (``to_deg_s``) on the rig's lock
   verdict, to ``resolution_deg_s``: the largest rate held;
 - turn_on: the bias of each turn-on (``electronics.seed``) and their standard deviation.
@@ -29,6 +33,9 @@ from typing import Any, Callable
 
 import numpy as np
 
+from hrg_node.scenario import ESTIMATE_KEYS
+
+from ..staging import estimates_keys
 from .allan import adev, noise_figures
 from .backends import Record, angle_rate
 from .spec import Procedure, Spec
@@ -37,9 +44,14 @@ DEG_H = math.degrees(1.0) * 3600.0  # (rad/s) -> (deg/h)
 RAMP_BLOCK_S = 1.0
 
 
-def scenario_of(spec: Spec, proc: Procedure, keys: dict[str, Any], measure_s: float | None = None) -> dict[str, Any]:
-    """A run's scenario (flat): the base, the procedure's keys, ``keys``, the trace rate and the duration."""
-    return {**spec.base, **proc.set, **keys, "run.trace_hz": spec.sample_hz,
+def scenario_of(spec: Spec, proc: Procedure, keys: dict[str, Any], measure_s: float | None = None,
+                estimates: dict[str, float] | None = None) -> dict[str, Any]:
+    """A run's scenario (flat): the base, the procedure's keys, the static run's ``estimates`` where the
+    procedure takes them (its estimator off), ``keys``, the trace rate and the duration."""
+    handed = {}
+    if proc.params.get("static_estimates"):
+        handed = {**estimates_keys(estimates or dict.fromkeys(ESTIMATE_KEYS, 0.0)), "controller.estimator": "off"}
+    return {**spec.base, **proc.set, **handed, **keys, "run.trace_hz": spec.sample_hz,
             "run.duration_s": spec.settle_s + (proc.measure_s if measure_s is None else measure_s)}
 
 
@@ -53,34 +65,38 @@ def ramp_profile(spec: Spec, proc: Procedure) -> list[list[float]]:
     return [[0.0, 0.0], [spec.settle_s, 0.0], [spec.settle_s + proc.params["ramp_s"], top]]
 
 
-def plan(spec: Spec, profiles: bool) -> dict[str, dict[str, Any]]:
-    """Every run of every procedure but max_rate's (those depend on each other), by name.
+def plan(spec: Spec, profiles: bool, estimates: dict[str, float] | None = None) -> dict[str, dict[str, dict[str, Any]]]:
+    """Every run of every procedure but max_rate's (those depend on each other), by procedure and name.
 
     :param profiles: whether the backend runs a rate profile (the ramp)
+    :param estimates: the static run's final estimates, for the procedures that take them (None: zeros, a
+        plan to check the scenarios by)
     """
-    runs: dict[str, dict[str, Any]] = {}
+    runs: dict[str, dict[str, dict[str, Any]]] = {}
     procs = spec.procedures
     if "static" in procs:
-        runs["static"] = scenario_of(spec, procs["static"], {})
+        runs["static"] = {"static": scenario_of(spec, procs["static"], {})}
     if "rate_table" in procs:
         p = procs["rate_table"]
+        table = runs["rate_table"] = {}
         for r in p.params["rates_deg_s"]:
-            runs[f"rate_{r:+g}"] = scenario_of(spec, p, {"plant.rate_deg_s": r})
+            table[f"rate_{r:+g}"] = scenario_of(spec, p, {"plant.rate_deg_s": r}, estimates=estimates)
         if profiles and "ramp_s" in p.params:
-            runs["ramp"] = scenario_of(spec, p, {"plant.rate_deg_s": 0.0, "plant.rate_profile": ramp_profile(spec, p)},
-                                       p.params["ramp_s"])
+            table["ramp"] = scenario_of(spec, p, {"plant.rate_deg_s": 0.0, "plant.rate_profile": ramp_profile(spec, p)},
+                                        p.params["ramp_s"], estimates)
     if "theta_bias" in procs:
-        for th in procs["theta_bias"].params["theta0_deg"]:
-            runs[f"theta_{th:g}"] = scenario_of(spec, procs["theta_bias"], {"plant.initial.theta_deg": th,
-                                                                          "controller.theta_cmd_deg": th})
+        runs["theta_bias"] = {f"theta_{th:g}": scenario_of(spec, procs["theta_bias"], {
+            "plant.initial.theta_deg": th, "controller.theta_cmd_deg": th}, estimates=estimates)
+            for th in procs["theta_bias"].params["theta0_deg"]}
     if "turn_on" in procs:
-        for s in procs["turn_on"].params["seeds"]:
-            runs[f"turn_on_{s}"] = scenario_of(spec, procs["turn_on"], {"electronics.seed": s})
+        runs["turn_on"] = {f"turn_on_{s}": scenario_of(spec, procs["turn_on"], {"electronics.seed": s})
+                           for s in procs["turn_on"].params["seeds"]}
     return runs
 
 
-def max_rate_run(spec: Spec, rate: float) -> tuple[str, dict[str, Any]]:
-    return f"max_rate_{rate:g}", scenario_of(spec, spec.procedures["max_rate"], {"plant.rate_deg_s": rate})
+def max_rate_run(spec: Spec, rate: float, estimates: dict[str, float] | None = None) -> tuple[str, dict[str, Any]]:
+    return f"max_rate_{rate:g}", scenario_of(spec, spec.procedures["max_rate"], {"plant.rate_deg_s": rate},
+                                             estimates=estimates)
 
 
 def static(spec: Spec, rec: Record) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -96,7 +112,7 @@ def static(spec: Spec, rec: Record) -> tuple[dict[str, Any], dict[str, np.ndarra
     hz = 1.0 / float(np.median(dt))
     tau, sigma = adev(rate, hz)
     out = {"bias_deg_h": angle_rate(rec, (a, b)) * DEG_H, "locked": rec.locked, "window_s": [a, b],
-           "sample_hz": hz, "samples": int(len(rate)), **noise_figures(tau, sigma),
+           "sample_hz": hz, "samples": int(len(rate)), "estimates": rec.estimates, **noise_figures(tau, sigma),
            "allan": {"tau_s": tau.tolist(), "adev_deg_h": sigma.tolist()}}
     return out, {"t": 0.5 * (t[1:] + t[:-1]), "rate_deg_h": rate}
 
@@ -190,14 +206,15 @@ def turn_on(spec: Spec, recs: dict[str, Record]) -> dict[str, Any]:
             "repeatability_deg_h": float(np.std(bias, ddof=1)) if len(bias) > 1 else 0.0}
 
 
-def max_rate(spec: Spec, run: Callable[[str, dict[str, Any]], Record]) -> dict[str, Any]:
+def max_rate(spec: Spec, run: Callable[[str, dict[str, Any]], Record],
+             estimates: dict[str, float] | None = None) -> dict[str, Any]:
     """The bisection for the largest rate held, each step one run through ``run(name, flat)``."""
     p = spec.procedures["max_rate"].params
     lo, hi = p["from_deg_s"], p["to_deg_s"]
     tried: list[list[Any]] = []
 
     def held(rate: float) -> bool:
-        ok = run(*max_rate_run(spec, rate)).locked
+        ok = run(*max_rate_run(spec, rate, estimates)).locked
         tried.append([rate, ok])
         return ok
 

@@ -16,6 +16,7 @@ the smallest).
     rates_deg_s = [-100.0, -10.0, 10.0, 100.0]
     measure_s = 20.0
     ramp_s = 60.0                 # optional: 0 -> the largest |rate| over this time, after settle_s
+    static_estimates = true       # optional (also theta_bias, max_rate): the static run's estimates handed on
     [theta_bias]                  # the bias at each initial pattern angle (plant.initial.theta_deg)
     theta0_deg = [0.0, 20.0, 40.0, 60.0, 80.0]
     measure_s = 60.0
@@ -72,13 +73,15 @@ class Procedure:
 
 
 # Each procedure's parameters: name -> (kind, required); kinds: "rates" (a non-empty list of numbers),
-# "seeds" (a non-empty list of ints >= 0), "positive" (a number > 0), "number".
+# "seeds" (a non-empty list of ints >= 0), "positive" (a number > 0), "bool".  ``static_estimates = true``:
+# the static run's final estimates (controller.estimates.*, :data:`hrg_node.scenario.ESTIMATE_KEYS`) are
+# handed to the procedure's runs, their estimator off: a gyro calibrated at rest, then rotated.
 PROCEDURES = {
     "static": {},
-    "rate_table": {"rates_deg_s": ("rates", True), "ramp_s": ("positive", False)},
-    "theta_bias": {"theta0_deg": ("rates", True)},
+    "rate_table": {"rates_deg_s": ("rates", True), "ramp_s": ("positive", False), "static_estimates": ("bool", False)},
+    "theta_bias": {"theta0_deg": ("rates", True), "static_estimates": ("bool", False)},
     "max_rate": {"from_deg_s": ("positive", True), "to_deg_s": ("positive", True),
-                 "resolution_deg_s": ("positive", True)},
+                 "resolution_deg_s": ("positive", True), "static_estimates": ("bool", False)},
     "turn_on": {"seeds": ("seeds", True)},
 }
 CHARACTERISE_KEYS = {"scenario": str, "settle_s": (int, float), "sample_hz": (int, float)}
@@ -124,6 +127,9 @@ def load(path: str | Path) -> Spec:
     procs = {name: _procedure(path, name, _table(raw, name, path)) for name in PROCEDURES if name in raw}
     if not procs:
         raise ScenarioError(f"{path}: names no procedure (tables: {', '.join(PROCEDURES)})")
+    handed = [n for n, p in procs.items() if p.params.get("static_estimates")]
+    if handed and "static" not in procs:
+        raise ScenarioError(f"{path}: {handed[0]}.static_estimates needs a [static] procedure (its estimates)")
     mr = procs.get("max_rate")
     if mr is not None and not mr.params["from_deg_s"] < mr.params["to_deg_s"]:
         raise ScenarioError(f"{path}: max_rate.from_deg_s must be below max_rate.to_deg_s")
@@ -158,6 +164,8 @@ def _procedure(path: Path, name: str, table: dict) -> Procedure:
         if kind == "rates":
             ok = isinstance(v, list) and v and all(_number(x) for x in v)
             v = [float(x) for x in v] if ok else v
+        elif kind == "bool":
+            ok = isinstance(v, bool)
         elif kind == "seeds":
             ok = isinstance(v, list) and v and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0
                                                    for x in v)
@@ -166,7 +174,7 @@ def _procedure(path: Path, name: str, table: dict) -> Procedure:
             v = float(v) if ok else v
         if not ok:
             what = {"rates": "a non-empty list of numbers", "seeds": "a non-empty list of integers >= 0",
-                    "positive": "a number > 0"}[kind]
+                    "positive": "a number > 0", "bool": "true or false"}[kind]
             raise ScenarioError(f"{path}: {name}.{key} must be {what}, got {table[key]!r}")
         out[key] = v
     return Procedure(name, float(measure), scenario.flatten(own), out)

@@ -68,12 +68,13 @@ def run(args: argparse.Namespace) -> int:
         if importlib.util.find_spec("numba") is None:
             raise OutputError("--backend kernel needs numba (pip install 'hrg-hil[campaign]'); or --backend bus")
     backend = KernelBackend() if name == "kernel" else BusBackend(out, args, firmware)
-    runs = procedures.plan(spec, backend.profiles)
-    checked = dict(runs)
+    planned = procedures.plan(spec, backend.profiles)
+    checked = {n: f for runs in planned.values() for n, f in runs.items()}
     if "max_rate" in spec.procedures:
         mr = spec.procedures["max_rate"].params
         checked.update(dict(procedures.max_rate_run(spec, r) for r in (mr["from_deg_s"], mr["to_deg_s"])))
     backend.check(checked)
+    handed = {n for n, p in spec.procedures.items() if p.params.get("static_estimates")}
     say = (lambda line: None) if args.quiet else (lambda line: print(f"{PROG}: {line}", file=sys.stderr, flush=True))
     with exclusive(out, RESULTS):
         if name == "kernel":
@@ -81,15 +82,31 @@ def run(args: argparse.Namespace) -> int:
             from .. import kernel
             say(f"kernel ready in {kernel.compile_s():.1f} s")
         t0 = time.perf_counter()
-        records, errors = execute(backend, runs, args.jobs, say)
-        sim = {"s": sum(f["run.duration_s"] for n, f in runs.items() if n in records)}
+        first = {n: f for proc, runs in planned.items() if proc not in handed for n, f in runs.items()}
+        records, errors = execute(backend, first, args.jobs, say)
+        estimates = None
+        if handed:
+            estimates = records["static"].estimates if "static" in records else None
+            if estimates is None:
+                for proc in handed:
+                    errors[proc] = ("static_estimates: the static run " + ("failed" if "static" not in records else
+                                    "gave no estimates (a firmware's are not read)"))
+            else:
+                say("handing the static run's estimates to " + ", ".join(sorted(handed)))
+                second = procedures.plan(spec, backend.profiles, estimates)
+                more, errs = execute(backend, {n: f for proc in handed if proc != "max_rate"
+                                               for n, f in second.get(proc, {}).items()}, args.jobs, say)
+                records.update(more)
+                errors.update(errs)
+        ran = {n: f for runs in procedures.plan(spec, backend.profiles, estimates).values() for n, f in runs.items()}
+        sim = {"s": sum(f["run.duration_s"] for n, f in ran.items() if n in records)}
 
         def one(n: str, flat: dict[str, Any]) -> Record:
             rec = backend.run(n, flat)
             sim["s"] += flat["run.duration_s"]
             say(f"max_rate: {flat['plant.rate_deg_s']:g} deg/s: lock {'held' if rec.locked else 'lost'}")
             return rec
-        results, rate = analyse(spec, backend, records, errors, one)
+        results, rate = analyse(spec, backend, records, errors, one, estimates, handed)
         wall = time.perf_counter() - t0
         r = report.build(spec, name, firmware, results, errors, wall, sim["s"])
         write_json(out / report.REPORT, r)
@@ -146,13 +163,16 @@ def execute(backend, runs: dict[str, dict[str, Any]], jobs: int, say) -> tuple[d
     return records, errors
 
 
-def analyse(spec, backend, records: dict[str, Record], errors: dict[str, str], run_one):
+def analyse(spec, backend, records: dict[str, Record], errors: dict[str, str], run_one, estimates, handed):
     """Each procedure's results from its runs' records (a procedure whose run failed has its error in
-    ``errors`` and no results); the max_rate bisection runs here, through ``run_one``.  Returns the results
-    by procedure and the static run's rate record (None without one)."""
+    ``errors`` and no results); the max_rate bisection runs here, through ``run_one`` (with the static run's
+    ``estimates`` if max_rate is among the procedures ``handed`` them).  Returns the results by procedure
+    and the static run's rate record (None without one)."""
     results: dict[str, Any] = {}
     rate = None
     for name in spec.procedures:
+        if name in errors:
+            continue
         try:
             if name == "static":
                 results[name], rate = procedures.static(spec, records["static"])
@@ -164,7 +184,7 @@ def analyse(spec, backend, records: dict[str, Record], errors: dict[str, str], r
             elif name == "turn_on":
                 results[name] = procedures.turn_on(spec, records)
             else:
-                results[name] = procedures.max_rate(spec, run_one)
+                results[name] = procedures.max_rate(spec, run_one, estimates if name in handed else None)
         except KeyError as exc:
             errors[name] = f"its run {exc.args[0]} failed: {errors.get(exc.args[0], '?')}"
         except (ValueError, ArithmeticError, OutputError) as exc:
