@@ -54,11 +54,17 @@ def test_smoke_spec_writes_the_report_the_rate_record_and_the_plots(smoke):
     assert len(r["sf_ppm"]) == len(r["rates_deg_s"]) == 4
     assert r["bias_vs_theta"]["theta_deg"] == [0.0, 30.0, 60.0] and len(r["bias_vs_theta"]["bias_deg_h"]) == 3
     assert r["turn_on"]["seeds"] == [1, 2]
-    assert 100.0 <= r["max_rate_deg_s"] <= 9000.0 or r["procedures"]["max_rate"]["reason"]
+    mr = r["procedures"]["max_rate"]
+    assert r["max_rate_deg_s"] is None or 1.0 <= r["max_rate_deg_s"] <= 9000.0
+    assert r["max_rate_deg_s"] == mr.get("max_rate_deg_s") and mr["tried"][0][0] == 1.0
+    assert r["max_rate_deg_s"] is not None or mr["reason"]
+    # the static run's estimates were handed on: the rate table reads the Table-1 gyro's rates to 1 ppm
+    assert r["procedures"]["static"]["estimates"]["omega_c"] == pytest.approx(6.18773, rel=1e-3)
+    assert max(abs(x) for x in r["sf_ppm"]) < 1.0 and r["sfn_ppm"] < 1.0
     assert "kernel runs constant input rates only" in r["procedures"]["ramp"]["reason"]
     rec = np.load(out / "rate.npz")
     assert set(rec.files) == {"t", "rate_deg_h"} and len(rec["t"]) == len(rec["rate_deg_h"])
-    assert rec["t"][0] >= 40.0 and rec["t"][-1] <= 240.0   # the measurement window: settle_s + measure_s
+    assert rec["t"][0] >= 100.0 and rec["t"][-1] <= 300.0   # the measurement window: settle_s + measure_s
     for png in ("allan.png", "scale_factor.png", "bias_vs_theta.png"):
         assert (out / png).stat().st_size > 10_000
 
@@ -119,6 +125,9 @@ def test_exit_codes_follow_the_spec_sheet(tmp_path, capsys):
     ("[max_rate]\nmeasure_s = 1.0\nfrom_deg_s = 5.0\nto_deg_s = 1.0\nresolution_deg_s = 1.0\n",
      "max_rate.from_deg_s must be below max_rate.to_deg_s"),
     ("[static]\nmeasure_s = 1.0\n[limits]\nnoise = 1.0\n", "unknown figure limits.noise"),
+    ("[theta_bias]\nmeasure_s = 1.0\ntheta0_deg = [0.0, 90.0]\n", "theta_bias.theta0_deg must be within [-90, 90)"),
+    ("[rate_table]\nmeasure_s = 1.0\nrates_deg_s = [1.0]\nstatic_estimates = true\n",
+     "rate_table.static_estimates needs a [static] procedure"),
     ("[characterise]\nsettle_s = 1.0\n", "names no procedure"),
     ("[static]\nmeasure_s = 1.0\n[static.set]\nplant.q_factor = -1.0\n", "plant.q_factor"),
     ("[static]\nmeasure_s = 1.0\n[set]\nplant.rate_profile = [[0.0, 1.0], [1.0, 2.0]]\n", "plant.rate_profile"),
@@ -160,22 +169,26 @@ SF_ERROR = 500e-6
 def test_a_known_scale_factor_error_is_read_back_per_rate(tmp_path, capsys):
     """The controller's angular gain k_c below the plant's k = 0.3 by 1 + 500 ppm: the readout -theta/k_c of
     theta' = -k Omega is (k / k_c) Omega, a scale-factor error of 500 ppm at every rate, linear and symmetric."""
-    text = IDEAL.format(damping=0.0, k_ctl=0.3 / (1 + SF_ERROR)) + """
+    reports = {}
+    for name, k_ctl in (("same", 0.3), ("off", 0.3 / (1 + SF_ERROR))):
+        spec = write(tmp_path, IDEAL.format(damping=0.0, k_ctl=k_ctl) + RATE_TABLE, f"{name}.toml")
+        code, _, err = characterise([spec, "--out", tmp_path / name, "-q"], capsys)
+        assert code == 0, err
+        reports[name] = strict((tmp_path / name / "report.json").read_text())
+        assert all(reports[name]["procedures"]["rate_table"]["locked"])
+    same, off = reports["same"], reports["off"]
+    # the ideal gyro's own scale factor (the same at every rate: -116 ppm at E = 0.1, Q = 0.01), then 500 ppm more
+    assert max(same["sf_ppm"]) - min(same["sf_ppm"]) < 1.0
+    for a, b in zip(same["sf_ppm"], off["sf_ppm"]):
+        assert b - a == pytest.approx(SF_ERROR * 1e6, abs=1.0)
+    assert off["sfn_ppm"] < 1.0 and abs(off["asymmetry_ppm"]) < 1.0
+
+
+RATE_TABLE = """
 [rate_table]
 rates_deg_s = [-200.0, -20.0, -2.0, 2.0, 20.0, 200.0]
 measure_s = 10.0
 """
-    code, _, err = characterise([write(tmp_path, text), "--out", tmp_path / "out", "-q"], capsys)
-    r = strict((tmp_path / "out" / "report.json").read_text())
-    assert code == 0, err
-    rt = r["procedures"]["rate_table"]
-    assert all(rt["locked"])
-    for sf in r["sf_ppm"]:
-        assert sf == pytest.approx(SF_ERROR * 1e6, abs=5.0)
-    assert rt["scale_factor_ppm"] == pytest.approx(SF_ERROR * 1e6, abs=1.0)
-    assert r["sfn_ppm"] < 5.0 and abs(r["asymmetry_ppm"]) < 5.0
-
-
 DAMPING_SPLIT = 1e-4   # 1/s
 
 
@@ -185,7 +198,7 @@ def test_a_pure_damping_split_gives_the_sin_2_theta_bias_of_its_size(tmp_path, c
     by -(D / 2k) E / sqrt(E^2 - Q^2) sin 2(theta0 - theta_tau), a sine of amplitude 34.5 deg/h at 2 theta0."""
     text = IDEAL.format(damping=DAMPING_SPLIT, k_ctl=0.3) + """
 [theta_bias]
-theta0_deg = [0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0, 120.0, 150.0]
+theta0_deg = [-75.0, -45.0, -30.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0]
 measure_s = 10.0
 [theta_bias.set]
 controller.theta_hold = true          # the start-up holds the pattern at theta0, released at its end
@@ -211,6 +224,8 @@ scenario = "TABLE1"
 settle_s = 35.0
 sample_hz = 20.0
 [set]
+plant.split_hz = 0.0                  # firmware_py compensates nothing: a split would lock the pattern in
+plant.damping_split_per_s = 0.0
 controller.startup_s = 30.0
 controller.startup_gain = 10.0
 controller.theta_hold = false
@@ -221,17 +236,23 @@ ramp_s = 8.0
 """
 
 
+@pytest.mark.slow
 def test_a_firmware_over_the_bus_is_characterised_from_its_own_angle_readout(tmp_path, capsys):
-    """examples/firmware_py, pattern free, its AngleReadout = -theta/k with k 500 ppm below the plant's: the
-    rate table and the ramp read its 500 ppm from its telemetry frames in the bus logs."""
+    """examples/firmware_py on an ideal gyro, pattern free, its AngleReadout = -theta/k with k 500 ppm below
+    the plant's: the rate table and the ramp read the reference controller's scale factor on the kernel (the
+    same loops, the same gyro) and 500 ppm more, from its telemetry frames in the bus logs."""
+    base = write(tmp_path, BUS.replace("ramp_s = 8.0\n", ""), "kernel.toml")
+    code, _, err = characterise([base, "--out", tmp_path / "kernel", "-q"], capsys)
+    assert code == 0, err
+    own = strict((tmp_path / "kernel" / "report.json").read_text())["sf_ppm"]
     k = 0.3 / (1 + SF_ERROR)
     fw = f"{sys.executable} {FIRMWARE_PY} --quiet --no-theta-hold --angular-gain {k!r} --boost-gain 10 --boost-s 30"
     code, _, err = characterise([write(tmp_path, BUS), "--out", tmp_path / "out", "--firmware", fw, "-q"], capsys)
     r = strict((tmp_path / "out" / "report.json").read_text())
     assert code == 0 and r["backend"] == "bus" and r["errors"] == {}, err
     assert (tmp_path / "out" / "runs" / "rate_+20" / "bus.blf").exists()
-    for sf in r["sf_ppm"]:
-        assert sf == pytest.approx(SF_ERROR * 1e6, abs=20.0)
+    for a, b in zip(own, r["sf_ppm"]):
+        assert b - a == pytest.approx(SF_ERROR * 1e6, abs=20.0)
     ramp = r["procedures"]["ramp"]
-    assert ramp["scale_factor_ppm"] == pytest.approx(SF_ERROR * 1e6, abs=50.0)
+    assert ramp["scale_factor_ppm"] - np.mean(own) == pytest.approx(SF_ERROR * 1e6, abs=50.0)
     assert max(ramp["input_deg_s"]) > 15.0

@@ -11,8 +11,8 @@ gyro's rate has a slope of its own; the figures are read off the lines of those 
 - rate random walk (RRW), a +1/2 slope after the floor: sigma(tau) = K sqrt(tau / 3); K is sigma of that
   line at tau = 3 h, in deg/h/sqrt(h).
 
-A slope "holds" over the longest run of consecutive taus whose local slope (between neighbours) is within
-:data:`SLOPE_TOLERANCE` of it; the line through them has that slope fixed and the mean log-offset of their
+A slope "holds" over the longest run of consecutive taus (half a decade at least, :data:`MIN_SLOPE_POINTS`)
+whose local slope (between neighbours) is within :data:`SLOPE_TOLERANCE` of it; the line through them has that slope fixed and the mean log-offset of their
 points (a least-squares fit of the offset alone).  Where no tau shows a slope, its figure is None with the
 reason.
 """
@@ -26,7 +26,7 @@ import numpy as np
 
 FLICKER_FACTOR = math.sqrt(2.0 * math.log(2.0) / math.pi)  # 0.664: sigma's floor over the bias instability
 SLOPE_TOLERANCE = 0.125    # a local slope within this of -1/2 (+1/2) belongs to the ARW (RRW) line
-MIN_SLOPE_POINTS = 3       # taus a slope's line needs to be read off
+MIN_SLOPE_POINTS = 6       # taus a slope's line needs to be read off: half a decade (TAUS_PER_DECADE)
 TAUS_PER_DECADE = 10
 HOUR_S = 3600.0
 ARW_TAU_S = HOUR_S         # the -1/2 line read at 1 h
@@ -70,7 +70,7 @@ def adev(rate_deg_h: np.ndarray, sample_hz: float) -> tuple[np.ndarray, np.ndarr
 def slope_line(tau: np.ndarray, sigma: np.ndarray, slope: float, at_s: float,
                where: np.ndarray | None = None) -> Line | None:
     """The line of ``slope`` over the longest run of taus (among ``where``) whose local slopes are that
-    slope's, read at ``at_s``; None where fewer than :data:`MIN_SLOPE_POINTS` taus show it."""
+    slope's, read at ``at_s``; None where fewer than :data:`MIN_SLOPE_POINTS` taus in a row show it."""
     ok = (sigma > 0) & np.isfinite(sigma)
     if where is not None:
         ok &= where
@@ -104,7 +104,8 @@ def noise_figures(tau: np.ndarray, sigma: np.ndarray) -> dict[str, Any]:
     out: dict[str, Any] = {"lines": {}}
     arw = slope_line(tau, sigma, -0.5, ARW_TAU_S)
     out["arw_deg_rt_h"] = None if arw is None else arw.value
-    out["lines"]["arw"] = _line(arw, "no -1/2 slope: the curve never falls as 1/sqrt(tau) over 3 taus")
+    out["lines"]["arw"] = _line(arw, f"no -1/2 slope: the curve never falls as 1/sqrt(tau) over "
+                                     f"{MIN_SLOPE_POINTS} taus in a row")
     i = int(np.nanargmin(sigma))
     floor = float(sigma[i])
     out["bias_instability_deg_h"] = floor / FLICKER_FACTOR

@@ -127,6 +127,10 @@ def load(path: str | Path) -> Spec:
     procs = {name: _procedure(path, name, _table(raw, name, path)) for name in PROCEDURES if name in raw}
     if not procs:
         raise ScenarioError(f"{path}: names no procedure (tables: {', '.join(PROCEDURES)})")
+    tb = procs.get("theta_bias")
+    if tb is not None and not all(-90.0 <= x < 90.0 for x in tb.params["theta0_deg"]):
+        raise ScenarioError(f"{path}: theta_bias.theta0_deg must be within [-90, 90) deg: the pattern angle is "
+                            f"defined modulo 180 deg (docs/equations.md, note 8)")
     handed = [n for n, p in procs.items() if p.params.get("static_estimates")]
     if handed and "static" not in procs:
         raise ScenarioError(f"{path}: {handed[0]}.static_estimates needs a [static] procedure (its estimates)")
