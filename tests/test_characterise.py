@@ -255,4 +255,4 @@ def test_a_firmware_over_the_bus_is_characterised_from_its_own_angle_readout(tmp
         assert b - a == pytest.approx(SF_ERROR * 1e6, abs=20.0)
     ramp = r["procedures"]["ramp"]
     assert ramp["scale_factor_ppm"] - np.mean(own) == pytest.approx(SF_ERROR * 1e6, abs=50.0)
-    assert max(ramp["input_deg_s"]) > 15.0
+    assert max(abs(x) for x in ramp["input_deg_s"]) > 15.0 and ramp["sfn_ppm"] < 1.0

@@ -13,7 +13,8 @@ line fitted to the readout over the window (:func:`.backends.angle_rate`).
   (output - bias) / input - 1 [ppm], the fit's, the nonlinearity (the largest residual from the line over
   the full-scale output [ppm]) and the asymmetry (SF+ - SF-) / ((SF+ + SF-) / 2) [ppm] of the lines through
   the bias over the positive and the negative rates; with ``ramp_s`` and a backend that runs a rate profile,
-  a ramp from 0 to the largest |rate| after ``settle_s``, its output against its input over 1 s blocks;
+  a ramp from 0 to the largest |rate| after ``settle_s`` (held one block more), its output against its input
+  over 1 s blocks (a lag of the readout behind the input reads as a bias there, and is fitted as one);
 - theta_bias: the bias at each initial pattern angle (``plant.initial.theta_deg``, held there by the
   start-up's theta-hold command ``controller.theta_cmd_deg``), and the least-squares fit
   C + A sin 2(theta0 - theta_p) (a damping split's drift, docs/equations.md, section 4.1);
@@ -83,7 +84,7 @@ def plan(spec: Spec, profiles: bool, estimates: dict[str, float] | None = None) 
             table[f"rate_{r:+g}"] = scenario_of(spec, p, {"plant.rate_deg_s": r}, estimates=estimates)
         if profiles and "ramp_s" in p.params:
             table["ramp"] = scenario_of(spec, p, {"plant.rate_deg_s": 0.0, "plant.rate_profile": ramp_profile(spec, p)},
-                                        p.params["ramp_s"], estimates)
+                                        p.params["ramp_s"] + RAMP_BLOCK_S, estimates)  # a block more: the end
     if "theta_bias" in procs:
         runs["theta_bias"] = {f"theta_{th:g}": scenario_of(spec, procs["theta_bias"], {
             "plant.initial.theta_deg": th, "controller.theta_cmd_deg": th}, estimates=estimates)
