@@ -288,6 +288,12 @@ def test_shipped_scenarios_are_valid():
             campaign_cli.validate(campaign_spec.load(f))
             campaigns += 1
             continue
+        if any(k.startswith("characterise.") for k in flat):   # a characterisation spec: every run of it
+            from hrg_rig.characterise import backends, procedures, spec as characterise_spec
+            cs = characterise_spec.load(f)
+            backends.KernelBackend().check({n: r for runs in procedures.plan(cs, False).values() for n, r in runs.items()})
+            campaigns += 1
+            continue
         resolve_emulator(flat)
         resolve_controller(flat)
     assert 0 < campaigns < len(files)

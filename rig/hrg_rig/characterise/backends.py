@@ -24,6 +24,7 @@ import numpy as np
 
 from hrg_controller.config import resolve_controller
 from hrg_emulator.config import resolve_emulator
+from hrg_emulator.verdict import lock_report
 from hrg_node import sizing
 from hrg_node.preflight import OutputError
 from hrg_node.recording import cycles, read_log
@@ -68,10 +69,10 @@ class KernelBackend:
     def run(self, name: str, flat: dict[str, Any]) -> Record:
         """One run of scenario ``flat`` (``name`` only names it)."""
         from .. import kernel
-        from ..campaign.figures import figures
         emu, ctl = resolve_emulator(flat), resolve_controller(flat)
         r = kernel.run(flat, every=trace_every(emu["run.cycle_hz"], emu["run.trace_hz"]))
-        locked = figures(r, emu, ctl, None, None)["locked"] == 1.0
+        cmd = {"E_cmd": ctl["controller.E_cmd"], "Q_cmd": ctl["controller.Q_cmd"], "theta_cmd_deg": None}
+        locked = lock_report(r.emulator, cmd, {}, {**emu, "run.mode": "lockstep"})["locked"]
         wc, ws, tc, ts, d, n = r.state.p_hat
         est = dict(zip(ESTIMATE_KEYS, (wc, ws, tc, ts, d, n / (2 * math.pi))))
         return Record(r.controller["t"], r.controller["angle"], bool(locked), {k: float(v) for k, v in est.items()})
