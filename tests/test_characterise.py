@@ -256,3 +256,43 @@ def test_a_firmware_over_the_bus_is_characterised_from_its_own_angle_readout(tmp
     ramp = r["procedures"]["ramp"]
     assert ramp["scale_factor_ppm"] - np.mean(own) == pytest.approx(SF_ERROR * 1e6, abs=50.0)
     assert max(abs(x) for x in ramp["input_deg_s"]) > 15.0 and ramp["sfn_ppm"] < 1.0
+
+
+NOISY = """
+[characterise]
+scenario = "TABLE1"
+settle_s = 40.0
+sample_hz = 10.0
+[set]
+plant.split_hz = 0.0
+plant.damping_split_per_s = 0.0
+plant.rate_noise_deg_rt_h = {arw!r}
+controller.startup_s = 30.0
+controller.startup_gain = 10.0
+controller.theta_hold = false
+[static]
+measure_s = 3000.0
+[turn_on]
+seeds = [1, 2, 3]
+measure_s = 100.0
+[limits]
+arw_deg_rt_h = {limit!r}
+"""
+
+
+@pytest.mark.parametrize("arw", [0.01, 0.1])
+def test_injected_white_rate_noise_reads_back_as_its_arw_through_the_kernel(tmp_path, capsys, arw):
+    """plant.rate_noise_deg_rt_h (white input-rate noise: the readout's ARW is that value) through the compiled
+    kernel and the reference controller: the static run's ARW within 10 %, read off its -1/2 slope; each
+    turn-on (electronics.seed) its own noise, so their biases differ, by about the ARW over the window."""
+    spec = write(tmp_path, NOISY.format(arw=arw, limit=1.1 * arw))
+    code, _, err = characterise([spec, "--out", tmp_path / "out", "-q"], capsys)
+    r = strict((tmp_path / "out" / "report.json").read_text())
+    assert code == 0 and r["limits"]["arw_deg_rt_h"]["pass"], err
+    assert r["arw_deg_rt_h"] == pytest.approx(arw, rel=0.10)
+    line = r["procedures"]["static"]["lines"]["arw"]
+    assert line["tau_from_s"] <= 1.0 and line["tau_to_s"] >= 10.0   # from the shortest tau on, over decades
+    bias = r["turn_on"]["bias_deg_h"]
+    assert len(set(bias)) == 3
+    # the mean rate over T of white rate noise: sigma = N / sqrt(T) (N in deg/h sqrt(s))
+    assert 0.0 < r["turn_on"]["repeatability_deg_h"] < 5 * arw * 60.0 / math.sqrt(100.0)
