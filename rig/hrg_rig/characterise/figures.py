@@ -102,7 +102,7 @@ def _bias_vs_theta(plt, th: dict[str, Any], path: Path, title: str) -> Path:
         g = np.linspace(min(x.min(), 0.0), max(x.max(), 90.0), 200)
         ax.plot(g, fit["mean_deg_h"] + fit["amplitude_deg_h"] * np.sin(np.radians(2 * (g - fit["theta_p_deg"]))),
                 "-", color=RED, lw=1, label=f"{fit['mean_deg_h']:.3g} + {fit['amplitude_deg_h']:.3g} "
-                f"sin 2(θ0 − {fit['theta_p_deg']:.3g}°) °/h")
+                f"sin 2(θ0 {'−' if fit['theta_p_deg'] >= 0 else '+'} {abs(fit['theta_p_deg']):.3g}°) °/h")
     ax.set_xlabel("initial pattern angle θ0 [°]")
     ax.set_ylabel("bias [°/h]")
     ax.set_title(f"{title}: angle-dependent bias, peak {th['peak_deg_h']:.3g} °/h", fontsize=10)
