@@ -296,3 +296,14 @@ def test_injected_white_rate_noise_reads_back_as_its_arw_through_the_kernel(tmp_
     assert len(set(bias)) == 3
     # the mean rate over T of white rate noise: sigma = N / sqrt(T) (N in deg/h sqrt(s))
     assert 0.0 < r["turn_on"]["repeatability_deg_h"] < 5 * arw * 60.0 / math.sqrt(100.0)
+
+
+def test_runs_in_worker_processes_give_the_same_report(smoke, tmp_path, capsys):
+    """--jobs 2: the runs in two worker processes (spawned, the kernel loaded from its cache), the same
+    figures as in one process."""
+    _, _, one = smoke
+    code, _, err = characterise([SMOKE, "--out", tmp_path, "--jobs", "2"], capsys)
+    two = strict((tmp_path / "report.json").read_text())
+    assert code == 0, err
+    assert two["figures"] == one["figures"] and two["allan"] == one["allan"]
+    assert "2 at a time" in err and "runs, static" in err   # the progress lines
