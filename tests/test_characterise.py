@@ -108,7 +108,7 @@ def test_exit_codes_follow_the_spec_sheet(tmp_path, capsys):
                                                      "sfn_ppm = 1.0"))
     code, _, err = characterise([spec, "--out", tmp_path / "fail", "-q"], capsys)
     r = strict((tmp_path / "fail" / "report.json").read_text())
-    assert code == 1 and not r["passed"]
+    assert code == 5 and not r["passed"]
     assert r["limits"]["bias_deg_h"]["pass"] and not r["limits"]["bias_instability_deg_h"]["pass"]
     assert r["limits"]["sfn_ppm"] == {"value": None, "limit": 1.0, "unit": "ppm", "kind": "<=",
                                       "meaning": "scale-factor nonlinearity over the rate table", "pass": False}

@@ -25,7 +25,7 @@ from ..firmware import add_firmware_argument, firmware_command
 from ..pair import exclusive
 
 PROG = "hrg-run characterise"
-EXIT_LIMIT_FAILED = 1  # a figure failed its limit on the spec sheet (or was not measured)
+EXIT_LIMIT_FAILED = 5  # a figure failed its limit on the spec sheet (or was not measured): as a failed conformance clause
 RESULTS = (report.REPORT, report.RATE, plots.ALLAN, plots.SCALE_FACTOR, plots.BIAS_VS_THETA)
 
 
