@@ -300,6 +300,7 @@ def warm(progress=None) -> float:
     t0 = time.perf_counter()
     p = loops.ControllerParams(dt=5e-4)
     Stepper(p, loops.initial_state(p)).step(0.3, 0.0, 0.0, 0.0, None)
+    wire.warm_accept()  # the receive side's compiled part (hrg_wire.accept.compile_accept)
     return time.perf_counter() - t0
 
 

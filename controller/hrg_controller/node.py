@@ -33,7 +33,7 @@ from hrg_node.cycletimes import CycleTimes
 from hrg_node.runtime import cycle_loop, flush_before_stop, may_poll, poll_window_s
 from hrg_node.trace import Trace
 from hrg_wire import compiled as wire_compiled
-from hrg_wire.accept import accept
+from hrg_wire.accept import accept, compile_accept
 from hrg_wire.contract import CONTRACT_VERSION, MODE_DONE, MODE_SAFE, Contract, FrameError
 from hrg_wire.conventions import ForcerCommand, wrapped
 from hrg_wire.port import Port
@@ -97,6 +97,8 @@ class ControllerNode:
         self.tele_mod = contract.telemetry.modulo("Counter")
         self.port = Port(bus, contract, (contract.forcer, contract.telemetry), (contract.pickoff, contract.status),
                          logger)
+        if self.stepper is not None:  # the pickoff's E2E check and decoding compiled too
+            compile_accept(self.port, (contract.pickoff,))
         if logger is not None:
             flush_before_stop(logger, self.port)
         self.last_counter: int | None = None

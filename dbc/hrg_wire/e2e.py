@@ -60,6 +60,9 @@ HEADER_BYTES = 3             # CRC (2) + counter (1)
 OK, REPEATED, OK_SOME_LOST, WRONG_SEQUENCE, ERROR, NO_NEW_DATA = (
     "ok", "repeated", "ok_some_lost", "wrong_sequence", "error", "no_new_data")
 STATUSES = (OK, OK_SOME_LOST, REPEATED, WRONG_SEQUENCE, ERROR, NO_NEW_DATA)
+# The statuses as numbers (their index in STATUSES), for the sequence's cores, which compiled code calls too
+OK_CODE, OK_SOME_LOST_CODE, REPEATED_CODE, WRONG_SEQUENCE_CODE, ERROR_CODE, NO_NEW_DATA_CODE = range(6)
+STATUS_CODES = {status: code for code, status in enumerate(STATUSES)}
 # E2E_P05CheckStatusType values, for reports that want AUTOSAR's numbers
 AUTOSAR_STATUS_CODE = {OK: 0x00, NO_NEW_DATA: 0x01, ERROR: 0x07, REPEATED: 0x08, OK_SOME_LOST: 0x20,
                        WRONG_SEQUENCE: 0x40}
@@ -117,6 +120,51 @@ def received_crc(data: bytes | bytearray, offset_byte: int) -> int:
     return data[offset_byte] | (data[offset_byte + 1] << 8)
 
 
+def status_code(crc_right: bool, received: int, counter: int, max_delta: int) -> int:
+    """E2E_P05Check's verdict on one frame (:meth:`Receiver.check`), on numbers: the plain-Python core that
+    compiled code calls too (:class:`hrg_wire.compiled.Unpacker`).
+
+    :param crc_right: whether the frame's CRC is right
+    :param received: its counter
+    :param counter: the stored counter (of the last frame whose CRC was right)
+    :param max_delta: the largest counter step still OKSOMELOST
+    :returns: the status's code (its index in :data:`STATUSES`); the stored counter becomes ``received`` unless
+        it is :data:`ERROR_CODE`
+    """
+    if not crc_right:
+        return ERROR_CODE
+    delta = (received - counter) % COUNTER_MODULO
+    if delta > max_delta:
+        return WRONG_SEQUENCE_CODE
+    if delta == 0:
+        return REPEATED_CODE
+    if delta == 1:
+        return OK_CODE
+    return OK_SOME_LOST_CODE
+
+
+def fresh_code(code: int, received: int, taken: int, max_delta: int) -> bool:
+    """Whether a checked frame may be taken as new data (:meth:`Receiver.fresh`, the module doc's rule), on
+    numbers: the plain-Python core that compiled code calls too.
+
+    :param code: :func:`status_code`'s verdict on it
+    :param received: its counter
+    :param taken: the counter of the last frame taken, -1 for none yet
+    :param max_delta: the largest counter step still OKSOMELOST
+    :returns: True if its CRC is right, its counter not the last taken one's, and it is ahead of that by at most
+        max_delta or in sequence by the check
+    """
+    if code == ERROR_CODE:
+        return False
+    if taken >= 0:
+        ahead = (received - taken) % COUNTER_MODULO
+        if ahead == 0:
+            return False
+        if ahead <= max_delta:
+            return True
+    return code == OK_CODE or code == OK_SOME_LOST_CODE
+
+
 class Sender:
     """E2E_P05Protect's state: the next counter to send, and the run nonce the frames are bound to.
 
@@ -171,40 +219,33 @@ class Receiver:
         :returns: one of :data:`STATUSES` but :data:`NO_NEW_DATA`
         """
         o = self.offset_byte
-        if received_crc(data, o) != crc(data, o, self.data_id, self.nonce):
-            status = ERROR
-        else:
-            received = data[o + 2]
-            delta = (received - self.counter) % COUNTER_MODULO
-            if delta > self.max_delta:
-                status = WRONG_SEQUENCE
-            elif delta == 0:
-                status = REPEATED
-            elif delta == 1:
-                status = OK
-            else:
-                status = OK_SOME_LOST
+        received = data[o + 2]
+        return self.book(status_code(received_crc(data, o) == crc(data, o, self.data_id, self.nonce), received,
+                                     self.counter, self.max_delta), received)
+
+    def book(self, code: int, received: int) -> str:
+        """Keep one frame's verdict as :meth:`check` does: the stored counter follows a right CRC, the status counted.
+
+        :param code: the frame's :func:`status_code`
+        :param received: its counter
+        :returns: the status, one of :data:`STATUSES`
+        """
+        if code != ERROR_CODE:
             self.counter = received
+        status = STATUSES[code]
         self.counts[status] += 1
         return status
 
     def fresh(self, data: bytes | bytearray, status: str) -> bool:
-        """Whether a checked frame may be taken as new data (the rule of the module's doc).
+        """Whether a checked frame may be taken as new data (the rule of the module's doc: :func:`fresh_code`).
 
         :param data: the frame's data bytes
         :param status: what :meth:`check` returned for it
         :returns: True if its CRC is right, its counter not the last taken one's, and it is ahead of that by at most
             max_delta_counter or in sequence by the check
         """
-        if status == ERROR:
-            return False
-        if self.taken is not None:
-            ahead = (data[self.offset_byte + 2] - self.taken) % COUNTER_MODULO
-            if ahead == 0:
-                return False
-            if ahead <= self.max_delta:
-                return True
-        return status in (OK, OK_SOME_LOST)
+        return fresh_code(STATUS_CODES[status], data[self.offset_byte + 2], -1 if self.taken is None else self.taken,
+                          self.max_delta)
 
     def take(self, data: bytes | bytearray) -> None:
         """Record that this frame was taken as new data.

@@ -17,6 +17,15 @@ by kind (:data:`RX_KINDS`) and ignored -- never raised:
 
 What a returned frame says is then for the node to judge (E2E check, counters: :mod:`hrg_wire.contract`).
 
+Raw frames: where the bus has a raw API (``send_frame``, ``recv_frame``, ``frame_message`` and ``frame_flags``:
+localbus's, ``can_localbus.LocalBus``), the port builds no ``can.Message`` for a contract frame it returns: it
+returns a :class:`Frame` (the fields of a message the nodes read: ``arbitration_id``, ``is_extended_id``,
+``is_fd``, ``bitrate_switch``, ``data``, ``timestamp``); and it sends a :class:`Frame` (what a compiled cycle
+packs) as its fields too.  Every other frame it receives is made the ``can.Message`` the bus's ``recv`` would
+have given (``frame_message``) and judged as above; a logger gets the messages of all, field for field those of
+the Message path.  On any other bus (socketcan, udp_multicast, virtual) frames are ``can.Message``s both ways (a
+:class:`Frame` sent as its message).
+
 Echoes: python-can's ``udp_multicast`` (this project always opens it with hop_limit=0) delivers every
 frame to its sender too (IP multicast loop-back is what lets the other process on this host hear it);
 ``localbus`` (the default), SocketCAN and ``virtual`` do not loop them back unless ``receive_own_messages``.
@@ -68,6 +77,40 @@ LOG_BATCH = 256        # ... and handed to the logger in batches of about this m
 POLL_SLICE_S = 200e-6
 
 
+class Frame:
+    """A contract frame as its fields, no ``can.Message``: what the port returns from a bus's raw API, and what a
+    compiled cycle packs to send (:meth:`hrg_wire.compiled.Packer.sent`).  It has the fields of a ``can.Message``
+    that the nodes read of a frame, so that they handle either alike; a data frame (never remote, error or ESI).
+
+    :param arbitration_id: the identifier
+    :param is_extended_id: a 29-bit identifier
+    :param is_fd: a CAN FD frame
+    :param bitrate_switch: with BRS
+    :param data: the payload
+    :param timestamp: received: the bus's stamp; sent: :meth:`Port.send`'s [s since 1970]
+    :param is_rx: received (False: sent)
+    """
+
+    __slots__ = ("arbitration_id", "is_extended_id", "is_fd", "bitrate_switch", "data", "timestamp", "is_rx")
+    is_remote_frame = is_error_frame = error_state_indicator = False
+
+    def __init__(self, arbitration_id: int, is_extended_id: bool, is_fd: bool, bitrate_switch: bool,
+                 data: bytes | bytearray, timestamp: float = 0.0, is_rx: bool = True):
+        self.arbitration_id, self.is_extended_id, self.is_fd, self.bitrate_switch = (arbitration_id, is_extended_id,
+                                                                                     is_fd, bitrate_switch)
+        self.data, self.timestamp, self.is_rx = data, timestamp, is_rx
+
+    @property
+    def dlc(self) -> int:
+        return len(self.data)
+
+    def message(self) -> can.Message:
+        """The ``can.Message`` of this frame (for a bus without the raw API, and a sent frame's log entry)."""
+        return can.Message(timestamp=self.timestamp, arbitration_id=self.arbitration_id,
+                           is_extended_id=self.is_extended_id, is_fd=self.is_fd, bitrate_switch=self.bitrate_switch,
+                           data=bytearray(self.data), is_rx=self.is_rx)
+
+
 class Port:
     def __init__(self, bus: can.BusABC, contract: Contract, sends: tuple[Codec, ...],
                  receives: tuple[Codec, ...], logger: can.Listener | None = None):
@@ -86,31 +129,50 @@ class Port:
         # (id, payload) of frames sent, where the bus loops them back (echo detection); else None
         self._echoes = Echoes(ECHO_MEMORY) if _loops_back(bus) else None
         self._unlogged: list[can.Message] = []  # sent and received, not yet handed to the logger
+        self.unpackers: dict[str, object] = {}  # message name -> its compiled accept (hrg_wire.accept.compile_accept)
+        self.raw = has_raw_api(bus)  # frames as their fields (module doc)
+        self._receive = bus.recv_frame if self.raw else bus.recv
+        if self.raw:
+            f = bus.frame_flags
+            # a frame the port returns: (id, its flags but BRS, ESI, own) -> codec, length, extended, FD
+            self._mask = f.extended | f.remote | f.error | f.fd
+            self._raw_accepts = {(c.frame_id, (f.extended if c.message.is_extended_frame else 0)
+                                  | (f.fd if c.message.is_fd else 0)):
+                                 (c, c.message.length, c.message.is_extended_frame, c.message.is_fd) for c in receives}
+            self._ext, self._fd, self._brs = f.extended, f.fd, f.brs
 
-    def send(self, msg: can.Message) -> None:
-        """Send, log and remember ``msg``.  With :attr:`send_timeout` set (a real-time node whose clock runs)
+    def send(self, msg: can.Message | Frame) -> None:
+        """Send, log and remember ``msg`` (a :class:`Frame` with the bus's ``send_frame`` where it has the raw
+        API, as its ``can.Message`` otherwise).  With :attr:`send_timeout` set (a real-time node whose clock runs)
         the bus is given that long (python-can's ``send(msg, timeout)``; localbus: how long it holds frames for
         a full member before that member is overrun; 0: at once) and a frame it refuses (``can.CanError``: a full
         transmit queue) is dropped and counted in :attr:`tx_dropped`, never waited for."""
         msg.timestamp = time.time()
         msg.is_rx = False
-        if self.send_timeout is None:
-            self.bus.send(msg)
-        else:
-            try:
+        try:
+            if msg.__class__ is not Frame:
                 self.bus.send(msg, self.send_timeout)
-            except can.CanError:
-                self.tx_dropped += 1
-                return
+            elif self.raw:
+                self.bus.send_frame(msg.arbitration_id, msg.data, (self._ext if msg.is_extended_id else 0)
+                                    | (self._fd if msg.is_fd else 0) | (self._brs if msg.bitrate_switch else 0),
+                                    self.send_timeout)
+            else:
+                self.bus.send(msg.message(), self.send_timeout)
+        except can.CanError:
+            if self.send_timeout is None:
+                raise
+            self.tx_dropped += 1
+            return
         self.sent += 1
         if self._echoes is not None:
             self._echoes.add((msg.arbitration_id, bytes(msg.data)))
         if self.logger is not None:
-            self._unlogged.append(copy.copy(msg))  # the node may send the same object again (re-send)
+            # the node may send the same object again (re-send): the log gets a copy
+            self._unlogged.append(msg.message() if msg.__class__ is Frame else copy.copy(msg))
             if len(self._unlogged) >= LOG_BATCH:
                 self.flush_log(msg.timestamp - LOG_HORIZON_S)
 
-    def recv(self, timeout: float, poll: bool = False) -> tuple[Codec, can.Message] | None:
+    def recv(self, timeout: float, poll: bool = False) -> tuple[Codec, can.Message | Frame] | None:
         """The next usable frame (see the module's doc) within ``timeout`` seconds, with its codec; None on
         timeout.  Anything else received meanwhile is counted in :attr:`rx` and skipped.
 
@@ -119,38 +181,61 @@ class Port:
         polls through before it would sleep (localbus ``poll_us``; where the bus does not poll, or has
         suspended polling under CPU contention, a slice is a short sleep)."""
         deadline = time.monotonic() + max(timeout, 0.0)
+        receive, raw = self._receive, self.raw
         while True:
             left = max(deadline - time.monotonic(), 0.0)
             try:
-                msg = self.bus.recv(timeout=POLL_SLICE_S if poll and left > POLL_SLICE_S else left)
+                got = receive(POLL_SLICE_S if poll and left > POLL_SLICE_S else left)
             except Exception as exc:  # noqa: BLE001 -- whatever a bus raises on a bad reception, never ours
                 self.reject("undecodable", None, f"{type(exc).__name__}: {_cause(exc)}")
                 if time.monotonic() >= deadline:
                     return None
                 continue
-            if msg is None:
+            if got is None:
                 if poll and left > POLL_SLICE_S:
                     continue
                 return None
-            # received by this node (python-can's socketcan marks every frame a local socket sent, on vcan all
-            # of them, is_rx = False: in this node's log a frame is Rx when this node received it)
-            msg.is_rx = True
-            key = (msg.arbitration_id, msg.is_extended_id)
-            codec = self.accepts.get(key)
-            if codec is not None and not msg.is_error_frame and not msg.is_remote_frame:
-                if msg.is_fd == codec.message.is_fd and len(msg.data) == codec.message.length:
+            if raw:
+                arbitration_id, flags, _, data, stamp = got
+                hit = self._raw_accepts.get((arbitration_id, flags & self._mask))
+                if hit is not None and len(data) == hit[1]:
                     self.received += 1
                     if self.logger is not None:
-                        self._unlogged.append(loggable(msg))
-                    return codec, msg
-            if self._echoes is not None and key in self.own and not msg.is_error_frame \
-                    and self._echoes.take((key[0], bytes(msg.data))):
-                self.echo += 1
-                continue
-            self.received += 1
-            if self.logger is not None:
-                self._unlogged.append(loggable(msg))
-            self.reject(self._kind(msg, key, codec), msg)
+                        self._unlogged.append(self._received_message(got))
+                    return hit[0], Frame(arbitration_id, hit[2], hit[3], bool(flags & self._brs), data, stamp)
+                got = self.bus.frame_message(got)
+            judged = self._judge(got)
+            if judged is not None:
+                return judged
+
+    def _received_message(self, frame: tuple) -> can.Message:
+        """The message a logger gets of a raw frame received: the bus's ``recv``'s, marked received."""
+        msg = self.bus.frame_message(frame)
+        msg.is_rx = True
+        return loggable(msg)
+
+    def _judge(self, msg: can.Message) -> tuple[Codec, can.Message] | None:
+        """A message received: it with its codec if it is usable, else None (an echo, or counted and sampled)."""
+        # received by this node (python-can's socketcan marks every frame a local socket sent, on vcan all
+        # of them, is_rx = False: in this node's log a frame is Rx when this node received it)
+        msg.is_rx = True
+        key = (msg.arbitration_id, msg.is_extended_id)
+        codec = self.accepts.get(key)
+        if codec is not None and not msg.is_error_frame and not msg.is_remote_frame:
+            if msg.is_fd == codec.message.is_fd and len(msg.data) == codec.message.length:
+                self.received += 1
+                if self.logger is not None:
+                    self._unlogged.append(loggable(msg))
+                return codec, msg
+        if self._echoes is not None and key in self.own and not msg.is_error_frame \
+                and self._echoes.take((key[0], bytes(msg.data))):
+            self.echo += 1
+            return None
+        self.received += 1
+        if self.logger is not None:
+            self._unlogged.append(loggable(msg))
+        self.reject(self._kind(msg, key, codec), msg)
+        return None
 
     def _kind(self, msg: can.Message, key: tuple[int, bool], codec: Codec | None) -> str:
         if msg.is_error_frame:
@@ -246,6 +331,12 @@ def loggable(msg: can.Message) -> can.Message:
 
 def _stamp(msg: can.Message) -> float:
     return msg.timestamp
+
+
+def has_raw_api(bus: can.BusABC) -> bool:
+    """Whether ``bus`` sends and receives frames as their fields (module doc): localbus's raw API."""
+    return all(callable(getattr(bus, name, None)) for name in ("send_frame", "recv_frame", "frame_message")) \
+        and getattr(bus, "frame_flags", None) is not None
 
 
 def _loops_back(bus: can.BusABC) -> bool:

@@ -170,6 +170,7 @@ def warm(progress=None) -> float:
     t0 = time.perf_counter()
     gyro = GyroEmulator(plant.PlantParams(6283.0, 0.1, 1.0, 0.0, 0.0, 0.0, 0.3), ElectronicsParams(1000.0), 5e-4)
     Advancer(gyro).advance_sense(gyro.initial_state(0.1, 0.0, 0.0, 0.0), ForcerCommand(0.0, 0.0, 0.0, 0.0, 0.0))
+    wire.warm_accept()  # the receive side's compiled part (hrg_wire.accept.compile_accept)
     return time.perf_counter() - t0
 
 

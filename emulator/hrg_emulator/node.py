@@ -37,7 +37,9 @@ import numpy as np
 from hrg_node.cycletimes import CycleTimes
 from hrg_node.runtime import cycle_loop, flush_before_stop, may_poll
 from hrg_node.scenario import ScenarioError
+from hrg_wire import compiled as wire_compiled
 from hrg_wire import conventions
+from hrg_wire.accept import compile_accept
 from hrg_wire.contract import FAULT_PEER_SILENT, MODE_DONE, MODE_SAFE, Contract, ContractError
 from hrg_wire.port import Port
 
@@ -71,6 +73,8 @@ class EmulatorNode:
         self.trace = PlantTrace(gyro, cfg)
         self.port = Port(bus, contract, (contract.pickoff, contract.status), (contract.forcer, contract.telemetry),
                          logger)
+        if wire_compiled.wanted(cfg["run.compiled"]):  # the forcer's E2E check and decoding compiled
+            compile_accept(self.port, (contract.forcer,))
         if logger is not None:
             flush_before_stop(logger, self.port)
         link = Injector(self.port, self.faults, contract.forcer)

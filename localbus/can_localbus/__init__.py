@@ -6,11 +6,14 @@ refused by the kernel's credentials.  Serverless (abstract AF_UNIX datagram sock
 network, no root), lossless for members that keep up (frames held for a member that reads late, never
 waited for; one that falls behind is reported and evicted, never dropped unnoticed), CAN FD.  With
 ``bitrate=`` (and ``data_bitrate=``) a real bus's timing: each frame delivered after its exact wire time, one
-at a time on the channel, the lowest identifier first (one shared-memory file per channel).  See README.md.
+at a time on the channel, the lowest identifier first (one shared-memory file per channel).  Beside python-can's
+``send``/``recv``, a raw API without ``can.Message`` objects: ``send_frame``, ``recv_frame``.  See README.md.
 """
 
 from .bus import DEFAULT_CHANNEL, SEND_TIMEOUT_S, LocalBus
 from .members import CHANNEL_RULE, ChannelClaimed, check_channel, claim
+from .wire import FLAGS
 
 __version__ = "0.1.0"
-__all__ = ["CHANNEL_RULE", "ChannelClaimed", "DEFAULT_CHANNEL", "LocalBus", "SEND_TIMEOUT_S", "check_channel", "claim"]
+__all__ = ["CHANNEL_RULE", "ChannelClaimed", "DEFAULT_CHANNEL", "FLAGS", "LocalBus", "SEND_TIMEOUT_S", "check_channel",
+           "claim"]

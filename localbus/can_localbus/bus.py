@@ -42,6 +42,7 @@ import math
 import os
 import select
 import socket
+import struct
 import sys
 import threading
 import time
@@ -118,8 +119,8 @@ class LocalBus(BusABC):
         self.bitrate = None if bitrate is None else _rate("bitrate", bitrate)
         self.data_bitrate = None if bitrate is None else _rate("data_bitrate", data_bitrate or bitrate)
         self._schedule: Optional[schedule.Schedule] = None
-        self._rx: list[tuple[int, can.Message]] = []  # with wire time: frames received whose end is not fixed yet
-        self._rx_fixed: list[tuple[float, int, can.Message]] = []  # and those whose end is (a heap by end)
+        self._rx: list[tuple[int, tuple]] = []  # with wire time: frames received whose end is not fixed yet
+        self._rx_fixed: list[tuple[float, int, tuple]] = []  # and those whose end is (a heap by end)
         self.receive_own_messages = bool(receive_own_messages)
         self.receive = bool(receive)
         if self.receive_own_messages and not self.receive:
@@ -284,20 +285,72 @@ class LocalBus(BusABC):
         (None: :attr:`send_timeout`): then it is *overrun* (see :attr:`undelivered`).  Raises
         :class:`can.CanOperationError` only for this bus's own faults (shut down, passive, a frame that
         cannot be sent)."""
+        self._send(msg.arbitration_id, wire.flags_of(msg), msg.dlc, msg.data if msg.data is not None else b"",
+                   timeout)
+
+    # -- the raw API: frames as their fields, no can.Message ---------------------------------------------
+    frame_flags = wire.FLAGS  # the bits of a frame's flags byte, by name (send_frame, recv_frame)
+
+    def send_frame(self, arbitration_id: int, data: bytes, flags: int, timeout: Optional[float] = None,
+                   dlc: Optional[int] = None) -> None:
+        """:meth:`send` of a frame given as its fields, without a ``can.Message``: the same frame on the bus,
+        the same semantics (never waits; wire time with ``bitrate``), the same errors.
+
+        :param arbitration_id: the identifier
+        :param data: the data bytes (``bytes`` or ``bytearray``)
+        :param flags: the flags byte, bits of :attr:`frame_flags` (``extended``, ``remote``, ``error``, ``fd``,
+            ``brs``, ``esi``; not ``own``, which only receivers see)
+        :param timeout: as :meth:`send`'s
+        :param dlc: a remote frame's requested length (default: ``len(data)``)
+        :raises can.CanOperationError: as :meth:`send`, and for flags that are no frame's
+        """
+        self._send(arbitration_id, flags, len(data) if dlc is None else dlc, data, timeout)
+
+    def recv_frame(self, timeout: Optional[float] = None) -> Optional[tuple[int, int, int, bytes, float]]:
+        """:meth:`recv` without a ``can.Message``: the next frame as its fields, the same frames as
+        :meth:`recv` gives (filters, wire time), the same counts in :attr:`stats`.
+
+        :param timeout: seconds to wait at most (None: no limit)
+        :returns: ``(arbitration_id, flags, dlc, data, timestamp)`` (``flags``: bits of :attr:`frame_flags`,
+            ``own`` for this bus's own copy; ``dlc`` as python-can counts it; ``data`` bytes), or None on timeout
+        :raises can.CanOperationError: as :meth:`recv`
+        """
+        if self._filters is None:
+            return self._recv_raw(timeout)
+        end = None if timeout is None else time.monotonic() + timeout
+        while True:  # python-can's filter semantics, as BusABC.recv applies them
+            frame = self._recv_raw(None if end is None else max(end - time.monotonic(), 0.0))
+            if frame is None or self._matches_filters(wire.message(frame, self.channel)):
+                return frame
+            if end is not None and time.monotonic() >= end:
+                return None
+
+    def frame_message(self, frame: tuple[int, int, int, bytes, float]) -> can.Message:
+        """The ``can.Message`` :meth:`recv` would have given for a frame :meth:`recv_frame` gave.
+
+        :param frame: ``(arbitration_id, flags, dlc, data, timestamp)``
+        :returns: the message, field for field (``channel`` this bus's, ``is_rx`` unless it is the own copy)
+        """
+        return wire.message(frame, self.channel)
+
+    def _send(self, arbitration_id: int, flags: int, dlc: int, data: bytes, timeout: Optional[float]) -> None:
+        """:meth:`send` and :meth:`send_frame`: the frame of these fields to every member."""
         if self._is_shutdown:
             raise can.CanOperationError("localbus: the bus is shut down")
         if self._state is BusState.PASSIVE:
             raise can.CanOperationError("localbus: the bus is in BusState.PASSIVE (listen only)")
-        if msg.is_fd and not self._fd:
+        if type(flags) is not int or not 0 <= flags < wire.OWN:
+            raise can.CanOperationError(f"localbus: flags {flags!r}: an int of the bits of frame_flags but own")
+        if flags & wire.FD and not self._fd:
             raise can.CanOperationError("localbus: cannot send a CAN FD frame on a bus opened with fd=False")
-        if self._schedule is not None and not msg.is_error_frame:
-            self._send_timed(msg, timeout)
+        if self._schedule is not None and not flags & wire.ERROR:
+            self._send_timed(arbitration_id, flags, dlc, data, timeout)
             return
         if self._hinted(0):
             self._refresh()
         try:
-            datagram = wire.pack(msg, time.time())
-        except ValueError as exc:
+            datagram = wire.pack_frame(arbitration_id, flags, dlc, data, time.time())
+        except (ValueError, TypeError, struct.error) as exc:
             raise can.CanOperationError(f"localbus: {exc}") from None
         if self._held:  # another thread may hand held frames over (a receive): one at a time
             with self._lock:
@@ -306,26 +359,26 @@ class LocalBus(BusABC):
         else:
             self._deliver(datagram, timeout)
 
-    def _send_timed(self, msg: can.Message, timeout: Optional[float]) -> None:
-        """:meth:`send` with wire time: the frame goes to the members, then enters the channel's schedule as
+    def _send_timed(self, arbitration_id: int, flags: int, dlc: int, data: bytes, timeout: Optional[float]) -> None:
+        """:meth:`_send` with wire time: the frame goes to the members, then enters the channel's schedule as
         wanting the bus from when it went (a frame handed to a CAN controller: the cost of counting its bits
         and of the schedule is the emulation's, not the bus's), the schedule held all the while, so a frame
         that has the bus is in every member's queue before anyone can see that it has."""
         if self._hinted(0):
             self._refresh()
         try:
-            wire.pack(msg, time.time())  # refuse what no bus carries before it takes the bus
-            nominal, data = bittime.wire_bits(msg)
-        except ValueError as exc:
+            wire.pack_frame(arbitration_id, flags, dlc, data, time.time())  # refuse what no bus carries first
+            nominal, bits = bittime.wire_bits(_Fields(arbitration_id, flags, dlc, data))
+        except (ValueError, TypeError, struct.error) as exc:
             raise can.CanOperationError(f"localbus: {exc}") from None
-        wire_s = nominal / self.bitrate + data / self.data_bitrate
-        key = schedule.arbitration_key(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame)
+        wire_s = nominal / self.bitrate + bits / self.data_bitrate
+        key = schedule.arbitration_key(arbitration_id, bool(flags & wire.EXTENDED), bool(flags & wire.REMOTE))
         with self._schedule.locked():
             try:
                 seq = self._schedule.reserve()
             except schedule.BusQueueFull as exc:
                 raise can.CanOperationError(f"localbus channel {self.channel}: {exc}") from None
-            datagram = wire.pack(msg, time.time(), seq)
+            datagram = wire.pack_frame(arbitration_id, flags, dlc, data, time.time(), seq)
             with self._lock:
                 if self._held:
                     self._catch_up()
@@ -455,15 +508,21 @@ class LocalBus(BusABC):
         filter loop, no per-frame debug logging: a lock-step round trip is a few microseconds)."""
         if self._filters is not None or not self._fd:
             return super().recv(timeout)
-        return self._recv_internal(timeout)[0]
+        frame = self._recv_raw(timeout)
+        return None if frame is None else wire.message(frame, self.channel)
 
     def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[can.Message], bool]:
-        """The next frame within ``timeout`` (None: no limit); datagrams that are no frame for this bus
-        (refused, invalid, CAN FD on a classic bus) are counted and skipped within the same time."""
+        """python-can's: the next frame within ``timeout`` as a ``can.Message`` (:meth:`_recv_raw`)."""
+        frame = self._recv_raw(timeout)
+        return (None if frame is None else wire.message(frame, self.channel)), False
+
+    def _recv_raw(self, timeout: Optional[float]) -> Optional[tuple[int, int, int, bytes, float]]:
+        """The next frame within ``timeout`` (None: no limit), as its fields; datagrams that are no frame for
+        this bus (refused, invalid, CAN FD on a classic bus) are counted and skipped within the same time."""
         if self._is_shutdown:
             raise can.CanOperationError("localbus: the bus is shut down")
         if self._schedule is not None:
-            return self._recv_timed(timeout), False
+            return self._recv_timed(timeout)
         end = time.monotonic() + timeout if timeout else None
         left = timeout
         while True:
@@ -471,9 +530,9 @@ class LocalBus(BusABC):
                 if self._ready(0) or (left != 0 and self._wait(left)):
                     datagram, ancillary, _, _ = self._sock.recvmsg(wire.MAX_DATAGRAM + 1, access.ANCILLARY_SIZE,
                                                                    _DONTWAIT)
-                    msg = self._frame(datagram, ancillary)
-                    if msg is not None:
-                        return msg, False
+                    frame = self._frame(datagram, ancillary)
+                    if frame is not None:
+                        return frame
             except BlockingIOError:  # another thread took it
                 pass
             except (OSError, ValueError) as exc:
@@ -481,11 +540,11 @@ class LocalBus(BusABC):
             if end is not None:
                 left = end - time.monotonic()
                 if left <= 0.0:
-                    return None, False
+                    return None
             elif left == 0:
-                return None, False
+                return None
 
-    def _recv_timed(self, timeout: Optional[float]) -> Optional[can.Message]:
+    def _recv_timed(self, timeout: Optional[float]) -> Optional[tuple[int, int, int, bytes, float]]:
         """The next frame to end on the bus, once it has ended (the channel's schedule says when), within
         ``timeout``.
 
@@ -503,9 +562,9 @@ class LocalBus(BusABC):
                 while self._ready(0):
                     datagram, ancillary, _, _ = self._sock.recvmsg(wire.MAX_DATAGRAM + 1, access.ANCILLARY_SIZE,
                                                                    _DONTWAIT)
-                    msg = self._frame(datagram, ancillary)
-                    if msg is not None:
-                        waiting.append((wire.sequence(datagram), msg))
+                    frame = self._frame(datagram, ancillary)
+                    if frame is not None:
+                        waiting.append((wire.sequence(datagram), frame))
                         new = True
             except BlockingIOError:  # another thread took it
                 pass
@@ -513,11 +572,11 @@ class LocalBus(BusABC):
                 raise can.CanOperationError(f"localbus: receive failed: {exc}") from exc
             if waiting and (new or now() >= recheck):
                 still, recheck = [], math.inf
-                for (seq, msg), (at, known) in zip(waiting, self._schedule.ends([seq for seq, _ in waiting])):
+                for (seq, frame), (at, known) in zip(waiting, self._schedule.ends([seq for seq, _ in waiting])):
                     if known:
-                        heapq.heappush(fixed, (at, seq, msg))
+                        heapq.heappush(fixed, (at, seq, frame))
                     else:
-                        still.append((seq, msg))
+                        still.append((seq, frame))
                         recheck = min(recheck, at)
                 waiting[:] = still
                 continue  # read the socket again: every frame before these on the bus is there now
@@ -545,22 +604,22 @@ class LocalBus(BusABC):
         while now() < deadline:  # at most DEADLINE_POLL_S: yielding here would lose the CPU for a time slice
             pass
 
-    def _frame(self, datagram: bytes, ancillary: list) -> Optional[can.Message]:
-        """The frame of a datagram received; None (counted) if its sender is no admitted user or it is no
-        valid frame (:func:`wire.unpack`)."""
+    def _frame(self, datagram: bytes, ancillary: list) -> Optional[tuple[int, int, int, bytes, float]]:
+        """The frame of a datagram received, as its fields (:func:`wire.unpack_frame`); None (counted) if its
+        sender is no admitted user or it is no valid frame, None (not counted) for CAN FD on a classic bus."""
         if not ancillary or ancillary[0][2][4:8] not in self._admitted:  # SCM_CREDENTIALS, the only kind asked
             self.refused_datagrams += 1
             return None
         try:
-            msg = wire.unpack(datagram, self.channel)
+            frame = wire.unpack_frame(datagram)
         except ValueError as exc:
             self.invalid += 1
             if self.invalid == 1:
                 _log.warning("localbus channel %s: dropped a datagram (counted in stats): %s", self.channel, exc)
             return None
-        if msg.is_fd and not self._fd:
+        if frame[1] & wire.FD and not self._fd:
             return None
-        return msg
+        return frame
 
     def _wait(self, timeout: Optional[float]) -> bool:
         """Wait up to ``timeout`` seconds (None: no limit) for a datagram; whether one is there.  First poll
@@ -659,6 +718,18 @@ class LocalBus(BusABC):
             return [{"interface": "localbus", "channel": c} for c in members.channels(access.allowed_uids(None))]
         except OSError:
             return []
+
+
+class _Fields:
+    """The fields of a ``can.Message`` that :func:`bittime.wire_bits` reads, of a frame given as its fields."""
+
+    __slots__ = ("arbitration_id", "data", "dlc", "is_extended_id", "is_remote_frame", "is_fd", "bitrate_switch",
+                 "error_state_indicator")
+
+    def __init__(self, arbitration_id: int, flags: int, dlc: int, data: bytes):
+        self.arbitration_id, self.data, self.dlc = arbitration_id, data, dlc
+        self.is_extended_id, self.is_remote_frame, _, self.is_fd, self.bitrate_switch, self.error_state_indicator = \
+            (bool(flags & b) for b in wire.FLAGS[:6])
 
 
 class _Held:

@@ -17,12 +17,14 @@ A frame of a bus that models wire time (``bitrate=``) has the format :data:`TIME
 version 2) and 4 more header bytes: at 16, the frame's sequence number on the channel, unsigned 32-bit
 big-endian (:mod:`.schedule`: when it ends on the bus), then the data at 20.
 
-A receiver checks every field before anything else sees the frame (:func:`unpack`): format, flags (bit 6
+A receiver checks every field before anything else sees the frame (:func:`unpack_frame`, the fields as
+they are: the bus's raw API; :func:`unpack`, a ``can.Message`` of them): format, flags (bit 6
 clear; no remote error frame, no remote or BRS/ESI frame without CAN FD...), reserved byte 0, the id within
 its 11 or 29 bits, DLC and length as python-can's ``Message(check=True)`` wants them, and a time stamp
 that is a number of seconds from 0 to 2**32 (no NaN, no infinity, nothing negative: python-can's log
 writers fail on them).  A datagram failing any of them is no frame: ValueError, and the bus drops and
-counts it.  :func:`pack` refuses, with the same rules, what a receiver would drop.
+counts it.  :func:`pack_frame` (and :func:`pack`, of a ``can.Message``) refuses, with the same rules,
+what a receiver would drop.
 
 Membership datagrams (to a member's control socket, never to its data socket) are two bytes,
 :data:`FORMAT` and :data:`HELLO` or :data:`BYE`, followed by the sender's member name: a hint that the
@@ -32,7 +34,7 @@ membership changed, nothing more (the receiver reads the members from the kernel
 from __future__ import annotations
 
 import struct
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import can
 
@@ -48,6 +50,21 @@ ID_OFFSET = 4  # of the arbitration id (kernel filters load it here)
 FLAGS_OFFSET = 1
 
 EXTENDED, REMOTE, ERROR, FD, BRS, ESI, OWN = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20, 0x80
+
+
+class Flags(NamedTuple):
+    """The flags byte's bits, by name (:data:`FLAGS`): what ``LocalBus.send_frame`` takes and ``recv_frame`` gives."""
+
+    extended: int
+    remote: int
+    error: int
+    fd: int
+    brs: int
+    esi: int
+    own: int
+
+
+FLAGS = Flags(EXTENDED, REMOTE, ERROR, FD, BRS, ESI, OWN)
 STANDARD_ID_MAX, EXTENDED_ID_MAX = 0x7FF, 0x1FFFFFFF  # 11-bit and 29-bit identifiers
 CLASSIC_MAX_DATA = 8
 TIMESTAMP_MAX = 2.0 ** 32  # [s] since 1970: a valid time stamp is 0 <= t < this (year 2106)
@@ -60,13 +77,34 @@ RX_OVERFLOW = can.Message(is_error_frame=True, arbitration_id=CAN_ERR_CRTL, is_e
                           data=bytes((0, CAN_ERR_CRTL_RX_OVERFLOW, 0, 0, 0, 0, 0, 0)))
 
 
+def flags_of(msg: can.Message) -> int:
+    """The flags byte of ``msg`` (bit 7, the own copy, clear)."""
+    return ((EXTENDED if msg.is_extended_id else 0) | (REMOTE if msg.is_remote_frame else 0)
+            | (ERROR if msg.is_error_frame else 0) | (FD if msg.is_fd else 0) | (BRS if msg.bitrate_switch else 0)
+            | (ESI if msg.error_state_indicator else 0))
+
+
 def pack(msg: can.Message, timestamp: float, seq: int = 0) -> bytes:
-    """The datagram of ``msg`` stamped ``timestamp`` (with ``seq``: format :data:`TIMED`, that sequence
-    number); ValueError for a frame no CAN bus can carry (the rules :func:`unpack` checks)."""
-    data, ext, fd, arbitration_id, dlc = msg.data, msg.is_extended_id, msg.is_fd, msg.arbitration_id, msg.dlc
-    n = len(data) if data is not None else 0
-    flags = ((EXTENDED if ext else 0) | (REMOTE if msg.is_remote_frame else 0) | (ERROR if msg.is_error_frame else 0)
-             | (FD if fd else 0) | (BRS if msg.bitrate_switch else 0) | (ESI if msg.error_state_indicator else 0))
+    """The datagram of ``msg`` stamped ``timestamp`` (:func:`pack_frame`)."""
+    return pack_frame(msg.arbitration_id, flags_of(msg), msg.dlc, msg.data if msg.data is not None else b"",
+                      timestamp, seq)
+
+
+def pack_frame(arbitration_id: int, flags: int, dlc: int, data: bytes, timestamp: float, seq: int = 0) -> bytes:
+    """The datagram of a frame of these fields stamped ``timestamp`` (with ``seq``: format :data:`TIMED`, that
+    sequence number); ValueError for a frame no CAN bus can carry (the rules :func:`unpack_frame` checks).
+
+    :param arbitration_id: the identifier
+    :param flags: the flags byte (bit 7, the own copy, clear: it is the receiver's to set)
+    :param dlc: the DLC as python-can counts it (``len(data)``, or a remote frame's requested length)
+    :param data: the data bytes
+    :param timestamp: the time stamp [s since 1970]
+    :param seq: the frame's sequence number on a channel with wire time, 0 for none
+    :returns: the datagram
+    """
+    if isinstance(flags, bool) or not isinstance(flags, int) or not 0 <= flags < OWN:
+        raise ValueError(f"flags {flags!r}: an int of bits 0..5 ({', '.join(Flags._fields[:6])})")
+    n = len(data)
     rules = _DECODED[flags]
     if (rules is None or not 0 <= arbitration_id <= rules[7] or not 0 <= dlc <= rules[8] or n > rules[8]
             or (dlc != n and (n or not rules[1])) or not 0.0 <= timestamp < TIMESTAMP_MAX):
@@ -115,6 +153,17 @@ def _problem(flags: int, dlc: int, reserved: int, arbitration_id: int, timestamp
 def unpack(datagram: bytes, channel: str) -> can.Message:
     """The message of a datagram (``is_rx`` unless it is the receiver's own copy), every field checked
     (module doc); ValueError naming the field if the datagram is not a valid frame of this format."""
+    return message(unpack_frame(datagram), channel)
+
+
+def unpack_frame(datagram: bytes) -> tuple[int, int, int, bytes, float]:
+    """The frame of a datagram as its fields, every field checked (module doc).
+
+    :param datagram: the datagram
+    :returns: ``(arbitration_id, flags, dlc, data, timestamp)``: the flags byte as the datagram carries it
+        (:data:`FLAGS`), the DLC as python-can counts it
+    :raises ValueError: naming the field, if the datagram is not a valid frame of this format
+    """
     size = HEADER_SIZE
     if datagram[:1] == b"M":  # TIMED: the sequence number after the header
         size += 4
@@ -126,9 +175,20 @@ def unpack(datagram: bytes, channel: str) -> can.Message:
     if (rules is None or reserved or not 0.0 <= timestamp < TIMESTAMP_MAX or arbitration_id > rules[7]
             or dlc > rules[8] or (dlc != n and (n or not rules[1]))):
         raise ValueError(f"not a valid localbus frame: {_problem(flags, dlc, reserved, arbitration_id, timestamp, n)}")
-    ext, remote, error, fd, brs, esi, rx = rules[:7]
+    return arbitration_id, flags, dlc, datagram[size:], timestamp
+
+
+def message(frame: tuple[int, int, int, bytes, float], channel: str) -> can.Message:
+    """The ``can.Message`` of a frame's fields (:func:`unpack_frame`; ``is_rx`` unless it is the own copy).
+
+    :param frame: ``(arbitration_id, flags, dlc, data, timestamp)``, valid
+    :param channel: the channel, the message's ``channel``
+    :returns: the message
+    """
+    arbitration_id, flags, dlc, data, timestamp = frame
+    ext, remote, error, fd, brs, esi, rx = _DECODED[flags][:7]
     return can.Message(timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=ext, is_remote_frame=remote,
-                       is_error_frame=error, channel=channel, dlc=dlc, data=datagram[size:], is_fd=fd,
+                       is_error_frame=error, channel=channel, dlc=dlc, data=data, is_fd=fd,
                        bitrate_switch=brs, error_state_indicator=esi, is_rx=rx)
 
 

@@ -16,7 +16,8 @@ shares, not the sums, are the figure).
     python -m hrg_rig.bench.cycle [--duration-s S] [--cprofile] [hrg-run loop options ...]
 
 Prints one JSON line per run.  The time stamps come from wrappers of ``can.BusABC.send`` / ``recv`` of the bus
-the nodes open, installed by a ``sitecustomize`` module on the nodes' ``PYTHONPATH`` (nothing of the nodes is
+the nodes open (and of localbus's ``send_frame`` / ``recv_frame``, which the nodes' ports use), installed by a
+``sitecustomize`` module on the nodes' ``PYTHONPATH`` (nothing of the nodes is
 changed); they add two clock reads per call.
 """
 
@@ -75,6 +76,25 @@ def _open(*args, **kwargs):
             _use.append(_usage())
         shutdown()
     bus.send, bus.recv, bus.shutdown = timed_send, timed_recv, counted_shutdown
+    if hasattr(bus, "send_frame"):  # localbus's raw API (hrg_wire.port takes frames as their fields)
+        send_frame, recv_frame = bus.send_frame, bus.recv_frame
+        def timed_send_frame(arbitration_id, data, flags, timeout=None, dlc=None):
+            if not _use:
+                _use.append(_usage())
+                if _prof is not None:
+                    _prof.enable()
+            _sent.add(arbitration_id)
+            if _prof is not None:
+                return send_frame(arbitration_id, data, flags, timeout, dlc)
+            t0 = _ns(); send_frame(arbitration_id, data, flags, timeout, dlc); _rows.append((0, arbitration_id, t0, _ns()))
+        def timed_recv_frame(timeout=None):
+            if _prof is not None:
+                return recv_frame(timeout)
+            t0 = _ns(); f = recv_frame(timeout)
+            if f is not None:
+                _rows.append((1, f[0], t0, _ns()))
+            return f
+        bus.send_frame, bus.recv_frame = timed_send_frame, timed_recv_frame
     return bus
 can.Bus = _open
 def _save():
