@@ -57,7 +57,8 @@ def adversarial(rng: np.random.Generator, n: int) -> list[can.Message]:
             out.append(can.Message(arbitration_id=int(rng.integers(1 << 29)), data=rng.bytes(12),
                                    **{**fd, "is_extended_id": True}))
         elif kind == 3:
-            out.append(can.Message(arbitration_id=codec.frame_id, data=rng.bytes(length), **{**fd, "is_extended_id": True}))
+            out.append(can.Message(arbitration_id=codec.frame_id, data=rng.bytes(length),
+                                   **{**fd, "is_extended_id": True}))
         elif kind == 4:
             out.append(can.Message(arbitration_id=codec.frame_id, is_extended_id=False, data=rng.bytes(8)))
         elif kind == 5:

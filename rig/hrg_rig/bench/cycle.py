@@ -86,7 +86,8 @@ def _open(*args, **kwargs):
             _sent.add(arbitration_id)
             if _prof is not None:
                 return send_frame(arbitration_id, data, flags, timeout, dlc)
-            t0 = _ns(); send_frame(arbitration_id, data, flags, timeout, dlc); _rows.append((0, arbitration_id, t0, _ns()))
+            t0 = _ns(); send_frame(arbitration_id, data, flags, timeout, dlc)
+            _rows.append((0, arbitration_id, t0, _ns()))
         def timed_recv_frame(timeout=None):
             if _prof is not None:
                 return recv_frame(timeout)
