@@ -7,7 +7,6 @@ from __future__ import annotations
 import itertools
 import json
 import os
-import threading
 from pathlib import Path
 
 import can
@@ -28,6 +27,8 @@ from hrg_rig.bench.goals import CONTROLLER_CONFIGS  # noqa: E402
 from hrg_wire.contract import DEFAULT_DBC, Contract  # noqa: E402
 from hrg_wire.conventions import ForcerCommand  # noqa: E402
 
+from pair_support import lockstep_pair  # noqa: E402
+
 _channels = itertools.count()
 RESHUFFLED_DBC = Path(__file__).resolve().parent / "data" / "reshuffled.dbc"
 
@@ -38,39 +39,10 @@ SCENARIOS = {  # the default scenario, and the improved estimator and compensati
 }
 
 
-class _Frames(can.Listener):
-    """Every frame the emulator's port logs (sent and received): (id, payload) per message id, in order."""
-
-    def __init__(self):
-        self.by_id: dict[int, list[bytes]] = {}
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self.by_id.setdefault(msg.arbitration_id, []).append(bytes(msg.data))
-
-
 def _lockstep(flat: dict, mode: str, dbc=DEFAULT_DBC) -> tuple[dict[int, list[bytes]], dict, dict]:
     """Both nodes in one process (two threads, python-can's virtual bus), lock-step, run.compiled = ``mode``:
     the frames, the emulator's and the controller's results."""
-    flat = {**flat, "run.compiled": mode}
-    channel = f"hrg-compiled-{os.getpid()}-{next(_channels)}"
-    emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
-    emu_bus, ctl_bus = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
-    frames = _Frames()
-    try:
-        ctl = ControllerNode(ctl_bus, Contract.load(dbc), controller_params(ctl_cfg), ctl_cfg)
-        gyro, state = build_gyro(emu_cfg)
-        emu = EmulatorNode(emu_bus, Contract.load(dbc), gyro, state, emu_cfg, frames)
-        box = {}
-        th = threading.Thread(target=lambda: box.update(r=ctl.run()), daemon=True)
-        th.start()
-        emu_results = emu.run()
-        emu.port.flush_log()
-        th.join(timeout=60)
-        assert not th.is_alive()
-    finally:
-        emu_bus.shutdown()
-        ctl_bus.shutdown()
-    return frames.by_id, emu_results, box["r"]
+    return lockstep_pair({**flat, "run.compiled": mode}, dbc=dbc)
 
 
 @pytest.mark.parametrize("name, dbc", [("default", DEFAULT_DBC), ("improved", DEFAULT_DBC),

@@ -6,28 +6,23 @@ and compiled) and the campaign kernel, whole or in chunks."""
 
 from __future__ import annotations
 
-import itertools
 import math
-import os
-import threading
 
-import can
 import numpy as np
 import pytest
 
 from hrg_controller.config import controller_params, resolve_controller
-from hrg_controller.node import ControllerNode
 from hrg_emulator import noise, plant
 from hrg_emulator.config import build_gyro, resolve_emulator
-from hrg_emulator.node import EmulatorNode
 from hrg_node.scenario import ScenarioError
-from hrg_wire.contract import Contract
 from hrg_wire.conventions import ForcerCommand
 
 numba = pytest.importorskip("numba")
 
 from hrg_emulator import compiled as emulator_compiled  # noqa: E402
 from hrg_rig import inprocess, kernel  # noqa: E402
+
+from pair_support import lockstep_pair  # noqa: E402
 
 ISOTROPIC = {"plant.split_hz": 0.0, "plant.damping_split_per_s": 0.0, "controller.theta_hold": False}
 DEG_RT_H = noise.RAD_RT_S_PER_DEG_RT_H
@@ -222,36 +217,10 @@ def test_a_defective_interval_runs_its_cycles_as_plain_python(monkeypatch):
     assert g1.stage(0).propagator.modal(g1.rate.constant) is None and adv.frame(50) is None
 
 
-_channels = itertools.count()
-
-
 def _lockstep_frames(flat: dict, mode: str) -> tuple[dict[int, list[bytes]], dict]:
     """Both nodes in one process (python-can's virtual bus, two threads), lock-step, run.compiled = ``mode``:
     every frame the emulator's port logged, per id, and the emulator's results."""
-    flat = {**flat, "run.compiled": mode, "run.nonce": 91}
-    channel = f"hrg-noise-{os.getpid()}-{next(_channels)}"
-    emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
-    frames: dict[int, list[bytes]] = {}
-
-    class Log(can.Listener):
-        def on_message_received(self, msg):
-            frames.setdefault(msg.arbitration_id, []).append(bytes(msg.data))
-
-    emu_bus, ctl_bus = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
-    try:
-        ctl = ControllerNode(ctl_bus, Contract.load(), controller_params(ctl_cfg), ctl_cfg)
-        gyro, state = build_gyro(emu_cfg)
-        emu = EmulatorNode(emu_bus, Contract.load(), gyro, state, emu_cfg, Log())
-        th = threading.Thread(target=ctl.run, daemon=True)
-        th.start()
-        results = emu.run()
-        emu.port.flush_log()
-        th.join(timeout=60)
-        assert not th.is_alive()
-    finally:
-        emu_bus.shutdown()
-        ctl_bus.shutdown()
-    return frames, results
+    return lockstep_pair({**flat, "run.compiled": mode, "run.nonce": 91})[:2]
 
 
 def test_the_nodes_put_the_same_frames_on_the_bus_compiled_or_not_with_every_source_on():

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import threading
 from pathlib import Path
 
 import can
@@ -16,14 +15,12 @@ import pytest
 
 pytest.importorskip("numba")
 
-from hrg_controller.config import controller_params, resolve_controller  # noqa: E402
-from hrg_controller.node import ControllerNode  # noqa: E402
-from hrg_emulator.config import build_gyro, resolve_emulator  # noqa: E402
-from hrg_emulator.node import EmulatorNode  # noqa: E402
 from hrg_wire import compiled, e2e  # noqa: E402
 from hrg_wire.accept import accept, compile_accept  # noqa: E402
 from hrg_wire.contract import DEFAULT_DBC, E2E_SIGNALS, Contract  # noqa: E402
 from hrg_wire.port import Frame, Port  # noqa: E402
+
+from pair_support import lockstep_pair  # noqa: E402
 
 RESHUFFLED_DBC = Path(__file__).resolve().parent / "data" / "reshuffled.dbc"
 _channels = itertools.count()
@@ -154,41 +151,13 @@ def test_an_unsigned_64_bit_or_huge_integer_signal_is_not_decoded_compiled():
     assert compiled.Unpacker.of(c.forcer, ["Fxc"]) is None
 
 
-class _Frames(can.Listener):
-    """Every frame the emulator's port logs: (id, payload) per message id, in order."""
-
-    def __init__(self):
-        self.by_id: dict[int, list[bytes]] = {}
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self.by_id.setdefault(msg.arbitration_id, []).append(bytes(msg.data))
-
-
 def _lockstep_on_localbus(mode: str):
-    flat = {"run.duration_s": 1.0, "run.nonce": 91, "run.compiled": mode}
-    channel = f"rx-compiled-loop-{os.getpid()}-{next(_channels)}"
-    emu_cfg, ctl_cfg = resolve_emulator(flat), resolve_controller(flat)
-    emu_bus = can.Bus(interface="localbus", channel=channel, poll_us=300)
-    ctl_bus = can.Bus(interface="localbus", channel=channel, poll_us=300)
-    frames = _Frames()
-    try:
-        ctl = ControllerNode(ctl_bus, Contract.load(), controller_params(ctl_cfg), ctl_cfg)
-        gyro, state = build_gyro(emu_cfg)
-        emu = EmulatorNode(emu_bus, Contract.load(), gyro, state, emu_cfg, frames)
+    def raw_ports(ctl, emu):
         assert ctl.port.raw and emu.port.raw
         assert (list(ctl.port.unpackers), list(emu.port.unpackers)) == (
             (["HRG_PICKOFF"], ["HRG_FORCER"]) if mode == "on" else ([], []))
-        box = {}
-        th = threading.Thread(target=lambda: box.update(r=ctl.run()), daemon=True)
-        th.start()
-        emu_results = emu.run()
-        emu.port.flush_log()
-        th.join(timeout=60)
-        assert not th.is_alive()
-    finally:
-        emu_bus.shutdown()
-        ctl_bus.shutdown()
-    return frames.by_id, emu_results, box["r"]
+    return lockstep_pair({"run.duration_s": 1.0, "run.nonce": 91, "run.compiled": mode}, interface="localbus",
+                         check=raw_ports, poll_us=300)
 
 
 def test_compiled_nodes_on_the_raw_api_put_the_plain_nodes_frames_on_the_bus():
