@@ -43,6 +43,7 @@ class Record(NamedTuple):
     angle: np.ndarray  # input-angle readout [rad], continuous
     locked: bool       # the rig's verdict: lock held over the run's last run.lock_window_s
     estimates: dict[str, float] | None = None  # the controller's final estimates (ESTIMATE_KEYS), if it tells
+    checks: dict[str, bool] | None = None      # that verdict per variable (E, Q, Li, ...), where known
 
 
 class KernelBackend:
@@ -72,10 +73,11 @@ class KernelBackend:
         emu, ctl = resolve_emulator(flat), resolve_controller(flat)
         r = kernel.run(flat, every=trace_every(emu["run.cycle_hz"], emu["run.trace_hz"]))
         cmd = {"E_cmd": ctl["controller.E_cmd"], "Q_cmd": ctl["controller.Q_cmd"], "theta_cmd_deg": None}
-        locked = lock_report(r.emulator, cmd, {}, {**emu, "run.mode": "lockstep"})["locked"]
+        lock = lock_report(r.emulator, cmd, {}, {**emu, "run.mode": "lockstep"})
         wc, ws, tc, ts, d, n = r.state.p_hat
         est = dict(zip(ESTIMATE_KEYS, (wc, ws, tc, ts, d, n / (2 * math.pi))))
-        return Record(r.controller["t"], r.controller["angle"], bool(locked), {k: float(v) for k, v in est.items()})
+        return Record(r.controller["t"], r.controller["angle"], bool(lock["locked"]),
+                      {k: float(v) for k, v in est.items()}, _checks(lock))
 
 
 class BusBackend:
@@ -103,7 +105,13 @@ class BusBackend:
         if not len(t):
             raise OutputError(f"run {name}: the firmware sent no HRG_CTRL_TELEMETRY frame with a right CRC "
                               f"({folder / BUS_LOG}); its angle readout is what the procedures read")
-        return Record(t, angle, bool((summary.get("lock") or {}).get("locked")), controller_estimates(folder))
+        lock = summary.get("lock") or {}
+        return Record(t, angle, bool(lock.get("locked")), controller_estimates(folder), _checks(lock))
+
+
+def _checks(lock: dict[str, Any]) -> dict[str, bool]:
+    """The lock verdict's checks per variable (:func:`hrg_emulator.verdict.lock_report`), the booleans."""
+    return {k: v for k, v in (lock.get("checks") or {}).items() if isinstance(v, bool)}
 
 
 def controller_estimates(folder: Path) -> dict[str, float] | None:

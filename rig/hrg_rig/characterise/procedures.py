@@ -22,8 +22,9 @@ With ``static_estimates`` (rate_table, theta_bias, max_rate) a procedure's runs 
 estimates as their own (``controller.estimates.*``, estimator off): a gyro calibrated at rest, then rotated
 (the kernel holds a rate from the cold start, and the estimator assumes a gyro at rest).
 
-- max_rate: bisection between a rate held (``from_deg_s``) and one not held (``to_deg_s``) on the rig's lock
-  verdict, to ``resolution_deg_s``: the largest rate held;
+- max_rate: bisection between a rate held (``from_deg_s``) and one not held (``to_deg_s``), to
+  ``resolution_deg_s``: the largest rate held (:func:`rate_held`: the amplitude and quadrature loops locked by
+  the rig's verdict, the readout within ``sf_tolerance_ppm`` of the input);
 - turn_on: the bias of each turn-on (``electronics.seed``) and their standard deviation.
 """
 
@@ -43,6 +44,16 @@ from .spec import Procedure, Spec
 
 DEG_H = math.degrees(1.0) * 3600.0  # (rad/s) -> (deg/h)
 RAMP_BLOCK_S = 1.0
+# max_rate: a rate is held while the rig's lock verdict finds E and Q within their tolerances over its window
+# and the readout follows the input within the spec's sf_tolerance_ppm (IEEE Std 1431's input rate limits: the
+# range over which the output meets its scale factor); default 1000 ppm (an ideal gyro with the reference
+# controller reads -116 ppm, README "Characterisation").  The PLL's Li is not judged there: under rotation the
+# frequency split's 2 theta term turns under the PLL, whose phase error grows with the rate while the readout
+# stays right (the Table-1 gyro, calibrated, at 100 deg/s: Li 6e-4 against the stationary tolerance of 1e-4,
+# dphi 0.18 deg, E within 1.7e-4, Q within 1.9e-4 of their commands, the scale-factor error 0.0 ppm; at
+# 1000 deg/s dphi 90 deg, E 33 % off, -9 %).
+MAX_RATE_SF_TOLERANCE_PPM = 1000.0
+ROTATION_CHECKS = ("E", "Q")
 
 
 def scenario_of(spec: Spec, proc: Procedure, keys: dict[str, Any], measure_s: float | None = None,
@@ -215,11 +226,13 @@ def max_rate(spec: Spec, run: Callable[[str, dict[str, Any]], Record],
     tried: list[list[Any]] = []
 
     def held(rate: float) -> bool:
-        ok = run(*max_rate_run(spec, rate, estimates)).locked
-        tried.append([rate, ok])
+        ok, sf, reason = rate_held(spec, rate, run(*max_rate_run(spec, rate, estimates)))
+        tried.append([rate, ok, sf, reason])
         return ok
 
-    out: dict[str, Any] = {"tried": tried, "resolution_deg_s": p["resolution_deg_s"]}
+    out: dict[str, Any] = {"tried": tried, "tried_columns": ["rate_deg_s", "held", "sf_ppm", "reason"],
+                           "resolution_deg_s": p["resolution_deg_s"],
+                           "sf_tolerance_ppm": p.get("sf_tolerance_ppm", MAX_RATE_SF_TOLERANCE_PPM)}
     if not held(lo):
         out.update(max_rate_deg_s=None, reason=f"lock not held at from_deg_s = {lo:g} deg/s")
         return out
@@ -232,3 +245,25 @@ def max_rate(spec: Spec, run: Callable[[str, dict[str, Any]], Record],
     out["max_rate_deg_s"] = lo
     out["lost_at_deg_s"] = hi
     return out
+
+
+def rate_held(spec: Spec, rate: float, rec: Record) -> tuple[bool, float | None, str | None]:
+    """Whether a max_rate run held its rate (:data:`MAX_RATE_SF_TOLERANCE_PPM`).
+
+    :param spec: the spec (its max_rate window and ``sf_tolerance_ppm``)
+    :param rate: the run's input rate [deg/s]
+    :param rec: its record
+    :returns: (held, the readout's scale-factor error over the window [ppm] or None, why not held or None)
+    """
+    tol = spec.procedures["max_rate"].params.get("sf_tolerance_ppm", MAX_RATE_SF_TOLERANCE_PPM)
+    out = angle_rate(rec, window(spec, spec.procedures["max_rate"]))
+    sf = (math.degrees(out) / rate - 1.0) * 1e6 if math.isfinite(out) else None
+    why = []
+    if rec.checks is None or not all(c in rec.checks for c in ROTATION_CHECKS):
+        if not rec.locked:
+            why.append("lock lost (the rig's verdict)")
+    else:
+        why += [f"{c} out of tolerance" for c in ROTATION_CHECKS if not rec.checks[c]]
+    if sf is None or not abs(sf) <= tol:
+        why.append(f"the readout {'missing' if sf is None else f'{sf:.4g} ppm'} off the input (tolerance {tol:g} ppm)")
+    return not why, sf, "; ".join(why) or None

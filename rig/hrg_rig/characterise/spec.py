@@ -24,6 +24,8 @@ the smallest).
     from_deg_s = 100.0            # held (checked)
     to_deg_s = 5000.0             # not held (checked)
     resolution_deg_s = 10.0
+    sf_tolerance_ppm = 1000.0     # optional (default MAX_RATE_SF_TOLERANCE_PPM): held = E and Q locked, the
+                                  # readout within this of the input rate
     measure_s = 10.0
     [turn_on]                     # the bias of each turn-on (electronics.seed), its spread
     seeds = [1, 2, 3, 4, 5]
@@ -57,7 +59,8 @@ LIMITS = {
     "sfn_ppm": ("ppm", "max", "scale-factor nonlinearity over the rate table"),
     "asymmetry_ppm": ("ppm", "max", "|scale-factor asymmetry|"),
     "bias_vs_theta_deg_h": ("deg/h", "max", "peak |bias| over theta0"),
-    "max_rate_deg_s": ("deg/s", "min", "largest rate with lock held"),
+    "max_rate_deg_s": ("deg/s", "min", "largest rate held: amplitude and quadrature locked, the readout within "
+                       "max_rate.sf_tolerance_ppm of the input"),
     "turn_on_deg_h": ("deg/h", "max", "turn-on bias repeatability (standard deviation over seeds)"),
 }
 
@@ -81,7 +84,8 @@ PROCEDURES = {
     "rate_table": {"rates_deg_s": ("rates", True), "ramp_s": ("positive", False), "static_estimates": ("bool", False)},
     "theta_bias": {"theta0_deg": ("rates", True), "static_estimates": ("bool", False)},
     "max_rate": {"from_deg_s": ("positive", True), "to_deg_s": ("positive", True),
-                 "resolution_deg_s": ("positive", True), "static_estimates": ("bool", False)},
+                 "resolution_deg_s": ("positive", True), "sf_tolerance_ppm": ("positive", False),
+                 "static_estimates": ("bool", False)},
     "turn_on": {"seeds": ("seeds", True)},
 }
 CHARACTERISE_KEYS = {"scenario": str, "settle_s": (int, float), "sample_hz": (int, float)}

@@ -104,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
         def one(n: str, flat: dict[str, Any]) -> Record:
             rec = backend.run(n, flat)
             sim["s"] += flat["run.duration_s"]
-            say(f"max_rate: {flat['plant.rate_deg_s']:g} deg/s: lock {'held' if rec.locked else 'lost'}")
+            ok, _, why = procedures.rate_held(spec, flat["plant.rate_deg_s"], rec)
+            say(f"max_rate: {flat['plant.rate_deg_s']:g} deg/s: {'held' if ok else 'not held: ' + why}")
             return rec
         results, rate = analyse(spec, backend, records, errors, one, estimates, handed)
         wall = time.perf_counter() - t0
