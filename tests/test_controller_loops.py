@@ -77,3 +77,32 @@ def test_a_gap_over_the_end_of_the_start_up_still_hands_over_bumplessly():
     assert still.startup_cycles > end + 1
     assert handed.cycles == end + 2
     assert np.allclose(out, out_still, rtol=2e-3, atol=0), (out, out_still)
+
+
+def test_the_improved_estimators_second_angle_holds_the_pattern_there_over_the_windows_second_half_and_back():
+    """controller.excitation_theta_deg: the theta-hold's command ramps to the second angle over one excitation
+    period from the window's middle, holds it to the window's end and ramps back (the plant's truth)."""
+    from hrg_rig import inprocess
+    flat = {"controller.estimator": "improved", "controller.improved_window_s": [1.0, 29.0],  # 4-32 s of run time
+            "controller.excitation_theta_deg": 30.0, "controller.excitation_period_s": 5.0,
+            "controller.theta_hold_until_s": 100.0, "run.duration_s": 70.0, "controller.startup_s": 3.0,
+            "controller.startup_gain": 10.0}
+    r = inprocess.run(flat, every=200)
+    t, th = r.emulator["t"], np.degrees(r.emulator["theta"])
+
+    def at(a, b):
+        return th[(t >= a) & (t < b)]
+    assert np.all(np.abs(at(4.0, 18.0)) < 1.0)            # the first half at theta_cmd = 0 (the Q excitation: 0.6 deg)
+    assert np.all(np.abs(at(26.0, 32.0) - 30.0) < 2.0)    # the second half at 30 deg (the ramp 18-23 s)
+    assert np.all(np.abs(at(60.0, 70.0)) < 4.0)           # back after the window (the ramp 32-37 s; the Table-1
+    assert np.max(np.abs(at(65.0, 70.0))) < np.max(np.abs(at(60.0, 65.0)))  # hold settles slowly: -3.6 deg at 60 s)
+    assert np.max(at(18.0, 32.0)) > 25.0
+    off = inprocess.run({**flat, "controller.excitation_theta_deg": 0.0}, every=200)
+    assert np.max(np.abs(np.degrees(off.emulator["theta"]))) < 1.0
+
+
+def test_a_second_angle_needs_the_theta_hold():
+    import pytest
+    from hrg_node.scenario import ScenarioError
+    with pytest.raises(ScenarioError, match="controller.excitation_theta_deg: .* needs controller.theta_hold = true"):
+        resolve_controller({"controller.excitation_theta_deg": 45.0, "controller.theta_hold": False})

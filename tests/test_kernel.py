@@ -22,13 +22,16 @@ GYROS = [  # short runs that go through every mode's switching points, each a di
      "controller.compensation": "paper", "controller.compensation_from_s": 1.0, "run.duration_s": 1.5,
      "plant.split_hz": 0.6, "plant.damping_split_per_s": 0.03, "plant.rate_deg_s": 5.0},
     {"run.duration_s": 1.0, "plant.initial.theta_deg": 30.0, "plant.initial.E": 0.08, "electronics.pickoff_gain": 1.01},
+    {"controller.estimator": "improved", "controller.improved_window_s": [0.1, 1.0], "controller.excitation_theta_deg": 45.0,
+     "controller.excitation_period_s": 0.2, "controller.theta_hold_until_s": 1.3, "controller.compensation": "improved",
+     "controller.compensation_from_s": 1.0, "run.duration_s": 1.5, "plant.damping_split_per_s": 0.05},
 ]
 
 
 ANGLES = ("theta", "dphi", "angle", "input_angle")  # [rad]
 
 
-@pytest.mark.parametrize("extra", GYROS, ids=["improved", "paper", "pi"])
+@pytest.mark.parametrize("extra", GYROS, ids=["improved", "paper", "pi", "improved_two_angles"])
 def test_the_kernel_equals_the_scalar_cores(extra):
     """Traces (the estimates too, on early, ill-conditioned normal equations) and final state to 1e-9: E, Q,
     Li relative to the energy, angles in rad, the rest relative to their own size.  (On the reference host

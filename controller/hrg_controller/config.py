@@ -80,6 +80,12 @@ CONTROLLER_SCHEMA: Schema = {
                                    positive=True, hi=MAX_ENERGY, why="below E_cmd (checked with it)"),
     "controller.excitation_period_s": Key("float", 20.0, "s", "improved: period of that sine (the Table-1 "
                                           "quadrature loop's time constants are 1.1 s and 2.3 s)", **_TAU),
+    "controller.excitation_theta_deg": Key("float", 0.0, "deg", "improved: the theta-hold's command moved by "
+                                           "this over the second half of the estimator's window, back after it "
+                                           "(0: not): the estimator sees the pattern at two angles, which "
+                                           "separates the damping split's two components (45: "
+                                           "docs/equations.md, section 6.4); needs controller.theta_hold",
+                                           lo=-90.0, hi=90.0, why="the pattern angle is defined modulo 180 deg"),
     "controller.compensation": Key("str", "off", "", "drift compensation (eq. 19, or exact)",
                                    choices=COMPENSATIONS),
     "controller.allow_no_excitation": Key("bool", False, "", "run the omega observer with Q_cmd <= 0, and "
@@ -121,6 +127,9 @@ def resolve_controller(flat: dict[str, Any]) -> dict[str, Any]:
             not abs(cfg["controller.Q_cmd"]) + cfg["controller.excitation_Q"] < cfg["controller.E_cmd"]:
         raise ScenarioError(f"controller.excitation_Q: |Q_cmd| + excitation_Q must be below E_cmd = "
                             f"{cfg['controller.E_cmd']:g}, got {abs(cfg['controller.Q_cmd']) + cfg['controller.excitation_Q']:g}")
+    if cfg["controller.excitation_theta_deg"] != 0.0 and not cfg["controller.theta_hold"]:
+        raise ScenarioError("controller.excitation_theta_deg: moves the theta-hold's command; it needs "
+                            "controller.theta_hold = true")
     if cfg["controller.estimator"] == "paper" and not cfg["controller.Q_cmd"] > 0 and \
             cfg["controller.omega_observer_s"][1] > cfg["controller.omega_observer_s"][0]:
         # eq. 14: L_omega = Q diag(K3, K4) must be positive definite.  The paper's Fig. 6 shows what happens
@@ -149,6 +158,7 @@ def controller_params(cfg: dict[str, Any]) -> ControllerParams:
         improved_window=cfg["controller.improved_window_s"],
         forgetting_s=cfg["controller.forgetting_s"], excitation_Q=cfg["controller.excitation_Q"],
         excitation_period_s=cfg["controller.excitation_period_s"], compensation=cfg["controller.compensation"],
+        excitation_theta=math.radians(cfg["controller.excitation_theta_deg"]),
         compensation_from_s=cfg["controller.compensation_from_s"],
         initial_estimates=(*(cfg[f"controller.estimates.{n}"] for n in ESTIMATE_KEYS[:5]),
                            2 * math.pi * cfg["controller.estimates.nco_offset_hz"]))

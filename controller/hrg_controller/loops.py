@@ -113,6 +113,10 @@ class _Fields(NamedTuple):
     improved_cycles: tuple[float, float] = (0.0, 0.0)
     estimator_mode: int = OFF      # ESTIMATORS.index(estimator), decided by ControllerParams
     compensation_mode: int = OFF   # COMPENSATIONS.index(compensation)
+    # improved estimator: the theta-hold's command moved by this over the window's second half [rad] (0: not),
+    # so that the estimator sees the pattern at two angles (docs/equations.md, section 6.4); its cycles [from, to)
+    excitation_theta: float = 0.0
+    excitation_theta_cycles: tuple[float, float] = (0.0, 0.0)
 
 
 class ControllerParams(_Fields):
@@ -140,6 +144,9 @@ class ControllerParams(_Fields):
         return p._replace(
             omega_window=floats(p.omega_window), tau_window=floats(p.tau_window),
             improved_window=floats(p.improved_window), initial_estimates=floats(p.initial_estimates),
+            excitation_theta=float(p.excitation_theta),
+            excitation_theta_cycles=(float(at(0.5 * (p.improved_window[0] + p.improved_window[1]))),
+                                     float(at(p.improved_window[1]))),
             startup_cycles=int(at(0.0)), compensation_cycle=float(max(at(p.compensation_from_s), 0)),
             hold_until_cycle=float(at(p.theta_hold_until_s)), omega_cycles=cycles(p.omega_window),
             tau_cycles=cycles(p.tau_window), improved_cycles=cycles(p.improved_window),
@@ -258,7 +265,18 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
     if p.estimator_mode == IMPROVED and _within(k, p.improved_cycles):
         # the estimator's excitation (:mod:`.observer`): a slow sine on the quadrature command
         Q_cmd += p.excitation_Q * math.sin(TWO_PI * (k - p.improved_cycles[0]) * dt / p.excitation_period_s)
-    e_E, e_Q, e_th = E - p.E_cmd, Q - Q_cmd, theta - p.theta_cmd
+    theta_cmd = p.theta_cmd
+    if p.estimator_mode == IMPROVED and p.excitation_theta != 0.0:
+        # ... and the pattern held at a second angle over the window's second half: the hold's command moved
+        # there and back after the window along ramps of one excitation period (a step would whip the pattern
+        # round faster than the averaged model the estimator fits holds)
+        ramp = (k - p.excitation_theta_cycles[0]) * dt / p.excitation_period_s
+        back = (k - p.excitation_theta_cycles[1]) * dt / p.excitation_period_s
+        if 0.0 <= ramp and back < 0.0:
+            theta_cmd += p.excitation_theta * min(ramp, 1.0)
+        elif 0.0 <= back < 1.0:
+            theta_cmd += p.excitation_theta * (1.0 - back)
+    e_E, e_Q, e_th = E - p.E_cmd, Q - Q_cmd, theta - theta_cmd
     if p.startup_gain != 1.0:
         r = p.startup_gain
         if k < p.startup_cycles:
