@@ -1,6 +1,7 @@
 """The plots a lab puts in a report: ``allan.png`` (the Allan deviation, log-log, with the slopes' lines
 and the figures read off them), ``scale_factor.png`` (the scale-factor error per rate, the residuals from the
-line), ``bias_vs_theta.png`` (the bias against the initial pattern angle, with its fit)."""
+line), ``bias_vs_theta.png`` (the bias against the initial pattern angle, with its fit), ``thermal.png`` (the
+temperature profile above, the bias with the estimates held and tracked online below, the limit drawn)."""
 
 from __future__ import annotations
 
@@ -12,12 +13,18 @@ import numpy as np
 
 from .allan import ARW_TAU_S, RRW_TAU_S
 
-ALLAN, SCALE_FACTOR, BIAS_VS_THETA = "allan.png", "scale_factor.png", "bias_vs_theta.png"
+ALLAN, SCALE_FACTOR, BIAS_VS_THETA, THERMAL = "allan.png", "scale_factor.png", "bias_vs_theta.png", "thermal.png"
 BLUE, RED, GREEN, GREY = "#4477aa", "#cc3311", "#228833", "#777777"
 
 
-def plot(results: dict[str, Any], out: Path, title: str) -> list[Path]:
-    """Every plot the results have data for, written into ``out``; the paths written."""
+def plot(results: dict[str, Any], out: Path, title: str, limits: dict[str, float] | None = None) -> list[Path]:
+    """Every plot the results have data for, written into ``out``; the paths written.
+
+    :param results: the procedures' results
+    :param out: the output folder
+    :param title: the plots' title (the spec's name)
+    :param limits: the spec sheet's limits (:data:`.spec.LIMITS`), drawn where a plot shows their figure
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -30,6 +37,8 @@ def plot(results: dict[str, Any], out: Path, title: str) -> list[Path]:
         written.append(_scale_factor(plt, rt, results.get("ramp"), out / SCALE_FACTOR, title))
     if th:
         written.append(_bias_vs_theta(plt, th, out / BIAS_VS_THETA, title))
+    if results.get("thermal"):
+        written.append(_thermal(plt, results["thermal"], (limits or {}).get("thermal_bias_deg_h"), out / THERMAL, title))
     return written
 
 
@@ -108,6 +117,34 @@ def _bias_vs_theta(plt, th: dict[str, Any], path: Path, title: str) -> Path:
     ax.set_title(f"{title}: angle-dependent bias, peak {th['peak_deg_h']:.3g} °/h", fontsize=10)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _thermal(plt, tm: dict[str, Any], limit: float | None, path: Path, title: str) -> Path:
+    t = np.array(tm["t_s"]) / 3600.0
+    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(7.5, 7.6), sharex=True, gridspec_kw={"height_ratios": [1, 1.4, 1.4]})
+    a1.plot(t, tm["temperature_k"], "o-", ms=3, color=RED)
+    a1.set_ylabel("temperature [K]")
+    a1.set_title(f"{title}: bias under the temperature profile (means over {tm['block_s']:g} s blocks)", fontsize=10)
+    lag = tm.get("lag_s")
+    a2.plot(t, tm["bias_fixed_deg_h"], "s-", ms=3, color=GREY,
+            label=f"estimates held after the estimation window: peak {tm['bias_untracked_deg_h']:.3g} °/h")
+    a3.plot(t, tm["bias_tracking_deg_h"], "o-", ms=3, color=BLUE,
+            label=f"tracked online (forgetting {tm['forgetting_s']:g} s): peak {tm['bias_deg_h']:.3g} °/h"
+                  + ("" if lag is None else f", lag {lag:.3g} s"))
+    for a in (a2, a3):
+        if limit is not None:
+            a.axhline(limit, color=GREEN, ls="--", lw=1, label=f"limit ±{limit:g} °/h")
+            a.axhline(-limit, color=GREEN, ls="--", lw=1)
+        a.axhline(0.0, color="k", lw=0.5)
+        a.set_ylabel("bias [°/h]")
+        a.legend(fontsize=8)
+    a3.set_xlabel("time from the measurement window's start [h]")
+    for a in (a1, a2, a3):
+        a.grid(True, alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -24,7 +24,13 @@ estimates as their own (``controller.estimates.*``, estimator off): a gyro calib
 
 - max_rate: bisection between a rate held (``from_deg_s``) and one not held (``to_deg_s``) on the rig's lock
   verdict, to ``resolution_deg_s``: the largest rate held;
-- turn_on: the bias of each turn-on (``electronics.seed``) and their standard deviation.
+- turn_on: the bias of each turn-on (``electronics.seed``) and their standard deviation;
+- thermal: two runs under the temperature profile ``profile_k`` (``plant.temperature_profile``, its times
+  from the measurement window's start, held at its first temperature before): "thermal_fixed", the
+  estimator's window as the base says and its estimates then held, and "thermal_tracking", the window kept
+  open to the run's end (the improved estimator, with its excitation, running on recursively while the
+  gyro works: online tracking, ``forgetting_s`` its forgetting time if given); the bias of each over blocks
+  of ``block_s``, the peak |bias| of each, and how far the tracking falls behind (:func:`thermal_lag`).
 """
 
 from __future__ import annotations
@@ -34,7 +40,9 @@ from typing import Any, Callable
 
 import numpy as np
 
+from hrg_controller.config import resolve_controller
 from hrg_node.scenario import ESTIMATE_KEYS
+from hrg_node.setpoints import resolve_setpoints
 
 from ..staging import estimates_keys
 from .allan import adev, noise_figures
@@ -92,7 +100,23 @@ def plan(spec: Spec, profiles: bool, estimates: dict[str, float] | None = None) 
     if "turn_on" in procs:
         runs["turn_on"] = {f"turn_on_{s}": scenario_of(spec, procs["turn_on"], {"electronics.seed": s})
                            for s in procs["turn_on"].params["seeds"]}
+    if "thermal" in procs:
+        runs["thermal"] = thermal_runs(spec)
     return runs
+
+
+def thermal_runs(spec: Spec) -> dict[str, dict[str, Any]]:
+    """The thermal procedure's two runs: "thermal_fixed" (the base's estimation window, its estimates then
+    held) and "thermal_tracking" (the window kept open past the run's end, ``forgetting_s`` if given)."""
+    p = spec.procedures["thermal"]
+    profile = [[spec.settle_s + t, kelvin] for t, kelvin in p.params["profile_k"]]
+    fixed = scenario_of(spec, p, {"plant.temperature_profile": profile})
+    opened = resolve_setpoints(fixed)["controller.improved_window_s"][0]
+    # the window's end in seconds after the start-up stage: beyond the run's end, it never closes
+    track = {**fixed, "controller.improved_window_s": [opened, fixed["run.duration_s"]]}
+    if "forgetting_s" in p.params:
+        track["controller.forgetting_s"] = p.params["forgetting_s"]
+    return {"thermal_fixed": fixed, "thermal_tracking": track}
 
 
 def max_rate_run(spec: Spec, rate: float, estimates: dict[str, float] | None = None) -> tuple[str, dict[str, Any]]:
@@ -231,4 +255,62 @@ def max_rate(spec: Spec, run: Callable[[str, dict[str, Any]], Record],
         lo, hi = (mid, hi) if held(mid) else (lo, mid)
     out["max_rate_deg_s"] = lo
     out["lost_at_deg_s"] = hi
+    return out
+
+
+def thermal(spec: Spec, recs: dict[str, Record]) -> dict[str, Any]:
+    """The thermal procedure's figures from its two runs' records (module docstring): per block of
+    ``block_s`` from the window's start, its middle [s from the window's start], the profile's mean
+    temperature and slope over it and each run's bias; the peak |bias| of each; the lag (:func:`thermal_lag`)."""
+    p = spec.procedures["thermal"]
+    a = spec.settle_s
+    block = p.params["block_s"]
+    edges = a + block * np.arange(int(p.measure_s // block + 1e-9) + 1)
+    prof = np.array(p.params["profile_k"], float)
+    fixed, track = recs["thermal_fixed"], recs["thermal_tracking"]
+    t_mid, kelvin, slope, b_fixed, b_track = [], [], [], [], []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        u = np.linspace(lo - a, hi - a, 201)
+        temp = np.interp(u, prof[:, 0], prof[:, 1])
+        t_mid.append(0.5 * (lo + hi) - a)
+        kelvin.append(float(np.mean(temp)))
+        slope.append(float((temp[-1] - temp[0]) / (hi - lo)))
+        b_fixed.append(angle_rate(fixed, (lo, hi)) * DEG_H)
+        b_track.append(angle_rate(track, (lo, hi)) * DEG_H)
+    lag = thermal_lag(np.array(kelvin), np.array(slope), np.array(b_fixed), np.array(b_track))
+    peak = (lambda b: float(np.max(np.abs(b))))
+    return {"t_s": t_mid, "temperature_k": kelvin, "temperature_slope_k_s": slope, "bias_fixed_deg_h": b_fixed,
+            "bias_tracking_deg_h": b_track, "block_s": block, "window_s": [a, a + p.measure_s],
+            "locked": {"fixed": fixed.locked, "tracking": track.locked},
+            "forgetting_s": float(resolve_controller(thermal_runs(spec)["thermal_tracking"])["controller.forgetting_s"]),
+            "bias_deg_h": peak(b_track),
+            "bias_untracked_deg_h": peak(b_fixed), **lag}
+
+
+def thermal_lag(kelvin: np.ndarray, slope: np.ndarray, b_fixed: np.ndarray, b_track: np.ndarray) -> dict[str, Any]:
+    """How far the tracking falls behind, from the blocks' temperatures T [K], the profile's slopes T' [K/s]
+    and the two runs' biases [deg/h].
+
+    With the estimates held the bias follows the parameters: b_fixed = c0 + beta (T - T0), beta [deg/h/K]
+    the least-squares line's slope over the blocks.  An estimator that tracks them by a lag L compensates
+    the parameters of T(t - L): its bias is beta (T(t) - T(t - L)) = beta T' L on a ramp (an exponentially
+    forgetting one lags by about its forgetting time, once a few of them into the ramp).  So L is the
+    least-squares slope of b_track = c + L (beta T') over the blocks (c the tracked run's own bias, from the
+    blocks where T' = 0).
+
+    :returns: ``lag_s`` (None, with ``lag_reason``, where the temperature or the held bias does not change),
+        ``bias_per_k_deg_h`` (beta), ``lag_offset_deg_h`` (c)
+    """
+    out: dict[str, Any] = {"lag_s": None, "bias_per_k_deg_h": None, "lag_offset_deg_h": None}
+    if len(kelvin) < 2 or np.ptp(kelvin) == 0.0 or not np.any(slope):
+        out["lag_reason"] = "the temperature does not change over the window's blocks"
+        return out
+    beta = float(np.polyfit(kelvin, b_fixed, 1)[0])
+    out["bias_per_k_deg_h"] = beta
+    drive = beta * slope   # the held bias's rate of change [deg/h/s]
+    if not np.any(drive):
+        out["lag_reason"] = "the bias with the estimates held does not change with the temperature"
+        return out
+    (lag, c), *_ = np.linalg.lstsq(np.column_stack([drive, np.ones_like(drive)]), b_track, rcond=None)
+    out["lag_s"], out["lag_offset_deg_h"] = float(lag), float(c)
     return out

@@ -19,6 +19,7 @@ def figures(results: dict[str, Any]) -> dict[str, float | None]:
     """The spec sheet's figures (:data:`.spec.LIMITS`) from the procedures' results (None: not measured)."""
     st, rt = results.get("static") or {}, results.get("rate_table") or {}
     th, mr, on = results.get("theta_bias") or {}, results.get("max_rate") or {}, results.get("turn_on") or {}
+    tm = results.get("thermal") or {}
     sf = [abs(x) for x in rt.get("sf_ppm") or [] if x is not None]
     out = {
         "arw_deg_rt_h": st.get("arw_deg_rt_h"),
@@ -31,6 +32,7 @@ def figures(results: dict[str, Any]) -> dict[str, float | None]:
         "bias_vs_theta_deg_h": th.get("peak_deg_h"),
         "max_rate_deg_s": mr.get("max_rate_deg_s"),
         "turn_on_deg_h": on.get("repeatability_deg_h"),
+        "thermal_bias_deg_h": tm.get("bias_deg_h"),
     }
     return {k: (None if v is None or not math.isfinite(v) else float(v)) for k, v in out.items()}
 
@@ -52,7 +54,7 @@ def build(spec: Spec, backend: str, firmware: list[str] | None, results: dict[st
           errors: dict[str, str], wall_s: float, sim_s: float) -> dict[str, Any]:
     """The whole report: the top-level figures (the issue's names), the procedures' results, the limits."""
     figs = figures(results)
-    st, rt, th, on = (results.get(k) or {} for k in ("static", "rate_table", "theta_bias", "turn_on"))
+    st, rt, th, on, tm = (results.get(k) or {} for k in ("static", "rate_table", "theta_bias", "turn_on", "thermal"))
     limits = verdicts(figs, spec.limits)
     return {
         "spec": str(spec.path), "backend": backend, "firmware": firmware,
@@ -64,6 +66,9 @@ def build(spec: Spec, backend: str, firmware: list[str] | None, results: dict[st
         "bias_vs_theta": {"theta_deg": th["theta_deg"], "bias_deg_h": th["bias_deg_h"]} if th else None,
         "turn_on": {"seeds": on["seeds"], "bias_deg_h": on["bias_deg_h"],
                     "repeatability_deg_h": on["repeatability_deg_h"]} if on else None,
+        "thermal": {k: tm[k] for k in ("t_s", "temperature_k", "bias_tracking_deg_h", "bias_fixed_deg_h")} if tm else None,
+        "thermal_bias_deg_h": figs["thermal_bias_deg_h"],
+        "thermal_bias_untracked_deg_h": tm.get("bias_untracked_deg_h"), "thermal_lag_s": tm.get("lag_s"),
         "figures": figs,
         "limits": limits,
         "passed": all(v["pass"] for v in limits.values()),

@@ -28,6 +28,13 @@ the smallest).
     [turn_on]                     # the bias of each turn-on (electronics.seed), its spread
     seeds = [1, 2, 3, 4, 5]
     measure_s = 60.0
+    [thermal]                     # the bias under a temperature profile, estimates held vs tracked online
+    profile_k = [[300.0, 300.0], [3900.0, 310.0]]   # [[t, T], ...]: t [s] from the window's start, T [K]
+    block_s = 100.0               # the bias's blocks
+    forgetting_s = 20.0           # optional: the tracking run's controller.forgetting_s
+    measure_s = 4500.0
+    [thermal.set]                 # the resonator's temperature coefficients (plant.tempco.*)
+    plant.tempco.split_hz_per_k = 1e-7
 
     [limits]                      # the spec sheet: each figure's limit (LIMITS)
     arw_deg_rt_h = 0.001
@@ -45,6 +52,7 @@ from typing import Any
 
 from hrg_node import scenario
 from hrg_node.scenario import ScenarioError
+from hrg_node.setpoints import resolve_setpoints
 
 # The spec sheet's figures (the report's names): unit, "max" (|figure| <= limit passes) or "min"
 # (figure >= limit passes), meaning.
@@ -59,6 +67,7 @@ LIMITS = {
     "bias_vs_theta_deg_h": ("deg/h", "max", "peak |bias| over theta0"),
     "max_rate_deg_s": ("deg/s", "min", "largest rate with lock held"),
     "turn_on_deg_h": ("deg/h", "max", "turn-on bias repeatability (standard deviation over seeds)"),
+    "thermal_bias_deg_h": ("deg/h", "max", "peak |bias| under the temperature profile, tracked online"),
 }
 
 
@@ -73,7 +82,8 @@ class Procedure:
 
 
 # Each procedure's parameters: name -> (kind, required); kinds: "rates" (a non-empty list of numbers),
-# "seeds" (a non-empty list of ints >= 0), "positive" (a number > 0), "bool".  ``static_estimates = true``:
+# "seeds" (a non-empty list of ints >= 0), "positive" (a number > 0), "bool", "profile" (a non-empty list of
+# [t >= 0 s, T K] pairs, times increasing).  ``static_estimates = true``:
 # the static run's final estimates (controller.estimates.*, :data:`hrg_node.scenario.ESTIMATE_KEYS`) are
 # handed to the procedure's runs, their estimator off: a gyro calibrated at rest, then rotated.
 PROCEDURES = {
@@ -83,6 +93,7 @@ PROCEDURES = {
     "max_rate": {"from_deg_s": ("positive", True), "to_deg_s": ("positive", True),
                  "resolution_deg_s": ("positive", True), "static_estimates": ("bool", False)},
     "turn_on": {"seeds": ("seeds", True)},
+    "thermal": {"profile_k": ("profile", True), "block_s": ("positive", True), "forgetting_s": ("positive", False)},
 }
 CHARACTERISE_KEYS = {"scenario": str, "settle_s": (int, float), "sample_hz": (int, float)}
 
@@ -137,6 +148,9 @@ def load(path: str | Path) -> Spec:
     mr = procs.get("max_rate")
     if mr is not None and not mr.params["from_deg_s"] < mr.params["to_deg_s"]:
         raise ScenarioError(f"{path}: max_rate.from_deg_s must be below max_rate.to_deg_s")
+    th = procs.get("thermal")
+    if th is not None:
+        _check_thermal(path, base, th)
     limits = {}
     for key, limit in _table(raw, "limits", path).items():
         if key not in LIMITS:
@@ -170,6 +184,11 @@ def _procedure(path: Path, name: str, table: dict) -> Procedure:
             v = [float(x) for x in v] if ok else v
         elif kind == "bool":
             ok = isinstance(v, bool)
+        elif kind == "profile":
+            ok = (isinstance(v, list) and v and all(isinstance(pt, list) and len(pt) == 2 and all(map(_number, pt))
+                                                    and pt[0] >= 0 for pt in v)
+                  and all(b[0] > a[0] for a, b in zip(v, v[1:])))
+            v = [[float(x) for x in pt] for pt in v] if ok else v
         elif kind == "seeds":
             ok = isinstance(v, list) and v and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0
                                                    for x in v)
@@ -178,10 +197,26 @@ def _procedure(path: Path, name: str, table: dict) -> Procedure:
             v = float(v) if ok else v
         if not ok:
             what = {"rates": "a non-empty list of numbers", "seeds": "a non-empty list of integers >= 0",
+                    "profile": "a non-empty list of [t, K] pairs, t >= 0 [s] increasing",
                     "positive": "a number > 0", "bool": "true or false"}[kind]
             raise ScenarioError(f"{path}: {name}.{key} must be {what}, got {table[key]!r}")
         out[key] = v
     return Procedure(name, float(measure), scenario.flatten(own), out)
+
+
+def _check_thermal(path: Path, base: dict[str, Any], proc: Procedure) -> None:
+    """The thermal procedure's: at least one whole block in its window, the profile its own (not
+    ``plant.temperature_profile``), the improved estimator (whose window the tracking run keeps open)."""
+    if proc.params["block_s"] > proc.measure_s:
+        raise ScenarioError(f"{path}: thermal.block_s must be at most thermal.measure_s = {proc.measure_s:g} s "
+                            f"(a whole block in the window), got {proc.params['block_s']:g}")
+    if "plant.temperature_profile" in proc.set:
+        raise ScenarioError(f"{path}: thermal.set.plant.temperature_profile: the procedure's profile is "
+                            f"thermal.profile_k (times from the measurement window's start)")
+    estimator = resolve_setpoints({**base, **proc.set})["controller.estimator"]
+    if estimator != "improved":
+        raise ScenarioError(f"{path}: thermal needs controller.estimator = \"improved\" (its tracking run keeps "
+                            f"the improved estimator's window open), got {estimator!r}")
 
 
 def _table(raw: dict, name: str, path: Path) -> dict:

@@ -1,5 +1,6 @@
 """``hrg-run characterise SPEC --out DIR``: the procedures of a characterisation spec (IEEE Std 1431's:
-static run and Allan deviation, rate table, angle-dependent bias, maximum rate, turn-on repeatability) with
+static run and Allan deviation, rate table, angle-dependent bias, maximum rate, turn-on repeatability; and the
+bias under a temperature profile, estimates held and tracked online) with
 the reference controller in the compiled kernel or over the bus with any firmware (:mod:`hrg_rig.characterise`)."""
 
 from __future__ import annotations
@@ -26,17 +27,18 @@ from ..pair import exclusive
 
 PROG = "hrg-run characterise"
 EXIT_LIMIT_FAILED = 5  # a figure failed its limit on the spec sheet (or was not measured): as a failed conformance clause
-RESULTS = (report.REPORT, report.RATE, plots.ALLAN, plots.SCALE_FACTOR, plots.BIAS_VS_THETA)
+RESULTS = (report.REPORT, report.RATE, plots.ALLAN, plots.SCALE_FACTOR, plots.BIAS_VS_THETA, plots.THERMAL)
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("characterise", help="characterise firmware + gyro as IEEE Std 1431 does (Allan deviation, "
-                       "scale factor, angle-dependent bias, max rate, turn-on)",
+                       "scale factor, angle-dependent bias, max rate, turn-on, temperature)",
                        description="Run the procedures a characterisation spec (TOML) names -- static run (Allan "
                        "deviation: ARW, bias instability, RRW), rate table (scale factor, SFN, asymmetry), bias over "
-                       "theta0, maximum rate before loss of lock, turn-on repeatability -- and judge the figures "
+                       "theta0, maximum rate before loss of lock, turn-on repeatability, the bias under a temperature "
+                       "profile (estimates held, and tracked online) -- and judge the figures "
                        "against the spec sheet's limits.  Writes OUT/report.json, OUT/rate.npz, OUT/allan.png, "
-                       "OUT/scale_factor.png, OUT/bias_vs_theta.png.  Exit 0 if every limit passes, "
+                       "OUT/scale_factor.png, OUT/bias_vs_theta.png, OUT/thermal.png.  Exit 0 if every limit passes, "
                        f"{EXIT_LIMIT_FAILED} if one fails, 2 on bad input.")
     p.add_argument("spec", metavar="SPEC", help="characterisation spec (TOML; e.g. scenarios/characterise.toml)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
@@ -112,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
         write_json(out / report.REPORT, r)
         if rate is not None:
             report.write_rate(out / report.RATE, rate)
-        written = plots.plot(results, out, Path(args.spec).name)
+        written = plots.plot(results, out, Path(args.spec).name, spec.limits)
     _print(r, out, written)
     return EXIT_OK if r["passed"] else EXIT_LIMIT_FAILED
 
@@ -183,6 +185,8 @@ def analyse(spec, backend, records: dict[str, Record], errors: dict[str, str], r
                 results[name] = procedures.theta_bias(spec, records)
             elif name == "turn_on":
                 results[name] = procedures.turn_on(spec, records)
+            elif name == "thermal":
+                results[name] = procedures.thermal(spec, records)
             else:
                 results[name] = procedures.max_rate(spec, run_one, estimates if name in handed else None)
         except KeyError as exc:
