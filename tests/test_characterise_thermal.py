@@ -70,9 +70,9 @@ def made_up(lag_s: float) -> tuple[Spec, dict[str, Record]]:
 
 @pytest.mark.parametrize("lag_s", [20.0, 100.0])
 def test_the_lag_of_made_up_records_is_read_back(lag_s):
-    """The tracked bias over the held bias's slope: a known lag back within 3 % (the ramp 36x longer than the
-    lag or more; the ramp's first lag and the decay after it are the error), the bias per kelvin and both
-    peaks as made."""
+    """The tracked bias the exponential forgetting's response to the held bias's change, of a known time
+    constant: that lag back within 1 % (the ramp's start and the decay after it included), the bias per
+    kelvin, the tracked run's own bias and both peaks as made."""
     spec, recs = made_up(lag_s)
     r = procedures.thermal(spec, recs)
     assert r["t_s"][0] == BLOCK / 2 and r["t_s"][-1] == MEASURE - BLOCK / 2 and len(r["t_s"]) == MEASURE / BLOCK
@@ -81,8 +81,8 @@ def test_the_lag_of_made_up_records_is_read_back(lag_s):
                                atol=1e-9)
     assert r["bias_untracked_deg_h"] == pytest.approx(C_FIXED + BETA * (T1 - T0), rel=1e-6)
     assert r["bias_per_k_deg_h"] == pytest.approx(BETA, rel=1e-6)
-    assert r["lag_s"] == pytest.approx(lag_s, rel=0.03) and r["forgetting_s"] == lag_s
-    assert r["lag_offset_deg_h"] == pytest.approx(C_TRACK, abs=0.03 * BETA * (T1 - T0) / RAMP_S * lag_s)
+    assert r["lag_s"] == pytest.approx(lag_s, rel=0.01) and r["forgetting_s"] == lag_s
+    assert r["lag_offset_deg_h"] == pytest.approx(C_TRACK, abs=0.01 * BETA * (T1 - T0) / RAMP_S * lag_s)
     steady = BETA * (T1 - T0) / RAMP_S * lag_s      # beta T' L, on the ramp
     assert r["bias_deg_h"] == pytest.approx(steady + C_TRACK, rel=0.01)
 
@@ -149,11 +149,10 @@ def test_a_damping_split_tempco_held_drifts_as_the_formula_says(damping_tempco):
     E, Q, k = 0.1, 0.01, 0.3
     per_k = DAMPING_TEMPCO / (2 * k) * E / math.sqrt(E * E - Q * Q) * DEG_H    # deg/h/K
     expect = per_k * (np.array(r["thermal"]["temperature_k"]) - 300.0)
-    np.testing.assert_allclose(r["thermal"]["bias_fixed_deg_h"], expect, rtol=0.01, atol=0.01 * per_k)
-    assert tm["bias_per_k_deg_h"] == pytest.approx(per_k, rel=0.01)
-    assert r["thermal_bias_untracked_deg_h"] == pytest.approx(10.0 * per_k, rel=0.01)
-    for png in ("thermal.png",):
-        assert (out / png).stat().st_size > 10_000
+    np.testing.assert_allclose(r["thermal"]["bias_fixed_deg_h"], expect, rtol=2e-3, atol=2e-3 * per_k)
+    assert tm["bias_per_k_deg_h"] == pytest.approx(per_k, rel=1e-3)
+    assert r["thermal_bias_untracked_deg_h"] == pytest.approx(10.0 * per_k, rel=1e-3)
+    assert (out / "thermal.png").stat().st_size > 10_000
 
 
 def test_tracking_online_keeps_the_bias_far_below_and_lags_by_its_forgetting_time(damping_tempco):
@@ -168,7 +167,10 @@ def test_tracking_online_keeps_the_bias_far_below_and_lags_by_its_forgetting_tim
     assert r["thermal_bias_deg_h"] < 0.1 * r["thermal_bias_untracked_deg_h"]
     after = t > RAMP[1] + 5 * FORGETTING_S
     assert np.max(np.abs(track[after])) < 0.01 * np.max(np.abs(fixed[after]))
-    assert r["thermal_lag_s"] == pytest.approx(FORGETTING_S, rel=0.3)
+    assert r["thermal_lag_s"] == pytest.approx(FORGETTING_S, rel=0.05)   # measured 19.7 s
+    on_ramp = (t > RAMP[0] + 5 * FORGETTING_S) & (t < RAMP[1])
+    slope = tm["bias_per_k_deg_h"] * 10.0 / (RAMP[1] - RAMP[0])            # deg/h/s, held
+    np.testing.assert_allclose(track[on_ramp], slope * FORGETTING_S, rtol=0.05)
     assert r["limits"]["thermal_bias_deg_h"]["pass"]
 
 

@@ -9,7 +9,8 @@
   the firmware's own: ``AngleReadout`` of its ``HRG_CTRL_TELEMETRY`` frames (docs/firmware.md, section 1),
   read from the run's bus log, unwrapped, at the cycle of the pickoff each derives from (``Counter``).
 
-Either way the lock verdict is the rig's (:func:`hrg_emulator.verdict.lock_report`, on the plant's truth).
+Either way the lock verdict is the rig's (:func:`hrg_emulator.verdict.lock_report`, on the plant's truth; E and
+Q not judged while the improved estimator's excitation runs, as over the bus).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from hrg_emulator.verdict import lock_report
 from hrg_node import sizing
 from hrg_node.preflight import OutputError
 from hrg_node.recording import cycles, read_log
+from hrg_node.schedule import schedule_cycle
 from hrg_node.scenario import ESTIMATE_KEYS, ScenarioError
 from hrg_node.trace import trace_every
 from hrg_wire import headroom
@@ -72,6 +74,12 @@ class KernelBackend:
         emu, ctl = resolve_emulator(flat), resolve_controller(flat)
         r = kernel.run(flat, every=trace_every(emu["run.cycle_hz"], emu["run.trace_hz"]))
         cmd = {"E_cmd": ctl["controller.E_cmd"], "Q_cmd": ctl["controller.Q_cmd"], "theta_cmd_deg": None}
+        if ctl["controller.estimator"] == "improved":
+            # while the estimator's excitation moves Q on purpose, E and Q are not judged (as the bus's verdict,
+            # hrg_emulator.verdict.judge): a window kept open to the end (thermal tracking) leaves Li judged
+            hz = emu["run.cycle_hz"]
+            cmd["excited_s"] = [schedule_cycle(ctl["controller.startup_s"], x, hz) / hz
+                                for x in ctl["controller.improved_window_s"]]
         locked = lock_report(r.emulator, cmd, {}, {**emu, "run.mode": "lockstep"})["locked"]
         wc, ws, tc, ts, d, n = r.state.p_hat
         est = dict(zip(ESTIMATE_KEYS, (wc, ws, tc, ts, d, n / (2 * math.pi))))

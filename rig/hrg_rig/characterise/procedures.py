@@ -261,56 +261,87 @@ def max_rate(spec: Spec, run: Callable[[str, dict[str, Any]], Record],
 def thermal(spec: Spec, recs: dict[str, Record]) -> dict[str, Any]:
     """The thermal procedure's figures from its two runs' records (module docstring): per block of
     ``block_s`` from the window's start, its middle [s from the window's start], the profile's mean
-    temperature and slope over it and each run's bias; the peak |bias| of each; the lag (:func:`thermal_lag`)."""
+    temperature over it and each run's bias; the peak |bias| of each; the lag (:func:`thermal_lag`)."""
     p = spec.procedures["thermal"]
     a = spec.settle_s
     block = p.params["block_s"]
-    edges = a + block * np.arange(int(p.measure_s // block + 1e-9) + 1)
+    n = int(p.measure_s // block + 1e-9)
     prof = np.array(p.params["profile_k"], float)
     fixed, track = recs["thermal_fixed"], recs["thermal_tracking"]
-    t_mid, kelvin, slope, b_fixed, b_track = [], [], [], [], []
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        u = np.linspace(lo - a, hi - a, 201)
-        temp = np.interp(u, prof[:, 0], prof[:, 1])
-        t_mid.append(0.5 * (lo + hi) - a)
-        kelvin.append(float(np.mean(temp)))
-        slope.append(float((temp[-1] - temp[0]) / (hi - lo)))
-        b_fixed.append(angle_rate(fixed, (lo, hi)) * DEG_H)
-        b_track.append(angle_rate(track, (lo, hi)) * DEG_H)
-    lag = thermal_lag(np.array(kelvin), np.array(slope), np.array(b_fixed), np.array(b_track))
+    edges = a + block * np.arange(n + 1)
+    b_fixed = [angle_rate(fixed, (lo, hi)) * DEG_H for lo, hi in zip(edges[:-1], edges[1:])]
+    b_track = [angle_rate(track, (lo, hi)) * DEG_H for lo, hi in zip(edges[:-1], edges[1:])]
+    grid = np.linspace(0.0, n * block, n * LAG_GRID + 1)    # from the window's start [s]
+    kelvin = np.interp(grid, prof[:, 0], prof[:, 1])
+    lag = thermal_lag(grid, kelvin, block, np.array(b_fixed), np.array(b_track))
     peak = (lambda b: float(np.max(np.abs(b))))
-    return {"t_s": t_mid, "temperature_k": kelvin, "temperature_slope_k_s": slope, "bias_fixed_deg_h": b_fixed,
-            "bias_tracking_deg_h": b_track, "block_s": block, "window_s": [a, a + p.measure_s],
-            "locked": {"fixed": fixed.locked, "tracking": track.locked},
+    return {"t_s": (block * (np.arange(n) + 0.5)).tolist(), "temperature_k": _block_means(kelvin, n).tolist(),
+            "bias_fixed_deg_h": b_fixed, "bias_tracking_deg_h": b_track, "block_s": block,
+            "window_s": [a, a + p.measure_s], "locked": {"fixed": fixed.locked, "tracking": track.locked},
             "forgetting_s": float(resolve_controller(thermal_runs(spec)["thermal_tracking"])["controller.forgetting_s"]),
-            "bias_deg_h": peak(b_track),
-            "bias_untracked_deg_h": peak(b_fixed), **lag}
+            "bias_deg_h": peak(b_track), "bias_untracked_deg_h": peak(b_fixed), **lag}
 
 
-def thermal_lag(kelvin: np.ndarray, slope: np.ndarray, b_fixed: np.ndarray, b_track: np.ndarray) -> dict[str, Any]:
-    """How far the tracking falls behind, from the blocks' temperatures T [K], the profile's slopes T' [K/s]
-    and the two runs' biases [deg/h].
+LAG_GRID = 100   # the temperature's samples a block for the lag's fit
 
-    With the estimates held the bias follows the parameters: b_fixed = c0 + beta (T - T0), beta [deg/h/K]
-    the least-squares line's slope over the blocks.  An estimator that tracks them by a lag L compensates
-    the parameters of T(t - L): its bias is beta (T(t) - T(t - L)) = beta T' L on a ramp (an exponentially
-    forgetting one lags by about its forgetting time, once a few of them into the ramp).  So L is the
-    least-squares slope of b_track = c + L (beta T') over the blocks (c the tracked run's own bias, from the
-    blocks where T' = 0).
+
+def _block_means(x: np.ndarray, n: int) -> np.ndarray:
+    """The means over each of ``n`` blocks of samples ``x`` on a grid of ``n * LAG_GRID + 1`` points, each
+    block's ends included (the trapezoid rule)."""
+    seg = 0.5 * (x[1:] + x[:-1])
+    return seg.reshape(n, -1).mean(axis=1)
+
+
+def seen_through_forgetting(t: np.ndarray, x: np.ndarray, lag_s: float) -> np.ndarray:
+    """``x`` (piecewise linear between the samples at ``t``) as an exponential forgetting of time constant
+    ``lag_s`` sees it: x_hat' = (x - x_hat) / lag_s, x_hat = x at the start (exact between the samples)."""
+    if lag_s <= 0.0:
+        return x.copy()
+    out = np.empty_like(x)
+    out[0] = x[0]
+    dt = np.diff(t)
+    a = np.exp(-dt / lag_s)
+    slope = np.diff(x) / dt
+    for i in range(len(dt)):
+        out[i + 1] = x[i + 1] - slope[i] * lag_s + (out[i] - x[i] + slope[i] * lag_s) * a[i]
+    return out
+
+
+def thermal_lag(t: np.ndarray, kelvin: np.ndarray, block_s: float, b_fixed: np.ndarray,
+                b_track: np.ndarray) -> dict[str, Any]:
+    """How far the tracking falls behind, from the temperature T [K] on a grid ``t`` [s from the window's
+    start] of :data:`LAG_GRID` points a block and the two runs' block biases [deg/h].
+
+    With the estimates held the bias follows the parameters, linear in T: b_fixed = c0 + beta T, beta
+    [deg/h/K] the least-squares line's slope through the blocks.  An exponentially forgetting estimator of
+    time constant L estimates the parameters of T_hat, T seen through e^(-u/L) / L (:func:`seen_through_forgetting`:
+    on a ramp T' it is T(t - L), a few L into it), so its compensation leaves b_track = c + beta (T - T_hat)
+    (beta T' L on a ramp).  ``lag_s`` is the L whose block means of that fit b_track best (least squares, c
+    free: the tracked run's own bias), searched over [0, the window].
 
     :returns: ``lag_s`` (None, with ``lag_reason``, where the temperature or the held bias does not change),
         ``bias_per_k_deg_h`` (beta), ``lag_offset_deg_h`` (c)
     """
+    from scipy.optimize import minimize_scalar
+
+    n = len(b_fixed)
     out: dict[str, Any] = {"lag_s": None, "bias_per_k_deg_h": None, "lag_offset_deg_h": None}
-    if len(kelvin) < 2 or np.ptp(kelvin) == 0.0 or not np.any(slope):
+    means = _block_means(kelvin, n)
+    if n < 2 or np.ptp(kelvin) == 0.0:
         out["lag_reason"] = "the temperature does not change over the window's blocks"
         return out
-    beta = float(np.polyfit(kelvin, b_fixed, 1)[0])
+    beta = float(np.polyfit(means, b_fixed, 1)[0]) if np.ptp(means) > 0 else 0.0
     out["bias_per_k_deg_h"] = beta
-    drive = beta * slope   # the held bias's rate of change [deg/h/s]
-    if not np.any(drive):
+    if beta == 0.0:
         out["lag_reason"] = "the bias with the estimates held does not change with the temperature"
         return out
-    (lag, c), *_ = np.linalg.lstsq(np.column_stack([drive, np.ones_like(drive)]), b_track, rcond=None)
-    out["lag_s"], out["lag_offset_deg_h"] = float(lag), float(c)
+
+    def fit(lag: float) -> tuple[float, float]:
+        model = beta * _block_means(kelvin - seen_through_forgetting(t, kelvin, lag), n)
+        c = float(np.mean(b_track - model))
+        return float(np.sum((b_track - model - c) ** 2)), c
+
+    best = minimize_scalar(lambda lag: fit(lag)[0], bounds=(0.0, float(t[-1])), method="bounded",
+                           options={"xatol": 1e-3 * block_s})
+    out["lag_s"], out["lag_offset_deg_h"] = float(best.x), fit(float(best.x))[1]
     return out
