@@ -210,6 +210,9 @@ def _print(r: dict[str, Any], out: Path, written: list[Path]) -> None:
     for name, v in r["figures"].items():
         if v is not None:
             lines.append(f"  {name:24s} {_fmt(v)}")
+    for name in ("thermal_bias_untracked_deg_h", "thermal_lag_s"):   # beside thermal_bias_deg_h
+        if r.get(name) is not None:
+            lines.append(f"  {name:24s} {_fmt(r[name])}")
     for name, v in r["limits"].items():
         lines.append(f"  limit {name} {v['kind']} {v['limit']:g} {v['unit']}: {_fmt(v['value'])} "
                      f"{'pass' if v['pass'] else 'FAIL'}")
