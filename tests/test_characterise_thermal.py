@@ -195,3 +195,48 @@ def test_bad_thermal_specs_are_one_line_and_exit_2(tmp_path, capsys, text, messa
     assert code == 2 and out == ""
     assert err.count("\n") == 1 and err.startswith("hrg-run: error: ") and message in err, err
     assert not (tmp_path / "out" / "report.json").exists()
+
+
+BUS = """
+[characterise]
+scenario = "TABLE1"
+settle_s = 42.0
+sample_hz = 20.0
+[set]
+plant.split_hz = 0.0
+plant.damping_split_per_s = 0.0
+plant.theta_tau_deg = 45.0
+controller.startup_s = 30.0
+controller.startup_gain = 10.0
+controller.estimator = "improved"
+controller.improved_window_s = [0.0, 10.0]
+controller.theta_hold_until_s = 10.0
+controller.compensation = "improved"
+controller.compensation_from_s = 10.0
+[thermal]
+profile_k = [[0.0, 300.0], [10.0, 310.0]]
+block_s = 10.0
+forgetting_s = 5.0
+measure_s = 20.0
+[thermal.set]
+plant.tempco.damping_split_per_s_per_k = 1e-6
+"""
+
+
+@pytest.mark.slow
+def test_over_the_bus_the_thermal_procedure_reads_what_the_kernel_reads(tmp_path, capsys):
+    """Both nodes over the bus (the reference controller's telemetry, AngleReadout) and the kernel: the same
+    loops on the same gyro, so the same biases, held and tracked, to 1 % of the held one's peak."""
+    spec = write(tmp_path, BUS)
+    reports = {}
+    for backend in ("kernel", "bus"):
+        code, _, err = characterise([spec, "--out", tmp_path / backend, "--backend", backend, "-q"], capsys)
+        reports[backend] = strict((tmp_path / backend / "report.json").read_text())
+        assert code == 0 and reports[backend]["errors"] == {}, err
+        assert reports[backend]["procedures"]["thermal"]["locked"] == {"fixed": True, "tracking": True}
+    k, b = reports["kernel"]["thermal"], reports["bus"]["thermal"]
+    assert (tmp_path / "bus" / "runs" / "thermal_tracking" / "bus.blf").exists()
+    tol = 0.01 * reports["kernel"]["thermal_bias_untracked_deg_h"]
+    np.testing.assert_allclose(b["bias_fixed_deg_h"], k["bias_fixed_deg_h"], atol=tol)
+    np.testing.assert_allclose(b["bias_tracking_deg_h"], k["bias_tracking_deg_h"], atol=tol)
+    assert max(k["bias_tracking_deg_h"]) < 0.5 * max(k["bias_fixed_deg_h"])
