@@ -240,3 +240,14 @@ def test_over_the_bus_the_thermal_procedure_reads_what_the_kernel_reads(tmp_path
     np.testing.assert_allclose(b["bias_fixed_deg_h"], k["bias_fixed_deg_h"], atol=tol)
     np.testing.assert_allclose(b["bias_tracking_deg_h"], k["bias_tracking_deg_h"], atol=tol)
     assert max(k["bias_tracking_deg_h"]) < 0.5 * max(k["bias_fixed_deg_h"])
+
+
+def test_a_block_without_two_readout_samples_is_the_procedure_s_error(tmp_path, capsys):
+    """block_s shorter than two of the readout's samples: the procedure fails with its reason in the report
+    (errors), not a NaN figure."""
+    text = KERNEL.replace("block_s = 50.0", "block_s = 0.04").replace("measure_s = 700.0", "measure_s = 1.0")
+    code, _, err = characterise([write(tmp_path, text.replace("LIMIT", "1.0")), "--out", tmp_path / "out", "-q"],
+                                capsys)
+    r = strict((tmp_path / "out" / "report.json").read_text())
+    assert code == 5 and "fewer than 2 readout samples" in r["errors"]["thermal"], err
+    assert r["thermal_bias_deg_h"] is None and not r["limits"]["thermal_bias_deg_h"]["pass"]

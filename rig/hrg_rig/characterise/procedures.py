@@ -265,21 +265,23 @@ def thermal(spec: Spec, recs: dict[str, Record]) -> dict[str, Any]:
     p = spec.procedures["thermal"]
     a = spec.settle_s
     block = p.params["block_s"]
-    n = int(p.measure_s // block + 1e-9)
+    n = int(p.measure_s / block + 1e-9)   # whole blocks
     prof = np.array(p.params["profile_k"], float)
     fixed, track = recs["thermal_fixed"], recs["thermal_tracking"]
     edges = a + block * np.arange(n + 1)
     b_fixed = [angle_rate(fixed, (lo, hi)) * DEG_H for lo, hi in zip(edges[:-1], edges[1:])]
     b_track = [angle_rate(track, (lo, hi)) * DEG_H for lo, hi in zip(edges[:-1], edges[1:])]
+    if not np.all(np.isfinite(b_fixed + b_track)):
+        raise ValueError(f"thermal: a block of {block:g} s holds fewer than 2 readout samples (block_s too short)")
     grid = np.linspace(0.0, n * block, n * LAG_GRID + 1)    # from the window's start [s]
     kelvin = np.interp(grid, prof[:, 0], prof[:, 1])
     lag = thermal_lag(grid, kelvin, block, np.array(b_fixed), np.array(b_track))
-    peak = (lambda b: float(np.max(np.abs(b))))
     return {"t_s": (block * (np.arange(n) + 0.5)).tolist(), "temperature_k": _block_means(kelvin, n).tolist(),
             "bias_fixed_deg_h": b_fixed, "bias_tracking_deg_h": b_track, "block_s": block,
             "window_s": [a, a + p.measure_s], "locked": {"fixed": fixed.locked, "tracking": track.locked},
             "forgetting_s": float(resolve_controller(thermal_runs(spec)["thermal_tracking"])["controller.forgetting_s"]),
-            "bias_deg_h": peak(b_track), "bias_untracked_deg_h": peak(b_fixed), **lag}
+            "bias_deg_h": float(np.max(np.abs(b_track))), "bias_untracked_deg_h": float(np.max(np.abs(b_fixed))),
+            **lag}
 
 
 LAG_GRID = 100   # the temperature's samples a block for the lag's fit
