@@ -25,7 +25,13 @@ estimates as their own (``controller.estimates.*``, estimator off): a gyro calib
 - max_rate: bisection between a rate held (``from_deg_s``) and one not held (``to_deg_s``), to
   ``resolution_deg_s``: the largest rate held (:func:`rate_held`: the amplitude and quadrature loops locked by
   the rig's verdict, the readout within ``sf_tolerance_ppm`` of the input);
-- turn_on: the bias of each turn-on (``electronics.seed``) and their standard deviation.
+- turn_on: the bias of each turn-on (``electronics.seed``) and their standard deviation;
+- thermal: two runs under the temperature profile ``profile_k`` (``plant.temperature_profile``, its times
+  from the measurement window's start, held at its first temperature before): "thermal_fixed", the
+  estimator's window as the base says and its estimates then held, and "thermal_tracking", the window kept
+  open to the run's end (the improved estimator, with its excitation, running on recursively while the
+  gyro works: online tracking, ``forgetting_s`` its forgetting time if given); the bias of each over blocks
+  of ``block_s``, the peak |bias| of each, and how far the tracking falls behind (:func:`thermal_lag`).
 """
 
 from __future__ import annotations
@@ -35,7 +41,9 @@ from typing import Any, Callable
 
 import numpy as np
 
+from hrg_controller.config import resolve_controller
 from hrg_node.scenario import ESTIMATE_KEYS
+from hrg_node.setpoints import resolve_setpoints
 
 from ..staging import estimates_keys
 from .allan import adev, noise_figures
@@ -103,7 +111,23 @@ def plan(spec: Spec, profiles: bool, estimates: dict[str, float] | None = None) 
     if "turn_on" in procs:
         runs["turn_on"] = {f"turn_on_{s}": scenario_of(spec, procs["turn_on"], {"electronics.seed": s})
                            for s in procs["turn_on"].params["seeds"]}
+    if "thermal" in procs:
+        runs["thermal"] = thermal_runs(spec)
     return runs
+
+
+def thermal_runs(spec: Spec) -> dict[str, dict[str, Any]]:
+    """The thermal procedure's two runs: "thermal_fixed" (the base's estimation window, its estimates then
+    held) and "thermal_tracking" (the window kept open past the run's end, ``forgetting_s`` if given)."""
+    p = spec.procedures["thermal"]
+    profile = [[spec.settle_s + t, kelvin] for t, kelvin in p.params["profile_k"]]
+    fixed = scenario_of(spec, p, {"plant.temperature_profile": profile})
+    opened = resolve_setpoints(fixed)["controller.improved_window_s"][0]
+    # the window's end in seconds after the start-up stage: beyond the run's end, it never closes
+    track = {**fixed, "controller.improved_window_s": [opened, fixed["run.duration_s"]]}
+    if "forgetting_s" in p.params:
+        track["controller.forgetting_s"] = p.params["forgetting_s"]
+    return {"thermal_fixed": fixed, "thermal_tracking": track}
 
 
 def max_rate_run(spec: Spec, rate: float, estimates: dict[str, float] | None = None) -> tuple[str, dict[str, Any]]:
@@ -267,3 +291,94 @@ def rate_held(spec: Spec, rate: float, rec: Record) -> tuple[bool, float | None,
     if sf is None or not abs(sf) <= tol:
         why.append(f"the readout {'missing' if sf is None else f'{sf:.4g} ppm'} off the input (tolerance {tol:g} ppm)")
     return not why, sf, "; ".join(why) or None
+
+
+def thermal(spec: Spec, recs: dict[str, Record]) -> dict[str, Any]:
+    """The thermal procedure's figures from its two runs' records (module docstring): per block of
+    ``block_s`` from the window's start, its middle [s from the window's start], the profile's mean
+    temperature over it and each run's bias; the peak |bias| of each; the lag (:func:`thermal_lag`)."""
+    p = spec.procedures["thermal"]
+    a = spec.settle_s
+    block = p.params["block_s"]
+    n = int(p.measure_s / block + 1e-9)   # whole blocks
+    prof = np.array(p.params["profile_k"], float)
+    fixed, track = recs["thermal_fixed"], recs["thermal_tracking"]
+    edges = a + block * np.arange(n + 1)
+    b_fixed = [angle_rate(fixed, (lo, hi)) * DEG_H for lo, hi in zip(edges[:-1], edges[1:])]
+    b_track = [angle_rate(track, (lo, hi)) * DEG_H for lo, hi in zip(edges[:-1], edges[1:])]
+    if not np.all(np.isfinite(b_fixed + b_track)):
+        raise ValueError(f"thermal: a block of {block:g} s holds fewer than 2 readout samples (block_s too short)")
+    grid = np.linspace(0.0, n * block, n * LAG_GRID + 1)    # from the window's start [s]
+    kelvin = np.interp(grid, prof[:, 0], prof[:, 1])
+    lag = thermal_lag(grid, kelvin, block, np.array(b_fixed), np.array(b_track))
+    return {"t_s": (block * (np.arange(n) + 0.5)).tolist(), "temperature_k": _block_means(kelvin, n).tolist(),
+            "bias_fixed_deg_h": b_fixed, "bias_tracking_deg_h": b_track, "block_s": block,
+            "window_s": [a, a + p.measure_s], "locked": {"fixed": fixed.locked, "tracking": track.locked},
+            "forgetting_s": float(resolve_controller(thermal_runs(spec)["thermal_tracking"])["controller.forgetting_s"]),
+            "bias_deg_h": float(np.max(np.abs(b_track))), "bias_untracked_deg_h": float(np.max(np.abs(b_fixed))),
+            **lag}
+
+
+LAG_GRID = 100   # the temperature's samples a block for the lag's fit
+
+
+def _block_means(x: np.ndarray, n: int) -> np.ndarray:
+    """The means over each of ``n`` blocks of samples ``x`` on a grid of ``n * LAG_GRID + 1`` points, each
+    block's ends included (the trapezoid rule)."""
+    seg = 0.5 * (x[1:] + x[:-1])
+    return seg.reshape(n, -1).mean(axis=1)
+
+
+def seen_through_forgetting(t: np.ndarray, x: np.ndarray, lag_s: float) -> np.ndarray:
+    """``x`` (piecewise linear between the samples at ``t``) as an exponential forgetting of time constant
+    ``lag_s`` sees it: x_hat' = (x - x_hat) / lag_s, x_hat = x at the start (exact between the samples)."""
+    if lag_s <= 0.0:
+        return x.copy()
+    out = np.empty_like(x)
+    out[0] = x[0]
+    dt = np.diff(t)
+    a = np.exp(-dt / lag_s)
+    slope = np.diff(x) / dt
+    for i in range(len(dt)):
+        out[i + 1] = x[i + 1] - slope[i] * lag_s + (out[i] - x[i] + slope[i] * lag_s) * a[i]
+    return out
+
+
+def thermal_lag(t: np.ndarray, kelvin: np.ndarray, block_s: float, b_fixed: np.ndarray,
+                b_track: np.ndarray) -> dict[str, Any]:
+    """How far the tracking falls behind, from the temperature T [K] on a grid ``t`` [s from the window's
+    start] of :data:`LAG_GRID` points a block and the two runs' block biases [deg/h].
+
+    With the estimates held the bias follows the parameters, linear in T: b_fixed = c0 + beta T, beta
+    [deg/h/K] the least-squares line's slope through the blocks.  An exponentially forgetting estimator of
+    time constant L estimates the parameters of T_hat, T seen through e^(-u/L) / L (:func:`seen_through_forgetting`:
+    on a ramp T' it is T(t - L), a few L into it), so its compensation leaves b_track = c + beta (T - T_hat)
+    (beta T' L on a ramp).  ``lag_s`` is the L whose block means of that fit b_track best (least squares, c
+    free: the tracked run's own bias), searched over [0, the window].
+
+    :returns: ``lag_s`` (None, with ``lag_reason``, where the temperature or the held bias does not change),
+        ``bias_per_k_deg_h`` (beta), ``lag_offset_deg_h`` (c)
+    """
+    from scipy.optimize import minimize_scalar
+
+    n = len(b_fixed)
+    out: dict[str, Any] = {"lag_s": None, "bias_per_k_deg_h": None, "lag_offset_deg_h": None}
+    means = _block_means(kelvin, n)
+    if n < 2 or np.ptp(kelvin) == 0.0:
+        out["lag_reason"] = "the temperature does not change over the window's blocks"
+        return out
+    beta = float(np.polyfit(means, b_fixed, 1)[0]) if np.ptp(means) > 0 else 0.0
+    out["bias_per_k_deg_h"] = beta
+    if beta == 0.0:
+        out["lag_reason"] = "the bias with the estimates held does not change with the temperature"
+        return out
+
+    def fit(lag: float) -> tuple[float, float]:
+        model = beta * _block_means(kelvin - seen_through_forgetting(t, kelvin, lag), n)
+        c = float(np.mean(b_track - model))
+        return float(np.sum((b_track - model - c) ** 2)), c
+
+    best = minimize_scalar(lambda lag: fit(lag)[0], bounds=(0.0, float(t[-1])), method="bounded",
+                           options={"xatol": 1e-3 * block_s})
+    out["lag_s"], out["lag_offset_deg_h"] = float(best.x), fit(float(best.x))[1]
+    return out
