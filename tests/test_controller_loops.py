@@ -105,4 +105,6 @@ def test_a_second_angle_needs_the_theta_hold():
     import pytest
     from hrg_node.scenario import ScenarioError
     with pytest.raises(ScenarioError, match="controller.excitation_theta_deg: .* needs controller.theta_hold = true"):
-        resolve_controller({"controller.excitation_theta_deg": 45.0, "controller.theta_hold": False})
+        resolve_controller({"controller.excitation_theta_deg": 45.0, "controller.theta_hold": False,
+                            "controller.estimator": "improved"})
+    resolve_controller({"controller.excitation_theta_deg": 45.0, "controller.theta_hold": False})  # no estimator: moot

@@ -127,7 +127,8 @@ def resolve_controller(flat: dict[str, Any]) -> dict[str, Any]:
             not abs(cfg["controller.Q_cmd"]) + cfg["controller.excitation_Q"] < cfg["controller.E_cmd"]:
         raise ScenarioError(f"controller.excitation_Q: |Q_cmd| + excitation_Q must be below E_cmd = "
                             f"{cfg['controller.E_cmd']:g}, got {abs(cfg['controller.Q_cmd']) + cfg['controller.excitation_Q']:g}")
-    if cfg["controller.excitation_theta_deg"] != 0.0 and not cfg["controller.theta_hold"]:
+    if cfg["controller.excitation_theta_deg"] != 0.0 and cfg["controller.estimator"] == "improved" and \
+            not cfg["controller.theta_hold"]:
         raise ScenarioError("controller.excitation_theta_deg: moves the theta-hold's command; it needs "
                             "controller.theta_hold = true")
     if cfg["controller.estimator"] == "paper" and not cfg["controller.Q_cmd"] > 0 and \

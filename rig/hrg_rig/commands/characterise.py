@@ -133,7 +133,7 @@ def execute(backend, runs: dict[str, dict[str, Any]], jobs: int, say) -> tuple[d
             errors[n] = _line(exc)
         else:
             records[n] = rec
-        state = f"error: {errors[n]}" if exc is not None else f"lock {'held' if rec.locked else 'LOST'}"
+        state = f"error: {errors[n]}" if exc is not None else _lock_state(rec)
         say(f"{len(records) + len(errors)}/{len(runs)} runs, {n} ({runs[n]['run.duration_s']:g} s simulated, "
             f"{state}), {time.perf_counter() - t0:.0f} s")
     if jobs == 1 or len(runs) <= 1:
@@ -195,6 +195,15 @@ def analyse(spec, backend, records: dict[str, Record], errors: dict[str, str], r
         except (ValueError, ArithmeticError, OutputError) as exc:
             errors[name] = _line(exc)
     return results, rate
+
+
+def _lock_state(rec: Record) -> str:
+    """A run's lock verdict for its progress line: held, or lost and on which variables (under rotation the
+    stationary tolerance of Li fails first: the max_rate procedure does not judge it)."""
+    if rec.locked:
+        return "lock held"
+    out = [k for k, ok in (rec.checks or {}).items() if not ok]
+    return "lock LOST" + (f" ({', '.join(out)} out of tolerance)" if out else "")
 
 
 def _line(exc: BaseException) -> str:
