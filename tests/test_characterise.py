@@ -3,7 +3,6 @@ of the procedures (a scale-factor error, a pure angle-dependent term), and a fir
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
@@ -13,28 +12,12 @@ import pytest
 
 from hrg_rig.harness import main
 
+from characterise_support import characterise, strict, write
+
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "scenarios" / "characterise_smoke.toml"
 EXAMPLE = ROOT / "scenarios" / "characterise.toml"
 FIRMWARE_PY = ROOT / "examples" / "firmware_py" / "firmware.py"
-
-
-def strict(text: str):
-    def refuse(name):
-        raise ValueError(f"not strict JSON: {name}")
-    return json.loads(text, parse_constant=refuse)
-
-
-def characterise(argv, capsys):
-    code = main(["characterise", *map(str, argv)])
-    cap = capsys.readouterr()
-    return code, cap.out, cap.err
-
-
-def write(tmp_path: Path, text: str, name: str = "spec.toml") -> Path:
-    p = tmp_path / name
-    p.write_text(text.replace("TABLE1", str(ROOT / "scenarios" / "table1.toml")))
-    return p
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,6 @@ bad input."""
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -17,27 +16,10 @@ from hrg_rig.characterise.backends import Record
 from hrg_rig.characterise.spec import Procedure, Spec
 from hrg_rig.harness import main
 
-ROOT = Path(__file__).resolve().parents[1]
-TABLE1 = ROOT / "scenarios" / "table1.toml"
+from characterise_support import TABLE1, characterise, strict, write
+
 DEG_H = math.degrees(1.0) * 3600.0
 
-
-def strict(text: str):
-    def refuse(name):
-        raise ValueError(f"not strict JSON: {name}")
-    return json.loads(text, parse_constant=refuse)
-
-
-def characterise(argv, capsys):
-    code = main(["characterise", *map(str, argv)])
-    cap = capsys.readouterr()
-    return code, cap.out, cap.err
-
-
-def write(tmp_path: Path, text: str) -> Path:
-    p = tmp_path / "spec.toml"
-    p.write_text(text.replace("TABLE1", str(TABLE1)))
-    return p
 
 
 # -- the analysis alone, on made-up records -----------------------------------------------------------
@@ -105,10 +87,13 @@ def test_no_lag_is_read_without_a_temperature_change():
 DAMPING_TEMPCO = 1e-6       # 1/s/K
 RAMP = (50.0, 450.0)        # from the window's start [s]: 300 -> 310 K
 FORGETTING_S = 20.0
-KERNEL = f"""
+def thermal_spec(settle_s: float, window_s: float, profile: str, block_s: float, forgetting_s: float,
+                 measure_s: float, tempco: float) -> str:
+    """A spec of the thermal procedure alone: a damping split's tempco on a gyro with no other imperfection."""
+    return f"""
 [characterise]
 scenario = "TABLE1"
-settle_s = 80.0
+settle_s = {settle_s}
 sample_hz = 20.0
 [set]
 plant.split_hz = 0.0
@@ -117,20 +102,22 @@ plant.theta_tau_deg = 45.0
 controller.startup_s = 30.0
 controller.startup_gain = 10.0
 controller.estimator = "improved"
-controller.improved_window_s = [0.0, 40.0]
-controller.theta_hold_until_s = 40.0
+controller.improved_window_s = [0.0, {window_s}]
+controller.theta_hold_until_s = {window_s}
 controller.compensation = "improved"
-controller.compensation_from_s = 40.0
+controller.compensation_from_s = {window_s}
 [thermal]
-profile_k = [[{RAMP[0]}, 300.0], [{RAMP[1]}, 310.0]]
-block_s = 50.0
-forgetting_s = {FORGETTING_S}
-measure_s = 700.0
+profile_k = {profile}
+block_s = {block_s}
+forgetting_s = {forgetting_s}
+measure_s = {measure_s}
 [thermal.set]
-plant.tempco.damping_split_per_s_per_k = {DAMPING_TEMPCO}
-[limits]
-thermal_bias_deg_h = LIMIT
+plant.tempco.damping_split_per_s_per_k = {tempco}
 """
+
+
+KERNEL = thermal_spec(80.0, 40.0, f"[[{RAMP[0]}, 300.0], [{RAMP[1]}, 310.0]]", 50.0, FORGETTING_S, 700.0,
+                      DAMPING_TEMPCO) + "[limits]\nthermal_bias_deg_h = LIMIT\n"
 
 
 @pytest.fixture(scope="module")
@@ -197,30 +184,7 @@ def test_bad_thermal_specs_are_one_line_and_exit_2(tmp_path, capsys, text, messa
     assert not (tmp_path / "out" / "report.json").exists()
 
 
-BUS = """
-[characterise]
-scenario = "TABLE1"
-settle_s = 42.0
-sample_hz = 20.0
-[set]
-plant.split_hz = 0.0
-plant.damping_split_per_s = 0.0
-plant.theta_tau_deg = 45.0
-controller.startup_s = 30.0
-controller.startup_gain = 10.0
-controller.estimator = "improved"
-controller.improved_window_s = [0.0, 10.0]
-controller.theta_hold_until_s = 10.0
-controller.compensation = "improved"
-controller.compensation_from_s = 10.0
-[thermal]
-profile_k = [[0.0, 300.0], [10.0, 310.0]]
-block_s = 10.0
-forgetting_s = 5.0
-measure_s = 20.0
-[thermal.set]
-plant.tempco.damping_split_per_s_per_k = 1e-6
-"""
+BUS = thermal_spec(42.0, 10.0, "[[0.0, 300.0], [10.0, 310.0]]", 10.0, 5.0, 20.0, 1e-6)
 
 
 @pytest.mark.slow
