@@ -37,7 +37,8 @@ CORES = (
     loops.step, loops._within,
     model.pull, model.coefficients, model.known, model.column_lists, model.rate, model.slow_rates,
     observer._root, observer.phi_omega, observer.phi_tau, observer.Phi_omega, observer.Phi_tau, observer._dot,
-    observer.slow_model, observer.paper_step, observer.regression, observer.joint_step, observer.joint_solve,
+    observer.slow_model, observer.paper_step, observer.regression, observer.joint_step, observer.shear,
+    observer.joint_solve,
     observer.condition, observer.solve, observer.back_substitute,
     compensation.fl_paper, compensation.linearising_forces, compensation._solve3, compensation._det3,
 )
@@ -151,7 +152,7 @@ if wire.AVAILABLE:
             ObserverGains(x[18], x[19], x[20], x[21]), (x[22], x[23]), x[24] != 0.0, (x[25], x[26]),
             (x[27], x[28]), x[29], x[30], x[31], 0, x[33], (x[34], x[35], x[36], x[37], x[38], x[39]),
             int(x[40]), x[41], x[42], (x[43], x[44]), (x[45], x[46]), (x[47], x[48]), int(x[49]), int(x[50]),
-            x[51], (x[52], x[53]))
+            x[51], (x[52], x[53]), x[54] != 0.0)
 
     @numba.extending.register_jitable
     def state(x, A, b):

@@ -117,6 +117,9 @@ class _Fields(NamedTuple):
     # so that the estimator sees the pattern at two angles (docs/equations.md, section 6.4); its cycles [from, to)
     excitation_theta: float = 0.0
     excitation_theta_cycles: tuple[float, float] = (0.0, 0.0)
+    # improved estimator: fit a rate of the NCO offset n too (a mean frequency moving with temperature:
+    # observer.RATE_COLUMN), its normal equations then 10 x 10 (initial_state)
+    frequency_rate: bool = False
 
 
 class ControllerParams(_Fields):
@@ -200,6 +203,8 @@ class ControllerState(NamedTuple):
 
 def initial_state(p: ControllerParams) -> ControllerState:
     """A cold start: integrators at 0, the estimate at ``p.initial_estimates``."""
+    if p.frequency_rate:
+        return ControllerState(p_hat=p.initial_estimates, joint=LeastSquares.empty(True))
     return ControllerState(p_hat=p.initial_estimates)
 
 

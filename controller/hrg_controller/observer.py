@@ -182,12 +182,23 @@ class LeastSquares(NamedTuple):
     samples: int = 0
 
     @classmethod
-    def empty(cls) -> "LeastSquares":
+    def empty(cls, frequency_rate: bool = False) -> "LeastSquares":
         """No equations yet.
 
+        :param frequency_rate: with a column for the NCO offset's rate (:data:`RATE_COLUMN`): 10 unknowns
         :returns: A and b zero, no samples
         """
-        return cls(np.zeros((model.N_COLUMNS, model.N_COLUMNS)), np.zeros(model.N_COLUMNS), 0)
+        n = model.N_COLUMNS + (1 if frequency_rate else 0)
+        return cls(np.zeros((n, n)), np.zeros(n), 0)
+
+
+# With the NCO offset's rate (controller.frequency_rate) the normal equations have a tenth unknown, n' [rad/s^2],
+# at this index (the six estimates before it, the three products after): the offset is n + n' (t - t_now) over
+# the estimator's memory, t_now the newest interval's time, so that a mean frequency moving with temperature
+# (the resonator's, which the NCO follows) does not bias the other estimates while it moves
+# (docs/equations.md, section 6.6).  A new interval's n' column is 0; each cycle older intervals' columns move by
+# -h times their n column (:func:`shear`).
+RATE_COLUMN = model.N_EST
 
 
 def regression(m: ModelParams, z0, z1, w_a, w_b, nu_a: float, nu_b: float, h: float
@@ -255,8 +266,33 @@ def joint_step(m: ModelParams, ls: LeastSquares, z0, z1, w_a, w_b, nu_a: float, 
     :returns: the new normal equations
     """
     X, y = regression(m, z0, z1, w_a, w_b, nu_a, nu_b, h)
-    A, b = accumulate(ls.A, ls.b, X, y, forget)
+    if ls.A.shape[0] == model.N_COLUMNS:
+        A, b = accumulate(ls.A, ls.b, X, y, forget)
+        return LeastSquares(A, b, ls.samples + 1)
+    Xr = np.zeros((4, model.N_COLUMNS + 1))   # with the offset's rate: its column 0 at the newest interval
+    Xr[:, :RATE_COLUMN] = X[:, :RATE_COLUMN]
+    Xr[:, RATE_COLUMN + 1:] = X[:, RATE_COLUMN:]
+    A, b = shear(ls.A, ls.b, h)
+    A, b = accumulate(A, b, Xr, y, forget)
     return LeastSquares(A, b, ls.samples + 1)
+
+
+def shear(A: np.ndarray, b: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """The normal equations of the rows so far with t_now moved on by ``h``: each row's rate column x_r =
+    x_n (t - t_now) becomes x_r - h x_n (x_n its NCO offset column), i.e. S A S^T and S b with
+    S = I - h e_r e_n^T (r = :data:`RATE_COLUMN`, n = the offset's column).
+
+    :param A: the normal matrix (10, 10)
+    :param b: the right-hand side (10,)
+    :param h: the time step [s]
+    :returns: new arrays
+    """
+    r, n = RATE_COLUMN, RATE_COLUMN - 1
+    A1, b1 = A.copy(), b.copy()
+    A1[r, :] = A1[r, :] - h * A1[n, :]
+    A1[:, r] = A1[:, r] - h * A1[:, n]
+    b1[r] = b1[r] - h * b1[n]
+    return A1, b1
 
 
 def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, float]:
@@ -267,8 +303,9 @@ def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, float]:
     :returns: (est = (omega_c, omega_s, tau_c, tau_s, d, n), shape (6,), the condition number of A_66); est NaN
         where the data do not define it (condition above :data:`MAX_CONDITION`, or none yet)
     """
-    A6, Ap = ls.A[:6, :6].copy(), ls.A[:6, 6:].copy()
-    b6 = ls.b[:6].copy()
+    nf = ls.A.shape[0] - (model.N_COLUMNS - model.N_EST)   # the unknowns solved for: six, or seven with the rate
+    A6, Ap = ls.A[:nf, :nf].copy(), ls.A[:nf, nf:].copy()
+    b6 = ls.b[:nf].copy()
     cond = condition(A6)
     if not cond < MAX_CONDITION:
         return np.full(model.N_EST, np.nan), cond
@@ -276,7 +313,7 @@ def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, float]:
     est = np.empty(model.N_EST)
     for _ in range(SOLVE_ITERATIONS):
         t6 = solve(A6, b6 - Ap @ theta_p)
-        est = t6.copy()
+        est = t6[:model.N_EST].copy()
         est[5] = t6[5] - model.pull(m, t6)
         theta_p = np.array(model.coefficients(m, est)[6:])
     return est, cond
