@@ -256,6 +256,11 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
                 joint = observer.joint_step(p.model, joint, s.prev.z, cur.z, w_a, w_b, nu_a, nu_b, dt,
                                             math.exp(-dt / p.forgetting_s))
                 solve = joint.samples % JOINT_SOLVE_EVERY == 0
+        elif p.frequency_rate and gap > 0 and p.estimator_mode == IMPROVED and _within(k - 1, p.improved_cycles):
+            # samples missed: no interval to add, but the time goes on for the offset's rate column (the step this
+            # sample would have taken and the gap's)
+            A_r, b_r = observer.shear(joint.A, joint.b, (1 + gap) * dt)
+            joint = LeastSquares(A_r, b_r, joint.samples)
         # ... and once more as the window closes (in this sample's span of cycles, after a gap too)
         if p.estimator_mode == IMPROVED and (solve or first <= p.improved_cycles[1] <= k):
             est, _ = observer.joint_solve(p.model, joint)
