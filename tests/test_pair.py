@@ -56,10 +56,22 @@ def _mask(pid: int, tid: int, field: str) -> set[int]:
     raise AssertionError(field)
 
 
+# Under nohup (SIGHUP inherited as ignored) the rig leaves SIGHUP ignored, as it should (hrg_node.signals.install):
+# the tests that send it are then skipped, and the handlers are known installed by SIGINT caught.
+SIGHUP_IGNORED = signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+NOHUP = pytest.mark.skipif(SIGHUP_IGNORED, reason="SIGHUP ignored by the environment (nohup): the rig keeps it so")
+
+
+def _sent(sig: signal.Signals) -> list:
+    """A signal parameter, skipped where it is SIGHUP and the environment ignores it."""
+    return pytest.param(sig, marks=NOHUP) if sig == signal.SIGHUP else sig
+
+
 def _wait_for_handlers(proc: subprocess.Popen) -> None:
-    """Until hrg-run's own handlers are installed (SIGHUP caught): before that Python itself is starting."""
+    """Until hrg-run's own handlers are installed (SIGINT caught; they are installed together): before that
+    Python itself is starting."""
     deadline = time.monotonic() + 30
-    while signal.SIGHUP not in _mask(proc.pid, proc.pid, "SigCgt"):
+    while signal.SIGINT not in _mask(proc.pid, proc.pid, "SigCgt"):
         assert time.monotonic() < deadline
         time.sleep(0.002)
 
@@ -189,7 +201,7 @@ def test_ctrl_c_at_random_moments_never_hangs_and_always_gives_130(tmp_path):
             assert not list(out.glob(".tmp-*")), i
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, _sent(signal.SIGHUP)])
 @pytest.mark.parametrize("delay_s", [0.0, 0.03, 0.1, 0.25, 0.5])
 def test_sigterm_and_sighup_during_parsing_and_start_up_give_130(tmp_path, sig, delay_s):
     proc = _start(tmp_path / "run", *LONG, group=True)
@@ -296,7 +308,7 @@ def _start_long_run(out: Path) -> subprocess.Popen:
     return proc
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, _sent(signal.SIGHUP), signal.SIGINT])
 def test_signals_stop_the_nodes_and_write_an_interrupted_summary(tmp_path, sig):
     out = tmp_path / "run"
     proc = _start_long_run(out)
