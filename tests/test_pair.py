@@ -57,7 +57,8 @@ def _mask(pid: int, tid: int, field: str) -> set[int]:
 
 
 # Under nohup (SIGHUP inherited as ignored) the rig leaves SIGHUP ignored, as it should (hrg_node.signals.install):
-# the tests that send it are then skipped, and the handlers are known installed by SIGINT caught.
+# the tests that send it are then skipped, and the handlers are known installed by SIGTERM caught (Python catches
+# SIGINT itself from its start).
 SIGHUP_IGNORED = signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
 NOHUP = pytest.mark.skipif(SIGHUP_IGNORED, reason="SIGHUP ignored by the environment (nohup): the rig keeps it so")
 
@@ -68,10 +69,10 @@ def _sent(sig: signal.Signals) -> list:
 
 
 def _wait_for_handlers(proc: subprocess.Popen) -> None:
-    """Until hrg-run's own handlers are installed (SIGINT caught; they are installed together): before that
+    """Until hrg-run's own handlers are installed (SIGTERM caught; they are installed together): before that
     Python itself is starting."""
     deadline = time.monotonic() + 30
-    while signal.SIGINT not in _mask(proc.pid, proc.pid, "SigCgt"):
+    while signal.SIGTERM not in _mask(proc.pid, proc.pid, "SigCgt"):
         assert time.monotonic() < deadline
         time.sleep(0.002)
 
