@@ -34,7 +34,8 @@ def made_up(lag_s: float) -> tuple[Spec, dict[str, Record]]:
     the tracked run's C_TRACK + BETA (T - T_hat), T_hat the temperature seen through an exponential forgetting
     of time constant ``lag_s`` (the exact response: r L (1 - exp(-t/L)) behind on the ramp, decaying after)."""
     proc = Procedure("thermal", MEASURE, {}, {"profile_k": [[RAMP_FROM, T0], [RAMP_FROM + RAMP_S, T1]],
-                                              "block_s": BLOCK, "forgetting_s": lag_s})
+                                              "block_s": BLOCK,
+                                              "tracking": {"controller.forgetting_s": lag_s}})
     spec = Spec(Path("made_up.toml"), {}, SETTLE, 10.0, {"thermal": proc})
     t = np.arange(0.0, SETTLE + MEASURE + 1e-9, 0.1)
     u = t - SETTLE - RAMP_FROM                     # time into the ramp
@@ -109,10 +110,11 @@ controller.compensation_from_s = {window_s}
 [thermal]
 profile_k = {profile}
 block_s = {block_s}
-forgetting_s = {forgetting_s}
 measure_s = {measure_s}
 [thermal.set]
 plant.tempco.damping_split_per_s_per_k = {tempco}
+[thermal.tracking]
+controller.forgetting_s = {forgetting_s}
 """
 
 
@@ -173,7 +175,13 @@ def test_tracking_online_keeps_the_bias_far_below_and_lags_by_its_forgetting_tim
     ("profile_k = [[0.0, 300.0]]\nblock_s = 10.0\n[thermal.set]\nplant.temperature_profile = [[0.0, 300.0]]\n",
      "the procedure's profile is thermal.profile_k"),
     ("profile_k = [[0.0, 300.0], [10.0, 1e5]]\nblock_s = 10.0\n", "plant.temperature_profile"),
-    ("profile_k = [[0.0, 300.0]]\nblock_s = 10.0\nforgetting_s = -1.0\n", "thermal.forgetting_s must be a number > 0"),
+    ("profile_k = [[0.0, 300.0]]\nblock_s = 10.0\ntracking = 3\n", "thermal.tracking must be a table of scenario keys"),
+    ("profile_k = [[0.0, 300.0]]\nblock_s = 10.0\n[thermal.tracking]\ncontroller.forgetting_s = -1.0\n",
+     "controller.forgetting_s"),
+    ("profile_k = [[0.0, 300.0]]\nblock_s = 10.0\n[thermal.tracking]\ncontroller.improved_window_s = [0.0, 1.0]\n",
+     "the tracking run keeps the window open"),
+    ("profile_k = [[0.0, 300.0]]\nblock_s = 10.0\n[thermal.tracking]\nplant.temperature_profile = [[0.0, 300.0]]\n",
+     "thermal.tracking.plant.temperature_profile: the procedure's profile is thermal.profile_k"),
 ])
 def test_bad_thermal_specs_are_one_line_and_exit_2(tmp_path, capsys, text, message):
     spec = write(tmp_path, "[characterise]\nscenario = \"TABLE1\"\n[set]\ncontroller.estimator = \"improved\"\n"

@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from hrg_controller.config import controller_params, resolve_controller
 from hrg_controller.loops import initial_state, step
@@ -110,15 +111,18 @@ def test_a_second_angle_needs_the_theta_hold():
     resolve_controller({"controller.excitation_theta_deg": 45.0, "controller.theta_hold": False})  # no estimator: moot
 
 
-def test_the_nco_offsets_rate_keeps_time_over_lost_pickoffs():
-    """controller.frequency_rate under a fast ramp of the mean frequency (0.1 Hz in 21 s): the estimates with 2 %
-    of the pickoffs lost (gaps) as without losses -- the rate column is sheared over the gaps too (without that
-    the split's error was 6x) -- and far better than without the rate."""
+@pytest.mark.parametrize("order", [1, 3])
+def test_the_nco_offsets_rate_keeps_time_over_lost_pickoffs(order):
+    """controller.frequency_order under a fast ramp of the mean frequency (0.1 Hz in 21 s): the estimates with 2 %
+    of the pickoffs lost (gaps) near those without losses -- the offset's columns are sheared over the gaps too
+    (without that, order 1: 0.0032 % and 0.20 %; order 3: 7.6e-5 % and 0.0040 %) -- and far better than without
+    the rate."""
     ramp = {**ESTIMATING, "plant.temperature_profile": [[0.0, 300.0], [21.0, 310.0]],
             "plant.tempco.omega_hz_per_k": 0.01}
-    lossless, _, tr = closed_loop({**ramp, "controller.frequency_rate": True}, 0.0, gaps=True)
-    lossy, _, _ = closed_loop({**ramp, "controller.frequency_rate": True}, LOST, gaps=True)
-    without, _, _ = closed_loop({**ramp, "controller.frequency_rate": False}, 0.0, gaps=True)
+    lossless, _, tr = closed_loop({**ramp, "controller.frequency_order": order}, 0.0, gaps=True)
+    lossy, _, _ = closed_loop({**ramp, "controller.frequency_order": order}, LOST, gaps=True)
+    without, _, _ = closed_loop({**ramp, "controller.frequency_order": 0}, 0.0, gaps=True)
     (w0, t0), (w1, t1), (w2, t2) = errors_pct(lossless, tr), errors_pct(lossy, tr), errors_pct(without, tr)
-    assert abs(w1 - w0) < 0.2 * w0 and abs(t1 - t0) < 0.05 * t0, (w0, w1, t0, t1)  # measured 6.1e-4 / 6.0e-4 %
-    assert w2 > 1000 * w0 and t2 > 100 * t0, (w0, w2, t0, t2)     # measured 4.4 % vs 6.1e-4 %, 156 % vs 0.25 %
+    # measured (orders 1 and 3): lossless 2.8e-7 % and 1.5e-5 %, lossy 1.2e-6 % and 2.9e-5 %
+    assert w0 < 1e-6 and t0 < 5e-5 and w1 < 1e-5 and t1 < 1e-4, (w0, w1, t0, t1)
+    assert w2 > 1e5 * w1 and t2 > 1e5 * t1, (w1, w2, t1, t2)     # measured 4.4 % and 156 %

@@ -25,7 +25,7 @@ GYROS = [  # short runs that go through every mode's switching points, each a di
     {"controller.estimator": "improved", "controller.improved_window_s": [0.1, 1.0], "controller.excitation_theta_deg": 45.0,
      "controller.excitation_period_s": 0.2, "controller.theta_hold_until_s": 1.3, "controller.compensation": "improved",
      "controller.compensation_from_s": 1.0, "run.duration_s": 1.5, "plant.damping_split_per_s": 0.05},
-    {"controller.estimator": "improved", "controller.improved_window_s": [0.1, 10.0], "controller.frequency_rate": True,
+    {"controller.estimator": "improved", "controller.improved_window_s": [0.1, 10.0], "controller.frequency_order": 3,
      "controller.forgetting_s": 0.5, "controller.compensation": "improved", "controller.compensation_from_s": 1.0,
      "controller.theta_hold_until_s": 1.0, "run.duration_s": 2.0, "plant.temperature_profile": [[0.0, 300.0], [2.0, 310.0]],
      "plant.tempco.omega_hz_per_k": 0.01},
@@ -35,7 +35,7 @@ GYROS = [  # short runs that go through every mode's switching points, each a di
 ANGLES = ("theta", "dphi", "angle", "input_angle")  # [rad]
 
 
-@pytest.mark.parametrize("extra", GYROS, ids=["improved", "paper", "pi", "improved_two_angles", "improved_frequency_rate"])
+@pytest.mark.parametrize("extra", GYROS, ids=["improved", "paper", "pi", "improved_two_angles", "improved_frequency_order"])
 def test_the_kernel_equals_the_scalar_cores(extra):
     """Traces (the estimates too, on early, ill-conditioned normal equations) and final state to 1e-9: E, Q,
     Li relative to the energy, angles in rad, the rest relative to their own size.  (On the reference host

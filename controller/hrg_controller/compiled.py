@@ -152,7 +152,7 @@ if wire.AVAILABLE:
             ObserverGains(x[18], x[19], x[20], x[21]), (x[22], x[23]), x[24] != 0.0, (x[25], x[26]),
             (x[27], x[28]), x[29], x[30], x[31], 0, x[33], (x[34], x[35], x[36], x[37], x[38], x[39]),
             int(x[40]), x[41], x[42], (x[43], x[44]), (x[45], x[46]), (x[47], x[48]), int(x[49]), int(x[50]),
-            x[51], (x[52], x[53]), x[54] != 0.0)
+            x[51], (x[52], x[53]), int(x[54]))
 
     @numba.extending.register_jitable
     def state(x, A, b):

@@ -12,7 +12,7 @@ from hrg_node.setpoints import MAX_ENERGY, SETPOINTS
 
 from .loops import COMPENSATIONS, TABLE1_AMPLITUDE, TABLE1_PLL, TABLE1_QUADRATURE, ControllerParams, PIGains
 from .model import ModelParams
-from .observer import ObserverGains
+from .observer import MAX_FREQUENCY_ORDER, ObserverGains
 
 INF = math.inf
 
@@ -86,9 +86,12 @@ CONTROLLER_SCHEMA: Schema = {
                                            "separates the damping split's two components (45: "
                                            "docs/equations.md, section 6.4); needs controller.theta_hold",
                                            lo=-90.0, hi=90.0, why="the pattern angle is defined modulo 180 deg"),
-    "controller.frequency_rate": Key("bool", False, "", "improved: fit a rate of the NCO offset too, so that a "
-                                     "mean frequency moving with temperature does not bias the other estimates "
-                                     "while it moves (online tracking; docs/equations.md, section 6.6)"),
+    "controller.frequency_order": Key("int", 0, "", "improved: fit the NCO offset as a polynomial in time of this "
+                                      "order over the estimator's memory (0 a constant, 1 with its rate, 2 with "
+                                      "its rate and acceleration), so that a mean frequency moving with "
+                                      "temperature does not bias the other estimates while it moves (online "
+                                      "tracking; docs/equations.md, section 6.6)", lo=0,
+                                      hi=MAX_FREQUENCY_ORDER, why="the polynomials the estimator fits"),
     "controller.compensation": Key("str", "off", "", "drift compensation (eq. 19, or exact)",
                                    choices=COMPENSATIONS),
     "controller.allow_no_excitation": Key("bool", False, "", "run the omega observer with Q_cmd <= 0, and "
@@ -163,7 +166,7 @@ def controller_params(cfg: dict[str, Any]) -> ControllerParams:
         forgetting_s=cfg["controller.forgetting_s"], excitation_Q=cfg["controller.excitation_Q"],
         excitation_period_s=cfg["controller.excitation_period_s"], compensation=cfg["controller.compensation"],
         excitation_theta=math.radians(cfg["controller.excitation_theta_deg"]),
-        frequency_rate=cfg["controller.frequency_rate"],
+        frequency_order=cfg["controller.frequency_order"],
         compensation_from_s=cfg["controller.compensation_from_s"],
         initial_estimates=(*(cfg[f"controller.estimates.{n}"] for n in ESTIMATE_KEYS[:5]),
                            2 * math.pi * cfg["controller.estimates.nco_offset_hz"]))

@@ -117,9 +117,10 @@ class _Fields(NamedTuple):
     # so that the estimator sees the pattern at two angles (docs/equations.md, section 6.4); its cycles [from, to)
     excitation_theta: float = 0.0
     excitation_theta_cycles: tuple[float, float] = (0.0, 0.0)
-    # improved estimator: fit a rate of the NCO offset n too (a mean frequency moving with temperature:
-    # observer.RATE_COLUMN), its normal equations then 10 x 10 (initial_state)
-    frequency_rate: bool = False
+    # improved estimator: the NCO offset n fitted as a polynomial in time of this order over the memory (a mean
+    # frequency moving with temperature: observer.RATE_COLUMN), its normal equations then 9 + order square
+    # (initial_state)
+    frequency_order: int = 0
 
 
 class ControllerParams(_Fields):
@@ -203,8 +204,8 @@ class ControllerState(NamedTuple):
 
 def initial_state(p: ControllerParams) -> ControllerState:
     """A cold start: integrators at 0, the estimate at ``p.initial_estimates``."""
-    if p.frequency_rate:
-        return ControllerState(p_hat=p.initial_estimates, joint=LeastSquares.empty(True))
+    if p.frequency_order:
+        return ControllerState(p_hat=p.initial_estimates, joint=LeastSquares.empty(p.frequency_order))
     return ControllerState(p_hat=p.initial_estimates)
 
 
@@ -256,14 +257,17 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
                 joint = observer.joint_step(p.model, joint, s.prev.z, cur.z, w_a, w_b, nu_a, nu_b, dt,
                                             math.exp(-dt / p.forgetting_s))
                 solve = joint.samples % JOINT_SOLVE_EVERY == 0
-        elif p.frequency_rate and gap > 0 and p.estimator_mode == IMPROVED and _within(k - 1, p.improved_cycles):
-            # samples missed: no interval to add, but the time goes on for the offset's rate column (the step this
+        elif p.frequency_order and gap > 0 and p.estimator_mode == IMPROVED and _within(k - 1, p.improved_cycles):
+            # samples missed: no interval to add, but the time goes on for the offset's rate columns (the step this
             # sample would have taken and the gap's)
             A_r, b_r = observer.shear(joint.A, joint.b, (1 + gap) * dt)
             joint = LeastSquares(A_r, b_r, joint.samples)
         # ... and once more as the window closes (in this sample's span of cycles, after a gap too)
-        if p.estimator_mode == IMPROVED and (solve or first <= p.improved_cycles[1] <= k):
-            est, _ = observer.joint_solve(p.model, joint)
+        closing = first <= p.improved_cycles[1] <= k
+        if p.estimator_mode == IMPROVED and (solve or closing):
+            # the estimate for the cycles until the next solve: the offset (where its derivatives are fitted) at
+            # their middle; the one the window closes with, as of now
+            est, _ = observer.joint_solve(p.model, joint, 0.0 if closing else 0.5 * JOINT_SOLVE_EVERY * dt)
             if np.all(np.isfinite(est)):
                 p_hat = (float(est[0]), float(est[1]), float(est[2]), float(est[3]), float(est[4]), float(est[5]))
 

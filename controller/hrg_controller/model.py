@@ -90,9 +90,9 @@ def column_lists(m: ModelParams, zx, zy, wx, wy) -> tuple[tuple, tuple]:
     k = 0.5j * m.inv_tau / o - 0.5
     e = 0.5j / o
     cx = (0.5j * zx + 1j * f * wx, 0.5j * zy + 1j * f * wy, k * zx + f * wx, k * zy + f * wy,
-          -zx + 2.0 * f * wx, 1j * zx - 2j * f * wx, zy, e * zx, e * zy)
+          -zx + 2.0 * f * wx, 1j * zx + 2j * f * wx, zy, e * zx, e * zy)
     cy = (-0.5j * zy - 1j * f * wy, 0.5j * zx + 1j * f * wx, -k * zy - f * wy, k * zx + f * wx,
-          -zy + 2.0 * f * wy, 1j * zy - 2j * f * wy, -zx, -e * zy, e * zx)
+          -zy + 2.0 * f * wy, 1j * zy + 2j * f * wy, -zx, -e * zy, e * zx)
     return cx, cy
 
 

@@ -182,23 +182,25 @@ class LeastSquares(NamedTuple):
     samples: int = 0
 
     @classmethod
-    def empty(cls, frequency_rate: bool = False) -> "LeastSquares":
+    def empty(cls, frequency_order: int = 0) -> "LeastSquares":
         """No equations yet.
 
-        :param frequency_rate: with a column for the NCO offset's rate (:data:`RATE_COLUMN`): 10 unknowns
+        :param frequency_order: the NCO offset's polynomial over the memory (controller.frequency_order): 0 a
+            constant (9 unknowns), 1 with its rate (:data:`RATE_COLUMN`: 10), ... (9 + order)
         :returns: A and b zero, no samples
         """
-        n = model.N_COLUMNS + (1 if frequency_rate else 0)
+        n = model.N_COLUMNS + frequency_order
         return cls(np.zeros((n, n)), np.zeros(n), 0)
 
 
-# With the NCO offset's rate (controller.frequency_rate) the normal equations have a tenth unknown, n' [rad/s^2],
-# at this index (the six estimates before it, the three products after): the offset is n + n' (t - t_now) over
-# the estimator's memory, t_now the newest interval's time, so that a mean frequency moving with temperature
-# (the resonator's, which the NCO follows) does not bias the other estimates while it moves
-# (docs/equations.md, section 6.6).  A new interval's n' column is 0; each cycle older intervals' columns move by
-# -h times their n column (:func:`shear`).
+# With controller.frequency_order >= 1 the normal equations fit the NCO offset as a polynomial in time over the
+# estimator's memory, n + n' s + n'' s^2 / 2 + ..., s = t - t_now, t_now the newest interval's time, so that a
+# mean frequency moving with temperature (the resonator's, which the NCO follows) does not bias the other
+# estimates while it moves (docs/equations.md, section 6.6): its derivatives n^(j) [rad/s^(j + 1)], j = 1 ...
+# order, from this index on (the six estimates before them, the three products after).  A new interval's
+# columns for them are 0; each cycle the older intervals' move with t_now (:func:`shear`).
 RATE_COLUMN = model.N_EST
+MAX_FREQUENCY_ORDER = 3   # 4 diverged over a 10 s memory (the columns s^4 / 24 nearly collinear with the lower ones)
 
 
 def regression(m: ModelParams, z0, z1, w_a, w_b, nu_a: float, nu_b: float, h: float
@@ -266,44 +268,66 @@ def joint_step(m: ModelParams, ls: LeastSquares, z0, z1, w_a, w_b, nu_a: float, 
     :returns: the new normal equations
     """
     X, y = regression(m, z0, z1, w_a, w_b, nu_a, nu_b, h)
-    if ls.A.shape[0] == model.N_COLUMNS:
+    order = ls.A.shape[0] - model.N_COLUMNS
+    if order == 0:
         A, b = accumulate(ls.A, ls.b, X, y, forget)
         return LeastSquares(A, b, ls.samples + 1)
-    Xr = np.zeros((4, model.N_COLUMNS + 1))   # with the offset's rate: its column 0 at the newest interval
+    Xr = np.zeros((4, model.N_COLUMNS + order))   # the offset's derivatives' columns 0 at the newest
     Xr[:, :RATE_COLUMN] = X[:, :RATE_COLUMN]
-    Xr[:, RATE_COLUMN + 1:] = X[:, RATE_COLUMN:]
+    Xr[:, RATE_COLUMN + order:] = X[:, RATE_COLUMN:]
     A, b = shear(ls.A, ls.b, h)
     A, b = accumulate(A, b, Xr, y, forget)
     return LeastSquares(A, b, ls.samples + 1)
 
 
 def shear(A: np.ndarray, b: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """The normal equations of the rows so far with t_now moved on by ``h``: each row's rate column x_r =
-    x_n (t - t_now) becomes x_r - h x_n (x_n its NCO offset column), i.e. S A S^T and S b with
-    S = I - h e_r e_n^T (r = :data:`RATE_COLUMN`, n = the offset's column).
+    """The normal equations of the rows so far with t_now moved on by ``h``.
 
-    :param A: the normal matrix (10, 10)
-    :param b: the right-hand side (10,)
+    With the offset n + sum_j n^(j) s^j / j! over the memory (s = t - t_now, j = 1 ... order), a row's column
+    for n^(j) is x_j = x_n s^j / j! (x_0 = x_n its NCO offset column); s -> s - h makes it
+    x_j -> sum_(i <= j) x_i (-h)^(j - i) / (j - i)! (the binomial theorem), i.e. x -> x M with M upper triangular
+    on those columns, and the normal equations M^T A M and M^T b.  Exact for any ``h``: two shears by h1 and h2
+    are one by h1 + h2.
+
+    :param A: the normal matrix (9 + order, 9 + order), the offset's columns from :data:`RATE_COLUMN`
+    :param b: the right-hand side (9 + order,)
     :param h: the time step [s]
     :returns: new arrays
     """
-    r, n = RATE_COLUMN, RATE_COLUMN - 1
+    order = A.shape[0] - model.N_COLUMNS
+    n = RATE_COLUMN - 1
     A1, b1 = A.copy(), b.copy()
-    A1[r, :] = A1[r, :] - h * A1[n, :]
-    A1[:, r] = A1[:, r] - h * A1[:, n]
-    b1[r] = b1[r] - h * b1[n]
+    for j in range(order, 0, -1):   # the highest first: each takes the lower ones as they were
+        r = n + j
+        c = 1.0
+        for i in range(j - 1, -1, -1):   # c = (-h)^(j - i) / (j - i)!
+            c = c * (-h) / (j - i)
+            q = n + i
+            A1[r, :] = A1[r, :] + c * A1[q, :]
+            b1[r] = b1[r] + c * b1[q]
+    for j in range(order, 0, -1):
+        r = n + j
+        c = 1.0
+        for i in range(j - 1, -1, -1):
+            c = c * (-h) / (j - i)
+            q = n + i
+            A1[:, r] = A1[:, r] + c * A1[:, q]
     return A1, b1
 
 
-def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, float]:
+def joint_solve(m: ModelParams, ls: LeastSquares, ahead_s: float = 0.0) -> tuple[np.ndarray, float]:
     """The estimate of (E2) from the normal equations, by fixed-point iteration over the three products.
 
     :param m: the controller's nominal model
     :param ls: the normal equations
+    :param ahead_s: with the offset's derivatives fitted (controller.frequency_order), n is their polynomial this
+        far ahead of the newest interval [s]: where the estimate will be used (between solves, the offset moves
+        on: held as solved, a mean frequency ramping at n' biased the compensation by the forcer's gain's
+        n' x the hold / 2; docs/equations.md, section 6.6)
     :returns: (est = (omega_c, omega_s, tau_c, tau_s, d, n), shape (6,), the condition number of A_66); est NaN
         where the data do not define it (condition above :data:`MAX_CONDITION`, or none yet)
     """
-    nf = ls.A.shape[0] - (model.N_COLUMNS - model.N_EST)   # the unknowns solved for: six, or seven with the rate
+    nf = ls.A.shape[0] - (model.N_COLUMNS - model.N_EST)   # the unknowns solved for: six, and the offset's rates
     A6, Ap = ls.A[:nf, :nf].copy(), ls.A[:nf, nf:].copy()
     b6 = ls.b[:nf].copy()
     cond = condition(A6)
@@ -316,6 +340,10 @@ def joint_solve(m: ModelParams, ls: LeastSquares) -> tuple[np.ndarray, float]:
         est = t6[:model.N_EST].copy()
         est[5] = t6[5] - model.pull(m, t6)
         theta_p = np.array(model.coefficients(m, est)[6:])
+    term = 1.0
+    for j in range(1, nf - model.N_EST + 1):   # n + sum_j n^(j) ahead^j / j!
+        term = term * ahead_s / j
+        est[5] = est[5] + t6[RATE_COLUMN + j - 1] * term
     return est, cond
 
 

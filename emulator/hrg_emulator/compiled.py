@@ -135,6 +135,8 @@ class Advancer:
         stage = gyro.stage(s.cycle)
         if stage is not self._stage:
             self._load(stage)
+        if stage.omega_per_cycle != 0.0:   # the mean frequency moving over the interval (Stage.omega)
+            self.real[3] = stage.omega(s.cycle)
         if not self._modal_ok:  # this interval's parameters make M0 + N (nearly) defective: the expm step
             self._packed = None
             state, saturated = gyro.advance(s, cmd)
@@ -175,7 +177,7 @@ class Advancer:
         if modal is not None:
             sc, pv, c0, hio = modal
             self.modal[:] = (*sc, *pv, c0)
-            self.real[:] = (hio, self.gyro.cycle_s, stage.step_gain, stage.params.omega, self.rate)
+            self.real[:] = (hio, self.gyro.cycle_s, stage.step_gain, stage.omega_at0, self.rate)
 
 
     def frame(self, k: int) -> can.Message | None:

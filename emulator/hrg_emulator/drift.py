@@ -34,6 +34,26 @@ class SlowParameters:
                  bias: GaussMarkov | None = None):
         self.nominal, self.update_cycles, self.cycle_s = nominal, update_cycles, cycle_s
         self.temperature, self.ref_k, self.tempco, self.bias = temperature, ref_k, tempco, bias
+        # the mean frequency moves with the temperature (:meth:`frequency_line`)
+        self.frequency_moves = temperature is not None and tempco.omega_hz_per_k != 0.0
+
+    def frequency_line(self, j: int) -> tuple[float, float]:
+        """The mean frequency over interval ``j`` as a line in the cycle c, omega_at0 + omega_per_cycle c at the
+        middle of cycle c: through the temperature at the interval's two ends, so continuous from one interval to
+        the next (exact for the piecewise-linear profile between breakpoints).  Held at the middle's value over
+        the interval, the frequency was a staircase: a 10 Hz sawtooth the NCO offset's fit could not follow
+        (at 0.3 Hz/K over a 10 K ramp of 10 minutes it biased the tracked compensation by -0.010 deg/h;
+        docs/equations.md, section 7.6).
+
+        :param j: the interval's index (>= 0)
+        :returns: (omega_at0 [rad/s], omega_per_cycle [rad/s per cycle])
+        """
+        n, h = self.update_cycles, self.cycle_s
+        per_k = 2.0 * math.pi * self.tempco.omega_hz_per_k
+        w0 = self.nominal.omega + per_k * (self.temperature(j * n * h) - self.ref_k)
+        w1 = self.nominal.omega + per_k * (self.temperature((j + 1) * n * h) - self.ref_k)
+        b = (w1 - w0) / n
+        return w0 + b * (0.5 - j * n), b
 
     def params(self, j: int) -> PlantParams:
         """The resonator over interval ``j``.

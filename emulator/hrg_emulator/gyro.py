@@ -70,6 +70,15 @@ class Stage(NamedTuple):
     params: PlantParams
     propagator: Propagator
     step_gain: float  # the step of z per step of w, 1/(4 omega^2)
+    # the mean frequency at the middle of cycle c of this interval, omega_at0 + omega_per_cycle c [rad/s]: the
+    # temperature's line through the interval, so that the NCO's detuning moves smoothly with it
+    # (:meth:`.drift.SlowParameters.frequency_line`); the rest of the stage has the interval's middle
+    omega_at0: float = 0.0
+    omega_per_cycle: float = 0.0
+
+    def omega(self, cycle: int) -> float:
+        """The mean frequency over cycle ``cycle`` [rad/s] (what the detuning takes)."""
+        return self.omega_at0 + self.omega_per_cycle * cycle
 
 
 # Update intervals whose stages are computed together (plant.propagators), in whole batches j // STAGE_BATCH:
@@ -85,7 +94,8 @@ def stages_of(params: list[PlantParams], cycle_s: float, rate: float) -> list[St
     :param rate: the input rate [rad/s]
     :returns: a stage per resonator: its propagator and step gain
     """
-    return [Stage(p, prop, 0.25 / (p.omega * p.omega)) for p, prop in zip(params, propagators(params, cycle_s, rate))]
+    return [Stage(p, prop, 0.25 / (p.omega * p.omega), p.omega)
+            for p, prop in zip(params, propagators(params, cycle_s, rate))]
 
 
 class GyroEmulator:
@@ -112,7 +122,7 @@ class GyroEmulator:
         self.step_gain = 0.25 / (plant.omega * plant.omega)  # the step of z per step of w, 1/(4 omega^2)
         self.rng = np.random.default_rng(seed) if elec.pickoff_noise_rms > 0 else None
         self.rate_noise, self.force_noise, self.slow = rate_noise, force_noise, slow
-        self._stage = Stage(plant, self.propagator, self.step_gain)
+        self._stage = Stage(plant, self.propagator, self.step_gain, plant.omega)
         self._batch, self._stages = -1, []  # the batch of stages of the slowly varying parameters at hand
 
     def stage(self, cycle: int) -> Stage:
@@ -129,6 +139,9 @@ class GyroEmulator:
             j0 = batch * STAGE_BATCH
             self._stages = stages_of([self.slow.params(j) for j in range(j0, j0 + STAGE_BATCH)], self.cycle_s,
                                      self.rate((j0 + 0.5) * self.slow.update_cycles * self.cycle_s))
+            if self.slow.frequency_moves:
+                self._stages = [st._replace(omega_at0=a, omega_per_cycle=b) for st, (a, b) in
+                                zip(self._stages, (self.slow.frequency_line(j) for j in range(j0, j0 + STAGE_BATCH)))]
             self._batch = batch
         return self._stages[i]
 
@@ -147,7 +160,7 @@ class GyroEmulator:
             f = self.force_noise.row(s.cycle)
             w = (w[0] + complex(f[0], f[1]), w[1] + complex(f[2], f[3]))
         st = self.stage(s.cycle)
-        nu = electronics.detuning(self.elec, st.params.omega, cmd.nco_hz)
+        nu = electronics.detuning(self.elec, st.omega(s.cycle), cmd.nco_hz)
         # Omega at mid-cycle, held over the cycle: exact for the input angle of a piecewise-linear profile
         rate = self.rate((s.cycle + 0.5) * self.cycle_s)
         k = st.step_gain

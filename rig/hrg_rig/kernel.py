@@ -67,7 +67,8 @@ MODULES = (*controller_compiled.MODULES, controller_compiled, electronics, plant
 # Cycles per compiled call: the noise of a chunk is (4 + 1 + 4) x 8 bytes a cycle, 4.7 MB.
 CHUNK = 1 << 16
 
-STAGE_COLUMNS = 15  # a stage's modal scalars (10), P (4), c0 in the complex table; 1/(2 omega), omega, step gain
+STAGE_COLUMNS = 15  # a stage's modal scalars (10), P (4), c0 in the complex table; 1/(2 omega), the mean frequency's
+# line (omega_at0, omega_per_cycle: gyro.Stage.omega), step gain in the real one
 
 
 @wire.jit(MODULES)
@@ -86,7 +87,7 @@ def _kernel(p, cs, elec, k_bryan, tab, real, n_u, j0, rate, cycle_s, k0, n, ever
     j = -1
     sc = (0j, 0j, 0j, 0j, 0j, 0j, 0j, 0j, 0j, 0j)
     pv = (0j, 0j, 0j, 0j)
-    c0, half_inv_omega, omega, step_gain = 0j, 0.0, 0.0, 0.0
+    c0, half_inv_omega, omega, omega_per_cycle, step_gain = 0j, 0.0, 0.0, 0.0, 0.0
     for i in range(n):
         k = k0 + i
         if k // n_u - j0 != j:  # a new update interval: its modal step
@@ -95,6 +96,7 @@ def _kernel(p, cs, elec, k_bryan, tab, real, n_u, j0, rate, cycle_s, k0, n, ever
             sc = (r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9])
             pv = (r[10], r[11], r[12], r[13])
             c0, half_inv_omega, omega, step_gain = r[14], real[j, 0], real[j, 1], real[j, 2]
+            omega_per_cycle = real[j, 3]
         nz = (pick[i, 0], pick[i, 1], pick[i, 2], pick[i, 3]) if noisy else (0.0, 0.0, 0.0, 0.0)
         cx, sx, cy, sy = electronics.measured(elec, m0, m1, nz)
         if quantise:
@@ -123,7 +125,7 @@ def _kernel(p, cs, elec, k_bryan, tab, real, n_u, j0, rate, cycle_s, k0, n, ever
         w, _ = electronics.forcer(elec, applied.fxc, applied.fxs, applied.fyc, applied.fys)
         if force_on:
             w = (w[0] + complex(fnoise[i, 0], fnoise[i, 1]), w[1] + complex(fnoise[i, 2], fnoise[i, 3]))
-        nu = electronics.detuning(elec, omega, applied.nco_hz)
+        nu = electronics.detuning(elec, omega + omega_per_cycle * k, applied.nco_hz)
         if rate_on:
             d = rnoise[i, 0]
             z0, z1 = plant.rotated(z0, z1, -k_bryan * d * cycle_s)
@@ -175,7 +177,7 @@ def run(flat: dict[str, Any], every: int = 20, dbc=DEFAULT_DBC, quantise: bool =
 
 def _stages(gyro, rate: float, j0: int, j1: int, n_u: int) -> tuple[np.ndarray, np.ndarray]:
     """The modal steps of update intervals ``j0`` .. ``j1``: (complex table, real table), a row each."""
-    tab, real = np.empty((j1 - j0 + 1, STAGE_COLUMNS), complex), np.empty((j1 - j0 + 1, 3))
+    tab, real = np.empty((j1 - j0 + 1, STAGE_COLUMNS), complex), np.empty((j1 - j0 + 1, 4))
     for j in range(j0, j1 + 1):
         st = gyro.stage(j * n_u)
         modal = st.propagator.modal(rate)
@@ -184,7 +186,7 @@ def _stages(gyro, rate: float, j0: int, j1: int, n_u: int) -> tuple[np.ndarray, 
                              "runs only its modal step")
         sc, pv, c0, hio = modal
         tab[j - j0] = (*sc, *pv, c0)
-        real[j - j0] = (hio, st.params.omega, st.step_gain)
+        real[j - j0] = (hio, st.omega_at0, st.step_gain, st.omega_per_cycle)
     return tab, real
 
 

@@ -30,7 +30,7 @@ estimates as their own (``controller.estimates.*``, estimator off): a gyro calib
   from the measurement window's start, held at its first temperature before): "thermal_fixed", the
   estimator's window as the base says and its estimates then held, and "thermal_tracking", the window kept
   open to the run's end (the improved estimator, with its excitation, running on recursively while the
-  gyro works: online tracking, ``forgetting_s`` its forgetting time if given); the bias of each over blocks
+  gyro works: online tracking, with the ``tracking`` table's keys, e.g. its forgetting time); the bias of each over blocks
   of ``block_s``, the peak |bias| of each, and how far the tracking falls behind (:func:`thermal_lag`).
 """
 
@@ -42,6 +42,8 @@ from typing import Any, Callable
 import numpy as np
 
 from hrg_controller.config import resolve_controller
+from hrg_emulator.config import resolve_emulator
+from hrg_emulator.thermal import TemperatureProfile
 from hrg_node.scenario import ESTIMATE_KEYS
 from hrg_node.setpoints import resolve_setpoints
 
@@ -118,15 +120,13 @@ def plan(spec: Spec, profiles: bool, estimates: dict[str, float] | None = None) 
 
 def thermal_runs(spec: Spec) -> dict[str, dict[str, Any]]:
     """The thermal procedure's two runs: "thermal_fixed" (the base's estimation window, its estimates then
-    held) and "thermal_tracking" (the window kept open past the run's end, ``forgetting_s`` if given)."""
+    held) and "thermal_tracking" (the window kept open past the run's end, the ``tracking`` table's keys)."""
     p = spec.procedures["thermal"]
     profile = [[spec.settle_s + t, kelvin] for t, kelvin in p.params["profile_k"]]
     fixed = scenario_of(spec, p, {"plant.temperature_profile": profile})
     opened = resolve_setpoints(fixed)["controller.improved_window_s"][0]
     # the window's end in seconds after the start-up stage: beyond the run's end, it never closes
-    track = {**fixed, "controller.improved_window_s": [opened, fixed["run.duration_s"]]}
-    if "forgetting_s" in p.params:
-        track["controller.forgetting_s"] = p.params["forgetting_s"]
+    track = {**fixed, **p.params.get("tracking", {}), "controller.improved_window_s": [opened, fixed["run.duration_s"]]}
     return {"thermal_fixed": fixed, "thermal_tracking": track}
 
 
@@ -295,13 +295,15 @@ def rate_held(spec: Spec, rate: float, rec: Record) -> tuple[bool, float | None,
 
 def thermal(spec: Spec, recs: dict[str, Record]) -> dict[str, Any]:
     """The thermal procedure's figures from its two runs' records (module docstring): per block of
-    ``block_s`` from the window's start, its middle [s from the window's start], the profile's mean
-    temperature over it and each run's bias; the peak |bias| of each; the lag (:func:`thermal_lag`)."""
+    ``block_s`` from the window's start, its middle [s from the window's start], the resonator's mean
+    temperature over it (the profile through ``plant.thermal_lag_s``) and each run's bias; the peak |bias| of
+    each; the lag (:func:`thermal_lag`)."""
     p = spec.procedures["thermal"]
     a = spec.settle_s
     block = p.params["block_s"]
     n = int(p.measure_s / block + 1e-9)   # whole blocks
-    prof = np.array(p.params["profile_k"], float)
+    runs = thermal_runs(spec)
+    resonator = TemperatureProfile(p.params["profile_k"], resolve_emulator(runs["thermal_fixed"])["plant.thermal_lag_s"])
     fixed, track = recs["thermal_fixed"], recs["thermal_tracking"]
     edges = a + block * np.arange(n + 1)
     b_fixed = [angle_rate(fixed, (lo, hi)) * DEG_H for lo, hi in zip(edges[:-1], edges[1:])]
@@ -309,12 +311,12 @@ def thermal(spec: Spec, recs: dict[str, Record]) -> dict[str, Any]:
     if not np.all(np.isfinite(b_fixed + b_track)):
         raise ValueError(f"thermal: a block of {block:g} s holds fewer than 2 readout samples (block_s too short)")
     grid = np.linspace(0.0, n * block, n * LAG_GRID + 1)    # from the window's start [s]
-    kelvin = np.interp(grid, prof[:, 0], prof[:, 1])
+    kelvin = np.array([resonator(t) for t in grid])
     lag = thermal_lag(grid, kelvin, block, np.array(b_fixed), np.array(b_track))
     return {"t_s": (block * (np.arange(n) + 0.5)).tolist(), "temperature_k": _block_means(kelvin, n).tolist(),
             "bias_fixed_deg_h": b_fixed, "bias_tracking_deg_h": b_track, "block_s": block,
             "window_s": [a, a + p.measure_s], "locked": {"fixed": fixed.locked, "tracking": track.locked},
-            "forgetting_s": float(resolve_controller(thermal_runs(spec)["thermal_tracking"])["controller.forgetting_s"]),
+            "forgetting_s": float(resolve_controller(runs["thermal_tracking"])["controller.forgetting_s"]),
             "bias_deg_h": float(np.max(np.abs(b_track))), "bias_untracked_deg_h": float(np.max(np.abs(b_fixed))),
             **lag}
 

@@ -33,15 +33,18 @@ the smallest).
     [thermal]                     # the bias under a temperature profile, estimates held vs tracked online
     profile_k = [[300.0, 300.0], [3900.0, 310.0]]   # [[t, T], ...]: t [s] from the window's start, T [K]
     block_s = 100.0               # the bias's blocks
-    forgetting_s = 20.0           # optional: the tracking run's controller.forgetting_s
     measure_s = 4500.0
-    [thermal.set]                 # the resonator's temperature coefficients (plant.tempco.*)
+    [thermal.set]                 # the resonator's temperature coefficients (plant.tempco.*), of both runs
     plant.tempco.split_hz_per_k = 1e-7
+    [thermal.tracking]            # optional: scenario keys of the tracking run alone
+    controller.forgetting_s = 20.0
 
     [limits]                      # the spec sheet: each figure's limit (LIMITS)
     arw_deg_rt_h = 0.001
 
-Each procedure table may hold a ``set`` table of scenario keys for its runs alone (``[rate_table.set]``).
+Each procedure table may hold a ``set`` table of scenario keys for its runs alone (``[rate_table.set]``), and
+the thermal procedure a ``tracking`` table for its tracking run alone (its estimator's memory and excitation:
+the held run keeps the calibration of ``[set]``).
 Every run's scenario is checked as a single run's would be before the first one runs (:mod:`.procedures`).
 """
 
@@ -86,7 +89,7 @@ class Procedure:
 
 # Each procedure's parameters: name -> (kind, required); kinds: "rates" (a non-empty list of numbers),
 # "seeds" (a non-empty list of ints >= 0), "positive" (a number > 0), "bool", "profile" (a non-empty list of
-# [t >= 0 s, T K] pairs, times increasing).  ``static_estimates = true``:
+# [t >= 0 s, T K] pairs, times increasing), "table" (scenario keys, dotted or nested).  ``static_estimates = true``:
 # the static run's final estimates (controller.estimates.*, :data:`hrg_node.scenario.ESTIMATE_KEYS`) are
 # handed to the procedure's runs, their estimator off: a gyro calibrated at rest, then rotated.
 PROCEDURES = {
@@ -97,7 +100,7 @@ PROCEDURES = {
                  "resolution_deg_s": ("positive", True), "sf_tolerance_ppm": ("positive", False),
                  "static_estimates": ("bool", False)},
     "turn_on": {"seeds": ("seeds", True)},
-    "thermal": {"profile_k": ("profile", True), "block_s": ("positive", True), "forgetting_s": ("positive", False)},
+    "thermal": {"profile_k": ("profile", True), "block_s": ("positive", True), "tracking": ("table", False)},
 }
 CHARACTERISE_KEYS = {"scenario": str, "settle_s": (int, float), "sample_hz": (int, float)}
 
@@ -193,6 +196,9 @@ def _procedure(path: Path, name: str, table: dict) -> Procedure:
                                                     and pt[0] >= 0 for pt in v)
                   and all(b[0] > a[0] for a, b in zip(v, v[1:])))
             v = [[float(x) for x in pt] for pt in v] if ok else v
+        elif kind == "table":
+            ok = isinstance(v, dict)
+            v = scenario.flatten(v) if ok else v
         elif kind == "seeds":
             ok = isinstance(v, list) and v and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0
                                                    for x in v)
@@ -202,7 +208,7 @@ def _procedure(path: Path, name: str, table: dict) -> Procedure:
         if not ok:
             what = {"rates": "a non-empty list of numbers", "seeds": "a non-empty list of integers >= 0",
                     "profile": "a non-empty list of [t, K] pairs, t >= 0 [s] increasing",
-                    "positive": "a number > 0", "bool": "true or false"}[kind]
+                    "positive": "a number > 0", "bool": "true or false", "table": "a table of scenario keys"}[kind]
             raise ScenarioError(f"{path}: {name}.{key} must be {what}, got {table[key]!r}")
         out[key] = v
     return Procedure(name, float(measure), scenario.flatten(own), out)
@@ -214,9 +220,14 @@ def _check_thermal(path: Path, base: dict[str, Any], proc: Procedure) -> None:
     if proc.params["block_s"] > proc.measure_s:
         raise ScenarioError(f"{path}: thermal.block_s must be at most thermal.measure_s = {proc.measure_s:g} s "
                             f"(a whole block in the window), got {proc.params['block_s']:g}")
-    if "plant.temperature_profile" in proc.set:
-        raise ScenarioError(f"{path}: thermal.set.plant.temperature_profile: the procedure's profile is "
-                            f"thermal.profile_k (times from the measurement window's start)")
+    for table in ("set", "tracking"):
+        keys = proc.set if table == "set" else proc.params.get("tracking", {})
+        if "plant.temperature_profile" in keys:
+            raise ScenarioError(f"{path}: thermal.{table}.plant.temperature_profile: the procedure's profile is "
+                                f"thermal.profile_k (times from the measurement window's start)")
+        if table == "tracking" and "controller.improved_window_s" in keys:
+            raise ScenarioError(f"{path}: thermal.tracking.controller.improved_window_s: the tracking run keeps "
+                                f"the window open from where the base opens it")
     estimator = resolve_setpoints({**base, **proc.set})["controller.estimator"]
     if estimator != "improved":
         raise ScenarioError(f"{path}: thermal needs controller.estimator = \"improved\" (its tracking run keeps "
