@@ -34,6 +34,7 @@ EVERY_SOURCE = {  # every source on, the parameters updated every 20 cycles
     "plant.temperature_profile": [[0.0, 300.0], [1.5, 306.0]],
     "plant.tempco.omega_hz_per_k": 0.6, "plant.tempco.split_hz_per_k": 0.01,
     "plant.tempco.inv_tau_per_s_per_k": 2e-3, "plant.tempco.damping_split_per_s_per_k": -1e-3,
+    "plant.thermal_lag_s": 0.5,
 }
 
 
@@ -160,6 +161,12 @@ def test_a_temperature_ramp_moves_the_frequency_and_the_pll_follows():
         mid = (k // n_u + 0.5) * n_u / cfg["run.cycle_hz"]
         dT = float(np.interp(mid, [5.0, 25.0], [0.0, 10.0]))
         assert math.isclose(gyro.stage(k).params.omega, omega + 2 * math.pi * c * dT, rel_tol=1e-15, abs_tol=1e-9)
+        # the detuning's frequency: the profile's at the middle of each cycle (a line through the interval), not
+        # the interval's middle held (a staircase the NCO offset's fit saw as a 10 Hz sawtooth)
+        for j in (k, k + 1, (k // n_u + 1) * n_u - 1, (k // n_u + 1) * n_u):
+            dT = float(np.interp((j + 0.5) / cfg["run.cycle_hz"], [5.0, 25.0], [0.0, 10.0]))
+            assert abs(gyro.stage(j).omega(j) - (omega + 2 * math.pi * c * dT)) < 1e-9, (t, j)
+    assert gyro.stage(0).omega_per_cycle == 0.0 and gyro.stage(round(15.0 * cfg["run.cycle_hz"])).omega_per_cycle > 0
     pll = controller_params(resolve_controller(flat)).pll
     nco_hz = {}
     for name, run in (("warm", flat), ("cold", {"run.duration_s": 50.0})):
@@ -261,3 +268,24 @@ def test_bad_source_keys_are_one_line_errors(flat, match):
     with pytest.raises(ScenarioError, match=match) as err:
         resolve_emulator(flat)
     assert "\n" not in str(err.value)
+
+
+def test_the_resonators_temperature_lags_the_chambers_ramp():
+    """plant.thermal_lag_s: the first-order lag's exact solution against the ODE T' = (u - T) / tau stepped finely
+    (Heun, 0.01 s), within the profile's extremes; 0 leaves the profile as it is."""
+    from hrg_emulator.thermal import TemperatureProfile
+    points, tau = [[10.0, 300.0], [110.0, 310.0], [150.0, 305.0]], 30.0
+    lagged, chamber = TemperatureProfile(points, tau), TemperatureProfile(points)
+    t = np.arange(0.0, 400.0, 0.01)
+    u = np.interp(t, [p[0] for p in points], [p[1] for p in points])
+    ode = np.empty_like(t)
+    ode[0] = 300.0
+    for i in range(1, len(t)):
+        h = t[i] - t[i - 1]
+        k1 = (u[i - 1] - ode[i - 1]) / tau
+        k2 = (u[i] - (ode[i - 1] + h * k1)) / tau
+        ode[i] = ode[i - 1] + 0.5 * h * (k1 + k2)
+    got = np.array([lagged(x) for x in t])
+    assert np.max(np.abs(got - ode)) < 1e-6                     # K
+    assert 300.0 <= got.min() and got.max() <= 310.0 and got[np.searchsorted(t, 110.0)] < 310.0 - 2.0
+    assert [chamber(x) for x in t[::500]] == [float(x) for x in u[::500]]

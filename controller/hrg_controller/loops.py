@@ -255,19 +255,20 @@ def step(p: ControllerParams, s: ControllerState, cx: float, sx: float, cy: floa
                                             dt, omega_on, _within(k - 1, p.tau_cycles))
             elif p.estimator_mode == IMPROVED and _within(k - 1, p.improved_cycles):
                 joint = observer.joint_step(p.model, joint, s.prev.z, cur.z, w_a, w_b, nu_a, nu_b, dt,
-                                            math.exp(-dt / p.forgetting_s))
+                                            math.exp(-dt / p.forgetting_s), p.forgetting_s)
                 solve = joint.samples % JOINT_SOLVE_EVERY == 0
         elif p.frequency_order and gap > 0 and p.estimator_mode == IMPROVED and _within(k - 1, p.improved_cycles):
             # samples missed: no interval to add, but the time goes on for the offset's rate columns (the step this
             # sample would have taken and the gap's)
-            A_r, b_r = observer.shear(joint.A, joint.b, (1 + gap) * dt)
+            A_r, b_r = observer.shear(joint.A, joint.b, (1 + gap) * dt / p.forgetting_s)
             joint = LeastSquares(A_r, b_r, joint.samples)
         # ... and once more as the window closes (in this sample's span of cycles, after a gap too)
         closing = first <= p.improved_cycles[1] <= k
         if p.estimator_mode == IMPROVED and (solve or closing):
             # the estimate for the cycles until the next solve: the offset (where its derivatives are fitted) at
             # their middle; the one the window closes with, as of now
-            est, _ = observer.joint_solve(p.model, joint, 0.0 if closing else 0.5 * JOINT_SOLVE_EVERY * dt)
+            est, _ = observer.joint_solve(p.model, joint,
+                                          0.0 if closing else 0.5 * JOINT_SOLVE_EVERY * dt / p.forgetting_s)
             if np.all(np.isfinite(est)):
                 p_hat = (float(est[0]), float(est[1]), float(est[2]), float(est[3]), float(est[4]), float(est[5]))
 

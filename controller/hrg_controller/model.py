@@ -6,7 +6,8 @@ z = [Cx + i Sx, Cy + i Sy] (the pickoff signals), w = [Fxc + i Fxs, Fyc + i Fys]
 nu = 2 pi NcoFreqOffset [rad/s] (the NCO command) and the gyro at rest, z' is (M2) of docs/equations.md,
 section 6.1 (the averaged eq. 3 of section 4.2 at Omega = 0: first order, eq. 5 with notes 1 and 3
 applied; second order, the frequency pull c, the apparent rate r and the forcer's split- and
-detuning-dependent gain).  What it does not know is est = (omega_c, omega_s, tau_c, tau_s, d, n): the
+detuning-dependent gain, at the resonator's frequency omega - n).  What it does not know is
+est = (omega_c, omega_s, tau_c, tau_s, d, n): the
 four imperfections of eq. 4, the mean damping's offset d from the nominal ``inv_tau`` [1/s] and the NCO's
 offset n from the resonator [rad/s].  (M2) is linear in the nine coefficients (M3)
 
@@ -102,7 +103,8 @@ def columns(m: ModelParams, zx, zy, wx, wy) -> np.ndarray:
     With Wc = [[1, 0], [0, -1]] and Ws = [[0, 1], [1, 0]] (W = omega_c Wc + omega_s Ws,
     T = tau_c Wc + tau_s Ws):  omega_j: (i/2) W_j z + i W_j w / (8 omega^2);  tau_j: -(1/2) W_j z
     + (i inv_tau / 2 omega) W_j z + W_j w / (8 omega^2);  d: -z + w / (4 omega^2);  n + c: i z
-    - i w / (4 omega^2);  r: J z;  d tau_j: (i / 2 omega) W_j z.
+    + i w / (4 omega^2) (the forcer's gain is the resonator's, at omega - n: docs/equations.md, section 6.1);
+    r: J z;  d tau_j: (i / 2 omega) W_j z.
 
     :param m: the controller's nominal model
     :param zx: pickoff state, x axis (Cx + i Sx)

@@ -194,13 +194,15 @@ class LeastSquares(NamedTuple):
 
 
 # With controller.frequency_order >= 1 the normal equations fit the NCO offset as a polynomial in time over the
-# estimator's memory, n + n' s + n'' s^2 / 2 + ..., s = t - t_now, t_now the newest interval's time, so that a
-# mean frequency moving with temperature (the resonator's, which the NCO follows) does not bias the other
-# estimates while it moves (docs/equations.md, section 6.6): its derivatives n^(j) [rad/s^(j + 1)], j = 1 ...
-# order, from this index on (the six estimates before them, the three products after).  A new interval's
-# columns for them are 0; each cycle the older intervals' move with t_now (:func:`shear`).
+# estimator's memory, n + sum_j c_j u^j / j!, u = (t - t_now) / T, t_now the newest interval's time and T the
+# forgetting time, so that a mean frequency moving with temperature (the resonator's, which the NCO follows)
+# does not bias the other estimates while it moves (docs/equations.md, section 6.6): c_j = n^(j) T^j [rad/s], its
+# derivatives in the memory's unit, j = 1 ... order, from this index on (the six estimates before them, the three
+# products after; in seconds, the columns s^j / j! grew as T^j and order 3 over a 20 s memory made A_66 singular
+# beyond MAX_CONDITION).  A new interval's columns for them are 0; each cycle the older intervals' move with
+# t_now (:func:`shear`).
 RATE_COLUMN = model.N_EST
-MAX_FREQUENCY_ORDER = 3   # 4 diverged over a 10 s memory (the columns s^4 / 24 nearly collinear with the lower ones)
+MAX_FREQUENCY_ORDER = 4
 
 
 def regression(m: ModelParams, z0, z1, w_a, w_b, nu_a: float, nu_b: float, h: float
@@ -252,7 +254,7 @@ def accumulate(A: np.ndarray, b: np.ndarray, X: np.ndarray, y: np.ndarray, forge
 
 
 def joint_step(m: ModelParams, ls: LeastSquares, z0, z1, w_a, w_b, nu_a: float, nu_b: float, h: float,
-               forget: float) -> LeastSquares:
+               forget: float, unit_s: float = 1.0) -> LeastSquares:
     """Accumulate one interval's equations (E1) (:func:`regression`) with forgetting.
 
     :param m: the controller's nominal model
@@ -265,6 +267,7 @@ def joint_step(m: ModelParams, ls: LeastSquares, z0, z1, w_a, w_b, nu_a: float, 
     :param nu_b: the NCO command with ``w_b`` [rad/s]
     :param h: the cycle's length [s]
     :param forget: the forgetting factor
+    :param unit_s: the time unit of the offset's polynomial [s] (:data:`RATE_COLUMN`; the forgetting time)
     :returns: the new normal equations
     """
     X, y = regression(m, z0, z1, w_a, w_b, nu_a, nu_b, h)
@@ -275,7 +278,7 @@ def joint_step(m: ModelParams, ls: LeastSquares, z0, z1, w_a, w_b, nu_a: float, 
     Xr = np.zeros((4, model.N_COLUMNS + order))   # the offset's derivatives' columns 0 at the newest
     Xr[:, :RATE_COLUMN] = X[:, :RATE_COLUMN]
     Xr[:, RATE_COLUMN + order:] = X[:, RATE_COLUMN:]
-    A, b = shear(ls.A, ls.b, h)
+    A, b = shear(ls.A, ls.b, h / unit_s)
     A, b = accumulate(A, b, Xr, y, forget)
     return LeastSquares(A, b, ls.samples + 1)
 
@@ -283,15 +286,15 @@ def joint_step(m: ModelParams, ls: LeastSquares, z0, z1, w_a, w_b, nu_a: float, 
 def shear(A: np.ndarray, b: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
     """The normal equations of the rows so far with t_now moved on by ``h``.
 
-    With the offset n + sum_j n^(j) s^j / j! over the memory (s = t - t_now, j = 1 ... order), a row's column
-    for n^(j) is x_j = x_n s^j / j! (x_0 = x_n its NCO offset column); s -> s - h makes it
+    With the offset n + sum_j c_j u^j / j! over the memory (u = (t - t_now) / T, j = 1 ... order), a row's
+    column for c_j is x_j = x_n u^j / j! (x_0 = x_n its NCO offset column); u -> u - h makes it
     x_j -> sum_(i <= j) x_i (-h)^(j - i) / (j - i)! (the binomial theorem), i.e. x -> x M with M upper triangular
     on those columns, and the normal equations M^T A M and M^T b.  Exact for any ``h``: two shears by h1 and h2
     are one by h1 + h2.
 
     :param A: the normal matrix (9 + order, 9 + order), the offset's columns from :data:`RATE_COLUMN`
     :param b: the right-hand side (9 + order,)
-    :param h: the time step [s]
+    :param h: the time step in the polynomial's unit T (a cycle: h / T)
     :returns: new arrays
     """
     order = A.shape[0] - model.N_COLUMNS
@@ -315,15 +318,14 @@ def shear(A: np.ndarray, b: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarra
     return A1, b1
 
 
-def joint_solve(m: ModelParams, ls: LeastSquares, ahead_s: float = 0.0) -> tuple[np.ndarray, float]:
+def joint_solve(m: ModelParams, ls: LeastSquares, ahead: float = 0.0) -> tuple[np.ndarray, float]:
     """The estimate of (E2) from the normal equations, by fixed-point iteration over the three products.
 
     :param m: the controller's nominal model
     :param ls: the normal equations
-    :param ahead_s: with the offset's derivatives fitted (controller.frequency_order), n is their polynomial this
-        far ahead of the newest interval [s]: where the estimate will be used (between solves, the offset moves
-        on: held as solved, a mean frequency ramping at n' biased the compensation by the forcer's gain's
-        n' x the hold / 2; docs/equations.md, section 6.6)
+    :param ahead: with the offset's derivatives fitted (controller.frequency_order), n is their polynomial this
+        far ahead of the newest interval, in their unit T (:data:`RATE_COLUMN`): where the estimate will be used
+        (between solves the offset moves on)
     :returns: (est = (omega_c, omega_s, tau_c, tau_s, d, n), shape (6,), the condition number of A_66); est NaN
         where the data do not define it (condition above :data:`MAX_CONDITION`, or none yet)
     """
@@ -342,7 +344,7 @@ def joint_solve(m: ModelParams, ls: LeastSquares, ahead_s: float = 0.0) -> tuple
         theta_p = np.array(model.coefficients(m, est)[6:])
     term = 1.0
     for j in range(1, nf - model.N_EST + 1):   # n + sum_j n^(j) ahead^j / j!
-        term = term * ahead_s / j
+        term = term * ahead / j
         est[5] = est[5] + t6[RATE_COLUMN + j - 1] * term
     return est, cond
 
