@@ -34,7 +34,7 @@ EVERY_SOURCE = {  # every source on, the parameters updated every 20 cycles
     "plant.temperature_profile": [[0.0, 300.0], [1.5, 306.0]],
     "plant.tempco.omega_hz_per_k": 0.6, "plant.tempco.split_hz_per_k": 0.01,
     "plant.tempco.inv_tau_per_s_per_k": 2e-3, "plant.tempco.damping_split_per_s_per_k": -1e-3,
-    "plant.thermal_lag_s": 0.5,
+    "plant.thermal_time_constant_s": 0.5,
 }
 
 
@@ -271,8 +271,8 @@ def test_bad_source_keys_are_one_line_errors(flat, match):
 
 
 def test_the_resonators_temperature_lags_the_chambers_ramp():
-    """plant.thermal_lag_s: the first-order lag's exact solution against the ODE T' = (u - T) / tau stepped finely
-    (Heun, 0.01 s), within the profile's extremes; 0 leaves the profile as it is."""
+    """plant.thermal_time_constant_s: the first-order lag's exact solution against the ODE T' = (u - T) / tau
+    stepped finely (Heun, 0.01 s), within the profile's extremes; 0 leaves the profile as it is."""
     from hrg_emulator.thermal import TemperatureProfile
     points, tau = [[10.0, 300.0], [110.0, 310.0], [150.0, 305.0]], 30.0
     lagged, chamber = TemperatureProfile(points, tau), TemperatureProfile(points)

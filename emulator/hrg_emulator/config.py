@@ -115,10 +115,10 @@ PLANT_SCHEMA: Schema = {
                                      "linear, held beyond the ends (none: plant.temperature_ref_k throughout); "
                                      f"temperatures within {TEMPERATURE_K_RANGE[0]:g}..{TEMPERATURE_K_RANGE[1]:g} K, "
                                      f"times within +-{MAX_DURATION_S:g} s"),
-    "plant.thermal_lag_s": Key("float", 0.0, "s", "the resonator's thermal time constant: its temperature follows "
-                               "plant.temperature_profile (the chamber's) through a first-order lag (0: it is "
-                               "the profile's; docs/equations.md, section 7.5)", lo=0.0, hi=MAX_DURATION_S,
-                               why="the longest run"),
+    "plant.thermal_time_constant_s": Key("float", 0.0, "s", "the resonator's thermal time constant: its "
+                                         "temperature follows plant.temperature_profile (the chamber's) through "
+                                         "a first-order lag (0: it is the profile's; docs/equations.md, section "
+                                         "7.5)", lo=0.0, hi=MAX_DURATION_S, why="the longest run"),
     "plant.temperature_ref_k": Key("float", 300.0, "K", "reference temperature: the other plant keys are the "
                                    "resonator's at it", lo=TEMPERATURE_K_RANGE[0], hi=TEMPERATURE_K_RANGE[1],
                                    why="cryogenic to far above any gyro's range"),
@@ -337,8 +337,8 @@ def slow_parameters(cfg: dict[str, Any], h: float) -> SlowParameters | None:
         return None
     n = update_cycles(cfg)
     return SlowParameters(plant_params(cfg), n, h,
-                          TemperatureProfile(cfg["plant.temperature_profile"], cfg["plant.thermal_lag_s"])
-                          if warm else None,
+                          TemperatureProfile(cfg["plant.temperature_profile"],
+                                             cfg["plant.thermal_time_constant_s"]) if warm else None,
                           cfg["plant.temperature_ref_k"], tempco(cfg),
                           GaussMarkov(terms, n * h, cfg["electronics.seed"]) if terms else None)
 

@@ -30,8 +30,9 @@ estimates as their own (``controller.estimates.*``, estimator off): a gyro calib
   from the measurement window's start, held at its first temperature before): "thermal_fixed", the
   estimator's window as the base says and its estimates then held, and "thermal_tracking", the window kept
   open to the run's end (the improved estimator, with its excitation, running on recursively while the
-  gyro works: online tracking, with the ``tracking`` table's keys, e.g. its forgetting time); the bias of each over blocks
-  of ``block_s``, the peak |bias| of each, and how far the tracking falls behind (:func:`thermal_lag`).
+  gyro works: online tracking, with the ``tracking`` table's keys, e.g. its forgetting time); the bias of
+  each over blocks of ``block_s``, the peak |bias| of each, and how far the tracking falls behind
+  (:func:`thermal_lag`).
 """
 
 from __future__ import annotations
@@ -296,14 +297,15 @@ def rate_held(spec: Spec, rate: float, rec: Record) -> tuple[bool, float | None,
 def thermal(spec: Spec, recs: dict[str, Record]) -> dict[str, Any]:
     """The thermal procedure's figures from its two runs' records (module docstring): per block of
     ``block_s`` from the window's start, its middle [s from the window's start], the resonator's mean
-    temperature over it (the profile through ``plant.thermal_lag_s``) and each run's bias; the peak |bias| of
-    each; the lag (:func:`thermal_lag`)."""
+    temperature over it (the profile through ``plant.thermal_time_constant_s``) and each run's bias; the peak
+    |bias| of each; the lag (:func:`thermal_lag`)."""
     p = spec.procedures["thermal"]
     a = spec.settle_s
     block = p.params["block_s"]
     n = int(p.measure_s / block + 1e-9)   # whole blocks
     runs = thermal_runs(spec)
-    resonator = TemperatureProfile(p.params["profile_k"], resolve_emulator(runs["thermal_fixed"])["plant.thermal_lag_s"])
+    lag_s = resolve_emulator(runs["thermal_fixed"])["plant.thermal_time_constant_s"]
+    resonator = TemperatureProfile(p.params["profile_k"], lag_s)
     fixed, track = recs["thermal_fixed"], recs["thermal_tracking"]
     edges = a + block * np.arange(n + 1)
     b_fixed = [angle_rate(fixed, (lo, hi)) * DEG_H for lo, hi in zip(edges[:-1], edges[1:])]
