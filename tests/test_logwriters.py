@@ -164,3 +164,20 @@ def test_log_marks_direction_and_is_monotonic(tmp_path, suffix):
         wrong = [(hex(m.arbitration_id), m.is_rx) for m in frames
                  if (m.arbitration_id in TX_IDS and m.is_rx) or (m.arbitration_id in RX_IDS and not m.is_rx)]
         assert not wrong, f"{len(wrong)} of {len(frames)} frames marked the wrong way, e.g. {wrong[:3]}"
+
+
+@pytest.mark.parametrize("suffix", FORMATS)
+def test_a_frame_stamped_minus_zero_is_logged(tmp_path, suffix):
+    """Hypothesis's find: a frame stamped -0.0 after frames at 0.0; python-can's ASC writer printed
+    "-0.000000", which its reader skipped (7 frames read back of 8).  hrg_wire.port.loggable stamps it 0.0."""
+    from hrg_wire.port import loggable
+    path = tmp_path / f"bus{suffix}"
+    logger = open_writer(str(path), "given")
+    frames = [can.Message(timestamp=0.0, arbitration_id=i, is_extended_id=False, data=b"") for i in range(7)]
+    frames.append(can.Message(timestamp=-0.0, arbitration_id=7, is_extended_id=False, data=b""))
+    for msg in frames:
+        logger.on_message_received(loggable(msg))
+    logger.stop()
+    with can.LogReader(str(path)) as reader:
+        logged = list(reader)
+    assert len(logged) + logger.unwritable == len(frames) and logger.unwritable == 0, logger.first_error

@@ -320,9 +320,15 @@ def loggable(msg: can.Message) -> can.Message:
     """``msg`` as the log gets it: a frame whose time stamp is not a time a log can hold (NaN, inf, before
     1970, after the year 9999: :data:`LOG_TIME_RANGE_S`; a bus may yield any float) is logged as a copy
     stamped with the time it was read (``time.time()``), so that it neither breaks the log's time order nor
-    its writer (python-can's BLF writer raised on a NaN stamp and then lost the whole log at stop)."""
+    its writer (python-can's BLF writer raised on a NaN stamp and then lost the whole log at stop).  A stamp of
+    -0.0 is logged as 0.0, the same instant: the ASC writer printed it "-0.000000", which its reader skips (a
+    frame lost from the log)."""
     t = msg.timestamp
     if isinstance(t, (int, float)) and LOG_TIME_RANGE_S[0] <= t <= LOG_TIME_RANGE_S[1]:
+        if t != 0.0 or math.copysign(1.0, t) > 0.0:
+            return msg
+        msg = copy.copy(msg)
+        msg.timestamp = 0.0
         return msg
     msg = copy.copy(msg)
     msg.timestamp = time.time()

@@ -40,6 +40,7 @@ import numpy as np
 from hrg_controller.config import controller_params, resolve_controller
 from hrg_emulator.config import plant_params, resolve_emulator
 from hrg_node.cli import write_json
+from hrg_node import table1
 from hrg_node.scenario import ESTIMATE_KEYS
 
 from . import inprocess
@@ -58,19 +59,28 @@ GOAL_REL = 0.01               # issue 13: every imperfection within 1 %
 GOAL_DEG_H = 0.01             # ... and the compensated drift at most 0.01 deg/h
 TRACE_EVERY = 10              # cycles between trace samples of a run (200 Hz at 2 kHz, as hrg-run's trace)
 
+
+
+def nco_offset(hz: float) -> dict[str, float]:
+    """An NCO offset of ``hz`` [Hz] the controller does not know: the resonator that far below the NCO's nominal
+    frequency, which stays Table 1's, the controller model's omega (the firmware knows its own reference; the
+    forcer's gain is the resonator's: docs/equations.md, section 6.1)."""
+    return {"plant.omega_hz": table1.OMEGA_HZ - hz, "electronics.nco_offset_hz": hz}
+
+
 # The rows: the plant's keys (the controller's model stays at Table 1: controller.model.q_factor = 1e5,
 # omega 7412 Hz), the issue's ranges at their ends, and all of them at once.
 ROWS: dict[str, tuple[str, dict[str, Any]]] = {
     "table1": ("Table 1", {}),
     "q2e4": ("Q-factor 2e4", {"plant.q_factor": 2e4}),
     "q1e6": ("Q-factor 1e6", {"plant.q_factor": 1e6}),
-    "nco+10": ("NCO offset +10 mHz", {"electronics.nco_offset_hz": 0.01}),
-    "nco-10": ("NCO offset -10 mHz", {"electronics.nco_offset_hz": -0.01}),
+    "nco+10": ("NCO offset +10 mHz", nco_offset(0.01)),
+    "nco-10": ("NCO offset -10 mHz", nco_offset(-0.01)),
     "split0.1": ("split 0.1 Hz", {"plant.split_hz": 0.1}),
     "split3": ("split 3 Hz", {"plant.split_hz": 3.0}),
     "axes": ("θω 30°, θτ −40°", {"plant.theta_omega_deg": 30.0, "plant.theta_tau_deg": -40.0}),
     "all": ("all at once: Q 2e4, +10 mHz, 3 Hz, θω 20°, θτ −35°",
-            {"plant.q_factor": 2e4, "electronics.nco_offset_hz": 0.01, "plant.split_hz": 3.0,
+            {"plant.q_factor": 2e4, **nco_offset(0.01), "plant.split_hz": 3.0,
              "plant.theta_omega_deg": 20.0, "plant.theta_tau_deg": -35.0}),
 }
 
